@@ -1,0 +1,1 @@
+"""The simulator service: robosuite tasks, scripted experts, demonstrations and the FastAPI server."""

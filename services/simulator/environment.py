@@ -1,0 +1,248 @@
+"""One task environment: robosuite underneath, upright images, privileged state, our horizon.
+
+`TaskEnv` is what the server's sessions, the experts and the demo collector all use, so they
+see the same observations. Images come out upright (robosuite renders bottom-up: flipped here,
+once). Quaternions are xyzw, as robosuite's observations give them.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+
+from services.simulator.tasks import CONTROL_FREQ, TaskSpec, get_task
+
+ACTION_DIM = 7
+CAMERAS = ("agentview", "robot0_eye_in_hand")
+MAX_IMAGE_SIZE = 512
+
+
+@dataclass
+class Observation:
+    images: dict[str, np.ndarray]  # camera -> uint8 (H, W, 3), upright
+    eef_pos: np.ndarray  # (3,)
+    eef_quat: np.ndarray  # (4,) xyzw
+    gripper_qpos: np.ndarray  # (2,)
+    step: int
+
+    @property
+    def proprio(self) -> np.ndarray:
+        """The 9-D proprio vector of the policy: eef pos, eef quat, gripper qpos."""
+        return np.concatenate([self.eef_pos, self.eef_quat, self.gripper_qpos]).astype(np.float32)
+
+
+@dataclass
+class ObjectPose:
+    pos: np.ndarray
+    quat: np.ndarray  # xyzw
+    grasped: bool
+
+
+@dataclass
+class PrivilegedState:
+    """Simulator-side truth for scripted experts and correctors (never given to a policy)."""
+
+    task: str
+    step: int
+    eef_pos: np.ndarray
+    eef_quat: np.ndarray  # xyzw
+    gripper_qpos: np.ndarray
+    objects: dict[str, ObjectPose]
+    table_height: float
+    targets: dict[str, np.ndarray] = field(default_factory=dict)  # e.g. the can's bin, the peg
+    success: bool = False
+
+
+def _quat_wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
+    return np.array([q[1], q[2], q[3], q[0]], dtype=np.float64)
+
+
+def _seed_samplers(sampler, rng: np.random.Generator) -> None:
+    """Point a (possibly composite) placement sampler at one generator."""
+    sampler.rng = rng
+    for child in getattr(sampler, "samplers", {}).values():
+        _seed_samplers(child, rng)
+
+
+class TaskEnv:
+    """A robosuite environment for one of our tasks, with our observation format."""
+
+    def __init__(
+        self,
+        task: str,
+        *,
+        variant: str | None = None,
+        cameras: tuple[str, ...] = ("agentview",),
+        image_size: int = 84,
+        shadows: bool = False,
+        seed: int | None = None,
+    ) -> None:
+        self.spec: TaskSpec = get_task(task, variant)
+        self.variant = variant
+        unknown = [c for c in cameras if c not in CAMERAS]
+        if unknown:
+            raise ValueError(f"unknown camera(s) {unknown}; known: {list(CAMERAS)}")
+        if not 8 <= image_size <= MAX_IMAGE_SIZE:
+            raise ValueError(f"image_size must be in 8..{MAX_IMAGE_SIZE}, got {image_size}")
+        self.cameras = tuple(cameras)
+        self.image_size = image_size
+        self.shadows = shadows
+        self.env = self._make(seed)
+        self.horizon = self.spec.horizon
+        self._step = 0
+        self._objects = {o.name: o for o in self.env.model.mujoco_objects}
+        self._last_obs: dict | None = None
+
+    # -- construction ---------------------------------------------------------------------------
+    def _make(self, seed: int | None):
+        import robosuite
+        from robosuite.controllers import load_composite_controller_config
+
+        from services.simulator.envs import register_all
+
+        register_all()
+        kwargs = dict(self.spec.variants[self.variant].env_kwargs) if self.variant else {}
+        if self.spec.placement is not None:
+            kwargs["placement_initializer"] = self.spec.placement()
+        render = bool(self.cameras)
+        env = robosuite.make(
+            self.spec.env_name,
+            robots="Panda",
+            controller_configs=load_composite_controller_config(controller="BASIC", robot="Panda"),
+            has_renderer=False,
+            has_offscreen_renderer=render,
+            use_camera_obs=render,
+            use_object_obs=False,
+            camera_names=list(self.cameras) or "agentview",
+            camera_heights=self.image_size,
+            camera_widths=self.image_size,
+            control_freq=CONTROL_FREQ,
+            horizon=self.spec.horizon,
+            ignore_done=True,  # we own the horizon
+            hard_reset=False,
+            reward_shaping=False,
+            seed=seed,
+            **kwargs,
+        )
+        return env
+
+    def _apply_render_options(self) -> None:
+        if not self.shadows:
+            self.env.sim.model.light_castshadow[:] = 0
+
+    # -- episode --------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> Observation:
+        if seed is not None:
+            self.env.rng = np.random.default_rng(seed)
+            _seed_samplers(self.env.placement_initializer, self.env.rng)
+        self._apply_render_options()
+        self._last_obs = self.env.reset()
+        self._apply_render_options()
+        self._step = 0
+        return self.observation()
+
+    def step(self, action: np.ndarray) -> tuple[Observation, float, bool, bool]:
+        """One 20 Hz control step; returns (observation, reward, done, success)."""
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
+        self._last_obs, reward, _, _ = self.env.step(action)
+        self._step += 1
+        success = self.success()
+        done = success or self._step >= self.horizon
+        return self.observation(), float(reward), done, success
+
+    def success(self) -> bool:
+        return bool(self.env._check_success())
+
+    @property
+    def step_count(self) -> int:
+        return self._step
+
+    # -- observations ---------------------------------------------------------------------------
+    def observation(self) -> Observation:
+        obs = self._last_obs
+        if obs is None:
+            raise RuntimeError("reset() the environment before reading observations")
+        images = {cam: np.ascontiguousarray(obs[f"{cam}_image"][::-1]) for cam in self.cameras}
+        return Observation(
+            images=images,
+            eef_pos=np.array(obs["robot0_eef_pos"], dtype=np.float64),
+            eef_quat=np.array(obs["robot0_eef_quat"], dtype=np.float64),
+            gripper_qpos=np.array(obs["robot0_gripper_qpos"], dtype=np.float64),
+            step=self._step,
+        )
+
+    def privileged(self) -> PrivilegedState:
+        env, data = self.env, self.env.sim.data
+        gripper = env.robots[0].gripper
+        objects = {}
+        for short, name in self.spec.objects.items():
+            obj = self._objects[name]
+            body = env.sim.model.body_name2id(obj.root_body)
+            objects[short] = ObjectPose(
+                pos=np.array(data.body_xpos[body]),
+                quat=_quat_wxyz_to_xyzw(data.body_xquat[body]),
+                grasped=bool(env._check_grasp(gripper=gripper, object_geoms=obj)),
+            )
+        eef_site = env.robots[0].eef_site_id["right"]
+        return PrivilegedState(
+            task=self.spec.name,
+            step=self._step,
+            eef_pos=np.array(data.site_xpos[eef_site]),
+            eef_quat=np.array(self._last_obs["robot0_eef_quat"]) if self._last_obs else np.zeros(4),
+            gripper_qpos=np.array(self._last_obs["robot0_gripper_qpos"]) if self._last_obs else np.zeros(2),
+            objects=objects,
+            table_height=float(env.table_offset[2]) if hasattr(env, "table_offset") else 0.8,
+            targets=self._targets(),
+            success=self.success(),
+        )
+
+    def _targets(self) -> dict[str, np.ndarray]:
+        env = self.env
+        if self.spec.env_name == "PickPlaceCan":
+            return {"bin": np.array(env.target_bin_placements[env.object_to_id["can"]])}
+        if self.spec.env_name == "NutAssemblySquare":
+            data, model = env.sim.data, env.sim.model
+            return {
+                "peg": np.array(data.body_xpos[env.peg1_body_id]),
+                "handle": np.array(data.site_xpos[model.site_name2id("SquareNut_handle_site")]),
+            }
+        return {}
+
+    # -- raw simulator state (robomimic's `states`) ---------------------------------------------
+    def sim_state(self) -> np.ndarray:
+        return np.array(self.env.sim.get_state().flatten())
+
+    def set_sim_state(self, state: np.ndarray) -> Observation:
+        self.env.sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))
+        self.env.sim.forward()
+        self._last_obs = self.env._get_observations(force_update=True)
+        return self.observation()
+
+    def model_xml(self) -> str:
+        return self.env.sim.model.get_xml()
+
+    def env_args(self) -> dict:
+        """robomimic-style env metadata, JSON-serialisable."""
+        return {
+            "env_name": self.spec.env_name,
+            "type": 1,  # robomimic's EnvType.ROBOSUITE_TYPE
+            "env_kwargs": {
+                "robots": ["Panda"],
+                "controller": "BASIC/OSC_POSE",
+                "control_freq": CONTROL_FREQ,
+                "camera_names": list(self.cameras),
+                "camera_heights": self.image_size,
+                "camera_widths": self.image_size,
+                "horizon": self.horizon,
+            },
+            "phoenix": {"task": self.spec.name, "variant": self.variant, "description": self.spec.text(self.variant)},
+        }
+
+    def close(self) -> None:
+        self.env.close()

@@ -1,0 +1,9 @@
+"""Environments written here from robosuite's object and arena APIs.
+
+robosuite registers environment classes when they are defined, so importing the modules here
+is what makes `robosuite.make("StackThree", ...)` work.
+"""
+
+
+def register_all() -> None:
+    from services.simulator.envs import stack_three  # noqa: F401  (registration side effect)
