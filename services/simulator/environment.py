@@ -130,6 +130,12 @@ class TaskEnv:
         )
         return env
 
+    def _make_context_current(self) -> None:
+        """Several envs in one thread each own a GL context; render into ours."""
+        ctx = getattr(self.env.sim, "_render_context_offscreen", None)
+        if ctx is not None:
+            ctx.gl_ctx.make_current()
+
     def _apply_render_options(self) -> None:
         if not self.shadows:
             self.env.sim.model.light_castshadow[:] = 0
@@ -140,6 +146,7 @@ class TaskEnv:
             self.env.rng = np.random.default_rng(seed)
             _seed_samplers(self.env.placement_initializer, self.env.rng)
         self._apply_render_options()
+        self._make_context_current()
         self._last_obs = self.env.reset()
         self._apply_render_options()
         self._step = 0
@@ -150,6 +157,7 @@ class TaskEnv:
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (ACTION_DIM,):
             raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
+        self._make_context_current()
         self._last_obs, reward, _, _ = self.env.step(action)
         self._step += 1
         success = self.success()
@@ -221,6 +229,7 @@ class TaskEnv:
     def set_sim_state(self, state: np.ndarray) -> Observation:
         self.env.sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))
         self.env.sim.forward()
+        self._make_context_current()
         self._last_obs = self.env._get_observations(force_update=True)
         return self.observation()
 
@@ -228,21 +237,26 @@ class TaskEnv:
         return self.env.sim.model.get_xml()
 
     def env_args(self) -> dict:
-        """robomimic-style env metadata, JSON-serialisable."""
-        return {
-            "env_name": self.spec.env_name,
-            "type": 1,  # robomimic's EnvType.ROBOSUITE_TYPE
-            "env_kwargs": {
-                "robots": ["Panda"],
-                "controller": "BASIC/OSC_POSE",
-                "control_freq": CONTROL_FREQ,
-                "camera_names": list(self.cameras),
-                "camera_heights": self.image_size,
-                "camera_widths": self.image_size,
-                "horizon": self.horizon,
-            },
-            "phoenix": {"task": self.spec.name, "variant": self.variant, "description": self.spec.text(self.variant)},
-        }
+        return env_args(self.spec.name, self.variant, self.cameras, self.image_size)
 
     def close(self) -> None:
         self.env.close()
+
+
+def env_args(task: str, variant: str | None, cameras: tuple[str, ...], image_size: int) -> dict:
+    """robomimic-style environment metadata (JSON-serialisable) for a dataset's `env_args`."""
+    spec = get_task(task, variant)
+    return {
+        "env_name": spec.env_name,
+        "type": 1,  # robomimic's EnvType.ROBOSUITE_TYPE
+        "env_kwargs": {
+            "robots": ["Panda"],
+            "controller": "BASIC/OSC_POSE",
+            "control_freq": CONTROL_FREQ,
+            "camera_names": list(cameras),
+            "camera_heights": image_size,
+            "camera_widths": image_size,
+            "horizon": spec.horizon,
+        },
+        "phoenix": {"task": spec.name, "variant": variant, "description": spec.text(variant)},
+    }

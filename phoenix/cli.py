@@ -1,0 +1,135 @@
+"""The `phoenix` command line. Subcommands import their service lazily, so `phoenix --help`
+stays fast and a command only loads what it runs."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+app = typer.Typer(help="Phoenix: motion-based self-reflection for robot action correction.", no_args_is_help=True)
+serve_app = typer.Typer(help="Run a service as a local process.", no_args_is_help=True)
+demos_app = typer.Typer(help="Collect and inspect demonstration datasets.", no_args_is_help=True)
+tasks_app = typer.Typer(help="The simulated tasks.", no_args_is_help=True)
+app.add_typer(serve_app, name="serve")
+app.add_typer(demos_app, name="demos")
+app.add_typer(tasks_app, name="tasks")
+
+console = Console()
+err_console = Console(stderr=True)
+
+
+def fail(message: str) -> None:
+    err_console.print(f"[bold red]error:[/] {message}")
+    raise typer.Exit(2)
+
+
+@app.command()
+def annotate(
+    files: list[Path] = typer.Argument(..., help="robomimic-format HDF5 files to annotate in place"),
+    threshold: float = typer.Option(0.3, help="dominant-axis threshold on the 4-step xyz sum (paper 0.3, released code 0.4)"),
+    window: int = typer.Option(4, min=1, help="actions per instruction (20 Hz -> 5 Hz)"),
+) -> None:
+    """Write per-step motion instructions (`motion_index`) and the vocabulary into robomimic files."""
+    from phoenix.robomimic_io import DatasetError, annotate_file
+
+    for path in files:
+        try:
+            steps = annotate_file(path, threshold, window)
+        except DatasetError as exc:
+            fail(str(exc))
+        console.print(f"{path}: annotated {len(steps)} demos, {sum(steps.values())} steps (threshold {threshold})")
+
+
+@serve_app.command("simulator")
+def serve_simulator(
+    host: str = typer.Option("127.0.0.1"),
+    port: int = typer.Option(8004),
+    max_sessions: int = typer.Option(8, min=1, help="concurrent sessions, each its own environment"),
+    idle_timeout: float = typer.Option(600.0, min=1.0, help="seconds before an idle session expires"),
+    privileged: bool = typer.Option(False, help="expose simulator state and task phase (scripted corrector)"),
+) -> None:
+    """The robosuite simulator server."""
+    import uvicorn
+
+    from services.simulator.server import SimulatorConfig, create_app
+
+    config = SimulatorConfig(max_sessions=max_sessions, idle_timeout_s=idle_timeout, privileged=privileged)
+    uvicorn.run(create_app(config), host=host, port=port, log_level="warning")
+
+
+@tasks_app.command("list")
+def tasks_list() -> None:
+    """The tasks, their MPM text and horizons."""
+    from services.simulator.tasks import TASKS
+
+    table = Table("task", "description", "horizon", "variants")
+    for t in TASKS.values():
+        table.add_row(t.name, t.description, str(t.horizon), ", ".join(t.variants) or "-")
+    console.print(table)
+
+
+@demos_app.command("collect")
+def demos_collect(
+    task: str = typer.Option(..., help="task name (phoenix tasks list)"),
+    n: int = typer.Option(..., "--n", min=1, help="successful demonstrations to keep"),
+    out: Path = typer.Option(..., help="output HDF5 file (robomimic format)"),
+    workers: int = typer.Option(1, min=1, help="parallel worker processes"),
+    seed: int = typer.Option(0, min=0, help="first episode seed; episode i uses seed + i"),
+    image_size: int = typer.Option(84, min=8, max=512),
+    cameras: str = typer.Option("agentview,robot0_eye_in_hand", help="comma-separated camera names"),
+    variant: Optional[str] = typer.Option(None, help="task variant"),
+    threshold: float = typer.Option(0.3, help="annotation threshold for motion_index"),
+    overwrite: bool = typer.Option(False, help="replace OUT if it exists"),
+) -> None:
+    """Run the scripted expert and keep its successful episodes."""
+    from services.simulator.demos import CollectConfig, collect
+    from services.simulator.tasks import UnknownTaskError, get_task
+
+    try:
+        get_task(task, variant)
+    except UnknownTaskError as exc:
+        fail(str(exc))
+    if out.exists() and not overwrite:
+        fail(f"{out} exists; pass --overwrite to replace it")
+    config = CollectConfig(
+        task=task, n=n, out=out, workers=workers, seed=seed, image_size=image_size,
+        cameras=tuple(c for c in cameras.split(",") if c), variant=variant, threshold=threshold,
+    )
+    summary = collect(config)
+    console.print(
+        f"kept {summary.kept}/{summary.attempted} episodes ({summary.kept / max(summary.attempted, 1):.0%} expert success), "
+        f"{summary.steps} steps, {summary.seconds:.0f} s -> {out}"
+    )
+
+
+@demos_app.command("inspect")
+def demos_inspect(
+    file: Path = typer.Argument(..., help="robomimic-format HDF5 file"),
+    contact_sheet: Optional[Path] = typer.Option(None, help="write a PNG of one demo's frames with their instructions"),
+    demo: int = typer.Option(0, min=0, help="demo index for the contact sheet"),
+    every: int = typer.Option(4, min=1, help="frame spacing on the contact sheet (4 = the 5 Hz ticks)"),
+) -> None:
+    """Counts, lengths and the instruction histogram of a demonstration file."""
+    from phoenix.robomimic_io import DatasetError
+    from phoenix.dataset_report import inspect_file, write_contact_sheet
+
+    try:
+        report = inspect_file(file)
+        console.print(report.table())
+        console.print(report.histogram_table())
+        if contact_sheet is not None:
+            write_contact_sheet(file, demo, contact_sheet, every)
+            console.print(f"contact sheet -> {contact_sheet}")
+    except DatasetError as exc:
+        fail(str(exc))
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,94 @@
+"""The simulator service's wire: sessions, observations, steps, tasks and privileged state."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from pydantic import BaseModel, Field
+
+from phoenix.schemas.common import StrictModel, vector
+
+ACTION_DIM = 7
+MAX_ACTIONS_PER_STEP = 64
+
+Action = Annotated[
+    list[Annotated[float, Field(allow_inf_nan=False, ge=-1.0, le=1.0)]],
+    Field(min_length=ACTION_DIM, max_length=ACTION_DIM, description="7-D OSC_POSE delta + gripper, each in [-1, 1]"),
+]
+
+
+class Proprio(BaseModel):
+    eef_pos: vector(3)
+    eef_quat: vector(4) = Field(description="xyzw")
+    gripper_qpos: vector(2)
+
+
+class ObservationMsg(BaseModel):
+    images: dict[str, str] = Field(description="camera name -> upright base64 PNG")
+    proprio: Proprio
+    step: int
+
+
+class CreateSession(StrictModel):
+    task: str = Field(min_length=1, max_length=64)
+    seed: int | None = Field(default=None, ge=0, le=2**31 - 1)
+    cameras: list[str] = Field(default_factory=lambda: ["agentview"], max_length=2)
+    image_size: int = Field(default=84, ge=8, le=512)
+    variant: str | None = Field(default=None, max_length=32)
+    shadows: bool = Field(default=False, description="render shadows (costs about 2.5x per frame)")
+
+
+class ResetRequest(StrictModel):
+    seed: int | None = Field(default=None, ge=0, le=2**31 - 1)
+
+
+class StepRequest(StrictModel):
+    actions: Annotated[list[Action], Field(min_length=1, max_length=MAX_ACTIONS_PER_STEP)]
+
+
+class StepResult(BaseModel):
+    session_id: str
+    observation: ObservationMsg
+    reward: float
+    done: bool
+    success: bool
+    steps_executed: int = Field(description="actions run; a chunk stops early when the episode ends")
+    server_ms: float
+
+
+class SessionCreated(StepResult):
+    task: str
+    description: str
+    horizon: int
+    variant: str | None
+
+
+class TaskDescription(BaseModel):
+    name: str
+    description: str
+    horizon: int
+    variants: dict[str, str] = Field(description="variant name -> its task text")
+
+
+class ObjectState(BaseModel):
+    pos: vector(3)
+    quat: vector(4)
+    grasped: bool
+
+
+class PrivilegedMsg(BaseModel):
+    """Simulator truth for scripted correctors; the endpoint is off unless enabled."""
+
+    task: str
+    step: int
+    eef_pos: list[float]
+    eef_quat: list[float]
+    gripper_qpos: list[float]
+    objects: dict[str, ObjectState]
+    targets: dict[str, list[float]]
+    table_height: float
+    success: bool
+    phase: str
+    subgoal: str
+    sim_state: list[float]
+    server_ms: float

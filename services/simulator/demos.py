@@ -1,0 +1,290 @@
+"""Scripted-expert demonstrations in robomimic format.
+
+Only successful episodes are kept. Each finished demo is written and flushed at once, with the
+file's `total` and metadata updated, so an interrupted run leaves a valid file with the demos
+finished so far. Parallel workers are subprocesses that write each successful episode to a
+small HDF5 file of their own and report it as a JSON line; the parent copies it into the output.
+Nothing crosses a process boundary by pickle.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import h5py
+import numpy as np
+from tqdm import tqdm
+
+from phoenix.annotation import DEFAULT_THRESHOLD, DEFAULT_WINDOW, annotate_actions
+from phoenix.robomimic_io import write_motion_index, write_motion_metadata
+from services.simulator.environment import TaskEnv, env_args
+
+OBS_KEYS = {"eef_pos": "robot0_eef_pos", "eef_quat": "robot0_eef_quat", "gripper_qpos": "robot0_gripper_qpos"}
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    task: str
+    n: int
+    out: Path
+    workers: int = 1
+    seed: int = 0
+    image_size: int = 84
+    cameras: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
+    variant: str | None = None
+    threshold: float = DEFAULT_THRESHOLD
+    max_attempts: int | None = None  # default: 2 * n + 20
+
+    @property
+    def attempts(self) -> int:
+        return self.max_attempts or 2 * self.n + 20
+
+
+@dataclass
+class Episode:
+    seed: int
+    success: bool
+    states: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    images: dict[str, np.ndarray]  # camera -> (T, H, W, 3)
+    proprio: dict[str, np.ndarray]  # robomimic key -> (T, d)
+    subgoals: list[str]
+
+    @property
+    def length(self) -> int:
+        return len(self.actions)
+
+
+@dataclass
+class CollectSummary:
+    kept: int = 0
+    attempted: int = 0
+    steps: int = 0
+    seconds: float = 0.0
+    failed_seeds: list[int] = field(default_factory=list)
+
+
+def run_episode(env: TaskEnv, seed: int) -> Episode:
+    """One expert episode from reset(seed) until success or the horizon."""
+    from services.simulator.experts import make_expert
+
+    expert = make_expert(env.spec.name)
+    obs = env.reset(seed)
+    states, actions, rewards, subgoals = [], [], [], []
+    images: dict[str, list] = {cam: [] for cam in env.cameras}
+    proprio: dict[str, list] = {key: [] for key in OBS_KEYS.values()}
+    success = False
+    while env.step_count < env.horizon:
+        state = env.privileged()
+        action = expert.act(state)
+        states.append(env.sim_state())
+        subgoals.append(expert.phase(state).subgoal)
+        for cam in env.cameras:
+            images[cam].append(obs.images[cam])
+        for attr, key in OBS_KEYS.items():
+            proprio[key].append(getattr(obs, attr))
+        obs, reward, done, success = env.step(action)
+        actions.append(action)
+        rewards.append(reward)
+        if done:
+            break
+    return Episode(
+        seed=seed,
+        success=success,
+        states=np.asarray(states),
+        actions=np.asarray(actions, dtype=np.float64),
+        rewards=np.asarray(rewards, dtype=np.float64),
+        images={cam: np.asarray(frames, dtype=np.uint8) for cam, frames in images.items()},
+        proprio={key: np.asarray(values, dtype=np.float64) for key, values in proprio.items()},
+        subgoals=subgoals,
+    )
+
+
+def write_episode(group: h5py.Group, episode: Episode, threshold: float, model_xml: str) -> None:
+    """Write one episode's datasets into an (empty) demo group."""
+    dones = np.zeros(episode.length, dtype=np.int64)
+    dones[-1] = 1
+    group.attrs["num_samples"] = episode.length
+    group.attrs["seed"] = episode.seed
+    group.attrs["model_file"] = model_xml
+    group.create_dataset("states", data=episode.states)
+    group.create_dataset("actions", data=episode.actions)
+    group.create_dataset("rewards", data=episode.rewards)
+    group.create_dataset("dones", data=dones)
+    obs = group.create_group("obs")
+    for cam, frames in episode.images.items():
+        obs.create_dataset(f"{cam}_image", data=frames, compression="gzip", compression_opts=4, chunks=(1, *frames.shape[1:]))
+    for key, values in episode.proprio.items():
+        obs.create_dataset(key, data=values)
+    write_motion_index(group, annotate_actions(episode.actions, threshold, DEFAULT_WINDOW))
+    group.create_dataset("subgoal", data=np.array(episode.subgoals, dtype=h5py.string_dtype()))
+
+
+class DemoWriter:
+    """The output file, kept valid after every demo."""
+
+    def __init__(self, path: Path, metadata: dict, threshold: float) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self.file = h5py.File(path, "w")
+        self.data = self.file.create_group("data")
+        self.data.attrs["env_args"] = json.dumps(metadata)
+        self.data.attrs["total"] = 0
+        write_motion_metadata(self.data, threshold, DEFAULT_WINDOW)
+        self.count = 0
+        self.file.flush()
+
+    def _commit(self, length: int) -> None:
+        self.count += 1
+        self.data.attrs["total"] = int(self.data.attrs["total"]) + length
+        self.file.flush()
+
+    def add(self, episode: Episode, threshold: float, model_xml: str) -> None:
+        name = f"demo_{self.count}"
+        try:
+            write_episode(self.data.create_group(name), episode, threshold, model_xml)
+        except BaseException:
+            del self.data[name]  # never leave a half-written demo behind
+            raise
+        self._commit(episode.length)
+
+    def add_from(self, source: Path) -> int:
+        """Copy the single demo of a worker's episode file; returns its length."""
+        name = f"demo_{self.count}"
+        with h5py.File(source, "r") as src:
+            try:
+                src.copy(src["demo"], self.data, name=name)
+            except BaseException:
+                if name in self.data:
+                    del self.data[name]
+                raise
+        length = int(self.data[name].attrs["num_samples"])
+        self._commit(length)
+        return length
+
+    def close(self) -> None:
+        self.file.close()
+
+
+def _make_env(config: CollectConfig) -> TaskEnv:
+    return TaskEnv(config.task, variant=config.variant, cameras=config.cameras, image_size=config.image_size)
+
+
+def _serial(config: CollectConfig, writer: DemoWriter, bar: tqdm, summary: CollectSummary) -> None:
+    env = _make_env(config)
+    xml = env.model_xml()
+    try:
+        for seed in range(config.seed, config.seed + config.attempts):
+            if summary.kept >= config.n:
+                break
+            episode = run_episode(env, seed)
+            summary.attempted += 1
+            if episode.success:
+                writer.add(episode, config.threshold, xml)
+                summary.kept += 1
+                summary.steps += episode.length
+                bar.update(1)
+            else:
+                summary.failed_seeds.append(seed)
+            bar.set_postfix(tried=summary.attempted, kept=summary.kept)
+    finally:
+        env.close()
+
+
+def _worker_command(config: CollectConfig, index: int, tmpdir: Path) -> list[str]:
+    seeds = list(range(config.seed + index, config.seed + config.attempts, config.workers))
+    spec = {
+        "task": config.task, "variant": config.variant, "cameras": list(config.cameras),
+        "image_size": config.image_size, "threshold": config.threshold, "seeds": seeds, "tmpdir": str(tmpdir),
+    }
+    return [sys.executable, "-m", "services.simulator.demos", json.dumps(spec)]
+
+
+def _worker_lines(procs: list[subprocess.Popen]) -> Iterator[dict]:
+    """JSON lines from all workers, as they come, until every worker has finished."""
+    import selectors
+
+    sel = selectors.DefaultSelector()
+    for proc in procs:
+        sel.register(proc.stdout, selectors.EVENT_READ, proc)
+    open_count = len(procs)
+    while open_count:
+        for key, _ in sel.select():
+            line = key.fileobj.readline()
+            if not line:
+                sel.unregister(key.fileobj)
+                open_count -= 1
+                continue
+            yield json.loads(line)
+
+
+def _parallel(config: CollectConfig, writer: DemoWriter, bar: tqdm, summary: CollectSummary) -> None:
+    env_vars = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    with tempfile.TemporaryDirectory(prefix="phoenix-demos-", dir=config.out.parent) as tmp:
+        procs = [
+            subprocess.Popen(_worker_command(config, i, Path(tmp)), stdout=subprocess.PIPE, text=True, env=env_vars)
+            for i in range(config.workers)
+        ]
+        try:
+            for msg in _worker_lines(procs):
+                if summary.kept >= config.n:
+                    break
+                summary.attempted += 1
+                if msg["success"]:
+                    summary.steps += writer.add_from(Path(msg["path"]))
+                    summary.kept += 1
+                    bar.update(1)
+                else:
+                    summary.failed_seeds.append(msg["seed"])
+                if msg.get("path"):
+                    Path(msg["path"]).unlink(missing_ok=True)
+                bar.set_postfix(tried=summary.attempted, kept=summary.kept)
+        finally:
+            for proc in procs:
+                proc.kill()
+                proc.wait()
+    failed = [p.returncode for p in procs if p.returncode not in (0, -9)]
+    if failed and summary.kept < config.n:
+        raise RuntimeError(f"demo workers exited with codes {failed}")
+
+
+def collect(config: CollectConfig) -> CollectSummary:
+    start = time.perf_counter()
+    metadata = env_args(config.task, config.variant, config.cameras, config.image_size)
+    writer = DemoWriter(config.out, metadata, config.threshold)
+    summary = CollectSummary()
+    try:
+        with tqdm(total=config.n, desc=f"{config.task} demos", unit="demo") as bar:
+            run = _serial if config.workers == 1 else _parallel
+            run(config, writer, bar, summary)
+    finally:
+        writer.close()
+        summary.seconds = time.perf_counter() - start
+    return summary
+
+
+def _worker_main(spec: dict) -> None:
+    """Subprocess worker: run the given seeds, one small HDF5 per success, a JSON line each."""
+    env = TaskEnv(spec["task"], variant=spec["variant"], cameras=tuple(spec["cameras"]), image_size=spec["image_size"])
+    xml = env.model_xml()
+    for seed in spec["seeds"]:
+        episode = run_episode(env, seed)
+        path = ""
+        if episode.success:
+            path = str(Path(spec["tmpdir"]) / f"seed_{seed}.hdf5")
+            with h5py.File(path, "w") as f:
+                write_episode(f.create_group("demo"), episode, spec["threshold"], xml)
+        print(json.dumps({"seed": seed, "success": episode.success, "path": path, "steps": episode.length}), flush=True)
+
+
+if __name__ == "__main__":
+    _worker_main(json.loads(sys.argv[1]))
