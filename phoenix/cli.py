@@ -22,7 +22,7 @@ app.add_typer(demos_app, name="demos")
 app.add_typer(tasks_app, name="tasks")
 
 console = Console()
-err_console = Console(stderr=True)
+err_console = Console(stderr=True, soft_wrap=True)
 
 
 def fail(message: str) -> None:

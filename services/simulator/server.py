@@ -16,6 +16,7 @@ from fastapi.responses import JSONResponse
 from phoenix import __version__
 from phoenix.imaging import encode_png
 from phoenix.schemas.common import ErrorResponse, Health, ServiceInfo
+from phoenix.serving import install_common
 from phoenix.schemas.simulator import (
     CreateSession,
     ObjectState,
@@ -122,6 +123,7 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
 
     app = FastAPI(title="Phoenix simulator", version=__version__, lifespan=lifespan)
     app.state.sessions = sessions
+    install_common(app, max_body_bytes=1024 * 1024)
 
     @app.exception_handler(SessionError)
     async def session_error(_: Request, exc: SessionError) -> JSONResponse:

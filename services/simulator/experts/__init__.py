@@ -1,0 +1,47 @@
+"""Reactive scripted experts, one per task, acting from `PrivilegedState` alone.
+
+    expert = make_expert("Stack_D0")
+    phase = expert.phase(env.privileged())   # Phase(name="approach", subgoal="grasp the red cube")
+    action = expert.act(env.privileged())    # (7,) float64 in [-1, 1]
+
+Each call decides the phase from the current state (no timers, no step counts), so an expert
+can take over from any state, including after someone else's mistake.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.simulator.experts.base import Expert, Phase
+from services.simulator.experts.nut_assembly import NutAssemblyExpert
+from services.simulator.experts.pick_place import (
+    PICK_PLACE_EXPERTS,
+    LiftExpert,
+    PickPlaceCanExpert,
+    StackExpert,
+    StackThreeExpert,
+)
+from services.simulator.tasks import UnknownTaskError
+
+_FACTORIES = {**PICK_PLACE_EXPERTS, "NutAssemblySquare": NutAssemblyExpert}
+EXPERT_TASKS: tuple[str, ...] = tuple(_FACTORIES)
+
+
+def make_expert(task: str, *, noise: float = 0.0, rng: np.random.Generator | None = None) -> Expert:
+    """The scripted expert of `task`; `noise` (std, action units) adds Gaussian arm noise."""
+    if task not in _FACTORIES:
+        raise UnknownTaskError(f"no scripted expert for task {task!r}; known: {', '.join(EXPERT_TASKS)}")
+    return _FACTORIES[task](noise=noise, rng=rng)
+
+
+__all__ = [
+    "EXPERT_TASKS",
+    "Expert",
+    "LiftExpert",
+    "NutAssemblyExpert",
+    "Phase",
+    "PickPlaceCanExpert",
+    "StackExpert",
+    "StackThreeExpert",
+    "make_expert",
+]

@@ -1,0 +1,108 @@
+"""Scripted expert for NutAssemblySquare: the square nut, by its handle, onto the square peg.
+
+Nut geometry (robosuite's square-nut.xml): a square ring, outer half size 0.04375 m, hole half
+size 0.02275 m, 0.02 m thick, with a handle along its local +x (0.029..0.079 m from the centre,
+0.032 m wide). The peg (peg1) is a 0.032 m square post, axis-aligned, 0.1 m above its body
+position; so the nut's yaw matters modulo 90 degrees and the hole leaves ~7 mm a side.
+
+The nut's yaw is read from the handle direction (handle site minus nut centre), which stays
+right even if the nut lies upside down.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from services.simulator.environment import PrivilegedState
+from services.simulator.experts.base import Phase, choose_yaw, gripper_yaw, rot_z, servo, wrap
+from services.simulator.experts.motions import CLOSE, DONE, HOVER, OPEN, Plan, grasp_at, hold, let_go, via
+from services.simulator.experts.pick_place import _ScriptedExpert
+
+HANDLE_GRIP = 0.060  # grasp this far from the nut centre: the fingers then clear the ring
+HANDLE_WIDTH = 0.03175  # across the handle, i.e. between the fingers once held
+NUT_HALF_THICKNESS = 0.01
+PEG_HEIGHT = 0.10  # peg top above the peg body position
+PEG_YAW = 0.0
+ON_PEG_XY = 0.02  # the nut counts as around the peg within this (success allows 0.03)
+LOW = 0.05  # success needs the nut centre below table + LOW
+
+TEXTS = {
+    "grasp": "grasp the square nut by its handle",
+    "lift": "lift the square nut",
+    "align": "align the nut over the square peg",
+    "lower": "lower the nut onto the peg",
+    "release": "release the nut",
+    "retreat": "move away from the nut",
+}
+
+
+class NutAssemblyExpert(_ScriptedExpert):
+    def __init__(self, task: str = "NutAssemblySquare", **kwargs) -> None:
+        super().__init__(task, **kwargs)
+
+    @staticmethod
+    def nut_yaw(state: PrivilegedState) -> float:
+        nut, handle = state.objects["nut"].pos, state.targets["handle"]
+        d = handle[:2] - nut[:2]
+        return math.atan2(d[1], d[0])
+
+    def on_peg(self, state: PrivilegedState) -> bool:
+        nut, peg = state.objects["nut"].pos, state.targets["peg"]
+        low = nut[2] < state.table_height + LOW
+        return bool(np.linalg.norm(nut[:2] - peg[:2]) < ON_PEG_XY and low)
+
+    def _plan(self, state: PrivilegedState) -> Plan:
+        nut = state.objects["nut"]
+        peg = state.targets["peg"]
+        peg_top = peg[2] + PEG_HEIGHT
+        if state.success and not nut.grasped:
+            return DONE, hold(state, OPEN)
+        if self.on_peg(state) and not nut.grasped:
+            return let_go(state, nut.pos[2] + HOVER + 0.04, TEXTS["release"], TEXTS["retreat"])
+        if not nut.grasped:
+            return self._grasp(state, peg_top)
+        return self._fit(state, peg, peg_top)
+
+    def _grasp(self, state: PrivilegedState, peg_top: float) -> Plan:
+        nut = state.objects["nut"].pos
+        yaw = self.nut_yaw(state)
+        point = np.array([nut[0] + HANDLE_GRIP * math.cos(yaw), nut[1] + HANDLE_GRIP * math.sin(yaw), nut[2]])
+        # Fingers across the handle: the gripper's local y (its closing axis) along the nut's
+        # local y, i.e. the gripper yaw equals the nut yaw, modulo 180 degrees.
+        target_yaw = choose_yaw(yaw, math.pi, gripper_yaw(state.eef_quat))
+        safe_z = max(state.table_height + 0.08, nut[2] + 0.05)
+        return grasp_at(state, point, target_yaw, HANDLE_WIDTH, TEXTS["grasp"], safe_z)
+
+    def _fit(self, state: PrivilegedState, peg: np.ndarray, peg_top: float) -> Plan:
+        nut = state.objects["nut"].pos
+        current = gripper_yaw(state.eef_quat)
+        # Turn the hand so the nut's sides line up with the peg's (modulo 90 degrees).
+        relative = wrap(self.nut_yaw(state) - current)
+        target_yaw = choose_yaw(PEG_YAW - relative, math.pi / 2, current)
+        # Where the nut centre will be relative to the hand once that turn is done.
+        offset = rot_z(target_yaw - current) @ (nut - state.eef_pos)
+        xy_err = float(np.linalg.norm(peg[:2] - nut[:2]))
+        turn_err = abs(target_yaw - current)
+
+        entry_z = peg_top + NUT_HALF_THICKNESS + 0.012  # nut centre just above the peg top
+        travel_z = entry_z + 0.03
+        bottom_z = state.table_height + NUT_HALF_THICKNESS
+
+        if nut[2] < state.table_height + LOW - 0.01 and xy_err < ON_PEG_XY:
+            return Phase("release", TEXTS["release"]), servo(state, state.eef_pos, current, OPEN)
+        if nut[2] < entry_z - 0.005 and xy_err < 0.012:
+            # Around the peg already: slide straight down, keeping it centred.
+            goal = np.array([peg[0], peg[1], bottom_z - 0.01]) - offset
+            return Phase("lower", TEXTS["lower"]), servo(state, goal, target_yaw, CLOSE, max_speed=0.5)
+        if xy_err > 0.01 or turn_err > 0.05:
+            goal = np.array([peg[0], peg[1], travel_z]) - offset
+            if nut[2] < travel_z - 0.03 and xy_err > 0.03:
+                waypoint = via(state, goal, travel_z - offset[2])
+                return Phase("lift", TEXTS["lift"]), servo(state, waypoint, target_yaw, CLOSE)
+            return Phase("align", TEXTS["align"]), servo(state, goal, target_yaw, CLOSE)
+        # Aligned above the peg: funnel down onto it, centring as it goes.
+        allowed = min(travel_z - entry_z, max(0.0, 6.0 * (xy_err - 0.002)))
+        goal = np.array([peg[0], peg[1], entry_z + allowed - 0.02]) - offset
+        return Phase("lower", TEXTS["lower"]), servo(state, goal, target_yaw, CLOSE, max_speed=0.5)
