@@ -1,0 +1,211 @@
+"""The simulator server as a real uvicorn process, driven over HTTP."""
+
+from __future__ import annotations
+
+import base64
+import io
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import httpx
+import numpy as np
+import pytest
+from PIL import Image
+
+from phoenix.vocabulary import vocabulary_hash
+
+ZERO = [0.0] * 6 + [-1.0]
+
+
+def decode(b64: str) -> np.ndarray:
+    return np.asarray(Image.open(io.BytesIO(base64.b64decode(b64))))
+
+
+@pytest.fixture(scope="module")
+def client(simulator_server):
+    with httpx.Client(base_url=simulator_server.url, timeout=120) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def session(client):
+    r = client.post("/v1/sessions", json={"task": "Lift", "seed": 7})
+    assert r.status_code == 200, r.text
+    body = r.json()
+    yield body
+    client.delete(f"/v1/sessions/{body['session_id']}")
+
+
+def test_health_info_openapi_and_tasks(client):
+    assert client.get("/healthz").json() == {"status": "ok"}
+    info = client.get("/v1/info").json()
+    assert info["service"] == "simulator" and info["vocabulary_hash"] == vocabulary_hash()
+    assert "/v1/sessions/{session_id}/step" in client.get("/openapi.json").json()["paths"]
+    tasks = {t["name"]: t for t in client.get("/v1/tasks").json()}
+    assert set(tasks) >= {"Lift", "Stack_D0", "Stack_D1", "StackThree_D0", "StackThree_D1", "PickPlaceCan", "NutAssemblySquare"}
+    assert tasks["Lift"]["horizon"] == 400 and tasks["StackThree_D1"]["horizon"] == 500
+    assert tasks["NutAssemblySquare"]["horizon"] == 500
+    assert tasks["Stack_D0"]["description"] == "stack the red cube on the green cube"
+
+
+def test_session_gives_an_observation(session):
+    obs = session["observation"]
+    image = decode(obs["images"]["agentview"])
+    assert image.shape == (84, 84, 3) and image.dtype == np.uint8
+    assert len(obs["proprio"]["eef_pos"]) == 3 and len(obs["proprio"]["eef_quat"]) == 4
+    assert len(obs["proprio"]["gripper_qpos"]) == 2
+    assert obs["step"] == 0 and session["horizon"] == 400 and session["description"] == "lift the red cube"
+
+
+def test_step_one_action_and_a_chunk(client, session):
+    sid = session["session_id"]
+    client.post(f"/v1/sessions/{sid}/reset", json={"seed": 7})
+    r = client.post(f"/v1/sessions/{sid}/step", json={"actions": [[0, 0, 1, 0, 0, 0, -1]]})
+    assert r.status_code == 200, r.text
+    assert r.json()["observation"]["step"] == 1 and r.json()["steps_executed"] == 1
+    before = r.json()["observation"]["proprio"]["eef_pos"]
+    r = client.post(f"/v1/sessions/{sid}/step", json={"actions": [[0, 0, 1, 0, 0, 0, -1]] * 4})
+    body = r.json()
+    assert body["observation"]["step"] == 5 and body["steps_executed"] == 4 and body["server_ms"] > 0
+    assert body["observation"]["proprio"]["eef_pos"][2] > before[2] + 0.03  # it went up
+    assert client.get(f"/v1/sessions/{sid}/observation").json()["step"] == 5
+
+
+def test_reset_with_a_seed_is_repeatable(client, session):
+    sid = session["session_id"]
+    a = client.post(f"/v1/sessions/{sid}/reset", json={"seed": 3}).json()["observation"]
+    client.post(f"/v1/sessions/{sid}/step", json={"actions": [ZERO] * 2})
+    b = client.post(f"/v1/sessions/{sid}/reset", json={"seed": 3}).json()["observation"]
+    c = client.post(f"/v1/sessions/{sid}/reset", json={"seed": 4}).json()["observation"]
+    assert a["step"] == b["step"] == 0
+    np.testing.assert_array_equal(decode(a["images"]["agentview"]), decode(b["images"]["agentview"]))
+    assert not np.array_equal(decode(a["images"]["agentview"]), decode(c["images"]["agentview"]))
+
+
+@pytest.mark.parametrize(
+    "body, field",
+    [
+        ({"actions": [[0.0] * 6]}, "body.actions.0"),
+        ({"actions": [[0.0] * 8]}, "body.actions.0"),
+        ({"actions": [[0, 0, 1.5, 0, 0, 0, 0]]}, "body.actions.0.2"),
+        ({"actions": []}, "body.actions"),
+        ({"actions": [ZERO] * 65}, "body.actions"),
+        ({"actions": [["a"] * 7]}, "body.actions.0.0"),
+        ({"actions": [ZERO], "extra": 1}, "body.extra"),
+        ({}, "body.actions"),
+    ],
+)
+def test_bad_actions_get_422_naming_the_field(client, session, body, field):
+    r = client.post(f"/v1/sessions/{session['session_id']}/step", json=body)
+    assert r.status_code == 422
+    assert field in r.json()["detail"]
+
+
+@pytest.mark.parametrize("token", [b"NaN", b"Infinity", b"-Infinity"])
+def test_non_finite_actions_are_refused(client, session, token):
+    body = b'{"actions": [[' + token + b', 0, 0, 0, 0, 0, 0]]}'
+    r = client.post(f"/v1/sessions/{session['session_id']}/step", content=body, headers={"content-type": "application/json"})
+    assert r.status_code == 422
+    assert "body.actions.0.0" in r.json()["detail"] and "finite" in r.json()["detail"]
+
+
+def test_malformed_and_oversized_bodies(client, session):
+    url = f"/v1/sessions/{session['session_id']}/step"
+    r = client.post(url, content=b'{"actions": [[0,', headers={"content-type": "application/json"})
+    assert r.status_code == 422 and "JSON" in r.json()["detail"]
+    r = client.post(url, content=b'{"actions": []}' + b" " * (2 << 20), headers={"content-type": "application/json"})
+    assert r.status_code == 413
+
+
+@pytest.mark.parametrize(
+    "body, status, words",
+    [
+        ({"task": "Nope"}, 400, "unknown task 'Nope'"),
+        ({"task": "Lift", "variant": "color"}, 400, "no variant 'color'"),
+        ({"task": "Lift", "cameras": ["sky"]}, 400, "unknown camera"),
+        ({"task": "Lift", "image_size": 4}, 422, "body.image_size"),
+        ({"task": "Lift", "seed": -1}, 422, "body.seed"),
+        ({"task": ""}, 422, "body.task"),
+        ({"seed": 1}, 422, "body.task"),
+    ],
+)
+def test_bad_session_requests(client, body, status, words):
+    r = client.post("/v1/sessions", json=body)
+    assert r.status_code == status, r.text
+    assert words in r.json()["detail"]
+
+
+def test_unknown_and_closed_sessions_are_404(client):
+    for method, path in [("post", "/step"), ("post", "/reset"), ("get", "/observation"), ("delete", "")]:
+        kwargs = {"json": {"actions": [ZERO]}} if path == "/step" else {}
+        r = getattr(client, method)(f"/v1/sessions/nosuchsession{path}", **kwargs)
+        assert r.status_code == 404 and "nosuchsession" in r.json()["detail"]
+    sid = client.post("/v1/sessions", json={"task": "Lift", "cameras": []}).json()["session_id"]
+    assert client.delete(f"/v1/sessions/{sid}").status_code == 200
+    r = client.post(f"/v1/sessions/{sid}/step", json={"actions": [ZERO]})
+    assert r.status_code == 404 and "closed" in r.json()["detail"]
+
+
+def test_session_limit_is_a_clear_429(client, session):
+    # the server allows 3; `session` holds one
+    extra = [client.post("/v1/sessions", json={"task": "Lift", "cameras": []}).json()["session_id"] for _ in range(2)]
+    try:
+        r = client.post("/v1/sessions", json={"task": "Lift", "cameras": []})
+        assert r.status_code == 429 and "session limit reached (3)" in r.json()["detail"]
+    finally:
+        for sid in extra:
+            client.delete(f"/v1/sessions/{sid}")
+    assert client.post(f"/v1/sessions/{session['session_id']}/step", json={"actions": [ZERO]}).status_code == 200
+
+
+def test_stepping_past_the_horizon_is_409_until_reset(client):
+    sid = client.post("/v1/sessions", json={"task": "Lift", "cameras": [], "seed": 0}).json()["session_id"]
+    try:
+        steps, done = 0, False
+        while not done:
+            body = client.post(f"/v1/sessions/{sid}/step", json={"actions": [ZERO] * 64}).json()
+            steps += body["steps_executed"]
+            done = body["done"]
+        assert steps == 400 and body["observation"]["images"] == {} and not body["success"]
+        r = client.post(f"/v1/sessions/{sid}/step", json={"actions": [ZERO]})
+        assert r.status_code == 409 and "horizon" in r.json()["detail"]
+        client.post(f"/v1/sessions/{sid}/reset", json={})
+        assert client.post(f"/v1/sessions/{sid}/step", json={"actions": [ZERO]}).status_code == 200
+    finally:
+        client.delete(f"/v1/sessions/{sid}")
+
+
+def test_two_sessions_step_concurrently_and_independently(client):
+    ids = [client.post("/v1/sessions", json={"task": "Stack_D0", "seed": s}).json()["session_id"] for s in (1, 2)]
+    try:
+        def run(sid: str, direction: float) -> dict:
+            body = {}
+            for _ in range(3):
+                body = client.post(f"/v1/sessions/{sid}/step", json={"actions": [[0, direction, 0, 0, 0, 0, -1]] * 2}).json()
+            return body
+
+        with ThreadPoolExecutor(2) as pool:
+            left, right = pool.map(run, ids, (-1.0, 1.0))
+        assert left["observation"]["step"] == right["observation"]["step"] == 6
+        assert left["observation"]["proprio"]["eef_pos"][1] < -0.03 < 0.03 < right["observation"]["proprio"]["eef_pos"][1]
+        assert decode(left["observation"]["images"]["agentview"]).shape == (84, 84, 3)
+    finally:
+        for sid in ids:
+            client.delete(f"/v1/sessions/{sid}")
+
+
+def test_privileged_state_is_off_by_default(client, session):
+    r = client.get(f"/v1/sessions/{session['session_id']}/privileged")
+    assert r.status_code == 403 and "--privileged" in r.json()["detail"]
+
+
+def test_privileged_state_and_idle_expiry(privileged_server):
+    with httpx.Client(base_url=privileged_server.url, timeout=120) as c:
+        sid = c.post("/v1/sessions", json={"task": "Stack_D0", "seed": 5, "cameras": []}).json()["session_id"]
+        state = c.get(f"/v1/sessions/{sid}/privileged").json()
+        assert set(state["objects"]) == {"cubeA", "cubeB"}
+        assert len(state["objects"]["cubeA"]["pos"]) == 3 and not state["objects"]["cubeA"]["grasped"]
+        assert len(state["sim_state"]) > 10 and state["task"] == "Stack_D0"
+        assert state["phase"] and state["subgoal"]
+        time.sleep(6)  # idle timeout is 3 s on this server
+        assert c.post(f"/v1/sessions/{sid}/step", json={"actions": [ZERO]}).status_code == 404
