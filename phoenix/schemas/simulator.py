@@ -35,7 +35,8 @@ class CreateSession(StrictModel):
     cameras: list[str] = Field(default_factory=lambda: ["agentview"], max_length=2)
     image_size: int = Field(default=84, ge=8, le=512)
     variant: str | None = Field(default=None, max_length=32)
-    shadows: bool = Field(default=False, description="render shadows (costs about 2.5x per frame)")
+    shadows: bool = Field(default=False, description="render shadows (a frame costs about 2x)")
+    reflections: bool = Field(default=False, description="render floor/table reflections (a frame costs about 2x)")
 
 
 class ResetRequest(StrictModel):

@@ -79,6 +79,7 @@ class TaskEnv:
         cameras: tuple[str, ...] = ("agentview",),
         image_size: int = 84,
         shadows: bool = False,
+        reflections: bool = False,
         seed: int | None = None,
     ) -> None:
         self.spec: TaskSpec = get_task(task, variant)
@@ -91,6 +92,7 @@ class TaskEnv:
         self.cameras = tuple(cameras)
         self.image_size = image_size
         self.shadows = shadows
+        self.reflections = reflections
         self.env = self._make(seed)
         self.horizon = self.spec.horizon
         self._step = 0
@@ -137,8 +139,18 @@ class TaskEnv:
             ctx.gl_ctx.make_current()
 
     def _apply_render_options(self) -> None:
+        """Shadows and reflections off by default: on llvmpipe they triple the cost of a frame.
+
+        The skybox is always off (no camera of ours sees it past the arena walls).
+        """
+        import mujoco
+
         if not self.shadows:
             self.env.sim.model.light_castshadow[:] = 0
+        ctx = getattr(self.env.sim, "_render_context_offscreen", None)
+        if ctx is not None:
+            ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(self.reflections)
+            ctx.scn.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0
 
     # -- episode --------------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> Observation:

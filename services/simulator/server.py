@@ -175,6 +175,7 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
                 cameras=tuple(req.cameras),
                 image_size=req.image_size,
                 shadows=req.shadows,
+                reflections=req.reflections,
                 seed=req.seed,
             )
         except ValueError as exc:  # unknown camera, bad size: said by TaskEnv
