@@ -1,0 +1,131 @@
+"""Demonstration collection and inspection on the real expert and simulator (Lift: short demos)."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+from PIL import Image
+from typer.testing import CliRunner
+
+from phoenix.annotation import annotate_actions
+from phoenix.cli import app
+from services.simulator import demos
+from services.simulator.demos import CollectConfig, collect
+from services.simulator.environment import TaskEnv
+
+runner = CliRunner()
+CAMS = ("agentview", "robot0_eye_in_hand")
+
+
+@pytest.fixture(scope="module")
+def lift_file(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos") / "lift.hdf5"
+    summary = collect(CollectConfig(task="Lift", n=2, out=out, image_size=32, cameras=CAMS))
+    assert summary.kept == 2
+    return out
+
+
+def test_file_has_the_robomimic_layout_and_our_labels(lift_file):
+    with h5py.File(lift_file) as f:
+        data = f["data"]
+        env_args = json.loads(data.attrs["env_args"])
+        assert env_args["env_name"] == "Lift" and env_args["env_kwargs"]["control_freq"] == 20
+        assert sorted(data.keys()) == ["demo_0", "demo_1"]
+        lengths = []
+        for key in ("demo_0", "demo_1"):
+            demo = data[key]
+            T = demo["actions"].shape[0]
+            lengths.append(T)
+            assert demo["actions"].shape == (T, 7) and demo["states"].shape[0] == T
+            assert demo["rewards"].shape == (T,) and demo["dones"][-1] == 1 and demo["dones"][:-1].sum() == 0
+            for cam in CAMS:
+                images = demo[f"obs/{cam}_image"]
+                assert images.shape == (T, 32, 32, 3) and images.dtype == np.uint8 and images.compression == "gzip"
+            assert demo["obs/robot0_eef_pos"].shape == (T, 3)
+            assert demo["obs/robot0_eef_quat"].shape == (T, 4)
+            assert demo["obs/robot0_gripper_qpos"].shape == (T, 2)
+            assert "<mujoco" in demo.attrs["model_file"]
+            np.testing.assert_array_equal(demo["motion_index"][()], annotate_actions(demo["actions"][()]))
+            subgoals = [s.decode() for s in demo["subgoal"][()]]
+            assert len(subgoals) == T and all(subgoals) and "red cube" in subgoals[0]
+        assert data.attrs["total"] == sum(lengths)
+        assert data.attrs["motion_threshold"] == pytest.approx(0.3)
+
+
+def test_states_restore_the_recorded_observations_and_actions_replay_to_success(lift_file):
+    with h5py.File(lift_file) as f:
+        states = f["data/demo_0/states"][()]
+        actions = f["data/demo_0/actions"][()]
+        eef = f["data/demo_0/obs/robot0_eef_pos"][()]
+    env = TaskEnv("Lift", cameras=())
+    try:
+        env.reset(0)
+        # robosuite samples observables on its last physics substep, one substep (2 ms) before
+        # the state is read: the two agree to the distance the hand moves in 2 ms.
+        for t in range(0, len(states), 5):
+            np.testing.assert_allclose(env.set_sim_state(states[t]).eef_pos, eef[t], atol=1e-3)
+        # Replaying the actions from the first state reaches success again (the controller's
+        # internal goal is not part of the state, so the path matches closely, not exactly).
+        env.set_sim_state(states[0])
+        success = False
+        for action in actions:
+            _, _, _, success = env.step(action)
+        assert success
+    finally:
+        env.close()
+
+
+def test_inspect_prints_counts_and_histogram_and_draws_a_contact_sheet(lift_file, tmp_path):
+    sheet = tmp_path / "sheet.png"
+    result = runner.invoke(app, ["demos", "inspect", str(lift_file), "--contact-sheet", str(sheet)])
+    assert result.exit_code == 0, result.output
+    assert "demos" in result.output and "2" in result.output and "instructions at the 5 Hz ticks" in result.output
+    assert "gripper" in result.output
+    image = Image.open(sheet)
+    assert image.width == 8 * 160 and image.height >= 160
+    bad = runner.invoke(app, ["demos", "inspect", str(lift_file), "--contact-sheet", str(sheet), "--demo", "9"])
+    assert bad.exit_code == 2 and "out of range" in bad.output
+
+
+def test_parallel_workers_write_a_valid_file(tmp_path):
+    out = tmp_path / "par.hdf5"
+    summary = collect(CollectConfig(task="Lift", n=2, out=out, workers=2, image_size=32, cameras=("agentview",)))
+    assert summary.kept == 2
+    with h5py.File(out) as f:
+        assert sorted(f["data"].keys()) == ["demo_0", "demo_1"]
+        seeds = sorted(int(f[f"data/{k}"].attrs["seed"]) for k in ("demo_0", "demo_1"))
+        assert len(set(seeds)) == 2
+        assert f["data"].attrs["total"] == sum(f[f"data/{k}/actions"].shape[0] for k in ("demo_0", "demo_1"))
+    assert not list(tmp_path.glob("phoenix-demos-*"))  # worker scratch files are cleaned up
+
+
+def test_an_interrupted_run_leaves_a_valid_file_with_the_finished_demos(tmp_path, monkeypatch):
+    real = demos.run_episode
+    calls = {"n": 0}
+
+    def interrupted(env, seed):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(env, seed)
+
+    monkeypatch.setattr(demos, "run_episode", interrupted)
+    out = tmp_path / "cut.hdf5"
+    with pytest.raises(KeyboardInterrupt):
+        collect(CollectConfig(task="Lift", n=3, out=out, image_size=32, cameras=("agentview",)))
+    with h5py.File(out) as f:
+        assert list(f["data"].keys()) == ["demo_0"]
+        assert f["data"].attrs["total"] == f["data/demo_0/actions"].shape[0]
+
+
+def test_collect_cli_refuses_unknown_tasks_and_existing_files(tmp_path):
+    result = runner.invoke(app, ["demos", "collect", "--task", "Nope", "--n", "1", "--out", str(tmp_path / "x.hdf5")])
+    assert result.exit_code == 2 and "unknown task 'Nope'" in result.output
+    existing = tmp_path / "exists.hdf5"
+    existing.write_bytes(b"keep me")
+    result = runner.invoke(app, ["demos", "collect", "--task", "Lift", "--n", "1", "--out", str(existing)])
+    assert result.exit_code == 2 and "--overwrite" in result.output
+    assert existing.read_bytes() == b"keep me"
