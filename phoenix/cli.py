@@ -17,9 +17,19 @@ app = typer.Typer(help="Phoenix: motion-based self-reflection for robot action c
 serve_app = typer.Typer(help="Run a service as a local process.", no_args_is_help=True)
 demos_app = typer.Typer(help="Collect and inspect demonstration datasets.", no_args_is_help=True)
 tasks_app = typer.Typer(help="The simulated tasks.", no_args_is_help=True)
+train_app = typer.Typer(help="Train a model.", no_args_is_help=True)
+eval_app = typer.Typer(help="Evaluate a model.", no_args_is_help=True)
+data_app = typer.Typer(help="Build training data for a model.", no_args_is_help=True)
 app.add_typer(serve_app, name="serve")
 app.add_typer(demos_app, name="demos")
 app.add_typer(tasks_app, name="tasks")
+app.add_typer(train_app, name="train")
+app.add_typer(eval_app, name="eval")
+app.add_typer(data_app, name="data")
+
+# Each service that has commands ships `services/<name>/cli.py` with
+# `register(groups: dict[str, typer.Typer])`, importing its heavy modules inside the commands.
+SERVICE_CLIS = ("services.policy.cli", "services.mpm.cli", "services.mcm.cli", "orchestrator.cli")
 
 console = Console()
 err_console = Console(stderr=True, soft_wrap=True)
@@ -130,6 +140,22 @@ def demos_inspect(
     except DatasetError as exc:
         fail(str(exc))
 
+
+def _register_service_commands() -> None:
+    import importlib
+    import importlib.util
+
+    groups = {"serve": serve_app, "train": train_app, "eval": eval_app, "data": data_app, "root": app}
+    for name in SERVICE_CLIS:
+        try:
+            found = importlib.util.find_spec(name) is not None
+        except ModuleNotFoundError:  # the service package itself is not there yet
+            found = False
+        if found:
+            importlib.import_module(name).register(groups)
+
+
+_register_service_commands()
 
 if __name__ == "__main__":
     app()
