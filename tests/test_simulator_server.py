@@ -209,3 +209,22 @@ def test_privileged_state_and_idle_expiry(privileged_server):
         assert state["phase"] and state["subgoal"]
         time.sleep(6)  # idle timeout is 3 s on this server
         assert c.post(f"/v1/sessions/{sid}/step", json={"actions": [ZERO]}).status_code == 404
+
+
+def test_the_client_drives_a_session_and_raises_readable_errors(simulator_server):
+    from services.simulator.client import SimulatorClient, SimulatorError
+
+    with SimulatorClient(simulator_server.url) as sim:
+        sid, meta, obs = sim.create_session("Lift", seed=2)
+        try:
+            assert meta["horizon"] == 400 and obs.images["agentview"].shape == (84, 84, 3) and obs.proprio.shape == (9,)
+            outcome = sim.step(sid, np.tile([0, 0, 0.5, 0, 0, 0, -1], (4, 1)))
+            assert outcome.steps_executed == 4 and outcome.observation.step == 4
+            assert outcome.observation.proprio[2] > obs.proprio[2]
+            with pytest.raises(SimulatorError) as err:
+                sim.step(sid, np.zeros(6))
+            assert err.value.status == 422 and "body.actions.0" in err.value.detail
+        finally:
+            sim.close_session(sid)
+        with pytest.raises(SimulatorError, match="404"):
+            sim.reset(sid)
