@@ -74,6 +74,44 @@ def serve_simulator(
     uvicorn.run(create_app(config), host=host, port=port, log_level="warning")
 
 
+@app.command()
+def up(
+    services: str = typer.Option("simulator", help="comma-separated services to start"),
+    host: str = typer.Option("127.0.0.1"),
+    log_dir: Path = typer.Option(Path("runs/logs"), help="one log file per service"),
+    privileged: bool = typer.Option(True, help="simulator: expose task phases for the scripted corrector"),
+) -> None:
+    """Start the services as local processes (the no-Docker equivalent of `docker compose up`)."""
+    import time
+
+    from phoenix.launcher import DEFAULT_PORTS, ServiceProcess
+
+    extra = {"simulator": ["--privileged"] if privileged else []}
+    names = [s for s in services.split(",") if s]
+    unknown = [s for s in names if s not in DEFAULT_PORTS]
+    if unknown:
+        fail(f"unknown service(s) {unknown}; known: {', '.join(DEFAULT_PORTS)}")
+    log_dir.mkdir(parents=True, exist_ok=True)
+    running = []
+    try:
+        for name in names:
+            console.print(f"starting {name} ...")
+            running.append(ServiceProcess(["serve", name, *extra.get(name, [])], port=DEFAULT_PORTS[name], host=host,
+                                          log_path=log_dir / f"{name}.log"))
+            console.print(f"  {name}: {running[-1].url}  (log {log_dir / f'{name}.log'})")
+        console.print("all healthy; Ctrl-C stops them")
+        while all(p.proc.poll() is None for p in running):
+            time.sleep(1.0)
+        fail("a service exited; see its log")
+    except RuntimeError as exc:
+        fail(str(exc))
+    except KeyboardInterrupt:
+        console.print("stopping ...")
+    finally:
+        for p in running:
+            p.stop()
+
+
 @tasks_app.command("list")
 def tasks_list() -> None:
     """The tasks, their MPM text and horizons."""
