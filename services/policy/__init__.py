@@ -1,0 +1,1 @@
+"""The motion-conditioned diffusion policy: model, training, server, client and evaluation."""

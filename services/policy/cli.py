@@ -1,0 +1,206 @@
+"""`phoenix train policy`, `phoenix serve policy`, `phoenix eval policy` and
+`phoenix eval policy-following`. torch and the simulator are imported inside the commands, so
+`phoenix --help` stays fast."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+
+console = Console()
+err_console = Console(stderr=True, soft_wrap=True)
+
+
+def fail(message: str) -> None:
+    err_console.print(f"[bold red]error:[/] {message}")
+    raise typer.Exit(2)
+
+
+def _user_errors() -> tuple[type[Exception], ...]:
+    from phoenix.robomimic_io import DatasetError
+    from services.policy.checkpoint import CheckpointError
+    from services.policy.configuration import ConfigError
+
+    return DatasetError, CheckpointError, ConfigError
+
+
+def train_policy(
+    ctx: typer.Context,
+    data: list[Path] = typer.Option(..., "--data", help="robomimic HDF5 file(s) with motion_index; several tasks train one multi-task policy"),
+    out: Path = typer.Option(..., help="checkpoint directory (written every --checkpoint-every steps and at the end)"),
+    preset: str = typer.Option("cpu", help="model size: 'cpu' (2 cores, minutes) or 'paper' (the released configuration, for a GPU)"),
+    steps: Optional[int] = typer.Option(None, min=1, help="total optimizer steps (default: the preset's)"),
+    batch_size: Optional[int] = typer.Option(None, min=1, max=4096),
+    lr: Optional[float] = typer.Option(None, min=1e-7, max=1.0),
+    seed: int = typer.Option(0, min=0, help="fixes initial weights, batch order and noise: same seed, same run"),
+    checkpoint_every: Optional[int] = typer.Option(None, min=1),
+    threads: Optional[int] = typer.Option(None, min=1, max=256, help="torch threads (default 2)"),
+    max_demos: Optional[int] = typer.Option(None, min=1, help="use at most this many demos of each file"),
+    condition: Optional[str] = typer.Option(None, help="'separate' (the paper's) or 'concat' (ablation: one global condition)"),
+    history: Optional[int] = typer.Option(None, min=1, max=16, help="observation frames H (default: the preset's)"),
+    resume: bool = typer.Option(False, help="continue the checkpoint in --out (its config wins; --steps may extend it)"),
+    overwrite: bool = typer.Option(False, help="replace an existing checkpoint in --out"),
+    quiet: bool = typer.Option(False, help="no progress bar"),
+) -> None:
+    """Train the motion-conditioned diffusion policy on annotated demonstrations.
+
+    Several files may follow one --data (--data a.hdf5 b.hdf5) or each have their own --data.
+    """
+    paths = list(data) + [Path(a) for a in ctx.args]
+    unknown = [a for a in ctx.args if a.startswith("-")]
+    if unknown:
+        fail(f"unknown option(s): {' '.join(unknown)}")
+    import torch  # noqa: F401  (fail fast with a clear message if the ML stack is missing)
+
+    from services.policy.checkpoint import CONFIG_FILE
+    from services.policy.configuration import preset as make_preset
+    from services.policy.training import TrainingWorkspace
+
+    errors = _user_errors()
+    try:
+        model_cfg, train_cfg = make_preset(preset)
+        for name, value in (("steps", steps), ("batch_size", batch_size), ("lr", lr), ("checkpoint_every", checkpoint_every),
+                            ("threads", threads), ("max_demos_per_file", max_demos)):
+            if value is not None:
+                setattr(train_cfg, name, value)
+        train_cfg.seed = seed
+        if condition is not None:
+            model_cfg.condition_mode = condition  # type: ignore[assignment]
+        if history is not None:
+            model_cfg.history = history
+        model_cfg.validate()
+        missing = [str(p) for p in paths if not p.is_file()]
+        if missing:
+            fail(f"--data: no such file: {', '.join(missing)}")
+        if (out / CONFIG_FILE).exists() and not (resume or overwrite):
+            fail(f"--out: {out} already holds a checkpoint; pass --resume to continue it or --overwrite to replace it")
+        if resume and not (out / CONFIG_FILE).exists():
+            fail(f"--resume: no checkpoint in {out} to resume")
+        workspace = TrainingWorkspace(model_cfg, train_cfg, paths, out, resume=resume, progress=not quiet)
+        d = workspace.demos
+        console.print(
+            f"{len(d)} samples from {sum(s.demos for s in d.sources)} demos ({', '.join(d.tasks)}); preset {workspace.cfg.preset}, "
+            f"H={workspace.cfg.history}, {workspace.tcfg.steps} steps x batch {workspace.tcfg.batch_size}, "
+            f"{workspace.tcfg.threads} threads" + (f", resuming at step {workspace.start_step}" if resume else "")
+        )
+        result = workspace.run()
+    except errors as exc:
+        fail(str(exc))
+    except KeyboardInterrupt:
+        err_console.print(f"interrupted; the checkpoint in {out} is saved: continue with --resume")
+        raise typer.Exit(130)
+    console.print(
+        f"trained to step {result.steps}: loss {result.final_loss:.4f}, {result.seconds:.0f} s this run, "
+        f"{result.samples_per_s:.0f} samples/s -> {out} ({result.checkpoint_id}); loss curve {out / 'loss.png'}"
+    )
+
+
+def serve_policy(
+    checkpoint: Path = typer.Option(..., help="checkpoint directory from `phoenix train policy`"),
+    host: str = typer.Option("127.0.0.1"),
+    port: int = typer.Option(8003),
+    max_sessions: int = typer.Option(64, min=1, max=10_000),
+    idle_timeout: float = typer.Option(600.0, min=1.0, help="seconds before an idle session's history is dropped"),
+    threads: int = typer.Option(2, min=1, max=256, help="torch threads"),
+) -> None:
+    """The policy server: POST /v1/act -> a chunk of actions."""
+    import uvicorn
+
+    from services.policy.server import PolicyServerConfig, create_app
+
+    try:
+        app = create_app(PolicyServerConfig(checkpoint, max_sessions, idle_timeout, threads))
+    except _user_errors() as exc:
+        fail(str(exc))
+    uvicorn.run(app, host=host, port=port, log_level="warning")
+
+
+def _load_runner(checkpoint: Path, threads: int):
+    import torch
+
+    from services.policy.inference import PolicyRunner
+
+    torch.set_num_threads(threads)
+    try:
+        return PolicyRunner.from_checkpoint(checkpoint)
+    except _user_errors() as exc:
+        fail(str(exc))
+
+
+def _check_task(task: str) -> None:
+    from services.simulator.experts import EXPERT_TASKS
+    from services.simulator.tasks import UnknownTaskError, get_task
+
+    try:
+        get_task(task)
+    except UnknownTaskError as exc:
+        fail(f"--task: {exc}")
+    if task not in EXPERT_TASKS:
+        fail(f"--task: {task!r} has no scripted expert to give oracle instructions; tasks with one: {', '.join(EXPERT_TASKS)}")
+
+
+def eval_policy(
+    checkpoint: Path = typer.Option(..., help="checkpoint directory"),
+    task: str = typer.Option(..., help="task name (phoenix tasks list)"),
+    trials: int = typer.Option(50, min=1, max=10_000),
+    seed: int = typer.Option(100_000, min=0, help="first trial's seed (demos use 0, 1, ...: keep them apart)"),
+    out: Optional[Path] = typer.Option(None, help="results folder (default: CHECKPOINT/eval)"),
+    sampler: Optional[str] = typer.Option(None, help="'ddpm' or 'ddim' (default: the checkpoint's)"),
+    steps: Optional[int] = typer.Option(None, min=1, max=1000, help="denoising steps (default: the checkpoint's)"),
+    video: str = typer.Option("mp4", help="'mp4' or 'gif'"),
+    max_steps: Optional[int] = typer.Option(None, min=1, help="cut episodes at this many steps (quick checks; default: the task's horizon)"),
+    threads: int = typer.Option(2, min=1, max=256),
+) -> None:
+    """Roll the policy out with oracle instructions (the expert's own next motion, every tick)."""
+    if video not in ("mp4", "gif"):
+        fail(f"--video: must be 'mp4' or 'gif', got {video!r}")
+    if sampler is not None and sampler not in ("ddpm", "ddim"):
+        fail(f"--sampler: must be 'ddpm' or 'ddim', got {sampler!r}")
+    _check_task(task)
+    runner = _load_runner(checkpoint, threads)
+    if steps is not None and steps > runner.config.train_timesteps:
+        fail(f"--steps: at most {runner.config.train_timesteps} (the training schedule's length)")
+    from services.policy.evaluation import evaluate
+
+    threshold = float(runner.meta.extra.get("motion_threshold", 0.3))
+    summary = evaluate(
+        runner, task, trials, out or checkpoint / "eval", seed=seed, sampler=sampler, steps=steps, video=video, threshold=threshold,
+        max_steps=max_steps,
+    )
+    console.print(
+        f"{task}: oracle-instruction success {summary.successes}/{summary.trials} = {summary.rate:.0%} "
+        f"(95% CI {summary.low:.0%}-{summary.high:.0%}), {summary.seconds:.0f} s; per-trial CSV {summary.csv}"
+    )
+    for kind, path in sorted(summary.videos.items()):
+        console.print(f"  {kind} video: {path}")
+
+
+def eval_policy_following(
+    checkpoint: Path = typer.Option(...),
+    task: str = typer.Option("Lift"),
+    seeds: int = typer.Option(3, min=1, max=100, help="fixed start states (reset seeds 200000 ...)"),
+    threads: int = typer.Option(2, min=1, max=256),
+) -> None:
+    """Does each single-direction instruction move the hand that way? Mean displacement per command."""
+    _check_task(task)
+    runner = _load_runner(checkpoint, threads)
+    from rich.table import Table
+
+    from services.policy.evaluation import follows, instruction_following
+
+    moves = instruction_following(runner, task, list(range(200_000, 200_000 + seeds)))
+    table = Table("instruction", "dx (mm)", "dy (mm)", "dz (mm)", "follows")
+    for direction, d in moves.items():
+        table.add_row(f"move arm {direction}", *(f"{1000 * v:+.1f}" for v in d), "yes" if follows(direction, d) else "NO")
+    console.print(table)
+
+
+def register(groups: dict[str, typer.Typer]) -> None:
+    extra = {"allow_extra_args": True, "ignore_unknown_options": True}
+    groups["train"].command("policy", context_settings=extra)(train_policy)
+    groups["serve"].command("policy")(serve_policy)
+    groups["eval"].command("policy")(eval_policy)
+    groups["eval"].command("policy-following")(eval_policy_following)
