@@ -35,8 +35,10 @@ class PolicyConfig:
     vocab_size: int = 37
     # -- observation encoder
     encoder: Encoder = "conv"
-    conv_channels: tuple[int, ...] = (16, 32, 32)  # the `conv` encoder's 3x3 layers
-    conv_strides: tuple[int, ...] = (2, 2, 1)
+    conv_channels: tuple[int, ...] = (16, 32, 64)  # the `conv` encoder's 3x3 layers
+    # 84 -> 42 -> 21 -> 11: robomimic's ResNet18 ends at 3x3 on 84x84 images and spatial softmax
+    # still localises well; the stride-2 third layer halves the encoder's cost on 2 cores.
+    conv_strides: tuple[int, ...] = (2, 2, 2)
     keypoints: int = 32  # spatial-softmax keypoints (2 coordinates each)
     image_feature_dim: int = 64
     proprio_feature_dim: int = 32
@@ -142,8 +144,11 @@ def _paper() -> tuple[PolicyConfig, TrainConfig]:
 
 
 def _cpu() -> tuple[PolicyConfig, TrainConfig]:
-    """Small enough to train on 2 CPU cores in minutes and to run a chunk in a few ms."""
-    return PolicyConfig(preset="cpu"), TrainConfig()
+    """Small enough to train on 2 CPU cores in minutes and to run a chunk in a few ms.
+
+    A higher learning rate than the paper's 1e-4: a small net and a short budget of steps.
+    """
+    return PolicyConfig(preset="cpu"), TrainConfig(lr=1e-3, warmup_steps=200)
 
 
 PRESETS = {"paper": _paper, "cpu": _cpu}
