@@ -1,0 +1,118 @@
+"""Oracle-instruction evaluation: the look-ahead oracle, the eval command's outputs and errors.
+
+A trained policy's success rates are measured by benchmarks/policy_success.py (slow); here
+the checkpoint is untrained and episodes are cut short, to test the machinery.
+"""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from phoenix.annotation import annotate_actions
+from phoenix.cli import app
+from services.policy.checkpoint import CheckpointMeta, save_checkpoint
+from services.policy.configuration import TrainConfig, preset
+from services.policy.evaluation import OracleInstructor, follows, wilson_interval
+from services.policy.policy import MotionDiffusionPolicy, Normalizer
+
+cli = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    import torch
+
+    torch.manual_seed(0)
+    cfg, _ = preset("cpu")
+    action = Normalizer(np.full(7, -1.0), np.full(7, 1.0))
+    proprio = Normalizer(np.full(9, -1.0), np.full(9, 1.0))
+    directory = tmp_path_factory.mktemp("eval_ckpt")
+    meta = CheckpointMeta(policy=cfg, train=TrainConfig(), action_norm=action, proprio_norm=proprio)
+    save_checkpoint(directory, meta, MotionDiffusionPolicy(cfg, action, proprio).net.state_dict())
+    return directory
+
+
+def test_oracle_look_ahead_matches_the_experts_real_next_four_actions():
+    """Along a real expert episode, the oracle's instruction at each tick (computed in the
+    shadow env from the state alone) agrees with the annotation of what the expert then did."""
+    from services.simulator.environment import TaskEnv
+    from services.simulator.experts import make_expert
+
+    env = TaskEnv("Lift", cameras=())
+    oracle = OracleInstructor("Lift", env.model_xml())
+    expert = make_expert("Lift")
+    try:
+        env.reset(3)
+        states, actions, done = [], [], False
+        while not done:
+            states.append(env.sim_state())
+            action = expert.act(env.privileged())
+            actions.append(action)
+            _, _, done, success = env.step(action)
+        assert success
+        truth = annotate_actions(np.asarray(actions))[::4]
+        predicted = [oracle.instruction(states[t]) for t in range(0, len(states), 4)]
+        agree = np.mean(np.asarray(predicted) == truth)
+        assert agree >= 0.85, (predicted, truth.tolist())
+        assert len(set(truth.tolist())) >= 3  # the episode has several different instructions
+    finally:
+        env.close()
+        oracle.close()
+
+
+def test_wilson_interval_known_values():
+    assert wilson_interval(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
+    assert wilson_interval(10, 10) == pytest.approx((0.7225, 1.0), abs=1e-4)
+    low, high = wilson_interval(45, 50)
+    assert low == pytest.approx(0.7864, abs=1e-3) and high == pytest.approx(0.9565, abs=1e-3)
+
+
+def test_follows_checks_direction_and_dominant_axis():
+    assert follows("upward", np.array([0.001, -0.002, 0.02]))
+    assert not follows("upward", np.array([0.001, 0.0, -0.02]))
+    assert not follows("left", np.array([0.0, -0.005, 0.02]))  # moved left, but mostly up
+    assert follows("left", np.array([0.0, -0.02, 0.005]))
+
+
+def test_eval_command_writes_csv_and_a_video(tmp_path, checkpoint):
+    out = tmp_path / "eval"
+    result = cli.invoke(
+        app,
+        ["eval", "policy", "--checkpoint", str(checkpoint), "--task", "Lift", "--trials", "2", "--max-steps", "8",
+         "--out", str(out), "--video", "gif", "--threads", "1"],
+    )
+    assert result.exit_code == 0, result.output
+    assert "Lift: oracle-instruction success 0/2 = 0% (95% CI 0%-66%)" in result.output
+    rows = list(csv.DictReader((out / "Lift_trials.csv").open()))
+    assert [r["seed"] for r in rows] == ["100000", "100001"]
+    assert all(r["success"] == "False" and r["steps"] == "8" and r["ticks"] == "2" for r in rows)
+    assert all(len(r["instructions"].split()) == 2 for r in rows)
+    videos = sorted(p.name for p in out.glob("*.gif"))
+    assert videos == ["Lift_failure_seed100000.gif"] and "failure video" in result.output
+    from PIL import Image
+
+    with Image.open(out / videos[0]) as gif:
+        assert gif.n_frames == 9 and gif.size[0] == 84 * 3
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--task", "Nope"], "unknown task 'Nope'"),
+        (["--task", "Lift", "--video", "avi"], "--video"),
+        (["--task", "Lift", "--sampler", "euler"], "--sampler"),
+        (["--task", "Lift", "--steps", "500"], "--steps"),
+    ],
+)
+def test_eval_bad_options_exit_2(checkpoint, args, message):
+    result = cli.invoke(app, ["eval", "policy", "--checkpoint", str(checkpoint), "--trials", "1", *args])
+    assert result.exit_code == 2 and message in result.output, result.output
+
+
+def test_eval_missing_checkpoint_exits_2(tmp_path):
+    result = cli.invoke(app, ["eval", "policy", "--checkpoint", str(tmp_path / "none"), "--task", "Lift"])
+    assert result.exit_code == 2 and "not a directory" in result.output
