@@ -29,7 +29,9 @@ from tqdm import tqdm  # noqa: E402
 from services.simulator.environment import TaskEnv  # noqa: E402
 from services.simulator.experts import EXPERT_TASKS, make_expert  # noqa: E402
 
-logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
+import robosuite  # noqa: E402, F401  (imported first: it sets up the logger silenced below)
+
+logging.getLogger("robosuite_logs").setLevel(logging.ERROR)  # per-env controller warnings
 
 
 @dataclass

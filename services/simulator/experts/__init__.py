@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.simulator.experts.base import Expert, Phase
+from services.simulator.experts.base import Command, Expert, Phase, ScriptedExpert
 from services.simulator.experts.nut_assembly import NutAssemblyExpert
 from services.simulator.experts.pick_place import (
     PICK_PLACE_EXPERTS,
@@ -36,11 +36,13 @@ def make_expert(task: str, *, noise: float = 0.0, rng: np.random.Generator | Non
 
 __all__ = [
     "EXPERT_TASKS",
+    "Command",
     "Expert",
     "LiftExpert",
     "NutAssemblyExpert",
     "Phase",
     "PickPlaceCanExpert",
+    "ScriptedExpert",
     "StackExpert",
     "StackThreeExpert",
     "make_expert",

@@ -36,6 +36,19 @@ class Phase:
     subgoal: str  # the sub-task in words, e.g. "grasp the red cube"
 
 
+@dataclass(frozen=True)
+class Command:
+    """Where the gripper should go next: a pose target (pointing down, turned by `yaw`)."""
+
+    pos: np.ndarray  # (3,) grip site target, world frame
+    yaw: float  # gripper yaw target (rad)
+    gripper: float  # OPEN or CLOSE
+    max_speed: float = 1.0  # cap on the position action's norm
+
+
+Plan = tuple[Phase, Command]  # what an expert decided: the phase it is in, and where to go
+
+
 @runtime_checkable
 class Expert(Protocol):
     task: str
@@ -43,6 +56,36 @@ class Expert(Protocol):
     def phase(self, state: PrivilegedState) -> Phase: ...
 
     def act(self, state: PrivilegedState) -> np.ndarray: ...
+
+
+class ScriptedExpert:
+    """Common plumbing of the experts: `phase` and `act` both come from one `_plan(state)`.
+
+    `_plan` must depend on the state alone, so the two always agree and any state is a valid
+    starting point. `noise` (std, in action units) perturbs the arm part of `act` only.
+    `robot_base`: the arm's base (x, y) in the world, for the tilt near the edge of its reach
+    (see `reach_tilt`); None keeps the gripper pointing straight down.
+    """
+
+    task: str
+    robot_base: tuple[float, float] | None = None
+
+    def __init__(self, task: str, noise: float = 0.0, rng: np.random.Generator | None = None) -> None:
+        self.task = task
+        self.noise = float(noise)
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+
+    def _plan(self, state: PrivilegedState) -> Plan:
+        raise NotImplementedError
+
+    def phase(self, state: PrivilegedState) -> Phase:
+        return self._plan(state)[0]
+
+    def act(self, state: PrivilegedState) -> np.ndarray:
+        action = servo(state, self._plan(state)[1], robot_base=self.robot_base)
+        if self.noise > 0:  # exploration noise on the arm only; the gripper command stays clean
+            action[:6] += self.rng.normal(0.0, self.noise, 6)
+        return np.clip(action, -1.0, 1.0)
 
 
 # -- rotations ----------------------------------------------------------------------------------
@@ -142,25 +185,52 @@ def _limit(v: np.ndarray, max_norm: float) -> np.ndarray:
     return v * (max_norm / n) if n > max_norm else v
 
 
+def rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rodrigues' formula: rotation by `angle` about the unit vector along `axis`."""
+    a = np.asarray(axis, dtype=np.float64) / float(np.linalg.norm(axis))
+    k = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * k + (1.0 - math.cos(angle)) * (k @ k)
+
+
+# Near the edge of its reach, with the hand vertical, the Panda's OSC drives the elbow straight
+# (against its joint limit) when lifting, and then cannot move back: a singular trap seen with
+# cubes more than ~0.75 m from the base. Leaning the hand back toward the base (fingertips
+# pointing a little outward) brings the wrist ~5 cm closer and keeps the elbow bent.
+TILT_FROM, TILT_FULL, TILT_MAX = 0.66, 0.78, 0.35  # reach (m) where the lean starts / is full; rad
+
+
+def reach_tilt(eef_pos: np.ndarray, robot_base: tuple[float, float]) -> np.ndarray:
+    """The lean (a rotation matrix, applied on top of pointing down) at this gripper position."""
+    radial = np.array([eef_pos[0] - robot_base[0], eef_pos[1] - robot_base[1], 0.0])
+    reach = float(np.linalg.norm(radial))
+    angle = TILT_MAX * float(np.clip((reach - TILT_FROM) / (TILT_FULL - TILT_FROM), 0.0, 1.0))
+    if angle == 0.0:
+        return np.eye(3)
+    # Turning about (radial x up) carries the downward approach axis outward, away from the base.
+    return rotation_about(np.cross(radial / reach, [0.0, 0.0, 1.0]), angle)
+
+
 def servo(
     state: PrivilegedState,
-    target_pos: np.ndarray,
-    target_yaw: float,
-    gripper: float,
+    command: Command,
     *,
-    max_speed: float = 1.0,
-    pos_gain: float = 1.0,
-    rot_gain: float = 1.0,
+    robot_base: tuple[float, float] | None = None,
+    pos_gain: float = 2.0,
+    rot_gain: float = 1.5,
 ) -> np.ndarray:
-    """Action moving the gripper toward (target_pos, pointing down at target_yaw).
+    """The action moving the gripper toward `command`'s pose.
 
-    Proportional on the error, the vector (not each axis) limited to `max_speed`, so the
-    direction of motion is kept when clipping.
+    Proportional on the error, the vector (not each axis) limited to the command's max_speed, so
+    the direction of motion is kept when clipping. A gain of 2 reaches a target ~0.2 m away in
+    ~20 steps without overshoot under robosuite's OSC (kp 150, critically damped).
     """
-    pos_err = np.asarray(target_pos, dtype=np.float64) - state.eef_pos
-    rot_err = rotvec_of(down_rotation(target_yaw) @ quat_to_mat(state.eef_quat).T)
+    pos_err = np.asarray(command.pos, dtype=np.float64) - state.eef_pos
+    target = down_rotation(command.yaw)
+    if robot_base is not None:
+        target = reach_tilt(state.eef_pos, robot_base) @ target
+    rot_err = rotvec_of(target @ quat_to_mat(state.eef_quat).T)
     action = np.zeros(7)
-    action[:3] = _limit(pos_gain * pos_err / POS_SCALE, max_speed)
+    action[:3] = _limit(pos_gain * pos_err / POS_SCALE, command.max_speed)
     action[3:6] = _limit(rot_gain * rot_err / ROT_SCALE, 1.0)
-    action[6] = gripper
+    action[6] = command.gripper
     return np.clip(action, -1.0, 1.0)

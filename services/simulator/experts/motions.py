@@ -1,4 +1,4 @@
-"""Motion primitives shared by the experts; each returns a (Phase, action) plan.
+"""Motion primitives shared by the experts; each returns a (Phase, Command) plan.
 
 They read the state afresh on every call, so they compose into experts with no memory.
 """
@@ -11,15 +11,14 @@ from services.simulator.environment import PrivilegedState
 from services.simulator.experts.base import (
     CLOSE,
     OPEN,
+    Command,
     Phase,
+    Plan,
     gripper_open,
     gripper_width,
     gripper_yaw,
-    servo,
     yaw_error,
 )
-
-Plan = tuple[Phase, np.ndarray]
 
 FINGERTIP_CLEARANCE = 0.012  # the fingertips reach ~8 mm below the grip site: keep off the table
 HOVER = 0.08  # height above the grasp point from which the final descent starts
@@ -64,8 +63,8 @@ def grasp_at(
     if xy_err < 0.012 and dz < 0.012 and yaw_err < 0.15:
         if gripper_width(state) < width - 0.012:  # closed past the object: it is not in the hand
             up = state.eef_pos + np.array([0.0, 0.0, HOVER])
-            return Phase("regrasp", subgoal), servo(state, up, target_yaw, OPEN)
-        return Phase("grasp", subgoal), servo(state, grasp_pos, target_yaw, CLOSE)
+            return Phase("regrasp", subgoal), Command(up, target_yaw, OPEN)
+        return Phase("grasp", subgoal), Command(grasp_pos, target_yaw, CLOSE)
 
     high = dz > 0.04
     if not gripper_open(state) and not (high and xy_err > 0.03):
@@ -73,32 +72,37 @@ def grasp_at(
         up = state.eef_pos.copy()
         up[2] = max(up[2], grasp_pos[2] + 0.05)
         name = "regrasp" if xy_err < 0.05 else "approach"
-        return Phase(name, subgoal), servo(state, up, target_yaw, OPEN, max_speed=0.5)
+        return Phase(name, subgoal), Command(up, target_yaw, OPEN, max_speed=0.5)
 
     if xy_err > 0.03:  # far: travel to the hover point (opening on the way if need be)
         hover = grasp_pos + np.array([0.0, 0.0, HOVER])
-        target = via(state, hover, max(safe_z, hover[2]))
-        return Phase("approach", subgoal), servo(state, target, target_yaw, OPEN)
+        return Phase("approach", subgoal), Command(via(state, hover, max(safe_z, hover[2])), target_yaw, OPEN)
     # Funnel: the allowed height above the grasp point shrinks with the xy and yaw errors, so
     # the descent and the final alignment overlap without risking the fingertips.
     height = min(HOVER, max(0.0, 6.0 * (xy_err - 0.004)) + 0.15 * yaw_err)
-    target = grasp_pos + np.array([0.0, 0.0, height])
-    return Phase("descend", subgoal), servo(state, target, target_yaw, OPEN)
+    return Phase("descend", subgoal), Command(grasp_pos + np.array([0.0, 0.0, height]), target_yaw, OPEN)
 
 
 def let_go(state: PrivilegedState, up_to: float, text: str, retreat_text: str) -> Plan:
     """After placing: finish opening where the hand is, then rise to `up_to`."""
     yaw = gripper_yaw(state.eef_quat)
     if not gripper_open(state):
-        return Phase("release", text), servo(state, state.eef_pos, yaw, OPEN)
+        return Phase("release", text), Command(state.eef_pos.copy(), yaw, OPEN)
     target = state.eef_pos.copy()
     target[2] = max(target[2], up_to)
-    return Phase("retreat", retreat_text), servo(state, target, yaw, OPEN, max_speed=0.5)
+    return Phase("retreat", retreat_text), Command(target, yaw, OPEN, max_speed=0.5)
 
 
-def hold(state: PrivilegedState, gripper: float) -> np.ndarray:
-    """Stay where the hand is, pointing down."""
-    return servo(state, state.eef_pos, gripper_yaw(state.eef_quat), gripper)
+def hold(state: PrivilegedState, gripper: float) -> Command:
+    """Stay where the hand is."""
+    return Command(state.eef_pos.copy(), gripper_yaw(state.eef_quat), gripper)
 
 
-__all__ = ["CLOSE", "DONE", "FINGERTIP_CLEARANCE", "HOVER", "OPEN", "Plan", "grasp_at", "hold", "let_go", "via"]
+def finished(state: PrivilegedState, up_to: float) -> Plan:
+    """The task is done: gripper open, drift gently up to `up_to` and stay there."""
+    target = state.eef_pos.copy()
+    target[2] = max(target[2], up_to)
+    return DONE, Command(target, gripper_yaw(state.eef_quat), OPEN, max_speed=0.3)
+
+
+__all__ = ["CLOSE", "DONE", "FINGERTIP_CLEARANCE", "HOVER", "OPEN", "finished", "grasp_at", "hold", "let_go", "via"]

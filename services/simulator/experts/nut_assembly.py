@@ -16,9 +16,19 @@ import math
 import numpy as np
 
 from services.simulator.environment import PrivilegedState
-from services.simulator.experts.base import Phase, choose_yaw, gripper_yaw, rot_z, servo, wrap
-from services.simulator.experts.motions import CLOSE, DONE, HOVER, OPEN, Plan, grasp_at, hold, let_go, via
-from services.simulator.experts.pick_place import _ScriptedExpert
+from services.simulator.experts.base import (
+    YAW_MAX,
+    YAW_MIN,
+    Command,
+    Phase,
+    Plan,
+    ScriptedExpert,
+    choose_yaw,
+    gripper_yaw,
+    rot_z,
+    wrap,
+)
+from services.simulator.experts.motions import CLOSE, HOVER, OPEN, finished, grasp_at, let_go, via
 
 HANDLE_GRIP = 0.060  # grasp this far from the nut centre: the fingers then clear the ring
 HANDLE_WIDTH = 0.03175  # across the handle, i.e. between the fingers once held
@@ -27,6 +37,7 @@ PEG_HEIGHT = 0.10  # peg top above the peg body position
 PEG_YAW = 0.0
 ON_PEG_XY = 0.02  # the nut counts as around the peg within this (success allows 0.03)
 LOW = 0.05  # success needs the nut centre below table + LOW
+HANDLE_AWAY_COST = 4.0  # radians of turning worth paying not to point the handle away (+x)
 
 TEXTS = {
     "grasp": "grasp the square nut by its handle",
@@ -38,7 +49,12 @@ TEXTS = {
 }
 
 
-class NutAssemblyExpert(_ScriptedExpert):
+class NutAssemblyExpert(ScriptedExpert):
+    """Grasp the handle, lift, turn the nut square to the peg while carrying it over, lower it
+    down the peg to the table, let go and rise (success also needs the hand >4 cm from the nut
+    centre, which the handle grasp already gives). The hand stays vertical here: a leaning hand
+    would tilt the nut, and the hole leaves only ~7 mm."""
+
     def __init__(self, task: str = "NutAssemblySquare", **kwargs) -> None:
         super().__init__(task, **kwargs)
 
@@ -53,19 +69,38 @@ class NutAssemblyExpert(_ScriptedExpert):
         low = nut[2] < state.table_height + LOW
         return bool(np.linalg.norm(nut[:2] - peg[:2]) < ON_PEG_XY and low)
 
+    def fit_yaw(self, state: PrivilegedState) -> float:
+        """The gripper yaw that lines the held nut's sides up with the peg's.
+
+        Of the four ways (modulo 90 degrees), prefer little turning, but not the handle pointing
+        away from the robot (+x): the hand would then have to reach past the peg, beyond the
+        arm's reach.
+        """
+        current = gripper_yaw(state.eef_quat)
+        relative = wrap(self.nut_yaw(state) - current)  # the nut's yaw in the hand
+        base = choose_yaw(PEG_YAW - relative, math.pi / 2, current)
+        candidates = [base + k * math.pi / 2 for k in (-2, -1, 0, 1, 2)]
+        inside = [c for c in candidates if YAW_MIN <= c <= YAW_MAX] or [base]
+
+        def cost(gripper: float) -> float:
+            handle = gripper + relative
+            return abs(gripper - current) + HANDLE_AWAY_COST * max(0.0, math.cos(handle))
+
+        return min(inside, key=cost)
+
     def _plan(self, state: PrivilegedState) -> Plan:
         nut = state.objects["nut"]
         peg = state.targets["peg"]
         peg_top = peg[2] + PEG_HEIGHT
         if state.success and not nut.grasped:
-            return DONE, hold(state, OPEN)
+            return finished(state, nut.pos[2] + HOVER + 0.04)
         if self.on_peg(state) and not nut.grasped:
             return let_go(state, nut.pos[2] + HOVER + 0.04, TEXTS["release"], TEXTS["retreat"])
         if not nut.grasped:
-            return self._grasp(state, peg_top)
+            return self._grasp(state)
         return self._fit(state, peg, peg_top)
 
-    def _grasp(self, state: PrivilegedState, peg_top: float) -> Plan:
+    def _grasp(self, state: PrivilegedState) -> Plan:
         nut = state.objects["nut"].pos
         yaw = self.nut_yaw(state)
         point = np.array([nut[0] + HANDLE_GRIP * math.cos(yaw), nut[1] + HANDLE_GRIP * math.sin(yaw), nut[2]])
@@ -78,9 +113,7 @@ class NutAssemblyExpert(_ScriptedExpert):
     def _fit(self, state: PrivilegedState, peg: np.ndarray, peg_top: float) -> Plan:
         nut = state.objects["nut"].pos
         current = gripper_yaw(state.eef_quat)
-        # Turn the hand so the nut's sides line up with the peg's (modulo 90 degrees).
-        relative = wrap(self.nut_yaw(state) - current)
-        target_yaw = choose_yaw(PEG_YAW - relative, math.pi / 2, current)
+        target_yaw = self.fit_yaw(state)
         # Where the nut centre will be relative to the hand once that turn is done.
         offset = rot_z(target_yaw - current) @ (nut - state.eef_pos)
         xy_err = float(np.linalg.norm(peg[:2] - nut[:2]))
@@ -91,18 +124,18 @@ class NutAssemblyExpert(_ScriptedExpert):
         bottom_z = state.table_height + NUT_HALF_THICKNESS
 
         if nut[2] < state.table_height + LOW - 0.01 and xy_err < ON_PEG_XY:
-            return Phase("release", TEXTS["release"]), servo(state, state.eef_pos, current, OPEN)
+            return Phase("release", TEXTS["release"]), Command(state.eef_pos.copy(), current, OPEN)
         if nut[2] < entry_z - 0.005 and xy_err < 0.012:
             # Around the peg already: slide straight down, keeping it centred.
             goal = np.array([peg[0], peg[1], bottom_z - 0.01]) - offset
-            return Phase("lower", TEXTS["lower"]), servo(state, goal, target_yaw, CLOSE, max_speed=0.5)
+            return Phase("lower", TEXTS["lower"]), Command(goal, target_yaw, CLOSE, max_speed=0.5)
         if xy_err > 0.01 or turn_err > 0.05:
             goal = np.array([peg[0], peg[1], travel_z]) - offset
             if nut[2] < travel_z - 0.03 and xy_err > 0.03:
                 waypoint = via(state, goal, travel_z - offset[2])
-                return Phase("lift", TEXTS["lift"]), servo(state, waypoint, target_yaw, CLOSE)
-            return Phase("align", TEXTS["align"]), servo(state, goal, target_yaw, CLOSE)
+                return Phase("lift", TEXTS["lift"]), Command(waypoint, target_yaw, CLOSE)
+            return Phase("align", TEXTS["align"]), Command(goal, target_yaw, CLOSE)
         # Aligned above the peg: funnel down onto it, centring as it goes.
         allowed = min(travel_z - entry_z, max(0.0, 6.0 * (xy_err - 0.002)))
         goal = np.array([peg[0], peg[1], entry_z + allowed - 0.02]) - offset
-        return Phase("lower", TEXTS["lower"]), servo(state, goal, target_yaw, CLOSE, max_speed=0.5)
+        return Phase("lower", TEXTS["lower"]), Command(goal, target_yaw, CLOSE, max_speed=0.5)

@@ -2,7 +2,7 @@
 
 Every call re-derives the phase from the state alone (which object is held, where the objects
 are, how open the gripper is), so an expert can take over mid-episode from any state. The
-building blocks, `grasp`, `carry` and `let_go`, each return a (Phase, action) plan.
+building blocks (`grasp`, `carry`, and `let_go` from motions) each return a (Phase, Command).
 """
 
 from __future__ import annotations
@@ -15,18 +15,28 @@ import numpy as np
 
 from services.simulator.environment import ObjectPose, PrivilegedState
 from services.simulator.experts.base import (
+    TILT_FROM,
+    TILT_FULL,
+    YAW_MAX,
+    YAW_MIN,
+    Command,
     Phase,
+    Plan,
+    ScriptedExpert,
     box_yaw,
     choose_yaw,
     gripper_open,
     gripper_yaw,
     quat_to_mat,
-    servo,
+    rot_z,
 )
-from services.simulator.experts.motions import CLOSE, DONE, HOVER, OPEN, Plan, grasp_at, hold, let_go, via
+from services.simulator.experts.motions import CLOSE, DONE, HOVER, OPEN, finished, grasp_at, hold, let_go, via
 
 TRAVEL_MARGIN = 0.035  # clearance kept under a carried object while it travels
 RELEASE_DZ = 0.006  # release once the carried object is this close to its resting height
+FINGER_REACH = 0.05  # open fingers: half the separation plus the finger's thickness
+FINGER_CLEARANCE = 0.02  # wanted gap between an open finger and a neighbouring object
+TABLE_BASE = (-0.56, 0.0)  # the Panda's base (x, y) in robosuite's table arena
 
 
 # -- objects ------------------------------------------------------------------------------------
@@ -57,14 +67,53 @@ class Item:
         """Width between the fingers once grasped (for telling a missed grasp)."""
         return 2 * self.half if self.kind == "box" else 2 * self.radius
 
-    def grasp_yaw(self, pose: ObjectPose, current: float) -> float:
-        if self.kind == "box":
-            return choose_yaw(box_yaw(pose.quat), math.pi / 2, current)
-        if self.upright(pose):  # any yaw grips an upright cylinder: keep the current one
+
+def _box_gap(point: np.ndarray, item: Item, pose: ObjectPose) -> float:
+    """Horizontal distance from `point` (xy) to the footprint of a box lying flat."""
+    local = rot_z(-box_yaw(pose.quat))[:2, :2] @ (point - pose.pos[:2])
+    return float(np.linalg.norm(np.maximum(np.abs(local) - item.half, 0.0)))
+
+
+def grasp_yaw(
+    state: PrivilegedState,
+    item: Item,
+    neighbours: tuple[Item, ...],
+    robot_base: tuple[float, float] | None,
+) -> float:
+    """The gripper yaw for grasping `item`, chosen among its symmetric equivalents.
+
+    Cost: the turn from the current yaw, plus a penalty where an open finger would come down on
+    a neighbour, plus (where the hand will lean, see `reach_tilt`) a penalty for closing along
+    the lean, which would tilt the pads against the faces.
+    """
+    pose = item.pose(state)
+    current = gripper_yaw(state.eef_quat)
+    if item.kind == "cylinder":
+        if item.upright(pose):  # any yaw grips an upright cylinder: keep the current one
             return choose_yaw(current, 2 * math.pi, current)
-        # Lying cylinder: the fingers close across it, so the gripper's x follows its axis.
+        # Lying: the fingers close across it, so the gripper's x follows its axis.
         axis = quat_to_mat(pose.quat)[:, 2]
         return choose_yaw(math.atan2(axis[1], axis[0]), math.pi, current)
+
+    base = choose_yaw(box_yaw(pose.quat), math.pi / 2, current)
+    candidates = [c for c in (base + k * math.pi / 2 for k in range(-3, 4)) if YAW_MIN <= c <= YAW_MAX] or [base]
+    lean, tangent = 0.0, np.zeros(2)
+    if robot_base is not None:
+        radial = pose.pos[:2] - np.asarray(robot_base)
+        reach = float(np.linalg.norm(radial))
+        lean = float(np.clip((reach - TILT_FROM) / (TILT_FULL - TILT_FROM), 0.0, 1.0))
+        tangent = np.array([-radial[1], radial[0]]) / reach
+
+    def cost(yaw: float) -> float:
+        closing = np.array([-math.sin(yaw), math.cos(yaw)])
+        total = abs(yaw - current) + 1.2 * lean * (1.0 - abs(float(closing @ tangent)))
+        for side in (-1.0, 1.0):
+            finger = pose.pos[:2] + side * FINGER_REACH * closing
+            for other in neighbours:
+                total += 150.0 * max(0.0, FINGER_CLEARANCE - _box_gap(finger, other, other.pose(state)))
+        return total
+
+    return min(candidates, key=cost)
 
 
 def on_top(top: ObjectPose, bottom: ObjectPose, dz: float, xy_tol: float = 0.02) -> bool:
@@ -74,11 +123,17 @@ def on_top(top: ObjectPose, bottom: ObjectPose, dz: float, xy_tol: float = 0.02)
 
 
 # -- building blocks ----------------------------------------------------------------------------
-def grasp(state: PrivilegedState, item: Item, safe_z: float) -> Plan:
-    """Grasp `item` at its centre with the fingers across two faces (or across a cylinder)."""
+def grasp(
+    state: PrivilegedState,
+    item: Item,
+    safe_z: float,
+    neighbours: tuple[Item, ...] = (),
+    robot_base: tuple[float, float] | None = None,
+) -> Plan:
+    """Grasp `item` at its centre, the fingers across two faces (or across a cylinder)."""
     pose = item.pose(state)
-    target_yaw = item.grasp_yaw(pose, gripper_yaw(state.eef_quat))
-    return grasp_at(state, pose.pos, target_yaw, item.width(pose), f"grasp {item.label}", safe_z)
+    yaw = grasp_yaw(state, item, neighbours, robot_base)
+    return grasp_at(state, pose.pos, yaw, item.width(pose), f"grasp {item.label}", safe_z)
 
 
 def carry(
@@ -87,165 +142,145 @@ def carry(
     place: np.ndarray,
     travel_z: float,
     texts: tuple[str, str, str, str],
-    yaw: float | None = None,
 ) -> Plan:
     """Carry the held `item` so its centre comes to rest at `place`; open once it is there.
 
     `travel_z`: the height of the object's centre while it travels. `texts`: subgoals of the
-    lift, carry, place and release phases. `yaw`: the gripper yaw to hold (default: current).
+    lift, carry, place and release phases. The gripper keeps its current yaw.
     """
     pose = item.pose(state)
     lift_text, carry_text, place_text, release_text = texts
-    current = gripper_yaw(state.eef_quat)
-    target_yaw = current if yaw is None else yaw
+    yaw = gripper_yaw(state.eef_quat)
     offset = pose.pos - state.eef_pos  # the object in the hand, as it sits now
     xy_err = float(np.linalg.norm(place[:2] - pose.pos[:2]))
-    height = pose.pos[2] - place[2]
 
-    if xy_err < 0.008 and height < RELEASE_DZ:
-        return Phase("release", release_text), servo(state, state.eef_pos, target_yaw, OPEN)
+    if xy_err < 0.008 and pose.pos[2] - place[2] < RELEASE_DZ:
+        return Phase("release", release_text), Command(state.eef_pos.copy(), yaw, OPEN)
     if xy_err > 0.02:
-        obj_target = np.array([place[0], place[1], travel_z])
+        goal = np.array([place[0], place[1], travel_z]) - offset
         if pose.pos[2] < travel_z - 0.03:
-            waypoint = via(state, obj_target - offset, travel_z - offset[2])
-            return Phase("lift", lift_text), servo(state, waypoint, target_yaw, CLOSE)
-        return Phase("carry", carry_text), servo(state, obj_target - offset, target_yaw, CLOSE)
+            return Phase("lift", lift_text), Command(via(state, goal, travel_z - offset[2]), yaw, CLOSE)
+        return Phase("carry", carry_text), Command(goal, yaw, CLOSE)
     # Close above the spot: descend while centring; aim slightly low so it settles.
     allowed = min(travel_z - place[2], max(0.0, 8.0 * (xy_err - 0.003)))
-    obj_target = place + np.array([0.0, 0.0, allowed - 0.004])
-    return Phase("place", place_text), servo(state, obj_target - offset, target_yaw, CLOSE, max_speed=0.6)
+    goal = place + np.array([0.0, 0.0, allowed - 0.004]) - offset
+    return Phase("place", place_text), Command(goal, yaw, CLOSE, max_speed=0.6)
 
 
 # -- experts ------------------------------------------------------------------------------------
-class _ScriptedExpert:
-    """Common plumbing: `phase` and `act` both come from one `_plan(state)`."""
-
-    task: str
-
-    def __init__(self, task: str, noise: float = 0.0, rng: np.random.Generator | None = None) -> None:
-        self.task = task
-        self.noise = float(noise)
-        self.rng = rng if rng is not None else np.random.default_rng(0)
-
-    def _plan(self, state: PrivilegedState) -> Plan:
-        raise NotImplementedError
-
-    def phase(self, state: PrivilegedState) -> Phase:
-        return self._plan(state)[0]
-
-    def act(self, state: PrivilegedState) -> np.ndarray:
-        action = np.asarray(self._plan(state)[1], dtype=np.float64)
-        if self.noise > 0:  # exploration noise on the arm only; the gripper command stays clean
-            action[:6] += self.rng.normal(0.0, self.noise, 6)
-        return np.clip(action, -1.0, 1.0)
-
-
 RED = Item("cubeA", "the red cube", "box", 0.02)
 GREEN = Item("cubeB", "the green cube", "box", 0.025)
 BLUE = Item("cubeC", "the blue cube", "box", 0.02)
 CAN = Item("can", "the can", "cylinder", 0.04, radius=0.025)
 
 
-class LiftExpert(_ScriptedExpert):
+class LiftExpert(ScriptedExpert):
     LIFT_TO = 0.10  # cube centre above the table (success needs 0.04)
+    CUBE = Item("cube", "the red cube", "box", 0.021)  # robosuite draws its half size in 0.020-0.022
+    robot_base = TABLE_BASE
 
     def __init__(self, task: str = "Lift", **kwargs) -> None:
         super().__init__(task, **kwargs)
-        self.cube = Item("cube", "the red cube", "box", 0.021)
 
     def _plan(self, state: PrivilegedState) -> Plan:
-        pose = self.cube.pose(state)
+        pose = self.CUBE.pose(state)
         goal_z = state.table_height + self.LIFT_TO
         if not pose.grasped:
-            return grasp(state, self.cube, state.table_height + 0.06)
+            return grasp(state, self.CUBE, state.table_height + 0.06, robot_base=self.robot_base)
         if pose.pos[2] > goal_z - 0.01:
             return DONE, hold(state, CLOSE)
-        target = state.eef_pos.copy()
-        target[2] += goal_z - pose.pos[2]
-        return Phase("lift", "lift the red cube"), servo(state, target, gripper_yaw(state.eef_quat), CLOSE)
+        target = state.eef_pos + np.array([0.0, 0.0, goal_z - pose.pos[2]])
+        return Phase("lift", "lift the red cube"), Command(target, gripper_yaw(state.eef_quat), CLOSE)
 
 
-def _put(
-    state: PrivilegedState,
-    item: Item,
-    base: Item | None,
-    others: tuple[Item, ...],
-    place: np.ndarray,
-    placed: bool,
-    verb: tuple[str, str],
-) -> Plan:
-    """One pick-and-place stage: grasp `item`, put it at `place`, let go, rise.
+class _StackingExpert(ScriptedExpert):
+    """Shared stages of Stack and StackThree: put one cube on another, put a wrong one down."""
 
-    `base`: the item it goes on (None: a free spot); `others`: everything it must clear;
-    `placed`: whether it already rests where it should; `verb`: (carry, place) texts.
-    """
-    pose = item.pose(state)
-    tops = [o.pose(state).pos[2] + o.half for o in others]
-    clear_z = max(tops + [state.table_height]) + TRAVEL_MARGIN  # highest obstacle, plus margin
-    if placed and not pose.grasped:
-        return let_go(state, pose.pos[2] + HOVER, f"release {item.label}", f"move away from {item.label}")
-    if not pose.grasped:
-        return grasp(state, item, clear_z + 0.03)
-    travel_z = max(clear_z, place[2] - item.half + TRAVEL_MARGIN) + item.half
-    texts = (f"lift {item.label}", verb[0], verb[1], f"release {item.label}")
-    return carry(state, item, place, travel_z, texts)
+    robot_base = TABLE_BASE
+    CUBES: tuple[Item, ...] = ()
 
+    def _others(self, item: Item) -> tuple[Item, ...]:
+        return tuple(c for c in self.CUBES if c is not item)
 
-def _stack_on(state: PrivilegedState, top: Item, bottom: Item, others: tuple[Item, ...]) -> Plan:
-    below = bottom.pose(state)
-    place = below.pos + np.array([0.0, 0.0, bottom.half + top.half])
-    placed = on_top(top.pose(state), below, bottom.half + top.half)
-    texts = (f"move {top.label} above {bottom.label}", f"place {top.label} on {bottom.label}")
-    return _put(state, top, bottom, others, place, placed, texts)
+    def _put(self, state: PrivilegedState, item: Item, place: np.ndarray, placed: bool, verbs: tuple[str, str]) -> Plan:
+        """One stage: grasp `item`, carry it so its centre rests at `place`, let go, rise.
 
+        `placed`: whether it already rests where it should; `verbs`: the carry and place texts.
+        """
+        pose = item.pose(state)
+        others = self._others(item)
+        tops = [o.pose(state).pos[2] + o.half for o in others]
+        clear_z = max(tops + [state.table_height]) + TRAVEL_MARGIN  # highest obstacle, plus margin
+        if placed and not pose.grasped:
+            return let_go(state, pose.pos[2] + HOVER, f"release {item.label}", f"move away from {item.label}")
+        if not pose.grasped:
+            return grasp(state, item, clear_z + 0.03, others, self.robot_base)
+        travel_z = max(clear_z, place[2] - item.half + TRAVEL_MARGIN) + item.half
+        texts = (f"lift {item.label}", verbs[0], verbs[1], f"release {item.label}")
+        return carry(state, item, place, travel_z, texts)
 
-def _put_down(state: PrivilegedState, item: Item, others: tuple[Item, ...]) -> Plan:
-    """Set a wrongly held item down on the table where it is."""
-    pose = item.pose(state)
-    place = np.array([pose.pos[0], pose.pos[1], state.table_height + item.half])
-    placed = pose.pos[2] < place[2] + 0.01
-    texts = (f"put down {item.label}", f"put down {item.label}")
-    return _put(state, item, None, others, place, placed, texts)
+    def _stack_on(self, state: PrivilegedState, top: Item, bottom: Item) -> Plan:
+        below = bottom.pose(state)
+        place = below.pos + np.array([0.0, 0.0, bottom.half + top.half])
+        placed = on_top(top.pose(state), below, bottom.half + top.half)
+        verbs = (f"move {top.label} above {bottom.label}", f"place {top.label} on {bottom.label}")
+        return self._put(state, top, place, placed, verbs)
+
+    def _put_down(self, state: PrivilegedState, item: Item) -> Plan:
+        """Set a wrongly held cube down on the table where it is."""
+        pose = item.pose(state)
+        place = np.array([pose.pos[0], pose.pos[1], state.table_height + item.half])
+        placed = pose.pos[2] < place[2] + 0.01
+        return self._put(state, item, place, placed, (f"put down {item.label}", f"put down {item.label}"))
 
 
-class StackExpert(_ScriptedExpert):
+class StackExpert(_StackingExpert):
     """Red cube (A) onto the green cube (B)."""
+
+    CUBES = (RED, GREEN)
 
     def _plan(self, state: PrivilegedState) -> Plan:
         a, b = RED.pose(state), GREEN.pose(state)
         if state.success and not a.grasped and gripper_open(state):
-            return DONE, hold(state, OPEN)
+            return finished(state, a.pos[2] + HOVER)
         if b.grasped and not a.grasped:  # holding the wrong cube
-            return _put_down(state, GREEN, (RED,))
-        return _stack_on(state, RED, GREEN, (GREEN,))
+            return self._put_down(state, GREEN)
+        return self._stack_on(state, RED, GREEN)
 
 
-class StackThreeExpert(_ScriptedExpert):
+class StackThreeExpert(_StackingExpert):
     """Red (A) onto green (B), then blue (C) onto red."""
+
+    CUBES = (RED, GREEN, BLUE)
 
     def _plan(self, state: PrivilegedState) -> Plan:
         a, b, c = RED.pose(state), GREEN.pose(state), BLUE.pose(state)
         if state.success and gripper_open(state):
-            return DONE, hold(state, OPEN)
+            return finished(state, c.pos[2] + HOVER)
         if b.grasped:
-            return _put_down(state, GREEN, (RED, BLUE))
+            return self._put_down(state, GREEN)
         red_done = on_top(a, b, GREEN.half + RED.half) and not a.grasped
         if not red_done:
             if c.grasped:
-                return _put_down(state, BLUE, (RED, GREEN))
-            return _stack_on(state, RED, GREEN, (GREEN, BLUE))
-        if a.grasped:  # red sits on green but is held
-            return _stack_on(state, RED, GREEN, (GREEN, BLUE))
-        return _stack_on(state, BLUE, RED, (RED, GREEN))
+                return self._put_down(state, BLUE)
+            return self._stack_on(state, RED, GREEN)
+        near_red = float(np.linalg.norm(state.eef_pos - a.pos)) < 0.05
+        if near_red and not c.grasped and not on_top(c, a, RED.half + BLUE.half):
+            # Just let go of the red cube: finish opening and rise before going for the blue one.
+            return let_go(state, a.pos[2] + HOVER, "release the red cube", "move away from the red cube")
+        return self._stack_on(state, BLUE, RED)
 
 
-class PickPlaceCanExpert(_ScriptedExpert):
+class PickPlaceCanExpert(ScriptedExpert):
     """The can from the left bin into its quadrant of the right bin."""
 
     FLOOR = 0.02  # bin floor above the bin's reference point
     WALL = 0.10  # bin wall top above the bin's reference point
     QUADRANT = (0.39 / 2, 0.49 / 2)  # quadrant size (x, y): a quarter of the bin arena table
     DROP = 0.012  # release the can this far above the floor
+    # The quadrant's centre is at the edge of the Panda's reach; aim for its inner corner
+    # (toward the robot), keeping the can clear of the bin's dividers.
+    AIM = (-0.045, -0.065)
 
     def in_bin(self, state: PrivilegedState) -> bool:
         can, target = CAN.pose(state), state.targets["bin"]
@@ -255,21 +290,21 @@ class PickPlaceCanExpert(_ScriptedExpert):
 
     def _plan(self, state: PrivilegedState) -> Plan:
         can, target = CAN.pose(state), state.targets["bin"]
-        if state.success and gripper_open(state):
-            return DONE, hold(state, OPEN)
         wall_top = target[2] + self.WALL
+        if state.success and gripper_open(state):
+            return finished(state, wall_top + 0.08)
         if self.in_bin(state) and not can.grasped:
             return let_go(state, wall_top + 0.08, "release the can", "move away from the can")
         if not can.grasped:
             return grasp(state, CAN, wall_top + 0.03)
-        half = CAN.rest_half_height(can)
-        place = np.array([target[0], target[1], target[2] + self.FLOOR + half + self.DROP])
+        floor = target[2] + self.FLOOR
+        place = np.array([target[0] + self.AIM[0], target[1] + self.AIM[1], floor + CAN.rest_half_height(can) + self.DROP])
         travel_z = wall_top + TRAVEL_MARGIN + CAN.half + 0.01  # a held can may hang tilted
         texts = ("lift the can", "move the can to its bin", "place the can in the bin", "release the can")
         return carry(state, CAN, place, travel_z, texts)
 
 
-PICK_PLACE_EXPERTS: dict[str, Callable[..., _ScriptedExpert]] = {
+PICK_PLACE_EXPERTS: dict[str, Callable[..., ScriptedExpert]] = {
     "Lift": LiftExpert,
     "Stack_D0": lambda **kw: StackExpert("Stack_D0", **kw),
     "Stack_D1": lambda **kw: StackExpert("Stack_D1", **kw),
