@@ -1,0 +1,72 @@
+"""Image preprocessing for the vision tower: centre-crop to square, resize, normalise.
+
+Done here with PIL + numpy (no torchvision) so the server and the trainer share one exact
+transform. For a square input it equals CLIP's resize-shortest-edge + centre-crop.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
+CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+
+
+def square_resize(image: np.ndarray, size: int) -> np.ndarray:
+    """uint8 (H, W, 3) -> uint8 (size, size, 3): centre crop to square, bicubic resize."""
+    h, w = image.shape[:2]
+    side = min(h, w)
+    top, left = (h - side) // 2, (w - side) // 2
+    image = image[top : top + side, left : left + side]
+    if side != size:
+        image = np.asarray(Image.fromarray(image).resize((size, size), Image.BICUBIC), dtype=np.uint8)
+    return image
+
+
+@dataclass(frozen=True)
+class ImageTransform:
+    size: int
+    mean: tuple[float, float, float] = CLIP_MEAN
+    std: tuple[float, float, float] = CLIP_STD
+
+    def to_uint8(self, image: np.ndarray) -> np.ndarray:
+        return square_resize(image, self.size)
+
+    def __call__(self, images: Sequence[np.ndarray]) -> torch.Tensor:
+        """uint8 (H, W, 3) images -> float (B, 3, size, size), normalised."""
+        batch = np.stack([self.to_uint8(im) for im in images]).astype(np.float32) / 255.0
+        batch = (batch - np.asarray(self.mean, np.float32)) / np.asarray(self.std, np.float32)
+        return torch.from_numpy(batch).permute(0, 3, 1, 2).contiguous()
+
+    def save(self, directory: Path) -> None:
+        """A `preprocessor_config.json` that transformers' LLaVA image processor also reads."""
+        from transformers.models.llava.image_processing_pil_llava import LlavaImageProcessorPil
+
+        LlavaImageProcessorPil(
+            size={"shortest_edge": self.size},
+            crop_size={"height": self.size, "width": self.size},
+            image_mean=list(self.mean),
+            image_std=list(self.std),
+        ).save_pretrained(directory)
+
+    @classmethod
+    def from_directory(cls, directory: Path, default_size: int) -> "ImageTransform":
+        """Read mean/std/crop size from a checkpoint's preprocessor config when there is one."""
+        path = Path(directory) / "preprocessor_config.json"
+        if not path.is_file():
+            return cls(size=default_size)
+        cfg = json.loads(path.read_text())
+        crop = cfg.get("crop_size") or {}
+        size = int(crop.get("height") or (cfg.get("size") or {}).get("shortest_edge") or default_size)
+        return cls(
+            size=size,
+            mean=tuple(cfg.get("image_mean") or CLIP_MEAN),
+            std=tuple(cfg.get("image_std") or CLIP_STD),
+        )

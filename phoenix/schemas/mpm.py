@@ -1,0 +1,53 @@
+"""Wire types of the motion prediction module (MPM) server."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, field_validator
+
+from phoenix.schemas.common import StrictModel
+
+Decoding = Literal["scored", "greedy"]
+MAX_TASK_CHARS = 500
+
+
+class MotionRequest(StrictModel):
+    image: str = Field(
+        ..., min_length=1, description="the upright agentview camera image: base64 PNG or JPEG, or a data: URI"
+    )
+    task: str = Field(..., max_length=MAX_TASK_CHARS, description='task text, e.g. "stack the red cube on the green cube"')
+    decoding: Decoding | None = Field(
+        None,
+        description="scored: the 37 instructions scored in one pass, best taken; greedy: free generation snapped "
+        "to the vocabulary. Default: the server's.",
+    )
+
+    @field_validator("task")
+    @classmethod
+    def _task_not_empty(cls, value: str) -> str:
+        value = " ".join(value.split())
+        if not value:
+            raise ValueError("task is empty")
+        return value
+
+
+class MotionResponse(StrictModel):
+    instruction: str = Field(..., description="the vocabulary instruction")
+    index: int = Field(..., ge=0, description="its vocabulary index")
+    score: float | None = Field(
+        None,
+        description="scored: the instruction's probability renormalised over the vocabulary; greedy: the model's "
+        "probability of its generated text; remote: none (snapping similarity is in `similarity`)",
+    )
+    raw_text: str = Field(..., description="what the model produced before snapping")
+    in_vocabulary: bool = Field(..., description="the raw text was exactly a vocabulary instruction")
+    snap: Literal["none", "exact", "parsed", "embedding"] = Field(
+        ..., description="how raw_text was mapped to the vocabulary (none: scoring picks a vocabulary entry directly)"
+    )
+    similarity: float | None = Field(None, description="embedding similarity when snap is embedding")
+    decoding: Literal["scored", "greedy", "remote-constrained", "remote-free"]
+    backend: str
+    model: str
+    server_ms: float
+    upstream_ms: float | None = None

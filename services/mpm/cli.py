@@ -1,0 +1,204 @@
+"""MPM commands for the `phoenix` CLI: `data mpm`, `train mpm`, `eval mpm`, `serve mpm`.
+
+Heavy imports (torch, transformers) happen inside the commands so `phoenix --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import os
+from enum import Enum
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+console = Console()
+err_console = Console(stderr=True, soft_wrap=True)
+
+
+class Preset(str, Enum):
+    cpu = "cpu"
+    paper = "paper"
+
+
+class Decoding(str, Enum):
+    scored = "scored"
+    greedy = "greedy"
+
+
+class EvalDecoding(str, Enum):
+    scored = "scored"
+    greedy = "greedy"
+    both = "both"
+
+
+class Backend(str, Enum):
+    local = "local"
+    openai = "openai"
+
+
+class ChoiceField(str, Enum):
+    structured_outputs = "structured_outputs"
+    guided_choice = "guided_choice"
+    none = "none"
+
+
+def fail(message: str) -> None:
+    err_console.print(f"[bold red]error:[/] {message}")
+    raise typer.Exit(2)
+
+
+def build_mpm_data(
+    demos: list[Path] = typer.Option(..., "--demos", help="annotated robomimic HDF5 file; repeat the flag for more"),
+    out: Path = typer.Option(..., help="output dataset directory"),
+    image_size: int = typer.Option(64, min=8, max=1024, help="MLLM image size in pixels (square)"),
+    heldout_fraction: float = typer.Option(0.2, min=0.0, max=0.95, help="fraction of each file's demos held out"),
+    seed: int = typer.Option(0, help="seed of the held-out demo choice"),
+    camera: str = typer.Option("agentview", help="camera whose images the MPM sees"),
+    train_stride: Optional[int] = typer.Option(
+        None, min=1, help="step spacing of training frames (default: the 5 Hz ticks; 1 adds the frames between)"
+    ),
+    task_text: Optional[str] = typer.Option(None, help="task description for files that carry none"),
+    overwrite: bool = typer.Option(False, help="replace OUT if it is an MPM dataset"),
+) -> None:
+    """Build the MPM's LLaVA conversation data from annotated demonstrations."""
+    from phoenix.robomimic_io import DatasetError
+    from services.mpm.data import BuildConfig, build_mpm_dataset
+
+    cfg = BuildConfig(tuple(demos), out, image_size, heldout_fraction, seed, camera, train_stride, task_text, overwrite)
+    try:
+        summary = build_mpm_dataset(cfg)
+    except DatasetError as exc:
+        fail(str(exc))
+    table = Table("file", "task", "demos", "held-out demos", "source px", "upscaled")
+    for s in summary.sources:
+        table.add_row(Path(s.path).name, s.description, str(s.demos), str(len(s.heldout_demos)), str(s.image_size),
+                      "yes" if s.upscaled else "no")
+    console.print(table)
+    for s in summary.sources:
+        if s.upscaled:
+            console.print(f"[yellow]warning:[/] {s.path} images ({s.image_size} px) were upsampled to {summary.image_size} px; "
+                          f"collect demos with --image-size {summary.image_size} for sharper frames")
+    console.print(f"train {summary.counts['train']} samples, held-out {summary.counts['heldout']} samples, "
+                  f"{len(summary.histogram['train'])} distinct instructions, {summary.seconds:.1f} s -> {out}")
+
+
+def train_mpm_command(
+    data: Path = typer.Option(..., help="dataset directory from `phoenix data mpm`"),
+    out: Path = typer.Option(..., help="run directory (checkpoints/, model/, loss_curve.png)"),
+    preset: Preset = typer.Option(Preset.cpu, help="cpu: small LLaVA from configs; paper: LoRA on --base"),
+    base: Optional[Path] = typer.Option(None, help="paper preset: a local LLaVA-1.5 checkpoint directory"),
+    init_from: Optional[Path] = typer.Option(None, help="start from an earlier MPM checkpoint (lifelong learning)"),
+    resume: bool = typer.Option(False, help="continue OUT from its latest checkpoint"),
+    overwrite: bool = typer.Option(False, help="replace a non-empty OUT"),
+    epochs: Optional[int] = typer.Option(None, min=1, help="override the preset's epochs"),
+    max_steps: Optional[int] = typer.Option(None, min=1, help="stop after this many optimizer steps"),
+    batch_size: Optional[int] = typer.Option(None, min=1, help="override the preset's global batch size"),
+    lr: Optional[float] = typer.Option(None, min=0.0, help="override the preset's learning rate"),
+    seed: int = typer.Option(0),
+    threads: int = typer.Option(1, min=1, max=64, help="torch CPU threads (1 is fastest on 2 shared cores)"),
+) -> None:
+    """Train the motion prediction module."""
+    from phoenix.mllm.checkpoint import CheckpointError
+    from phoenix.mllm.training import TrainingError
+    from phoenix.robomimic_io import DatasetError
+    from services.mpm.training import train_mpm
+
+    if resume and init_from is not None:
+        fail("--resume continues OUT's own checkpoints; it cannot be combined with --init-from")
+    if preset == Preset.paper and base is None and init_from is None and not resume:
+        fail("the paper preset fine-tunes a LLaVA-1.5 checkpoint: pass --base DIR (a local directory; nothing is downloaded)")
+    try:
+        result = train_mpm(data, out, preset.value, base, init_from, resume, overwrite, epochs, max_steps, batch_size, lr,
+                           seed, threads)
+    except (TrainingError, DatasetError, CheckpointError) as exc:
+        fail(str(exc))
+    except KeyboardInterrupt:
+        err_console.print(f"interrupted; a checkpoint was saved: continue with --resume --out {out}")
+        raise typer.Exit(130)
+    val = f", held-out loss {result.val_loss:.4f}" if result.val_loss is not None else ""
+    console.print(f"{result.steps}/{result.total_steps} steps in {result.seconds:.0f} s ({result.samples_per_s:.1f} samples/s), "
+                  f"final loss {result.final_loss:.4f}{val} -> {result.model_dir}; loss curve {out / 'loss_curve.png'}")
+
+
+def eval_mpm_command(
+    checkpoint: Path = typer.Option(..., help="MPM checkpoint (a run directory or its model/)"),
+    data: Path = typer.Option(..., help="dataset directory from `phoenix data mpm`"),
+    split: str = typer.Option("heldout", help="heldout or train"),
+    decoding: EvalDecoding = typer.Option(EvalDecoding.scored, help="scored, greedy, or both"),
+    out: Optional[Path] = typer.Option(None, help="where the report and confusion matrix go (default CHECKPOINT/eval)"),
+    limit: Optional[int] = typer.Option(None, min=1, help="evaluate only the first N samples"),
+    threads: int = typer.Option(1, min=1, max=64),
+) -> None:
+    """Held-out top-1, direction-part and gripper-part accuracy, and a confusion matrix."""
+    from phoenix.mllm.checkpoint import CheckpointError
+    from phoenix.robomimic_io import DatasetError
+    from services.mpm.evaluation import evaluate_mpm
+
+    out = out or (checkpoint / "eval")
+    modes = ["scored", "greedy"] if decoding == EvalDecoding.both else [decoding.value]
+    table = Table("decoding", "samples", "top-1", "direction", "gripper", "majority baseline", "in vocabulary", "ms/sample")
+    for mode in modes:
+        try:
+            r = evaluate_mpm(checkpoint, data, split, mode, out, limit, threads)
+        except (CheckpointError, DatasetError, ValueError) as exc:
+            fail(str(exc))
+        table.add_row(mode, str(r.samples), f"{r.top1:.1%}", f"{r.direction_accuracy:.1%}", f"{r.gripper_accuracy:.1%}" if r.gripper_accuracy is not None else "-",
+                      f"{r.majority_baseline:.1%}", f"{r.in_vocabulary_rate:.1%}", f"{r.mean_ms:.1f}")
+        for task, t in r.per_task.items():
+            console.print(f"  {mode} · {task}: top-1 {t['top1']:.1%} over {t['samples']} samples")
+    console.print(table)
+    console.print(f"reports and confusion matrices -> {out}")
+
+
+def serve_mpm(
+    host: str = typer.Option("127.0.0.1"),
+    port: int = typer.Option(8001),
+    checkpoint: Optional[Path] = typer.Option(None, help="local backend: the MPM checkpoint"),
+    backend: Backend = typer.Option(Backend.local, help="local: our checkpoint; openai: an OpenAI-compatible MLLM server"),
+    decoding: Decoding = typer.Option(Decoding.scored, help="default decoding of /v1/motion (local backend)"),
+    threads: int = typer.Option(1, min=1, max=64, help="torch CPU threads (1 is fastest for the cpu preset on shared cores)"),
+    served_model_name: Optional[str] = typer.Option(None, help="model name on /v1/models and /v1/chat/completions"),
+    base_url: Optional[str] = typer.Option(None, help="openai backend: e.g. http://host:8000/v1"),
+    model: Optional[str] = typer.Option(None, help="openai backend: the upstream model name"),
+    api_key_env: Optional[str] = typer.Option(None, help="openai backend: environment variable holding the API key"),
+    timeout: float = typer.Option(5.0, min=0.05, help="openai backend: seconds to wait for the upstream"),
+    choice_field: ChoiceField = typer.Option(
+        ChoiceField.structured_outputs, help="how to ask for the vocabulary as a constrained choice (vLLM >= 0.12: structured_outputs)"
+    ),
+    min_similarity: float = typer.Option(0.5, min=0.0, max=1.0, help="openai backend: replies snapped below this are refused"),
+) -> None:
+    """The motion prediction module server."""
+    if backend == Backend.local and checkpoint is None:
+        fail("the local backend needs --checkpoint DIR (train one with `phoenix train mpm`)")
+    if backend == Backend.openai and (not base_url or not model):
+        fail("the openai backend needs --base-url URL and --model NAME")
+    api_key = None
+    if api_key_env:
+        api_key = os.environ.get(api_key_env)
+        if not api_key:
+            fail(f"--api-key-env {api_key_env}: that environment variable is not set")
+    import uvicorn
+
+    from phoenix.mllm.checkpoint import CheckpointError
+    from services.mpm.server import MPMServerConfig, create_app
+
+    config = MPMServerConfig(
+        backend=backend.value, checkpoint=checkpoint, decoding=decoding.value, threads=threads,
+        served_model_name=served_model_name, base_url=base_url, remote_model=model, api_key=api_key,
+        timeout_s=timeout, choice_field=choice_field.value, min_similarity=min_similarity,
+    )
+    try:
+        app = create_app(config)
+    except (CheckpointError, ValueError) as exc:
+        fail(str(exc))
+    uvicorn.run(app, host=host, port=port, log_level="warning")
+
+
+def register(groups: dict[str, typer.Typer]) -> None:
+    groups["data"].command("mpm")(build_mpm_data)
+    groups["train"].command("mpm")(train_mpm_command)
+    groups["eval"].command("mpm")(eval_mpm_command)
+    groups["serve"].command("mpm")(serve_mpm)

@@ -1,0 +1,280 @@
+"""The shared MLLM library: tokenizer, small LLaVA from configs, save/load round trip,
+vocabulary refusal, batched candidate scoring, greedy decoding, training, resume, LoRA."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from phoenix.mllm.checkpoint import META_FILE, MLLM, CheckpointError, MLLMMeta, load_mllm
+from phoenix.mllm.decoding import generate, score_candidates
+from phoenix.mllm.images import ImageTransform
+from phoenix.mllm.presets import SmallModelSize
+from phoenix.mllm.small_llava import build_small_llava
+from phoenix.mllm.tokenizer import train_tokenizer
+from phoenix.vocabulary import VOCABULARY, vocabulary_hash
+from services.mpm.prompt import mpm_human_turn
+from test_mpm_support import CLASS_ANSWERS, TASK, TINY_SIZE, class_image, class_samples, tiny_preset, train_tiny_mpm
+
+TURN = mpm_human_turn(TASK)
+ALLOWED_SUFFIXES = {".json", ".safetensors", ".png", ".md", ".txt", ".jinja"}
+
+
+@pytest.fixture(scope="module")
+def tokenizer():
+    return train_tokenizer(list(VOCABULARY) + [f"USER: {TURN} ASSISTANT:"], vocab_size=400)
+
+
+@pytest.fixture(scope="module")
+def random_mllm(tokenizer, tmp_path_factory) -> tuple[MLLM, Path]:
+    """An untrained tiny LLaVA, saved and loaded back."""
+    size = SmallModelSize(**TINY_SIZE)
+    model = build_small_llava(size, tokenizer, seed=1)
+    directory = tmp_path_factory.mktemp("random_llava")
+    MLLM(model, tokenizer, ImageTransform(size.image_size), None).save(
+        directory, MLLMMeta(purpose="mpm", preset="test", vocabulary_hash=vocabulary_hash())
+    )
+    return load_mllm(directory, vocabulary_hash()), directory
+
+
+@pytest.fixture(scope="module")
+def trained_dir(tmp_path_factory) -> Path:
+    return train_tiny_mpm(tmp_path_factory.mktemp("trained") / "run")
+
+
+def test_tokenizer_round_trips_vocabulary_and_unseen_text(tokenizer):
+    for text in VOCABULARY + ("open the drawer, then wipe the table — ünïcode",):
+        ids = tokenizer(text, add_special_tokens=False)["input_ids"]
+        assert tokenizer.decode(ids) == text
+    # Vocabulary words were in the corpus: whole words, not bytes.
+    assert len(tokenizer(VOCABULARY[1], add_special_tokens=False)["input_ids"]) <= len(VOCABULARY[1].split()) + 1
+
+
+def test_save_pretrained_round_trip_loads_like_a_real_checkpoint(random_mllm, tokenizer):
+    from transformers import AutoTokenizer, LlavaForConditionalGeneration
+
+    mllm, directory = random_mllm
+    files = {p.name for p in directory.iterdir()}
+    assert {"config.json", "model.safetensors", "tokenizer.json", "preprocessor_config.json", META_FILE} <= files
+    assert all(Path(f).suffix in ALLOWED_SUFFIXES for f in files), files  # no pickles
+    plain = LlavaForConditionalGeneration.from_pretrained(directory, local_files_only=True).eval()
+    plain_tok = AutoTokenizer.from_pretrained(directory, local_files_only=True)
+    assert plain_tok(VOCABULARY[3])["input_ids"] == tokenizer(VOCABULARY[3])["input_ids"]
+    ids = torch.tensor([mllm.codec.prompt_ids(TURN)])
+    pixels = mllm.pixel_values([class_image(0)])
+    with torch.no_grad():
+        assert torch.equal(plain(input_ids=ids, pixel_values=pixels).logits, mllm.model(input_ids=ids, pixel_values=pixels).logits)
+
+
+def test_prompt_expands_one_image_token_per_vision_feature(random_mllm):
+    mllm, _ = random_mllm
+    ids = mllm.codec.prompt_ids(TURN)
+    expected = (TINY_SIZE["image_size"] // TINY_SIZE["patch_size"]) ** 2
+    assert ids.count(mllm.llava_config.image_token_index) == expected
+    assert ids[0] == mllm.tokenizer.bos_token_id
+    with pytest.raises(ValueError, match="exactly one"):
+        mllm.codec.prompt_ids("no image here")
+
+
+def test_other_vocabulary_is_refused_with_both_hashes(random_mllm, tmp_path):
+    _, directory = random_mllm
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    for p in directory.iterdir():
+        (copy / p.name).write_bytes(p.read_bytes())
+    meta = json.loads((copy / META_FILE).read_text())
+    meta["vocabulary_hash"] = "0123456789abcdef"
+    (copy / META_FILE).write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match=f"0123456789abcdef.*{vocabulary_hash()}"):
+        load_mllm(copy, vocabulary_hash())
+    (copy / META_FILE).unlink()
+    with pytest.raises(CheckpointError, match="not a Phoenix checkpoint"):
+        load_mllm(copy, vocabulary_hash())
+
+
+@pytest.mark.parametrize("make", ["missing", "file", "empty"])
+def test_unusable_checkpoint_paths_say_why(tmp_path, make):
+    path = tmp_path / "ckpt"
+    if make == "file":
+        path.write_text("x")
+    elif make == "empty":
+        path.mkdir()
+    with pytest.raises(CheckpointError, match=str(path)):
+        load_mllm(path, vocabulary_hash())
+
+
+def test_batched_scoring_equals_teacher_forcing_each_candidate(random_mllm):
+    mllm, _ = random_mllm
+    image = class_image(2, rng=np.random.default_rng(3))
+    scores = score_candidates(mllm, image, TURN, VOCABULARY)
+    assert scores.logprobs.shape == (37,)
+    assert scores.probabilities.sum() == pytest.approx(1.0)
+    prompt = mllm.codec.prompt_ids(TURN)
+    pixels = mllm.pixel_values([image])
+    for k in (0, 5, 17, 36):  # different lengths: the slight adjustment, singles, pairs
+        answer = mllm.codec.answer_ids(TURN, VOCABULARY[k])
+        with torch.no_grad():
+            logits = mllm.model(input_ids=torch.tensor([prompt + answer]), pixel_values=pixels).logits[0]
+        logp = torch.log_softmax(logits.float(), -1)
+        expected = sum(float(logp[len(prompt) - 1 + j, t]) for j, t in enumerate(answer))
+        assert scores.logprobs[k] == pytest.approx(expected, abs=1e-3)
+
+
+def test_greedy_decoding_equals_uncached_argmax(random_mllm):
+    mllm, _ = random_mllm
+    image = class_image(1)
+    out = generate(mllm, image, TURN, max_new_tokens=6)
+    ids = mllm.codec.prompt_ids(TURN)
+    pixels = mllm.pixel_values([image])
+    expected = []
+    for _ in range(len(out.token_ids)):
+        with torch.no_grad():
+            logits = mllm.model(input_ids=torch.tensor([ids + expected]), pixel_values=pixels).logits[0, -1]
+        expected.append(int(torch.argmax(logits)))
+    assert out.token_ids == expected
+    assert out.prompt_tokens == len(ids)
+
+
+def test_trained_model_answers_each_class_both_ways(trained_dir):
+    mllm = load_mllm(trained_dir, vocabulary_hash())
+    rng = np.random.default_rng(99)  # fresh noise: not the training images
+    for k, answer in enumerate(CLASS_ANSWERS):
+        image = class_image(k, rng=rng)
+        scores = score_candidates(mllm, image, TURN, VOCABULARY)
+        assert VOCABULARY[scores.best] == answer
+        assert scores.best_probability > 0.5
+        out = generate(mllm, image, TURN)
+        assert out.text == answer and out.finished
+
+
+def test_training_run_layout_and_no_pickles(trained_dir):
+    run = trained_dir.parent
+    assert (run / "loss_curve.png").stat().st_size > 1000
+    log = json.loads((run / "train_log.json").read_text())
+    losses = [h["loss"] for h in log["history"]]
+    assert losses[-1] < losses[0] / 10
+    checkpoints = sorted((run / "checkpoints").iterdir())
+    assert 1 <= len(checkpoints) <= 2
+    for path in run.rglob("*"):
+        if path.is_file():
+            assert path.suffix in ALLOWED_SUFFIXES, path
+
+
+def _weights(directory: Path) -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file
+
+    return load_file(str(directory / "model.safetensors"))
+
+
+def test_resume_continues_exactly(tmp_path):
+    from phoenix.mllm.training import RunConfig, TrainingError, train_mllm
+
+    preset = tiny_preset(epochs=2, checkpoint_every=3, augment_shift=2)
+    samples = class_samples(4)  # 16 samples: one step per epoch at batch 16 -> use batch 8
+    preset = replace(preset, batch_size=8, micro_batch_size=4)  # 2 steps/epoch, 2 micro-batches/step
+    common = dict(preset=preset, purpose="mpm", vocabulary_hash=vocabulary_hash(), progress=False,
+                  tokenizer_corpus=list(VOCABULARY))
+    straight = train_mllm(RunConfig(out=tmp_path / "a", **common), samples)
+    train_mllm(RunConfig(out=tmp_path / "b", max_steps=3, **common), samples)
+    with pytest.raises(TrainingError, match="--resume"):
+        train_mllm(RunConfig(out=tmp_path / "b", **common), samples)
+    resumed = train_mllm(RunConfig(out=tmp_path / "b", resume=True, **common), samples)
+    assert resumed.steps == straight.steps == 4
+    a, b = _weights(straight.model_dir), _weights(resumed.model_dir)
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=1e-5, atol=1e-6)
+    with pytest.raises(TrainingError, match="no checkpoints"):
+        train_mllm(RunConfig(out=tmp_path / "c", resume=True, **common), samples)
+
+
+def test_init_from_starts_where_the_earlier_model_ended(trained_dir, tmp_path):
+    from phoenix.mllm.training import RunConfig, train_mllm
+
+    common = dict(preset=tiny_preset(epochs=1), purpose="mpm", vocabulary_hash=vocabulary_hash(), progress=False,
+                  tokenizer_corpus=list(VOCABULARY), max_steps=1)
+    fresh = train_mllm(RunConfig(out=tmp_path / "fresh", **common), class_samples(4))
+    continued = train_mllm(RunConfig(out=tmp_path / "cont", init_from=trained_dir, **common), class_samples(4))
+    assert continued.history[0]["loss"] < fresh.history[0]["loss"] / 10
+    meta = json.loads((continued.model_dir / META_FILE).read_text())
+    assert meta["extra"]["init_from"] == str(trained_dir)
+
+
+def test_lora_adapter_on_a_saved_small_model(random_mllm, tmp_path):
+    """The paper preset's path on a tiny base: LoRA + projector trained, adapter saved alone,
+    re-loaded (merged and unmerged agree), vision tower untouched."""
+    from phoenix.mllm.lora import trainable_parameter_count
+    from phoenix.mllm.presets import PAPER, LoraSettings
+    from phoenix.mllm.training import RunConfig, train_mllm
+
+    _, base_dir = random_mllm
+    preset = replace(PAPER, epochs=3, batch_size=8, micro_batch_size=4, dtype="float32", lr=5e-3, projector_lr=5e-4,
+                     lora=LoraSettings(r=4, alpha=8, dropout=0.0), checkpoint_every=1000)
+    result = train_mllm(
+        RunConfig(preset=preset, out=tmp_path / "lora", base=base_dir, purpose="mpm", vocabulary_hash=vocabulary_hash(),
+                  progress=False),
+        class_samples(4),
+    )
+    files = {p.name for p in result.model_dir.iterdir()}
+    assert {"adapter_model.safetensors", "adapter_config.json", META_FILE} <= files
+    assert "model.safetensors" not in files  # only the adapter is saved
+    assert result.history[-1]["loss"] < result.history[0]["loss"]
+
+    from safetensors.torch import load_file
+
+    saved = load_file(str(result.model_dir / "adapter_model.safetensors"))
+    assert any("lora_A" in k for k in saved) and any("multi_modal_projector" in k for k in saved)
+    assert not any("vision_tower" in k for k in saved)
+    assert all("language_model" in k for k in saved if "lora_" in k)
+
+    adapter = load_mllm(result.model_dir, vocabulary_hash(), merge_adapter=False, trainable=True)
+    trainable, total = trainable_parameter_count(adapter.model)
+    assert 0 < trainable < total
+    merged = load_mllm(result.model_dir, vocabulary_hash())
+    base = load_mllm(base_dir, vocabulary_hash())
+    ids = torch.tensor([base.codec.prompt_ids(TURN)])
+    pixels = base.pixel_values([class_image(3)])
+    adapter.model.eval()
+    with torch.no_grad():
+        a = adapter.model(input_ids=ids, pixel_values=pixels).logits
+        m = merged.model(input_ids=ids, pixel_values=pixels).logits
+        b = base.model(input_ids=ids, pixel_values=pixels).logits
+    torch.testing.assert_close(a, m, rtol=1e-4, atol=1e-4)
+    assert (a - b).abs().max() > 1e-3
+    base_vision = {k: v for k, v in base.model.state_dict().items() if "vision_tower" in k}
+    merged_vision = {k: v for k, v in merged.model.state_dict().items() if "vision_tower" in k}
+    for key, value in base_vision.items():
+        assert torch.equal(value, merged_vision[key])
+
+
+def test_paper_preset_without_base_is_refused(tmp_path):
+    from phoenix.mllm.presets import PAPER
+    from phoenix.mllm.training import RunConfig, TrainingError, train_mllm
+
+    with pytest.raises(TrainingError, match="--base"):
+        train_mllm(RunConfig(preset=PAPER, out=tmp_path / "p", purpose="mpm", vocabulary_hash=vocabulary_hash(),
+                             progress=False), class_samples(1))
+
+
+def test_optimizer_state_round_trip(tmp_path):
+    from phoenix.mllm.state_io import load_optimizer, save_optimizer
+
+    torch.manual_seed(0)
+    model = torch.nn.Linear(4, 3)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-2)
+    for _ in range(3):
+        model(torch.randn(5, 4)).sum().backward()
+        opt.step()
+    save_optimizer(opt, tmp_path)
+    clone = torch.optim.AdamW(model.parameters(), lr=1.0)
+    load_optimizer(clone, tmp_path)
+    a, b = opt.state_dict(), clone.state_dict()
+    assert a["param_groups"] == b["param_groups"]
+    for pid in a["state"]:
+        for name, value in a["state"][pid].items():
+            torch.testing.assert_close(torch.as_tensor(value), torch.as_tensor(b["state"][pid][name]))

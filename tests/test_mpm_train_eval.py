@@ -1,0 +1,107 @@
+"""`phoenix train mpm` and `phoenix eval mpm` as commands, and the evaluation metrics."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from phoenix.vocabulary import VOCABULARY, decompose, index_of
+from services.mpm.data import BuildConfig, build_mpm_dataset
+from services.mpm.evaluation import majority_baseline, part_accuracies
+from test_mpm_support import write_demo_file
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "phoenix.cli", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("mpm_cli")
+    demos = write_demo_file(root / "lift.hdf5", n_demos=4, steps=12, image_size=64)
+    build_mpm_dataset(BuildConfig((demos,), root / "ds", image_size=64, heldout_fraction=0.25), progress=False)
+    return root / "ds"
+
+
+def test_train_resume_init_from_and_eval_commands(dataset, tmp_path):
+    run = tmp_path / "run"
+    first = _cli("train", "mpm", "--data", str(dataset), "--out", str(run), "--preset", "cpu",
+                 "--batch-size", "4", "--epochs", "2", "--max-steps", "2")
+    assert first.returncode == 0, first.stderr[-2000:]
+    assert "2/4 steps" in first.stdout
+    assert (run / "loss_curve.png").is_file() and (run / "model" / "model.safetensors").is_file()
+    assert "train mpm (cpu)" in first.stderr  # the progress bar
+
+    again = _cli("train", "mpm", "--data", str(dataset), "--out", str(run))
+    assert again.returncode == 2 and "--resume" in again.stderr
+
+    resumed = _cli("train", "mpm", "--data", str(dataset), "--out", str(run), "--batch-size", "4", "--epochs", "2",
+                   "--resume")
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert "4/4 steps" in resumed.stdout
+    log = json.loads((run / "train_log.json").read_text())
+    assert [h["step"] for h in log["history"]] == [1, 2, 3, 4]
+
+    child = tmp_path / "child"
+    cont = _cli("train", "mpm", "--data", str(dataset), "--out", str(child), "--batch-size", "4", "--max-steps", "1",
+                "--init-from", str(run))
+    assert cont.returncode == 0, cont.stderr[-2000:]
+    assert json.loads((child / "model" / "phoenix_mllm.json").read_text())["extra"]["init_from"] == str(run)
+
+    out = tmp_path / "eval"
+    ev = _cli("eval", "mpm", "--checkpoint", str(run), "--data", str(dataset), "--decoding", "both", "--out", str(out))
+    assert ev.returncode == 0, ev.stderr[-2000:]
+    for mode in ("scored", "greedy"):
+        report = json.loads((out / f"eval_heldout_{mode}.json").read_text())
+        assert report["samples"] == 3  # 1 held-out demo x 3 ticks
+        for key in ("top1", "direction_accuracy", "majority_baseline", "in_vocabulary_rate"):
+            assert 0.0 <= report[key] <= 1.0
+        assert report["gripper_accuracy"] is None or 0.0 <= report["gripper_accuracy"] <= 1.0
+        assert sum(map(sum, report["confusion"])) == 3
+        assert (out / f"confusion_heldout_{mode}.png").stat().st_size > 5000
+    assert json.loads((out / "eval_heldout_scored.json").read_text())["in_vocabulary_rate"] == 1.0
+
+
+def test_train_and_eval_errors_exit_2_with_messages(dataset, tmp_path):
+    paper = _cli("train", "mpm", "--data", str(dataset), "--out", str(tmp_path / "p"), "--preset", "paper")
+    assert paper.returncode == 2 and "--base" in paper.stderr
+    no_data = _cli("train", "mpm", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "q"))
+    assert no_data.returncode == 2 and "phoenix data mpm" in no_data.stderr
+    bad_ckpt = _cli("eval", "mpm", "--checkpoint", str(tmp_path / "none"), "--data", str(dataset))
+    assert bad_ckpt.returncode == 2 and "no such checkpoint" in bad_ckpt.stderr
+    for result in (paper, no_data, bad_ckpt):
+        assert "Traceback" not in result.stderr
+
+
+def test_part_accuracies_follow_the_vocabulary_structure():
+    fl_open = index_of("I need to move arm forward and left with gripper open.")
+    fl_closed = index_of("I need to move arm forward and left with gripper closed.")
+    f_open = index_of("I need to move arm forward with gripper open.")
+    slight = 0
+    # Same directions, other gripper: direction right, gripper wrong.
+    assert part_accuracies([fl_open], [fl_closed]) == (1.0, 0.0)
+    # Same gripper, other directions.
+    assert part_accuracies([fl_open], [f_open]) == (0.0, 1.0)
+    # The slight adjustment has no gripper: it is left out of the gripper part (none left: undefined)...
+    d, g = part_accuracies([slight], [slight])
+    assert d == 1.0 and math.isnan(g)
+    d, g = part_accuracies([slight, fl_open], [slight, slight])
+    assert d == 0.5 and g == 0.0  # ...and predicting it for a gripper target is a gripper miss
+    # Consistency with decompose over the whole vocabulary: identity predictions are perfect.
+    every = list(range(len(VOCABULARY)))
+    assert part_accuracies(every, every) == (1.0, 1.0)
+    assert all(decompose(i)[1] is not None for i in every[1:])
+
+
+def test_majority_baseline_is_per_task():
+    train_tasks = ["Lift"] * 3 + ["Stack"] * 3
+    train_targets = [1, 1, 2, 5, 5, 6]
+    assert majority_baseline(["Lift", "Stack", "Stack"], [1, 5, 6], train_tasks, train_targets) == pytest.approx(2 / 3)
