@@ -28,6 +28,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=None)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--following-seeds", type=int, default=3, help="0 skips the instruction-following check")
+    parser.add_argument("--gripper", default="closed", choices=["open", "closed"], help="gripper word of the following check")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -54,12 +55,12 @@ def main() -> None:
 
     if args.following_seeds:
         task = args.tasks[0]
-        moves = instruction_following(runner, task, list(range(200_000, 200_000 + args.following_seeds)))
-        print(f"\ninstruction following on {task} (mean eef displacement over one chunk, gripper open, {args.following_seeds} start states)")
+        moves = instruction_following(runner, task, list(range(200_000, 200_000 + args.following_seeds)), gripper=args.gripper, chunks=2)
+        print(f"\ninstruction following on {task} (mean eef displacement over two chunks, gripper {args.gripper}, {args.following_seeds} start states)")
         print("| instruction | dx mm | dy mm | dz mm | follows |")
         print("|---|---|---|---|---|")
         for direction, d in moves.items():
-            print(f"| move arm {direction} | {1000 * d[0]:+.1f} | {1000 * d[1]:+.1f} | {1000 * d[2]:+.1f} | {'yes' if follows(direction, d) else 'no'} |")
+            print(f"| move arm {direction} with gripper {args.gripper} | {1000 * d[0]:+.1f} | {1000 * d[1]:+.1f} | {1000 * d[2]:+.1f} | {'yes' if follows(direction, d) else 'no'} |")
 
 
 if __name__ == "__main__":

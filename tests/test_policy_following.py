@@ -17,6 +17,10 @@ pytestmark = pytest.mark.slow
 
 CHECKPOINT = Path(os.environ.get("PHOENIX_POLICY_CHECKPOINT", "runs/policy/cpu"))
 TASK = os.environ.get("PHOENIX_POLICY_FOLLOW_TASK", "Lift")
+# Closed by default: in the scripted demos single-direction moves happen mostly while carrying
+# (Lift + Stack_D0 have almost no "move arm left with gripper open"), and a codebook row the
+# data never trained cannot steer anything.
+GRIPPER = os.environ.get("PHOENIX_POLICY_FOLLOW_GRIPPER", "closed")
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +34,7 @@ def moves():
 
     torch.set_num_threads(2)
     runner = PolicyRunner.from_checkpoint(CHECKPOINT)
-    return instruction_following(runner, TASK, seeds=[200_000, 200_001, 200_002], chunks=2)
+    return instruction_following(runner, TASK, seeds=[200_000, 200_001, 200_002], gripper=GRIPPER, chunks=2)
 
 
 @pytest.mark.parametrize("direction", ["backward", "downward", "forward", "left", "right", "upward"])
@@ -38,5 +42,5 @@ def test_mean_displacement_points_the_commanded_way(moves, direction):
     from services.policy.evaluation import follows
 
     d = moves[direction]
-    assert follows(direction, d), f"move arm {direction}: mean eef displacement {d * 1000} mm"
+    assert follows(direction, d), f"move arm {direction} with gripper {GRIPPER}: mean eef displacement {d * 1000} mm"
     assert abs(d).max() > 0.005  # it moves at least 5 mm in 8 steps, not just jitter

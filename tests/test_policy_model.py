@@ -226,3 +226,27 @@ def _edit(directory, change):
 def test_not_a_checkpoint_directory(tmp_path):
     with pytest.raises(CheckpointError, match="not a directory"):
         read_meta(tmp_path / "missing")
+
+
+@pytest.mark.parametrize("mode", ["separate", "concat"])
+def test_precomputed_film_schedule_equals_step_by_step_denoising(mode):
+    cfg = tiny_config(condition_mode=mode)
+    net = MotionDiffusionNet(cfg).eval()
+    obs, motion = torch.randn(3, cfg.obs_feature_dim), net.codebook(torch.tensor([1, 7, 30]))
+    timesteps = torch.tensor([80, 60, 40, 20, 0])
+    x = torch.randn(3, 4, 7)
+    with torch.no_grad():
+        for t, film in zip(timesteps, net.film_schedule(timesteps, obs, motion)):
+            torch.testing.assert_close(net.unet(x, films=film), net.denoise(x, t.expand(3), obs, motion))
+
+
+def test_traced_unet_gives_the_same_chunks_as_eager():
+    cfg = tiny_config()
+    policy = MotionDiffusionPolicy(cfg, *norms()).eval()
+    images, proprio, motion = (t[:1] for t in inputs(cfg))
+    g = lambda: torch.Generator().manual_seed(5)
+    eager = policy.predict_chunk(images, proprio, motion, generator=g())
+    assert policy.enable_fast_inference()
+    torch.testing.assert_close(policy.predict_chunk(images, proprio, motion, generator=g()), eager, rtol=1e-4, atol=1e-5)
+    batch = inputs(cfg, batch=2)  # batches other than 1 keep the eager path
+    assert policy.predict_chunk(*batch).shape == (2, 4, 7)

@@ -46,14 +46,15 @@ class History:
 class PolicyRunner:
     """A loaded policy behind a lock (torch runs one chunk at a time; threads would only contend)."""
 
-    def __init__(self, policy: MotionDiffusionPolicy, meta: CheckpointMeta) -> None:
+    def __init__(self, policy: MotionDiffusionPolicy, meta: CheckpointMeta, fast: bool = True) -> None:
         self.policy, self.meta = policy.eval(), meta
         self.config = policy.config
+        self.fast = fast and policy.enable_fast_inference()
         self._lock = threading.Lock()
 
     @classmethod
-    def from_checkpoint(cls, directory: Path) -> "PolicyRunner":
-        return cls(*load_policy(directory))
+    def from_checkpoint(cls, directory: Path, fast: bool = True) -> "PolicyRunner":
+        return cls(*load_policy(directory), fast=fast)
 
     def new_history(self) -> History:
         return History(self.config.history)

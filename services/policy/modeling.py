@@ -160,9 +160,14 @@ class FiLMResidualBlock(nn.Module):
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
         self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    def film_params(self, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(1 + scale, bias), each (N, C, 1): separate so sampling can compute them ahead."""
         scale, bias = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
-        y = self.block1(x) * (1 + scale) + bias
+        return 1 + scale, bias
+
+    def forward(self, x: torch.Tensor, film: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        scale, bias = film
+        y = torch.addcmul(bias, self.block1(x), scale)
         return self.block2(y) + self.skip(x)
 
 
@@ -197,25 +202,40 @@ class ConditionalUnet1D(nn.Module):
         start = dims[1]
         self.post = nn.ModuleList([FiLMResidualBlock(start, start, post_cond_dim, k, g) for _ in range(config.obs_blocks)])
         self.final = nn.Sequential(Conv1dBlock(start, start, k, g), nn.Conv1d(start, config.action_dim, 1))
+        # Every FiLM block in the order forward() uses them, flagged True for the post blocks.
+        # (A plain list: the modules stay registered once, under down/mid/up/post.)
+        order = [b for level in self.down for b in level[:2]] + list(self.mid) + [b for level in self.up for b in level[:2]]
+        self._order = [(b, False) for b in order] + [(b, True) for b in self.post]
 
-    def forward(self, x: torch.Tensor, block_cond: torch.Tensor, post_cond: torch.Tensor) -> torch.Tensor:
+    def film_params(self, block_cond: torch.Tensor, post_cond: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        return [block.film_params(post_cond if post else block_cond) for block, post in self._order]
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        block_cond: torch.Tensor | None = None,
+        post_cond: torch.Tensor | None = None,
+        films: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
+    ) -> torch.Tensor:
+        """Either the conditions or their precomputed FiLM parameters (`film_params`)."""
+        film = iter(films if films is not None else self.film_params(block_cond, post_cond))
         x = x.transpose(1, 2)  # (B, A, T): channels are the action dimensions
         length = x.shape[-1]
         skips = []
         for res1, res2, downsample in self.down:
-            x = res2(res1(x, block_cond), block_cond)
+            x = res2(res1(x, next(film)), next(film))
             skips.append(x)
             x = downsample(x)
         for block in self.mid:
-            x = block(x, block_cond)
+            x = block(x, next(film))
         # As in diffusion_policy, the shallowest skip is not used: the decoder has one level less.
         for res1, res2, upsample in self.up:
             skip = skips.pop()
             x = torch.cat([x[..., : skip.shape[-1]], skip], dim=1)  # odd lengths overshoot by one
-            x = upsample(res2(res1(x, block_cond), block_cond))
+            x = upsample(res2(res1(x, next(film)), next(film)))
         x = x[..., :length]
         for block in self.post:
-            x = block(x, post_cond)
+            x = block(x, next(film))
         return self.final(x).transpose(1, 2)
 
 
@@ -240,14 +260,29 @@ class MotionDiffusionNet(nn.Module):
         """The step-independent conditions, computed once per chunk and reused at every step."""
         return self.encoder(images, proprio), self.codebook(motion)
 
+    def conditions(self, step: torch.Tensor, obs: torch.Tensor, motion: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(block condition, post-decoder condition) from step embedding, observation, motion."""
+        if self.config.condition_mode == "separate":
+            return torch.cat([step, motion], dim=-1), torch.cat([step, obs], dim=-1)
+        both = torch.cat([step, obs, motion], dim=-1)
+        return both, both
+
     def denoise(self, noisy: torch.Tensor, timesteps: torch.Tensor, obs: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
         step = self.step_embed(timesteps.expand(noisy.shape[0]) if timesteps.ndim == 0 else timesteps)
-        if self.config.condition_mode == "separate":
-            block_cond = torch.cat([step, motion], dim=-1)
-            post_cond = torch.cat([step, obs], dim=-1)
-        else:
-            block_cond = post_cond = torch.cat([step, obs, motion], dim=-1)
-        return self.unet(noisy, block_cond, post_cond)
+        return self.unet(noisy, *self.conditions(step, obs, motion))
+
+    def film_schedule(self, timesteps: torch.Tensor, obs: torch.Tensor, motion: torch.Tensor) -> list[list[tuple[torch.Tensor, torch.Tensor]]]:
+        """FiLM parameters of every block for every sampling step, in one batched pass.
+
+        The conditions of a chunk are known before sampling starts (observation, instruction
+        and the step list), so the step embeddings and FiLM projections are computed once for
+        all S steps instead of S times: on a CPU the U-Net's cost is mostly per-op overhead.
+        """
+        steps, b = len(timesteps), obs.shape[0]
+        step = self.step_embed(timesteps.reshape(-1)).repeat_interleave(b, dim=0)  # (S*B, d), step-major
+        block_cond, post_cond = self.conditions(step, obs.repeat(steps, 1), motion.repeat(steps, 1))
+        per_block = [(scale.chunk(steps), bias.chunk(steps)) for scale, bias in self.unet.film_params(block_cond, post_cond)]
+        return [[(scale[s], bias[s]) for scale, bias in per_block] for s in range(steps)]
 
     def forward(self, noisy, timesteps, images, proprio, motion):  # type: ignore[override]
         obs, motion_feat = self.encode(images, proprio, motion)

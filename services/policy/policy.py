@@ -7,6 +7,7 @@ or DDIM from diffusers with a configurable number of steps (5 by default, as the
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -137,10 +138,36 @@ class MotionDiffusionPolicy(nn.Module):
         obs, motion_feat = self.net.encode(x_img, x_prop, motion.long())
         b = images.shape[0]
         x = torch.randn((b, self.config.chunk, self.config.action_dim), generator=generator)
-        for t in scheduler.timesteps:
-            eps = self.net.denoise(x, t.reshape(()).expand(b), obs, motion_feat)
+        films = self.net.film_schedule(scheduler.timesteps, obs, motion_feat)
+        traced = self.__dict__.get("_traced_unet") if b == 1 and not self.training else None
+        for t, film in zip(scheduler.timesteps, films):
+            if traced is not None:
+                eps = traced(x, tuple(v for pair in film for v in pair))
+            else:
+                eps = self.net.unet(x, films=film)
             x = scheduler.step(eps, t, x, generator=generator).prev_sample
         return self._action.unnormalize(x.clamp(-1.0, 1.0))
+
+    @torch.no_grad()
+    def enable_fast_inference(self) -> bool:
+        """Trace and freeze the U-Net for single-chunk inference (~30% less CPU per step:
+        TorchScript drops the Python overhead of ~150 small ops). Weights are frozen in, so call
+        it only after loading; returns False (eager stays in use) if tracing fails."""
+        self.eval()
+        dim = self.config.obs_feature_dim
+        obs, motion = torch.zeros(1, dim), self.net.codebook(torch.zeros(1, dtype=torch.long))
+        film = self.net.film_schedule(torch.tensor([1]), obs, motion)[0]
+        flat = tuple(v for pair in film for v in pair)
+        x = torch.zeros(1, self.config.chunk, self.config.action_dim)
+        try:
+            with warnings.catch_warnings():  # the tracer warns about shape-dependent slicing: fixed chunk
+                warnings.simplefilter("ignore")
+                traced = torch.jit.freeze(torch.jit.trace(_FlatFilmUnet(self.net.unet).eval(), (x, flat), check_trace=False))
+            torch.testing.assert_close(traced(x, flat), self.net.unet(x, films=film), rtol=1e-4, atol=1e-5)
+        except Exception:  # noqa: BLE001  (an optimisation only: eager inference is always correct)
+            return False
+        self.__dict__["_traced_unet"] = traced
+        return True
 
     def _sampler(self, sampler: str, steps: int):
         # Schedulers hold the step list; one per (sampler, steps), built once and reused.
@@ -151,6 +178,17 @@ class MotionDiffusionPolicy(nn.Module):
             scheduler.set_timesteps(steps)
             cache[key] = scheduler
         return cache[key]
+
+
+class _FlatFilmUnet(nn.Module):
+    """The U-Net with its FiLM parameters as one flat tuple (what torch.jit.trace can take)."""
+
+    def __init__(self, unet: nn.Module) -> None:
+        super().__init__()
+        self.unet = unet
+
+    def forward(self, x: torch.Tensor, flat: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        return self.unet(x, films=[(flat[i], flat[i + 1]) for i in range(0, len(flat), 2)])
 
 
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | None) -> torch.Tensor:
