@@ -206,7 +206,7 @@ def test_privileged_state_and_idle_expiry(privileged_server):
         assert set(state["objects"]) == {"cubeA", "cubeB"}
         assert len(state["objects"]["cubeA"]["pos"]) == 3 and not state["objects"]["cubeA"]["grasped"]
         assert len(state["sim_state"]) > 10 and state["task"] == "Stack_D0"
-        assert state["phase"] and state["subgoal"]
+        assert state["phase"] != "unknown" and "red cube" in state["subgoal"]
         time.sleep(6)  # idle timeout is 3 s on this server
         assert c.post(f"/v1/sessions/{sid}/step", json={"actions": [ZERO]}).status_code == 404
 
