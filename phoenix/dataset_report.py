@@ -6,13 +6,12 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-import h5py
 import numpy as np
 from PIL import Image, ImageDraw
 from rich.table import Table
 
 from phoenix.annotation import tick_indices
-from phoenix.robomimic_io import DatasetError, demo_keys, open_data_group, read_vocabulary
+from phoenix.robomimic_io import DatasetError, demo_keys, open_data_group, open_dataset, read_vocabulary
 from phoenix.vocabulary import VOCABULARY
 
 
@@ -51,17 +50,8 @@ class DatasetReport:
         return t
 
 
-def _open(path: Path) -> h5py.File:
-    if not Path(path).is_file():
-        raise DatasetError(f"{path}: no such file")
-    try:
-        return h5py.File(path, "r")
-    except OSError as exc:
-        raise DatasetError(f"{path}: not a readable HDF5 file ({exc})") from None
-
-
 def inspect_file(path: Path) -> DatasetReport:
-    with _open(path) as f:
+    with open_dataset(path) as f:
         data = open_data_group(f, path)
         keys = demo_keys(data)
         env_args = json.loads(data.attrs.get("env_args", "{}"))
@@ -85,7 +75,7 @@ def inspect_file(path: Path) -> DatasetReport:
 
 def write_contact_sheet(path: Path, demo: int, out: Path, every: int = 4, camera: str = "agentview", columns: int = 8) -> None:
     """A grid of one demo's frames, each captioned with its step and instruction."""
-    with _open(path) as f:
+    with open_dataset(path) as f:
         data = open_data_group(f, path)
         keys = demo_keys(data)
         if not 0 <= demo < len(keys):

@@ -29,6 +29,24 @@ def demo_keys(data: h5py.Group) -> list[str]:
     return sorted(keys, key=lambda k: int(k.split("_")[1]))
 
 
+def open_dataset(path: Path | str, mode: str = "r") -> h5py.File:
+    """Open an HDF5 file, turning a missing or unreadable file into a DatasetError."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: no such file")
+    try:
+        return h5py.File(path, mode)
+    except OSError as exc:
+        raise DatasetError(f"{path}: not a readable HDF5 file ({exc})") from None
+
+
+def check_vocabulary(data: h5py.Group, path: Path | str) -> None:
+    """Refuse a file annotated with another motion vocabulary."""
+    vocab = read_vocabulary(data)
+    if vocab is not None and list(vocab) != list(VOCABULARY):
+        raise DatasetError(f"{path}: annotated with a different motion vocabulary; re-annotate it with `phoenix annotate {path}`")
+
+
 def open_data_group(f: h5py.File, path: Path | str) -> h5py.Group:
     if "data" not in f or not isinstance(f["data"], h5py.Group):
         raise DatasetError(f"{path}: no 'data' group; not a robomimic-format file")
@@ -55,14 +73,7 @@ def annotate_file(
 
     Every demo is checked before anything is written, so a bad file is left untouched.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(f"{path}: no such file")
-    try:
-        f = h5py.File(path, "r+")
-    except OSError as exc:
-        raise DatasetError(f"{path}: not a readable HDF5 file ({exc})") from None
-    with f:
+    with open_dataset(path, "r+") as f:
         data = open_data_group(f, path)
         keys = demo_keys(data)
         if not keys:
