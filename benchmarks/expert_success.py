@@ -82,6 +82,7 @@ def benchmark(tasks: list[str], seeds: int, takeover: bool) -> list[TaskResult]:
         env.close()
         result.wall_s = time.perf_counter() - start
         results.append(result)
+        tqdm.write(f"{task}: {result.successes}/{result.episodes} in {result.wall_s:.0f} s", file=sys.stderr)
     return results
 
 

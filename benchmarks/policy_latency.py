@@ -12,6 +12,7 @@ on the weights). HTTP times are the client's wall time per call (encode PNG, POS
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -51,19 +52,25 @@ def percentiles(ms: list[float]) -> tuple[float, float]:
     return float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
 
 
-def in_process(runner: PolicyRunner, sampler: str, steps: int, calls: int) -> tuple[float, float]:
+def in_process(runner: PolicyRunner, sampler: str, steps: int, calls: int) -> tuple[float, float, float]:
+    """Wall p50, wall p99 and the median CPU time of this process per chunk (ms).
+
+    CPU time is what a chunk costs on an idle core; on a shared machine wall time also counts
+    the time the scheduler gave to other processes.
+    """
     history = runner.new_history()
     data = frames(calls + 3, runner.config.image_size)
     for image, prop in data[:3]:  # warm-up, and a full history
         history.push(image, prop)
         runner.act(history, 5, sampler=sampler, steps=steps)
-    times = []
+    times, cpu = [], []
     for image, prop in data[3:]:
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         history.push(image, prop)
         runner.act(history, 5, sampler=sampler, steps=steps)
         times.append((time.perf_counter() - start) * 1e3)
-    return percentiles(times)
+        cpu.append((time.process_time() - start_cpu) * 1e3)
+    return (*percentiles(times), float(np.median(cpu)))
 
 
 def over_http(url: str, size: int, sampler: str, steps: int, calls: int) -> tuple[float, float, float]:
@@ -113,11 +120,15 @@ def main() -> None:
         finally:
             server.stop()
 
-    print(f"\npolicy chunk latency (ms), torch threads {args.threads}, {time.strftime('%Y-%m-%d %H:%M')}")
-    print("| sampler | calls | cpu in-process p50 / p99 | cpu HTTP session p50 / p99 (server_ms p50) | paper in-process p50 / p99 |")
+    load = os.getloadavg()[0]
+    print(f"\npolicy chunk latency (ms), torch threads {args.threads}, load average {load:.1f} on {os.cpu_count()} cores, "
+          f"{time.strftime('%Y-%m-%d %H:%M')}")
+    print("| sampler | calls | cpu preset in-process p50 / p99 (CPU ms p50) | cpu preset HTTP session p50 / p99 (server_ms p50) "
+          "| paper preset in-process p50 / p99 (CPU ms p50) |")
     print("|---|---|---|---|---|")
     for name, n, local, remote, big in rows:
-        print(f"| {name} | {n} | {local[0]:.1f} / {local[1]:.1f} | {remote[0]:.1f} / {remote[1]:.1f} ({remote[2]:.1f}) | {big[0]:.1f} / {big[1]:.1f} |")
+        print(f"| {name} | {n} | {local[0]:.1f} / {local[1]:.1f} ({local[2]:.1f}) | {remote[0]:.1f} / {remote[1]:.1f} ({remote[2]:.1f}) "
+              f"| {big[0]:.1f} / {big[1]:.1f} ({big[2]:.1f}) |")
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ synthetic 84x84 robomimic file is written to a temporary folder.
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -21,14 +22,22 @@ from services.policy.synthetic import write_synthetic_dataset
 from services.policy.training import TrainingWorkspace
 
 
-def measure(name: str, data: Path, out: Path, steps: int, batch: int, threads: int) -> float:
-    """samples/s over `steps` steps (the workspace times the loop, not its final save)."""
+def measure(name: str, data: Path, out: Path, steps: int, batch: int, threads: int) -> tuple[float, float]:
+    """(samples/s of wall time, samples per CPU-second of this process) over `steps` steps.
+
+    The workspace times its loop without the final save; the CPU figure is what the run would
+    reach with its cores to itself (this machine is shared, so wall time also holds others' work).
+    """
     model, train = preset(name)
     train.batch_size, train.threads, train.checkpoint_every, train.warmup_steps = batch, threads, 10**9, 1
     train.steps = 2  # warm-up run in this process: first-call allocations, oneDNN kernel choice
     TrainingWorkspace(model, train, [data], out / "warm", progress=False).run()
     train.steps = steps
-    return TrainingWorkspace(model, train, [data], out / "timed", progress=False).run().samples_per_s
+    workspace = TrainingWorkspace(model, train, [data], out / "timed", progress=False)
+    start_cpu = time.process_time()
+    result = workspace.run()
+    cpu = time.process_time() - start_cpu  # includes the final save: a small overestimate
+    return result.samples_per_s, steps * batch / cpu
 
 
 def main() -> None:
@@ -44,14 +53,14 @@ def main() -> None:
         data = args.data or write_synthetic_dataset(Path(tmp) / "synthetic.hdf5", demos=8, steps=40)
         for threads in args.threads:
             for name, steps in (("cpu", args.steps), ("paper", args.paper_steps)):
-                rate = measure(name, data, Path(tmp) / f"{name}_{threads}", steps, args.batch_size, threads)
-                rows.append((name, threads, steps, rate))
-    print(f"\npolicy training throughput, batch {args.batch_size}, {time.strftime('%Y-%m-%d %H:%M')}, "
-          f"data {'synthetic 84x84' if args.data is None else args.data}")
-    print("| preset | torch threads | timed steps | samples/s |")
-    print("|---|---|---|---|")
-    for name, threads, steps, rate in rows:
-        print(f"| {name} | {threads} | {steps} | {rate:.1f} |")
+                rate, per_cpu = measure(name, data, Path(tmp) / f"{name}_{threads}", steps, args.batch_size, threads)
+                rows.append((name, threads, steps, rate, per_cpu))
+    print(f"\npolicy training throughput, batch {args.batch_size}, load average {os.getloadavg()[0]:.1f} on "
+          f"{os.cpu_count()} cores, {time.strftime('%Y-%m-%d %H:%M')}, data {'synthetic 84x84' if args.data is None else args.data}")
+    print("| preset | torch threads | timed steps | samples/s (wall) | samples per CPU-second |")
+    print("|---|---|---|---|---|")
+    for name, threads, steps, rate, per_cpu in rows:
+        print(f"| {name} | {threads} | {steps} | {rate:.1f} | {per_cpu:.1f} |")
     torch.set_num_threads(1)
 
 

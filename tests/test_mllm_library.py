@@ -18,8 +18,8 @@ from phoenix.mllm.presets import SmallModelSize
 from phoenix.mllm.small_llava import build_small_llava
 from phoenix.mllm.tokenizer import train_tokenizer
 from phoenix.vocabulary import VOCABULARY, vocabulary_hash
-from services.mpm.prompt import mpm_human_turn
-from test_mpm_support import CLASS_ANSWERS, TASK, TINY_SIZE, class_image, class_samples, tiny_preset, train_tiny_mpm
+from phoenix.mllm.motion import mpm_human_turn
+from test_mpm_support import CLASS_ANSWERS, TASK, TINY_SIZE, class_image, class_samples, shared_tiny_checkpoint, tiny_preset
 
 TURN = mpm_human_turn(TASK)
 ALLOWED_SUFFIXES = {".json", ".safetensors", ".png", ".md", ".txt", ".jinja"}
@@ -43,8 +43,8 @@ def random_mllm(tokenizer, tmp_path_factory) -> tuple[MLLM, Path]:
 
 
 @pytest.fixture(scope="module")
-def trained_dir(tmp_path_factory) -> Path:
-    return train_tiny_mpm(tmp_path_factory.mktemp("trained") / "run")
+def trained_dir() -> Path:
+    return shared_tiny_checkpoint()
 
 
 def test_tokenizer_round_trips_vocabulary_and_unseen_text(tokenizer):

@@ -22,16 +22,16 @@ from PIL import Image
 from conftest import RunningServer
 from phoenix.imaging import encode_png
 from phoenix.vocabulary import VOCABULARY, vocabulary_hash
-from services.mpm.prompt import mpm_question
-from test_mpm_support import CLASS_ANSWERS, TASK, class_image, train_tiny_mpm
+from phoenix.mllm.motion import mpm_question
+from test_mpm_support import CLASS_ANSWERS, TASK, class_image, shared_tiny_checkpoint
 
 RNG = np.random.default_rng(7)
 IMAGES = [class_image(k, rng=RNG) for k in range(4)]
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory) -> Path:
-    return train_tiny_mpm(tmp_path_factory.mktemp("mpm_server") / "run")
+def checkpoint() -> Path:
+    return shared_tiny_checkpoint()
 
 
 @pytest.fixture(scope="module")

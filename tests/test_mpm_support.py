@@ -52,7 +52,7 @@ def class_image(k: int, size: int = 32, rng: np.random.Generator | None = None) 
 
 def class_samples(n_per_class: int, seed: int = 0):
     from phoenix.mllm.training import Sample
-    from services.mpm.prompt import mpm_human_turn
+    from phoenix.mllm.motion import mpm_human_turn
 
     rng = np.random.default_rng(seed)
     turn = mpm_human_turn(TASK)
@@ -69,6 +69,22 @@ def train_tiny_mpm(out: Path, steps: int | None = None, **preset_overrides) -> P
         overwrite=True, progress=False, max_steps=steps, tokenizer_corpus=list(VOCABULARY),
     )
     return train_mllm(cfg, class_samples(8)).model_dir
+
+
+_SHARED: dict[str, Path] = {}
+
+
+def shared_tiny_checkpoint() -> Path:
+    """One tiny trained MPM per test session, shared by the test modules that only read it."""
+    if "dir" not in _SHARED:
+        import atexit
+        import shutil
+        import tempfile
+
+        root = Path(tempfile.mkdtemp(prefix="phoenix-tiny-mpm-"))
+        atexit.register(shutil.rmtree, root, ignore_errors=True)
+        _SHARED["dir"] = train_tiny_mpm(root / "run")
+    return _SHARED["dir"]
 
 
 def write_demo_file(

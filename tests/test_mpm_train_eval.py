@@ -36,7 +36,8 @@ def test_train_resume_init_from_and_eval_commands(dataset, tmp_path):
     first = _cli("train", "mpm", "--data", str(dataset), "--out", str(run), "--preset", "cpu",
                  "--batch-size", "4", "--epochs", "2", "--max-steps", "2")
     assert first.returncode == 0, first.stderr[-2000:]
-    assert "2/4 steps" in first.stdout
+    # 3 training demos x 3 ticks = 9 samples, batch 4: 3 steps per epoch, 6 in all.
+    assert "2/6 steps" in first.stdout
     assert (run / "loss_curve.png").is_file() and (run / "model" / "model.safetensors").is_file()
     assert "train mpm (cpu)" in first.stderr  # the progress bar
 
@@ -46,15 +47,16 @@ def test_train_resume_init_from_and_eval_commands(dataset, tmp_path):
     resumed = _cli("train", "mpm", "--data", str(dataset), "--out", str(run), "--batch-size", "4", "--epochs", "2",
                    "--resume")
     assert resumed.returncode == 0, resumed.stderr[-2000:]
-    assert "4/4 steps" in resumed.stdout
+    assert "6/6 steps" in resumed.stdout
     log = json.loads((run / "train_log.json").read_text())
-    assert [h["step"] for h in log["history"]] == [1, 2, 3, 4]
+    assert [h["step"] for h in log["history"]] == [1, 2, 3, 4, 5, 6]
 
-    child = tmp_path / "child"
-    cont = _cli("train", "mpm", "--data", str(dataset), "--out", str(child), "--batch-size", "4", "--max-steps", "1",
-                "--init-from", str(run))
-    assert cont.returncode == 0, cont.stderr[-2000:]
-    assert json.loads((child / "model" / "phoenix_mllm.json").read_text())["extra"]["init_from"] == str(run)
+    # --init-from in-process (one command less to start): the child starts from the parent.
+    from services.mpm.training import train_mpm
+
+    child = train_mpm(dataset, tmp_path / "child", batch_size=4, max_steps=1, init_from=run, progress=False)
+    assert json.loads((child.model_dir / "phoenix_mllm.json").read_text())["extra"]["init_from"] == str(run)
+    assert child.history[0]["loss"] < log["history"][0]["loss"]
 
     out = tmp_path / "eval"
     ev = _cli("eval", "mpm", "--checkpoint", str(run), "--data", str(dataset), "--decoding", "both", "--out", str(out))

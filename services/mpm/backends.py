@@ -14,20 +14,7 @@ from phoenix.imaging import encode_png
 from phoenix.instruction_snap import snap_instruction
 from phoenix.mllm.openai_client import ChoiceField, OpenAICompatibleClient, UpstreamError, image_data_uri
 from phoenix.vocabulary import VOCABULARY, vocabulary_hash
-from services.mpm.prompt import mpm_human_turn, mpm_question
-
-
-@dataclass(frozen=True)
-class MotionResult:
-    index: int
-    instruction: str
-    score: float | None
-    raw_text: str
-    in_vocabulary: bool
-    snap: str  # none | exact | parsed | embedding
-    similarity: float | None
-    decoding: str  # scored | greedy | remote-constrained | remote-free
-    upstream_ms: float | None = None
+from phoenix.mllm.motion import MotionResult, mpm_question, predict_motion
 
 
 @dataclass(frozen=True)
@@ -104,25 +91,9 @@ class LocalBackend:
         self.predict(image, "warm up", "greedy")
 
     def predict(self, image: np.ndarray, task: str, decoding: str | None = None) -> MotionResult:
-        from phoenix.mllm.decoding import generate, score_candidates
-
-        decoding = decoding or self.default_decoding
-        turn = mpm_human_turn(task)
         with self._lock:
-            if decoding == "scored":
-                scores = score_candidates(self.mllm, image, turn, VOCABULARY)
-                best = scores.best
-                return MotionResult(best, VOCABULARY[best], scores.best_probability, VOCABULARY[best], True, "none", None, "scored")
-            out = generate(self.mllm, image, turn, max_new_tokens=self.max_new_tokens)
-        if not out.text:
-            # Nothing to snap (an undertrained model can stop at once): score the vocabulary
-            # instead; the response's `decoding` says so.
-            return self.predict(image, task, "scored")
-        snap = self.embedder.snap(out.text)
-        return MotionResult(
-            snap.index, snap.instruction, float(np.exp(out.logprob)), out.text, snap.in_vocabulary,
-            snap.method, snap.similarity if snap.method == "embedding" else None, "greedy",
-        )
+            return predict_motion(self.mllm, image, task, decoding or self.default_decoding, self.max_new_tokens,
+                                  snap=self.embedder.snap)
 
     def chat(self, image: np.ndarray, text: str, max_tokens: int, temperature: float, seed: int | None,
              choices: list[str] | None) -> ChatResult:

@@ -50,6 +50,11 @@ def fail(message: str) -> None:
     raise typer.Exit(2)
 
 
+def _require_dataset(data: Path) -> None:
+    if not (data / "dataset.json").is_file():
+        fail(f"{data}: no dataset.json; build the dataset with `phoenix data mpm`")
+
+
 def build_mpm_data(
     demos: list[Path] = typer.Option(..., "--demos", help="annotated robomimic HDF5 file; repeat the flag for more"),
     out: Path = typer.Option(..., help="output dataset directory"),
@@ -101,15 +106,23 @@ def train_mpm_command(
     threads: int = typer.Option(1, min=1, max=64, help="torch CPU threads (1 is fastest on 2 shared cores)"),
 ) -> None:
     """Train the motion prediction module."""
+    # Argument checks first: they need no torch, so a mistake is reported at once.
+    if resume and init_from is not None:
+        fail("--resume continues OUT's own checkpoints; it cannot be combined with --init-from")
+    if preset == Preset.paper and base is None and init_from is None and not resume:
+        fail("the paper preset fine-tunes a LLaVA-1.5 checkpoint: pass --base DIR (a local directory; nothing is downloaded)")
+    _require_dataset(data)
+    if out.is_dir() and any(out.iterdir()) and not (resume or overwrite):
+        fail(f"{out} is not empty; pass --resume to continue it or --overwrite to replace it")
+    for name, path in (("--base", base), ("--init-from", init_from)):
+        if path is not None and not path.is_dir():
+            fail(f"{name} {path}: no such checkpoint directory")
+
     from phoenix.mllm.checkpoint import CheckpointError
     from phoenix.mllm.training import TrainingError
     from phoenix.robomimic_io import DatasetError
     from services.mpm.training import train_mpm
 
-    if resume and init_from is not None:
-        fail("--resume continues OUT's own checkpoints; it cannot be combined with --init-from")
-    if preset == Preset.paper and base is None and init_from is None and not resume:
-        fail("the paper preset fine-tunes a LLaVA-1.5 checkpoint: pass --base DIR (a local directory; nothing is downloaded)")
     try:
         result = train_mpm(data, out, preset.value, base, init_from, resume, overwrite, epochs, max_steps, batch_size, lr,
                            seed, threads)
@@ -133,6 +146,9 @@ def eval_mpm_command(
     threads: int = typer.Option(1, min=1, max=64),
 ) -> None:
     """Held-out top-1, direction-part and gripper-part accuracy, and a confusion matrix."""
+    if not checkpoint.is_dir():
+        fail(f"{checkpoint}: no such checkpoint directory")
+    _require_dataset(data)
     from phoenix.mllm.checkpoint import CheckpointError
     from phoenix.robomimic_io import DatasetError
     from services.mpm.evaluation import evaluate_mpm
@@ -173,8 +189,12 @@ def serve_mpm(
     """The motion prediction module server."""
     if backend == Backend.local and checkpoint is None:
         fail("the local backend needs --checkpoint DIR (train one with `phoenix train mpm`)")
+    if backend == Backend.local and not checkpoint.is_dir():
+        fail(f"{checkpoint}: no such checkpoint directory")
     if backend == Backend.openai and (not base_url or not model):
         fail("the openai backend needs --base-url URL and --model NAME")
+    if backend == Backend.openai and not base_url.startswith(("http://", "https://")):
+        fail(f"--base-url must start with http:// or https://, got {base_url!r}")
     api_key = None
     if api_key_env:
         api_key = os.environ.get(api_key_env)

@@ -35,7 +35,7 @@ from phoenix.mllm.conversations import Conversation, write_conversations
 from phoenix.mllm.images import square_resize
 from phoenix.robomimic_io import DatasetError, demo_keys, open_data_group, read_vocabulary
 from phoenix.vocabulary import VOCABULARY, VOCABULARY_SIZE, vocabulary_hash
-from services.mpm.prompt import mpm_human_turn
+from phoenix.mllm.motion import mpm_human_turn
 
 DATASET_FILE = "dataset.json"
 SPLITS = ("train", "heldout")

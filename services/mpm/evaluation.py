@@ -160,11 +160,6 @@ def _defined(value: float) -> float | None:
 
 
 def _task_of(sample) -> str:
-    """The task text back out of the human turn (the question template is fixed)."""
-    from services.mpm.prompt import MPM_QUESTION
+    from phoenix.mllm.motion import task_from_question
 
-    question = sample.conversation.human.split("\n", 1)[-1]
-    head, tail = MPM_QUESTION.split("{task}")
-    if question.startswith(head) and question.endswith(tail):
-        return question[len(head) : len(question) - len(tail)]
-    raise ValueError(f"{sample.conversation.id}: the question is not the MPM question: {question!r}")
+    return task_from_question(sample.conversation.human)

@@ -17,7 +17,7 @@ RUN pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu 
 ENV PHOENIX_POLICY_CHECKPOINT=/checkpoint \
     PHOENIX_POLICY_MAX_SESSIONS=64 \
     PHOENIX_POLICY_IDLE_TIMEOUT_S=600 \
-    PHOENIX_POLICY_THREADS=2 \
+    PHOENIX_POLICY_THREADS=1 \
     HF_HUB_OFFLINE=1
 EXPOSE 8003
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s CMD curl -fsS http://127.0.0.1:8003/healthz || exit 1

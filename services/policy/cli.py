@@ -37,7 +37,7 @@ def train_policy(
     lr: Optional[float] = typer.Option(None, min=1e-7, max=1.0),
     seed: int = typer.Option(0, min=0, help="fixes initial weights, batch order and noise: same seed, same run"),
     checkpoint_every: Optional[int] = typer.Option(None, min=1),
-    threads: Optional[int] = typer.Option(None, min=1, max=256, help="torch threads (default 2)"),
+    threads: Optional[int] = typer.Option(None, min=1, max=256, help="torch threads (default: the cores the load average leaves free)"),
     max_demos: Optional[int] = typer.Option(None, min=1, help="use at most this many demos of each file"),
     condition: Optional[str] = typer.Option(None, help="'separate' (the paper's) or 'concat' (ablation: one global condition)"),
     history: Optional[int] = typer.Option(None, min=1, max=16, help="observation frames H (default: the preset's)"),
@@ -104,7 +104,7 @@ def serve_policy(
     port: int = typer.Option(8003),
     max_sessions: int = typer.Option(64, min=1, max=10_000),
     idle_timeout: float = typer.Option(600.0, min=1.0, help="seconds before an idle session's history is dropped"),
-    threads: int = typer.Option(2, min=1, max=256, help="torch threads"),
+    threads: int = typer.Option(1, min=1, max=256, help="torch threads (a chunk is ~150 tiny ops: 1 is usually fastest)"),
 ) -> None:
     """The policy server: POST /v1/act -> a chunk of actions."""
     import uvicorn
@@ -152,7 +152,7 @@ def eval_policy(
     steps: Optional[int] = typer.Option(None, min=1, max=1000, help="denoising steps (default: the checkpoint's)"),
     video: str = typer.Option("mp4", help="'mp4' or 'gif'"),
     max_steps: Optional[int] = typer.Option(None, min=1, help="cut episodes at this many steps (quick checks; default: the task's horizon)"),
-    threads: int = typer.Option(2, min=1, max=256),
+    threads: int = typer.Option(1, min=1, max=256, help="torch threads for the policy (the simulator renders meanwhile)"),
 ) -> None:
     """Roll the policy out with oracle instructions (the expert's own next motion, every tick)."""
     if video not in ("mp4", "gif"):
@@ -182,19 +182,22 @@ def eval_policy_following(
     checkpoint: Path = typer.Option(...),
     task: str = typer.Option("Lift"),
     seeds: int = typer.Option(3, min=1, max=100, help="fixed start states (reset seeds 200000 ...)"),
-    threads: int = typer.Option(2, min=1, max=256),
+    gripper: str = typer.Option("closed", help="gripper word of the commands: 'open' or 'closed'"),
+    threads: int = typer.Option(1, min=1, max=256),
 ) -> None:
     """Does each single-direction instruction move the hand that way? Mean displacement per command."""
+    if gripper not in ("open", "closed"):
+        fail(f"--gripper: must be 'open' or 'closed', got {gripper!r}")
     _check_task(task)
     runner = _load_runner(checkpoint, threads)
     from rich.table import Table
 
     from services.policy.evaluation import follows, instruction_following
 
-    moves = instruction_following(runner, task, list(range(200_000, 200_000 + seeds)))
+    moves = instruction_following(runner, task, list(range(200_000, 200_000 + seeds)), gripper=gripper, chunks=2)
     table = Table("instruction", "dx (mm)", "dy (mm)", "dz (mm)", "follows")
     for direction, d in moves.items():
-        table.add_row(f"move arm {direction}", *(f"{1000 * v:+.1f}" for v in d), "yes" if follows(direction, d) else "NO")
+        table.add_row(f"move arm {direction} with gripper {gripper}", *(f"{1000 * v:+.1f}" for v in d), "yes" if follows(direction, d) else "NO")
     console.print(table)
 
 

@@ -35,7 +35,7 @@ class PolicyServerConfig:
     checkpoint: Path
     max_sessions: int = 64
     idle_timeout_s: float = 600.0
-    threads: int = 2
+    threads: int = 1
 
     @classmethod
     def from_env(cls) -> "PolicyServerConfig":

@@ -25,7 +25,7 @@ from services.policy.checkpoint import (
     read_meta,
     save_checkpoint,
 )
-from services.policy.configuration import PolicyConfig, TrainConfig
+from services.policy.configuration import PolicyConfig, TrainConfig, auto_threads
 from services.policy.dataset import DemoData, load_demos
 from services.policy.policy import MotionDiffusionPolicy, Normalizer
 
@@ -109,9 +109,14 @@ class TrainingWorkspace:
         if resume:
             resumed = read_meta(self.out)
             policy_config = resumed.policy  # the architecture is the checkpoint's, not the CLI's
-            train_config = TrainConfig.from_dict({**resumed.train.to_dict(), "steps": train_config.steps})
+            # The run's semantics are the checkpoint's; steps (to extend it) and threads are this run's.
+            train_config = TrainConfig.from_dict(
+                {**resumed.train.to_dict(), "steps": train_config.steps, "threads": train_config.threads}
+            )
         self.cfg, self.tcfg = policy_config.validate(), train_config
-        torch.set_num_threads(max(1, self.tcfg.threads))
+        if self.tcfg.threads <= 0:
+            self.tcfg.threads = auto_threads()
+        torch.set_num_threads(self.tcfg.threads)
         self.demos: DemoData = load_demos(
             data, self.cfg.image_key, self.cfg.image_size, self.tcfg.max_demos_per_file
         )
