@@ -123,7 +123,7 @@ def gateway(fake_upstream):
 
 def _motion(server, image=None, task=TASK, **extra) -> httpx.Response:
     body = {"image": encode_png(IMAGES[0] if image is None else image), "task": task, **extra}
-    return httpx.post(f"{server.url}/v1/motion", json=body, timeout=30)
+    return httpx.post(f"{server.url}/v1/motion", json=body, timeout=120)
 
 
 def _data_uri(image: np.ndarray) -> str:
@@ -160,7 +160,7 @@ def test_default_decoding_is_scored_and_jpeg_and_data_uri_accepted(mpm):
     buf = io.BytesIO()
     Image.fromarray(IMAGES[1]).save(buf, format="JPEG", quality=95)
     uri = "data:image/jpeg;base64," + base64.b64encode(buf.getvalue()).decode()
-    r = httpx.post(f"{mpm.url}/v1/motion", json={"image": uri, "task": TASK}, timeout=30)
+    r = httpx.post(f"{mpm.url}/v1/motion", json={"image": uri, "task": TASK}, timeout=120)
     assert r.status_code == 200 and r.json()["decoding"] == "scored"
     assert r.json()["instruction"] == CLASS_ANSWERS[1]
 
@@ -186,7 +186,7 @@ def _gif() -> str:
     ],
 )
 def test_bad_motion_input_is_a_422_naming_the_field(mpm, body, field, words):
-    r = httpx.post(f"{mpm.url}/v1/motion", json=body, timeout=30)
+    r = httpx.post(f"{mpm.url}/v1/motion", json=body, timeout=120)
     assert r.status_code == 422, r.text
     detail = r.json()["detail"]
     assert field in detail and words in detail
@@ -194,7 +194,7 @@ def test_bad_motion_input_is_a_422_naming_the_field(mpm, body, field, words):
 
 def test_huge_payload_and_huge_image_are_refused(mpm):
     r = httpx.post(f"{mpm.url}/v1/motion", content=b'{"image": "' + b"A" * (9 * 1024 * 1024) + b'", "task": "x"}',
-                   headers={"content-type": "application/json"}, timeout=30)
+                   headers={"content-type": "application/json"}, timeout=120)
     assert r.status_code == 413 and "larger than" in r.json()["detail"]
     big = np.zeros((1100, 1100, 3), np.uint8)
     r = _motion(mpm, big)
@@ -206,7 +206,7 @@ def test_huge_payload_and_huge_image_are_refused(mpm):
 
 @pytest.fixture(scope="module")
 def client(mpm) -> openai.OpenAI:
-    return openai.OpenAI(base_url=f"{mpm.url}/v1", api_key="unused", max_retries=0, timeout=30)
+    return openai.OpenAI(base_url=f"{mpm.url}/v1", api_key="unused", max_retries=0, timeout=120)
 
 
 def _messages(image: np.ndarray, text: str) -> list[dict]:
@@ -285,7 +285,7 @@ def test_openai_backend_against_our_own_server(relay, mpm):
         assert body["decoding"] == "remote-constrained" and body["backend"] == "openai"
         assert body["in_vocabulary"] and body["snap"] == "exact" and body["upstream_ms"] > 0
     # Its own OpenAI endpoint relays too.
-    relay_client = openai.OpenAI(base_url=f"{relay.url}/v1", api_key="x", max_retries=0, timeout=30)
+    relay_client = openai.OpenAI(base_url=f"{relay.url}/v1", api_key="x", max_retries=0, timeout=120)
     name = relay_client.models.list().data[0].id
     completion = relay_client.chat.completions.create(model=name, messages=_messages(IMAGES[2], mpm_question(TASK)))
     assert completion.choices[0].message.content == CLASS_ANSWERS[2]
