@@ -130,14 +130,19 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_cli_builds_and_exits_2_with_a_message(demo_file, tmp_path):
-    ok = _cli("data", "mpm", "--demos", str(demo_file), "--demos", str(demo_file), "--out", str(tmp_path / "x"))
-    assert ok.returncode == 2 and "distinct names" in ok.stderr
     ok = _cli("data", "mpm", "--demos", str(demo_file), "--out", str(tmp_path / "ds"), "--image-size", "32")
     assert ok.returncode == 0, ok.stderr
     assert "held-out" in ok.stdout and (tmp_path / "ds" / "dataset.json").is_file()
-    missing = _cli("data", "mpm", "--demos", str(tmp_path / "nope.hdf5"), "--out", str(tmp_path / "y"))
-    assert missing.returncode == 2 and "no such file" in missing.stderr and "Traceback" not in missing.stderr
     not_hdf5 = tmp_path / "junk.hdf5"
     not_hdf5.write_text("not hdf5")
     junk = _cli("data", "mpm", "--demos", str(not_hdf5), "--out", str(tmp_path / "z"))
-    assert junk.returncode == 2 and "not a readable HDF5" in junk.stderr
+    assert junk.returncode == 2 and "not a readable HDF5" in junk.stderr and "Traceback" not in junk.stderr
+
+
+def test_missing_and_duplicate_files_are_refused(demo_file, tmp_path):
+    with pytest.raises(DatasetError, match="no such file"):
+        _build([tmp_path / "nope.hdf5"], tmp_path / "a")
+    with pytest.raises(DatasetError, match="distinct names"):
+        _build([demo_file, demo_file], tmp_path / "b")
+    with pytest.raises(DatasetError, match="no demonstration files"):
+        _build([], tmp_path / "c")

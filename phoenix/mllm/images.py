@@ -12,7 +12,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 from PIL import Image
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
@@ -39,8 +38,10 @@ class ImageTransform:
     def to_uint8(self, image: np.ndarray) -> np.ndarray:
         return square_resize(image, self.size)
 
-    def __call__(self, images: Sequence[np.ndarray]) -> torch.Tensor:
-        """uint8 (H, W, 3) images -> float (B, 3, size, size), normalised."""
+    def __call__(self, images: Sequence[np.ndarray]):
+        """uint8 (H, W, 3) images -> float torch tensor (B, 3, size, size), normalised."""
+        import torch  # here: the data builder uses this module without needing torch
+
         batch = np.stack([self.to_uint8(im) for im in images]).astype(np.float32) / 255.0
         batch = (batch - np.asarray(self.mean, np.float32)) / np.asarray(self.std, np.float32)
         return torch.from_numpy(batch).permute(0, 3, 1, 2).contiguous()
