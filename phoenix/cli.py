@@ -135,9 +135,19 @@ def demos_collect(
     variant: Optional[str] = typer.Option(None, help="task variant"),
     threshold: float = typer.Option(0.3, help="annotation threshold for motion_index"),
     overwrite: bool = typer.Option(False, help="replace OUT if it exists"),
+    noise: float = typer.Option(
+        0.0, min=0.0, max=1.0, help="std of Gaussian noise on the executed xyz action (recorded actions stay the expert's)"
+    ),
+    perturb: float = typer.Option(
+        0.0, min=0.0, max=1.0, help="chance per step of a short random push the expert must recover from"
+    ),
 ) -> None:
-    """Run the scripted expert and keep its successful episodes."""
-    from services.simulator.demos import CollectConfig, collect
+    """Run the scripted expert and keep its successful episodes.
+
+    --noise/--perturb record the expert recovering from states off its own path (DART-style),
+    which a policy trained on the demos will meet; the executed actions go to actions_executed.
+    """
+    from services.simulator.demos import CollectConfig, Perturbation, collect
     from services.simulator.tasks import UnknownTaskError, get_task
 
     try:
@@ -149,6 +159,7 @@ def demos_collect(
     config = CollectConfig(
         task=task, n=n, out=out, workers=workers, seed=seed, image_size=image_size,
         cameras=tuple(c for c in cameras.split(",") if c), variant=variant, threshold=threshold,
+        perturbation=Perturbation(noise=noise, burst_prob=perturb),
     )
     summary = collect(config)
     console.print(

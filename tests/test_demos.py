@@ -106,11 +106,11 @@ def test_an_interrupted_run_leaves_a_valid_file_with_the_finished_demos(tmp_path
     real = demos.run_episode
     calls = {"n": 0}
 
-    def interrupted(env, seed):
+    def interrupted(env, seed, *args):
         calls["n"] += 1
         if calls["n"] == 2:
             raise KeyboardInterrupt
-        return real(env, seed)
+        return real(env, seed, *args)
 
     monkeypatch.setattr(demos, "run_episode", interrupted)
     out = tmp_path / "cut.hdf5"
@@ -119,6 +119,41 @@ def test_an_interrupted_run_leaves_a_valid_file_with_the_finished_demos(tmp_path
     with h5py.File(out) as f:
         assert list(f["data"].keys()) == ["demo_0"]
         assert f["data"].attrs["total"] == f["data/demo_0/actions"].shape[0]
+
+
+def test_perturbed_demos_record_the_expert_action_and_replay_the_executed_one(tmp_path):
+    out = tmp_path / "noisy.hdf5"
+    perturbation = demos.Perturbation(noise=0.3, burst_prob=0.1)
+    summary = collect(CollectConfig(task="Lift", n=1, out=out, image_size=32, cameras=("agentview",), perturbation=perturbation))
+    assert summary.kept == 1
+    with h5py.File(out) as f:
+        meta = json.loads(f["data"].attrs["env_args"])["phoenix"]
+        assert meta["perturbation"]["noise"] == pytest.approx(0.3)
+        demo = f["data/demo_0"]
+        recorded, executed, states = demo["actions"][()], demo["actions_executed"][()], demo["states"][()]
+        seed = int(demo.attrs["seed"])
+        np.testing.assert_array_equal(demo["motion_index"][()], annotate_actions(recorded))
+    assert np.abs(recorded[:, :3] - executed[:, :3]).mean() > 0.05  # the pushes really happened
+    np.testing.assert_array_equal(recorded[:, 6], executed[:, 6])  # the gripper is never perturbed
+    # The recorded actions are what the clean expert says from each recorded state.
+    from services.simulator.experts import make_expert
+
+    env = TaskEnv("Lift", cameras=())
+    try:
+        env.reset(seed)
+        expert = make_expert("Lift")
+        for t in (0, len(states) // 2):
+            env.set_sim_state(states[t])
+            np.testing.assert_allclose(expert.act(env.privileged())[6], recorded[t, 6])
+        # ... and the executed ones replay the episode to its success.
+        env.reset(seed)
+        env.set_sim_state(states[0])
+        success = False
+        for action in executed:
+            *_, success = env.step(action)
+        assert success
+    finally:
+        env.close()
 
 
 def test_collect_cli_refuses_unknown_tasks_and_existing_files(tmp_path):

@@ -5,6 +5,13 @@ file's `total` and metadata updated, so an interrupted run leaves a valid file w
 finished so far. Parallel workers are subprocesses that write each successful episode to a
 small HDF5 file of their own and report it as a JSON line; the parent copies it into the output.
 Nothing crosses a process boundary by pickle.
+
+Perturbed demonstrations (DART-style): with `Perturbation` the *executed* action gets Gaussian
+noise and, now and then, a short burst of a random push, while the recorded `actions` stay the
+expert's own. The expert is reactive, so the episode then shows it recovering from states off
+its nominal path -- exactly the states a learned policy drifts into, and the corrective
+instructions (e.g. "backward and upward") that a clean expert never issues. The executed
+actions are kept in `actions_executed`, so `states` still replay exactly.
 """
 
 from __future__ import annotations
@@ -15,7 +22,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Iterator
 
@@ -31,6 +38,48 @@ OBS_KEYS = {"eef_pos": "robot0_eef_pos", "eef_quat": "robot0_eef_quat", "gripper
 
 
 @dataclass(frozen=True)
+class Perturbation:
+    """Noise on the executed translation (never on the gripper, so grasps are the expert's)."""
+
+    noise: float = 0.0  # std of the Gaussian added to the xyz action every step
+    burst_prob: float = 0.0  # chance per step of starting a random push
+    burst_steps: tuple[int, int] = (3, 7)  # a push lasts this many steps (low, high exclusive)
+    burst_scale: float = 0.5  # xyz action magnitude of a push
+
+    @property
+    def active(self) -> bool:
+        return self.noise > 0 or self.burst_prob > 0
+
+    def validate(self) -> "Perturbation":
+        if not 0 <= self.noise <= 1:
+            raise ValueError(f"noise: must be in [0, 1], got {self.noise}")
+        if not 0 <= self.burst_prob <= 1:
+            raise ValueError(f"burst_prob: must be in [0, 1], got {self.burst_prob}")
+        return self
+
+
+class _Perturber:
+    """Turns the expert's action into the executed one, reproducibly from the episode seed."""
+
+    def __init__(self, spec: Perturbation, seed: int) -> None:
+        self.spec, self.rng = spec, np.random.default_rng([seed, 0xDA27])
+        self.push, self.left = np.zeros(3), 0
+
+    def __call__(self, action: np.ndarray) -> np.ndarray:
+        out = np.array(action, dtype=np.float64)
+        if self.left == 0 and self.rng.random() < self.spec.burst_prob:
+            direction = self.rng.normal(size=3)
+            self.push = self.spec.burst_scale * direction / (np.linalg.norm(direction) + 1e-9)
+            self.left = int(self.rng.integers(*self.spec.burst_steps))
+        if self.left > 0:
+            out[:3] = self.push
+            self.left -= 1
+        if self.spec.noise > 0:
+            out[:3] += self.rng.normal(0.0, self.spec.noise, size=3)
+        return np.clip(out, -1.0, 1.0)
+
+
+@dataclass(frozen=True)
 class CollectConfig:
     task: str
     n: int
@@ -42,6 +91,7 @@ class CollectConfig:
     variant: str | None = None
     threshold: float = DEFAULT_THRESHOLD
     max_attempts: int | None = None  # default: 2 * n + 20
+    perturbation: Perturbation = Perturbation()
 
     @property
     def attempts(self) -> int:
@@ -58,6 +108,7 @@ class Episode:
     images: dict[str, np.ndarray]  # camera -> (T, H, W, 3)
     proprio: dict[str, np.ndarray]  # robomimic key -> (T, d)
     subgoals: list[str]
+    executed: np.ndarray | None = None  # the executed actions, when they differ (perturbed runs)
 
     @property
     def length(self) -> int:
@@ -73,13 +124,14 @@ class CollectSummary:
     failed_seeds: list[int] = field(default_factory=list)
 
 
-def run_episode(env: TaskEnv, seed: int) -> Episode:
+def run_episode(env: TaskEnv, seed: int, perturbation: Perturbation = Perturbation()) -> Episode:
     """One expert episode from reset(seed) until success or the horizon."""
     from services.simulator.experts import make_expert
 
     expert = make_expert(env.spec.name)
+    perturb = _Perturber(perturbation, seed) if perturbation.active else None
     obs = env.reset(seed)
-    states, actions, rewards, subgoals = [], [], [], []
+    states, actions, executed, rewards, subgoals = [], [], [], [], []
     images: dict[str, list] = {cam: [] for cam in env.cameras}
     proprio: dict[str, list] = {key: [] for key in OBS_KEYS.values()}
     success = False
@@ -92,8 +144,10 @@ def run_episode(env: TaskEnv, seed: int) -> Episode:
             images[cam].append(obs.images[cam])
         for attr, key in OBS_KEYS.items():
             proprio[key].append(getattr(obs, attr))
-        obs, reward, done, success = env.step(action)
+        run = perturb(action) if perturb else action
+        obs, reward, done, success = env.step(run)
         actions.append(action)
+        executed.append(run)
         rewards.append(reward)
         if done:
             break
@@ -106,6 +160,7 @@ def run_episode(env: TaskEnv, seed: int) -> Episode:
         images={cam: np.asarray(frames, dtype=np.uint8) for cam, frames in images.items()},
         proprio={key: np.asarray(values, dtype=np.float64) for key, values in proprio.items()},
         subgoals=subgoals,
+        executed=np.asarray(executed, dtype=np.float64) if perturb else None,
     )
 
 
@@ -118,6 +173,8 @@ def write_episode(group: h5py.Group, episode: Episode, threshold: float, model_x
     group.attrs["model_file"] = model_xml
     group.create_dataset("states", data=episode.states)
     group.create_dataset("actions", data=episode.actions)
+    if episode.executed is not None:
+        group.create_dataset("actions_executed", data=episode.executed)
     group.create_dataset("rewards", data=episode.rewards)
     group.create_dataset("dones", data=dones)
     obs = group.create_group("obs")
@@ -186,7 +243,7 @@ def _serial(config: CollectConfig, writer: DemoWriter, bar: tqdm, summary: Colle
         for seed in range(config.seed, config.seed + config.attempts):
             if summary.kept >= config.n:
                 break
-            episode = run_episode(env, seed)
+            episode = run_episode(env, seed, config.perturbation)
             summary.attempted += 1
             if episode.success:
                 writer.add(episode, config.threshold, xml)
@@ -205,6 +262,7 @@ def _worker_command(config: CollectConfig, index: int, tmpdir: Path) -> list[str
     spec = {
         "task": config.task, "variant": config.variant, "cameras": list(config.cameras),
         "image_size": config.image_size, "threshold": config.threshold, "seeds": seeds, "tmpdir": str(tmpdir),
+        "perturbation": asdict(config.perturbation),
     }
     return [sys.executable, "-m", "services.simulator.demos", json.dumps(spec)]
 
@@ -260,6 +318,8 @@ def _parallel(config: CollectConfig, writer: DemoWriter, bar: tqdm, summary: Col
 def collect(config: CollectConfig) -> CollectSummary:
     start = time.perf_counter()
     metadata = env_args(config.task, config.variant, config.cameras, config.image_size)
+    if config.perturbation.active:
+        metadata["phoenix"]["perturbation"] = asdict(config.perturbation.validate())
     writer = DemoWriter(config.out, metadata, config.threshold)
     summary = CollectSummary()
     try:
@@ -276,8 +336,10 @@ def _worker_main(spec: dict) -> None:
     """Subprocess worker: run the given seeds, one small HDF5 per success, a JSON line each."""
     env = TaskEnv(spec["task"], variant=spec["variant"], cameras=tuple(spec["cameras"]), image_size=spec["image_size"])
     xml = env.model_xml()
+    raw = spec.get("perturbation") or {}
+    perturbation = Perturbation(**{**raw, "burst_steps": tuple(raw.get("burst_steps", (3, 7)))})
     for seed in spec["seeds"]:
-        episode = run_episode(env, seed)
+        episode = run_episode(env, seed, perturbation)
         path = ""
         if episode.success:
             path = str(Path(spec["tmpdir"]) / f"seed_{seed}.hdf5")
