@@ -23,9 +23,10 @@ ROT_SCALE = 0.5  # radians per unit of rotation action
 OPEN, CLOSE = -1.0, 1.0
 
 GRIPPER_OPEN_WIDTH = 0.07  # finger separation (m) above which the gripper counts as open
-# Gripper yaws the Panda reaches comfortably: joint 7 sits at ~+0.8 rad when yaw is 0 and moves
-# opposite to yaw, so the wrist has more room on the positive side.
-YAW_MIN, YAW_MAX = -1.9, 2.6
+# Gripper yaws the Panda reaches comfortably. Roughly yaw = q1 - (q7 - 0.8) (q1: base joint,
+# q7: wrist, limits +-2.9), so the wrist has more room on the positive side; with q1 up to ~0.6
+# (objects to the left), yaws below ~-1.5 can put q7 on its limit.
+YAW_MIN, YAW_MAX = -1.5, 2.5
 
 _DOWN = np.diag([1.0, -1.0, -1.0])
 

@@ -76,10 +76,11 @@ def grasp_at(
 
     if xy_err > 0.03:  # far: travel to the hover point (opening on the way if need be)
         hover = grasp_pos + np.array([0.0, 0.0, HOVER])
-        return Phase("approach", subgoal), Command(via(state, hover, max(safe_z, hover[2])), target_yaw, OPEN)
+        waypoint = via(state, hover, max(safe_z, hover[2]))
+        return Phase("approach", subgoal), Command(waypoint, target_yaw, OPEN)
     # Funnel: the allowed height above the grasp point shrinks with the xy and yaw errors, so
     # the descent and the final alignment overlap without risking the fingertips.
-    height = min(HOVER, max(0.0, 6.0 * (xy_err - 0.004)) + 0.15 * yaw_err)
+    height = min(HOVER, max(0.0, 6.0 * (xy_err - 0.007)) + 0.15 * yaw_err)
     return Phase("descend", subgoal), Command(grasp_pos + np.array([0.0, 0.0, height]), target_yaw, OPEN)
 
 
@@ -105,4 +106,15 @@ def finished(state: PrivilegedState, up_to: float) -> Plan:
     return DONE, Command(target, gripper_yaw(state.eef_quat), OPEN, max_speed=0.3)
 
 
-__all__ = ["CLOSE", "DONE", "FINGERTIP_CLEARANCE", "HOVER", "OPEN", "finished", "grasp_at", "hold", "let_go", "via"]
+__all__ = [
+    "CLOSE",
+    "DONE",
+    "FINGERTIP_CLEARANCE",
+    "HOVER",
+    "OPEN",
+    "finished",
+    "grasp_at",
+    "hold",
+    "let_go",
+    "via",
+]

@@ -69,24 +69,39 @@ class NutAssemblyExpert(ScriptedExpert):
         low = nut[2] < state.table_height + LOW
         return bool(np.linalg.norm(nut[:2] - peg[:2]) < ON_PEG_XY and low)
 
-    def fit_yaw(self, state: PrivilegedState) -> float:
-        """The gripper yaw that lines the held nut's sides up with the peg's.
+    @staticmethod
+    def _best_fit(gripper: float, nut_yaw: float) -> tuple[float, float]:
+        """(gripper yaw, cost) lining the nut's sides up with the peg's, with the nut held so.
 
         Of the four ways (modulo 90 degrees), prefer little turning, but not the handle pointing
         away from the robot (+x): the hand would then have to reach past the peg, beyond the
         arm's reach.
         """
-        current = gripper_yaw(state.eef_quat)
-        relative = wrap(self.nut_yaw(state) - current)  # the nut's yaw in the hand
-        base = choose_yaw(PEG_YAW - relative, math.pi / 2, current)
+        relative = wrap(nut_yaw - gripper)  # the nut's yaw in the hand
+        base = choose_yaw(PEG_YAW - relative, math.pi / 2, gripper)
         candidates = [base + k * math.pi / 2 for k in (-2, -1, 0, 1, 2)]
         inside = [c for c in candidates if YAW_MIN <= c <= YAW_MAX] or [base]
 
-        def cost(gripper: float) -> float:
-            handle = gripper + relative
-            return abs(gripper - current) + HANDLE_AWAY_COST * max(0.0, math.cos(handle))
+        def cost(yaw: float) -> float:
+            return abs(yaw - gripper) + HANDLE_AWAY_COST * max(0.0, math.cos(yaw + relative))
 
-        return min(inside, key=cost)
+        best = min(inside, key=cost)
+        return best, cost(best)
+
+    def fit_yaw(self, state: PrivilegedState) -> float:
+        """The gripper yaw that lines the held nut's sides up with the peg's."""
+        return self._best_fit(gripper_yaw(state.eef_quat), self.nut_yaw(state))[0]
+
+    def grasp_yaw(self, state: PrivilegedState) -> float:
+        """The gripper yaw for grasping the handle: the nut's yaw, modulo 180 degrees.
+
+        Of the two ways, take the one whose turn now plus the turn needed later to square the
+        nut to the peg is smallest: long turns of a loaded wrist end on its joint limits.
+        """
+        current, nut = gripper_yaw(state.eef_quat), self.nut_yaw(state)
+        base = choose_yaw(nut, math.pi, current)
+        candidates = [c for c in (base - math.pi, base, base + math.pi) if YAW_MIN <= c <= YAW_MAX]
+        return min(candidates or [base], key=lambda g: abs(g - current) + self._best_fit(g, nut)[1])
 
     def _plan(self, state: PrivilegedState) -> Plan:
         nut = state.objects["nut"]
@@ -103,10 +118,10 @@ class NutAssemblyExpert(ScriptedExpert):
     def _grasp(self, state: PrivilegedState) -> Plan:
         nut = state.objects["nut"].pos
         yaw = self.nut_yaw(state)
-        point = np.array([nut[0] + HANDLE_GRIP * math.cos(yaw), nut[1] + HANDLE_GRIP * math.sin(yaw), nut[2]])
+        point = nut + HANDLE_GRIP * np.array([math.cos(yaw), math.sin(yaw), 0.0])
         # Fingers across the handle: the gripper's local y (its closing axis) along the nut's
         # local y, i.e. the gripper yaw equals the nut yaw, modulo 180 degrees.
-        target_yaw = choose_yaw(yaw, math.pi, gripper_yaw(state.eef_quat))
+        target_yaw = self.grasp_yaw(state)
         safe_z = max(state.table_height + 0.08, nut[2] + 0.05)
         return grasp_at(state, point, target_yaw, HANDLE_WIDTH, TEXTS["grasp"], safe_z)
 

@@ -30,7 +30,17 @@ from services.simulator.experts.base import (
     quat_to_mat,
     rot_z,
 )
-from services.simulator.experts.motions import CLOSE, DONE, HOVER, OPEN, finished, grasp_at, hold, let_go, via
+from services.simulator.experts.motions import (
+    CLOSE,
+    DONE,
+    HOVER,
+    OPEN,
+    finished,
+    grasp_at,
+    hold,
+    let_go,
+    via,
+)
 
 TRAVEL_MARGIN = 0.035  # clearance kept under a carried object while it travels
 RELEASE_DZ = 0.006  # release once the carried object is this close to its resting height
@@ -96,7 +106,8 @@ def grasp_yaw(
         return choose_yaw(math.atan2(axis[1], axis[0]), math.pi, current)
 
     base = choose_yaw(box_yaw(pose.quat), math.pi / 2, current)
-    candidates = [c for c in (base + k * math.pi / 2 for k in range(-3, 4)) if YAW_MIN <= c <= YAW_MAX] or [base]
+    candidates = [base + k * math.pi / 2 for k in range(-3, 4)]
+    candidates = [c for c in candidates if YAW_MIN <= c <= YAW_MAX] or [base]
     lean, tangent = 0.0, np.zeros(2)
     if robot_base is not None:
         radial = pose.pos[:2] - np.asarray(robot_base)
@@ -202,7 +213,9 @@ class _StackingExpert(ScriptedExpert):
     def _others(self, item: Item) -> tuple[Item, ...]:
         return tuple(c for c in self.CUBES if c is not item)
 
-    def _put(self, state: PrivilegedState, item: Item, place: np.ndarray, placed: bool, verbs: tuple[str, str]) -> Plan:
+    def _put(
+        self, state: PrivilegedState, item: Item, place: np.ndarray, placed: bool, verbs: tuple[str, str]
+    ) -> Plan:
         """One stage: grasp `item`, carry it so its centre rests at `place`, let go, rise.
 
         `placed`: whether it already rests where it should; `verbs`: the carry and place texts.
@@ -212,7 +225,8 @@ class _StackingExpert(ScriptedExpert):
         tops = [o.pose(state).pos[2] + o.half for o in others]
         clear_z = max(tops + [state.table_height]) + TRAVEL_MARGIN  # highest obstacle, plus margin
         if placed and not pose.grasped:
-            return let_go(state, pose.pos[2] + HOVER, f"release {item.label}", f"move away from {item.label}")
+            texts = (f"release {item.label}", f"move away from {item.label}")
+            return let_go(state, pose.pos[2] + HOVER, *texts)
         if not pose.grasped:
             return grasp(state, item, clear_z + 0.03, others, self.robot_base)
         travel_z = max(clear_z, place[2] - item.half + TRAVEL_MARGIN) + item.half
@@ -297,8 +311,13 @@ class PickPlaceCanExpert(ScriptedExpert):
             return let_go(state, wall_top + 0.08, "release the can", "move away from the can")
         if not can.grasped:
             return grasp(state, CAN, wall_top + 0.03)
+        if self.in_bin(state) and can.pos[2] < wall_top - 0.02:
+            # Low inside the quadrant: let it drop the last centimetres (a lying can may be held
+            # too long to reach the floor between the dividers).
+            return Phase("release", "release the can"), hold(state, OPEN)
         floor = target[2] + self.FLOOR
-        place = np.array([target[0] + self.AIM[0], target[1] + self.AIM[1], floor + CAN.rest_half_height(can) + self.DROP])
+        place_z = floor + CAN.rest_half_height(can) + self.DROP
+        place = np.array([target[0] + self.AIM[0], target[1] + self.AIM[1], place_z])
         travel_z = wall_top + TRAVEL_MARGIN + CAN.half + 0.01  # a held can may hang tilted
         texts = ("lift the can", "move the can to its bin", "place the can in the bin", "release the can")
         return carry(state, CAN, place, travel_z, texts)
