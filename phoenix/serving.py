@@ -7,6 +7,8 @@ be huge, or NaN, which JSON cannot carry.
 
 from __future__ import annotations
 
+from typing import Callable
+
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -73,3 +75,24 @@ def install_common(app: FastAPI, max_body_bytes: int = DEFAULT_MAX_BODY_BYTES) -
         return JSONResponse(status_code=422, content={"detail": detail, "errors": errors})
 
     app.add_middleware(BodySizeLimit, max_bytes=max_body_bytes)
+
+
+def install_health_and_info(app: FastAPI, service: str, details: Callable[[], dict]) -> None:
+    """`GET /healthz` and `GET /v1/info` (service, version, vocabulary hash, `details()`)."""
+    from phoenix import __version__
+    from phoenix.schemas.common import Health, ServiceInfo
+    from phoenix.vocabulary import VOCABULARY_SIZE, vocabulary_hash
+
+    @app.get("/healthz", response_model=Health)
+    def healthz() -> Health:
+        return Health()
+
+    @app.get("/v1/info", response_model=ServiceInfo)
+    def info() -> ServiceInfo:
+        return ServiceInfo(
+            service=service,
+            version=__version__,
+            vocabulary_hash=vocabulary_hash(),
+            vocabulary_size=VOCABULARY_SIZE,
+            details=details(),
+        )

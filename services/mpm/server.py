@@ -22,7 +22,7 @@ from fastapi.responses import JSONResponse
 from phoenix import __version__
 from phoenix.imaging import ImageDecodeError, decode_image
 from phoenix.mllm.openai_client import UpstreamError
-from phoenix.schemas.common import ErrorResponse, Health, ServiceInfo
+from phoenix.schemas.common import ErrorResponse
 from phoenix.schemas.mpm import MotionRequest, MotionResponse
 from phoenix.schemas.openai_chat import (
     AssistantMessage,
@@ -36,8 +36,7 @@ from phoenix.schemas.openai_chat import (
     TextPart,
     Usage,
 )
-from phoenix.serving import install_common
-from phoenix.vocabulary import VOCABULARY_SIZE, vocabulary_hash
+from phoenix.serving import install_common, install_health_and_info
 
 MAX_BODY_BYTES = 8 * 1024 * 1024
 DEFAULT_CHAT_TOKENS = 48
@@ -141,19 +140,7 @@ def create_app(config: MPMServerConfig, backend=None) -> FastAPI:
             content["error"] = {"message": exc.message, "type": "upstream_error", "param": None, "code": None}
         return JSONResponse(status_code=exc.status, content=content)
 
-    @app.get("/healthz", response_model=Health)
-    def healthz() -> Health:
-        return Health()
-
-    @app.get("/v1/info", response_model=ServiceInfo)
-    def info() -> ServiceInfo:
-        return ServiceInfo(
-            service="mpm",
-            version=__version__,
-            vocabulary_hash=vocabulary_hash(),
-            vocabulary_size=VOCABULARY_SIZE,
-            details={**backend.info(), "served_model_name": served_name},
-        )
+    install_health_and_info(app, "mpm", lambda: {**backend.info(), "served_model_name": served_name})
 
     @app.post("/v1/motion", response_model=MotionResponse, responses=_ERRORS)
     def motion(req: MotionRequest) -> MotionResponse:

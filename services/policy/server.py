@@ -20,10 +20,10 @@ from PIL import Image
 from phoenix import __version__
 from phoenix.imaging import ImageDecodeError, decode_image
 from phoenix.instruction_snap import snap_instruction
-from phoenix.schemas.common import ErrorResponse, Health, ServiceInfo
+from phoenix.schemas.common import ErrorResponse
 from phoenix.schemas.policy import ActRequest, ActResponse, PolicyObservation, PolicySession
-from phoenix.serving import install_common
-from phoenix.vocabulary import VOCABULARY, VOCABULARY_SIZE, vocabulary_hash
+from phoenix.serving import install_common, install_health_and_info
+from phoenix.vocabulary import VOCABULARY
 from services.policy.inference import History, PolicyRunner
 
 MAX_BODY_BYTES = 8 * 1024 * 1024  # 16 frames of 84x84 PNG are ~0.5 MB; this leaves room for bigger cameras
@@ -133,34 +133,26 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
     async def input_error(_: Request, exc: InputError) -> JSONResponse:
         return JSONResponse(status_code=exc.status, content={"detail": str(exc)})
 
-    @app.get("/healthz", response_model=Health)
-    def healthz() -> Health:
-        return Health()
-
-    @app.get("/v1/info", response_model=ServiceInfo)
-    def info() -> ServiceInfo:
-        return ServiceInfo(
-            service="policy",
-            version=__version__,
-            vocabulary_hash=vocabulary_hash(),
-            vocabulary_size=VOCABULARY_SIZE,
-            details={
-                "preset": cfg.preset,
-                "history": cfg.history,
-                "chunk": cfg.chunk,
-                "action_dim": cfg.action_dim,
-                "image_size": cfg.image_size,
-                "camera": cfg.image_key.removesuffix("_image"),
-                "condition_mode": cfg.condition_mode,
-                "sampler": cfg.sampler,
-                "inference_steps": cfg.inference_steps,
-                "checkpoint_id": meta.checkpoint_id,
-                "train_step": meta.step,
-                "tasks": meta.tasks,
-                "sessions": len(sessions),
-                "max_sessions": config.max_sessions,
-            },
-        )
+    install_health_and_info(
+        app,
+        "policy",
+        lambda: {
+            "preset": cfg.preset,
+            "history": cfg.history,
+            "chunk": cfg.chunk,
+            "action_dim": cfg.action_dim,
+            "image_size": cfg.image_size,
+            "camera": cfg.image_key.removesuffix("_image"),
+            "condition_mode": cfg.condition_mode,
+            "sampler": cfg.sampler,
+            "inference_steps": cfg.inference_steps,
+            "checkpoint_id": meta.checkpoint_id,
+            "train_step": meta.step,
+            "tasks": meta.tasks,
+            "sessions": len(sessions),
+            "max_sessions": config.max_sessions,
+        },
+    )
 
     @app.post("/v1/sessions", response_model=PolicySession, responses=_ERRORS)
     def create_session() -> PolicySession:
