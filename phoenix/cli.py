@@ -123,6 +123,30 @@ def tasks_list() -> None:
     console.print(table)
 
 
+@tasks_app.command("render")
+def tasks_render(
+    out: Path = typer.Option(Path("docs/tasks.png"), help="PNG file to write"),
+    tasks: str = typer.Option("all", help="'all' or a comma list of task names"),
+    size: int = typer.Option(128, help="frame size (px)"),
+    seed: int = typer.Option(0, help="episode seed"),
+) -> None:
+    """One PNG mosaic: every task's initial agentview and a mid-episode frame of its expert."""
+    from services.simulator.experts import EXPERT_TASKS
+
+    names = list(EXPERT_TASKS) if tasks == "all" else [t.strip() for t in tasks.split(",") if t.strip()]
+    unknown = [t for t in names if t not in EXPERT_TASKS]
+    if unknown:
+        fail(f"--tasks: unknown task(s) {unknown}; known: {', '.join(EXPERT_TASKS)}")
+    if not 16 <= size <= 512:
+        fail(f"--size must be in 16..512, got {size}")
+    from services.simulator.render import render_tasks
+
+    frames = render_tasks(out, names, size=size, seed=seed)
+    for f in frames:
+        console.print(f"{f.task}: expert {'succeeded' if f.success else 'failed'} in {f.steps} steps")
+    console.print(f"mosaic -> {out}")
+
+
 @demos_app.command("collect")
 def demos_collect(
     task: str = typer.Option(..., help="task name (phoenix tasks list)"),

@@ -43,7 +43,13 @@ def test_actions_are_bounded_and_deterministic_and_phases_name_subgoals():
         env.close()
 
 
-@pytest.mark.parametrize("task, seed", [("Lift", 0), ("Stack_D0", 1)])
+FROM_RESET = [
+    ("Lift", 0), ("Stack_D0", 1), ("Coffee_D0", 0), ("Coffee_D1", 3),
+    ("Threading_D0", 1), ("ThreePieceAssembly_D0", 1), ("ThreePieceAssembly_D1", 2),
+]
+
+
+@pytest.mark.parametrize("task, seed", FROM_RESET)
 def test_expert_succeeds_from_reset(task, seed):
     env = TaskEnv(task, cameras=())
     try:
@@ -67,5 +73,25 @@ def test_expert_recovers_after_someone_else_drops_the_cube():
             env.step(np.array([0.0, 0.6, 0.3, 0, 0, 0, -1.0]))
         assert not env.privileged().objects["cubeA"].grasped
         assert run(env, expert)
+    finally:
+        env.close()
+
+
+def test_coffee_expert_names_its_subgoals_in_order():
+    env = TaskEnv("Coffee_D0", cameras=())
+    expert = make_expert("Coffee_D0")
+    try:
+        env.reset(seed=4)
+        seen = []
+        for _ in range(env.horizon):
+            phase = expert.phase(env.privileged())
+            if not seen or seen[-1] != phase.name:
+                seen.append(phase.name)
+            _, _, done, success = env.step(expert.act(env.privileged()))
+            if done:
+                break
+        assert success
+        order = [seen.index(p) for p in ("approach", "grasp", "carry", "place", "release", "approach_lid", "close_lid")]
+        assert order == sorted(order)
     finally:
         env.close()

@@ -11,11 +11,15 @@ from services.simulator.tasks import TASKS, UnknownTaskError, get_task
 OPEN = np.array([0, 0, 0, 0, 0, 0, -1.0])
 
 
+LONG_TASKS = ("StackThree", "NutAssemblySquare", "ThreePieceAssembly")
+
+
 def test_registry_names_horizons_and_descriptions():
-    assert list(TASKS) == ["Lift", "Stack_D0", "Stack_D1", "StackThree_D0", "StackThree_D1", "PickPlaceCan", "NutAssemblySquare"]
+    first = ["Lift", "Stack_D0", "Stack_D1", "StackThree_D0", "StackThree_D1", "PickPlaceCan", "NutAssemblySquare"]
+    assert list(TASKS)[: len(first)] == first
+    assert {"Coffee_D0", "Coffee_D1"} <= set(TASKS)
     for spec in TASKS.values():
-        long = spec.name.startswith("StackThree") or spec.name == "NutAssemblySquare"
-        assert spec.horizon == (500 if long else 400)
+        assert spec.horizon == (500 if spec.name.startswith(LONG_TASKS) else 400)
         assert spec.description and spec.description == spec.description.strip()
     with pytest.raises(UnknownTaskError, match="unknown task 'Foo'"):
         get_task("Foo")
@@ -103,5 +107,137 @@ def test_stack_three_success_needs_both_cubes_stacked_and_released():
         for _ in range(5):
             _, _, done, success = env.step(OPEN)
         assert success and done
+    finally:
+        env.close()
+
+
+# -- Coffee ---------------------------------------------------------------------------------------
+def _coffee_state(env: TaskEnv, pod_offset, lid_angle: float) -> bool:
+    """Put the pod at `pod_offset` from the holder floor, the lid at `lid_angle`; settle; success?"""
+    from services.simulator.envs.coffee import POD_HALF
+
+    inner = env.env
+    floor = inner.task_targets()["holder"]
+    pos = floor + np.array([0.0, 0.0, POD_HALF]) + np.asarray(pod_offset, dtype=float)
+    inner.sim.data.set_joint_qpos(inner.pod.joints[0], np.concatenate([pos, [1, 0, 0, 0]]))
+    inner.sim.data.set_joint_qpos(inner.hinge_joint, lid_angle)
+    inner.sim.forward()
+    for _ in range(3):
+        _, _, _, success = env.step(OPEN)
+    return success
+
+
+def test_coffee_success_needs_the_pod_seated_and_the_lid_closed():
+    env = TaskEnv("Coffee_D0", cameras=())
+    try:
+        env.reset(seed=0)
+        assert not env.success()  # lid open, pod on the table
+        assert _coffee_state(env, [0, 0, 0], 0.0)
+        assert not _coffee_state(env, [0, 0, 0], 0.6)  # lid still open (34 degrees)
+        assert not _coffee_state(env, [0.15, 0.0, -0.011], 0.0)  # pod on the table in front
+        state = env.privileged()
+        assert set(state.objects) == {"pod", "machine"} and {"holder", "hinge", "lid_angle"} <= set(state.targets)
+    finally:
+        env.close()
+
+
+def _machine_xy(task: str, seeds, variant=None) -> np.ndarray:
+    env = TaskEnv(task, variant=variant, cameras=())
+    xy = []
+    for seed in seeds:
+        env.reset(seed)
+        xy.append(env.privileged().objects["machine"].pos[:2])
+    env.close()
+    return np.array(xy)
+
+
+def test_coffee_machine_is_fixed_in_d0_and_moves_in_d1():
+    d0, d1 = _machine_xy("Coffee_D0", range(4)), _machine_xy("Coffee_D1", range(4))
+    assert np.ptp(d0, axis=0).max() < 1e-6
+    assert np.ptp(d1, axis=0).min() > 0.01
+
+
+def test_coffee_machine_placement_lives_in_the_simulator_state():
+    """The machine slides into place on joints, so a recorded state restores it (robomimic)."""
+    env = TaskEnv("Coffee_D1", cameras=())
+    try:
+        env.reset(seed=1)
+        state, where = env.sim_state(), env.privileged().objects["machine"].pos
+        env.reset(seed=2)
+        assert not np.allclose(env.privileged().objects["machine"].pos, where)
+        env.set_sim_state(state)
+        np.testing.assert_allclose(env.privileged().objects["machine"].pos, where, atol=1e-9)
+    finally:
+        env.close()
+
+
+# -- ThreePieceAssembly and Threading --------------------------------------------------------------
+def _set_free(env: TaskEnv, obj, pos, yaw: float = 0.0) -> None:
+    quat = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+    env.env.sim.data.set_joint_qpos(obj.joints[0], np.concatenate([pos, quat]))
+
+
+def _settle(env: TaskEnv, steps: int = 5) -> bool:
+    env.env.sim.forward()
+    for _ in range(steps):
+        _, _, _, success = env.step(OPEN)
+    return success
+
+
+def test_three_piece_success_needs_both_pieces_seated_in_order():
+    from services.simulator.envs.three_piece import P1_FLOOR, P1_HALF_Z, P2_HALF_Z
+
+    env = TaskEnv("ThreePieceAssembly_D0", cameras=())
+    try:
+        env.reset(seed=0)
+        inner = env.env
+        floor = inner.task_targets()["base_socket"]
+        _set_free(env, inner.piece1, floor + [0, 0, P1_HALF_Z + 0.001])
+        assert not _settle(env)  # piece 2 still on the table
+        p1_floor = inner.body_pos(inner.piece1) + [0, 0, P1_FLOOR]
+        _set_free(env, inner.piece2, p1_floor + [0, 0, P2_HALF_Z + 0.001])
+        assert _settle(env)
+        _set_free(env, inner.piece1, np.array([-0.1, 0.15, 0.8 + P1_HALF_Z + 0.001]))  # piece 1 out again
+        assert not _settle(env, 10)
+        assert set(env.privileged().objects) == {"base", "piece1", "piece2"}
+    finally:
+        env.close()
+
+
+def test_three_piece_d1_moves_and_turns_the_base():
+    from services.simulator.experts.base import box_yaw
+
+    env = TaskEnv("ThreePieceAssembly_D1", cameras=())
+    try:
+        poses = []
+        for seed in range(3):
+            env.reset(seed)
+            base = env.privileged().objects["base"]
+            poses.append((*base.pos[:2], box_yaw(base.quat)))
+        assert np.ptp(np.array(poses), axis=0).min() > 0.01
+    finally:
+        env.close()
+
+
+def test_threading_success_needs_the_needle_through_the_ring():
+    from services.simulator.envs.needle_threading import TIP
+
+    env = TaskEnv("Threading_D0", cameras=())
+    try:
+        env.reset(seed=0)
+        inner = env.env
+        targets = inner.task_targets()
+        ring, axis = targets["ring"], targets["ring_axis"]
+        through = ring + 0.02 * axis - TIP * axis  # needle origin with its tip 2 cm past the ring
+        _set_free(env, inner.needle, through)
+        inner.sim.forward()
+        assert inner.threaded()
+        _set_free(env, inner.needle, through + [0.0, 0.05, 0.0])  # beside the ring
+        inner.sim.forward()
+        assert not inner.threaded()
+        _set_free(env, inner.needle, through - 0.04 * axis)  # tip short of the ring
+        inner.sim.forward()
+        assert not inner.threaded()
+        assert {"ring", "ring_axis", "tip", "handle"} <= set(env.privileged().targets)
     finally:
         env.close()

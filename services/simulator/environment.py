@@ -55,6 +55,7 @@ class PrivilegedState:
     table_height: float
     targets: dict[str, np.ndarray] = field(default_factory=dict)  # e.g. the can's bin, the peg
     success: bool = False
+    variant: str | None = None  # the task's disruption (experts word their subgoals by it)
 
 
 def _quat_wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
@@ -62,7 +63,10 @@ def _quat_wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
 
 
 def _seed_samplers(sampler, rng: np.random.Generator) -> None:
-    """Point a (possibly composite) placement sampler at one generator."""
+    """Point a (possibly composite) placement sampler at one generator (None: the env places
+    its objects itself from `env.rng`)."""
+    if sampler is None:
+        return
     sampler.rng = rng
     for child in getattr(sampler, "samplers", {}).values():
         _seed_samplers(child, rng)
@@ -107,12 +111,12 @@ class TaskEnv:
         from services.simulator.envs import register_all
 
         register_all()
-        kwargs = dict(self.spec.variants[self.variant].env_kwargs) if self.variant else {}
+        env_name, kwargs = self.spec.environment(self.variant)
         if self.spec.placement is not None:
             kwargs["placement_initializer"] = self.spec.placement()
         render = bool(self.cameras)
         env = robosuite.make(
-            self.spec.env_name,
+            env_name,
             robots="Panda",
             controller_configs=load_composite_controller_config(controller="BASIC", robot="Panda"),
             has_renderer=False,
@@ -220,10 +224,13 @@ class TaskEnv:
             table_height=float(env.table_offset[2]) if hasattr(env, "table_offset") else 0.8,
             targets=self._targets(),
             success=self.success(),
+            variant=self.variant,
         )
 
     def _targets(self) -> dict[str, np.ndarray]:
         env = self.env
+        if hasattr(env, "task_targets"):  # our own envs say what their experts need
+            return env.task_targets()
         if self.spec.env_name == "PickPlaceCan":
             return {"bin": np.array(env.target_bin_placements[env.object_to_id["can"]])}
         if self.spec.env_name == "NutAssemblySquare":
@@ -259,7 +266,7 @@ def env_args(task: str, variant: str | None, cameras: tuple[str, ...], image_siz
     """robomimic-style environment metadata (JSON-serialisable) for a dataset's `env_args`."""
     spec = get_task(task, variant)
     return {
-        "env_name": spec.env_name,
+        "env_name": spec.environment(variant)[0],
         "type": 1,  # robomimic's EnvType.ROBOSUITE_TYPE
         "env_kwargs": {
             "robots": ["Panda"],

@@ -6,6 +6,7 @@ Every task uses the Panda with the OSC_POSE composite controller at 20 Hz.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -20,7 +21,8 @@ class Variant:
 
     name: str
     description: str  # the task text under this variant
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    env_kwargs: dict[str, Any] = field(default_factory=dict)  # on top of the task's own
+    env_name: str | None = None  # a different environment class (None: the task's)
 
 
 @dataclass(frozen=True)
@@ -32,9 +34,19 @@ class TaskSpec:
     objects: dict[str, str]  # short name -> MuJoCo object name, for privileged state
     placement: Callable[[], Any] | None = None  # builds the placement sampler (None: env default)
     variants: dict[str, Variant] = field(default_factory=dict)
+    env_kwargs: dict[str, Any] = field(default_factory=dict)  # extra robosuite.make arguments
 
     def text(self, variant: str | None = None) -> str:
         return self.variants[variant].description if variant else self.description
+
+    def environment(self, variant: str | None = None) -> tuple[str, dict[str, Any]]:
+        """(environment name, its extra arguments) under `variant`."""
+        kwargs = dict(self.env_kwargs)
+        if not variant:
+            return self.env_name, kwargs
+        chosen = self.variants[variant]
+        kwargs.update(chosen.env_kwargs)
+        return chosen.env_name or self.env_name, kwargs
 
 
 def _uniform(half_range: float, z_offset: float = 0.01) -> Callable[[], Any]:
@@ -60,18 +72,50 @@ def _uniform(half_range: float, z_offset: float = 0.01) -> Callable[[], Any]:
 _TWO = {"cubeA": "cubeA", "cubeB": "cubeB"}
 _THREE = {**_TWO, "cubeC": "cubeC"}
 _STACK = "stack the red cube on the green cube"
+_STACK_BLUE = "stack the blue cube on the green cube"  # the colour disruption of Stack_D0
 _STACK_THREE = "stack the red cube on the green cube, then the blue cube on the red cube"
+_COFFEE = "put the coffee pod into the coffee machine and close the lid"
+_COFFEE_OBJECTS = {"pod": "pod", "machine": "coffee_machine"}
+# Regions (x_min, x_max, y_min, y_max) on the table, metres from its centre; the robot is at -x.
+_MACHINE_FIXED = (-0.02, -0.02, 0.12, 0.12)
+_MACHINE_WIDE = (-0.10, 0.04, 0.06, 0.20)
+_COFFEE_D0 = {"machine_region": _MACHINE_FIXED, "pod_region": (-0.08, -0.02, -0.16, -0.10)}
+_THREADING = "pick up the needle and thread it through the ring of the tripod"
+_ASSEMBLY = "insert the red piece into the base, then the blue piece into the red piece"
+_ASSEMBLY_OBJECTS = {"base": "base", "piece1": "piece1", "piece2": "piece2"}
+_QUARTER = (-math.pi / 4, math.pi / 4)  # any yaw, for square parts
+_ASSEMBLY_D1 = {
+    "base_region": (-0.10, 0.06, -0.12, 0.12),
+    "base_yaw_range": _QUARTER,
+    "piece1_region": (-0.18, 0.10, -0.22, 0.22),
+    "piece2_region": (-0.18, 0.10, -0.22, 0.22),
+}
+# The pod stays >= 14 cm to the machine's right: the hand, ~20 cm wide along its fingers, then
+# never comes down on the open lid while grasping the pod.
+_COFFEE_D1 = {"machine_region": _MACHINE_WIDE, "pod_region": (-0.16, 0.06, -0.22, -0.08)}
 
 TASKS: dict[str, TaskSpec] = {
     spec.name: spec
     for spec in (
         TaskSpec("Lift", "lift the red cube", 400, "Lift", {"cube": "cube"}),
-        TaskSpec("Stack_D0", _STACK, 400, "Stack", _TWO, _uniform(0.08)),
+        TaskSpec(
+            "Stack_D0", _STACK, 400, "Stack", _TWO, _uniform(0.08),
+            variants={"color": Variant("color", _STACK_BLUE, {"cube_a_color": "blue"}, env_name="StackRecoloured")},
+        ),
         TaskSpec("Stack_D1", _STACK, 400, "Stack", _TWO, _uniform(0.20)),
         TaskSpec("StackThree_D0", _STACK_THREE, 500, "StackThree", _THREE, _uniform(0.10)),
         TaskSpec("StackThree_D1", _STACK_THREE, 500, "StackThree", _THREE, _uniform(0.20)),
         TaskSpec("PickPlaceCan", "pick up the can and place it in its bin", 400, "PickPlaceCan", {"can": "Can"}),
         TaskSpec("NutAssemblySquare", "fit the square nut onto the square peg", 500, "NutAssemblySquare", {"nut": "SquareNut"}),
+        TaskSpec(
+            "Coffee_D0", _COFFEE, 400, "Coffee", _COFFEE_OBJECTS, env_kwargs=_COFFEE_D0,
+            # The position disruption: the machine anywhere in a rectangle, not at its fixed spot.
+            variants={"position": Variant("position", _COFFEE, {"machine_region": _MACHINE_WIDE})},
+        ),
+        TaskSpec("Coffee_D1", _COFFEE, 400, "Coffee", _COFFEE_OBJECTS, env_kwargs=_COFFEE_D1),
+        TaskSpec("Threading_D0", _THREADING, 400, "Threading", {"needle": "needle", "tripod": "tripod"}),
+        TaskSpec("ThreePieceAssembly_D0", _ASSEMBLY, 500, "ThreePieceAssembly", _ASSEMBLY_OBJECTS),
+        TaskSpec("ThreePieceAssembly_D1", _ASSEMBLY, 500, "ThreePieceAssembly", _ASSEMBLY_OBJECTS, env_kwargs=_ASSEMBLY_D1),
     )
 }
 

@@ -6,4 +6,10 @@ is what makes `robosuite.make("StackThree", ...)` work.
 
 
 def register_all() -> None:
-    from services.simulator.envs import stack_three  # noqa: F401  (registration side effect)
+    from services.simulator.envs import (  # noqa: F401  (registration side effect)
+        coffee,
+        needle_threading,
+        stack_color,
+        stack_three,
+        three_piece,
+    )

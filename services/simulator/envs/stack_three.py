@@ -33,42 +33,47 @@ def make_cube(name: str, half: float, rgba: tuple, texture: str) -> BoxObject:
     return BoxObject(name=name, size_min=[half] * 3, size_max=[half] * 3, rgba=list(rgba), material=material)
 
 
+def load_cube_scene(env: Stack, specs) -> list[BoxObject]:
+    """Stack's table arena with the cubes of `specs` (name, half size, rgba, texture)."""
+    ManipulationEnv._load_model(env)
+    xpos = env.robots[0].robot_model.base_xpos_offset["table"](env.table_full_size[0])
+    env.robots[0].robot_model.set_base_xpos(xpos)
+    arena = TableArena(
+        table_full_size=env.table_full_size,
+        table_friction=env.table_friction,
+        table_offset=env.table_offset,
+    )
+    arena.set_origin([0, 0, 0])
+    cubes = [make_cube(*spec) for spec in specs]
+    if env.placement_initializer is not None:
+        env.placement_initializer.reset()
+        env.placement_initializer.add_objects(cubes)
+    else:
+        env.placement_initializer = UniformRandomSampler(
+            name="ObjectSampler",
+            mujoco_objects=cubes,
+            x_range=[-0.10, 0.10],
+            y_range=[-0.10, 0.10],
+            rotation=None,
+            ensure_object_boundary_in_range=False,
+            ensure_valid_placement=True,
+            reference_pos=env.table_offset,
+            z_offset=0.01,
+            rng=env.rng,
+        )
+    env.model = ManipulationTask(
+        mujoco_arena=arena,
+        mujoco_robots=[robot.robot_model for robot in env.robots],
+        mujoco_objects=cubes,
+    )
+    return cubes
+
+
 class StackThree(Stack):
     """Three-cube stacking on robosuite's table arena."""
 
     def _load_model(self) -> None:
-        ManipulationEnv._load_model(self)
-        xpos = self.robots[0].robot_model.base_xpos_offset["table"](self.table_full_size[0])
-        self.robots[0].robot_model.set_base_xpos(xpos)
-        arena = TableArena(
-            table_full_size=self.table_full_size,
-            table_friction=self.table_friction,
-            table_offset=self.table_offset,
-        )
-        arena.set_origin([0, 0, 0])
-        self.cubeA, self.cubeB, self.cubeC = (make_cube(*spec) for spec in _CUBES)
-        cubes = [self.cubeA, self.cubeB, self.cubeC]
-        if self.placement_initializer is not None:
-            self.placement_initializer.reset()
-            self.placement_initializer.add_objects(cubes)
-        else:
-            self.placement_initializer = UniformRandomSampler(
-                name="ObjectSampler",
-                mujoco_objects=cubes,
-                x_range=[-0.10, 0.10],
-                y_range=[-0.10, 0.10],
-                rotation=None,
-                ensure_object_boundary_in_range=False,
-                ensure_valid_placement=True,
-                reference_pos=self.table_offset,
-                z_offset=0.01,
-                rng=self.rng,
-            )
-        self.model = ManipulationTask(
-            mujoco_arena=arena,
-            mujoco_robots=[robot.robot_model for robot in self.robots],
-            mujoco_objects=cubes,
-        )
+        self.cubeA, self.cubeB, self.cubeC = load_cube_scene(self, _CUBES)
 
     def _setup_references(self) -> None:
         super()._setup_references()

@@ -12,8 +12,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from services.simulator.experts.assembly import ThreePieceAssemblyExpert
 from services.simulator.experts.base import Command, Expert, Phase, ScriptedExpert
+from services.simulator.experts.coffee import CoffeeExpert
 from services.simulator.experts.nut_assembly import NutAssemblyExpert
+from services.simulator.experts.threading import ThreadingExpert
 from services.simulator.experts.pick_place import (
     PICK_PLACE_EXPERTS,
     LiftExpert,
@@ -23,7 +26,15 @@ from services.simulator.experts.pick_place import (
 )
 from services.simulator.tasks import UnknownTaskError
 
-_FACTORIES = {**PICK_PLACE_EXPERTS, "NutAssemblySquare": NutAssemblyExpert}
+_FACTORIES = {
+    **PICK_PLACE_EXPERTS,
+    "NutAssemblySquare": NutAssemblyExpert,
+    "Coffee_D0": lambda **kw: CoffeeExpert("Coffee_D0", **kw),
+    "Coffee_D1": lambda **kw: CoffeeExpert("Coffee_D1", **kw),
+    "Threading_D0": ThreadingExpert,
+    "ThreePieceAssembly_D0": lambda **kw: ThreePieceAssemblyExpert("ThreePieceAssembly_D0", **kw),
+    "ThreePieceAssembly_D1": lambda **kw: ThreePieceAssemblyExpert("ThreePieceAssembly_D1", **kw),
+}
 EXPERT_TASKS: tuple[str, ...] = tuple(_FACTORIES)
 
 
@@ -36,6 +47,7 @@ def make_expert(task: str, *, noise: float = 0.0, rng: np.random.Generator | Non
 
 __all__ = [
     "EXPERT_TASKS",
+    "CoffeeExpert",
     "Command",
     "Expert",
     "LiftExpert",
@@ -45,5 +57,7 @@ __all__ = [
     "ScriptedExpert",
     "StackExpert",
     "StackThreeExpert",
+    "ThreadingExpert",
+    "ThreePieceAssemblyExpert",
     "make_expert",
 ]

@@ -182,6 +182,7 @@ def carry(
 RED = Item("cubeA", "the red cube", "box", 0.02)
 GREEN = Item("cubeB", "the green cube", "box", 0.025)
 BLUE = Item("cubeC", "the blue cube", "box", 0.02)
+BLUE_A = Item("cubeA", "the blue cube", "box", 0.02)  # cube A under Stack's colour variant
 CAN = Item("can", "the can", "cylinder", 0.04, radius=0.025)
 
 
@@ -211,7 +212,7 @@ class _StackingExpert(ScriptedExpert):
     CUBES: tuple[Item, ...] = ()
 
     def _others(self, item: Item) -> tuple[Item, ...]:
-        return tuple(c for c in self.CUBES if c is not item)
+        return tuple(c for c in self.CUBES if c.key != item.key)
 
     def _put(
         self, state: PrivilegedState, item: Item, place: np.ndarray, placed: bool, verbs: tuple[str, str]
@@ -254,12 +255,13 @@ class StackExpert(_StackingExpert):
     CUBES = (RED, GREEN)
 
     def _plan(self, state: PrivilegedState) -> Plan:
-        a, b = RED.pose(state), GREEN.pose(state)
+        top = BLUE_A if state.variant == "color" else RED  # the colour disruption: cube A is blue
+        a, b = top.pose(state), GREEN.pose(state)
         if state.success and not a.grasped and gripper_open(state):
             return finished(state, a.pos[2] + HOVER)
         if b.grasped and not a.grasped:  # holding the wrong cube
             return self._put_down(state, GREEN)
-        return self._stack_on(state, RED, GREEN)
+        return self._stack_on(state, top, GREEN)
 
 
 class StackThreeExpert(_StackingExpert):
