@@ -87,16 +87,43 @@ def test_eval_command_writes_csv_and_a_video(tmp_path, checkpoint):
     )
     assert result.exit_code == 0, result.output
     assert "Lift: oracle-instruction success 0/2 = 0% (95% CI 0%-66%)" in result.output
-    rows = list(csv.DictReader((out / "Lift_trials.csv").open()))
+    rows = list(csv.DictReader((out / "Lift_oracle_trials.csv").open()))
     assert [r["seed"] for r in rows] == ["100000", "100001"]
     assert all(r["success"] == "False" and r["steps"] == "8" and r["ticks"] == "2" for r in rows)
     assert all(len(r["instructions"].split()) == 2 for r in rows)
     videos = sorted(p.name for p in out.glob("*.gif"))
-    assert videos == ["Lift_failure_seed100000.gif"] and "failure video" in result.output
+    assert videos == ["Lift_oracle_failure_seed100000.gif"] and "failure video" in result.output
     from PIL import Image
 
     with Image.open(out / videos[0]) as gif:
         assert gif.n_frames == 9 and gif.size[0] == 84 * 3
+
+
+def test_eval_with_mpm_instructions_asks_the_mpm_every_tick(tmp_path, checkpoint):
+    from test_mpm_support import shared_tiny_checkpoint
+
+    out = tmp_path / "eval_mpm"
+    result = cli.invoke(
+        app,
+        ["eval", "policy", "--checkpoint", str(checkpoint), "--task", "Lift", "--trials", "1", "--max-steps", "12",
+         "--out", str(out), "--video", "gif", "--instructions", "mpm", "--mpm", str(shared_tiny_checkpoint())],
+    )
+    assert result.exit_code == 0, result.output
+    assert "Lift: MPM-instruction success 0/1" in result.output
+    rows = list(csv.DictReader((out / "Lift_mpm_trials.csv").open()))
+    ticks = [int(i) for i in rows[0]["instructions"].split()]
+    assert len(ticks) == 3  # one MPM call per 4-step tick
+    # The first tick's instruction is the MPM's answer for the trial's first frame.
+    from phoenix.mllm.checkpoint import load_mllm
+    from phoenix.mllm.motion import predict_motion
+    from services.simulator.environment import TaskEnv
+
+    env = TaskEnv("Lift", cameras=("agentview",), image_size=84)
+    try:
+        first = env.reset(int(rows[0]["seed"])).images["agentview"]
+    finally:
+        env.close()
+    assert ticks[0] == predict_motion(load_mllm(shared_tiny_checkpoint()), first, "lift the red cube").index
 
 
 @pytest.mark.parametrize(
@@ -106,6 +133,9 @@ def test_eval_command_writes_csv_and_a_video(tmp_path, checkpoint):
         (["--task", "Lift", "--video", "avi"], "--video"),
         (["--task", "Lift", "--sampler", "euler"], "--sampler"),
         (["--task", "Lift", "--steps", "500"], "--steps"),
+        (["--task", "Lift", "--instructions", "mpm"], "--instructions mpm needs --mpm"),
+        (["--task", "Lift", "--instructions", "human"], "--instructions"),
+        (["--task", "Lift", "--instructions", "mpm", "--mpm", "/nonexistent"], "--mpm"),
     ],
 )
 def test_eval_bad_options_exit_2(checkpoint, args, message):

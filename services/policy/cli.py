@@ -27,6 +27,12 @@ def _user_errors() -> tuple[type[Exception], ...]:
     return DatasetError, CheckpointError, ConfigError
 
 
+def _mpm_errors() -> tuple[type[Exception], ...]:
+    from phoenix.mllm.checkpoint import CheckpointError as MLLMCheckpointError
+
+    return (MLLMCheckpointError,)
+
+
 def train_policy(
     ctx: typer.Context,
     data: list[Path] = typer.Option(..., "--data", help="robomimic HDF5 file(s) with motion_index; several tasks train one multi-task policy"),
@@ -153,8 +159,23 @@ def eval_policy(
     video: str = typer.Option("mp4", help="'mp4' or 'gif'"),
     max_steps: Optional[int] = typer.Option(None, min=1, help="cut episodes at this many steps (quick checks; default: the task's horizon)"),
     threads: int = typer.Option(1, min=1, max=256, help="torch threads for the policy (the simulator renders meanwhile)"),
+    instructions: str = typer.Option(
+        "oracle", help="'oracle' (the expert's own next motion, every tick) or 'mpm' (an MPM checkpoint's, via --mpm)"
+    ),
+    mpm: Optional[Path] = typer.Option(None, help="MPM model directory (from `phoenix train mpm`) for --instructions mpm"),
+    mpm_decoding: str = typer.Option("scored", help="MPM decoding: 'scored' (vocabulary-constrained) or 'greedy'"),
 ) -> None:
-    """Roll the policy out with oracle instructions (the expert's own next motion, every tick)."""
+    """Roll the policy out in the simulator, instructed by the oracle or by an MPM checkpoint."""
+    if instructions not in ("oracle", "mpm"):
+        fail(f"--instructions: must be 'oracle' or 'mpm', got {instructions!r}")
+    if instructions == "mpm" and mpm is None:
+        fail("--instructions mpm needs --mpm DIR (a model directory from `phoenix train mpm`)")
+    if instructions == "oracle" and mpm is not None:
+        fail("--mpm is only used with --instructions mpm")
+    if mpm is not None and not mpm.is_dir():
+        fail(f"--mpm: {mpm} is not a directory")
+    if mpm_decoding not in ("scored", "greedy"):
+        fail(f"--mpm-decoding: must be 'scored' or 'greedy', got {mpm_decoding!r}")
     if video not in ("mp4", "gif"):
         fail(f"--video: must be 'mp4' or 'gif', got {video!r}")
     if sampler is not None and sampler not in ("ddpm", "ddim"):
@@ -166,12 +187,16 @@ def eval_policy(
     from services.policy.evaluation import evaluate
 
     threshold = float(runner.meta.extra.get("motion_threshold", 0.3))
-    summary = evaluate(
-        runner, task, trials, out or checkpoint / "eval", seed=seed, sampler=sampler, steps=steps, video=video, threshold=threshold,
-        max_steps=max_steps,
-    )
+    try:
+        summary = evaluate(
+            runner, task, trials, out or checkpoint / "eval", seed=seed, sampler=sampler, steps=steps, video=video,
+            threshold=threshold, max_steps=max_steps, mpm=mpm, mpm_decoding=mpm_decoding,
+        )
+    except _mpm_errors() as exc:  # the MPM checkpoint is read when the evaluation starts
+        fail(f"--mpm: {exc}")
+    label = "MPM-instruction" if mpm is not None else "oracle-instruction"
     console.print(
-        f"{task}: oracle-instruction success {summary.successes}/{summary.trials} = {summary.rate:.0%} "
+        f"{task}: {label} success {summary.successes}/{summary.trials} = {summary.rate:.0%} "
         f"(95% CI {summary.low:.0%}-{summary.high:.0%}), {summary.seconds:.0f} s; per-trial CSV {summary.csv}"
     )
     for kind, path in sorted(summary.videos.items()):

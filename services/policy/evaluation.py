@@ -1,4 +1,5 @@
-"""Oracle-instruction evaluation: the paper's "Human Intervention (Oracle)" row.
+"""Policy rollouts with oracle instructions (the paper's "Human Intervention (Oracle)" row) or
+with an MPM checkpoint's instructions (its motion-conditioned row, no correction).
 
 Every instruction tick (4 control steps) the instruction is the annotation of what the scripted
 expert would do next from the *current* state. We compute it by simulated look-ahead rather
@@ -40,6 +41,7 @@ class TrialResult:
 @dataclass
 class EvalSummary:
     task: str
+    instructions: str  # oracle | mpm
     trials: int
     successes: int
     rate: float
@@ -83,8 +85,38 @@ class OracleInstructor:
             self.shadow.step(action)
         return int(annotate_actions(np.asarray(actions), self.threshold, self.window)[0])
 
+    def next_instruction(self, env, obs) -> int:
+        return self.instruction(env.sim_state())
+
     def close(self) -> None:
         self.shadow.close()
+
+
+class MPMInstructor:
+    """The instruction a motion prediction module checkpoint gives for the current agentview
+    image: the paper's motion-conditioned row (MPM + policy, no correction).
+
+    The checkpoint runs in this process through the shared MLLM library; its image transform
+    resizes the simulator's frame exactly as the MPM's training data was resized.
+    """
+
+    name = "mpm"
+
+    def __init__(self, checkpoint: Path, task_text: str, camera: str = "agentview", decoding: str = "scored") -> None:
+        from phoenix.mllm.checkpoint import load_mllm
+        from phoenix.vocabulary import vocabulary_hash
+
+        self.mllm = load_mllm(checkpoint, expected_vocabulary_hash=vocabulary_hash())
+        self.mllm.model.eval()
+        self.task_text, self.camera, self.decoding = task_text, camera, decoding
+
+    def next_instruction(self, env, obs) -> int:
+        from phoenix.mllm.motion import predict_motion
+
+        return predict_motion(self.mllm, obs.images[self.camera], self.task_text, self.decoding).index
+
+    def close(self) -> None:
+        pass
 
 
 def _label(frame: np.ndarray, text: str, scale: int = 3) -> np.ndarray:
@@ -115,7 +147,7 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int = 20) -> Path:
 def run_trial(
     runner: PolicyRunner,
     env,
-    oracle: OracleInstructor,
+    instructor,
     seed: int,
     *,
     sampler: str | None = None,
@@ -132,7 +164,7 @@ def run_trial(
     ticks, success, done, instructions = 0, False, False, []
     limit = min(env.horizon, max_steps or env.horizon)
     while not done and env.step_count < limit:
-        index = oracle.instruction(env.sim_state())
+        index = instructor.next_instruction(env, obs)
         instructions.append(index)
         chunk = runner.act(history, index, sampler=sampler, steps=steps, seed=seed * 10_000 + ticks)
         ticks += 1
@@ -165,12 +197,16 @@ def evaluate(
     threshold: float = 0.3,
     max_steps: int | None = None,
     progress: bool = True,
+    mpm: Path | None = None,
+    mpm_decoding: str = "scored",
 ) -> EvalSummary:
     """`trials` episodes from seeds seed, seed+1, ...; CSV and one success/failure video in `out`.
 
-    The default seeds start at 100000, far from the demo collector's 0, 1, 2, ... so the
-    evaluated initial states are not the training ones. `max_steps` cuts episodes short of the
-    task's horizon (quick checks only: a cut episode counts as a failure).
+    Instructions come from the scripted expert's look-ahead (oracle), or from the MPM
+    checkpoint `mpm` when given. The default seeds start at 100000, far from the demo
+    collector's 0, 1, 2, ... so the evaluated initial states are not the training ones.
+    `max_steps` cuts episodes short of the task's horizon (quick checks only: a cut episode
+    counts as a failure).
     """
     from tqdm import tqdm
 
@@ -181,33 +217,37 @@ def evaluate(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     env = TaskEnv(task, cameras=(camera,), image_size=cfg.image_size)
-    oracle = OracleInstructor(task, env.model_xml(), threshold)
-    summary = EvalSummary(task=task, trials=trials, successes=0, rate=0.0, low=0.0, high=1.0, seconds=0.0)
+    if mpm is not None:
+        instructor = MPMInstructor(mpm, env.spec.text(env.variant), camera, mpm_decoding)
+    else:
+        instructor = OracleInstructor(task, env.model_xml(), threshold)
+    summary = EvalSummary(task=task, instructions="mpm" if mpm is not None else "oracle", trials=trials, successes=0, rate=0.0, low=0.0, high=1.0, seconds=0.0)
     start = time.perf_counter()
     try:
         with tqdm(total=trials, desc=f"eval {task}", unit="trial", disable=not progress) as bar:
             for i in range(trials):
                 need = {"success", "failure"} - set(summary.videos)
                 result, frames = run_trial(
-                    runner, env, oracle, seed + i, sampler=sampler, steps=steps, record=bool(need), max_steps=max_steps
+                    runner, env, instructor, seed + i, sampler=sampler, steps=steps, record=bool(need), max_steps=max_steps
                 )
                 result.trial = i
                 summary.results.append(result)
                 summary.successes += int(result.success)
                 kind = "success" if result.success else "failure"
                 if kind in need and frames:
-                    summary.videos[kind] = write_video(frames, out / f"{task}_{kind}_seed{result.seed}.{video}")
+                    name = f"{task}_{summary.instructions}_{kind}_seed{result.seed}.{video}"
+                    summary.videos[kind] = write_video(frames, out / name)
                 bar.update(1)
                 bar.set_postfix(success=f"{summary.successes}/{i + 1}")
     finally:
         env.close()
-        oracle.close()
+        instructor.close()
     summary.seconds = time.perf_counter() - start
     done = len(summary.results)
     summary.trials = done
     summary.rate = summary.successes / done if done else 0.0
     summary.low, summary.high = wilson_interval(summary.successes, done)
-    summary.csv = out / f"{task}_trials.csv"
+    summary.csv = out / f"{task}_{summary.instructions}_trials.csv"
     with summary.csv.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(asdict(summary.results[0]).keys()) if summary.results else ["trial"])
         writer.writeheader()
