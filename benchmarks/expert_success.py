@@ -2,6 +2,7 @@
 
     python benchmarks/expert_success.py --tasks all --seeds 50
     python benchmarks/expert_success.py --tasks Stack_D0,Lift --seeds 10 --takeover
+    python benchmarks/expert_success.py --tasks Coffee_D0 --variant position --seeds 50
 
 Each episode runs on `TaskEnv(task, cameras=())` from `reset(seed)` for seeds 0..N-1 and stops
 at the task's own success check or at its horizon. With --takeover, every episode first plays
@@ -65,12 +66,12 @@ def run_episode(env: TaskEnv, task: str, seed: int, takeover: bool) -> tuple[boo
     return False, env.horizon, expert.phase(env.privileged()).name
 
 
-def benchmark(tasks: list[str], seeds: int, takeover: bool) -> list[TaskResult]:
+def benchmark(tasks: list[str], seeds: int, takeover: bool, variant: str | None = None) -> list[TaskResult]:
     results = []
     for task in tasks:
-        result = TaskResult(task)
+        result = TaskResult(f"{task} --variant {variant}" if variant else task)
         start = time.perf_counter()
-        env = TaskEnv(task, cameras=())
+        env = TaskEnv(task, variant=variant, cameras=())
         for seed in tqdm(range(seeds), desc=task, leave=False):
             success, steps, phase = run_episode(env, task, seed, takeover)
             result.episodes += 1
@@ -112,12 +113,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tasks", default="all", help=f"'all' or a comma list of: {', '.join(EXPERT_TASKS)}")
     parser.add_argument("--seeds", type=int, default=50, help="episodes per task: seeds 0..N-1")
     parser.add_argument("--takeover", action="store_true", help="random actions first, then the expert")
+    parser.add_argument("--variant", default=None, help="a disruption variant every listed task has (e.g. color)")
     args = parser.parse_args(argv)
     tasks = list(EXPERT_TASKS) if args.tasks == "all" else [t.strip() for t in args.tasks.split(",") if t.strip()]
     unknown = [t for t in tasks if t not in EXPERT_TASKS]
     if unknown:
         parser.error(f"unknown task(s) {unknown}; known: {', '.join(EXPERT_TASKS)}")
-    print(table(benchmark(tasks, args.seeds, args.takeover), args.takeover))
+    if args.variant:
+        from services.simulator.tasks import get_task
+
+        missing = [t for t in tasks if args.variant not in get_task(t).variants]
+        if missing:
+            parser.error(f"task(s) {missing} have no variant {args.variant!r}")
+    print(table(benchmark(tasks, args.seeds, args.takeover, args.variant), args.takeover))
     return 0
 
 

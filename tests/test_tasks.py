@@ -241,3 +241,25 @@ def test_threading_success_needs_the_needle_through_the_ring():
         assert {"ring", "ring_axis", "tip", "handle"} <= set(env.privileged().targets)
     finally:
         env.close()
+
+
+def test_render_mosaic_lays_out_tiles_with_both_frames():
+    from services.simulator.render import CAPTION_HEIGHT, TaskFrames, mosaic
+
+    first = np.zeros((16, 16, 3), np.uint8)
+    second = np.full((16, 16, 3), 255, np.uint8)
+    frames = [TaskFrames(f"T{i}", first, second, True, 10) for i in range(4)]
+    image = mosaic(frames, columns=3)
+    tile_w = 2 * 16 + 4
+    assert image.shape == (2 * (16 + CAPTION_HEIGHT) + 6, 3 * tile_w + 2 * 6, 3)
+    np.testing.assert_array_equal(image[CAPTION_HEIGHT : CAPTION_HEIGHT + 16, :16], first)  # initial on the left
+    np.testing.assert_array_equal(image[CAPTION_HEIGHT : CAPTION_HEIGHT + 16, 20:36], second)  # middle on the right
+
+
+def test_tasks_render_refuses_unknown_tasks_before_simulating():
+    from typer.testing import CliRunner
+
+    from phoenix.cli import app
+
+    result = CliRunner().invoke(app, ["tasks", "render", "--tasks", "Nope", "--out", "/tmp/never.png"])
+    assert result.exit_code != 0 and "Nope" in result.output

@@ -45,6 +45,7 @@ TEXTS = {
 }
 
 
+# The machine never turns (its fixture joints slide only), so the hinge axis is always world y.
 def lid_axis(angle: float) -> np.ndarray:
     return np.array([-math.cos(angle), 0.0, math.sin(angle)])
 
