@@ -1,7 +1,6 @@
 # The two commands of the README. Both set up first (idempotent, fast when done already).
 PY := .venv/bin/python
 export MUJOCO_GL ?= egl
-DEMO_DIR := runs/demo
 
 .PHONY: setup demo test test-all bench
 
@@ -9,8 +8,7 @@ setup:
 	@bash scripts/setup.sh
 
 demo: setup
-	$(PY) -m phoenix.cli demos collect --task Lift --n 4 --workers 2 --out $(DEMO_DIR)/Lift.hdf5 --overwrite
-	$(PY) -m phoenix.cli demos inspect $(DEMO_DIR)/Lift.hdf5 --contact-sheet $(DEMO_DIR)/Lift_demo0.png
+	@bash scripts/demo.sh
 
 test: setup
 	$(PY) -m pytest -q

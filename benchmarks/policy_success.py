@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from services.policy.evaluation import evaluate, follows, instruction_following
+from orchestrator.evaluation import evaluate, follows, instruction_following
 from services.policy.inference import PolicyRunner
 
 

@@ -25,7 +25,9 @@ if [ ! -x .venv/bin/python ]; then
 fi
 
 stamp=.venv/.phoenix-installed
-want=$(sha256sum pyproject.toml | cut -d' ' -f1)
+# The editable install maps the top-level packages found when it ran: a new package
+# (e.g. orchestrator/) needs a reinstall as much as a changed pyproject.toml does.
+want=$( (cat pyproject.toml; ls -d */__init__.py) | sha256sum | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "setup: installing Python packages (torch CPU build from the local wheel cache)"
   .venv/bin/python -m pip install -q --upgrade pip

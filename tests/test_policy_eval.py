@@ -16,7 +16,7 @@ from phoenix.annotation import annotate_actions
 from phoenix.cli import app
 from services.policy.checkpoint import CheckpointMeta, save_checkpoint
 from services.policy.configuration import TrainConfig, preset
-from services.policy.evaluation import OracleInstructor, follows, wilson_interval
+from orchestrator.evaluation import OracleInstructor, follows, wilson_interval
 from services.policy.policy import MotionDiffusionPolicy, Normalizer
 
 cli = CliRunner()

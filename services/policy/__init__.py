@@ -1,1 +1,1 @@
-"""The motion-conditioned diffusion policy: model, training, server, client and evaluation."""
+"""The motion-conditioned diffusion policy: model, training, server and client."""

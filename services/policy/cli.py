@@ -1,5 +1,5 @@
-"""`phoenix train policy`, `phoenix serve policy`, `phoenix eval policy` and
-`phoenix eval policy-following`. torch and the simulator are imported inside the commands, so
+"""`phoenix train policy` and `phoenix serve policy` (the rollouts, `phoenix eval policy`, live in
+orchestrator/: they need the simulator too). torch is imported inside the commands, so
 `phoenix --help` stays fast."""
 
 from __future__ import annotations
@@ -25,12 +25,6 @@ def _user_errors() -> tuple[type[Exception], ...]:
     from services.policy.configuration import ConfigError
 
     return DatasetError, CheckpointError, ConfigError
-
-
-def _mpm_errors() -> tuple[type[Exception], ...]:
-    from phoenix.mllm.checkpoint import CheckpointError as MLLMCheckpointError
-
-    return (MLLMCheckpointError,)
 
 
 def train_policy(
@@ -59,7 +53,7 @@ def train_policy(
     unknown = [a for a in ctx.args if a.startswith("-")]
     if unknown:
         fail(f"unknown option(s): {' '.join(unknown)}")
-    import torch  # noqa: F401  (fail fast with a clear message if the ML stack is missing)
+    import torch  # noqa: F401 (fail fast with a clear message if the ML stack is missing)
 
     from services.policy.checkpoint import CONFIG_FILE
     from services.policy.configuration import preset as make_preset
@@ -124,111 +118,7 @@ def serve_policy(
     uvicorn.run(app, host=host, port=port, log_level="warning")
 
 
-def _load_runner(checkpoint: Path, threads: int):
-    import torch
-
-    from services.policy.inference import PolicyRunner
-
-    torch.set_num_threads(threads)
-    try:
-        return PolicyRunner.from_checkpoint(checkpoint)
-    except _user_errors() as exc:
-        fail(str(exc))
-
-
-def _check_task(task: str) -> None:
-    from services.simulator.experts import EXPERT_TASKS
-    from services.simulator.tasks import UnknownTaskError, get_task
-
-    try:
-        get_task(task)
-    except UnknownTaskError as exc:
-        fail(f"--task: {exc}")
-    if task not in EXPERT_TASKS:
-        fail(f"--task: {task!r} has no scripted expert to give oracle instructions; tasks with one: {', '.join(EXPERT_TASKS)}")
-
-
-def eval_policy(
-    checkpoint: Path = typer.Option(..., help="checkpoint directory"),
-    task: str = typer.Option(..., help="task name (phoenix tasks list)"),
-    trials: int = typer.Option(50, min=1, max=10_000),
-    seed: int = typer.Option(100_000, min=0, help="first trial's seed (demos use 0, 1, ...: keep them apart)"),
-    out: Optional[Path] = typer.Option(None, help="results folder (default: CHECKPOINT/eval)"),
-    sampler: Optional[str] = typer.Option(None, help="'ddpm' or 'ddim' (default: the checkpoint's)"),
-    steps: Optional[int] = typer.Option(None, min=1, max=1000, help="denoising steps (default: the checkpoint's)"),
-    video: str = typer.Option("mp4", help="'mp4' or 'gif'"),
-    max_steps: Optional[int] = typer.Option(None, min=1, help="cut episodes at this many steps (quick checks; default: the task's horizon)"),
-    threads: int = typer.Option(1, min=1, max=256, help="torch threads for the policy (the simulator renders meanwhile)"),
-    instructions: str = typer.Option(
-        "oracle", help="'oracle' (the expert's own next motion, every tick) or 'mpm' (an MPM checkpoint's, via --mpm)"
-    ),
-    mpm: Optional[Path] = typer.Option(None, help="MPM model directory (from `phoenix train mpm`) for --instructions mpm"),
-    mpm_decoding: str = typer.Option("scored", help="MPM decoding: 'scored' (vocabulary-constrained) or 'greedy'"),
-) -> None:
-    """Roll the policy out in the simulator, instructed by the oracle or by an MPM checkpoint."""
-    if instructions not in ("oracle", "mpm"):
-        fail(f"--instructions: must be 'oracle' or 'mpm', got {instructions!r}")
-    if instructions == "mpm" and mpm is None:
-        fail("--instructions mpm needs --mpm DIR (a model directory from `phoenix train mpm`)")
-    if instructions == "oracle" and mpm is not None:
-        fail("--mpm is only used with --instructions mpm")
-    if mpm is not None and not mpm.is_dir():
-        fail(f"--mpm: {mpm} is not a directory")
-    if mpm_decoding not in ("scored", "greedy"):
-        fail(f"--mpm-decoding: must be 'scored' or 'greedy', got {mpm_decoding!r}")
-    if video not in ("mp4", "gif"):
-        fail(f"--video: must be 'mp4' or 'gif', got {video!r}")
-    if sampler is not None and sampler not in ("ddpm", "ddim"):
-        fail(f"--sampler: must be 'ddpm' or 'ddim', got {sampler!r}")
-    _check_task(task)
-    runner = _load_runner(checkpoint, threads)
-    if steps is not None and steps > runner.config.train_timesteps:
-        fail(f"--steps: at most {runner.config.train_timesteps} (the training schedule's length)")
-    from services.policy.evaluation import evaluate
-
-    threshold = float(runner.meta.extra.get("motion_threshold", 0.3))
-    try:
-        summary = evaluate(
-            runner, task, trials, out or checkpoint / "eval", seed=seed, sampler=sampler, steps=steps, video=video,
-            threshold=threshold, max_steps=max_steps, mpm=mpm, mpm_decoding=mpm_decoding,
-        )
-    except _mpm_errors() as exc:  # the MPM checkpoint is read when the evaluation starts
-        fail(f"--mpm: {exc}")
-    label = "MPM-instruction" if mpm is not None else "oracle-instruction"
-    console.print(
-        f"{task}: {label} success {summary.successes}/{summary.trials} = {summary.rate:.0%} "
-        f"(95% CI {summary.low:.0%}-{summary.high:.0%}), {summary.seconds:.0f} s; per-trial CSV {summary.csv}"
-    )
-    for kind, path in sorted(summary.videos.items()):
-        console.print(f"  {kind} video: {path}")
-
-
-def eval_policy_following(
-    checkpoint: Path = typer.Option(...),
-    task: str = typer.Option("Lift"),
-    seeds: int = typer.Option(3, min=1, max=100, help="fixed start states (reset seeds 200000 ...)"),
-    gripper: str = typer.Option("closed", help="gripper word of the commands: 'open' or 'closed'"),
-    threads: int = typer.Option(1, min=1, max=256),
-) -> None:
-    """Does each single-direction instruction move the hand that way? Mean displacement per command."""
-    if gripper not in ("open", "closed"):
-        fail(f"--gripper: must be 'open' or 'closed', got {gripper!r}")
-    _check_task(task)
-    runner = _load_runner(checkpoint, threads)
-    from rich.table import Table
-
-    from services.policy.evaluation import follows, instruction_following
-
-    moves = instruction_following(runner, task, list(range(200_000, 200_000 + seeds)), gripper=gripper, chunks=2)
-    table = Table("instruction", "dx (mm)", "dy (mm)", "dz (mm)", "follows")
-    for direction, d in moves.items():
-        table.add_row(f"move arm {direction} with gripper {gripper}", *(f"{1000 * v:+.1f}" for v in d), "yes" if follows(direction, d) else "NO")
-    console.print(table)
-
-
 def register(groups: dict[str, typer.Typer]) -> None:
     extra = {"allow_extra_args": True, "ignore_unknown_options": True}
     groups["train"].command("policy", context_settings=extra)(train_policy)
     groups["serve"].command("policy")(serve_policy)
-    groups["eval"].command("policy")(eval_policy)
-    groups["eval"].command("policy-following")(eval_policy_following)
