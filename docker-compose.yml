@@ -1,10 +1,11 @@
-# `docker compose up`: the Phoenix services. The MPM, MCM and orchestrator join as
-# their issues land; each service is its own container with a healthcheck.
+# `docker compose up`: the Phoenix services, one container each, built as stages of the root
+# Dockerfile (the project is installed once, in its `base` stage). The MCM and the orchestrator
+# join as their issues land. Checkpoints are mounted read-only from runs/.
 services:
   simulator:
     build:
       context: .
-      dockerfile: services/simulator/Dockerfile
+      target: simulator
     image: phoenix/simulator:latest
     ports:
       - "8004:8004"
@@ -23,7 +24,7 @@ services:
   policy:
     build:
       context: .
-      dockerfile: services/policy/Dockerfile
+      target: policy
     image: phoenix/policy:latest
     ports:
       - "8003:8003"
@@ -37,5 +38,29 @@ services:
       interval: 10s
       timeout: 3s
       start_period: 60s
+      retries: 5
+    restart: unless-stopped
+
+  mpm:
+    build:
+      context: .
+      target: mpm
+    image: phoenix/mpm:latest
+    ports:
+      - "8001:8001"
+    volumes:
+      - ./runs/mpm/cpu/model:/checkpoint:ro   # the model/ directory written by `phoenix train mpm`
+    environment:
+      PHOENIX_MPM_BACKEND: "local"          # or "openai" with the three settings below
+      PHOENIX_MPM_DECODING: "scored"
+      PHOENIX_MPM_THREADS: "1"
+      # PHOENIX_MPM_BASE_URL: "http://vllm:8000/v1"
+      # PHOENIX_MPM_MODEL: "llava-hf/llava-1.5-7b-hf"
+      # PHOENIX_MPM_API_KEY_ENV: "OPENAI_API_KEY"
+    healthcheck:
+      test: ["CMD", "curl", "-fsS", "http://127.0.0.1:8001/healthz"]
+      interval: 10s
+      timeout: 3s
+      start_period: 90s
       retries: 5
     restart: unless-stopped

@@ -1,5 +1,6 @@
 """The compose file and Dockerfiles (no Docker engine here: checked as files)."""
 
+import re
 from pathlib import Path
 
 import yaml
@@ -7,15 +8,34 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_every_compose_service_builds_from_a_dockerfile_and_has_a_healthcheck():
+def _stages(dockerfile: Path) -> dict[str, str]:
+    """Stage name -> the text of that stage, for a multi-stage Dockerfile."""
+    stages: dict[str, str] = {}
+    name = None
+    for line in dockerfile.read_text().splitlines():
+        match = re.match(r"FROM\s+\S+\s+AS\s+(\S+)", line, re.IGNORECASE)
+        if match:
+            name = match.group(1)
+            stages[name] = ""
+        if name is not None:
+            stages[name] += line + "\n"
+    return stages
+
+
+def test_every_compose_service_builds_a_dockerfile_stage_with_a_healthcheck_and_its_server():
     compose = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
-    assert "simulator" in compose["services"]
+    assert {"simulator", "policy", "mpm"} <= set(compose["services"])
     for name, service in compose["services"].items():
-        dockerfile = ROOT / service["build"]["context"] / service["build"]["dockerfile"]
-        assert dockerfile.is_file(), name
+        build = service["build"]
+        dockerfile = ROOT / build["context"] / build.get("dockerfile", "Dockerfile")
+        stages = _stages(dockerfile)
+        stage = stages[build["target"]]
+        assert "FROM base AS" in stage, name  # the project is installed once, in `base`
+        assert "HEALTHCHECK" in stage and f"phoenix serve {name}" in stage, name
         assert "/healthz" in " ".join(service["healthcheck"]["test"])
-        text = dockerfile.read_text()
-        assert "HEALTHCHECK" in text and "phoenix serve" in text
+        port = service["ports"][0].split(":")[-1]
+        assert f"--port {port}" in stage, name
+    assert "COPY orchestrator" in stages["base"] and "pip install" in stages["base"]
 
 
 def test_ci_runs_the_readme_test_command():

@@ -1,0 +1,56 @@
+# Every Phoenix service image, as stages of one build: `base` installs the project once and each
+# service stage adds only its own system packages, environment and command. docker-compose.yml
+# picks a stage with `target:`; by hand: `docker build --target policy -t phoenix/policy .`
+FROM python:3.11-slim AS base
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends curl \
+ && rm -rf /var/lib/apt/lists/*
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY phoenix ./phoenix
+COPY services ./services
+COPY orchestrator ./orchestrator
+# The CPU build of torch keeps the images small; the `paper` presets would start from a CUDA base.
+RUN pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu "torch==2.13.0" \
+ && pip install --no-cache-dir .
+# Nothing is fetched from a hub at run time: models come from mounted checkpoints.
+ENV HF_HUB_OFFLINE=1 \
+    TRANSFORMERS_OFFLINE=1
+
+# The simulator: robosuite + MuJoCo rendering headless through EGL (Mesa).
+FROM base AS simulator
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libglib2.0-0 \
+ && rm -rf /var/lib/apt/lists/*
+ENV MUJOCO_GL=egl \
+    PHOENIX_SIM_MAX_SESSIONS=8 \
+    PHOENIX_SIM_IDLE_TIMEOUT_S=600 \
+    PHOENIX_SIM_PRIVILEGED=0
+EXPOSE 8004
+HEALTHCHECK --interval=10s --timeout=3s --start-period=60s CMD curl -fsS http://127.0.0.1:8004/healthz || exit 1
+CMD ["sh", "-c", "phoenix serve simulator --host 0.0.0.0 --port 8004 --max-sessions $PHOENIX_SIM_MAX_SESSIONS --idle-timeout $PHOENIX_SIM_IDLE_TIMEOUT_S $( [ \"$PHOENIX_SIM_PRIVILEGED\" = 1 ] && echo --privileged )"]
+
+# The policy: a checkpoint directory from `phoenix train policy`, mounted at /checkpoint.
+FROM base AS policy
+ENV PHOENIX_POLICY_CHECKPOINT=/checkpoint \
+    PHOENIX_POLICY_MAX_SESSIONS=64 \
+    PHOENIX_POLICY_IDLE_TIMEOUT_S=600 \
+    PHOENIX_POLICY_THREADS=1
+EXPOSE 8003
+HEALTHCHECK --interval=10s --timeout=3s --start-period=60s CMD curl -fsS http://127.0.0.1:8003/healthz || exit 1
+CMD ["sh", "-c", "phoenix serve policy --host 0.0.0.0 --port 8003 --checkpoint $PHOENIX_POLICY_CHECKPOINT --max-sessions $PHOENIX_POLICY_MAX_SESSIONS --idle-timeout $PHOENIX_POLICY_IDLE_TIMEOUT_S --threads $PHOENIX_POLICY_THREADS"]
+
+# The MPM: `local` serves a model directory from `phoenix train mpm` mounted at /checkpoint;
+# `openai` needs none and forwards to any OpenAI-compatible MLLM server (vLLM, SGLang, Ollama).
+FROM base AS mpm
+ENV PHOENIX_MPM_BACKEND=local \
+    PHOENIX_MPM_CHECKPOINT=/checkpoint \
+    PHOENIX_MPM_DECODING=scored \
+    PHOENIX_MPM_THREADS=1 \
+    PHOENIX_MPM_BASE_URL= \
+    PHOENIX_MPM_MODEL= \
+    PHOENIX_MPM_API_KEY_ENV= \
+    PHOENIX_MPM_TIMEOUT_S=5
+EXPOSE 8001
+HEALTHCHECK --interval=10s --timeout=3s --start-period=90s CMD curl -fsS http://127.0.0.1:8001/healthz || exit 1
+CMD ["sh", "-c", "if [ \"$PHOENIX_MPM_BACKEND\" = openai ]; then exec phoenix serve mpm --host 0.0.0.0 --port 8001 --backend openai --base-url \"$PHOENIX_MPM_BASE_URL\" --model \"$PHOENIX_MPM_MODEL\" --timeout \"$PHOENIX_MPM_TIMEOUT_S\" $( [ -n \"$PHOENIX_MPM_API_KEY_ENV\" ] && echo --api-key-env \"$PHOENIX_MPM_API_KEY_ENV\" ); else exec phoenix serve mpm --host 0.0.0.0 --port 8001 --checkpoint \"$PHOENIX_MPM_CHECKPOINT\" --decoding \"$PHOENIX_MPM_DECODING\" --threads \"$PHOENIX_MPM_THREADS\"; fi"]
