@@ -126,20 +126,26 @@ def tasks_list() -> None:
 @tasks_app.command("render")
 def tasks_render(
     out: Path = typer.Option(Path("docs/tasks.png"), help="PNG file to write"),
-    tasks: str = typer.Option("all", help="'all' or a comma list of task names"),
+    tasks: str = typer.Option("all", help="'all' (every task, then the variants) or a comma list of TASK or TASK:VARIANT"),
     size: int = typer.Option(128, help="frame size (px)"),
     seed: int = typer.Option(0, help="episode seed"),
 ) -> None:
     """One PNG mosaic: every task's initial agentview and a mid-episode frame of its expert."""
     from services.simulator.experts import EXPERT_TASKS
+    from services.simulator.render import default_entries, parse_entry, render_tasks
+    from services.simulator.tasks import UnknownTaskError, get_task
 
-    names = list(EXPERT_TASKS) if tasks == "all" else [t.strip() for t in tasks.split(",") if t.strip()]
-    unknown = [t for t in names if t not in EXPERT_TASKS]
-    if unknown:
-        fail(f"--tasks: unknown task(s) {unknown}; known: {', '.join(EXPERT_TASKS)}")
+    names = default_entries() if tasks == "all" else [t.strip() for t in tasks.split(",") if t.strip()]
+    for name in names:
+        task, variant = parse_entry(name)
+        if task not in EXPERT_TASKS:
+            fail(f"--tasks: unknown task {task!r}; known: {', '.join(EXPERT_TASKS)}")
+        try:
+            get_task(task, variant)
+        except UnknownTaskError as exc:
+            fail(f"--tasks: {exc}")
     if not 16 <= size <= 512:
         fail(f"--size must be in 16..512, got {size}")
-    from services.simulator.render import render_tasks
 
     frames = render_tasks(out, names, size=size, seed=seed)
     for f in frames:

@@ -263,3 +263,12 @@ def test_tasks_render_refuses_unknown_tasks_before_simulating():
 
     result = CliRunner().invoke(app, ["tasks", "render", "--tasks", "Nope", "--out", "/tmp/never.png"])
     assert result.exit_code != 0 and "Nope" in result.output
+
+
+def test_tasks_render_refuses_unknown_variants():
+    from typer.testing import CliRunner
+
+    from phoenix.cli import app
+
+    result = CliRunner().invoke(app, ["tasks", "render", "--tasks", "Stack_D0:purple", "--out", "/tmp/never.png"])
+    assert result.exit_code != 0 and "purple" in result.output

@@ -29,11 +29,17 @@ class TaskFrames:
     steps: int  # expert steps to success (the horizon if it failed)
 
 
-def expert_states(task: str, seed: int) -> tuple[list[np.ndarray], bool]:
+def parse_entry(entry: str) -> tuple[str, str | None]:
+    """"Task" or "Task:variant" -> (task, variant)."""
+    task, _, variant = entry.partition(":")
+    return task, variant or None
+
+
+def expert_states(task: str, seed: int, variant: str | None = None) -> tuple[list[np.ndarray], bool]:
     """Simulator states of one expert episode from reset(seed), and whether it succeeded."""
     from services.simulator.experts import make_expert
 
-    env = TaskEnv(task, cameras=())
+    env = TaskEnv(task, variant=variant, cameras=())
     try:
         env.reset(seed)
         expert = make_expert(task)
@@ -48,16 +54,19 @@ def expert_states(task: str, seed: int) -> tuple[list[np.ndarray], bool]:
         env.close()
 
 
-def task_frames(task: str, seed: int = 0, size: int = 128) -> TaskFrames:
-    states, success = expert_states(task, seed)
-    env = TaskEnv(task, cameras=("agentview",), image_size=size)
+def task_frames(entry: str, seed: int = 0, size: int = 128) -> TaskFrames:
+    """Frames of `entry` ("Task" or "Task:variant")."""
+    task, variant = parse_entry(entry)
+    states, success = expert_states(task, seed, variant)
+    env = TaskEnv(task, variant=variant, cameras=("agentview",), image_size=size)
     try:
         env.reset(seed)
         initial = env.set_sim_state(states[0]).images["agentview"]
         middle = env.set_sim_state(states[len(states) // 2]).images["agentview"]
     finally:
         env.close()
-    return TaskFrames(task, initial, middle, success, len(states) - 1)
+    label = f"{task} --variant {variant}" if variant else task
+    return TaskFrames(label, initial, middle, success, len(states) - 1)
 
 
 def mosaic(frames: Sequence[TaskFrames], columns: int = 3) -> np.ndarray:
@@ -78,13 +87,20 @@ def mosaic(frames: Sequence[TaskFrames], columns: int = 3) -> np.ndarray:
     return np.asarray(canvas)
 
 
+def default_entries() -> list[str]:
+    """Every task with an expert, then each of their variants ("Task:variant")."""
+    from services.simulator.experts import EXPERT_TASKS
+    from services.simulator.tasks import get_task
+
+    return list(EXPERT_TASKS) + [f"{t}:{v}" for t in EXPERT_TASKS for v in get_task(t).variants]
+
+
 def render_tasks(out: Path, tasks: Sequence[str] | None = None, size: int = 128, seed: int = 0) -> list[TaskFrames]:
-    """Render the mosaic of `tasks` (default: every task with an expert) to the PNG `out`."""
+    """Render the mosaic of `tasks` ("Task" or "Task:variant"; default: `default_entries()`) to
+    the PNG `out`."""
     from PIL import Image
 
-    from services.simulator.experts import EXPERT_TASKS
-
-    names = list(tasks) if tasks else list(EXPERT_TASKS)
+    names = list(tasks) if tasks else default_entries()
     frames = [task_frames(t, seed, size) for t in names]
     out.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(mosaic(frames)).save(out)

@@ -36,7 +36,8 @@ RING_SEGMENTS = 12
 LEG_SPREAD = 0.06  # feet this far (xy) from the point under the ring
 LEG_HALF_WIDTH = 0.005
 
-_NEEDLE_RGBA, _ROD_RGBA, _TRIPOD_RGBA, _RING_RGBA = (0.1, 0.5, 0.2, 1), (0.75, 0.75, 0.8, 1), (0.3, 0.3, 0.32, 1), (0.9, 0.6, 0.1, 1)
+_NEEDLE_RGBA, _ROD_RGBA = (0.1, 0.5, 0.2, 1), (0.75, 0.75, 0.8, 1)
+_TRIPOD_RGBA, _RING_RGBA = (0.3, 0.3, 0.32, 1), (0.9, 0.6, 0.1, 1)
 
 
 def _quat_from_matrix(r: np.ndarray) -> tuple[float, float, float, float]:

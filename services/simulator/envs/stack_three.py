@@ -6,7 +6,6 @@ C touches A, both lifted off the table, and the gripper holds neither.
 
 from __future__ import annotations
 
-import numpy as np
 from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
 from robosuite.environments.manipulation.stack import Stack
 from robosuite.models.arenas import TableArena

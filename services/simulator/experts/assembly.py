@@ -13,7 +13,6 @@ import math
 import numpy as np
 
 from services.simulator.envs.three_piece import (
-    ALIGN_XY,
     BASE_HALF_Z,
     HEIGHT_TOL,
     P1_HALF,
