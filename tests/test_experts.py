@@ -95,3 +95,23 @@ def test_coffee_expert_names_its_subgoals_in_order():
         assert order == sorted(order)
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("task, key", [("Coffee_D0", "pod"), ("ThreePieceAssembly_D0", "piece1")])
+def test_new_experts_recover_after_someone_else_drops_the_object(task, key):
+    env = TaskEnv(task, cameras=())
+    expert = make_expert(task)
+    try:
+        env.reset(seed=3)
+        for _ in range(150):  # until the expert carries the object clear of the table
+            env.step(expert.act(env.privileged()))
+            state = env.privileged()
+            if state.objects[key].grasped and state.objects[key].pos[2] > state.table_height + 0.06:
+                break
+        assert env.privileged().objects[key].grasped
+        for _ in range(10):  # a mistake: open the gripper and move away
+            env.step(np.array([0.0, -0.5, 0.3, 0, 0, 0, -1.0]))
+        assert not env.privileged().objects[key].grasped
+        assert run(env, expert)
+    finally:
+        env.close()

@@ -46,7 +46,9 @@ def test_color_variant_makes_cube_a_blue_and_keeps_the_rest():
         state = blue.privileged()
         assert state.variant == "color"
         assert make_expert("Stack_D0").phase(state).subgoal == "grasp the blue cube"
-        assert blue.env_args()["phoenix"]["description"] == "stack the blue cube on the green cube"
+        args = blue.env_args()
+        assert args["phoenix"]["description"] == "stack the blue cube on the green cube"
+        assert args["env_name"] == "StackRecoloured" and args["env_kwargs"]["cube_a_color"] == "blue"
     finally:
         plain.close()
         blue.close()

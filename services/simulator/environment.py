@@ -265,8 +265,9 @@ class TaskEnv:
 def env_args(task: str, variant: str | None, cameras: tuple[str, ...], image_size: int) -> dict:
     """robomimic-style environment metadata (JSON-serialisable) for a dataset's `env_args`."""
     spec = get_task(task, variant)
+    env_name, task_kwargs = spec.environment(variant)
     return {
-        "env_name": spec.environment(variant)[0],
+        "env_name": env_name,
         "type": 1,  # robomimic's EnvType.ROBOSUITE_TYPE
         "env_kwargs": {
             "robots": ["Panda"],
@@ -276,6 +277,8 @@ def env_args(task: str, variant: str | None, cameras: tuple[str, ...], image_siz
             "camera_heights": image_size,
             "camera_widths": image_size,
             "horizon": spec.horizon,
+            # Our envs' own arguments (regions, colours): JSON lists where the registry has tuples.
+            **{k: list(v) if isinstance(v, tuple) else v for k, v in task_kwargs.items()},
         },
         "phoenix": {"task": spec.name, "variant": variant, "description": spec.text(variant)},
     }
