@@ -5,6 +5,9 @@ They read the state afresh on every call, so they compose into experts with no m
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import numpy as np
 
 from services.simulator.environment import PrivilegedState
@@ -23,6 +26,26 @@ from services.simulator.experts.base import (
 FINGERTIP_CLEARANCE = 0.012  # the fingertips reach ~8 mm below the grip site: keep off the table
 HOVER = 0.08  # height above the grasp point from which the final descent starts
 DONE = Phase("done", "task complete")
+
+
+@dataclass(frozen=True)
+class GraspTolerance:
+    """When `grasp_at` closes, and how its descent funnel narrows with the alignment errors."""
+
+    xy: float = 0.012  # close only within this xy distance (m) of the grasp point ...
+    yaw: float = 0.15  # ... and this yaw error (rad)
+    funnel_free: float = 0.007  # xy error (m) the descent funnel ignores
+    funnel_slope: float = 6.0  # allowed height above the grasp point per metre of xy error
+    funnel_yaw: float = 0.15  # allowed height per radian of yaw error
+
+
+PRECISE = GraspTolerance()
+# A cube (4-4.4 cm) fits between the open fingers (8 cm) at any yaw: its diagonal is under 6 cm
+# and closing squares it up. The expert still turns to the faces while it descends, but does
+# not wait for the turn. That matters when the expert is the oracle of a learned policy: at
+# 84 pixels a cube's yaw is barely visible, and an oracle that withholds "down" and "close"
+# until the yaw matches keeps such a policy hovering over the cube for the whole episode.
+CUBE = GraspTolerance(yaw=math.pi / 4 + 0.01, funnel_free=0.010, funnel_yaw=0.0)
 
 
 def via(state: PrivilegedState, target: np.ndarray, safe_z: float) -> np.ndarray:
@@ -47,11 +70,13 @@ def grasp_at(
     width: float,
     subgoal: str,
     safe_z: float,
+    tolerance: GraspTolerance = PRECISE,
 ) -> Plan:
     """Approach above `point`, align the yaw, descend, close; recover from a missed grasp.
 
     `width`: the finger separation once the object is held, to tell a grasp that closed on
-    nothing; `safe_z`: the gripper's height for travelling over the scene.
+    nothing; `safe_z`: the gripper's height for travelling over the scene; `tolerance`: how
+    well aligned the hand must be to descend and to close.
     """
     grasp_pos = np.array(point, dtype=np.float64)
     grasp_pos[2] = max(grasp_pos[2], state.table_height + FINGERTIP_CLEARANCE)
@@ -60,7 +85,7 @@ def grasp_at(
     yaw_err = abs(yaw_error(target_yaw, yaw))
     dz = state.eef_pos[2] - grasp_pos[2]
 
-    if xy_err < 0.012 and dz < 0.012 and yaw_err < 0.15:
+    if xy_err < tolerance.xy and dz < 0.012 and yaw_err < tolerance.yaw:
         if gripper_width(state) < width - 0.012:  # closed past the object: it is not in the hand
             up = state.eef_pos + np.array([0.0, 0.0, HOVER])
             return Phase("regrasp", subgoal), Command(up, target_yaw, OPEN)
@@ -80,7 +105,8 @@ def grasp_at(
         return Phase("approach", subgoal), Command(waypoint, target_yaw, OPEN)
     # Funnel: the allowed height above the grasp point shrinks with the xy and yaw errors, so
     # the descent and the final alignment overlap without risking the fingertips.
-    height = min(HOVER, max(0.0, 6.0 * (xy_err - 0.007)) + 0.15 * yaw_err)
+    funnel = tolerance.funnel_slope * max(0.0, xy_err - tolerance.funnel_free)
+    height = min(HOVER, funnel + tolerance.funnel_yaw * yaw_err)
     return Phase("descend", subgoal), Command(grasp_pos + np.array([0.0, 0.0, height]), target_yaw, OPEN)
 
 
@@ -108,10 +134,13 @@ def finished(state: PrivilegedState, up_to: float) -> Plan:
 
 __all__ = [
     "CLOSE",
+    "CUBE",
     "DONE",
     "FINGERTIP_CLEARANCE",
     "HOVER",
     "OPEN",
+    "PRECISE",
+    "GraspTolerance",
     "finished",
     "grasp_at",
     "hold",

@@ -32,9 +32,11 @@ from services.simulator.experts.base import (
 )
 from services.simulator.experts.motions import (
     CLOSE,
+    CUBE,
     DONE,
     HOVER,
     OPEN,
+    PRECISE,
     finished,
     grasp_at,
     hold,
@@ -144,7 +146,8 @@ def grasp(
     """Grasp `item` at its centre, the fingers across two faces (or across a cylinder)."""
     pose = item.pose(state)
     yaw = grasp_yaw(state, item, neighbours, robot_base)
-    return grasp_at(state, pose.pos, yaw, item.width(pose), f"grasp {item.label}", safe_z)
+    tolerance = CUBE if item.kind == "box" and item.half <= 0.025 else PRECISE
+    return grasp_at(state, pose.pos, yaw, item.width(pose), f"grasp {item.label}", safe_z, tolerance)
 
 
 def carry(
