@@ -115,3 +115,21 @@ def test_new_experts_recover_after_someone_else_drops_the_object(task, key):
         assert run(env, expert)
     finally:
         env.close()
+
+
+def test_assembly_expert_first_clears_a_piece_left_in_the_base():
+    from services.simulator.envs.three_piece import P2_HALF_Z
+
+    env = TaskEnv("ThreePieceAssembly_D0", cameras=())
+    try:
+        env.reset(seed=0)
+        inner = env.env
+        floor = inner.task_targets()["base_socket"]
+        pose = np.concatenate([floor + [0.0, 0.0, P2_HALF_Z + 0.002], [1, 0, 0, 0]])
+        inner.sim.data.set_joint_qpos(inner.piece2.joints[0], pose)  # the blue piece in the red one's place
+        inner.sim.forward()
+        expert = make_expert("ThreePieceAssembly_D0")
+        assert expert.phase(env.privileged()).subgoal == "grasp the blue piece"
+        assert run(env, expert)
+    finally:
+        env.close()

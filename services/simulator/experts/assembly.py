@@ -115,12 +115,31 @@ class ThreePieceAssemblyExpert(ScriptedExpert):
         if not first:
             if p2.grasped:
                 return self._put_down(state, PIECE2)
+            if self._blocks_base(state):  # the blue piece sits in the base: take it out first
+                return self._stage(state, PIECE2, BASE, base_floor, ())
             return self._stage(state, PIECE1, BASE, base_floor, (PIECE2,))
         if p1.grasped or (self._near(state, p1) and not p2.grasped and not second):
             return let_go(state, p1.pos[2] + HOVER, "release the red piece", "move away from the red piece")
         if second and not p2.grasped:
             return let_go(state, p2.pos[2] + HOVER, "release the blue piece", "move away from the blue piece")
         return self._stage(state, PIECE2, PIECE1, p1_floor, ())
+
+    @staticmethod
+    def _blocks_base(state: PrivilegedState) -> bool:
+        """The blue piece rests on or in the base, where the red one must go."""
+        base, p2 = BASE.pose(state).pos, PIECE2.pose(state).pos
+        on = p2[2] < base[2] + BASE_HALF_Z + P2_HALF_Z + 0.01
+        return bool(np.linalg.norm(p2[:2] - base[:2]) < PLATE_HALF[0] + 0.005 and on)
+
+    @staticmethod
+    def _clear_spot(state: PrivilegedState) -> np.ndarray:
+        """Where to set a piece down out of the way: 13 cm from the base, away from piece 1."""
+        base, p1 = BASE.pose(state).pos, PIECE1.pose(state).pos
+        side = -1.0 if p1[1] > base[1] else 1.0
+        y = float(np.clip(base[1] + side * 0.13, -0.25, 0.25))
+        if abs(y - base[1]) < 0.1:  # clipped at the table's edge: go the other way
+            y = base[1] - side * 0.13
+        return np.array([base[0] - 0.03, y])
 
     @staticmethod
     def _near(state: PrivilegedState, pose: ObjectPose) -> bool:
@@ -148,9 +167,15 @@ class ThreePieceAssemblyExpert(ScriptedExpert):
         return carry_aligned(state, pose, place, travel_z, target_yaw, texts)
 
     def _put_down(self, state: PrivilegedState, item: Item) -> Plan:
-        """Set a piece held out of turn back on the table where it is."""
+        """Set a piece held out of turn back on the table: where it is, or, over the base, at a
+        clear spot beside it."""
         pose = item.pose(state)
-        place = np.array([pose.pos[0], pose.pos[1], state.table_height + HALF_Z[item.key] + DROP])
-        travel_z = max(pose.pos[2], place[2])
+        base = BASE.pose(state).pos
+        xy = pose.pos[:2]
+        travel_z = max(pose.pos[2], state.table_height + HALF_Z[item.key] + DROP)
+        if float(np.linalg.norm(xy - base[:2])) < PLATE_HALF[0] + 0.04:
+            xy = self._clear_spot(state)
+            travel_z = max(travel_z, self._tops(state, item.key) + CLEAR + HALF_Z[item.key])
+        place = np.array([xy[0], xy[1], state.table_height + HALF_Z[item.key] + DROP])
         texts = (f"put down {item.label}",) * 3 + (f"release {item.label}",)
         return carry_aligned(state, pose, place, travel_z, gripper_yaw(state.eef_quat), texts)
