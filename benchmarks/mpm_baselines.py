@@ -1,0 +1,121 @@
+"""Reference points for the MPM's held-out accuracy: how predictable are the instructions at all?
+
+    python benchmarks/mpm_baselines.py state data/Lift_200.hdf5 data/Stack_D0_200.hdf5
+    python benchmarks/mpm_baselines.py cnn data/mpm/ds_final [--epochs 15]
+
+`state`: an MLP on the full simulator state (positions *and* velocities, plus proprio) at each
+5 Hz tick, every 10th demo held out: an upper reference, since an image shows no velocities.
+`cnn`: a three-layer conv net on the MPM dataset's own images and split (the same frames the
+MLLM sees), trained as a plain 37-way classifier: what a vision model with a convolutional
+prior reaches on this data in minutes. Neither is part of Phoenix; they say how far the MPM
+is from what its inputs allow.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from phoenix.vocabulary import VOCABULARY_SIZE
+
+
+def _state_samples(path: Path, stride: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    keys = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+    xs, ys, demo_ids = [], [], []
+    with h5py.File(path, "r") as f:
+        data = f["data"]
+        for i, key in enumerate(sorted(data, key=lambda k: int(k.split("_")[1]))):
+            demo = data[key]
+            states, motion = demo["states"][()], demo["motion_index"][()]
+            proprio = np.concatenate([demo["obs"][k][()] for k in keys], axis=1)
+            ticks = np.arange(0, len(motion), stride)
+            xs.append(np.concatenate([states[ticks, 1:], proprio[ticks]], axis=1))
+            ys.append(motion[ticks])
+            demo_ids += [i] * len(ticks)
+    return np.concatenate(xs).astype(np.float32), np.concatenate(ys), np.asarray(demo_ids)
+
+
+def state_mlp(paths: list[Path], epochs: int) -> None:
+    torch.manual_seed(0)
+    for path in paths:
+        x, y, demo = _state_samples(path)
+        x = (x - x.mean(0)) / (x.std(0) + 1e-6)
+        test = demo % 10 == 0
+        xtr, ytr, xte, yte = (torch.tensor(a) for a in (x[~test], y[~test], x[test], y[test]))
+        net = nn.Sequential(nn.Linear(x.shape[1], 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, VOCABULARY_SIZE))
+        opt = torch.optim.Adam(net.parameters(), 1e-3, weight_decay=1e-4)
+        for _ in range(epochs):
+            for b in torch.randperm(len(xtr)).split(128):
+                loss = F.cross_entropy(net(xtr[b]), ytr[b])
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+        with torch.no_grad():
+            acc = (net(xte).argmax(1) == yte).float().mean().item()
+        majority = (yte == torch.mode(ytr).values).float().mean().item()
+        print(f"{path}: state MLP held-out top-1 {acc:.3f} ({len(xtr)} train / {len(xte)} held-out ticks; majority {majority:.3f})")
+
+
+def _image_split(root: Path, name: str) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+    from PIL import Image
+
+    rows = [r for r in json.loads((root / name).read_text()) if r.get("tick", True)]
+    images = np.stack([np.asarray(Image.open(root / r["image"]).convert("RGB")) for r in rows])
+    x = torch.tensor(images).permute(0, 3, 1, 2).float() / 255.0
+    return x, torch.tensor([r["motion_index"] for r in rows]), np.array([r["task"] for r in rows])
+
+
+def cnn(root: Path, epochs: int) -> None:
+    torch.manual_seed(0)
+    xtr, ytr, _ = _image_split(root, "train.json")
+    xte, yte, tasks = _image_split(root, "heldout.json")
+    side = xtr.shape[-1] // 8
+    net = nn.Sequential(
+        nn.Conv2d(3, 32, 3, 2, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(), nn.Conv2d(64, 64, 3, 2, 1), nn.ReLU(),
+        nn.Flatten(), nn.Linear(64 * side * side, 256), nn.ReLU(), nn.Linear(256, VOCABULARY_SIZE),
+    )
+    opt = torch.optim.AdamW(net.parameters(), 1e-3, weight_decay=1e-4)
+    rng = np.random.default_rng(0)
+    start = time.perf_counter()
+    for epoch in range(epochs):
+        net.train()
+        for b in torch.randperm(len(xtr)).split(64):
+            dx, dy = (int(v) for v in rng.integers(-3, 4, 2))  # the MPM's own shift augmentation
+            loss = F.cross_entropy(net(torch.roll(xtr[b], (dx, dy), (2, 3))), ytr[b])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        net.eval()
+        with torch.no_grad():
+            hit = (net(xte).argmax(1) == yte).float()
+        per_task = {t: round(hit[torch.tensor(tasks == t)].mean().item(), 3) for t in sorted(set(tasks))}
+        print(f"epoch {epoch + 1}: held-out top-1 {hit.mean():.3f} {per_task} ({time.perf_counter() - start:.0f} s)", flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="mode", required=True)
+    s = sub.add_parser("state")
+    s.add_argument("files", nargs="+", type=Path)
+    s.add_argument("--epochs", type=int, default=300)
+    c = sub.add_parser("cnn")
+    c.add_argument("dataset", type=Path)
+    c.add_argument("--epochs", type=int, default=15)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    if args.mode == "state":
+        state_mlp(args.files, args.epochs)
+    else:
+        cnn(args.dataset, args.epochs)
+
+
+if __name__ == "__main__":
+    main()
