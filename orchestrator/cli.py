@@ -40,7 +40,7 @@ def _mpm_errors() -> tuple[type[Exception], ...]:
     return (MLLMCheckpointError,)
 
 
-def _check_task(task: str) -> None:
+def _check_task(task: str, variant: str | None = None) -> None:
     from services.simulator.experts import EXPERT_TASKS
     from services.simulator.tasks import UnknownTaskError, get_task
 
@@ -48,6 +48,10 @@ def _check_task(task: str) -> None:
         get_task(task)
     except UnknownTaskError as exc:
         fail(f"--task: {exc}")
+    try:
+        get_task(task, variant)
+    except UnknownTaskError as exc:
+        fail(f"--variant: {exc}")
     if task not in EXPERT_TASKS:
         fail(f"--task: {task!r} has no scripted expert to give oracle instructions; tasks with one: {', '.join(EXPERT_TASKS)}")
 
@@ -55,6 +59,7 @@ def _check_task(task: str) -> None:
 def eval_policy(
     checkpoint: Path = typer.Option(..., help="checkpoint directory"),
     task: str = typer.Option(..., help="task name (phoenix tasks list)"),
+    variant: Optional[str] = typer.Option(None, help="task variant (the disruption experiment), e.g. Stack_D0 color"),
     trials: int = typer.Option(50, min=1, max=10_000),
     seed: int = typer.Option(100_000, min=0, help="first trial's seed (demos use 0, 1, ...: keep them apart)"),
     out: Optional[Path] = typer.Option(None, help="results folder (default: CHECKPOINT/eval)"),
@@ -84,7 +89,7 @@ def eval_policy(
         fail(f"--video: must be 'mp4' or 'gif', got {video!r}")
     if sampler is not None and sampler not in ("ddpm", "ddim"):
         fail(f"--sampler: must be 'ddpm' or 'ddim', got {sampler!r}")
-    _check_task(task)
+    _check_task(task, variant)
     runner = _load_runner(checkpoint, threads)
     if steps is not None and steps > runner.config.train_timesteps:
         fail(f"--steps: at most {runner.config.train_timesteps} (the training schedule's length)")
@@ -94,13 +99,13 @@ def eval_policy(
     try:
         summary = evaluate(
             runner, task, trials, out or checkpoint / "eval", seed=seed, sampler=sampler, steps=steps, video=video,
-            threshold=threshold, max_steps=max_steps, mpm=mpm, mpm_decoding=mpm_decoding,
+            threshold=threshold, max_steps=max_steps, mpm=mpm, mpm_decoding=mpm_decoding, variant=variant,
         )
     except _mpm_errors() as exc:  # the MPM checkpoint is read when the evaluation starts
         fail(f"--mpm: {exc}")
     label = "MPM-instruction" if mpm is not None else "oracle-instruction"
     console.print(
-        f"{task}: {label} success {summary.successes}/{summary.trials} = {summary.rate:.0%} "
+        f"{summary.task}: {label} success {summary.successes}/{summary.trials} = {summary.rate:.0%} "
         f"(95% CI {summary.low:.0%}-{summary.high:.0%}), {summary.seconds:.0f} s; per-trial CSV {summary.csv}"
     )
     for kind, path in sorted(summary.videos.items()):

@@ -67,11 +67,13 @@ def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float
 class OracleInstructor:
     """The annotated direction of the expert's own next `window` actions from a given state."""
 
-    def __init__(self, task: str, model_xml: str, threshold: float = 0.3, window: int = 4) -> None:
+    def __init__(
+        self, task: str, model_xml: str, threshold: float = 0.3, window: int = 4, variant: str | None = None
+    ) -> None:
         from services.simulator.environment import TaskEnv
         from services.simulator.experts import make_expert
 
-        self.shadow = TaskEnv(task, cameras=())
+        self.shadow = TaskEnv(task, variant=variant, cameras=())
         self.shadow.env.reset_from_xml_string(model_xml)  # the evaluated env's exact model (object sizes)
         self.expert = make_expert(task)
         self.threshold, self.window = threshold, window
@@ -199,6 +201,7 @@ def evaluate(
     progress: bool = True,
     mpm: Path | None = None,
     mpm_decoding: str = "scored",
+    variant: str | None = None,
 ) -> EvalSummary:
     """`trials` episodes from seeds seed, seed+1, ...; CSV and one success/failure video in `out`.
 
@@ -216,12 +219,13 @@ def evaluate(
     camera = cfg.image_key.removesuffix("_image")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    env = TaskEnv(task, cameras=(camera,), image_size=cfg.image_size)
+    env = TaskEnv(task, variant=variant, cameras=(camera,), image_size=cfg.image_size)
     if mpm is not None:
         instructor = MPMInstructor(mpm, env.spec.text(env.variant), camera, mpm_decoding)
     else:
-        instructor = OracleInstructor(task, env.model_xml(), threshold)
-    summary = EvalSummary(task=task, instructions="mpm" if mpm is not None else "oracle", trials=trials, successes=0, rate=0.0, low=0.0, high=1.0, seconds=0.0)
+        instructor = OracleInstructor(task, env.model_xml(), threshold, variant=variant)
+    label = f"{task}-{variant}" if variant else task  # names the output files
+    summary = EvalSummary(task=label, instructions="mpm" if mpm is not None else "oracle", trials=trials, successes=0, rate=0.0, low=0.0, high=1.0, seconds=0.0)
     start = time.perf_counter()
     try:
         with tqdm(total=trials, desc=f"eval {task}", unit="trial", disable=not progress) as bar:
@@ -235,7 +239,7 @@ def evaluate(
                 summary.successes += int(result.success)
                 kind = "success" if result.success else "failure"
                 if kind in need and frames:
-                    name = f"{task}_{summary.instructions}_{kind}_seed{result.seed}.{video}"
+                    name = f"{label}_{summary.instructions}_{kind}_seed{result.seed}.{video}"
                     summary.videos[kind] = write_video(frames, out / name)
                 bar.update(1)
                 bar.set_postfix(success=f"{summary.successes}/{i + 1}")
@@ -247,7 +251,7 @@ def evaluate(
     summary.trials = done
     summary.rate = summary.successes / done if done else 0.0
     summary.low, summary.high = wilson_interval(summary.successes, done)
-    summary.csv = out / f"{task}_{summary.instructions}_trials.csv"
+    summary.csv = out / f"{label}_{summary.instructions}_trials.csv"
     with summary.csv.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(asdict(summary.results[0]).keys()) if summary.results else ["trial"])
         writer.writeheader()

@@ -10,6 +10,7 @@ import csv
 
 import numpy as np
 import pytest
+from PIL import Image
 from typer.testing import CliRunner
 
 from phoenix.annotation import annotate_actions
@@ -99,6 +100,25 @@ def test_eval_command_writes_csv_and_a_video(tmp_path, checkpoint):
         assert gif.n_frames == 9 and gif.size[0] == 84 * 3
 
 
+def test_eval_runs_a_variant_and_names_its_files_by_it(tmp_path, checkpoint):
+    out = tmp_path / "eval_color"
+    result = cli.invoke(
+        app,
+        ["eval", "policy", "--checkpoint", str(checkpoint), "--task", "Stack_D0", "--variant", "color", "--trials", "1",
+         "--max-steps", "4", "--out", str(out), "--video", "gif"],
+    )
+    assert result.exit_code == 0, result.output
+    assert "Stack_D0-color: oracle-instruction success 0/1" in result.output
+    assert (out / "Stack_D0-color_oracle_trials.csv").is_file()
+    with Image.open(next(out.glob("Stack_D0-color_oracle_failure_*.gif"))) as gif:
+        gif.seek(0)
+        frame = np.asarray(gif.convert("RGB"))
+    # The colour variant really is what ran: the scene shows a blue cube and no red one.
+    r, g, b = (frame[..., i].astype(int) for i in range(3))
+    blue, red = (b > r + 40) & (b > g + 20), (r > b + 50) & (r > g + 50)
+    assert blue.sum() > 50 and red.sum() == 0
+
+
 def test_eval_with_mpm_instructions_asks_the_mpm_every_tick(tmp_path, checkpoint):
     from test_mpm_support import shared_tiny_checkpoint
 
@@ -134,6 +154,7 @@ def test_eval_with_mpm_instructions_asks_the_mpm_every_tick(tmp_path, checkpoint
         (["--task", "Lift", "--sampler", "euler"], "--sampler"),
         (["--task", "Lift", "--steps", "500"], "--steps"),
         (["--task", "Lift", "--instructions", "mpm"], "--instructions mpm needs --mpm"),
+        (["--task", "Lift", "--variant", "color"], "--variant: task 'Lift' has no variant 'color'"),
         (["--task", "Lift", "--instructions", "human"], "--instructions"),
         (["--task", "Lift", "--instructions", "mpm", "--mpm", "/nonexistent"], "--mpm"),
     ],
