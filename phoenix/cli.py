@@ -8,8 +8,9 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.console import Console
 from rich.table import Table
+
+from phoenix.console import console, fail
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -30,14 +31,6 @@ app.add_typer(data_app, name="data")
 # Each service that has commands ships `services/<name>/cli.py` with
 # `register(groups: dict[str, typer.Typer])`, importing its heavy modules inside the commands.
 SERVICE_CLIS = ("services.policy.cli", "services.mpm.cli", "services.mcm.cli", "orchestrator.cli")
-
-console = Console()
-err_console = Console(stderr=True, soft_wrap=True)
-
-
-def fail(message: str) -> None:
-    err_console.print(f"[bold red]error:[/] {message}")
-    raise typer.Exit(2)
 
 
 @app.command()

@@ -11,11 +11,9 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.console import Console
-from rich.table import Table
 
-console = Console()
-err_console = Console(stderr=True, soft_wrap=True)
+from phoenix.console import console, err_console, fail
+from rich.table import Table
 
 
 class Preset(str, Enum):
@@ -43,11 +41,6 @@ class ChoiceField(str, Enum):
     structured_outputs = "structured_outputs"
     guided_choice = "guided_choice"
     none = "none"
-
-
-def fail(message: str) -> None:
-    err_console.print(f"[bold red]error:[/] {message}")
-    raise typer.Exit(2)
 
 
 def _require_dataset(data: Path) -> None:

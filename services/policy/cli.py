@@ -8,15 +8,8 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.console import Console
 
-console = Console()
-err_console = Console(stderr=True, soft_wrap=True)
-
-
-def fail(message: str) -> None:
-    err_console.print(f"[bold red]error:[/] {message}")
-    raise typer.Exit(2)
+from phoenix.console import console, err_console, fail
 
 
 def _user_errors() -> tuple[type[Exception], ...]:

@@ -15,8 +15,8 @@ from fastapi.responses import JSONResponse
 
 from phoenix import __version__
 from phoenix.imaging import encode_png
-from phoenix.schemas.common import ErrorResponse, Health, ServiceInfo
-from phoenix.serving import install_common
+from phoenix.schemas.common import ErrorResponse
+from phoenix.serving import install_common, install_health_and_info
 from phoenix.schemas.simulator import (
     CreateSession,
     ObjectState,
@@ -29,7 +29,6 @@ from phoenix.schemas.simulator import (
     StepResult,
     TaskDescription,
 )
-from phoenix.vocabulary import VOCABULARY_SIZE, vocabulary_hash
 from services.simulator.environment import Observation, TaskEnv
 from services.simulator.sessions import EpisodeOver, SessionError, SessionManager
 from services.simulator.tasks import TASKS, UnknownTaskError
@@ -133,25 +132,17 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
     async def unknown_task(_: Request, exc: UnknownTaskError) -> JSONResponse:
         return JSONResponse(status_code=400, content={"detail": f"task: {exc}"})
 
-    @app.get("/healthz", response_model=Health)
-    def healthz() -> Health:
-        return Health()
-
-    @app.get("/v1/info", response_model=ServiceInfo)
-    def info() -> ServiceInfo:
-        return ServiceInfo(
-            service="simulator",
-            version=__version__,
-            vocabulary_hash=vocabulary_hash(),
-            vocabulary_size=VOCABULARY_SIZE,
-            details={
-                "tasks": list(TASKS),
-                "sessions": len(sessions),
-                "max_sessions": config.max_sessions,
-                "idle_timeout_s": config.idle_timeout_s,
-                "privileged": config.privileged,
-            },
-        )
+    install_health_and_info(
+        app,
+        "simulator",
+        lambda: {
+            "tasks": list(TASKS),
+            "sessions": len(sessions),
+            "max_sessions": config.max_sessions,
+            "idle_timeout_s": config.idle_timeout_s,
+            "privileged": config.privileged,
+        },
+    )
 
     @app.get("/v1/tasks", response_model=list[TaskDescription])
     def tasks() -> list[TaskDescription]:
