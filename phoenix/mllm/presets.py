@@ -11,15 +11,18 @@ class SmallModelSize:
     """Sizes of the small LLaVA the `cpu` preset builds from configs."""
 
     image_size: int = 64
-    patch_size: int = 16  # 16 tokens per 64 px image: the LM sequence dominates CPU cost
+    # 8 px patches (64 tokens) and a 4-layer tower: on held-out Lift/Stack frames this beat
+    # 16 px patches with a bigger LM at equal steps; the LM's job (read the image, write one
+    # of 37 sentences) needs little depth, so it is the smaller half.
+    patch_size: int = 8
     vision_hidden: int = 128
-    vision_layers: int = 3
+    vision_layers: int = 4
     vision_heads: int = 4
     vision_intermediate: int = 256
-    text_hidden: int = 128
-    text_layers: int = 3
+    text_hidden: int = 96
+    text_layers: int = 2
     text_heads: int = 4
-    text_intermediate: int = 320
+    text_intermediate: int = 256
     tokenizer_vocab: int = 512
     max_positions: int = 512
 
@@ -68,8 +71,8 @@ class TrainPreset:
 
 CPU = TrainPreset(
     name="cpu",
-    lr=1e-3,
-    epochs=30,
+    lr=2e-3,
+    epochs=4,
     batch_size=32,
     micro_batch_size=32,
     weight_decay=0.05,
