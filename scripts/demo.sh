@@ -54,13 +54,14 @@ else
   step "3/5 MPM: cached in $mpm"
 fi
 
+mkdir -p "$RUNS/eval"
 step "4/5 $TRIALS rollouts with oracle instructions (the policy's ceiling)"
-oracle=$($PHOENIX eval policy --checkpoint "$policy" --task "$TASK" --trials "$TRIALS" --out "$RUNS/eval" | tee /dev/stderr)
+$PHOENIX eval policy --checkpoint "$policy" --task "$TASK" --trials "$TRIALS" --out "$RUNS/eval" | tee "$RUNS/eval/oracle.txt"
 
 step "5/5 the same $TRIALS rollouts with the MPM's instructions (motion-conditioned, no correction)"
-closed=$($PHOENIX eval policy --checkpoint "$policy" --task "$TASK" --trials "$TRIALS" --out "$RUNS/eval" \
-  --instructions mpm --mpm "$mpm/model" | tee /dev/stderr)
+$PHOENIX eval policy --checkpoint "$policy" --task "$TASK" --trials "$TRIALS" --out "$RUNS/eval" \
+  --instructions mpm --mpm "$mpm/model" | tee "$RUNS/eval/mpm.txt"
 
 step "summary ($TASK, $TRIALS trials, same seeds)"
-grep -h "success" <<<"$oracle"$'\n'"$closed" | grep -v "video"
+grep -h "instruction success" "$RUNS/eval/oracle.txt" "$RUNS/eval/mpm.txt"
 echo "videos and per-trial CSVs: $RUNS/eval/"
