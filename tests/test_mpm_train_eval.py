@@ -44,8 +44,8 @@ def test_train_resume_init_from_and_eval_commands(dataset, tmp_path):
     again = _cli("train", "mpm", "--data", str(dataset), "--out", str(run))
     assert again.returncode == 2 and "--resume" in again.stderr
 
-    resumed = _cli("train", "mpm", "--data", str(dataset), "--out", str(run), "--batch-size", "4", "--epochs", "2",
-                   "--resume")
+    # --resume keeps the run's own schedule (batch 4, 2 epochs) without being told again.
+    resumed = _cli("train", "mpm", "--data", str(dataset), "--out", str(run), "--resume")
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert "6/6 steps" in resumed.stdout
     log = json.loads((run / "train_log.json").read_text())
@@ -107,3 +107,10 @@ def test_majority_baseline_is_per_task():
     train_tasks = ["Lift"] * 3 + ["Stack"] * 3
     train_targets = [1, 1, 2, 5, 5, 6]
     assert majority_baseline(["Lift", "Stack", "Stack"], [1, 5, 6], train_tasks, train_targets) == pytest.approx(2 / 3)
+
+
+def test_presets_round_trip_through_their_json():
+    from phoenix.mllm.presets import PRESETS, TrainPreset
+
+    for preset in PRESETS.values():
+        assert TrainPreset.from_json(json.loads(json.dumps(preset.to_json()))) == preset

@@ -65,6 +65,17 @@ class TrainPreset:
     def to_json(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_json(cls, raw: dict) -> "TrainPreset":
+        """The inverse of `to_json` (a run's saved preset, e.g. to resume it as it was started)."""
+        raw = dict(raw)
+        if raw.get("lora") is not None:
+            lora = dict(raw["lora"])
+            raw["lora"] = LoraSettings(**{**lora, "modules_to_save": tuple(lora.get("modules_to_save", ()))})
+        if raw.get("small_model") is not None:
+            raw["small_model"] = SmallModelSize(**raw["small_model"])
+        return cls(**raw)
+
     def with_overrides(self, **overrides) -> "TrainPreset":
         return replace(self, **{k: v for k, v in overrides.items() if v is not None})
 

@@ -229,6 +229,15 @@ def _checkpoints(out: Path) -> list[Path]:
     return sorted(found, key=lambda p: int(p.name.split("_")[1]))
 
 
+def saved_preset(out: Path) -> TrainPreset | None:
+    """The preset the run in `out` was started with, from its latest checkpoint (None: none)."""
+    checkpoints = _checkpoints(Path(out))
+    if not checkpoints:
+        return None
+    raw = json.loads((checkpoints[-1] / STATE_FILE).read_text()).get("preset")
+    return TrainPreset.from_json(raw) if raw else None
+
+
 def _meta(cfg: RunConfig, mllm: MLLM, steps: int) -> MLLMMeta:
     adapter = is_adapter(mllm.model)
     base = None

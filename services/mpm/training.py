@@ -7,7 +7,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from phoenix.mllm.presets import get_preset
-from phoenix.mllm.training import RunConfig, Sample, TrainResult, train_mllm
+from phoenix.mllm.training import RunConfig, Sample, TrainResult, saved_preset, train_mllm
 from phoenix.vocabulary import VOCABULARY, vocabulary_hash
 from services.mpm.data import load_split, read_dataset_meta
 
@@ -30,7 +30,10 @@ def train_mpm(
     preset_overrides: dict | None = None,
 ) -> TrainResult:
     meta = read_dataset_meta(data)
-    preset = get_preset(preset_name).with_overrides(epochs=epochs, batch_size=batch_size, lr=lr, **(preset_overrides or {}))
+    # A resumed run keeps the schedule it was started with (epochs, batch, lr ...); options given
+    # again on the command line still override it, e.g. --epochs to extend a finished run.
+    start = (saved_preset(out) if resume else None) or get_preset(preset_name)
+    preset = start.with_overrides(epochs=epochs, batch_size=batch_size, lr=lr, **(preset_overrides or {}))
     if batch_size is not None:
         preset = replace(preset, micro_batch_size=min(preset.micro_batch_size, batch_size))
     if preset.small_model is not None and preset.small_model.image_size != meta["image_size"]:
