@@ -41,10 +41,11 @@ def _check_task(task: str, variant: str | None = None) -> None:
         get_task(task)
     except UnknownTaskError as exc:
         fail(f"--task: {exc}")
-    try:
-        get_task(task, variant)
-    except UnknownTaskError as exc:
-        fail(f"--variant: {exc}")
+    if variant is not None:
+        try:
+            get_task(task, variant)
+        except UnknownTaskError as exc:
+            fail(f"--variant: {exc}")
     if task not in EXPERT_TASKS:
         fail(f"--task: {task!r} has no scripted expert to give oracle instructions; tasks with one: {', '.join(EXPERT_TASKS)}")
 

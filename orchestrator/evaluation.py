@@ -102,8 +102,6 @@ class MPMInstructor:
     resizes the simulator's frame exactly as the MPM's training data was resized.
     """
 
-    name = "mpm"
-
     def __init__(self, checkpoint: Path, task_text: str, camera: str = "agentview", decoding: str = "scored") -> None:
         from phoenix.mllm.checkpoint import load_mllm
         from phoenix.vocabulary import vocabulary_hash
@@ -225,7 +223,10 @@ def evaluate(
     else:
         instructor = OracleInstructor(task, env.model_xml(), threshold, variant=variant)
     label = f"{task}-{variant}" if variant else task  # names the output files
-    summary = EvalSummary(task=label, instructions="mpm" if mpm is not None else "oracle", trials=trials, successes=0, rate=0.0, low=0.0, high=1.0, seconds=0.0)
+    summary = EvalSummary(
+        task=label, instructions="mpm" if mpm is not None else "oracle",
+        trials=trials, successes=0, rate=0.0, low=0.0, high=1.0, seconds=0.0,
+    )
     start = time.perf_counter()
     try:
         with tqdm(total=trials, desc=f"eval {task}", unit="trial", disable=not progress) as bar:

@@ -50,6 +50,11 @@ class Perturbation:
     def active(self) -> bool:
         return self.noise > 0 or self.burst_prob > 0
 
+    @classmethod
+    def from_dict(cls, raw: dict) -> "Perturbation":
+        """The inverse of `dataclasses.asdict` after a JSON round trip (lists back to tuples)."""
+        return cls(**{**raw, "burst_steps": tuple(raw.get("burst_steps", cls.burst_steps))})
+
     def validate(self) -> "Perturbation":
         if not 0 <= self.noise <= 1:
             raise ValueError(f"noise: must be in [0, 1], got {self.noise}")
@@ -317,9 +322,10 @@ def _parallel(config: CollectConfig, writer: DemoWriter, bar: tqdm, summary: Col
 
 def collect(config: CollectConfig) -> CollectSummary:
     start = time.perf_counter()
+    config.perturbation.validate()
     metadata = env_args(config.task, config.variant, config.cameras, config.image_size)
     if config.perturbation.active:
-        metadata["phoenix"]["perturbation"] = asdict(config.perturbation.validate())
+        metadata["phoenix"]["perturbation"] = asdict(config.perturbation)
     writer = DemoWriter(config.out, metadata, config.threshold)
     summary = CollectSummary()
     try:
@@ -336,8 +342,7 @@ def _worker_main(spec: dict) -> None:
     """Subprocess worker: run the given seeds, one small HDF5 per success, a JSON line each."""
     env = TaskEnv(spec["task"], variant=spec["variant"], cameras=tuple(spec["cameras"]), image_size=spec["image_size"])
     xml = env.model_xml()
-    raw = spec.get("perturbation") or {}
-    perturbation = Perturbation(**{**raw, "burst_steps": tuple(raw.get("burst_steps", (3, 7)))})
+    perturbation = Perturbation.from_dict(spec.get("perturbation") or {})
     for seed in spec["seeds"]:
         episode = run_episode(env, seed, perturbation)
         path = ""
