@@ -164,11 +164,16 @@ def demos_collect(
     perturb: float = typer.Option(
         0.0, min=0.0, max=1.0, help="chance per step of a short random push the expert must recover from"
     ),
+    probe: float = typer.Option(
+        0.0, min=0.0, max=1.0,
+        help="chance per instruction tick of a one-tick move along a random vocabulary direction (marked in 'probes')",
+    ),
 ) -> None:
     """Run the scripted expert and keep its successful episodes.
 
     --noise/--perturb record the expert recovering from states off its own path (DART-style),
     which a policy trained on the demos will meet; the executed actions go to actions_executed.
+    --probe adds one-tick moves in every direction that train the policy to follow each instruction.
     """
     from services.simulator.demos import CollectConfig, Perturbation, collect
     from services.simulator.tasks import UnknownTaskError, get_task
@@ -182,7 +187,7 @@ def demos_collect(
     config = CollectConfig(
         task=task, n=n, out=out, workers=workers, seed=seed, image_size=image_size,
         cameras=tuple(c for c in cameras.split(",") if c), variant=variant, threshold=threshold,
-        perturbation=Perturbation(noise=noise, burst_prob=perturb),
+        perturbation=Perturbation(noise=noise, burst_prob=perturb, probe_prob=probe),
     )
     summary = collect(config)
     console.print(

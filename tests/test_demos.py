@@ -11,6 +11,7 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from phoenix.annotation import annotate_actions
+from phoenix.vocabulary import direction_vector
 from phoenix.cli import app
 from services.simulator import demos
 from services.simulator.demos import CollectConfig, collect
@@ -164,3 +165,32 @@ def test_collect_cli_refuses_unknown_tasks_and_existing_files(tmp_path):
     result = runner.invoke(app, ["demos", "collect", "--task", "Lift", "--n", "1", "--out", str(existing)])
     assert result.exit_code == 2 and "--overwrite" in result.output
     assert existing.read_bytes() == b"keep me"
+
+
+def test_probes_are_clean_one_tick_moves_marked_in_the_file(tmp_path):
+    out = tmp_path / "probes.hdf5"
+    perturbation = demos.Perturbation(noise=0.2, burst_prob=0.05, probe_prob=0.5)
+    collect(CollectConfig(task="Lift", n=1, out=out, image_size=32, cameras=("agentview",), perturbation=perturbation))
+    with h5py.File(out) as f:
+        meta = json.loads(f["data"].attrs["env_args"])["phoenix"]
+        assert demos.Perturbation.from_dict(meta["perturbation"]) == perturbation
+        demo = f["data/demo_0"]
+        probes, executed = demo["probes"][()].astype(bool), demo["actions_executed"][()]
+    steps = np.flatnonzero(probes)
+    assert len(steps) >= 8
+    starts = [s for s in steps if s % 4 == 0]
+    assert set(steps) == {s + k for s in starts for k in range(4) if s + k < len(probes)}  # whole ticks from a tick
+    for s in starts:
+        window = executed[s : s + 4]
+        np.testing.assert_array_equal(window, np.repeat(window[:1], len(window), 0))  # no noise on a probe
+        index = int(annotate_actions(window)[0])
+        if len(window) == 4:
+            expected = np.sign(window[0, :3]) * (np.abs(window[0, :3]) > 1e-9)
+            np.testing.assert_array_equal(np.asarray(direction_vector(index)), expected)  # a vocabulary direction
+
+
+def test_bad_probe_settings_are_named():
+    with pytest.raises(ValueError, match="probe_prob"):
+        demos.Perturbation(probe_prob=1.5).validate()
+    with pytest.raises(ValueError, match="probe_scale"):
+        demos.Perturbation(probe_scale=(0.5, 0.2)).validate()

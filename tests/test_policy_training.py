@@ -71,6 +71,42 @@ def test_samples_take_history_chunk_and_the_instruction_at_the_chunk_start(files
     assert batch["motion"].tolist() == [motion[0], motion[1], motion[10], motion[19]]
 
 
+def test_probe_ticks_become_samples_of_the_executed_move(tmp_path):
+    from phoenix.annotation import annotate_actions
+
+    path = write_synthetic_dataset(tmp_path / "p.hdf5", demos=2, steps=12, image_size=32, seed=3)
+    with h5py.File(path, "a") as f:
+        for key in ("demo_0", "demo_1"):
+            demo = f[f"data/{key}"]
+            executed = demo["actions"][()].copy()
+            probes = np.zeros(12, np.uint8)
+            probes[4:8] = 1  # one probe on the second tick: a clean move left, gripper open
+            executed[4:8, :3], executed[4:8, 6] = [0.0, -0.6, 0.0], -1.0
+            if key == "demo_1":
+                probes[10:12] = 1  # cut short by the episode's end: no sample
+            demo.create_dataset("actions_executed", data=executed)
+            demo.create_dataset("probes", data=probes)
+    data = load_demos([path], image_size=32)
+    assert data.steps == 24 and len(data) == 26 and data.probe_step.tolist() == [4, 12 + 4]
+    left_open = int(annotate_actions(np.tile([0, -0.6, 0, 0, 0, 0, -1.0], (4, 1)))[0])
+    batch = data.batch(np.array([5, 24, 25]), history=2, chunk=4)
+    assert batch["motion"].tolist()[1:] == [left_open, left_open]
+    np.testing.assert_allclose(batch["actions"][2, :, 1].numpy(), -0.6)
+    with h5py.File(path) as f:
+        images = f["data/demo_1/obs/agentview_image"][()]
+        np.testing.assert_allclose(batch["actions"][0].numpy(), f["data/demo_0/actions"][5:9], rtol=1e-6)
+    np.testing.assert_array_equal(batch["images"][2].numpy(), images[3:5])  # the history up to the probe's tick
+    assert data.motion_histogram().sum() == 26
+
+
+def test_probes_without_executed_actions_are_refused(tmp_path):
+    path = write_synthetic_dataset(tmp_path / "q.hdf5", demos=1, steps=8, image_size=32, seed=4)
+    with h5py.File(path, "a") as f:
+        f["data/demo_0"].create_dataset("probes", data=np.ones(8, np.uint8))
+    with pytest.raises(DatasetError, match="demo_0 has 'probes' but no 'actions_executed'"):
+        load_demos([path], image_size=32)
+
+
 def test_max_demos_per_file(files):
     data = load_demos(list(files), image_size=32, max_demos_per_file=1)
     assert len(data) == 20 + 16 and [s.demos for s in data.sources] == [1, 1]

@@ -2,7 +2,12 @@
 
 One sample per demo step t: the H observations t-H+1 .. t (repeating the first frame before the
 demo starts), the `chunk` actions t .. t+chunk-1 (repeating the last action past the end) and
-`motion_index[t]`, the annotated instruction of the window that starts at t. Everything is read
+`motion_index[t]`, the annotated instruction of the window that starts at t.
+
+Probe samples (demos collected with `--probe`): each tick s at which a probe ran (`probes[s]`)
+also gives a sample of the probe itself: the observations up to s, the executed actions
+s .. s+window-1 and the annotation of those executed actions. They sit after the N step samples
+(indices N .. N+M-1), so a uniform draw over the dataset mixes them in. Everything is read
 into RAM once (uint8 images: 200 Lift demos are ~130 MB), so a batch is a numpy gather and no
 loader process competes with the model for the two cores.
 """
@@ -17,6 +22,7 @@ import h5py
 import numpy as np
 import torch
 
+from phoenix.annotation import DEFAULT_THRESHOLD, DEFAULT_WINDOW, annotate_actions
 from phoenix.robomimic_io import DatasetError, demo_keys, open_data_group, read_vocabulary
 from phoenix.vocabulary import VOCABULARY, VOCABULARY_SIZE
 
@@ -29,7 +35,7 @@ class SourceInfo:
     task: str
     demos: int
     steps: int
-    threshold: float = 0.3  # the annotation threshold the file's motion_index was made with
+    threshold: float = DEFAULT_THRESHOLD  # the annotation threshold the file's motion_index was made with
 
 
 @dataclass
@@ -41,8 +47,15 @@ class DemoData:
     start: np.ndarray  # (N,) index of the first step of each step's demo
     end: np.ndarray  # (N,) one past the last step of each step's demo
     sources: list[SourceInfo] = field(default_factory=list)
+    probe_step: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (M,) step row of each probe
+    probe_actions: np.ndarray = field(default_factory=lambda: np.zeros((0, DEFAULT_WINDOW, 7), np.float32))
+    probe_motion: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (M,)
 
     def __len__(self) -> int:
+        return len(self.actions) + len(self.probe_step)
+
+    @property
+    def steps(self) -> int:
         return len(self.actions)
 
     @property
@@ -50,10 +63,10 @@ class DemoData:
         return sorted({s.task for s in self.sources})
 
     def motion_histogram(self) -> np.ndarray:
-        return np.bincount(self.motion, minlength=VOCABULARY_SIZE)
+        return np.bincount(np.concatenate([self.motion, self.probe_motion]), minlength=VOCABULARY_SIZE)
 
     def indices(self, steps: np.ndarray, history: int, chunk: int) -> tuple[np.ndarray, np.ndarray]:
-        """(B, H) observation rows and (B, chunk) action rows of the samples at `steps`."""
+        """(B, H) observation rows and (B, chunk) action rows of the step samples at `steps` (< N)."""
         steps = np.asarray(steps, dtype=np.int64)
         obs = steps[:, None] + np.arange(-history + 1, 1)[None]
         obs = np.maximum(obs, self.start[steps][:, None])
@@ -61,13 +74,24 @@ class DemoData:
         act = np.minimum(act, self.end[steps][:, None] - 1)
         return obs, act
 
-    def batch(self, steps: np.ndarray, history: int, chunk: int) -> dict[str, torch.Tensor]:
+    def batch(self, samples: np.ndarray, history: int, chunk: int) -> dict[str, torch.Tensor]:
+        samples = np.asarray(samples, dtype=np.int64)
+        n = self.steps
+        probe = samples >= n
+        steps = np.where(probe, self.probe_step[np.where(probe, samples - n, 0)] if len(self.probe_step) else 0, samples)
         obs, act = self.indices(steps, history, chunk)
+        actions = self.actions[act]
+        motion = self.motion[steps]
+        if probe.any():
+            j = samples[probe] - n
+            k = np.minimum(np.arange(chunk), self.probe_actions.shape[1] - 1)  # repeat the last past the probe
+            actions[probe] = self.probe_actions[j][:, k]
+            motion[probe] = self.probe_motion[j]
         return {
             "images": torch.from_numpy(self.images[obs]),  # (B, H, S, S, 3) uint8
             "proprio": torch.from_numpy(self.proprio[obs]),  # (B, H, 9)
-            "actions": torch.from_numpy(self.actions[act]),  # (B, chunk, 7)
-            "motion": torch.from_numpy(self.motion[np.asarray(steps)]),  # (B,)
+            "actions": torch.from_numpy(actions),  # (B, chunk, 7)
+            "motion": torch.from_numpy(motion),  # (B,)
         }
 
 
@@ -80,7 +104,9 @@ def _task_of(data: h5py.Group, path: Path) -> str:
     return str(phoenix.get("task") or env_args.get("env_name") or path.stem)
 
 
-def _read_file(path: Path, image_key: str, image_size: int, max_demos: int | None) -> list[dict[str, np.ndarray]]:
+def _read_file(
+    path: Path, image_key: str, image_size: int, max_demos: int | None
+) -> tuple[list[dict[str, np.ndarray]], SourceInfo]:
     if not path.is_file():
         raise DatasetError(f"{path}: no such file")
     try:
@@ -95,13 +121,17 @@ def _read_file(path: Path, image_key: str, image_size: int, max_demos: int | Non
         keys = demo_keys(data)
         if not keys:
             raise DatasetError(f"{path}: 'data' has no demo_* groups")
-        demos = []
-        for key in keys[:max_demos]:
-            demos.append(_read_demo(data[key], f"{path}: {key}", image_key, image_size, path))
-        return demos
+        threshold = float(data.attrs.get("motion_threshold", DEFAULT_THRESHOLD))
+        demos = [
+            _read_demo(data[key], f"{path}: {key}", image_key, image_size, path, threshold) for key in keys[:max_demos]
+        ]
+        info = SourceInfo(str(path), _task_of(data, path), len(demos), sum(len(d["actions"]) for d in demos), threshold)
+        return demos, info
 
 
-def _read_demo(demo: h5py.Group, where: str, image_key: str, image_size: int, path: Path) -> dict[str, np.ndarray]:
+def _read_demo(
+    demo: h5py.Group, where: str, image_key: str, image_size: int, path: Path, threshold: float
+) -> dict[str, np.ndarray]:
     if "actions" not in demo:
         raise DatasetError(f"{where} has no 'actions'")
     if "motion_index" not in demo:
@@ -129,7 +159,27 @@ def _read_demo(demo: h5py.Group, where: str, image_key: str, image_size: int, pa
         raise DatasetError(f"{where}/motion_index must be ({t},) indices in 0..{VOCABULARY_SIZE - 1}")
     if not (np.isfinite(actions).all() and np.isfinite(proprio).all()):
         raise DatasetError(f"{where}: actions or proprio contain NaN or inf")
-    return {"images": images, "proprio": proprio, "actions": actions, "motion": motion}
+    return {"images": images, "proprio": proprio, "actions": actions, "motion": motion,
+            **_read_probes(demo, where, t, threshold)}
+
+
+def _read_probes(demo: h5py.Group, where: str, t: int, threshold: float) -> dict[str, np.ndarray]:
+    """The demo's probe samples: (step, executed window, its annotation) per probed tick."""
+    window = DEFAULT_WINDOW
+    if "probes" not in demo:
+        return {"probe_step": np.zeros(0, np.int64), "probe_actions": np.zeros((0, window, 7), np.float32),
+                "probe_motion": np.zeros(0, np.int64)}
+    if "actions_executed" not in demo:
+        raise DatasetError(f"{where} has 'probes' but no 'actions_executed'")
+    probes = np.asarray(demo["probes"][()]).astype(bool)
+    executed = np.asarray(demo["actions_executed"][()], dtype=np.float32)
+    if probes.shape != (t,) or executed.shape != (t, 7) or not np.isfinite(executed).all():
+        raise DatasetError(f"{where}: probes {probes.shape} / actions_executed {executed.shape} do not match ({t},) / ({t}, 7)")
+    # A probe starts on a tick and runs a whole window; one cut short by the episode's end is skipped.
+    starts = np.array([s for s in range(0, t - window + 1, window) if probes[s : s + window].all()], dtype=np.int64)
+    windows = executed[starts[:, None] + np.arange(window)[None]] if len(starts) else np.zeros((0, window, 7), np.float32)
+    motion = np.array([annotate_actions(w, threshold, window)[0] for w in windows], dtype=np.int64)
+    return {"probe_step": starts, "probe_actions": windows, "probe_motion": motion}
 
 
 def load_demos(
@@ -141,12 +191,9 @@ def load_demos(
     parts: list[dict[str, np.ndarray]] = []
     sources: list[SourceInfo] = []
     for path in map(Path, paths):
-        demos = _read_file(path, image_key, image_size, max_demos_per_file)
-        with h5py.File(path, "r") as f:
-            task = _task_of(f["data"], path)
-            threshold = float(f["data"].attrs.get("motion_threshold", 0.3))
+        demos, info = _read_file(path, image_key, image_size, max_demos_per_file)
         parts += demos
-        sources.append(SourceInfo(str(path), task, len(demos), sum(len(d["actions"]) for d in demos), threshold))
+        sources.append(info)
     thresholds = {s.threshold for s in sources}
     if len(thresholds) > 1:
         raise DatasetError(f"data files were annotated with different thresholds {sorted(thresholds)}; re-annotate them alike")
@@ -154,6 +201,7 @@ def load_demos(
     offsets = np.concatenate([[0], np.cumsum(lengths)])
     start = np.repeat(offsets[:-1], lengths)
     end = np.repeat(offsets[1:], lengths)
+    probe_step = np.concatenate([d["probe_step"] + o for d, o in zip(parts, offsets[:-1])])
     return DemoData(
         images=np.concatenate([d["images"] for d in parts]),
         proprio=np.concatenate([d["proprio"] for d in parts]),
@@ -162,4 +210,7 @@ def load_demos(
         start=start,
         end=end,
         sources=sources,
+        probe_step=probe_step.astype(np.int64),
+        probe_actions=np.concatenate([d["probe_actions"] for d in parts]),
+        probe_motion=np.concatenate([d["probe_motion"] for d in parts]),
     )

@@ -123,7 +123,8 @@ class TrainingWorkspace:
         if resumed is not None:
             action_norm, proprio_norm = resumed.action_norm, resumed.proprio_norm
         else:
-            action_norm, proprio_norm = Normalizer.fit(self.demos.actions), Normalizer.fit(self.demos.proprio)
+            actions = np.concatenate([self.demos.actions, self.demos.probe_actions.reshape(-1, 7)])
+            action_norm, proprio_norm = Normalizer.fit(actions), Normalizer.fit(self.demos.proprio)
         torch.manual_seed(self.tcfg.seed)  # the initial weights
         self.policy = MotionDiffusionPolicy(self.cfg, action_norm, proprio_norm)
         self.optimizer = torch.optim.AdamW(
@@ -158,6 +159,7 @@ class TrainingWorkspace:
             train_seconds=self.previous_seconds + seconds,
             extra={
                 "samples": len(self.demos),
+                "probe_samples": len(self.demos.probe_step),
                 "demos": {s.path: s.demos for s in self.demos.sources},
                 "motion_histogram": self.demos.motion_histogram().tolist(),
                 "motion_threshold": self.demos.sources[0].threshold,

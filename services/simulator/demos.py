@@ -12,6 +12,13 @@ expert's own. The expert is reactive, so the episode then shows it recovering fr
 its nominal path -- exactly the states a learned policy drifts into, and the corrective
 instructions (e.g. "backward and upward") that a clean expert never issues. The executed
 actions are kept in `actions_executed`, so `states` still replay exactly.
+
+Probes (`probe_prob`): at an instruction tick, now and then, the expert is overridden for one
+whole tick (4 steps) by a clean move along one of the vocabulary's 18 directions, gripper held.
+The steps are marked in `probes`; the policy's dataset turns each probe into a sample of its
+own instruction (hindsight: the instruction is what the executed actions did). Scripted demos
+hold almost no "move left with gripper open" from a state where the expert would go down; the
+probes give every direction from the states the demos visit, so the codebook has to steer.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ from tqdm import tqdm
 
 from phoenix.annotation import DEFAULT_THRESHOLD, DEFAULT_WINDOW, annotate_actions
 from phoenix.robomimic_io import write_motion_index, write_motion_metadata
+from phoenix.vocabulary import direction_vector
 from services.simulator.environment import TaskEnv, env_args
 
 OBS_KEYS = {"eef_pos": "robot0_eef_pos", "eef_quat": "robot0_eef_quat", "gripper_qpos": "robot0_gripper_qpos"}
@@ -45,22 +53,36 @@ class Perturbation:
     burst_prob: float = 0.0  # chance per step of starting a random push
     burst_steps: tuple[int, int] = (3, 7)  # a push lasts this many steps (low, high exclusive)
     burst_scale: float = 0.5  # xyz action magnitude of a push
+    probe_prob: float = 0.0  # chance per instruction tick of a one-tick probe (see module doc)
+    probe_scale: tuple[float, float] = (0.3, 0.8)  # xyz action magnitude of a probe, uniform
 
     @property
     def active(self) -> bool:
-        return self.noise > 0 or self.burst_prob > 0
+        return self.noise > 0 or self.burst_prob > 0 or self.probe_prob > 0
 
     @classmethod
     def from_dict(cls, raw: dict) -> "Perturbation":
         """The inverse of `dataclasses.asdict` after a JSON round trip (lists back to tuples)."""
-        return cls(**{**raw, "burst_steps": tuple(raw.get("burst_steps", cls.burst_steps))})
+        return cls(**{
+            **raw,
+            "burst_steps": tuple(raw.get("burst_steps", cls.burst_steps)),
+            "probe_scale": tuple(raw.get("probe_scale", cls.probe_scale)),
+        })
 
     def validate(self) -> "Perturbation":
-        if not 0 <= self.noise <= 1:
-            raise ValueError(f"noise: must be in [0, 1], got {self.noise}")
-        if not 0 <= self.burst_prob <= 1:
-            raise ValueError(f"burst_prob: must be in [0, 1], got {self.burst_prob}")
+        for name in ("noise", "burst_prob", "probe_prob"):
+            value = getattr(self, name)
+            if not 0 <= value <= 1:
+                raise ValueError(f"{name}: must be in [0, 1], got {value}")
+        low, high = self.probe_scale
+        if not 0 < low <= high <= 1:
+            raise ValueError(f"probe_scale: must be 0 < low <= high <= 1, got {self.probe_scale}")
         return self
+
+
+# The direction part of the 18 open-gripper entries (singles, then pairs), as unit vectors.
+_PROBE_DIRECTIONS = np.array([direction_vector(i) for i in range(1, 19)])
+_PROBE_DIRECTIONS /= np.linalg.norm(_PROBE_DIRECTIONS, axis=1, keepdims=True)
 
 
 class _Perturber:
@@ -69,8 +91,29 @@ class _Perturber:
     def __init__(self, spec: Perturbation, seed: int) -> None:
         self.spec, self.rng = spec, np.random.default_rng([seed, 0xDA27])
         self.push, self.left = np.zeros(3), 0
+        # Probes draw from their own stream, so adding them leaves noise and pushes unchanged.
+        self.probe_rng = np.random.default_rng([seed, 0x960BE])
+        self.probe, self.probe_left, self.step = np.zeros(7), 0, 0
+        self.probing = False  # whether the last executed action was a probe's
+
+    def _maybe_start_probe(self, action: np.ndarray) -> None:
+        if self.step % DEFAULT_WINDOW or self.probe_rng.random() >= self.spec.probe_prob:
+            return
+        # Half single directions (6), half pairs (12): the singles are what a person commands most.
+        single = self.probe_rng.random() < 0.5
+        direction = _PROBE_DIRECTIONS[self.probe_rng.integers(6) if single else 6 + self.probe_rng.integers(12)]
+        self.probe = np.array(action, dtype=np.float64)  # rotation and gripper: the expert's, held
+        self.probe[:3] = self.probe_rng.uniform(*self.spec.probe_scale) * direction
+        self.probe_left = DEFAULT_WINDOW
 
     def __call__(self, action: np.ndarray) -> np.ndarray:
+        if self.spec.probe_prob > 0 and self.probe_left == 0:
+            self._maybe_start_probe(action)
+        self.step += 1
+        self.probing = self.probe_left > 0
+        if self.probing:
+            self.probe_left -= 1
+            return np.clip(self.probe, -1.0, 1.0)
         out = np.array(action, dtype=np.float64)
         if self.left == 0 and self.rng.random() < self.spec.burst_prob:
             direction = self.rng.normal(size=3)
@@ -114,6 +157,7 @@ class Episode:
     proprio: dict[str, np.ndarray]  # robomimic key -> (T, d)
     subgoals: list[str]
     executed: np.ndarray | None = None  # the executed actions, when they differ (perturbed runs)
+    probes: np.ndarray | None = None  # (T,) bool: steps executed by a probe (runs with probes)
 
     @property
     def length(self) -> int:
@@ -136,7 +180,7 @@ def run_episode(env: TaskEnv, seed: int, perturbation: Perturbation = Perturbati
     expert = make_expert(env.spec.name)
     perturb = _Perturber(perturbation, seed) if perturbation.active else None
     obs = env.reset(seed)
-    states, actions, executed, rewards, subgoals = [], [], [], [], []
+    states, actions, executed, probes, rewards, subgoals = [], [], [], [], [], []
     images: dict[str, list] = {cam: [] for cam in env.cameras}
     proprio: dict[str, list] = {key: [] for key in OBS_KEYS.values()}
     success = False
@@ -153,6 +197,7 @@ def run_episode(env: TaskEnv, seed: int, perturbation: Perturbation = Perturbati
         obs, reward, done, success = env.step(run)
         actions.append(action)
         executed.append(run)
+        probes.append(bool(perturb and perturb.probing))
         rewards.append(reward)
         if done:
             break
@@ -166,6 +211,7 @@ def run_episode(env: TaskEnv, seed: int, perturbation: Perturbation = Perturbati
         proprio={key: np.asarray(values, dtype=np.float64) for key, values in proprio.items()},
         subgoals=subgoals,
         executed=np.asarray(executed, dtype=np.float64) if perturb else None,
+        probes=np.asarray(probes, dtype=bool) if perturbation.probe_prob > 0 else None,
     )
 
 
@@ -180,6 +226,8 @@ def write_episode(group: h5py.Group, episode: Episode, threshold: float, model_x
     group.create_dataset("actions", data=episode.actions)
     if episode.executed is not None:
         group.create_dataset("actions_executed", data=episode.executed)
+    if episode.probes is not None:
+        group.create_dataset("probes", data=episode.probes.astype(np.uint8))
     group.create_dataset("rewards", data=episode.rewards)
     group.create_dataset("dones", data=dones)
     obs = group.create_group("obs")
