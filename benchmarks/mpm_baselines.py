@@ -2,13 +2,18 @@
 
     python benchmarks/mpm_baselines.py state data/Lift_200.hdf5 data/Stack_D0_200.hdf5
     python benchmarks/mpm_baselines.py cnn data/mpm/ds_final [--epochs 15]
+    python benchmarks/mpm_baselines.py vit data/mpm/ds_final [--epochs 15]
+    python benchmarks/mpm_baselines.py vit-stem data/mpm/ds_final [--epochs 15]
 
 `state`: an MLP on the full simulator state (positions *and* velocities, plus proprio) at each
 5 Hz tick, every 10th demo held out: an upper reference, since an image shows no velocities.
 `cnn`: a three-layer conv net on the MPM dataset's own images and split (the same frames the
 MLLM sees), trained as a plain 37-way classifier: what a vision model with a convolutional
-prior reaches on this data in minutes. Neither is part of Phoenix; they say how far the MPM
-is from what its inputs allow.
+prior reaches on this data in minutes. `vit`: the `cpu` MPM's own CLIP vision tower (same
+config) with a linear head on its mean token, trained the same way: whether the tower or the
+language-model path is what holds the MPM back; `vit-stem` the same tower with a convolutional
+stem (`phoenix.mllm.conv_stem_clip`). None is part of Phoenix; they say how far the
+MPM is from what its inputs allow.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -73,15 +79,39 @@ def _image_split(root: Path, name: str) -> tuple[torch.Tensor, torch.Tensor, np.
     return x, torch.tensor([r["motion_index"] for r in rows]), np.array([r["task"] for r in rows])
 
 
-def cnn(root: Path, epochs: int) -> None:
+class _TowerClassifier(nn.Module):
+    """A CLIP vision tower of the cpu MPM's size, mean-pooled, with a linear 37-way head."""
+
+    def __init__(self, conv_stem: bool) -> None:
+        super().__init__()
+        from transformers import AutoModel
+
+        from phoenix.mllm.presets import CPU
+        from phoenix.mllm.small_llava import small_llava_config
+        from phoenix.mllm.tokenizer import train_tokenizer
+
+        size = replace(CPU.small_model, conv_stem=(32, 64) if conv_stem else ())
+        config = small_llava_config(size, train_tokenizer(["a b c"], 64)).vision_config
+        self.tower = AutoModel.from_config(config)
+        self.head = nn.Linear(size.vision_hidden, VOCABULARY_SIZE)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        tokens = self.tower(pixel_values=(x - 0.5) / 0.5).last_hidden_state[:, 1:]
+        return self.head(tokens.mean(1))
+
+
+def image_classifier(root: Path, epochs: int, kind: str) -> None:
     torch.manual_seed(0)
     xtr, ytr, _ = _image_split(root, "train.json")
     xte, yte, tasks = _image_split(root, "heldout.json")
     side = xtr.shape[-1] // 8
-    net = nn.Sequential(
-        nn.Conv2d(3, 32, 3, 2, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(), nn.Conv2d(64, 64, 3, 2, 1), nn.ReLU(),
-        nn.Flatten(), nn.Linear(64 * side * side, 256), nn.ReLU(), nn.Linear(256, VOCABULARY_SIZE),
-    )
+    if kind == "cnn":
+        net = nn.Sequential(
+            nn.Conv2d(3, 32, 3, 2, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(), nn.Conv2d(64, 64, 3, 2, 1), nn.ReLU(),
+            nn.Flatten(), nn.Linear(64 * side * side, 256), nn.ReLU(), nn.Linear(256, VOCABULARY_SIZE),
+        )
+    else:
+        net = _TowerClassifier(conv_stem=kind == "vit-stem")
     opt = torch.optim.AdamW(net.parameters(), 1e-3, weight_decay=1e-4)
     rng = np.random.default_rng(0)
     start = time.perf_counter()
@@ -106,15 +136,16 @@ def main() -> None:
     s = sub.add_parser("state")
     s.add_argument("files", nargs="+", type=Path)
     s.add_argument("--epochs", type=int, default=300)
-    c = sub.add_parser("cnn")
-    c.add_argument("dataset", type=Path)
-    c.add_argument("--epochs", type=int, default=15)
+    for kind in ("cnn", "vit", "vit-stem"):
+        c = sub.add_parser(kind)
+        c.add_argument("dataset", type=Path)
+        c.add_argument("--epochs", type=int, default=15)
     args = parser.parse_args()
     torch.set_num_threads(1)
     if args.mode == "state":
         state_mlp(args.files, args.epochs)
     else:
-        cnn(args.dataset, args.epochs)
+        image_classifier(args.dataset, args.epochs, args.mode)
 
 
 if __name__ == "__main__":

@@ -278,3 +278,31 @@ def test_optimizer_state_round_trip(tmp_path):
     for pid in a["state"]:
         for name, value in a["state"][pid].items():
             torch.testing.assert_close(torch.as_tensor(value), torch.as_tensor(b["state"][pid][name]))
+
+
+def test_conv_stem_tower_builds_saves_and_loads_like_clip(tokenizer, tmp_path):
+    from transformers import LlavaForConditionalGeneration
+
+    from phoenix.mllm.conv_stem_clip import ConvStem, ConvStemCLIPVisionModel
+    from phoenix.mllm.presets import CPU, TrainPreset
+
+    size = SmallModelSize(**{**TINY_SIZE, "conv_stem": (8,)})
+    model = build_small_llava(size, tokenizer, seed=2)
+    tower = model.model.vision_tower
+    assert isinstance(tower, ConvStemCLIPVisionModel) and isinstance(tower.embeddings.patch_embedding, ConvStem)
+    strides = [m.stride[0] for m in tower.embeddings.patch_embedding.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert np.prod(strides) == size.patch_size  # the same token grid as CLIP's patch convolution
+    MLLM(model, tokenizer, ImageTransform(size.image_size), None).save(
+        tmp_path, MLLMMeta(purpose="mpm", preset="test", vocabulary_hash=vocabulary_hash())
+    )
+    loaded = load_mllm(tmp_path, vocabulary_hash())
+    plain = LlavaForConditionalGeneration.from_pretrained(tmp_path, local_files_only=True).eval()
+    ids = torch.tensor([loaded.codec.prompt_ids(TURN)])
+    pixels = loaded.pixel_values([class_image(1)])
+    with torch.no_grad():
+        reference = model.eval()(input_ids=ids, pixel_values=pixels).logits
+        assert torch.equal(loaded.model(input_ids=ids, pixel_values=pixels).logits, reference)
+        assert torch.equal(plain(input_ids=ids, pixel_values=pixels).logits, reference)
+    # A preset naming a stem survives its JSON round trip (resume reads it back).
+    preset = replace(CPU, small_model=size)
+    assert TrainPreset.from_json(json.loads(json.dumps(preset.to_json()))) == preset

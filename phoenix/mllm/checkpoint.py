@@ -19,6 +19,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")  # before transformers reads it
 
 import torch
 
+import phoenix.mllm.conv_stem_clip  # noqa: F401  (registers the conv-stem tower with the Auto classes)
 from phoenix.mllm.images import ImageTransform
 from phoenix.mllm.prompting import DEFAULT_PROMPT_FORMAT, PromptCodec
 

@@ -19,6 +19,8 @@ class SmallModelSize:
     vision_layers: int = 4
     vision_heads: int = 4
     vision_intermediate: int = 256
+    # Channels of a convolutional stem in place of CLIP's patch convolution (empty: plain CLIP).
+    conv_stem: tuple[int, ...] = ()
     text_hidden: int = 96
     text_layers: int = 2
     text_heads: int = 4
@@ -73,7 +75,9 @@ class TrainPreset:
             lora = dict(raw["lora"])
             raw["lora"] = LoraSettings(**{**lora, "modules_to_save": tuple(lora.get("modules_to_save", ()))})
         if raw.get("small_model") is not None:
-            raw["small_model"] = SmallModelSize(**raw["small_model"])
+            small = dict(raw["small_model"])
+            small["conv_stem"] = tuple(small.get("conv_stem", ()))
+            raw["small_model"] = SmallModelSize(**small)
         return cls(**raw)
 
     def with_overrides(self, **overrides) -> "TrainPreset":

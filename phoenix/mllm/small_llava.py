@@ -14,7 +14,7 @@ from phoenix.mllm.tokenizer import IMAGE_TOKEN
 def small_llava_config(size: SmallModelSize, tokenizer) -> LlavaConfig:
     if size.image_size % size.patch_size:
         raise ValueError(f"image_size {size.image_size} is not a multiple of patch_size {size.patch_size}")
-    vision = CLIPVisionConfig(
+    tower = dict(
         hidden_size=size.vision_hidden,
         intermediate_size=size.vision_intermediate,
         num_hidden_layers=size.vision_layers,
@@ -23,6 +23,12 @@ def small_llava_config(size: SmallModelSize, tokenizer) -> LlavaConfig:
         patch_size=size.patch_size,
         projection_dim=size.vision_hidden,
     )
+    if size.conv_stem:
+        from phoenix.mllm.conv_stem_clip import ConvStemCLIPVisionConfig
+
+        vision = ConvStemCLIPVisionConfig(stem_channels=size.conv_stem, **tower)
+    else:
+        vision = CLIPVisionConfig(**tower)
     text = LlamaConfig(
         vocab_size=len(tokenizer),
         hidden_size=size.text_hidden,

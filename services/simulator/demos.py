@@ -47,7 +47,8 @@ OBS_KEYS = {"eef_pos": "robot0_eef_pos", "eef_quat": "robot0_eef_quat", "gripper
 
 @dataclass(frozen=True)
 class Perturbation:
-    """Noise on the executed translation (never on the gripper, so grasps are the expert's)."""
+    """Noise and pushes on the executed translation (never on the gripper, so grasps are the
+    expert's), and probes (the gripper held at the expert's command of the probe's first step)."""
 
     noise: float = 0.0  # std of the Gaussian added to the xyz action every step
     burst_prob: float = 0.0  # chance per step of starting a random push
