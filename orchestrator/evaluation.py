@@ -1,15 +1,9 @@
 """Policy rollouts with oracle instructions (the paper's "Human Intervention (Oracle)" row) or
 with an MPM checkpoint's instructions (its motion-conditioned row, no correction).
 
-Every instruction tick (4 control steps) the instruction is the annotation of what the scripted
-expert would do next from the *current* state. We compute it by simulated look-ahead rather
-than by asking `expert.act` once: a shadow copy of the environment (same MJCF model, no
-cameras, so no rendering cost) is set to the current simulator state, the expert runs 4 steps
-in it, and those 4 actions are annotated exactly as the demonstrations were (sum of xyz deltas,
-threshold, gripper from the first action). That is the label the policy was trained on; one
-`act` call repeated 4 times would miss phase changes inside the window (e.g. the gripper
-closing on its third step). The shadow's physics is MuJoCo's, so the look-ahead differs from a
-real expert rollout only by the OSC controller's internal goal, which a state does not carry.
+Every instruction tick (4 control steps) the oracle instruction is the annotation of what the
+scripted expert would do next from the *current* state, by simulated look-ahead in a shadow
+environment (`services.simulator.oracle.LookaheadOracle`, which says why a look-ahead).
 """
 
 from __future__ import annotations
@@ -22,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from phoenix.annotation import annotate_actions
 from phoenix.vocabulary import DIRECTION_AXES, VOCABULARY, direction_vector, instruction_index
 from services.policy.inference import PolicyRunner
+from services.simulator.oracle import LookaheadOracle
 
 
 @dataclass
@@ -62,36 +56,6 @@ def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float
     centre = (p + z * z / (2 * trials)) / denom
     half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
     return max(0.0, centre - half), min(1.0, centre + half)
-
-
-class OracleInstructor:
-    """The annotated direction of the expert's own next `window` actions from a given state."""
-
-    def __init__(
-        self, task: str, model_xml: str, threshold: float = 0.3, window: int = 4, variant: str | None = None
-    ) -> None:
-        from services.simulator.environment import TaskEnv
-        from services.simulator.experts import make_expert
-
-        self.shadow = TaskEnv(task, variant=variant, cameras=())
-        self.shadow.env.reset_from_xml_string(model_xml)  # the evaluated env's exact model (object sizes)
-        self.expert = make_expert(task)
-        self.threshold, self.window = threshold, window
-
-    def instruction(self, sim_state: np.ndarray) -> int:
-        self.shadow.set_sim_state(sim_state)
-        actions = []
-        for _ in range(self.window):
-            action = self.expert.act(self.shadow.privileged())
-            actions.append(action)
-            self.shadow.step(action)
-        return int(annotate_actions(np.asarray(actions), self.threshold, self.window)[0])
-
-    def next_instruction(self, env, obs) -> int:
-        return self.instruction(env.sim_state())
-
-    def close(self) -> None:
-        self.shadow.close()
 
 
 class MPMInstructor:
@@ -221,7 +185,7 @@ def evaluate(
     if mpm is not None:
         instructor = MPMInstructor(mpm, env.spec.text(env.variant), camera, mpm_decoding)
     else:
-        instructor = OracleInstructor(task, env.model_xml(), threshold, variant=variant)
+        instructor = LookaheadOracle(task, env.model_xml(), threshold, variant=variant)
     label = f"{task}-{variant}" if variant else task  # names the output files
     summary = EvalSummary(
         task=label, instructions="mpm" if mpm is not None else "oracle",

@@ -218,6 +218,30 @@ def demos_inspect(
         fail(str(exc))
 
 
+@demos_app.command("relabel")
+def demos_relabel(
+    file: Path = typer.Argument(..., help="demo file collected by `phoenix demos collect` (states + model_file)"),
+    key: str = typer.Option("motion_index_oracle", help="dataset written in each demo (must start with motion_index_)"),
+    overwrite: bool = typer.Option(False, help="recompute demos that hold KEY already"),
+) -> None:
+    """Write the oracle's instruction (the expert's look-ahead from each stored state) into KEY.
+
+    The trajectory annotation `motion_index` stays as it is; `phoenix data mpm --labels KEY`
+    trains on the oracle's. Resumable: finished demos are kept and skipped on the next run.
+    """
+    from phoenix.robomimic_io import DatasetError
+    from services.simulator.oracle import relabel_file
+
+    try:
+        summary = relabel_file(file, key, overwrite)
+    except DatasetError as exc:
+        fail(str(exc))
+    console.print(
+        f"{summary.relabelled}/{summary.demos} demos relabelled ({summary.steps} steps, {summary.seconds:.0f} s) -> {file}:{key}; "
+        f"oracle = motion_index on {summary.agreement:.1%} of those steps"
+    )
+
+
 def _register_service_commands() -> None:
     import importlib
     import importlib.util

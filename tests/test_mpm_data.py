@@ -51,6 +51,19 @@ def test_one_sample_per_tick_in_llava_format(demo_file, tmp_path):
             np.testing.assert_array_equal(image, f["data"][demo]["obs/agentview_image"][entry["step"]])
 
 
+def test_labels_option_reads_another_instruction_dataset(tmp_path):
+    path = write_demo_file(tmp_path / "relabelled.hdf5", n_demos=2, steps=9)
+    with h5py.File(path, "a") as f:
+        for key in ("demo_0", "demo_1"):
+            f[f"data/{key}"].create_dataset("motion_index_oracle", data=np.full(9, 7, np.int64))
+    _build([path], tmp_path / "ds", image_size=32, heldout_fraction=0.5, labels="motion_index_oracle")
+    rows = json.loads((tmp_path / "ds" / "train.json").read_text()) + json.loads((tmp_path / "ds" / "heldout.json").read_text())
+    assert {r["conversations"][1]["value"] for r in rows} == {VOCABULARY[7]}
+    assert json.loads((tmp_path / "ds" / "dataset.json").read_text())["labels"] == "motion_index_oracle"
+    with pytest.raises(DatasetError, match="has no motion_index_other; run `phoenix demos relabel"):
+        _build([path], tmp_path / "ds2", image_size=32, labels="motion_index_other")
+
+
 def test_held_out_split_is_by_demonstration(demo_file, tmp_path):
     _build([demo_file], tmp_path / "ds", image_size=32, heldout_fraction=0.4, seed=3)
     train = {e["demo"] for e in json.loads((tmp_path / "ds" / "train.json").read_text())}

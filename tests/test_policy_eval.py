@@ -17,7 +17,8 @@ from phoenix.annotation import annotate_actions
 from phoenix.cli import app
 from services.policy.checkpoint import CheckpointMeta, save_checkpoint
 from services.policy.configuration import TrainConfig, preset
-from orchestrator.evaluation import OracleInstructor, follows, wilson_interval
+from orchestrator.evaluation import follows, wilson_interval
+from services.simulator.oracle import LookaheadOracle
 from services.policy.policy import MotionDiffusionPolicy, Normalizer
 
 cli = CliRunner()
@@ -44,7 +45,7 @@ def test_oracle_look_ahead_matches_the_experts_real_next_four_actions():
     from services.simulator.experts import make_expert
 
     env = TaskEnv("Lift", cameras=())
-    oracle = OracleInstructor("Lift", env.model_xml())
+    oracle = LookaheadOracle("Lift", env.model_xml())
     expert = make_expert("Lift")
     try:
         env.reset(3)

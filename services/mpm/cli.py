@@ -60,12 +60,16 @@ def build_mpm_data(
     ),
     task_text: Optional[str] = typer.Option(None, help="task description for files that carry none"),
     overwrite: bool = typer.Option(False, help="replace OUT if it is an MPM dataset"),
+    labels: str = typer.Option(
+        "motion_index", help="per-step instruction dataset of each demo: motion_index (trajectory annotation) "
+        "or motion_index_oracle (`phoenix demos relabel`)",
+    ),
 ) -> None:
     """Build the MPM's LLaVA conversation data from annotated demonstrations."""
     from phoenix.robomimic_io import DatasetError
     from services.mpm.data import BuildConfig, build_mpm_dataset
 
-    cfg = BuildConfig(tuple(demos), out, image_size, heldout_fraction, seed, camera, train_stride, task_text, overwrite)
+    cfg = BuildConfig(tuple(demos), out, image_size, heldout_fraction, seed, camera, train_stride, task_text, overwrite, labels)
     try:
         summary = build_mpm_dataset(cfg)
     except DatasetError as exc:

@@ -52,6 +52,7 @@ class BuildConfig:
     train_stride: int | None = None  # None: the ticks; 1: every step (more, correlated, frames)
     task_text: str | None = None  # for files whose env_args carry no task description
     overwrite: bool = False
+    labels: str = "motion_index"  # or e.g. motion_index_oracle (`phoenix demos relabel`)
 
 
 @dataclass
@@ -166,14 +167,15 @@ def build_mpm_dataset(cfg: BuildConfig, progress: bool = True) -> BuildSummary:
                 if image_key not in demo:
                     have = sorted(k for k in demo.get("obs", {}).keys() if k.endswith("_image"))
                     raise DatasetError(f"{path}: {key} has no {image_key} (images: {have or 'none'})")
-                if "motion_index" not in demo:
-                    raise DatasetError(f"{path}: {key} has no motion_index; run `phoenix annotate {path}` first")
-                labels = demo["motion_index"][()]
+                if cfg.labels not in demo:
+                    how = f"phoenix annotate {path}" if cfg.labels == "motion_index" else f"phoenix demos relabel {path} --key {cfg.labels}"
+                    raise DatasetError(f"{path}: {key} has no {cfg.labels}; run `{how}` first")
+                labels = demo[cfg.labels][()]
                 images = demo[image_key]
                 if images.ndim != 4 or images.shape[-1] != 3 or len(images) != len(labels):
                     raise DatasetError(f"{path}: {key}/{image_key} has shape {images.shape}, expected ({len(labels)}, H, W, 3)")
                 if labels.min(initial=0) < 0 or labels.max(initial=0) >= VOCABULARY_SIZE:
-                    raise DatasetError(f"{path}: {key}/motion_index outside 0..{VOCABULARY_SIZE - 1}")
+                    raise DatasetError(f"{path}: {key}/{cfg.labels} outside 0..{VOCABULARY_SIZE - 1}")
                 split = "heldout" if key in heldout else "train"
                 stride = window if split == "heldout" else (cfg.train_stride or window)
                 source_size = min(images.shape[1], images.shape[2])
@@ -213,6 +215,7 @@ def build_mpm_dataset(cfg: BuildConfig, progress: bool = True) -> BuildSummary:
         "heldout_fraction": cfg.heldout_fraction,
         "seed": cfg.seed,
         "train_stride": cfg.train_stride,
+        "labels": cfg.labels,
         "counts": summary.counts,
         "histogram": summary.histogram,
         "sources": [asdict(s) for s in summary.sources],

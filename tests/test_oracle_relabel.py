@@ -1,0 +1,57 @@
+"""`phoenix demos relabel`: the oracle's look-ahead instruction for every stored state."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from phoenix.cli import app
+from phoenix.robomimic_io import DatasetError
+from services.simulator.demos import CollectConfig, collect
+from services.simulator.oracle import ORACLE_KEY, LookaheadOracle, relabel_file
+
+cli = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def clean_demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("relabel") / "lift.hdf5"
+    collect(CollectConfig(task="Lift", n=1, out=out, image_size=32, cameras=("agentview",)))
+    return out
+
+
+def test_relabel_writes_the_oracle_at_every_state_and_keeps_motion_index(clean_demo):
+    with h5py.File(clean_demo) as f:
+        before = f["data/demo_0/motion_index"][()]
+        states, xml = f["data/demo_0/states"][()], str(f["data/demo_0"].attrs["model_file"])
+    summary = relabel_file(clean_demo, progress=False)
+    assert (summary.demos, summary.relabelled, summary.steps) == (1, 1, len(states))
+    with h5py.File(clean_demo) as f:
+        labels = f[f"data/demo_0/{ORACLE_KEY}"][()]
+        np.testing.assert_array_equal(f["data/demo_0/motion_index"][()], before)  # untouched
+    oracle = LookaheadOracle("Lift", xml)
+    try:
+        for t in (0, len(states) // 2, len(states) - 1):
+            assert labels[t] == oracle.instruction(states[t])
+    finally:
+        oracle.close()
+    # On a clean demo the look-ahead is what the expert then did, almost everywhere.
+    assert summary.agreement >= 0.85 and summary.agreement == pytest.approx(float(np.mean(labels == before)))
+    # A second run has nothing left to do; --overwrite recomputes.
+    assert relabel_file(clean_demo, progress=False).relabelled == 0
+    result = cli.invoke(app, ["demos", "relabel", str(clean_demo), "--overwrite"])
+    assert result.exit_code == 0 and "1/1 demos relabelled" in result.output
+
+
+def test_bad_keys_and_files_are_refused(clean_demo, tmp_path):
+    with pytest.raises(DatasetError, match="must start with 'motion_index_'"):
+        relabel_file(clean_demo, key="motion_index")
+    with pytest.raises(DatasetError, match="no such file"):
+        relabel_file(tmp_path / "missing.hdf5")
+    foreign = tmp_path / "foreign.hdf5"
+    with h5py.File(foreign, "w") as f:
+        f.create_group("data/demo_0").create_dataset("states", data=np.zeros((2, 3)))
+    result = cli.invoke(app, ["demos", "relabel", str(foreign)])
+    assert result.exit_code == 2 and "name no Phoenix task" in result.output
