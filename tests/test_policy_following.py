@@ -1,7 +1,10 @@
 """Slow: a trained policy follows each of the 6 single-direction instructions (the codebook
 steers it). Needs a checkpoint trained on real demonstrations:
 
-    PHOENIX_POLICY_CHECKPOINT=runs/policy/cpu pytest -m slow tests/test_policy_following.py
+    PHOENIX_POLICY_CHECKPOINT=runs/policy/lift_probes pytest -m slow tests/test_policy_following.py
+
+(a policy trained on demos collected with `--probe`; without probes the policy ignores most
+directions from these states: it goes where the expert would).
 
 Measured in the simulator from fixed reset states: every instruction starts from the same ones.
 """
@@ -17,10 +20,11 @@ pytestmark = pytest.mark.slow
 
 CHECKPOINT = Path(os.environ.get("PHOENIX_POLICY_CHECKPOINT", "runs/policy/cpu"))
 TASK = os.environ.get("PHOENIX_POLICY_FOLLOW_TASK", "Lift")
-# Closed by default: in the scripted demos single-direction moves happen mostly while carrying
-# (Lift + Stack_D0 have almost no "move arm left with gripper open"), and a codebook row the
-# data never trained cannot steer anything.
-GRIPPER = os.environ.get("PHOENIX_POLICY_FOLLOW_GRIPPER", "closed")
+# Open by default: the reset states have an open, empty gripper, and that is where demos
+# collected with `--probe` teach every direction. "closed" from a reset state means "close the
+# empty gripper and move", a state no demo visits (closed-gripper moves are trained while
+# carrying), so it is not a fair test of the codebook.
+GRIPPER = os.environ.get("PHOENIX_POLICY_FOLLOW_GRIPPER", "open")
 
 
 @pytest.fixture(scope="module")
