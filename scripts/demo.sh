@@ -16,7 +16,7 @@ CACHE=${DEMO_CACHE:-cache/demo}
 RUNS=${DEMO_RUNS:-runs/demo}
 mkdir -p "$CACHE" "$RUNS"
 
-data="$CACHE/${TASK}_${DEMOS}_perturbed.hdf5"
+data="$CACHE/${TASK}_${DEMOS}_perturbed_probes.hdf5"
 policy="$CACHE/policy_cpu_${TASK}_${DEMOS}demos_${POLICY_STEPS}steps"
 mpm_data="$CACHE/mpm_data_${TASK}_${DEMOS}demos"
 mpm="$CACHE/mpm_cpu_${TASK}_${DEMOS}demos"
@@ -24,9 +24,9 @@ mpm="$CACHE/mpm_cpu_${TASK}_${DEMOS}demos"
 step() { printf '\n== %s\n' "$*"; }
 
 if [[ ! -f "$data.done" ]]; then
-  step "1/5 collecting $DEMOS perturbed expert demos of $TASK (about 7 min on 2 cores)"
+  step "1/5 collecting $DEMOS perturbed expert demos of $TASK with probes (about 10 min on 2 cores)"
   $PHOENIX demos collect --task "$TASK" --n "$DEMOS" --workers 2 --cameras agentview \
-    --noise 0.2 --perturb 0.05 --out "$data" --overwrite
+    --noise 0.2 --perturb 0.05 --probe 0.3 --out "$data" --overwrite
   touch "$data.done"
 else
   step "1/5 demos: cached in $data"
