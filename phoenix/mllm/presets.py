@@ -19,8 +19,9 @@ class SmallModelSize:
     vision_layers: int = 4
     vision_heads: int = 4
     vision_intermediate: int = 256
-    # Channels of a convolutional stem in place of CLIP's patch convolution (empty: plain CLIP).
-    conv_stem: tuple[int, ...] = ()
+    # Channels of a convolutional stem in place of CLIP's patch convolution (empty: plain CLIP);
+    # see phoenix.mllm.conv_stem_clip for why the cpu preset has one.
+    conv_stem: tuple[int, ...] = (32, 64)
     text_hidden: int = 96
     text_layers: int = 2
     text_heads: int = 4
