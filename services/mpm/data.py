@@ -33,7 +33,7 @@ from tqdm import tqdm
 from phoenix.annotation import DEFAULT_WINDOW
 from phoenix.mllm.conversations import Conversation, write_conversations
 from phoenix.mllm.images import square_resize
-from phoenix.robomimic_io import DatasetError, demo_keys, open_data_group, read_vocabulary
+from phoenix.robomimic_io import DatasetError, demo_keys, open_data_group, open_dataset, read_vocabulary
 from phoenix.vocabulary import VOCABULARY, VOCABULARY_SIZE, vocabulary_hash
 from phoenix.mllm.motion import mpm_human_turn
 
@@ -146,11 +146,7 @@ def build_mpm_dataset(cfg: BuildConfig, progress: bool = True) -> BuildSummary:
     samples: dict[str, list[Conversation]] = {s: [] for s in SPLITS}
     summary = BuildSummary(str(cfg.out), vocabulary_hash(), cfg.image_size, {}, {})
     for path in map(Path, cfg.demos):
-        try:
-            f = h5py.File(path, "r")
-        except OSError as exc:
-            raise DatasetError(f"{path}: not a readable HDF5 file ({exc})") from None
-        with f:
+        with open_dataset(path) as f:
             data = open_data_group(f, path)
             _check_vocabulary(data, path)
             task, description = _file_description(data, path, cfg.task_text)

@@ -23,8 +23,8 @@ import numpy as np
 import torch
 
 from phoenix.annotation import DEFAULT_THRESHOLD, DEFAULT_WINDOW, annotate_actions
-from phoenix.robomimic_io import DatasetError, demo_keys, open_data_group, read_vocabulary
-from phoenix.vocabulary import VOCABULARY, VOCABULARY_SIZE
+from phoenix.robomimic_io import DatasetError, check_vocabulary, demo_keys, open_data_group, open_dataset
+from phoenix.vocabulary import VOCABULARY_SIZE
 
 PROPRIO_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 
@@ -107,17 +107,9 @@ def _task_of(data: h5py.Group, path: Path) -> str:
 def _read_file(
     path: Path, image_key: str, image_size: int, max_demos: int | None
 ) -> tuple[list[dict[str, np.ndarray]], SourceInfo]:
-    if not path.is_file():
-        raise DatasetError(f"{path}: no such file")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as exc:
-        raise DatasetError(f"{path}: not a readable HDF5 file ({exc})") from None
-    with f:
+    with open_dataset(path) as f:
         data = open_data_group(f, path)
-        vocab = read_vocabulary(data)
-        if vocab is not None and list(vocab) != list(VOCABULARY):
-            raise DatasetError(f"{path}: annotated with a different motion vocabulary; re-annotate it with `phoenix annotate {path}`")
+        check_vocabulary(data, path)
         keys = demo_keys(data)
         if not keys:
             raise DatasetError(f"{path}: 'data' has no demo_* groups")

@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from phoenix.annotation import DEFAULT_THRESHOLD, DEFAULT_WINDOW, annotate_actions
-from phoenix.robomimic_io import DatasetError, demo_keys, open_data_group
+from phoenix.robomimic_io import DatasetError, demo_keys, open_data_group, open_dataset
 
 ORACLE_KEY = "motion_index_oracle"
 
@@ -105,14 +105,8 @@ def relabel_file(path: Path, key: str = ORACLE_KEY, overwrite: bool = False, pro
     if not key.startswith("motion_index_"):
         raise DatasetError(f"key {key!r}: must start with 'motion_index_' (motion_index itself is the trajectory annotation)")
     path = Path(path)
-    if not path.is_file():
-        raise DatasetError(f"{path}: no such file")
     start = time.perf_counter()
-    try:
-        f = h5py.File(path, "r+")
-    except OSError as exc:
-        raise DatasetError(f"{path}: not a writable HDF5 file ({exc})") from None
-    with f:
+    with open_dataset(path, "r+") as f:
         data = open_data_group(f, path)
         task, variant = _file_task(data, path)
         keys = demo_keys(data)
