@@ -152,6 +152,16 @@ def test_cli_builds_and_exits_2_with_a_message(demo_file, tmp_path):
     assert junk.returncode == 2 and "not a readable HDF5" in junk.stderr and "Traceback" not in junk.stderr
 
 
+def test_cli_takes_several_files_after_one_flag(demo_file, tmp_path):
+    other = write_demo_file(tmp_path / "other_demos.hdf5", n_demos=2, steps=9)
+    ok = _cli("data", "mpm", "--demos", str(demo_file), str(other), "--out", str(tmp_path / "ds"), "--image-size", "32")
+    assert ok.returncode == 0, ok.stderr
+    sources = json.loads((tmp_path / "ds" / "dataset.json").read_text())["sources"]
+    assert [Path(s["path"]).name for s in sources] == ["lift_demos.hdf5", "other_demos.hdf5"]
+    bad = _cli("data", "mpm", "--demos", str(demo_file), "--out", str(tmp_path / "ds2"), "--image-sise", "32")
+    assert bad.returncode == 2 and "--image-sise" in bad.stderr
+
+
 def test_missing_and_duplicate_files_are_refused(demo_file, tmp_path):
     with pytest.raises(DatasetError, match="no such file"):
         _build([tmp_path / "nope.hdf5"], tmp_path / "a")

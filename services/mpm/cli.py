@@ -49,7 +49,8 @@ def _require_dataset(data: Path) -> None:
 
 
 def build_mpm_data(
-    demos: list[Path] = typer.Option(..., "--demos", help="annotated robomimic HDF5 file; repeat the flag for more"),
+    ctx: typer.Context,
+    demos: list[Path] = typer.Option(..., "--demos", help="annotated robomimic HDF5 file(s): --demos a.hdf5 b.hdf5, or one flag each"),
     out: Path = typer.Option(..., help="output dataset directory"),
     image_size: int = typer.Option(64, min=8, max=1024, help="MLLM image size in pixels (square)"),
     heldout_fraction: float = typer.Option(0.2, min=0.0, max=0.95, help="fraction of each file's demos held out"),
@@ -68,6 +69,11 @@ def build_mpm_data(
     """Build the MPM's LLaVA conversation data from annotated demonstrations."""
     from phoenix.robomimic_io import DatasetError
     from services.mpm.data import BuildConfig, build_mpm_dataset
+
+    unknown = [a for a in ctx.args if a.startswith("-")]
+    if unknown:
+        fail(f"unknown option(s): {' '.join(unknown)}")
+    demos = list(demos) + [Path(a) for a in ctx.args]
 
     cfg = BuildConfig(tuple(demos), out, image_size, heldout_fraction, seed, camera, train_stride, task_text, overwrite, labels)
     try:
@@ -215,7 +221,8 @@ def serve_mpm(
 
 
 def register(groups: dict[str, typer.Typer]) -> None:
-    groups["data"].command("mpm")(build_mpm_data)
+    several_files = {"allow_extra_args": True, "ignore_unknown_options": True}  # --demos a.hdf5 b.hdf5
+    groups["data"].command("mpm", context_settings=several_files)(build_mpm_data)
     groups["train"].command("mpm")(train_mpm_command)
     groups["eval"].command("mpm")(eval_mpm_command)
     groups["serve"].command("mpm")(serve_mpm)
