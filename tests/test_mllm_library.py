@@ -306,3 +306,24 @@ def test_conv_stem_tower_builds_saves_and_loads_like_clip(tokenizer, tmp_path):
     # A preset naming a stem survives its JSON round trip (resume reads it back).
     preset = replace(CPU, small_model=size)
     assert TrainPreset.from_json(json.loads(json.dumps(preset.to_json()))) == preset
+
+
+def test_tower_pretraining_teaches_the_tower_before_the_llava(tmp_path):
+    from phoenix.mllm.tower_pretraining import pretrain_tower, vision_tower
+    from phoenix.mllm.training import RunConfig, _new_model, train_mllm
+
+    samples = class_samples(8)
+    preset = tiny_preset(tower_pretrain_epochs=12)
+    cfg = RunConfig(preset=preset, out=tmp_path / "run", purpose="mpm", vocabulary_hash=vocabulary_hash(),
+                    progress=False, max_steps=2, tokenizer_corpus=list(VOCABULARY))
+    torch.manual_seed(0)
+    mllm = _new_model(cfg, samples)
+    before = {k: v.clone() for k, v in vision_tower(mllm.model).state_dict().items()}
+    summary = pretrain_tower(mllm, samples, epochs=12, progress=False)
+    assert summary["classes"] == 4 and summary["train_accuracy"] >= 0.9  # four quadrant classes, learnt
+    after = vision_tower(mllm.model).state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before)
+    # In a run the preset's epochs pretrain first and the run records it.
+    result = train_mllm(cfg, samples)
+    state = json.loads((tmp_path / "run" / "train_log.json").read_text())
+    assert state["tower_pretraining"]["epochs"] == 12 and result.steps == 2

@@ -62,6 +62,8 @@ class TrainPreset:
     small_model: SmallModelSize | None = None  # build from configs instead of loading a base
     checkpoint_every: int = 200  # optimizer steps between resumable checkpoints
     augment_shift: int = 0  # random image shift in pixels (small models overfit ~1k frames)
+    # Epochs of classifier pretraining of a freshly built vision tower (phoenix.mllm.tower_pretraining).
+    tower_pretrain_epochs: int = 0
     max_answer_tokens: int = 48
     extra: dict = field(default_factory=dict)
 

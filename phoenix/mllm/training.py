@@ -341,6 +341,12 @@ def train_mllm(
             raise TrainingError(f"--init-from: {exc}") from None
     else:
         mllm = _new_model(cfg, train)
+        if preset.tower_pretrain_epochs > 0 and preset.small_model is not None:
+            from phoenix.mllm.tower_pretraining import pretrain_tower
+
+            state["tower_pretraining"] = pretrain_tower(
+                mllm, train, preset.tower_pretrain_epochs, cfg.seed, preset.augment_shift, cfg.progress
+            )
     mllm.model.train()
     if preset.gradient_checkpointing:
         if hasattr(mllm.model, "activation_checkpointing_enable"):  # transformers >= 5.2x

@@ -107,6 +107,9 @@ def train_mpm_command(
     lr: Optional[float] = typer.Option(None, min=0.0, help="override the preset's learning rate"),
     seed: int = typer.Option(0),
     threads: int = typer.Option(1, min=1, max=64, help="torch CPU threads (1 is fastest on 2 shared cores)"),
+    tower_pretrain_epochs: Optional[int] = typer.Option(
+        None, min=0, help="cpu preset: epochs of classifier pretraining of the new vision tower before the LLaVA"
+    ),
 ) -> None:
     """Train the motion prediction module."""
     # Argument checks first: they need no torch, so a mistake is reported at once.
@@ -127,8 +130,9 @@ def train_mpm_command(
     from services.mpm.training import train_mpm
 
     try:
+        overrides = {"tower_pretrain_epochs": tower_pretrain_epochs} if tower_pretrain_epochs is not None else None
         result = train_mpm(data, out, preset.value, base, init_from, resume, overwrite, epochs, max_steps, batch_size, lr,
-                           seed, threads)
+                           seed, threads, preset_overrides=overrides)
     except (TrainingError, DatasetError, CheckpointError) as exc:
         fail(str(exc))
     except KeyboardInterrupt:
