@@ -44,7 +44,7 @@ else
 fi
 
 if [[ ! -f "$mpm/.done" ]]; then
-  step "3/5 building and training the cpu MPM (about 10 min on 2 cores)"
+  step "3/5 building and training the cpu MPM (10-15 min on 2 cores)"
   $PHOENIX data mpm --demos "$data" --out "$mpm_data" --overwrite
   resume=(--overwrite)
   [[ -d "$mpm/checkpoints" ]] && resume=(--resume)

@@ -34,7 +34,7 @@ def tiny_preset(**overrides):
 
     base = replace(
         CPU, epochs=60, batch_size=16, micro_batch_size=16, lr=3e-3, weight_decay=0.0, warmup_fraction=0.05,
-        small_model=SmallModelSize(**TINY_SIZE), checkpoint_every=1000, augment_shift=0,
+        small_model=SmallModelSize(**TINY_SIZE), checkpoint_every=1000, augment_shift=0, tower_pretrain_epochs=0,
     )
     return replace(base, **overrides)
 

@@ -98,6 +98,9 @@ CPU = TrainPreset(
     small_model=SmallModelSize(),
     checkpoint_every=100,
     augment_shift=3,
+    # 8 classifier epochs of the tower, then 4 LLaVA epochs: 53.7% held-out on ds_more_s2 in 19 min,
+    # against 52.2% from 16 LLaVA epochs alone in 46 min (docs/benchmarks.md).
+    tower_pretrain_epochs=8,
 )
 
 PAPER = TrainPreset(

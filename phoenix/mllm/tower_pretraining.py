@@ -60,6 +60,6 @@ def pretrain_tower(mllm, samples: Sequence, epochs: int, seed: int = 0, shift: i
             optimizer.step()
             hits += int((logits.argmax(1) == target[batch]).sum())
         accuracy = hits / len(samples)
-        bar.set_postfix(loss=f"{float(loss):.3f}", train_acc=f"{accuracy:.3f}")
+        bar.set_postfix(loss=f"{float(loss.detach()):.3f}", train_acc=f"{accuracy:.3f}")
     tower.train(was_training)
     return {"classes": len(answers), "epochs": epochs, "train_accuracy": accuracy}
