@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 from rich.console import Console
 
@@ -13,3 +15,16 @@ def fail(message: str) -> None:
     """Print `error: message` to stderr and exit with status 2 (typer's usage-error code)."""
     err_console.print(f"[bold red]error:[/] {message}")
     raise typer.Exit(2)
+
+
+# context_settings of a command whose file option takes several files after one flag
+# (`--data a.hdf5 b.hdf5`): click hands the extra ones over in ctx.args.
+SEVERAL_FILES = {"allow_extra_args": True, "ignore_unknown_options": True}
+
+
+def with_trailing_files(ctx: typer.Context, given: list[Path]) -> list[Path]:
+    """`given` plus the files that followed it on the command line; unknown options refused."""
+    unknown = [a for a in ctx.args if a.startswith("-")]
+    if unknown:
+        fail(f"unknown option(s): {' '.join(unknown)}")
+    return list(given) + [Path(a) for a in ctx.args]

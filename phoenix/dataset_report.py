@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -11,7 +10,7 @@ from PIL import Image, ImageDraw
 from rich.table import Table
 
 from phoenix.annotation import tick_indices
-from phoenix.robomimic_io import DatasetError, demo_keys, open_data_group, open_dataset, read_vocabulary
+from phoenix.robomimic_io import DatasetError, demo_keys, open_data_group, open_dataset, read_env_args, read_vocabulary
 from phoenix.vocabulary import VOCABULARY
 
 
@@ -54,8 +53,8 @@ def inspect_file(path: Path) -> DatasetReport:
     with open_dataset(path) as f:
         data = open_data_group(f, path)
         keys = demo_keys(data)
-        env_args = json.loads(data.attrs.get("env_args", "{}"))
-        task = env_args.get("phoenix", {}).get("task") or env_args.get("env_name", "unknown")
+        env_args = read_env_args(data)
+        task = env_args["phoenix"].get("task") or env_args.get("env_name", "unknown")
         vocabulary = read_vocabulary(data) or list(VOCABULARY)
         lengths = [int(data[k]["actions"].shape[0]) for k in keys]
         annotated = bool(keys) and all("motion_index" in data[k] for k in keys)

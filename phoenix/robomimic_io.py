@@ -40,6 +40,20 @@ def open_dataset(path: Path | str, mode: str = "r") -> h5py.File:
         raise DatasetError(f"{path}: not a readable HDF5 file ({exc})") from None
 
 
+def read_env_args(data: h5py.Group) -> dict:
+    """The `data` group's `env_args` as a dict, with `phoenix` (our task metadata: task, variant,
+    description) always a dict; {} pieces where the attribute is missing or not JSON objects."""
+    try:
+        env_args = json.loads(data.attrs.get("env_args", "{}"))
+    except (json.JSONDecodeError, TypeError):
+        env_args = {}
+    if not isinstance(env_args, dict):
+        env_args = {}
+    if not isinstance(env_args.get("phoenix"), dict):
+        env_args["phoenix"] = {}
+    return env_args
+
+
 def check_vocabulary(data: h5py.Group, path: Path | str) -> None:
     """Refuse a file annotated with another motion vocabulary."""
     vocab = read_vocabulary(data)

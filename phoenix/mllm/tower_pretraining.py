@@ -36,7 +36,8 @@ def pretrain_tower(mllm, samples: Sequence, epochs: int, seed: int = 0, shift: i
     answers = sorted({s.answer for s in samples})
     if len(answers) < 2 or epochs <= 0:
         return {"classes": len(answers), "epochs": 0, "train_accuracy": None}
-    target = torch.tensor([answers.index(s.answer) for s in samples])
+    index = {answer: i for i, answer in enumerate(answers)}
+    target = torch.tensor([index[s.answer] for s in samples])
     images = torch.from_numpy(np.stack([mllm.transform.to_uint8(s.image) for s in samples]))
     tower = vision_tower(mllm.model)
     head = nn.Linear(tower.config.hidden_size, len(answers))

@@ -12,7 +12,7 @@ from typing import Optional
 
 import typer
 
-from phoenix.console import console, err_console, fail
+from phoenix.console import SEVERAL_FILES, console, err_console, fail, with_trailing_files
 from rich.table import Table
 
 
@@ -70,11 +70,7 @@ def build_mpm_data(
     from phoenix.robomimic_io import DatasetError
     from services.mpm.data import BuildConfig, build_mpm_dataset
 
-    unknown = [a for a in ctx.args if a.startswith("-")]
-    if unknown:
-        fail(f"unknown option(s): {' '.join(unknown)}")
-    demos = list(demos) + [Path(a) for a in ctx.args]
-
+    demos = with_trailing_files(ctx, demos)
     cfg = BuildConfig(tuple(demos), out, image_size, heldout_fraction, seed, camera, train_stride, task_text, overwrite, labels)
     try:
         summary = build_mpm_dataset(cfg)
@@ -130,9 +126,8 @@ def train_mpm_command(
     from services.mpm.training import train_mpm
 
     try:
-        overrides = {"tower_pretrain_epochs": tower_pretrain_epochs} if tower_pretrain_epochs is not None else None
         result = train_mpm(data, out, preset.value, base, init_from, resume, overwrite, epochs, max_steps, batch_size, lr,
-                           seed, threads, preset_overrides=overrides)
+                           seed, threads, preset_overrides={"tower_pretrain_epochs": tower_pretrain_epochs})
     except (TrainingError, DatasetError, CheckpointError) as exc:
         fail(str(exc))
     except KeyboardInterrupt:
@@ -225,8 +220,7 @@ def serve_mpm(
 
 
 def register(groups: dict[str, typer.Typer]) -> None:
-    several_files = {"allow_extra_args": True, "ignore_unknown_options": True}  # --demos a.hdf5 b.hdf5
-    groups["data"].command("mpm", context_settings=several_files)(build_mpm_data)
+    groups["data"].command("mpm", context_settings=SEVERAL_FILES)(build_mpm_data)
     groups["train"].command("mpm")(train_mpm_command)
     groups["eval"].command("mpm")(eval_mpm_command)
     groups["serve"].command("mpm")(serve_mpm)

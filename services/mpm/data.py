@@ -33,7 +33,7 @@ from tqdm import tqdm
 from phoenix.annotation import DEFAULT_WINDOW
 from phoenix.mllm.conversations import Conversation, write_conversations
 from phoenix.mllm.images import square_resize
-from phoenix.robomimic_io import DatasetError, demo_keys, open_data_group, open_dataset, read_vocabulary
+from phoenix.robomimic_io import DatasetError, demo_keys, open_data_group, open_dataset, read_env_args, read_vocabulary
 from phoenix.vocabulary import VOCABULARY, VOCABULARY_SIZE, vocabulary_hash
 from phoenix.mllm.motion import mpm_human_turn
 
@@ -79,17 +79,9 @@ class BuildSummary:
 
 def _file_description(data: h5py.Group, path: Path, override: str | None) -> tuple[str, str]:
     """(task name, task description) from the file's env_args, or the override."""
-    task, description = path.stem, None
-    raw = data.attrs.get("env_args")
-    if raw is not None:
-        try:
-            env_args = json.loads(raw)
-            phoenix = env_args.get("phoenix") or {}
-            description = phoenix.get("description")
-            task = phoenix.get("task") or env_args.get("env_name") or task
-        except (json.JSONDecodeError, AttributeError):
-            pass
-    description = override or description
+    env_args = read_env_args(data)
+    task = env_args["phoenix"].get("task") or env_args.get("env_name") or path.stem
+    description = override or env_args["phoenix"].get("description")
     if not description or not description.strip():
         raise DatasetError(f"{path}: env_args carry no task description; pass --task-text")
     return str(task), description.strip()

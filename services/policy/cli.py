@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from phoenix.console import console, err_console, fail
+from phoenix.console import SEVERAL_FILES, console, err_console, fail, with_trailing_files
 
 
 def _user_errors() -> tuple[type[Exception], ...]:
@@ -42,10 +42,7 @@ def train_policy(
 
     Several files may follow one --data (--data a.hdf5 b.hdf5) or each have their own --data.
     """
-    paths = list(data) + [Path(a) for a in ctx.args]
-    unknown = [a for a in ctx.args if a.startswith("-")]
-    if unknown:
-        fail(f"unknown option(s): {' '.join(unknown)}")
+    paths = with_trailing_files(ctx, data)
     import torch  # noqa: F401 (fail fast with a clear message if the ML stack is missing)
 
     from services.policy.checkpoint import CONFIG_FILE
@@ -112,6 +109,5 @@ def serve_policy(
 
 
 def register(groups: dict[str, typer.Typer]) -> None:
-    extra = {"allow_extra_args": True, "ignore_unknown_options": True}
-    groups["train"].command("policy", context_settings=extra)(train_policy)
+    groups["train"].command("policy", context_settings=SEVERAL_FILES)(train_policy)
     groups["serve"].command("policy")(serve_policy)

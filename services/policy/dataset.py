@@ -14,7 +14,6 @@ loader process competes with the model for the two cores.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,7 +22,7 @@ import numpy as np
 import torch
 
 from phoenix.annotation import DEFAULT_THRESHOLD, DEFAULT_WINDOW, annotate_actions
-from phoenix.robomimic_io import DatasetError, check_vocabulary, demo_keys, open_data_group, open_dataset
+from phoenix.robomimic_io import DatasetError, check_vocabulary, demo_keys, open_data_group, open_dataset, read_env_args
 from phoenix.vocabulary import VOCABULARY_SIZE
 
 PROPRIO_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
@@ -76,17 +75,15 @@ class DemoData:
 
     def batch(self, samples: np.ndarray, history: int, chunk: int) -> dict[str, torch.Tensor]:
         samples = np.asarray(samples, dtype=np.int64)
-        n = self.steps
-        probe = samples >= n
-        steps = np.where(probe, self.probe_step[np.where(probe, samples - n, 0)] if len(self.probe_step) else 0, samples)
+        probe = samples >= self.steps
+        j = samples[probe] - self.steps  # probe sample rows
+        steps = samples.copy()
+        steps[probe] = self.probe_step[j]  # a probe sample sees the observations of its tick
         obs, act = self.indices(steps, history, chunk)
-        actions = self.actions[act]
-        motion = self.motion[steps]
-        if probe.any():
-            j = samples[probe] - n
-            k = np.minimum(np.arange(chunk), self.probe_actions.shape[1] - 1)  # repeat the last past the probe
-            actions[probe] = self.probe_actions[j][:, k]
-            motion[probe] = self.probe_motion[j]
+        actions, motion = self.actions[act], self.motion[steps]
+        k = np.minimum(np.arange(chunk), self.probe_actions.shape[1] - 1)  # repeat the last past the probe
+        actions[probe] = self.probe_actions[j][:, k]
+        motion[probe] = self.probe_motion[j]
         return {
             "images": torch.from_numpy(self.images[obs]),  # (B, H, S, S, 3) uint8
             "proprio": torch.from_numpy(self.proprio[obs]),  # (B, H, 9)
@@ -96,12 +93,8 @@ class DemoData:
 
 
 def _task_of(data: h5py.Group, path: Path) -> str:
-    try:
-        env_args = json.loads(data.attrs.get("env_args", "{}"))
-    except (json.JSONDecodeError, TypeError):
-        return path.stem
-    phoenix = env_args.get("phoenix") or {}
-    return str(phoenix.get("task") or env_args.get("env_name") or path.stem)
+    env_args = read_env_args(data)
+    return str(env_args["phoenix"].get("task") or env_args.get("env_name") or path.stem)
 
 
 def _read_file(
@@ -169,8 +162,9 @@ def _read_probes(demo: h5py.Group, where: str, t: int, threshold: float) -> dict
         raise DatasetError(f"{where}: probes {probes.shape} / actions_executed {executed.shape} do not match ({t},) / ({t}, 7)")
     # A probe starts on a tick and runs a whole window; one cut short by the episode's end is skipped.
     starts = np.array([s for s in range(0, t - window + 1, window) if probes[s : s + window].all()], dtype=np.int64)
-    windows = executed[starts[:, None] + np.arange(window)[None]] if len(starts) else np.zeros((0, window, 7), np.float32)
-    motion = np.array([annotate_actions(w, threshold, window)[0] for w in windows], dtype=np.int64)
+    windows = executed[starts[:, None] + np.arange(window)[None]]
+    # The annotation at step s reads the window s .. s+window-1: exactly the probe's executed move.
+    motion = annotate_actions(executed, threshold, window)[starts]
     return {"probe_step": starts, "probe_actions": windows, "probe_motion": motion}
 
 

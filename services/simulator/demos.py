@@ -39,7 +39,7 @@ from tqdm import tqdm
 
 from phoenix.annotation import DEFAULT_THRESHOLD, DEFAULT_WINDOW, annotate_actions
 from phoenix.robomimic_io import write_motion_index, write_motion_metadata
-from phoenix.vocabulary import direction_vector
+from phoenix.vocabulary import DIRECTION_PAIRS, DIRECTIONS, direction_vector, instruction_index
 from services.simulator.environment import TaskEnv, env_args
 
 OBS_KEYS = {"eef_pos": "robot0_eef_pos", "eef_quat": "robot0_eef_quat", "gripper_qpos": "robot0_gripper_qpos"}
@@ -81,9 +81,9 @@ class Perturbation:
         return self
 
 
-# The direction part of the 18 open-gripper entries (singles, then pairs), as unit vectors.
-_PROBE_DIRECTIONS = np.array([direction_vector(i) for i in range(1, 19)])
-_PROBE_DIRECTIONS /= np.linalg.norm(_PROBE_DIRECTIONS, axis=1, keepdims=True)
+# The vocabulary's directions as unit vectors: the singles, then the pairs.
+_PROBE_SINGLES = np.array([direction_vector(instruction_index((d,), "open")) for d in DIRECTIONS])
+_PROBE_PAIRS = np.array([direction_vector(instruction_index(pair, "open")) for pair in DIRECTION_PAIRS]) / np.sqrt(2)
 
 
 class _Perturber:
@@ -101,8 +101,8 @@ class _Perturber:
         if self.step % DEFAULT_WINDOW or self.probe_rng.random() >= self.spec.probe_prob:
             return
         # Half single directions (6), half pairs (12): the singles are what a person commands most.
-        single = self.probe_rng.random() < 0.5
-        direction = _PROBE_DIRECTIONS[self.probe_rng.integers(6) if single else 6 + self.probe_rng.integers(12)]
+        choices = _PROBE_SINGLES if self.probe_rng.random() < 0.5 else _PROBE_PAIRS
+        direction = choices[self.probe_rng.integers(len(choices))]
         self.probe = np.array(action, dtype=np.float64)  # rotation and gripper: the expert's, held
         self.probe[:3] = self.probe_rng.uniform(*self.spec.probe_scale) * direction
         self.probe_left = DEFAULT_WINDOW

@@ -17,7 +17,6 @@ annotation of a perturbed demo depends on pushes still to come, the oracle's onl
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,7 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from phoenix.annotation import DEFAULT_THRESHOLD, DEFAULT_WINDOW, annotate_actions
-from phoenix.robomimic_io import DatasetError, demo_keys, open_data_group, open_dataset
+from phoenix.robomimic_io import DatasetError, demo_keys, open_data_group, open_dataset, read_env_args
 
 ORACLE_KEY = "motion_index_oracle"
 
@@ -86,10 +85,7 @@ class RelabelSummary:
 
 
 def _file_task(data: h5py.Group, path: Path) -> tuple[str, str | None]:
-    try:
-        phoenix = json.loads(data.attrs.get("env_args", "{}")).get("phoenix") or {}
-    except (json.JSONDecodeError, TypeError, AttributeError):
-        phoenix = {}
+    phoenix = read_env_args(data)["phoenix"]
     if not phoenix.get("task"):
         raise DatasetError(f"{path}: env_args name no Phoenix task; only demos collected by `phoenix demos collect` can be relabelled")
     return str(phoenix["task"]), phoenix.get("variant")
