@@ -70,10 +70,10 @@ def state_mlp(paths: list[Path], epochs: int) -> None:
         print(f"{path}: state MLP held-out top-1 {acc:.3f} ({len(xtr)} train / {len(xte)} held-out ticks; majority {majority:.3f})")
 
 
-def _image_split(root: Path, name: str) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+def _image_split(root: Path, name: str, all_frames: bool = False) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
     from PIL import Image
 
-    rows = [r for r in json.loads((root / name).read_text()) if r.get("tick", True)]
+    rows = [r for r in json.loads((root / name).read_text()) if all_frames or r.get("tick", True)]
     images = np.stack([np.asarray(Image.open(root / r["image"]).convert("RGB")) for r in rows])
     x = torch.tensor(images).permute(0, 3, 1, 2).float() / 255.0
     return x, torch.tensor([r["motion_index"] for r in rows]), np.array([r["task"] for r in rows])
@@ -100,11 +100,11 @@ class _TowerClassifier(nn.Module):
         return self.head(tokens.mean(1))
 
 
-def image_classifier(root: Path, epochs: int, kind: str) -> None:
+def image_classifier(root: Path, epochs: int, kind: str, all_frames: bool = False, shift: int = 3) -> None:
     torch.manual_seed(0)
-    xtr, ytr, _ = _image_split(root, "train.json")
+    xtr, ytr, _ = _image_split(root, "train.json", all_frames)
     xte, yte, tasks = _image_split(root, "heldout.json")
-    side = xtr.shape[-1] // 8
+    side = -(-xtr.shape[-1] // 8)  # three stride-2 convs with padding 1: ceil(size / 8)
     if kind == "cnn":
         net = nn.Sequential(
             nn.Conv2d(3, 32, 3, 2, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(), nn.Conv2d(64, 64, 3, 2, 1), nn.ReLU(),
@@ -118,7 +118,7 @@ def image_classifier(root: Path, epochs: int, kind: str) -> None:
     for epoch in range(epochs):
         net.train()
         for b in torch.randperm(len(xtr)).split(64):
-            dx, dy = (int(v) for v in rng.integers(-3, 4, 2))  # the MPM's own shift augmentation
+            dx, dy = (int(v) for v in rng.integers(-shift, shift + 1, 2))  # the MPM's own shift augmentation (3 px)
             loss = F.cross_entropy(net(torch.roll(xtr[b], (dx, dy), (2, 3))), ytr[b])
             opt.zero_grad()
             loss.backward()
@@ -140,12 +140,14 @@ def main() -> None:
         c = sub.add_parser(kind)
         c.add_argument("dataset", type=Path)
         c.add_argument("--epochs", type=int, default=15)
+        c.add_argument("--all-frames", action="store_true", help="train on every training frame, not only the ticks")
+        c.add_argument("--shift", type=int, default=3, help="random image shift in pixels (0: none)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     if args.mode == "state":
         state_mlp(args.files, args.epochs)
     else:
-        image_classifier(args.dataset, args.epochs, args.mode)
+        image_classifier(args.dataset, args.epochs, args.mode, args.all_frames, args.shift)
 
 
 if __name__ == "__main__":

@@ -319,11 +319,29 @@ def test_tower_pretraining_teaches_the_tower_before_the_llava(tmp_path):
     torch.manual_seed(0)
     mllm = _new_model(cfg, samples)
     before = {k: v.clone() for k, v in vision_tower(mllm.model).state_dict().items()}
-    summary = pretrain_tower(mllm, samples, epochs=12, progress=False)
+    summary = pretrain_tower(mllm, samples, epochs=12, progress=False, heldout=class_samples(2, seed=1))
     assert summary["classes"] == 4 and summary["train_accuracy"] >= 0.9  # four quadrant classes, learnt
+    assert len(summary["heldout_accuracy"]) == 12 and summary["heldout_accuracy"][-1] >= 0.75
     after = vision_tower(mllm.model).state_dict()
     assert any(not torch.equal(before[k], after[k]) for k in before)
     # In a run the preset's epochs pretrain first and the run records it.
     result = train_mllm(cfg, samples)
     state = json.loads((tmp_path / "run" / "train_log.json").read_text())
     assert state["tower_pretraining"]["epochs"] == 12 and result.steps == 2
+
+
+def test_tower_lr_scale_gives_the_tower_its_own_rate():
+    from phoenix.mllm.training import RunConfig, _new_model, _param_groups
+
+    samples = class_samples(2)
+    cfg = RunConfig(preset=tiny_preset(), out=Path("unused"), purpose="mpm", vocabulary_hash=vocabulary_hash(),
+                    progress=False, tokenizer_corpus=list(VOCABULARY))
+    mllm = _new_model(cfg, samples)
+    tower = {id(p) for n, p in mllm.model.named_parameters() if "vision_tower" in n}
+    plain = _param_groups(mllm, tiny_preset())
+    assert len(plain) == 2 and {g["lr"] for g in plain} == {tiny_preset().lr}  # as before: old checkpoints resume
+    scaled = _param_groups(mllm, tiny_preset(tower_lr_scale=0.1))
+    rates = {id(p): g["lr"] for g in scaled for p in g["params"]}
+    assert len(rates) == sum(1 for p in mllm.model.parameters() if p.requires_grad)
+    assert all(rates[i] == pytest.approx(tiny_preset().lr * 0.1) for i in tower)
+    assert all(lr == tiny_preset().lr for i, lr in rates.items() if i not in tower)

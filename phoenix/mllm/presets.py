@@ -64,6 +64,9 @@ class TrainPreset:
     augment_shift: int = 0  # random image shift in pixels (small models overfit ~1k frames)
     # Epochs of classifier pretraining of a freshly built vision tower (phoenix.mllm.tower_pretraining).
     tower_pretrain_epochs: int = 0
+    # Learning rate of the vision tower in the LLaVA stage, as a fraction of `lr` (full training
+    # only): below 1 keeps a pretrained tower's features while the projector and LM learn to read them.
+    tower_lr_scale: float = 1.0
     max_answer_tokens: int = 48
     extra: dict = field(default_factory=dict)
 

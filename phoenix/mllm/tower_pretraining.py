@@ -28,9 +28,32 @@ def vision_tower(model: nn.Module) -> nn.Module:
     return inner.vision_tower
 
 
-def pretrain_tower(mllm, samples: Sequence, epochs: int, seed: int = 0, shift: int = 0, progress: bool = True) -> dict:
+def _images(mllm, samples: Sequence) -> torch.Tensor:
+    return torch.from_numpy(np.stack([mllm.transform.to_uint8(s.image) for s in samples]))
+
+
+def _classify(mllm, tower: nn.Module, head: nn.Module, pixels: torch.Tensor) -> torch.Tensor:
+    tokens = tower(pixel_values=pixels.to(mllm.dtype)).last_hidden_state[:, 1:]  # as LLaVA sees them: no CLS
+    return head(tokens.mean(1))
+
+
+def _accuracy(mllm, tower: nn.Module, head: nn.Module, images: torch.Tensor, target: torch.Tensor) -> float:
+    from phoenix.mllm.training import _normalise
+
+    tower.eval()
+    with torch.no_grad():
+        hits = sum(int((_classify(mllm, tower, head, _normalise(mllm, images[b])).argmax(1) == target[b]).sum())
+                   for b in torch.arange(len(images)).split(256))
+    tower.train()
+    return hits / max(len(images), 1)
+
+
+def pretrain_tower(
+    mllm, samples: Sequence, epochs: int, seed: int = 0, shift: int = 0, progress: bool = True, heldout: Sequence = ()
+) -> dict:
     """Train `mllm`'s vision tower in place to classify each sample's answer; returns a summary
-    (classes, final-epoch training accuracy)."""
+    (classes, final-epoch training accuracy and, given `heldout` samples, held-out accuracy per
+    epoch: the tower's own level, before the LLaVA learns to read it)."""
     from phoenix.mllm.training import _normalise, _shift
 
     answers = sorted({s.answer for s in samples})
@@ -38,7 +61,10 @@ def pretrain_tower(mllm, samples: Sequence, epochs: int, seed: int = 0, shift: i
         return {"classes": len(answers), "epochs": 0, "train_accuracy": None}
     index = {answer: i for i, answer in enumerate(answers)}
     target = torch.tensor([index[s.answer] for s in samples])
-    images = torch.from_numpy(np.stack([mllm.transform.to_uint8(s.image) for s in samples]))
+    images = _images(mllm, samples)
+    # Held-out answers the training set never shows cannot be right; they count as misses (-1).
+    val_target = torch.tensor([index.get(s.answer, -1) for s in heldout], dtype=torch.long)
+    val_images = _images(mllm, heldout) if heldout else None
     tower = vision_tower(mllm.model)
     head = nn.Linear(tower.config.hidden_size, len(answers))
     params = list(tower.parameters()) + list(head.parameters())
@@ -46,14 +72,13 @@ def pretrain_tower(mllm, samples: Sequence, epochs: int, seed: int = 0, shift: i
     generator = torch.Generator().manual_seed(seed * 31 + 7)
     was_training = tower.training
     tower.train()
-    accuracy = 0.0
+    accuracy, heldout_history = 0.0, []
     bar = tqdm(range(epochs), desc="pretrain vision tower", unit="epoch", disable=not progress, dynamic_ncols=True)
     for _ in bar:
         hits = 0
         for batch in torch.randperm(len(samples), generator=generator).split(TOWER_BATCH):
-            pixels = _shift(_normalise(mllm, images[batch]), shift, generator).to(mllm.dtype)
-            tokens = tower(pixel_values=pixels).last_hidden_state[:, 1:]  # as LLaVA sees them: no CLS
-            logits = head(tokens.mean(1))
+            pixels = _shift(_normalise(mllm, images[batch]), shift, generator)
+            logits = _classify(mllm, tower, head, pixels)
             loss = F.cross_entropy(logits, target[batch])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -61,6 +86,13 @@ def pretrain_tower(mllm, samples: Sequence, epochs: int, seed: int = 0, shift: i
             optimizer.step()
             hits += int((logits.argmax(1) == target[batch]).sum())
         accuracy = hits / len(samples)
-        bar.set_postfix(loss=f"{float(loss.detach()):.3f}", train_acc=f"{accuracy:.3f}")
+        shown = {"loss": f"{float(loss.detach()):.3f}", "train_acc": f"{accuracy:.3f}"}
+        if val_images is not None:
+            heldout_history.append(_accuracy(mllm, tower, head, val_images, val_target))
+            shown["heldout_acc"] = f"{heldout_history[-1]:.3f}"
+        bar.set_postfix(shown)
     tower.train(was_training)
-    return {"classes": len(answers), "epochs": epochs, "train_accuracy": accuracy}
+    summary = {"classes": len(answers), "epochs": epochs, "train_accuracy": accuracy}
+    if heldout_history:
+        summary["heldout_accuracy"] = heldout_history
+    return summary

@@ -115,13 +115,20 @@ def _param_groups(mllm: MLLM, preset: TrainPreset) -> list[dict]:
         if projector:
             groups.append({"params": projector, "lr": preset.projector_lr, "weight_decay": 0.0})
         return groups
-    # Full training: no decay on norms, biases and embeddings (the usual transformer recipe).
-    decay = [p for n, p in named if p.ndim >= 2 and "embed" not in n]
-    no_decay = [p for n, p in named if not (p.ndim >= 2 and "embed" not in n)]
-    return [
-        {"params": decay, "lr": preset.lr, "weight_decay": preset.weight_decay},
-        {"params": no_decay, "lr": preset.lr, "weight_decay": 0.0},
-    ]
+    # Full training: no decay on norms, biases and embeddings (the usual transformer recipe);
+    # the vision tower at its own rate when `tower_lr_scale` says so (two groups more; with the
+    # default scale the groups are the two they always were, so older checkpoints resume).
+    parts = [[(n, p) for n, p in named if ("vision_tower" in n) == tower] for tower in (False, True)]
+    if preset.tower_lr_scale == 1.0:
+        parts = [named, []]
+    groups = []
+    for tower, part in zip((False, True), parts):
+        lr = preset.lr * (preset.tower_lr_scale if tower else 1.0)
+        decay = [p for n, p in part if p.ndim >= 2 and "embed" not in n]
+        no_decay = [p for n, p in part if not (p.ndim >= 2 and "embed" not in n)]
+        groups += [{"params": decay, "lr": lr, "weight_decay": preset.weight_decay},
+                   {"params": no_decay, "lr": lr, "weight_decay": 0.0}]
+    return [g for g in groups if g["params"]]
 
 
 def lr_factor(step: int, total: int, warmup_fraction: float) -> float:
@@ -345,7 +352,7 @@ def train_mllm(
             from phoenix.mllm.tower_pretraining import pretrain_tower
 
             state["tower_pretraining"] = pretrain_tower(
-                mllm, train, preset.tower_pretrain_epochs, cfg.seed, preset.augment_shift, cfg.progress
+                mllm, train, preset.tower_pretrain_epochs, cfg.seed, preset.augment_shift, cfg.progress, heldout=val
             )
     mllm.model.train()
     if preset.gradient_checkpointing:

@@ -106,6 +106,9 @@ def train_mpm_command(
     tower_pretrain_epochs: Optional[int] = typer.Option(
         None, min=0, help="cpu preset: epochs of classifier pretraining of the new vision tower before the LLaVA"
     ),
+    tower_lr_scale: Optional[float] = typer.Option(
+        None, min=0.0, max=1.0, help="cpu preset: the vision tower's learning rate in the LLaVA stage, as a fraction of --lr"
+    ),
 ) -> None:
     """Train the motion prediction module."""
     # Argument checks first: they need no torch, so a mistake is reported at once.
@@ -127,7 +130,8 @@ def train_mpm_command(
 
     try:
         result = train_mpm(data, out, preset.value, base, init_from, resume, overwrite, epochs, max_steps, batch_size, lr,
-                           seed, threads, preset_overrides={"tower_pretrain_epochs": tower_pretrain_epochs})
+                           seed, threads, preset_overrides={"tower_pretrain_epochs": tower_pretrain_epochs,
+                                                              "tower_lr_scale": tower_lr_scale})
     except (TrainingError, DatasetError, CheckpointError) as exc:
         fail(str(exc))
     except KeyboardInterrupt:
