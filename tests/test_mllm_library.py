@@ -338,10 +338,20 @@ def test_tower_lr_scale_gives_the_tower_its_own_rate():
                     progress=False, tokenizer_corpus=list(VOCABULARY))
     mllm = _new_model(cfg, samples)
     tower = {id(p) for n, p in mllm.model.named_parameters() if "vision_tower" in n}
-    plain = _param_groups(mllm, tiny_preset())
+    plain = _param_groups(mllm, tiny_preset(tower_lr_scale=1.0))
     assert len(plain) == 2 and {g["lr"] for g in plain} == {tiny_preset().lr}  # as before: old checkpoints resume
     scaled = _param_groups(mllm, tiny_preset(tower_lr_scale=0.1))
     rates = {id(p): g["lr"] for g in scaled for p in g["params"]}
     assert len(rates) == sum(1 for p in mllm.model.parameters() if p.requires_grad)
     assert all(rates[i] == pytest.approx(tiny_preset().lr * 0.1) for i in tower)
     assert all(lr == tiny_preset().lr for i, lr in rates.items() if i not in tower)
+
+
+def test_a_fresh_unpretrained_tower_trains_at_the_full_rate(tmp_path):
+    from phoenix.mllm.training import RunConfig, train_mllm
+
+    cfg = RunConfig(preset=tiny_preset(tower_lr_scale=0.1, tower_pretrain_epochs=0), out=tmp_path / "run", purpose="mpm",
+                    vocabulary_hash=vocabulary_hash(), progress=False, max_steps=1, tokenizer_corpus=list(VOCABULARY))
+    train_mllm(cfg, class_samples(2))
+    state = json.loads((tmp_path / "run" / "train_log.json").read_text())
+    assert state["preset"]["tower_lr_scale"] == 1.0  # what the run used, so --resume rebuilds the same groups

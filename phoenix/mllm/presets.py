@@ -101,9 +101,11 @@ CPU = TrainPreset(
     small_model=SmallModelSize(),
     checkpoint_every=100,
     augment_shift=3,
-    # 8 classifier epochs of the tower, then 4 LLaVA epochs: 53.7% held-out on ds_more_s2 in 19 min,
-    # against 52.2% from 16 LLaVA epochs alone in 46 min (docs/benchmarks.md).
+    # 8 classifier epochs of the tower, then 4 LLaVA epochs with the tower at a tenth of the rate:
+    # 69.9% held-out on ds_more_s2, against 53.7% with the tower at the full rate (which undoes
+    # much of its pretraining) and 52.2% from 16 LLaVA epochs alone (docs/benchmarks.md).
     tower_pretrain_epochs=8,
+    tower_lr_scale=0.1,
 )
 
 PAPER = TrainPreset(

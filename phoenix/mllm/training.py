@@ -19,7 +19,7 @@ import math
 import shutil
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -341,6 +341,8 @@ def train_mllm(
         latest = checkpoints[-1]
         mllm = load_mllm(latest, cfg.vocabulary_hash, dtype=getattr(torch, preset.dtype), trainable=True, merge_adapter=False)
         state = json.loads((latest / STATE_FILE).read_text())
+        if state.get("preset"):  # the tower's rate decides the optimizer's groups: keep the run's own
+            preset = replace(preset, tower_lr_scale=TrainPreset.from_json(state["preset"]).tower_lr_scale)
     elif cfg.init_from is not None:
         try:
             mllm = load_mllm(cfg.init_from, cfg.vocabulary_hash, dtype=getattr(torch, preset.dtype), trainable=True, merge_adapter=False)
@@ -354,6 +356,9 @@ def train_mllm(
             state["tower_pretraining"] = pretrain_tower(
                 mllm, train, preset.tower_pretrain_epochs, cfg.seed, preset.augment_shift, cfg.progress, heldout=val
             )
+        else:
+            # A fresh, unpretrained tower has everything to learn: no reduced rate for it.
+            preset = replace(preset, tower_lr_scale=1.0)
     mllm.model.train()
     if preset.gradient_checkpointing:
         if hasattr(mllm.model, "activation_checkpointing_enable"):  # transformers >= 5.2x
