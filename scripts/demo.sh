@@ -18,8 +18,8 @@ mkdir -p "$CACHE" "$RUNS"
 
 data="$CACHE/${TASK}_${DEMOS}_perturbed_probes.hdf5"
 policy="$CACHE/policy_cpu_${TASK}_${DEMOS}demos_${POLICY_STEPS}steps"
-mpm_data="$CACHE/mpm_data_${TASK}_${DEMOS}demos"
-mpm="$CACHE/mpm_cpu_${TASK}_${DEMOS}demos"
+mpm_data="$CACHE/mpm_data_${TASK}_${DEMOS}demos_every_step"
+mpm="$CACHE/mpm_cpu_${TASK}_${DEMOS}demos_every_step"
 
 step() { printf '\n== %s\n' "$*"; }
 
@@ -45,7 +45,8 @@ fi
 
 if [[ ! -f "$mpm/.done" ]]; then
   step "3/5 building and training the cpu MPM (10-15 min on 2 cores)"
-  $PHOENIX data mpm --demos "$data" --out "$mpm_data" --overwrite
+  # Every step a training frame (held-out stays the 5 Hz ticks): 4x the frames, measured worth it.
+  $PHOENIX data mpm --demos "$data" --out "$mpm_data" --train-stride 1 --overwrite
   resume=(--overwrite)
   [[ -d "$mpm/checkpoints" ]] && resume=(--resume)
   $PHOENIX train mpm --data "$mpm_data" --out "$mpm" --preset cpu "${resume[@]}"
