@@ -34,7 +34,7 @@ def dataset(tmp_path_factory) -> Path:
 def test_train_resume_init_from_and_eval_commands(dataset, tmp_path):
     run = tmp_path / "run"
     first = _cli("train", "mpm", "--data", str(dataset), "--out", str(run), "--preset", "cpu",
-                 "--batch-size", "4", "--epochs", "2", "--max-steps", "2")
+                 "--batch-size", "4", "--epochs", "2", "--max-steps", "2", "--tower-lr-scale", "0.5")
     assert first.returncode == 0, first.stderr[-2000:]
     # 3 training demos x 3 ticks = 9 samples, batch 4: 3 steps per epoch, 6 in all.
     assert "2/6 steps" in first.stdout
@@ -50,6 +50,7 @@ def test_train_resume_init_from_and_eval_commands(dataset, tmp_path):
     assert "6/6 steps" in resumed.stdout
     log = json.loads((run / "train_log.json").read_text())
     assert [h["step"] for h in log["history"]] == [1, 2, 3, 4, 5, 6]
+    assert log["preset"]["tower_lr_scale"] == 0.5 and log["tower_pretraining"]["epochs"] == 8  # the cpu recipe
 
     # --init-from in-process (one command less to start): the child starts from the parent.
     from services.mpm.training import train_mpm
@@ -79,7 +80,9 @@ def test_train_and_eval_errors_exit_2_with_messages(dataset, tmp_path):
     assert no_data.returncode == 2 and "phoenix data mpm" in no_data.stderr
     bad_ckpt = _cli("eval", "mpm", "--checkpoint", str(tmp_path / "none"), "--data", str(dataset))
     assert bad_ckpt.returncode == 2 and "no such checkpoint" in bad_ckpt.stderr
-    for result in (paper, no_data, bad_ckpt):
+    bad_scale = _cli("train", "mpm", "--data", str(dataset), "--out", str(tmp_path / "r"), "--tower-lr-scale", "2")
+    assert bad_scale.returncode == 2 and "--tower-lr-scale" in bad_scale.stderr
+    for result in (paper, no_data, bad_ckpt, bad_scale):
         assert "Traceback" not in result.stderr
 
 
