@@ -1,7 +1,7 @@
 """Reference points for the MPM's held-out accuracy: how predictable are the instructions at all?
 
     python benchmarks/mpm_baselines.py state data/Lift_200.hdf5 data/Stack_D0_200.hdf5
-    python benchmarks/mpm_baselines.py cnn data/mpm/ds_final [--epochs 15]
+    python benchmarks/mpm_baselines.py cnn data/mpm/ds_final [--epochs 15] [--all-frames] [--shift 0]
     python benchmarks/mpm_baselines.py vit data/mpm/ds_final [--epochs 15]
     python benchmarks/mpm_baselines.py vit-stem data/mpm/ds_final [--epochs 15]
 
@@ -12,7 +12,8 @@ MLLM sees), trained as a plain 37-way classifier: what a vision model with a con
 prior reaches on this data in minutes. `vit`: the `cpu` MPM's own CLIP vision tower (same
 config) with a linear head on its mean token, trained the same way: whether the tower or the
 language-model path is what holds the MPM back; `vit-stem` the same tower with a convolutional
-stem (`phoenix.mllm.conv_stem_clip`). None is part of Phoenix; they say how far the
+stem (`phoenix.mllm.conv_stem_clip`). The image modes train on the ticks only unless
+`--all-frames` (every training frame the dataset holds, as the MPM does). None is part of Phoenix; they say how far the
 MPM is from what its inputs allow.
 """
 
