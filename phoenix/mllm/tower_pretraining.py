@@ -5,7 +5,9 @@ weights. Trained alone as a classifier of the samples' answers (mean image token
 head that is thrown away afterwards), the stemmed tower reaches the CNN reference within ten
 epochs, while the full LLaVA, learning to see and to read its own image tokens at once,
 lags far behind (docs/benchmarks.md). So the `cpu` preset can first train the tower this
-way (`TrainPreset.tower_pretrain_epochs`), then the whole LLaVA as usual.
+way (`TrainPreset.tower_pretrain_epochs`), then the whole LLaVA with the tower at a fraction of
+the rate (`TrainPreset.tower_lr_scale`): at the full rate the LLaVA stage undid much of the
+pretraining (53.7% held-out against 69.9% at a tenth, docs/benchmarks.md).
 """
 
 from __future__ import annotations
