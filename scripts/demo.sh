@@ -44,7 +44,7 @@ else
 fi
 
 if [[ ! -f "$mpm/.done" ]]; then
-  step "3/5 building and training the cpu MPM (10-15 min on 2 cores)"
+  step "3/5 building and training the cpu MPM (15-20 min on 2 cores)"
   # Every step a training frame (held-out stays the 5 Hz ticks): 4x the frames, measured worth it.
   $PHOENIX data mpm --demos "$data" --out "$mpm_data" --train-stride 1 --overwrite
   resume=(--overwrite)

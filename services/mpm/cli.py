@@ -57,7 +57,8 @@ def build_mpm_data(
     seed: int = typer.Option(0, help="seed of the held-out demo choice"),
     camera: str = typer.Option("agentview", help="camera whose images the MPM sees"),
     train_stride: Optional[int] = typer.Option(
-        None, min=1, help="step spacing of training frames (default: the 5 Hz ticks; 1 adds the frames between)"
+        None, min=1, help="step spacing of training frames (default: the 5 Hz ticks; 1 adds the frames between, "
+        "4x the frames and the most accurate MPMs measured)"
     ),
     task_text: Optional[str] = typer.Option(None, help="task description for files that carry none"),
     overwrite: bool = typer.Option(False, help="replace OUT if it is an MPM dataset"),
