@@ -1,6 +1,6 @@
 """Reference points for the MPM's held-out accuracy: how predictable are the instructions at all?
 
-    python benchmarks/mpm_baselines.py state data/Lift_200.hdf5 data/Stack_D0_200.hdf5
+    python benchmarks/mpm_baselines.py state data/Lift_200.hdf5 data/Stack_D0_200.hdf5 [--positions-only]
     python benchmarks/mpm_baselines.py cnn data/mpm/ds_final [--epochs 15] [--all-frames] [--shift 0]
     python benchmarks/mpm_baselines.py vit data/mpm/ds_final [--epochs 15]
     python benchmarks/mpm_baselines.py vit-stem data/mpm/ds_final [--epochs 15]
@@ -34,7 +34,7 @@ from torch import nn
 from phoenix.vocabulary import VOCABULARY_SIZE
 
 
-def _state_samples(path: Path, stride: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _state_samples(path: Path, stride: int = 4, positions_only: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     keys = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
     xs, ys, demo_ids = [], [], []
     with h5py.File(path, "r") as f:
@@ -42,6 +42,11 @@ def _state_samples(path: Path, stride: int = 4) -> tuple[np.ndarray, np.ndarray,
         for i, key in enumerate(sorted(data, key=lambda k: int(k.split("_")[1]))):
             demo = data[key]
             states, motion = demo["states"][()], demo["motion_index"][()]
+            if positions_only:  # [time, qpos, qvel] -> [time, qpos]: what one image could show at best
+                import mujoco
+
+                nq = mujoco.MjModel.from_xml_string(str(demo.attrs["model_file"])).nq
+                states = states[:, : 1 + nq]
             proprio = np.concatenate([demo["obs"][k][()] for k in keys], axis=1)
             ticks = np.arange(0, len(motion), stride)
             xs.append(np.concatenate([states[ticks, 1:], proprio[ticks]], axis=1))
@@ -50,10 +55,10 @@ def _state_samples(path: Path, stride: int = 4) -> tuple[np.ndarray, np.ndarray,
     return np.concatenate(xs).astype(np.float32), np.concatenate(ys), np.asarray(demo_ids)
 
 
-def state_mlp(paths: list[Path], epochs: int) -> None:
+def state_mlp(paths: list[Path], epochs: int, positions_only: bool = False) -> None:
     torch.manual_seed(0)
     for path in paths:
-        x, y, demo = _state_samples(path)
+        x, y, demo = _state_samples(path, positions_only=positions_only)
         x = (x - x.mean(0)) / (x.std(0) + 1e-6)
         test = demo % 10 == 0
         xtr, ytr, xte, yte = (torch.tensor(a) for a in (x[~test], y[~test], x[test], y[test]))
@@ -137,6 +142,7 @@ def main() -> None:
     s = sub.add_parser("state")
     s.add_argument("files", nargs="+", type=Path)
     s.add_argument("--epochs", type=int, default=300)
+    s.add_argument("--positions-only", action="store_true", help="drop the velocities from the simulator state")
     for kind in ("cnn", "vit", "vit-stem"):
         c = sub.add_parser(kind)
         c.add_argument("dataset", type=Path)
@@ -146,7 +152,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     if args.mode == "state":
-        state_mlp(args.files, args.epochs)
+        state_mlp(args.files, args.epochs, args.positions_only)
     else:
         image_classifier(args.dataset, args.epochs, args.mode, args.all_frames, args.shift)
 
