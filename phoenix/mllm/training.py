@@ -118,12 +118,13 @@ def _param_groups(mllm: MLLM, preset: TrainPreset) -> list[dict]:
     # Full training: no decay on norms, biases and embeddings (the usual transformer recipe);
     # the vision tower at its own rate when `tower_lr_scale` says so (two groups more; with the
     # default scale the groups are the two they always were, so older checkpoints resume).
-    parts = [[(n, p) for n, p in named if ("vision_tower" in n) == tower] for tower in (False, True)]
     if preset.tower_lr_scale == 1.0:
-        parts = [named, []]
+        parts = [(preset.lr, named)]
+    else:
+        parts = [(preset.lr, [(n, p) for n, p in named if "vision_tower" not in n]),
+                 (preset.lr * preset.tower_lr_scale, [(n, p) for n, p in named if "vision_tower" in n])]
     groups = []
-    for tower, part in zip((False, True), parts):
-        lr = preset.lr * (preset.tower_lr_scale if tower else 1.0)
+    for lr, part in parts:
         decay = [p for n, p in part if p.ndim >= 2 and "embed" not in n]
         no_decay = [p for n, p in part if not (p.ndim >= 2 and "embed" not in n)]
         groups += [{"params": decay, "lr": lr, "weight_decay": preset.weight_decay},
