@@ -22,6 +22,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+from phoenix.timing import elapsed_ms
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -116,7 +117,7 @@ def main() -> None:
                 for png, task in zip(encoded, tasks):
                     t0 = time.perf_counter()
                     r = client.post("/v1/motion", json={"image": png, "task": task, "decoding": mode})
-                    round_trip.append((time.perf_counter() - t0) * 1e3)
+                    round_trip.append(elapsed_ms(t0))
                     r.raise_for_status()
                     server_ms.append(r.json()["server_ms"])
                 results[f"http/{mode}/round_trip"] = percentiles(round_trip)

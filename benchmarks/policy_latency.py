@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from conftest import RunningServer  # noqa: E402  (the tests' server launcher)
 
 from phoenix.imaging import encode_png  # noqa: E402
+from phoenix.timing import elapsed_ms
 from services.policy.checkpoint import CheckpointMeta, save_checkpoint  # noqa: E402
 from services.policy.configuration import TrainConfig, preset  # noqa: E402
 from services.policy.inference import PolicyRunner  # noqa: E402
@@ -68,7 +69,7 @@ def in_process(runner: PolicyRunner, sampler: str, steps: int, calls: int) -> tu
         start, start_cpu = time.perf_counter(), time.process_time()
         history.push(image, prop)
         runner.act(history, 5, sampler=sampler, steps=steps)
-        times.append((time.perf_counter() - start) * 1e3)
+        times.append(elapsed_ms(start))
         cpu.append((time.process_time() - start_cpu) * 1e3)
     return (*percentiles(times), float(np.median(cpu)))
 
@@ -83,7 +84,7 @@ def over_http(url: str, size: int, sampler: str, steps: int, calls: int) -> tupl
             body = {"session_id": sid, "instruction_index": 5, "sampler": sampler, "steps": steps,
                     "observation": {"image": encode_png(image), "proprio": prop.tolist()}}
             r = http.post("/v1/act", json=body)
-            elapsed = (time.perf_counter() - start) * 1e3
+            elapsed = elapsed_ms(start)
             r.raise_for_status()
             if i >= 3:
                 times.append(elapsed)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -18,8 +19,10 @@ from pathlib import Path
 import torch
 
 from services.policy.configuration import preset
-from services.policy.synthetic import write_synthetic_dataset
 from services.policy.training import TrainingWorkspace
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the synthetic data writer of the tests
+from support.policy_data import write_synthetic_dataset  # noqa: E402
 
 
 def measure(name: str, data: Path, out: Path, steps: int, batch: int, threads: int) -> tuple[float, float]:

@@ -19,7 +19,7 @@ from phoenix.mllm.small_llava import build_small_llava
 from phoenix.mllm.tokenizer import train_tokenizer
 from phoenix.vocabulary import VOCABULARY, vocabulary_hash
 from phoenix.mllm.motion import mpm_human_turn
-from test_mpm_support import CLASS_ANSWERS, TASK, TINY_SIZE, class_image, class_samples, shared_tiny_checkpoint, tiny_preset
+from support.mpm import CLASS_ANSWERS, TASK, TINY_SIZE, class_image, class_samples, shared_tiny_checkpoint, tiny_preset
 
 TURN = mpm_human_turn(TASK)
 ALLOWED_SUFFIXES = {".json", ".safetensors", ".png", ".md", ".txt", ".jinja"}

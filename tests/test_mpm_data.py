@@ -15,7 +15,7 @@ from PIL import Image
 from phoenix.robomimic_io import DatasetError
 from phoenix.vocabulary import VOCABULARY
 from services.mpm.data import BuildConfig, build_mpm_dataset, load_split, split_demos
-from test_mpm_support import TASK, write_demo_file
+from support.mpm import TASK, write_demo_file
 
 ROOT = Path(__file__).resolve().parents[1]
 QUESTION = f"<image>\nSuppose you are the robot to {TASK}, what would you do next?"

@@ -23,7 +23,7 @@ from conftest import RunningServer
 from phoenix.imaging import encode_png
 from phoenix.vocabulary import VOCABULARY, vocabulary_hash
 from phoenix.mllm.motion import mpm_question
-from test_mpm_support import CLASS_ANSWERS, TASK, class_image, shared_tiny_checkpoint
+from support.mpm import CLASS_ANSWERS, TASK, class_image, shared_tiny_checkpoint
 
 RNG = np.random.default_rng(7)
 IMAGES = [class_image(k, rng=RNG) for k in range(4)]

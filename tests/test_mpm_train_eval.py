@@ -13,7 +13,7 @@ import pytest
 from phoenix.vocabulary import VOCABULARY, decompose, index_of
 from services.mpm.data import BuildConfig, build_mpm_dataset
 from services.mpm.evaluation import majority_baseline, part_accuracies
-from test_mpm_support import write_demo_file
+from support.mpm import write_demo_file
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -121,7 +121,7 @@ def test_eval_runs_a_variant_and_names_its_files_by_it(tmp_path, checkpoint):
 
 
 def test_eval_with_mpm_instructions_asks_the_mpm_every_tick(tmp_path, checkpoint):
-    from test_mpm_support import shared_tiny_checkpoint
+    from support.mpm import shared_tiny_checkpoint
 
     out = tmp_path / "eval_mpm"
     result = cli.invoke(

@@ -16,7 +16,7 @@ from phoenix.cli import app
 from phoenix.robomimic_io import DatasetError
 from services.policy.configuration import PolicyConfig, TrainConfig
 from services.policy.dataset import load_demos
-from services.policy.synthetic import write_synthetic_dataset
+from support.policy_data import write_synthetic_dataset
 from services.policy.training import TrainingWorkspace, batch_steps, learning_rate
 
 torch.set_num_threads(1)

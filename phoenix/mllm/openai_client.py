@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import httpx
+from phoenix.timing import elapsed_ms
 
 ChoiceField = Literal["structured_outputs", "guided_choice", "none"]
 
@@ -128,7 +129,7 @@ class OpenAICompatibleClient:
             text=content.strip(),
             finish_reason=choice.get("finish_reason"),
             constrained=constrained,
-            ms=(time.perf_counter() - start) * 1e3,
+            ms=elapsed_ms(start),
             prompt_tokens=usage.get("prompt_tokens"),
             completion_tokens=usage.get("completion_tokens"),
         )

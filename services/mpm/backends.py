@@ -4,7 +4,6 @@ MLLM server (`openai`). Both return a `MotionResult`; the server does the wire w
 from __future__ import annotations
 
 import threading
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -189,6 +188,3 @@ class OpenAIBackend:
     def close(self) -> None:
         self.client.close()
 
-
-def elapsed_ms(start: float) -> float:
-    return (time.perf_counter() - start) * 1e3

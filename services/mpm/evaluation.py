@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from phoenix.vocabulary import VOCABULARY, VOCABULARY_SIZE, decompose
+from phoenix.vocabulary import VOCABULARY_SIZE, decompose
+from phoenix.timing import elapsed_ms
 from services.mpm.data import load_split
 
 
@@ -116,7 +117,7 @@ def evaluate_mpm(
     for s in tqdm(samples, desc=f"eval mpm ({decoding})", unit="sample", disable=not progress):
         start = time.perf_counter()
         result = backend.predict(s.image, _task_of(s), decoding)
-        times.append((time.perf_counter() - start) * 1e3)
+        times.append(elapsed_ms(start))
         targets.append(s.target)
         predictions.append(result.index)
         tasks.append(s.conversation.extra.get("task", "?"))

@@ -37,6 +37,7 @@ from phoenix.schemas.openai_chat import (
     Usage,
 )
 from phoenix.serving import install_common, install_health_and_info
+from phoenix.timing import elapsed_ms
 
 MAX_BODY_BYTES = 8 * 1024 * 1024
 DEFAULT_CHAT_TOKENS = 48
@@ -158,7 +159,7 @@ def create_app(config: MPMServerConfig, backend=None) -> FastAPI:
             decoding=result.decoding,
             backend=backend.name,
             model=backend.model,
-            server_ms=(time.perf_counter() - start) * 1e3,
+            server_ms=elapsed_ms(start),
             upstream_ms=result.upstream_ms,
         )
 
@@ -188,7 +189,7 @@ def create_app(config: MPMServerConfig, backend=None) -> FastAPI:
                 completion_tokens=result.completion_tokens,
                 total_tokens=result.prompt_tokens + result.completion_tokens,
             ),
-            server_ms=(time.perf_counter() - start) * 1e3,
+            server_ms=elapsed_ms(start),
         )
 
     return app

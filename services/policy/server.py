@@ -24,6 +24,7 @@ from phoenix.schemas.common import ErrorResponse
 from phoenix.schemas.policy import ActRequest, ActResponse, PolicyObservation, PolicySession
 from phoenix.serving import install_common, install_health_and_info
 from phoenix.vocabulary import VOCABULARY
+from phoenix.timing import elapsed_ms
 from services.policy.inference import History, PolicyRunner
 
 MAX_BODY_BYTES = 8 * 1024 * 1024  # 16 frames of 84x84 PNG are ~0.5 MB; this leaves room for bigger cameras
@@ -158,14 +159,14 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
     def create_session() -> PolicySession:
         start = time.perf_counter()
         key = sessions.create()
-        return PolicySession(session_id=key, history=cfg.history, server_ms=(time.perf_counter() - start) * 1e3)
+        return PolicySession(session_id=key, history=cfg.history, server_ms=elapsed_ms(start))
 
     @app.post("/v1/sessions/{session_id}/reset", response_model=PolicySession, responses=_ERRORS)
     def reset_session(session_id: str) -> PolicySession:
         """Clear the history: call at every episode start."""
         start = time.perf_counter()
         sessions.get(session_id).reset()
-        return PolicySession(session_id=session_id, history=cfg.history, server_ms=(time.perf_counter() - start) * 1e3)
+        return PolicySession(session_id=session_id, history=cfg.history, server_ms=elapsed_ms(start))
 
     @app.delete("/v1/sessions/{session_id}", responses=_ERRORS)
     def delete_session(session_id: str) -> dict:
@@ -207,7 +208,7 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
             sampler=req.sampler or cfg.sampler,
             steps=req.steps or cfg.inference_steps,
             checkpoint_id=meta.checkpoint_id,
-            server_ms=(time.perf_counter() - start) * 1e3,
+            server_ms=elapsed_ms(start),
         )
 
     return app

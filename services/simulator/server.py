@@ -29,6 +29,7 @@ from phoenix.schemas.simulator import (
     StepResult,
     TaskDescription,
 )
+from phoenix.timing import elapsed_ms
 from services.simulator.environment import Observation, TaskEnv
 from services.simulator.sessions import EpisodeOver, SessionError, SessionManager
 from services.simulator.tasks import TASKS, UnknownTaskError
@@ -184,7 +185,7 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
             done=False,
             success=False,
             steps_executed=0,
-            server_ms=(time.perf_counter() - start) * 1e3,
+            server_ms=elapsed_ms(start),
         )
 
     @app.post("/v1/sessions/{session_id}/reset", response_model=StepResult, responses=_ERRORS)
@@ -194,7 +195,7 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
         obs = session.run(_reset, req.seed if req else None)
         return StepResult(
             session_id=session_id, observation=obs, reward=0.0, done=False, success=False, steps_executed=0,
-            server_ms=(time.perf_counter() - start) * 1e3,
+            server_ms=elapsed_ms(start),
         )
 
     @app.post("/v1/sessions/{session_id}/step", response_model=StepResult, responses=_ERRORS)
@@ -204,7 +205,7 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
         obs, reward, done, success, executed = session.run(_run_chunk, req.actions)
         return StepResult(
             session_id=session_id, observation=obs, reward=reward, done=done, success=success,
-            steps_executed=executed, server_ms=(time.perf_counter() - start) * 1e3,
+            steps_executed=executed, server_ms=elapsed_ms(start),
         )
 
     @app.get("/v1/sessions/{session_id}/observation", response_model=ObservationMsg, responses=_ERRORS)
@@ -227,6 +228,6 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
         start = time.perf_counter()
         session = sessions.get(session_id)
         state = session.run(_privileged)
-        return PrivilegedMsg(**state, server_ms=(time.perf_counter() - start) * 1e3)
+        return PrivilegedMsg(**state, server_ms=elapsed_ms(start))
 
     return app
