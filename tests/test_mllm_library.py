@@ -355,3 +355,47 @@ def test_a_fresh_unpretrained_tower_trains_at_the_full_rate(tmp_path):
     train_mllm(cfg, class_samples(2))
     state = json.loads((tmp_path / "run" / "train_log.json").read_text())
     assert state["preset"]["tower_lr_scale"] == 1.0  # what the run used, so --resume rebuilds the same groups
+
+
+def _mllm_imports() -> dict[str, set[str]]:
+    """Every phoenix.mllm module -> the phoenix.mllm modules it imports, at its top or inside a function."""
+    import ast
+
+    root = Path(__file__).resolve().parents[1] / "phoenix" / "mllm"
+    modules = {f"phoenix.mllm.{p.stem}": p for p in root.glob("*.py") if p.stem != "__init__"}
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                found.update(alias.name for alias in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                found.add(node.module)
+                found.update(f"{node.module}.{alias.name}" for alias in node.names)  # from phoenix.mllm import x
+        graph[name] = {m for m in found if m in modules and m != name}
+    return graph
+
+
+def test_the_mllm_modules_import_each_other_without_cycles():
+    graph = _mllm_imports()
+    done: set[str] = set()
+
+    def visit(name: str, path: tuple[str, ...]) -> None:
+        assert name not in path, "import cycle: " + " -> ".join(path[path.index(name):] + (name,))
+        if name in done:
+            return
+        for other in sorted(graph[name]):
+            visit(other, path + (name,))
+        done.add(name)
+
+    for name in sorted(graph):
+        visit(name, ())
+    assert "phoenix.mllm.training" not in graph["phoenix.mllm.tower_pretraining"]
+
+
+def test_the_tensor_normalisation_is_the_twin_of_the_transform():
+    transform = ImageTransform(32)
+    images = [class_image(k, rng=np.random.default_rng(k)) for k in range(4)]
+    batch = transform.uint8_batch(images)
+    assert batch.dtype == torch.uint8 and batch.shape == (4, 32, 32, 3)
+    torch.testing.assert_close(transform.normalise(batch), transform(images))

@@ -1,7 +1,11 @@
 """Image preprocessing for the vision tower: centre-crop to square, resize, normalise.
 
 Done here with PIL + numpy (no torchvision) so the server and the trainer share one exact
-transform. For a square input it equals CLIP's resize-shortest-edge + centre-crop.
+transform. For a square input it equals CLIP's resize-shortest-edge + centre-crop. The
+trainers keep their images as uint8 tensors already at size and normalise each batch with
+`ImageTransform.normalise` (the tensor twin of calling the transform); `random_shift` is
+their augmentation. torch is imported inside those: the data builder uses this module
+without needing torch.
 """
 
 from __future__ import annotations
@@ -46,6 +50,23 @@ class ImageTransform:
         batch = (batch - np.asarray(self.mean, np.float32)) / np.asarray(self.std, np.float32)
         return torch.from_numpy(batch).permute(0, 3, 1, 2).contiguous()
 
+    def uint8_batch(self, images: Sequence[np.ndarray]):
+        """uint8 (H, W, 3) images -> one uint8 torch tensor (B, size, size, 3), not normalised:
+        how the trainers hold their images between batches."""
+        import torch
+
+        return torch.from_numpy(np.stack([self.to_uint8(im) for im in images]))
+
+    def normalise(self, images_u8):
+        """uint8 torch tensor (B, size, size, 3), already `to_uint8`-ed -> float (B, 3, size, size),
+        normalised as `__call__` normalises."""
+        import torch
+
+        x = images_u8.permute(0, 3, 1, 2).float() / 255.0
+        mean = torch.tensor(self.mean).view(1, 3, 1, 1)
+        std = torch.tensor(self.std).view(1, 3, 1, 1)
+        return (x - mean) / std
+
     def save(self, directory: Path) -> None:
         """A `preprocessor_config.json` that transformers' LLaVA image processor also reads."""
         from transformers.models.llava.image_processing_pil_llava import LlavaImageProcessorPil
@@ -71,3 +92,17 @@ class ImageTransform:
             mean=tuple(cfg.get("image_mean") or CLIP_MEAN),
             std=tuple(cfg.get("image_std") or CLIP_STD),
         )
+
+
+def random_shift(images, pixels: int, generator):
+    """Random translation of a (B, 3, H, W) batch by up to `pixels` (edge-padded), one offset per
+    image drawn from `generator`: cheap augmentation for ~1k frames. `pixels` <= 0: unchanged."""
+    if pixels <= 0:
+        return images
+    import torch
+    import torch.nn.functional as F
+
+    n, _, h, w = images.shape
+    padded = F.pad(images, (pixels, pixels, pixels, pixels), mode="replicate")
+    offsets = torch.randint(0, 2 * pixels + 1, (n, 2), generator=generator)
+    return torch.stack([padded[i, :, dy : dy + h, dx : dx + w] for i, (dy, dx) in enumerate(offsets.tolist())])

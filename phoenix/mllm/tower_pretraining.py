@@ -14,11 +14,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
+
+from phoenix.mllm.images import random_shift
 
 TOWER_LR = 1e-3
 TOWER_BATCH = 64
@@ -30,21 +31,15 @@ def vision_tower(model: nn.Module) -> nn.Module:
     return inner.vision_tower
 
 
-def _images(mllm, samples: Sequence) -> torch.Tensor:
-    return torch.from_numpy(np.stack([mllm.transform.to_uint8(s.image) for s in samples]))
-
-
 def _classify(mllm, tower: nn.Module, head: nn.Module, pixels: torch.Tensor) -> torch.Tensor:
     tokens = tower(pixel_values=pixels.to(mllm.dtype)).last_hidden_state[:, 1:]  # as LLaVA sees them: no CLS
     return head(tokens.mean(1))
 
 
 def _accuracy(mllm, tower: nn.Module, head: nn.Module, images: torch.Tensor, target: torch.Tensor) -> float:
-    from phoenix.mllm.training import _normalise
-
     tower.eval()
     with torch.no_grad():
-        hits = sum(int((_classify(mllm, tower, head, _normalise(mllm, images[b])).argmax(1) == target[b]).sum())
+        hits = sum(int((_classify(mllm, tower, head, mllm.transform.normalise(images[b])).argmax(1) == target[b]).sum())
                    for b in torch.arange(len(images)).split(256))
     tower.train()
     return hits / max(len(images), 1)
@@ -56,17 +51,15 @@ def pretrain_tower(
     """Train `mllm`'s vision tower in place to classify each sample's answer; returns a summary
     (classes, final-epoch training accuracy and, given `heldout` samples, held-out accuracy per
     epoch: the tower's own level, before the LLaVA learns to read it)."""
-    from phoenix.mllm.training import _normalise, _shift
-
     answers = sorted({s.answer for s in samples})
     if len(answers) < 2 or epochs <= 0:
         return {"classes": len(answers), "epochs": 0, "train_accuracy": None}
     index = {answer: i for i, answer in enumerate(answers)}
     target = torch.tensor([index[s.answer] for s in samples])
-    images = _images(mllm, samples)
+    images = mllm.transform.uint8_batch([s.image for s in samples])
     # Held-out answers the training set never shows cannot be right; they count as misses (-1).
     val_target = torch.tensor([index.get(s.answer, -1) for s in heldout], dtype=torch.long)
-    val_images = _images(mllm, heldout) if heldout else None
+    val_images = mllm.transform.uint8_batch([s.image for s in heldout]) if heldout else None
     tower = vision_tower(mllm.model)
     head = nn.Linear(tower.config.hidden_size, len(answers))
     params = list(tower.parameters()) + list(head.parameters())
@@ -79,7 +72,7 @@ def pretrain_tower(
     for _ in bar:
         hits = 0
         for batch in torch.randperm(len(samples), generator=generator).split(TOWER_BATCH):
-            pixels = _shift(_normalise(mllm, images[batch]), shift, generator)
+            pixels = random_shift(mllm.transform.normalise(images[batch]), shift, generator)
             logits = _classify(mllm, tower, head, pixels)
             loss = F.cross_entropy(logits, target[batch])
             optimizer.zero_grad(set_to_none=True)

@@ -24,14 +24,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tqdm import tqdm
 
 from phoenix.mllm.checkpoint import MLLM, CheckpointError, MLLMMeta, load_base, load_mllm
-from phoenix.mllm.images import ImageTransform
+from phoenix.mllm.images import ImageTransform, random_shift
 from phoenix.mllm.lora import apply_lora, is_adapter
 from phoenix.mllm.presets import TrainPreset
 from phoenix.mllm.state_io import load_optimizer, load_rng, save_optimizer, save_rng
+from phoenix.mllm.tower_pretraining import pretrain_tower
 
 IGNORE = -100
 STATE_FILE = "trainer_state.json"
@@ -165,26 +165,7 @@ def encode_samples(mllm: MLLM, samples: Sequence[Sample]) -> EncodedData:
         answer = mllm.codec.answer_ids(s.human, s.answer)
         ids.append(prompt + answer)
         labels.append([IGNORE] * len(prompt) + answer)
-    images = torch.from_numpy(np.stack([mllm.transform.to_uint8(s.image) for s in samples]))
-    return EncodedData(images, ids, labels)
-
-
-def _normalise(mllm: MLLM, images_u8: torch.Tensor) -> torch.Tensor:
-    t = mllm.transform
-    x = images_u8.permute(0, 3, 1, 2).float() / 255.0
-    mean = torch.tensor(t.mean).view(1, 3, 1, 1)
-    std = torch.tensor(t.std).view(1, 3, 1, 1)
-    return (x - mean) / std
-
-
-def _shift(images: torch.Tensor, pixels: int, generator: torch.Generator) -> torch.Tensor:
-    """Random translation by up to `pixels` (edge-padded): cheap augmentation for ~1k frames."""
-    if pixels <= 0:
-        return images
-    n, _, h, w = images.shape
-    padded = F.pad(images, (pixels, pixels, pixels, pixels), mode="replicate")
-    offsets = torch.randint(0, 2 * pixels + 1, (n, 2), generator=generator)
-    return torch.stack([padded[i, :, dy : dy + h, dx : dx + w] for i, (dy, dx) in enumerate(offsets.tolist())])
+    return EncodedData(mllm.transform.uint8_batch([s.image for s in samples]), ids, labels)
 
 
 def collate(mllm: MLLM, data: EncodedData, index: Sequence[int], shift: int = 0, generator=None) -> dict:
@@ -198,9 +179,9 @@ def collate(mllm: MLLM, data: EncodedData, index: Sequence[int], shift: int = 0,
         ids[row, :n] = torch.tensor(data.input_ids[i])
         labels[row, :n] = torch.tensor(data.labels[i])
         mask[row, :n] = 1
-    pixels = _normalise(mllm, data.images[list(index)])
+    pixels = mllm.transform.normalise(data.images[list(index)])
     if shift and generator is not None:
-        pixels = _shift(pixels, shift, generator)
+        pixels = random_shift(pixels, shift, generator)
     return {"input_ids": ids, "labels": labels, "attention_mask": mask, "pixel_values": pixels}
 
 
@@ -352,8 +333,6 @@ def train_mllm(
     else:
         mllm = _new_model(cfg, train)
         if preset.tower_pretrain_epochs > 0 and preset.small_model is not None:
-            from phoenix.mllm.tower_pretraining import pretrain_tower
-
             state["tower_pretraining"] = pretrain_tower(
                 mllm, train, preset.tower_pretrain_epochs, cfg.seed, preset.augment_shift, cfg.progress, heldout=val
             )
