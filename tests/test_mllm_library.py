@@ -310,14 +310,14 @@ def test_conv_stem_tower_builds_saves_and_loads_like_clip(tokenizer, tmp_path):
 
 def test_tower_pretraining_teaches_the_tower_before_the_llava(tmp_path):
     from phoenix.mllm.tower_pretraining import pretrain_tower, vision_tower
-    from phoenix.mllm.training import RunConfig, _new_model, train_mllm
+    from phoenix.mllm.training import RunConfig, new_model, train_mllm
 
     samples = class_samples(8)
     preset = tiny_preset(tower_pretrain_epochs=12)
     cfg = RunConfig(preset=preset, out=tmp_path / "run", purpose="mpm", vocabulary_hash=vocabulary_hash(),
                     progress=False, max_steps=2, tokenizer_corpus=list(VOCABULARY))
     torch.manual_seed(0)
-    mllm = _new_model(cfg, samples)
+    mllm = new_model(cfg, samples)
     before = {k: v.clone() for k, v in vision_tower(mllm.model).state_dict().items()}
     summary = pretrain_tower(mllm, samples, epochs=12, progress=False, heldout=class_samples(2, seed=1))
     assert summary["classes"] == 4 and summary["train_accuracy"] >= 0.9  # four quadrant classes, learnt
@@ -331,16 +331,16 @@ def test_tower_pretraining_teaches_the_tower_before_the_llava(tmp_path):
 
 
 def test_tower_lr_scale_gives_the_tower_its_own_rate():
-    from phoenix.mllm.training import RunConfig, _new_model, _param_groups
+    from phoenix.mllm.training import RunConfig, new_model, param_groups
 
     samples = class_samples(2)
     cfg = RunConfig(preset=tiny_preset(), out=Path("unused"), purpose="mpm", vocabulary_hash=vocabulary_hash(),
                     progress=False, tokenizer_corpus=list(VOCABULARY))
-    mllm = _new_model(cfg, samples)
+    mllm = new_model(cfg, samples)
     tower = {id(p) for n, p in mllm.model.named_parameters() if "vision_tower" in n}
-    plain = _param_groups(mllm, tiny_preset(tower_lr_scale=1.0))
+    plain = param_groups(mllm, tiny_preset(tower_lr_scale=1.0))
     assert len(plain) == 2 and {g["lr"] for g in plain} == {tiny_preset().lr}  # as before: old checkpoints resume
-    scaled = _param_groups(mllm, tiny_preset(tower_lr_scale=0.1))
+    scaled = param_groups(mllm, tiny_preset(tower_lr_scale=0.1))
     rates = {id(p): g["lr"] for g in scaled for p in g["params"]}
     assert len(rates) == sum(1 for p in mllm.model.parameters() if p.requires_grad)
     assert all(rates[i] == pytest.approx(tiny_preset().lr * 0.1) for i in tower)
@@ -391,6 +391,15 @@ def test_the_mllm_modules_import_each_other_without_cycles():
     for name in sorted(graph):
         visit(name, ())
     assert "phoenix.mllm.training" not in graph["phoenix.mllm.tower_pretraining"]
+
+
+def test_the_training_module_keeps_the_names_its_callers_import():
+    import phoenix.mllm.training as training
+
+    for name in ("RunConfig", "Sample", "TrainPreset", "TrainResult", "TrainingError", "saved_preset", "train_mllm",
+                 "encode_samples", "collate", "epoch_order", "evaluate_loss", "lr_factor", "plot_loss_curve",
+                 "new_model", "param_groups", "IGNORE", "STATE_FILE"):
+        assert hasattr(training, name), name
 
 
 def test_the_tensor_normalisation_is_the_twin_of_the_transform():
