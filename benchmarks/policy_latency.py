@@ -25,8 +25,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from conftest import RunningServer  # noqa: E402  (the tests' server launcher)
 
-from phoenix.imaging import encode_png  # noqa: E402
 from phoenix.timing import elapsed_ms
+from services.policy.client import observation_from_arrays
 from services.policy.checkpoint import CheckpointMeta, save_checkpoint  # noqa: E402
 from services.policy.configuration import TrainConfig, preset  # noqa: E402
 from services.policy.inference import PolicyRunner  # noqa: E402
@@ -82,7 +82,7 @@ def over_http(url: str, size: int, sampler: str, steps: int, calls: int) -> tupl
         for i, (image, prop) in enumerate(data):
             start = time.perf_counter()
             body = {"session_id": sid, "instruction_index": 5, "sampler": sampler, "steps": steps,
-                    "observation": {"image": encode_png(image), "proprio": prop.tolist()}}
+                    "observations": [observation_from_arrays({"agentview": image}, prop).model_dump(mode="json")]}
             r = http.post("/v1/act", json=body)
             elapsed = elapsed_ms(start)
             r.raise_for_status()

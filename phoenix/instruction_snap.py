@@ -72,3 +72,32 @@ def snap_instruction(text: str, embedder: InstructionEmbedder | None = None) -> 
         return SnapResult(parsed.index, VOCABULARY[parsed.index], method, 1.0)
     index, similarity = (embedder or default_embedder()).nearest(stripped)
     return SnapResult(index, VOCABULARY[index], "embedding", similarity)
+
+
+class EmbedderPreload:
+    """Loads the snapping embedder (MiniLM, seconds) in the background at start-up, so the
+    first reply that needs it does not pay for it; snapping waits for it only if still loading."""
+
+    def __init__(self) -> None:
+        self._thread: threading.Thread | None = None
+        self.error: str | None = None
+
+    def start(self) -> None:
+        def load() -> None:
+            try:
+                default_embedder()
+            except Exception as exc:  # reported in /v1/info; snapping will raise it again when used
+                self.error = f"{type(exc).__name__}: {exc}"
+
+        if self._thread is None:
+            self._thread = threading.Thread(target=load, name="embedder-preload", daemon=True)
+            self._thread.start()
+
+    @property
+    def ready(self) -> bool:
+        return self._thread is not None and not self._thread.is_alive()
+
+    def snap(self, text: str) -> SnapResult:
+        if self._thread is not None:
+            self._thread.join()
+        return snap_instruction(text)

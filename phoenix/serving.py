@@ -1,8 +1,13 @@
-"""What every Phoenix FastAPI server shares: error shapes and request size bounds.
+"""What every Phoenix FastAPI server shares: one error type, error shapes, request size bounds,
+health and info.
 
-Validation errors answer 422 with one line per problem naming the field (e.g.
-`body.actions.0.3: Input should be a finite number`). The offending input is not echoed: it may
-be huge, or NaN, which JSON cannot carry.
+Every error answers `{"detail": "FIELD: message", "errors": [{"field", "message"}]}`; routes under
+`/v1/chat` add OpenAI's `error` object, so OpenAI SDKs show the message. Validation errors answer
+422 with one line per problem naming the field (e.g. `body.actions.0.3: Input should be a finite
+number`). The offending input is not echoed: it may be huge, or NaN, which JSON cannot carry.
+A server raises `ServiceError` for anything a client got wrong that the schema could not see
+(an unknown session, a frame of the wrong size, a full session table); a 5xx means a bug, or
+an upstream MLLM server that failed (502/504, also a `ServiceError`).
 """
 
 from __future__ import annotations
@@ -15,6 +20,26 @@ from fastapi.responses import JSONResponse
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 DEFAULT_MAX_BODY_BYTES = 16 * 1024 * 1024
+
+
+class ServiceError(Exception):
+    """A request the server refuses: HTTP `status`, the `field` at fault (None: the request as a
+    whole, e.g. a full session table) and a message that says what is wrong and what to do."""
+
+    def __init__(self, status: int, field: str | None, message: str, *, kind: str = "invalid_request_error") -> None:
+        super().__init__(f"{field}: {message}" if field else message)
+        self.status, self.field, self.message, self.kind = status, field, message, kind
+
+    @property
+    def detail(self) -> str:
+        return str(self)
+
+
+def error_content(exc: ServiceError, path: str) -> dict:
+    content: dict = {"detail": exc.detail, "errors": [{"field": exc.field or "", "message": exc.message}]}
+    if path.startswith("/v1/chat"):
+        content["error"] = {"message": exc.detail, "type": exc.kind, "param": exc.field, "code": None}
+    return content
 
 
 def _field(loc: tuple) -> str:
@@ -68,11 +93,19 @@ class _TooLarge(Exception):
 def install_common(app: FastAPI, max_body_bytes: int = DEFAULT_MAX_BODY_BYTES) -> None:
     """Error handlers and the body size bound for a Phoenix server."""
 
+    @app.exception_handler(ServiceError)
+    async def on_service_error(request: Request, exc: ServiceError) -> JSONResponse:
+        return JSONResponse(status_code=exc.status, content=error_content(exc, request.url.path))
+
     @app.exception_handler(RequestValidationError)
-    async def on_validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
+    async def on_validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = validation_errors(exc)
         detail = "; ".join(f"{e['field']}: {e['message']}" for e in errors)
-        return JSONResponse(status_code=422, content={"detail": detail, "errors": errors})
+        content: dict = {"detail": detail, "errors": errors}
+        if request.url.path.startswith("/v1/chat"):
+            param = errors[0]["field"] if errors else None
+            content["error"] = {"message": detail, "type": "invalid_request_error", "param": param, "code": None}
+        return JSONResponse(status_code=422, content=content)
 
     app.add_middleware(BodySizeLimit, max_bytes=max_body_bytes)
 

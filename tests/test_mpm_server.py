@@ -149,10 +149,10 @@ def test_motion_answers_what_the_model_learned(mpm, decoding):
         r = _motion(mpm, image, decoding=decoding)
         assert r.status_code == 200, r.text
         body = r.json()
-        assert body["instruction"] == answer and VOCABULARY[body["index"]] == answer
+        assert body["instruction"]["text"] == answer and VOCABULARY[body["instruction"]["index"]] == answer
         assert body["decoding"] == decoding and body["backend"] == "local"
         assert body["in_vocabulary"] and body["raw_text"] == answer
-        assert body["snap"] == ("none" if decoding == "scored" else "exact")
+        assert body["instruction"]["match"] == ("scored" if decoding == "scored" else "exact")
         assert 0.5 < body["score"] <= 1.0 and body["server_ms"] > 0
 
 
@@ -162,7 +162,7 @@ def test_default_decoding_is_scored_and_jpeg_and_data_uri_accepted(mpm):
     uri = "data:image/jpeg;base64," + base64.b64encode(buf.getvalue()).decode()
     r = httpx.post(f"{mpm.url}/v1/motion", json={"image": uri, "task": TASK}, timeout=120)
     assert r.status_code == 200 and r.json()["decoding"] == "scored"
-    assert r.json()["instruction"] == CLASS_ANSWERS[1]
+    assert r.json()["instruction"]["text"] == CLASS_ANSWERS[1]
 
 
 def _gif() -> str:
@@ -230,7 +230,7 @@ def test_openai_sdk_models_and_chat(client, mpm):
 def test_openai_sdk_constrained_choice_matches_scored_motion(client, mpm):
     name = client.models.list().data[0].id
     for image in IMAGES:
-        scored = _motion(mpm, image, decoding="scored").json()["instruction"]
+        scored = _motion(mpm, image, decoding="scored").json()["instruction"]["text"]
         for extra in ({"structured_outputs": {"choice": list(VOCABULARY)}}, {"guided_choice": list(VOCABULARY)}):
             completion = client.chat.completions.create(model=name, messages=_messages(image, mpm_question(TASK)),
                                                         extra_body=extra)
@@ -281,9 +281,9 @@ def test_openai_backend_against_our_own_server(relay, mpm):
         r = _motion(relay, image)
         assert r.status_code == 200, r.text
         body = r.json()
-        assert body["instruction"] == answer == _motion(mpm, image).json()["instruction"]
+        assert body["instruction"]["text"] == answer == _motion(mpm, image).json()["instruction"]["text"]
         assert body["decoding"] == "remote-constrained" and body["backend"] == "openai"
-        assert body["in_vocabulary"] and body["snap"] == "exact" and body["upstream_ms"] > 0
+        assert body["in_vocabulary"] and body["instruction"]["match"] == "exact" and body["upstream_ms"] > 0
     # Its own OpenAI endpoint relays too.
     relay_client = openai.OpenAI(base_url=f"{relay.url}/v1", api_key="x", max_retries=0, timeout=120)
     name = relay_client.models.list().data[0].id
@@ -296,14 +296,51 @@ def test_openai_backend_snaps_free_text(gateway, fake_upstream):
     r = _motion(gateway)
     assert r.status_code == 200, r.text
     body = r.json()
-    assert body["instruction"] == "I need to move arm upward with gripper closed."
+    assert body["instruction"]["text"] == "I need to move arm upward with gripper closed."
     assert body["raw_text"] == "Move the arm upward, gripper closed" and not body["in_vocabulary"]
-    assert body["snap"] == "parsed" and body["decoding"] == "remote-constrained"
+    assert body["instruction"]["match"] == "parsed" and body["decoding"] == "remote-constrained"
     sent = fake_upstream.requests[-1]
     assert sent["structured_outputs"]["choice"] == list(VOCABULARY) and sent["temperature"] == 0
     image_part, text_part = sent["messages"][0]["content"]
     assert image_part["image_url"]["url"].startswith("data:image/png;base64,")
     assert text_part["text"] == mpm_question(TASK)
+
+
+def test_a_conversation_reaches_the_upstream_with_the_image_in_its_first_turn(gateway, fake_upstream):
+    """The shared OpenAI routes pass earlier turns on (the MCM's second question needs them)."""
+    fake_upstream.mode = "ok"
+    messages = [
+        {"role": "user", "content": [{"type": "image_url", "image_url": {"url": _data_uri(IMAGES[0])}},
+                                     {"type": "text", "text": "first question"}]},
+        {"role": "assistant", "content": "first answer"},
+        {"role": "user", "content": "second question"},
+    ]
+    r = httpx.post(f"{gateway.url}/v1/chat/completions", json={"model": "fake", "messages": messages}, timeout=60)
+    assert r.status_code == 200, r.text
+    sent = fake_upstream.requests[-1]["messages"]
+    assert [m["role"] for m in sent] == ["user", "assistant", "user"]
+    assert sent[0]["content"][0]["image_url"]["url"].startswith("data:image/png;base64,")
+    assert sent[0]["content"][1]["text"] == "first question"
+    assert sent[1]["content"] == "first answer" and sent[2]["content"] == "second question"
+    # A conversation whose last turn is not the user's is refused, naming the field.
+    r = httpx.post(f"{gateway.url}/v1/chat/completions", json={"model": "fake", "messages": messages[:2]}, timeout=60)
+    assert r.status_code == 422 and r.json()["error"]["param"] == "body.messages.1.role"
+
+
+def test_the_mpm_client_and_the_environment_configuration(mpm, checkpoint, monkeypatch):
+    from services.mpm.client import MPMClient
+    from services.mpm.server import MPMServerConfig
+
+    with MPMClient(mpm.url) as client:
+        assert client.health() and client.info()["service"] == "mpm"
+        answer = client.motion(IMAGES[1], TASK)
+    assert answer.instruction.text == CLASS_ANSWERS[1] and answer.decoding == "scored"
+    monkeypatch.setenv("PHOENIX_MPM_CHECKPOINT", str(checkpoint))
+    monkeypatch.setenv("PHOENIX_MPM_DECODING", "greedy")
+    monkeypatch.setenv("PHOENIX_MPM_API_KEY_ENV", "MY_UPSTREAM_KEY")
+    monkeypatch.setenv("MY_UPSTREAM_KEY", "sk-test")
+    config = MPMServerConfig.from_env()
+    assert config.checkpoint == checkpoint and config.decoding == "greedy" and config.api_key == "sk-test"
 
 
 @pytest.mark.parametrize(

@@ -18,7 +18,9 @@ from conftest import RunningServer
 from phoenix.imaging import encode_png
 from phoenix.vocabulary import VOCABULARY, vocabulary_hash
 from services.policy.checkpoint import CheckpointMeta, save_checkpoint
-from services.policy.client import PolicyClient, PolicyClientError
+from phoenix.client import ServiceClientError
+from phoenix.schemas.observation import Observation
+from services.policy.client import PolicyClient, observation_from_arrays
 from services.policy.configuration import TrainConfig, preset
 from services.policy.policy import MotionDiffusionPolicy, Normalizer
 
@@ -56,8 +58,12 @@ def http(server):
 def frame(seed: int = 0, size: int = 84) -> dict:
     rng = np.random.default_rng(seed)
     image = rng.integers(0, 256, (size, size, 3), dtype=np.uint8)
-    proprio = [0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.04, -0.04]
-    return {"image": encode_png(image), "proprio": proprio}
+    proprio = {"eef_pos": [0.0, 0.0, 1.0], "eef_quat": [1.0, 0.0, 0.0, 0.0], "gripper_qpos": [0.04, -0.04]}
+    return {"images": {"agentview": encode_png(image)}, "proprio": proprio}
+
+
+def with_image(obs: dict, image: str) -> dict:
+    return {**obs, "images": {"agentview": image}}
 
 
 def png_of(array: np.ndarray, mode: str | None = None) -> str:
@@ -89,8 +95,8 @@ def test_stateless_act_by_index_gives_a_chunk(http):
     body = r.json()
     actions = np.asarray(body["actions"])
     assert actions.shape == (4, 7) and np.isfinite(actions).all() and np.abs(actions).max() <= 1.0 + 1e-6
-    assert body["instruction_index"] == UP_CLOSED and body["instruction"] == VOCABULARY[UP_CLOSED]
-    assert body["match"] == "index" and body["frames"] == 2 and body["session_id"] is None
+    assert body["instruction"] == {"index": UP_CLOSED, "text": VOCABULARY[UP_CLOSED], "match": "index", "similarity": None}
+    assert body["frames"] == 2 and body["session_id"] is None
     assert body["sampler"] == "ddim" and body["steps"] == 5 and body["server_ms"] > 0
     assert body["checkpoint_id"] == http.get("/v1/info").json()["details"]["checkpoint_id"]
 
@@ -107,33 +113,37 @@ def test_seeded_requests_repeat_and_samplers_are_selectable(http):
 
 def test_instruction_text_is_matched_exactly_parsed_or_by_embedding(http):
     obs = [frame(0)]
-    exact = act(http, instruction=VOCABULARY[UP_CLOSED], observations=obs).json()
-    assert exact["match"] == "exact" and exact["instruction_index"] == UP_CLOSED and exact["similarity"] == 1.0
-    parsed = act(http, instruction="move the arm up with the gripper closed", observations=obs).json()
-    assert parsed["match"] == "parsed" and parsed["instruction_index"] == UP_CLOSED
-    odd = act(http, instruction="nudge the end effector a tiny bit", observations=obs).json()
-    assert odd["match"] == "embedding" and odd["instruction"] in VOCABULARY and 0 < odd["similarity"] < 1
+    exact = act(http, instruction=VOCABULARY[UP_CLOSED], observations=obs).json()["instruction"]
+    assert exact["match"] == "exact" and exact["index"] == UP_CLOSED and exact["similarity"] is None
+    parsed = act(http, instruction="move the arm up with the gripper closed", observations=obs).json()["instruction"]
+    assert parsed["match"] == "parsed" and parsed["index"] == UP_CLOSED
+    odd = act(http, instruction="nudge the end effector a tiny bit", observations=obs).json()["instruction"]
+    assert odd["match"] == "embedding" and odd["text"] in VOCABULARY and 0 < odd["similarity"] < 1
 
 
 # -- session mode --------------------------------------------------------------------------------
 def test_session_keeps_history_resets_and_matches_stateless(http):
     sid = http.post("/v1/sessions").json()["session_id"]
     try:
-        first = act(http, session_id=sid, observation=frame(0), instruction_index=5, seed=1).json()
-        second = act(http, session_id=sid, observation=frame(1), instruction_index=5, seed=1).json()
-        third = act(http, session_id=sid, observation=frame(2), instruction_index=5, seed=1).json()
+        first = act(http, session_id=sid, observations=[frame(0)], instruction_index=5, seed=1).json()
+        second = act(http, session_id=sid, observations=[frame(1)], instruction_index=5, seed=1).json()
+        third = act(http, session_id=sid, observations=[frame(2)], instruction_index=5, seed=1).json()
         assert [first["frames"], second["frames"], third["frames"]] == [1, 2, 2] and third["session_id"] == sid
         # The session's history equals sending the same frames statelessly.
         stateless = act(http, observations=[frame(1), frame(2)], instruction_index=5, seed=1).json()
         assert stateless["actions"] == third["actions"]
         alone = act(http, observations=[frame(0)], instruction_index=5, seed=1).json()
         assert alone["actions"] == first["actions"]
+        # Several frames per call, oldest first, are what one frame per call would have been.
         assert http.post(f"/v1/sessions/{sid}/reset").status_code == 200
-        after = act(http, session_id=sid, observation=frame(0), instruction_index=5, seed=1).json()
+        both = act(http, session_id=sid, observations=[frame(0), frame(1), frame(2)], instruction_index=5, seed=1).json()
+        assert both["frames"] == 2 and both["actions"] == third["actions"]
+        assert http.post(f"/v1/sessions/{sid}/reset").status_code == 200
+        after = act(http, session_id=sid, observations=[frame(0)], instruction_index=5, seed=1).json()
         assert after["frames"] == 1 and after["actions"] == first["actions"]
     finally:
         http.delete(f"/v1/sessions/{sid}")
-    gone = act(http, session_id=sid, observation=frame(0), instruction_index=5)
+    gone = act(http, session_id=sid, observations=[frame(0)], instruction_index=5)
     assert gone.status_code == 404 and "session_id" in gone.json()["detail"]
 
 
@@ -141,16 +151,17 @@ def test_client_round_trip_and_errors(server):
     with PolicyClient(server.url) as client:
         assert client.health() and client.info()["details"]["history"] == 2
         sid = client.create_session()
-        image = np.zeros((84, 84, 3), np.uint8)
-        chunk = client.act(image, [0.0] * 9, instruction="I need to move arm left with gripper open.", session_id=sid)
-        assert len(chunk.actions) == 4 and chunk.match == "exact" and chunk.frames == 1
-        by_index = client.act_stateless([(image, [0.0] * 9)] * 2, instruction=UP_CLOSED, seed=0)
-        assert by_index.match == "index" and by_index.frames == 2
+        obs = observation_from_arrays({"agentview": np.zeros((84, 84, 3), np.uint8)}, [0.0] * 9)
+        chunk = client.act([obs], instruction="I need to move arm left with gripper open.", session_id=sid)
+        assert len(chunk.actions) == 4 and chunk.instruction.match == "exact" and chunk.frames == 1
+        # A simulator observation (the shared model) posts as it is.
+        by_index = client.act([Observation(**frame(0))] * 2, instruction=UP_CLOSED, seed=0)
+        assert by_index.instruction.match == "index" and by_index.frames == 2
         client.reset_session(sid)
         client.delete_session(sid)
-        with pytest.raises(PolicyClientError) as err:
+        with pytest.raises(ServiceClientError) as err:
             client.delete_session(sid)
-        assert err.value.status == 404 and "session_id" in err.value.detail
+        assert err.value.status == 404 and err.value.field == "session_id" and "session_id" in err.value.detail
 
 
 def test_session_limit_is_a_429(http):
@@ -161,7 +172,7 @@ def test_session_limit_is_a_429(http):
             if r.status_code != 200:
                 break
             made.append(r.json()["session_id"])
-        assert r.status_code == 429 and "sessions" in r.json()["detail"] and len(made) <= 3
+        assert r.status_code == 429 and "policy sessions are in use" in r.json()["detail"] and len(made) <= 3
     finally:
         for sid in made:
             http.delete(f"/v1/sessions/{sid}")
@@ -194,15 +205,15 @@ def _bad_image(kind: str) -> str:
     ],
 )
 def test_bad_images_are_422_naming_the_frame(http, kind, message):
-    bad = {**frame(0), "image": _bad_image(kind)}
+    bad = with_image(frame(0), _bad_image(kind))
     r = act(http, instruction_index=1, observations=[frame(1), bad])
-    assert r.status_code == 422 and r.json()["detail"].startswith("observations.1.image") and message in r.json()["detail"]
+    assert r.status_code == 422 and r.json()["detail"].startswith("observations.1.images.agentview") and message in r.json()["detail"]
     sid = http.post("/v1/sessions").json()["session_id"]
     try:
-        r = act(http, instruction_index=1, session_id=sid, observation=bad)
-        assert r.status_code == 422 and r.json()["detail"].startswith("observation.image")
-        # The refused frame did not enter the history.
-        ok = act(http, instruction_index=1, session_id=sid, observation=frame(0)).json()
+        r = act(http, instruction_index=1, session_id=sid, observations=[frame(1), bad])
+        assert r.status_code == 422 and r.json()["detail"].startswith("observations.1.images.agentview")
+        # Neither frame of the refused request entered the history.
+        ok = act(http, instruction_index=1, session_id=sid, observations=[frame(0)]).json()
         assert ok["frames"] == 1
     finally:
         http.delete(f"/v1/sessions/{sid}")
@@ -211,8 +222,14 @@ def test_bad_images_are_422_naming_the_frame(http, kind, message):
 @pytest.mark.parametrize(
     "body,field",
     [
-        ({"instruction_index": 1, "observations": [{**frame(0), "proprio": [0.0] * 8}]}, "observations.0.proprio"),
-        ({"instruction_index": 1, "observations": [{**frame(0), "proprio": [0.0] * 10}]}, "observations.0.proprio"),
+        ({"instruction_index": 1, "observations": [{**frame(0), "proprio": [0.0] * 9}]}, "observations.0.proprio"),
+        ({"instruction_index": 1, "observations": [{**frame(0), "proprio": {**frame(0)["proprio"], "eef_pos": [0.0] * 2}}]},
+         "observations.0.proprio.eef_pos"),
+        ({"instruction_index": 1, "observations": [{**frame(0), "proprio": {**frame(0)["proprio"], "eef_quat": [0.0] * 5}}]},
+         "observations.0.proprio.eef_quat"),
+        ({"instruction_index": 1, "observations": [{**frame(0), "images": {}}]}, "observations.0.images"),
+        ({"instruction_index": 1, "observations": [{**frame(0), "images": {"robot0_eye_in_hand": frame(0)["images"]["agentview"]}}]},
+         "observations.0.images: no 'agentview' image"),
         ({"instruction": "", "observations": [frame(0)]}, "instruction"),
         ({"instruction": "   ", "observations": [frame(0)]}, "instruction"),
         ({"instruction_index": 37, "observations": [frame(0)]}, "instruction_index"),
@@ -223,12 +240,12 @@ def test_bad_images_are_422_naming_the_frame(http, kind, message):
         ({"instruction_index": 1, "observations": []}, "observations"),
         ({"instruction_index": 1, "observations": [frame(0)] * 3}, "observations"),
         ({"instruction_index": 1, "observations": [frame(0)], "observation": frame(0)}, "observation"),
-        ({"instruction_index": 1, "session_id": "abc"}, "observation"),
+        ({"instruction_index": 1, "session_id": "abc"}, "observations"),
         ({"instruction_index": 1, "observations": [frame(0)], "sampler": "euler"}, "sampler"),
         ({"instruction_index": 1, "observations": [frame(0)], "steps": 101}, "steps"),
         ({"instruction_index": 1, "observations": [frame(0)], "steps": 0}, "steps"),
         ({"instruction_index": 1, "observations": [frame(0)], "temperature": 1}, "temperature"),
-        ({"instruction_index": 1, "observations": [{"image": frame(0)["image"]}]}, "observations.0.proprio"),
+        ({"instruction_index": 1, "observations": [{"images": frame(0)["images"]}]}, "observations.0.proprio"),
     ],
 )
 def test_bad_requests_are_422_naming_the_field(http, body, field):
@@ -239,15 +256,14 @@ def test_bad_requests_are_422_naming_the_field(http, body, field):
 
 def test_nan_and_infinity_in_proprio_are_422(http):
     for token in ("NaN", "Infinity", "-Infinity"):
-        raw = '{"instruction_index": 1, "observations": [{"image": "%s", "proprio": [0, 0, %s, 0, 0, 0, 1, 0, 0]}]}' % (
-            frame(0)["image"], token
-        )
+        raw = ('{"instruction_index": 1, "observations": [{"images": {"agentview": "%s"}, "proprio": {"eef_pos": [0, 0, %s], '
+               '"eef_quat": [0, 0, 0, 1], "gripper_qpos": [0, 0]}}]}') % (frame(0)["images"]["agentview"], token)
         r = http.post("/v1/act", content=raw, headers={"content-type": "application/json"})
-        assert r.status_code == 422 and "observations.0.proprio.2" in r.json()["detail"], r.text
+        assert r.status_code == 422 and "observations.0.proprio.eef_pos.2" in r.json()["detail"], r.text
 
 
 def test_unknown_session_and_bodies_too_large(http):
-    r = act(http, instruction_index=1, session_id="nope", observation=frame(0))
+    r = act(http, instruction_index=1, session_id="nope", observations=[frame(0)])
     assert r.status_code == 404 and "session_id" in r.json()["detail"] and "nope" in r.json()["detail"]
     assert http.delete("/v1/sessions/nope").status_code == 404
     assert http.post("/v1/sessions/nope/reset").status_code == 404

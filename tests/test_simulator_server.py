@@ -49,7 +49,7 @@ def test_health_info_openapi_and_tasks(client):
 
 
 def test_session_gives_an_observation(session):
-    obs = session["observation"]
+    obs = session["observations"][-1]
     image = decode(obs["images"]["agentview"])
     assert image.shape == (84, 84, 3) and image.dtype == np.uint8
     assert len(obs["proprio"]["eef_pos"]) == 3 and len(obs["proprio"]["eef_quat"]) == 4
@@ -62,21 +62,29 @@ def test_step_one_action_and_a_chunk(client, session):
     client.post(f"/v1/sessions/{sid}/reset", json={"seed": 7})
     r = client.post(f"/v1/sessions/{sid}/step", json={"actions": [[0, 0, 1, 0, 0, 0, -1]]})
     assert r.status_code == 200, r.text
-    assert r.json()["observation"]["step"] == 1 and r.json()["steps_executed"] == 1
-    before = r.json()["observation"]["proprio"]["eef_pos"]
+    assert r.json()["observations"][-1]["step"] == 1 and r.json()["steps_executed"] == 1
+    before = r.json()["observations"][-1]["proprio"]["eef_pos"]
     r = client.post(f"/v1/sessions/{sid}/step", json={"actions": [[0, 0, 1, 0, 0, 0, -1]] * 4})
     body = r.json()
-    assert body["observation"]["step"] == 5 and body["steps_executed"] == 4 and body["server_ms"] > 0
-    assert body["observation"]["proprio"]["eef_pos"][2] > before[2] + 0.03  # it went up
+    assert body["observations"][-1]["step"] == 5 and body["steps_executed"] == 4 and body["server_ms"] > 0
+    assert body["observations"][-1]["proprio"]["eef_pos"][2] > before[2] + 0.03  # it went up
     assert client.get(f"/v1/sessions/{sid}/observation").json()["step"] == 5
+    # A 20 Hz policy's history needs every step's frame: 'all', or the last N, oldest first.
+    every = client.post(f"/v1/sessions/{sid}/step", json={"actions": [ZERO] * 4, "return_observations": "all"}).json()
+    assert [o["step"] for o in every["observations"]] == [6, 7, 8, 9]
+    assert all(set(o["images"]) == {"agentview"} for o in every["observations"])
+    last2 = client.post(f"/v1/sessions/{sid}/step", json={"actions": [ZERO] * 4, "return_observations": 2}).json()
+    assert [o["step"] for o in last2["observations"]] == [12, 13]
+    bad = client.post(f"/v1/sessions/{sid}/step", json={"actions": [ZERO], "return_observations": 0})
+    assert bad.status_code == 422 and "return_observations" in bad.json()["detail"]
 
 
 def test_reset_with_a_seed_is_repeatable(client, session):
     sid = session["session_id"]
-    a = client.post(f"/v1/sessions/{sid}/reset", json={"seed": 3}).json()["observation"]
+    a = client.post(f"/v1/sessions/{sid}/reset", json={"seed": 3}).json()["observations"][-1]
     client.post(f"/v1/sessions/{sid}/step", json={"actions": [ZERO] * 2})
-    b = client.post(f"/v1/sessions/{sid}/reset", json={"seed": 3}).json()["observation"]
-    c = client.post(f"/v1/sessions/{sid}/reset", json={"seed": 4}).json()["observation"]
+    b = client.post(f"/v1/sessions/{sid}/reset", json={"seed": 3}).json()["observations"][-1]
+    c = client.post(f"/v1/sessions/{sid}/reset", json={"seed": 4}).json()["observations"][-1]
     assert a["step"] == b["step"] == 0
     np.testing.assert_array_equal(decode(a["images"]["agentview"]), decode(b["images"]["agentview"]))
     assert not np.array_equal(decode(a["images"]["agentview"]), decode(c["images"]["agentview"]))
@@ -120,8 +128,8 @@ def test_malformed_and_oversized_bodies(client, session):
 @pytest.mark.parametrize(
     "body, status, words",
     [
-        ({"task": "Nope"}, 400, "unknown task 'Nope'"),
-        ({"task": "Lift", "variant": "color"}, 400, "no variant 'color'"),
+        ({"task": "Nope"}, 400, "task: unknown task 'Nope'"),
+        ({"task": "Lift", "variant": "color"}, 400, "variant: task 'Lift' has no variant 'color'"),
         ({"task": "Lift", "cameras": ["sky"]}, 400, "unknown camera"),
         ({"task": "Lift", "image_size": 4}, 422, "body.image_size"),
         ({"task": "Lift", "seed": -1}, 422, "body.seed"),
@@ -143,7 +151,7 @@ def test_unknown_and_closed_sessions_are_404(client):
     sid = client.post("/v1/sessions", json={"task": "Lift", "cameras": []}).json()["session_id"]
     assert client.delete(f"/v1/sessions/{sid}").status_code == 200
     r = client.post(f"/v1/sessions/{sid}/step", json={"actions": [ZERO]})
-    assert r.status_code == 404 and "closed" in r.json()["detail"]
+    assert r.status_code == 404 and "deleted" in r.json()["detail"]
 
 
 def test_session_limit_is_a_clear_429(client, session):
@@ -151,7 +159,7 @@ def test_session_limit_is_a_clear_429(client, session):
     extra = [client.post("/v1/sessions", json={"task": "Lift", "cameras": []}).json()["session_id"] for _ in range(2)]
     try:
         r = client.post("/v1/sessions", json={"task": "Lift", "cameras": []})
-        assert r.status_code == 429 and "session limit reached (3)" in r.json()["detail"]
+        assert r.status_code == 429 and "all 3 simulator sessions are in use" in r.json()["detail"]
     finally:
         for sid in extra:
             client.delete(f"/v1/sessions/{sid}")
@@ -166,7 +174,7 @@ def test_stepping_past_the_horizon_is_409_until_reset(client):
             body = client.post(f"/v1/sessions/{sid}/step", json={"actions": [ZERO] * 64}).json()
             steps += body["steps_executed"]
             done = body["done"]
-        assert steps == 400 and body["observation"]["images"] == {} and not body["success"]
+        assert steps == 400 and body["observations"][-1]["images"] == {} and not body["success"]
         r = client.post(f"/v1/sessions/{sid}/step", json={"actions": [ZERO]})
         assert r.status_code == 409 and "horizon" in r.json()["detail"]
         client.post(f"/v1/sessions/{sid}/reset", json={})
@@ -186,9 +194,9 @@ def test_two_sessions_step_concurrently_and_independently(client):
 
         with ThreadPoolExecutor(2) as pool:
             left, right = pool.map(run, ids, (-1.0, 1.0))
-        assert left["observation"]["step"] == right["observation"]["step"] == 6
-        assert left["observation"]["proprio"]["eef_pos"][1] < -0.03 < 0.03 < right["observation"]["proprio"]["eef_pos"][1]
-        assert decode(left["observation"]["images"]["agentview"]).shape == (84, 84, 3)
+        assert left["observations"][-1]["step"] == right["observations"][-1]["step"] == 6
+        assert left["observations"][-1]["proprio"]["eef_pos"][1] < -0.03 < 0.03 < right["observations"][-1]["proprio"]["eef_pos"][1]
+        assert decode(left["observations"][-1]["images"]["agentview"]).shape == (84, 84, 3)
     finally:
         for sid in ids:
             client.delete(f"/v1/sessions/{sid}")
@@ -212,19 +220,22 @@ def test_privileged_state_and_idle_expiry(privileged_server):
 
 
 def test_the_client_drives_a_session_and_raises_readable_errors(simulator_server):
-    from services.simulator.client import SimulatorClient, SimulatorError
+    from phoenix.client import ServiceClientError
+    from services.simulator.client import SimulatorClient, decode_observation
 
     with SimulatorClient(simulator_server.url) as sim:
-        sid, meta, obs = sim.create_session("Lift", seed=2)
+        created = sim.create_session("Lift", seed=2)
+        sid = created.session_id
         try:
-            assert meta["horizon"] == 400 and obs.images["agentview"].shape == (84, 84, 3) and obs.proprio.shape == (9,)
-            outcome = sim.step(sid, np.tile([0, 0, 0.5, 0, 0, 0, -1], (4, 1)))
-            assert outcome.steps_executed == 4 and outcome.observation.step == 4
-            assert outcome.observation.proprio[2] > obs.proprio[2]
-            with pytest.raises(SimulatorError) as err:
+            obs = decode_observation(created.observation)
+            assert created.horizon == 400 and obs.images["agentview"].shape == (84, 84, 3) and obs.proprio.shape == (9,)
+            outcome = sim.step(sid, np.tile([0, 0, 0.5, 0, 0, 0, -1], (4, 1)), return_observations="all")
+            assert outcome.steps_executed == 4 and outcome.observation.step == 4 and len(outcome.observations) == 4
+            assert outcome.observation.proprio.eef_pos[2] > created.observation.proprio.eef_pos[2]
+            with pytest.raises(ServiceClientError) as err:
                 sim.step(sid, np.zeros(6))
             assert err.value.status == 422 and "body.actions.0" in err.value.detail
         finally:
             sim.close_session(sid)
-        with pytest.raises(SimulatorError, match="404"):
+        with pytest.raises(ServiceClientError, match="404"):
             sim.reset(sid)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from phoenix.mllm.prompting import user_prompt
+from phoenix.schemas.common import MatchedInstruction
 from phoenix.vocabulary import VOCABULARY
 
 MPM_QUESTION = "Suppose you are the robot to {task}, what would you do next?"
@@ -50,6 +51,12 @@ class MotionResult:
     similarity: float | None
     decoding: str  # scored | greedy | remote-constrained | remote-free
     upstream_ms: float | None = None
+
+    def matched(self) -> MatchedInstruction:
+        """The wire form: which entry, and how the raw text reached it (`scored` when the model
+        chose among the entries directly)."""
+        match = "scored" if self.snap == "none" else self.snap
+        return MatchedInstruction(index=self.index, text=self.instruction, match=match, similarity=self.similarity)
 
 
 def predict_motion(

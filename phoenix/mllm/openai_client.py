@@ -14,16 +14,18 @@ from dataclasses import dataclass
 from typing import Literal
 
 import httpx
+
+from phoenix.serving import ServiceError
 from phoenix.timing import elapsed_ms
 
 ChoiceField = Literal["structured_outputs", "guided_choice", "none"]
 
 
-class UpstreamError(Exception):
+class UpstreamError(ServiceError):
+    """The upstream MLLM server failed us: 504 when it timed out, 502 for anything else."""
+
     def __init__(self, status: int, message: str) -> None:
-        super().__init__(message)
-        self.status = status
-        self.message = message
+        super().__init__(status, None, message, kind="upstream_error")
 
 
 @dataclass(frozen=True)
@@ -66,21 +68,20 @@ class OpenAICompatibleClient:
     def close(self) -> None:
         self._http.close()
 
-    def _body(self, image_uri: str, text: str, max_tokens: int, temperature: float, choices: list[str] | None) -> dict:
-        body: dict = {
-            "model": self.model,
-            "messages": [
-                {
-                    "role": "user",
-                    "content": [
-                        {"type": "image_url", "image_url": {"url": image_uri}},
-                        {"type": "text", "text": text},
-                    ],
-                }
-            ],
-            "temperature": temperature,
-            "max_tokens": max_tokens,
-        }
+    def _body(self, image_uri: str, text: str, max_tokens: int, temperature: float, choices: list[str] | None,
+              history: tuple[tuple[str, str], ...] = ()) -> dict:
+        """One user message with the image then the text; with `history` (earlier (role, text)
+        turns) the image goes with the first user turn, as a conversation about one frame."""
+        turns = [*history, ("user", text)]
+        first_user = next(i for i, (role, _) in enumerate(turns) if role == "user")
+        messages = []
+        for i, (role, content) in enumerate(turns):
+            if i == first_user:
+                parts = [{"type": "image_url", "image_url": {"url": image_uri}}, {"type": "text", "text": content}]
+                messages.append({"role": role, "content": parts})
+            else:
+                messages.append({"role": role, "content": content})
+        body: dict = {"model": self.model, "messages": messages, "temperature": temperature, "max_tokens": max_tokens}
         if choices and self.choice_supported:
             if self.choice_field == "structured_outputs":
                 body["structured_outputs"] = {"choice": list(choices)}
@@ -103,9 +104,10 @@ class OpenAICompatibleClient:
         max_tokens: int = 48,
         temperature: float = 0.0,
         choices: list[str] | None = None,
+        history: tuple[tuple[str, str], ...] = (),
     ) -> RemoteReply:
         start = time.perf_counter()
-        body = self._body(image_uri, text, max_tokens, temperature, choices)
+        body = self._body(image_uri, text, max_tokens, temperature, choices, history)
         constrained = "structured_outputs" in body or "guided_choice" in body
         response = self._post(body)
         if response.status_code == 400 and constrained:
@@ -113,7 +115,7 @@ class OpenAICompatibleClient:
             # it and stop sending it; the reply is then snapped like free text.
             self.choice_supported = False
             constrained = False
-            response = self._post(self._body(image_uri, text, max_tokens, temperature, None))
+            response = self._post(self._body(image_uri, text, max_tokens, temperature, None, history))
         if response.status_code != 200:
             raise UpstreamError(502, f"upstream {self.url} answered {response.status_code}: {_error_message(response)}")
         try:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -32,5 +32,28 @@ class ServiceInfo(BaseModel):
     details: dict = Field(default_factory=dict)
 
 
+class FieldErrorItem(BaseModel):
+    field: str
+    message: str
+
+
 class ErrorResponse(BaseModel):
+    """Every Phoenix error: `detail` is `field: message`; `errors` lists them one by one."""
+
     detail: str
+    errors: list[FieldErrorItem] = Field(default_factory=list)
+
+
+MatchMethod = Literal["index", "exact", "parsed", "embedding", "scored"]
+
+
+class MatchedInstruction(BaseModel):
+    """Which vocabulary entry, and how it was reached: `index` (given as an index), `exact`
+    (the text was a vocabulary entry), `parsed` (our parser read its directions and gripper),
+    `embedding` (nearest entry by text-embedding similarity) or `scored` (a model scored every
+    entry and this one won, so no text was matched)."""
+
+    index: int = Field(..., ge=0)
+    text: str = Field(..., description="the vocabulary entry")
+    match: MatchMethod
+    similarity: float | None = Field(None, description="text-embedding similarity, when match is embedding")

@@ -6,7 +6,8 @@ from typing import Literal
 
 from pydantic import Field, field_validator
 
-from phoenix.schemas.common import StrictModel
+from phoenix.schemas.common import MatchedInstruction, StrictModel
+from phoenix.schemas.observation import MAX_IMAGE_CHARS
 
 Decoding = Literal["scored", "greedy"]
 MAX_TASK_CHARS = 500
@@ -14,7 +15,8 @@ MAX_TASK_CHARS = 500
 
 class MotionRequest(StrictModel):
     image: str = Field(
-        ..., min_length=1, description="the upright agentview camera image: base64 PNG or JPEG, or a data: URI"
+        ..., min_length=1, max_length=MAX_IMAGE_CHARS,
+        description="the upright agentview camera image: base64 PNG or JPEG, or a data: URI",
     )
     task: str = Field(..., max_length=MAX_TASK_CHARS, description='task text, e.g. "stack the red cube on the green cube"')
     decoding: Decoding | None = Field(
@@ -33,19 +35,14 @@ class MotionRequest(StrictModel):
 
 
 class MotionResponse(StrictModel):
-    instruction: str = Field(..., description="the vocabulary instruction")
-    index: int = Field(..., ge=0, description="its vocabulary index")
+    instruction: MatchedInstruction = Field(..., description="the vocabulary entry, and how raw_text reached it")
     score: float | None = Field(
         None,
         description="scored: the instruction's probability renormalised over the vocabulary; greedy: the model's "
-        "probability of its generated text; remote: none (snapping similarity is in `similarity`)",
+        "probability of its generated text; remote: none",
     )
     raw_text: str = Field(..., description="what the model produced before snapping")
     in_vocabulary: bool = Field(..., description="the raw text was exactly a vocabulary instruction")
-    snap: Literal["none", "exact", "parsed", "embedding"] = Field(
-        ..., description="how raw_text was mapped to the vocabulary (none: scoring picks a vocabulary entry directly)"
-    )
-    similarity: float | None = Field(None, description="embedding similarity when snap is embedding")
     decoding: Literal["scored", "greedy", "remote-constrained", "remote-free"]
     backend: str
     model: str

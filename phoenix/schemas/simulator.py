@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, Field
 
 from phoenix.schemas.common import StrictModel, vector
+from phoenix.schemas.observation import Observation
 
 ACTION_DIM = 7
 MAX_ACTIONS_PER_STEP = 64
@@ -17,19 +18,7 @@ Action = Annotated[
 ]
 
 
-class Proprio(BaseModel):
-    eef_pos: vector(3)
-    eef_quat: vector(4) = Field(description="xyzw")
-    gripper_qpos: vector(2)
-
-
-class ObservationMsg(BaseModel):
-    images: dict[str, str] = Field(description="camera name -> upright base64 PNG")
-    proprio: Proprio
-    step: int
-
-
-class CreateSession(StrictModel):
+class CreateSessionRequest(StrictModel):
     task: str = Field(min_length=1, max_length=64)
     seed: int | None = Field(default=None, ge=0, le=2**31 - 1)
     cameras: list[str] = Field(default_factory=lambda: ["agentview"], max_length=2)
@@ -45,19 +34,28 @@ class ResetRequest(StrictModel):
 
 class StepRequest(StrictModel):
     actions: Annotated[list[Action], Field(min_length=1, max_length=MAX_ACTIONS_PER_STEP)]
+    return_observations: Literal["all"] | Annotated[int, Field(ge=1, le=MAX_ACTIONS_PER_STEP)] = Field(
+        default=1,
+        description="observations to return, oldest first: the last N executed steps' (default 1, the newest), "
+        "or 'all' (one per executed step: what a 20 Hz policy's history needs)",
+    )
 
 
-class StepResult(BaseModel):
+class StepResponse(BaseModel):
     session_id: str
-    observation: ObservationMsg
+    observations: list[Observation] = Field(description="oldest first; the last is the current observation")
     reward: float
     done: bool
     success: bool
     steps_executed: int = Field(description="actions run; a chunk stops early when the episode ends")
     server_ms: float
 
+    @property
+    def observation(self) -> Observation:
+        return self.observations[-1]
 
-class SessionCreated(StepResult):
+
+class CreateSessionResponse(StepResponse):
     task: str
     description: str
     horizon: int
@@ -72,12 +70,12 @@ class TaskDescription(BaseModel):
 
 
 class ObjectState(BaseModel):
-    pos: vector(3)
-    quat: vector(4)
+    pos: vector(3)  # type: ignore[valid-type]
+    quat: vector(4)  # type: ignore[valid-type]
     grasped: bool
 
 
-class PrivilegedMsg(BaseModel):
+class PrivilegedStateResponse(BaseModel):
     """Simulator truth for scripted correctors; the endpoint is off unless enabled."""
 
     task: str

@@ -4,59 +4,31 @@ MLLM server (`openai`). Both return a `MotionResult`; the server does the wire w
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
-from phoenix.imaging import encode_png
-from phoenix.instruction_snap import snap_instruction
-from phoenix.mllm.openai_client import ChoiceField, OpenAICompatibleClient, UpstreamError, image_data_uri
-from phoenix.vocabulary import VOCABULARY, vocabulary_hash
+from phoenix.instruction_snap import EmbedderPreload
 from phoenix.mllm.motion import MotionResult, mpm_question, predict_motion
+from phoenix.mllm.openai_client import ChoiceField
+from phoenix.mllm.relay import OpenAIRelay
+from phoenix.openai_routes import ChatBackend, ChatResult
+from phoenix.vocabulary import vocabulary_hash
 
 
-@dataclass(frozen=True)
-class ChatResult:
-    text: str
-    finish_reason: str  # stop | length
-    prompt_tokens: int
-    completion_tokens: int
+class MotionBackend(ChatBackend, Protocol):
+    """What the MPM server needs of a backend: the motion question, plain chat, info."""
 
+    name: str
 
-class UnusableReply(UpstreamError):
-    """The upstream answered, but with text that is not a motion instruction."""
+    def warm_up(self) -> None: ...
 
+    def predict(self, image: np.ndarray, task: str, decoding: str | None = None) -> MotionResult: ...
 
-class EmbedderPreload:
-    """Loads the snapping embedder (MiniLM, seconds) in the background at start-up, so the
-    first reply that needs it does not pay for it; snapping waits for it only if still loading."""
+    def info(self) -> dict: ...
 
-    def __init__(self) -> None:
-        self._thread: threading.Thread | None = None
-        self.error: str | None = None
-
-    def start(self) -> None:
-        def load() -> None:
-            from phoenix.instruction_snap import default_embedder
-
-            try:
-                default_embedder()
-            except Exception as exc:  # reported in /v1/info; snapping will raise it again when used
-                self.error = f"{type(exc).__name__}: {exc}"
-
-        if self._thread is None:
-            self._thread = threading.Thread(target=load, name="embedder-preload", daemon=True)
-            self._thread.start()
-
-    @property
-    def ready(self) -> bool:
-        return self._thread is not None and not self._thread.is_alive()
-
-    def snap(self, text: str):
-        if self._thread is not None:
-            self._thread.join()
-        return snap_instruction(text)
+    def close(self) -> None: ...
 
 
 class LocalBackend:
@@ -95,7 +67,8 @@ class LocalBackend:
                                   snap=self.embedder.snap)
 
     def chat(self, image: np.ndarray, text: str, max_tokens: int, temperature: float, seed: int | None,
-             choices: list[str] | None) -> ChatResult:
+             choices: list[str] | None, history: tuple[tuple[str, str], ...] = ()) -> ChatResult:
+        """The MPM answers one question about one frame: earlier turns are not part of its prompt."""
         from phoenix.mllm.decoding import generate, score_candidates
         from phoenix.mllm.prompting import user_prompt
 
@@ -129,62 +102,33 @@ class LocalBackend:
 
 
 class OpenAIBackend:
-    """Any OpenAI-compatible MLLM server: the same question, the image as a data URI, the
-    vocabulary as a constrained choice where the server takes one; the reply is snapped."""
+    """Any OpenAI-compatible MLLM server, through the shared relay: the MPM question, the image
+    as a data URI, the vocabulary as a constrained choice where the server takes one."""
 
     name = "openai"
 
     def __init__(self, base_url: str, model: str, api_key: str | None = None, timeout_s: float = 5.0,
                  choice_field: ChoiceField = "structured_outputs", min_similarity: float = 0.5,
                  max_tokens: int = 48):
-        self.client = OpenAICompatibleClient(base_url, model, api_key, timeout_s, choice_field)
+        self.relay = OpenAIRelay(base_url, model, api_key, timeout_s, choice_field, min_similarity, max_tokens)
         self.model = model
         self.preset = "remote"
         self.default_decoding = "remote"
-        self.min_similarity = min_similarity
-        self.max_tokens = max_tokens
-        self.embedder = EmbedderPreload()
 
-    def warm_up(self) -> None:  # the upstream may not be up yet: only the local snapping
-        self.embedder.start()
+    def warm_up(self) -> None:
+        self.relay.warm_up()
 
     def predict(self, image: np.ndarray, task: str, decoding: str | None = None) -> MotionResult:
         # `decoding` is the local backend's choice; remotely the vocabulary is always offered
         # as a constrained choice, and free text is snapped when the server ignores it.
-        reply = self.client.chat(image_data_uri(encode_png(image)), mpm_question(task), self.max_tokens, 0.0, list(VOCABULARY))
-        snap = self.embedder.snap(reply.text)
-        if snap.method == "embedding" and snap.similarity < self.min_similarity:
-            raise UnusableReply(
-                502,
-                f"upstream {self.client.url} replied {reply.text[:120]!r}, not a motion instruction "
-                f"(nearest {snap.instruction!r} at similarity {snap.similarity:.2f} < {self.min_similarity})",
-            )
-        return MotionResult(
-            snap.index, snap.instruction, None, reply.text, snap.in_vocabulary, snap.method,
-            snap.similarity if snap.method == "embedding" else None,
-            "remote-constrained" if reply.constrained else "remote-free", reply.ms,
-        )
+        return self.relay.ask_instruction(image, mpm_question(task))
 
     def chat(self, image: np.ndarray, text: str, max_tokens: int, temperature: float, seed: int | None,
-             choices: list[str] | None) -> ChatResult:
-        reply = self.client.chat(image_data_uri(encode_png(image)), text, max_tokens, temperature, choices)
-        finish = reply.finish_reason if reply.finish_reason in ("stop", "length") else "stop"
-        return ChatResult(reply.text, finish, reply.prompt_tokens or 0, reply.completion_tokens or 0)
+             choices: list[str] | None, history: tuple[tuple[str, str], ...] = ()) -> ChatResult:
+        return self.relay.chat(image, text, max_tokens, temperature, seed, choices, history)
 
     def info(self) -> dict:
-        return {
-            "backend": self.name,
-            "model": self.model,
-            "preset": self.preset,
-            "base_url": self.client.base_url,
-            "timeout_s": self.client.timeout_s,
-            "choice_field": self.client.choice_field,
-            "constrained_choice_supported": self.client.choice_supported,
-            "min_similarity": self.min_similarity,
-            "embedder_ready": self.embedder.ready,
-            "embedder_error": self.embedder.error,
-        }
+        return {"backend": self.name, "model": self.model, "preset": self.preset, **self.relay.info()}
 
     def close(self) -> None:
-        self.client.close()
-
+        self.relay.close()

@@ -2,98 +2,64 @@
 
     client = PolicyClient("http://127.0.0.1:8003")
     session = client.create_session()
-    chunk = client.act(image, proprio, instruction="I need to move arm upward with gripper closed.",
+    # every frame since the last call, oldest first (the 4 frames of the chunk just executed)
+    chunk = client.act(observations, instruction="I need to move arm upward with gripper closed.",
                        session_id=session)
     chunk.actions   # 4 x 7, run open-loop at 20 Hz
 
-Only numpy, httpx and the shared schemas: no torch on the client.
+Observations are the shared `phoenix.schemas.observation.Observation` (what the simulator
+returns, or a robot's own frames, see `observation_from_arrays`). Only numpy, httpx and the
+shared schemas: no torch on the client.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
-import httpx
 import numpy as np
 
+from phoenix.client import ServiceClient
 from phoenix.imaging import encode_png
+from phoenix.schemas.observation import Observation, Proprio
 from phoenix.schemas.policy import ActResponse
 
 
-class PolicyClientError(RuntimeError):
-    """The server refused a request; `status` and the server's `detail` message."""
-
-    def __init__(self, status: int, detail: str) -> None:
-        super().__init__(f"policy server answered {status}: {detail}")
-        self.status, self.detail = status, detail
-
-
-def observation_payload(image: np.ndarray | str, proprio: Sequence[float]) -> dict:
-    """An upright uint8 (S, S, 3) image (or an already encoded base64 PNG) and 9-D proprio."""
-    return {"image": image if isinstance(image, str) else encode_png(np.asarray(image)), "proprio": [float(x) for x in proprio]}
+def observation_from_arrays(images: dict[str, np.ndarray | str], proprio: Sequence[float], step: int | None = None) -> Observation:
+    """Camera name -> upright uint8 (S, S, 3) image (or an already encoded base64 PNG), and the
+    9-D proprio (eef pos, eef quat xyzw, gripper qpos)."""
+    encoded = {cam: img if isinstance(img, str) else encode_png(np.asarray(img)) for cam, img in images.items()}
+    return Observation(images=encoded, proprio=Proprio.from_flat(proprio), step=step)
 
 
-class PolicyClient:
-    def __init__(self, base_url: str, timeout: float = 30.0) -> None:
-        self.http = httpx.Client(base_url=base_url, timeout=timeout)
-
-    def __enter__(self) -> "PolicyClient":
-        return self
-
-    def __exit__(self, *_) -> None:
-        self.close()
-
-    def close(self) -> None:
-        self.http.close()
-
-    def _call(self, method: str, path: str, **kwargs) -> dict:
-        response = self.http.request(method, path, **kwargs)
-        if response.status_code >= 400:
-            try:
-                detail = response.json().get("detail", response.text)
-            except ValueError:
-                detail = response.text
-            raise PolicyClientError(response.status_code, str(detail))
-        return response.json()
-
-    def health(self) -> bool:
-        return self._call("GET", "/healthz").get("status") == "ok"
-
-    def info(self) -> dict:
-        return self._call("GET", "/v1/info")
+class PolicyClient(ServiceClient):
+    service = "policy"
 
     def create_session(self) -> str:
-        return self._call("POST", "/v1/sessions")["session_id"]
+        return self.call("POST", "/v1/sessions")["session_id"]
 
     def reset_session(self, session_id: str) -> None:
-        self._call("POST", f"/v1/sessions/{session_id}/reset")
+        self.call("POST", f"/v1/sessions/{session_id}/reset", idempotent=True)
 
     def delete_session(self, session_id: str) -> None:
-        self._call("DELETE", f"/v1/sessions/{session_id}")
+        self.call("DELETE", f"/v1/sessions/{session_id}")
 
     def act(
         self,
-        image: np.ndarray | str,
-        proprio: Sequence[float],
+        observations: Sequence[Observation],
         *,
         instruction: str | int,
-        session_id: str,
+        session_id: str | None = None,
         **options,
     ) -> ActResponse:
-        """Session mode: send the newest frame; the server keeps the history."""
-        body = {**_instruction(instruction), "session_id": session_id, "observation": observation_payload(image, proprio), **options}
-        return ActResponse(**self._call("POST", "/v1/act", json=body))
-
-    def act_stateless(
-        self,
-        frames: Sequence[tuple[np.ndarray | str, Sequence[float]]],
-        *,
-        instruction: str | int,
-        **options,
-    ) -> ActResponse:
-        """Stateless mode: send the last H (image, proprio) frames, oldest first."""
-        body = {**_instruction(instruction), "observations": [observation_payload(i, p) for i, p in frames], **options}
-        return ActResponse(**self._call("POST", "/v1/act", json=body))
+        """Session mode (`session_id`): every frame since the last call, oldest first; never
+        retried, a repeat would push the frames twice. Stateless: the last H frames; retried."""
+        body = {
+            **_instruction(instruction),
+            "observations": [o.model_dump(mode="json") for o in observations],
+            **({"session_id": session_id} if session_id is not None else {}),
+            **options,
+        }
+        return ActResponse(**self.call("POST", "/v1/act", json=body, idempotent=session_id is None))
 
 
 def _instruction(instruction: str | int) -> dict:

@@ -6,25 +6,24 @@ import base64
 import binascii
 import io
 import os
-import threading
 import time
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
+from fastapi import FastAPI
 from PIL import Image
 
 from phoenix import __version__
 from phoenix.imaging import ImageDecodeError, decode_image
 from phoenix.instruction_snap import snap_instruction
-from phoenix.schemas.common import ErrorResponse
-from phoenix.schemas.policy import ActRequest, ActResponse, PolicyObservation, PolicySession
-from phoenix.serving import install_common, install_health_and_info
-from phoenix.vocabulary import VOCABULARY
+from phoenix.schemas.common import ErrorResponse, MatchedInstruction
+from phoenix.schemas.observation import Observation
+from phoenix.schemas.policy import ActRequest, ActResponse, PolicySessionResponse
+from phoenix.serving import ServiceError, install_common, install_health_and_info
+from phoenix.sessions import SessionStore
 from phoenix.timing import elapsed_ms
+from phoenix.vocabulary import VOCABULARY
 from services.policy.inference import History, PolicyRunner
 
 MAX_BODY_BYTES = 8 * 1024 * 1024  # 16 frames of 84x84 PNG are ~0.5 MB; this leaves room for bigger cameras
@@ -48,59 +47,13 @@ class PolicyServerConfig:
         )
 
 
-class InputError(Exception):
-    """Bad input found after schema validation (needs the checkpoint's sizes); names the field."""
-
-    def __init__(self, status: int, message: str) -> None:
-        super().__init__(message)
-        self.status = status
-
-
-class Sessions:
-    """Per-session histories with an upper bound and idle expiry (checked on every access)."""
-
-    def __init__(self, max_sessions: int, idle_timeout_s: float, history: int) -> None:
-        self.max, self.timeout, self.length = max_sessions, idle_timeout_s, history
-        self._items: dict[str, tuple[History, float]] = {}
-        self._lock = threading.Lock()
-
-    def _reap(self, now: float) -> None:
-        for key in [k for k, (_, seen) in self._items.items() if now - seen > self.timeout]:
-            del self._items[key]
-
-    def create(self) -> str:
-        now = time.monotonic()
-        with self._lock:
-            self._reap(now)
-            if len(self._items) >= self.max:
-                raise InputError(429, f"sessions: all {self.max} sessions are in use; DELETE one or wait for idle ones to expire")
-            key = uuid.uuid4().hex[:16]
-            self._items[key] = (History(self.length), now)
-            return key
-
-    def get(self, key: str) -> History:
-        now = time.monotonic()
-        with self._lock:
-            self._reap(now)
-            if key not in self._items:
-                raise InputError(404, f"session_id: no session {key!r} (never created, deleted, or expired after {self.timeout:.0f} s idle)")
-            history, _ = self._items[key]
-            self._items[key] = (history, now)
-            return history
-
-    def delete(self, key: str) -> None:
-        with self._lock:
-            if self._items.pop(key, None) is None:
-                raise InputError(404, f"session_id: no session {key!r}")
-
-    def __len__(self) -> int:
-        return len(self._items)
-
-
-def decode_frame(obs: PolicyObservation, field: str, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """A wire observation -> (uint8 (S, S, 3) image, (9,) proprio); errors name `field`."""
+def decode_frame(obs: Observation, field: str, camera: str, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """A wire observation -> (uint8 (S, S, 3) image of `camera`, (9,) proprio); errors name `field`."""
+    data = obs.images.get(camera)
+    if data is None:
+        raise ServiceError(422, f"{field}.images", f"no {camera!r} image (the camera this policy was trained on); got {sorted(obs.images)}")
     try:
-        raw = base64.b64decode(obs.image.partition(",")[2] if obs.image.startswith("data:") else obs.image, validate=True)
+        raw = base64.b64decode(data.partition(",")[2] if data.startswith("data:") else data, validate=True)
         with Image.open(io.BytesIO(raw)) as header:  # only the header is read here
             mode = header.mode
     except (binascii.Error, ValueError, OSError):
@@ -108,10 +61,10 @@ def decode_frame(obs: PolicyObservation, field: str, size: int) -> tuple[np.ndar
     try:
         if mode is not None and mode != "RGB":
             raise ImageDecodeError(f"image must have 3 channels (RGB), got mode {mode}")
-        image = decode_image(obs.image, expected_size=(size, size))
+        image = decode_image(data, expected_size=(size, size))
     except ImageDecodeError as exc:
-        raise InputError(422, f"{field}.image: {exc}") from None
-    return image, np.asarray(obs.proprio, dtype=np.float32)
+        raise ServiceError(422, f"{field}.images.{camera}", str(exc)) from None
+    return image, obs.proprio.flat()
 
 
 def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
@@ -124,15 +77,12 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
     warm = runner.new_history()
     warm.push(np.zeros((cfg.image_size, cfg.image_size, 3), np.uint8), np.zeros(cfg.proprio_dim, np.float32))
     runner.act(warm, 0)  # first-call allocations happen now, not in a client's request
-    sessions = Sessions(config.max_sessions, config.idle_timeout_s, cfg.history)
+    camera = cfg.image_key.removesuffix("_image")
+    sessions: SessionStore[History] = SessionStore(config.max_sessions, config.idle_timeout_s, kind="policy session")
 
     app = FastAPI(title="Phoenix motion-conditioned diffusion policy", version=__version__)
     app.state.runner = runner
     install_common(app, max_body_bytes=MAX_BODY_BYTES)
-
-    @app.exception_handler(InputError)
-    async def input_error(_: Request, exc: InputError) -> JSONResponse:
-        return JSONResponse(status_code=exc.status, content={"detail": str(exc)})
 
     install_health_and_info(
         app,
@@ -143,7 +93,7 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
             "chunk": cfg.chunk,
             "action_dim": cfg.action_dim,
             "image_size": cfg.image_size,
-            "camera": cfg.image_key.removesuffix("_image"),
+            "camera": camera,
             "condition_mode": cfg.condition_mode,
             "sampler": cfg.sampler,
             "inference_steps": cfg.inference_steps,
@@ -155,18 +105,18 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
         },
     )
 
-    @app.post("/v1/sessions", response_model=PolicySession, responses=_ERRORS)
-    def create_session() -> PolicySession:
+    @app.post("/v1/sessions", response_model=PolicySessionResponse, responses=_ERRORS)
+    def create_session() -> PolicySessionResponse:
         start = time.perf_counter()
-        key = sessions.create()
-        return PolicySession(session_id=key, history=cfg.history, server_ms=elapsed_ms(start))
+        key, _ = sessions.create(runner.new_history)
+        return PolicySessionResponse(session_id=key, history=cfg.history, server_ms=elapsed_ms(start))
 
-    @app.post("/v1/sessions/{session_id}/reset", response_model=PolicySession, responses=_ERRORS)
-    def reset_session(session_id: str) -> PolicySession:
+    @app.post("/v1/sessions/{session_id}/reset", response_model=PolicySessionResponse, responses=_ERRORS)
+    def reset_session(session_id: str) -> PolicySessionResponse:
         """Clear the history: call at every episode start."""
         start = time.perf_counter()
         sessions.get(session_id).reset()
-        return PolicySession(session_id=session_id, history=cfg.history, server_ms=elapsed_ms(start))
+        return PolicySessionResponse(session_id=session_id, history=cfg.history, server_ms=elapsed_ms(start))
 
     @app.delete("/v1/sessions/{session_id}", responses=_ERRORS)
     def delete_session(session_id: str) -> dict:
@@ -177,32 +127,25 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
     def act(req: ActRequest) -> ActResponse:
         start = time.perf_counter()
         if req.steps is not None and req.steps > cfg.train_timesteps:
-            raise InputError(422, f"steps: at most {cfg.train_timesteps} (the training schedule's length), got {req.steps}")
-        # The instruction first: a bad one must not leave a frame in a session's history.
+            raise ServiceError(422, "steps", f"at most {cfg.train_timesteps} (the training schedule's length), got {req.steps}")
+        # Instruction and frames are checked before anything is pushed: a bad request must not
+        # leave half its frames in a session's history.
         if req.instruction_index is not None:
-            index, match, similarity = req.instruction_index, "index", 1.0
+            index, match, similarity = req.instruction_index, "index", None
         else:
             snapped = snap_instruction(req.instruction or "")
-            index, match, similarity = snapped.index, snapped.method, snapped.similarity
-        if req.session_id is not None:
-            assert req.observation is not None  # the schema guarantees it
-            frame = decode_frame(req.observation, "observation", cfg.image_size)
-            history = sessions.get(req.session_id)
+            index, match = snapped.index, snapped.method
+            similarity = snapped.similarity if snapped.method == "embedding" else None
+        if req.session_id is None and len(req.observations) > cfg.history:
+            raise ServiceError(422, "observations", f"at most {cfg.history} frames (the policy's history H) without a session, got {len(req.observations)}")
+        frames = [decode_frame(obs, f"observations.{i}", camera, cfg.image_size) for i, obs in enumerate(req.observations)]
+        history = sessions.get(req.session_id) if req.session_id is not None else History(cfg.history)
+        for frame in frames:
             history.push(*frame)
-        else:
-            assert req.observations is not None
-            if len(req.observations) > cfg.history:
-                raise InputError(422, f"observations: at most {cfg.history} frames (the policy's history H), got {len(req.observations)}")
-            history = History(cfg.history)
-            for i, obs in enumerate(req.observations):
-                history.push(*decode_frame(obs, f"observations.{i}", cfg.image_size))
         actions = runner.act(history, index, sampler=req.sampler, steps=req.steps, seed=req.seed)
         return ActResponse(
             actions=actions.tolist(),
-            instruction=VOCABULARY[index],
-            instruction_index=index,
-            match=match,
-            similarity=similarity,
+            instruction=MatchedInstruction(index=index, text=VOCABULARY[index], match=match, similarity=similarity),
             session_id=req.session_id,
             frames=len(history),
             sampler=req.sampler or cfg.sampler,
@@ -212,4 +155,3 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
         )
 
     return app
-

@@ -1,110 +1,64 @@
 """A small HTTP client for the simulator service.
 
 It imports only the shared schemas and httpx, so the orchestrator, an external controller or a
-test can use it without loading robosuite.
+test can use it without loading robosuite. Observations come back as the shared wire model
+(`phoenix.schemas.observation.Observation`), ready to post to the policy as they are;
+`decode_observation` turns one into arrays.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import httpx
 import numpy as np
 
+from phoenix.client import ServiceClient
 from phoenix.imaging import decode_image
-from phoenix.schemas.simulator import ObservationMsg
-
-
-class SimulatorError(RuntimeError):
-    """The server refused a request; `status` and `detail` say why."""
-
-    def __init__(self, status: int, detail: str) -> None:
-        super().__init__(f"simulator answered {status}: {detail}")
-        self.status = status
-        self.detail = detail
+from phoenix.schemas.observation import Observation
+from phoenix.schemas.simulator import CreateSessionResponse, PrivilegedStateResponse, StepResponse
 
 
 @dataclass
-class ClientObservation:
-    images: dict[str, np.ndarray]
+class DecodedObservation:
+    images: dict[str, np.ndarray]  # camera -> upright uint8 (S, S, 3)
     proprio: np.ndarray  # (9,) eef pos, eef quat (xyzw), gripper qpos
-    step: int
-
-    @classmethod
-    def from_msg(cls, msg: ObservationMsg | dict) -> "ClientObservation":
-        msg = msg if isinstance(msg, ObservationMsg) else ObservationMsg.model_validate(msg)
-        p = msg.proprio
-        return cls(
-            images={cam: decode_image(b64) for cam, b64 in msg.images.items()},
-            proprio=np.array([*p.eef_pos, *p.eef_quat, *p.gripper_qpos], dtype=np.float32),
-            step=msg.step,
-        )
+    step: int | None
 
 
-@dataclass
-class StepOutcome:
-    observation: ClientObservation
-    reward: float
-    done: bool
-    success: bool
-    steps_executed: int
-    server_ms: float
+def decode_observation(obs: Observation) -> DecodedObservation:
+    return DecodedObservation({cam: decode_image(b64) for cam, b64 in obs.images.items()}, obs.proprio.flat(), obs.step)
 
 
-class SimulatorClient:
-    def __init__(self, base_url: str, timeout_s: float = 60.0) -> None:
-        self._http = httpx.Client(base_url=base_url, timeout=timeout_s)
+class SimulatorClient(ServiceClient):
+    service = "simulator"
 
-    def _call(self, method: str, path: str, **kwargs) -> dict:
-        response = self._http.request(method, path, **kwargs)
-        if response.status_code >= 400:
-            try:
-                detail = response.json().get("detail", response.text)
-            except ValueError:
-                detail = response.text
-            raise SimulatorError(response.status_code, str(detail))
-        return response.json()
+    def __init__(self, base_url: str, timeout_s: float = 60.0, **kwargs) -> None:
+        super().__init__(base_url, timeout_s, **kwargs)
 
     def tasks(self) -> list[dict]:
-        return self._call("GET", "/v1/tasks")
-
-    def info(self) -> dict:
-        return self._call("GET", "/v1/info")
+        return self.call("GET", "/v1/tasks", idempotent=True)
 
     def create_session(self, task: str, seed: int | None = None, cameras: tuple[str, ...] = ("agentview",),
-                       image_size: int = 84, variant: str | None = None) -> tuple[str, dict, ClientObservation]:
-        """Returns (session_id, the session's metadata, the first observation)."""
-        body = self._call("POST", "/v1/sessions", json={
-            "task": task, "seed": seed, "cameras": list(cameras), "image_size": image_size, "variant": variant,
-        })
-        return body["session_id"], body, ClientObservation.from_msg(body["observation"])
+                       image_size: int = 84, variant: str | None = None, **options) -> CreateSessionResponse:
+        body = {"task": task, "seed": seed, "cameras": list(cameras), "image_size": image_size, "variant": variant, **options}
+        return CreateSessionResponse(**self.call("POST", "/v1/sessions", json=body))
 
-    def reset(self, session_id: str, seed: int | None = None) -> ClientObservation:
-        body = self._call("POST", f"/v1/sessions/{session_id}/reset", json={"seed": seed})
-        return ClientObservation.from_msg(body["observation"])
+    def reset(self, session_id: str, seed: int | None = None) -> StepResponse:
+        """Reset to `seed`'s initial state; retried (a repeat lands on the same state)."""
+        return StepResponse(**self.call("POST", f"/v1/sessions/{session_id}/reset", json={"seed": seed}, idempotent=seed is not None))
 
-    def step(self, session_id: str, actions: np.ndarray) -> StepOutcome:
+    def step(self, session_id: str, actions: np.ndarray, return_observations: int | str = 1) -> StepResponse:
+        """Run a chunk (never retried: a repeat would run it twice). `return_observations`:
+        the last N steps' observations, or 'all' (one per executed step)."""
         chunk = np.atleast_2d(np.asarray(actions, dtype=np.float64))
-        body = self._call("POST", f"/v1/sessions/{session_id}/step", json={"actions": chunk.tolist()})
-        return StepOutcome(
-            observation=ClientObservation.from_msg(body["observation"]), reward=body["reward"], done=body["done"],
-            success=body["success"], steps_executed=body["steps_executed"], server_ms=body["server_ms"],
-        )
+        body = {"actions": chunk.tolist(), "return_observations": return_observations}
+        return StepResponse(**self.call("POST", f"/v1/sessions/{session_id}/step", json=body))
 
-    def observation(self, session_id: str) -> ClientObservation:
-        return ClientObservation.from_msg(self._call("GET", f"/v1/sessions/{session_id}/observation"))
+    def observation(self, session_id: str) -> Observation:
+        return Observation(**self.call("GET", f"/v1/sessions/{session_id}/observation", idempotent=True))
 
-    def privileged(self, session_id: str) -> dict:
-        return self._call("GET", f"/v1/sessions/{session_id}/privileged")
+    def privileged(self, session_id: str) -> PrivilegedStateResponse:
+        return PrivilegedStateResponse(**self.call("GET", f"/v1/sessions/{session_id}/privileged", idempotent=True))
 
     def close_session(self, session_id: str) -> None:
-        self._call("DELETE", f"/v1/sessions/{session_id}")
-
-    def close(self) -> None:
-        self._http.close()
-
-    def __enter__(self) -> "SimulatorClient":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+        self.call("DELETE", f"/v1/sessions/{session_id}")

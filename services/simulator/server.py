@@ -9,32 +9,33 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from fastapi import FastAPI, Request
+from fastapi import FastAPI
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import JSONResponse
 
 from phoenix import __version__
 from phoenix.imaging import encode_png
 from phoenix.schemas.common import ErrorResponse
-from phoenix.serving import install_common, install_health_and_info
+from phoenix.schemas.observation import Observation, Proprio
 from phoenix.schemas.simulator import (
-    CreateSession,
+    CreateSessionRequest,
+    CreateSessionResponse,
     ObjectState,
-    ObservationMsg,
-    PrivilegedMsg,
-    Proprio,
+    PrivilegedStateResponse,
     ResetRequest,
-    SessionCreated,
     StepRequest,
-    StepResult,
+    StepResponse,
     TaskDescription,
 )
+from phoenix.serving import ServiceError, install_common, install_health_and_info
+from phoenix.sessions import SessionStore
 from phoenix.timing import elapsed_ms
-from services.simulator.environment import Observation, TaskEnv
-from services.simulator.sessions import EpisodeOver, SessionError, SessionManager
-from services.simulator.tasks import TASKS, UnknownTaskError
+from services.simulator import environment
+from services.simulator.environment import TaskEnv
+from services.simulator.sessions import Session
+from services.simulator.tasks import TASKS, UnknownTaskError, get_task
 
-_ERRORS = {400: {"model": ErrorResponse}, 404: {"model": ErrorResponse}, 409: {"model": ErrorResponse}}
+_ERRORS = {400: {"model": ErrorResponse}, 404: {"model": ErrorResponse}, 409: {"model": ErrorResponse},
+           429: {"model": ErrorResponse}}
 
 
 @dataclass(frozen=True)
@@ -52,8 +53,8 @@ class SimulatorConfig:
         )
 
 
-def observation_msg(obs: Observation) -> ObservationMsg:
-    return ObservationMsg(
+def observation_message(obs: environment.Observation) -> Observation:
+    return Observation(
         images={cam: encode_png(img) for cam, img in obs.images.items()},
         proprio=Proprio(
             eef_pos=obs.eef_pos.tolist(), eef_quat=obs.eef_quat.tolist(), gripper_qpos=obs.gripper_qpos.tolist()
@@ -62,29 +63,31 @@ def observation_msg(obs: Observation) -> ObservationMsg:
     )
 
 
-def _run_chunk(env: TaskEnv, actions: list[list[float]]) -> tuple[ObservationMsg, float, bool, bool, int]:
+def _run_chunk(env: TaskEnv, actions: list[list[float]], keep: int | str) -> tuple[list[Observation], float, bool, bool, int]:
+    """Run the chunk; encode only the observations the caller asked for (PNG costs ~1 ms each)."""
     if env.step_count >= env.horizon:
-        raise EpisodeOver(f"episode reached its horizon ({env.horizon} steps); reset the session")
-    reward, done, success, executed = 0.0, False, False, 0
-    obs = None
+        raise ServiceError(409, None, f"episode reached its horizon ({env.horizon} steps); reset the session")
+    reward, done, success = 0.0, False, False
+    observed: list[environment.Observation] = []
     for action in actions:
         obs, reward, done, success = env.step(np.asarray(action))
-        executed += 1
+        observed.append(obs)
         if done:
             break
-    return observation_msg(obs), reward, done, success, executed
+    wanted = observed if keep == "all" else observed[-int(keep):]
+    return [observation_message(o) for o in wanted], reward, done, success, len(observed)
 
 
-def _reset(env: TaskEnv, seed: int | None) -> ObservationMsg:
-    return observation_msg(env.reset(seed))
+def _reset(env: TaskEnv, seed: int | None) -> Observation:
+    return observation_message(env.reset(seed))
 
 
 def _privileged(env: TaskEnv) -> dict:
-    state = env.privileged()
-    phase, subgoal = "unknown", ""
-    with contextlib.suppress(ImportError, KeyError):
-        from services.simulator.experts import make_expert
+    from services.simulator.experts import EXPERT_TASKS, make_expert
 
+    state = env.privileged()
+    phase, subgoal = "none", ""  # a task without a scripted expert has no phases
+    if env.spec.name in EXPERT_TASKS:
         current = make_expert(env.spec.name).phase(state)
         phase, subgoal = current.name, current.subgoal
     return dict(
@@ -107,7 +110,7 @@ def _privileged(env: TaskEnv) -> dict:
 
 def create_app(config: SimulatorConfig | None = None) -> FastAPI:
     config = config or SimulatorConfig.from_env()
-    sessions = SessionManager(config.max_sessions, config.idle_timeout_s)
+    sessions: SessionStore[Session] = SessionStore(config.max_sessions, config.idle_timeout_s, kind="simulator session")
 
     async def reap_forever() -> None:
         while True:
@@ -124,14 +127,6 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
     app = FastAPI(title="Phoenix simulator", version=__version__, lifespan=lifespan)
     app.state.sessions = sessions
     install_common(app, max_body_bytes=1024 * 1024)
-
-    @app.exception_handler(SessionError)
-    async def session_error(_: Request, exc: SessionError) -> JSONResponse:
-        return JSONResponse(status_code=exc.status, content={"detail": str(exc)})
-
-    @app.exception_handler(UnknownTaskError)
-    async def unknown_task(_: Request, exc: UnknownTaskError) -> JSONResponse:
-        return JSONResponse(status_code=400, content={"detail": f"task: {exc}"})
 
     install_health_and_info(
         app,
@@ -157,77 +152,64 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
             for t in TASKS.values()
         ]
 
-    @app.post("/v1/sessions", response_model=SessionCreated, responses=_ERRORS)
-    def create_session(req: CreateSession) -> SessionCreated:
+    @app.post("/v1/sessions", response_model=CreateSessionResponse, responses=_ERRORS)
+    def create_session(req: CreateSessionRequest) -> CreateSessionResponse:
         start = time.perf_counter()
         try:
-            session = sessions.create(
-                task=req.task,
-                variant=req.variant,
-                cameras=tuple(req.cameras),
-                image_size=req.image_size,
-                shadows=req.shadows,
-                reflections=req.reflections,
-                seed=req.seed,
-            )
+            get_task(req.task, req.variant)
+        except UnknownTaskError as exc:
+            raise ServiceError(400, "variant" if req.task in TASKS else "task", str(exc)) from None
+        try:
+            key, session = sessions.create(lambda: Session(
+                task=req.task, variant=req.variant, cameras=tuple(req.cameras), image_size=req.image_size,
+                shadows=req.shadows, reflections=req.reflections, seed=req.seed,
+            ))
         except ValueError as exc:  # unknown camera, bad size: said by TaskEnv
-            raise SessionError(f"cameras/image_size: {exc}") from None
+            raise ServiceError(400, "cameras/image_size", str(exc)) from None
         obs = session.run(_reset, req.seed)
         spec = session.env.spec
-        return SessionCreated(
-            session_id=session.id,
-            task=spec.name,
-            description=spec.text(req.variant),
-            horizon=spec.horizon,
-            variant=req.variant,
-            observation=obs,
-            reward=0.0,
-            done=False,
-            success=False,
-            steps_executed=0,
+        return CreateSessionResponse(
+            session_id=key, task=spec.name, description=spec.text(req.variant), horizon=spec.horizon,
+            variant=req.variant, observations=[obs], reward=0.0, done=False, success=False, steps_executed=0,
             server_ms=elapsed_ms(start),
         )
 
-    @app.post("/v1/sessions/{session_id}/reset", response_model=StepResult, responses=_ERRORS)
-    def reset(session_id: str, req: ResetRequest | None = None) -> StepResult:
+    @app.post("/v1/sessions/{session_id}/reset", response_model=StepResponse, responses=_ERRORS)
+    def reset(session_id: str, req: ResetRequest | None = None) -> StepResponse:
         start = time.perf_counter()
-        session = sessions.get(session_id)
-        obs = session.run(_reset, req.seed if req else None)
-        return StepResult(
-            session_id=session_id, observation=obs, reward=0.0, done=False, success=False, steps_executed=0,
+        obs = sessions.get(session_id).run(_reset, req.seed if req else None)
+        return StepResponse(
+            session_id=session_id, observations=[obs], reward=0.0, done=False, success=False, steps_executed=0,
             server_ms=elapsed_ms(start),
         )
 
-    @app.post("/v1/sessions/{session_id}/step", response_model=StepResult, responses=_ERRORS)
-    def step(session_id: str, req: StepRequest) -> StepResult:
+    @app.post("/v1/sessions/{session_id}/step", response_model=StepResponse, responses=_ERRORS)
+    def step(session_id: str, req: StepRequest) -> StepResponse:
         start = time.perf_counter()
-        session = sessions.get(session_id)
-        obs, reward, done, success, executed = session.run(_run_chunk, req.actions)
-        return StepResult(
-            session_id=session_id, observation=obs, reward=reward, done=done, success=success,
+        observations, reward, done, success, executed = sessions.get(session_id).run(
+            _run_chunk, req.actions, req.return_observations
+        )
+        return StepResponse(
+            session_id=session_id, observations=observations, reward=reward, done=done, success=success,
             steps_executed=executed, server_ms=elapsed_ms(start),
         )
 
-    @app.get("/v1/sessions/{session_id}/observation", response_model=ObservationMsg, responses=_ERRORS)
-    def observation(session_id: str) -> ObservationMsg:
-        session = sessions.get(session_id)
-        return session.run(lambda env: observation_msg(env.observation()))
+    @app.get("/v1/sessions/{session_id}/observation", response_model=Observation, responses=_ERRORS)
+    def observation(session_id: str) -> Observation:
+        return sessions.get(session_id).run(lambda env: observation_message(env.observation()))
 
     @app.delete("/v1/sessions/{session_id}", responses=_ERRORS)
     def delete(session_id: str) -> dict:
         sessions.delete(session_id)
         return {"deleted": session_id}
 
-    @app.get("/v1/sessions/{session_id}/privileged", response_model=PrivilegedMsg, responses=_ERRORS)
-    def privileged(session_id: str) -> PrivilegedMsg:
+    @app.get("/v1/sessions/{session_id}/privileged", response_model=PrivilegedStateResponse,
+             responses={403: {"model": ErrorResponse}, **_ERRORS})
+    def privileged(session_id: str) -> PrivilegedStateResponse:
         if not config.privileged:
-            return JSONResponse(  # type: ignore[return-value]
-                status_code=403,
-                content={"detail": "privileged state is disabled; start the server with --privileged"},
-            )
+            raise ServiceError(403, None, "privileged state is disabled; start the server with --privileged")
         start = time.perf_counter()
-        session = sessions.get(session_id)
-        state = session.run(_privileged)
-        return PrivilegedMsg(**state, server_ms=elapsed_ms(start))
+        state = sessions.get(session_id).run(_privileged)
+        return PrivilegedStateResponse(**state, server_ms=elapsed_ms(start))
 
     return app

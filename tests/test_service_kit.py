@@ -1,0 +1,133 @@
+"""The service kit every server and client shares: one error type and its wire shape, the
+bounded session store with idle expiry, and the client base's retry policy (retry only what
+is harmless to repeat)."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import pytest
+from fastapi import FastAPI
+from fastapi.testclient import TestClient
+
+from phoenix.client import ServiceClient, ServiceClientError, ServiceUnavailable
+from phoenix.serving import ServiceError, install_common
+from phoenix.sessions import SessionStore
+
+
+def test_service_error_answers_its_status_field_and_message():
+    app = FastAPI()
+    install_common(app)
+
+    @app.get("/thing")
+    def thing():
+        raise ServiceError(404, "session_id", "no session 'x'")
+
+    @app.post("/v1/chat/completions")
+    def chat():
+        raise ServiceError(400, "body.stream", "streaming is not supported")
+
+    with TestClient(app) as client:
+        r = client.get("/thing")
+        assert r.status_code == 404
+        assert r.json() == {"detail": "session_id: no session 'x'", "errors": [{"field": "session_id", "message": "no session 'x'"}]}
+        # OpenAI routes also carry OpenAI's error object, so its SDKs show the message.
+        r = client.post("/v1/chat/completions")
+        assert r.status_code == 400 and r.json()["error"]["param"] == "body.stream"
+        assert r.json()["error"]["message"] == "body.stream: streaming is not supported"
+
+
+class Closable:
+    def __init__(self) -> None:
+        self.closed = False
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_session_store_bounds_expires_and_closes():
+    store: SessionStore[Closable] = SessionStore(2, idle_timeout_s=0.2, kind="widget session")
+    a_key, a = store.create(Closable)
+    b_key, b = store.create(Closable)
+    with pytest.raises(ServiceError) as full:
+        store.create(Closable)
+    assert full.value.status == 429 and "all 2 widget sessions are in use" in full.value.message
+    assert store.get(a_key) is a
+    store.delete(a_key)
+    assert a.closed and len(store) == 1
+    with pytest.raises(ServiceError) as gone:
+        store.get(a_key)
+    assert gone.value.status == 404 and gone.value.field == "session_id"
+    time.sleep(0.3)
+    c_key, c = store.create(Closable)  # b expired idle, so there is room again
+    assert b.closed and len(store) == 1 and store.get(c_key) is c
+    store.close_all()
+    assert c.closed and len(store) == 0
+
+
+def test_a_failed_build_frees_its_slot():
+    store: SessionStore[Closable] = SessionStore(1, idle_timeout_s=60)
+
+    def broken() -> Closable:
+        raise ValueError("no such camera")
+
+    with pytest.raises(ValueError):
+        store.create(broken)
+    store.create(Closable)  # the slot was given back
+
+
+class Flaky:
+    """A loopback server answering 503 to the first `failures` requests, then 200."""
+
+    def __init__(self, failures: int) -> None:
+        self.failures, self.hits = failures, 0
+        flaky = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def log_message(self, *args) -> None:
+                pass
+
+            def _answer(self) -> None:
+                flaky.hits += 1
+                status = 503 if flaky.hits <= flaky.failures else 200
+                body = json.dumps({"status": "ok"} if status == 200 else {"detail": "warming up"}).encode()
+                self.send_response(status)
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(body)))
+                self.end_headers()
+                self.wfile.write(body)
+
+            do_GET = do_POST = _answer
+
+        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.server.server_address[1]}"
+        threading.Thread(target=self.server.serve_forever, daemon=True).start()
+
+    def close(self) -> None:
+        self.server.shutdown()
+
+
+def test_only_idempotent_calls_are_retried():
+    flaky = Flaky(failures=2)
+    try:
+        with ServiceClient(flaky.url, timeout_s=5, retries=2) as client:
+            assert client.health()  # two 503s, then the answer
+            assert flaky.hits == 3
+            flaky.failures, flaky.hits = 1, 0
+            with pytest.raises(ServiceClientError) as refused:
+                client.call("POST", "/v1/sessions/x/step", json={})  # a step: never repeated
+            assert refused.value.status == 503 and flaky.hits == 1 and "warming up" in refused.value.detail
+    finally:
+        flaky.close()
+
+
+def test_a_server_that_is_not_there_is_unavailable_not_refused():
+    from phoenix.launcher import free_port
+
+    with ServiceClient(f"http://127.0.0.1:{free_port()}", timeout_s=1, retries=1) as client:
+        with pytest.raises(ServiceUnavailable) as down:
+            client.info()
+    assert down.value.status == 0 and "cannot reach" in down.value.detail
