@@ -53,9 +53,9 @@ def test_train_resume_init_from_and_eval_commands(dataset, tmp_path):
     assert log["preset"]["tower_lr_scale"] == 0.5 and log["tower_pretraining"]["epochs"] == 8  # the cpu recipe
 
     # --init-from in-process (one command less to start): the child starts from the parent.
-    from services.mpm.training import train_mpm
+    from services.mpm.training import MPMTrainConfig, train_mpm
 
-    child = train_mpm(dataset, tmp_path / "child", batch_size=4, max_steps=1, init_from=run, progress=False)
+    child = train_mpm(MPMTrainConfig(dataset, tmp_path / "child", batch_size=4, max_steps=1, init_from=run, progress=False))
     assert json.loads((child.model_dir / "phoenix_mllm.json").read_text())["extra"]["init_from"] == str(run)
     assert child.history[0]["loss"] < log["history"][0]["loss"]
 
@@ -117,3 +117,18 @@ def test_presets_round_trip_through_their_json():
 
     for preset in PRESETS.values():
         assert TrainPreset.from_json(json.loads(json.dumps(preset.to_json()))) == preset
+
+
+def test_every_train_option_is_a_field_of_the_run_config():
+    import dataclasses
+    import inspect
+
+    from services.mpm.cli import train_mpm_command
+    from services.mpm.training import MPMTrainConfig
+
+    fields = {f.name for f in dataclasses.fields(MPMTrainConfig)}
+    assert set(inspect.signature(train_mpm_command).parameters) <= fields
+    config = MPMTrainConfig(Path("ds"), Path("run"))
+    assert config.preset == "cpu" and config.epochs is None
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.epochs = 3

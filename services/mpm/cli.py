@@ -127,12 +127,15 @@ def train_mpm_command(
     from phoenix.mllm.checkpoint import CheckpointError
     from phoenix.mllm.training import TrainingError
     from phoenix.robomimic_io import DatasetError
-    from services.mpm.training import train_mpm
+    from services.mpm.training import MPMTrainConfig, train_mpm
 
+    config = MPMTrainConfig(
+        data=data, out=out, preset=preset.value, base=base, init_from=init_from, resume=resume, overwrite=overwrite,
+        epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, tower_pretrain_epochs=tower_pretrain_epochs,
+        tower_lr_scale=tower_lr_scale, seed=seed, threads=threads,
+    )
     try:
-        result = train_mpm(data, out, preset.value, base, init_from, resume, overwrite, epochs, max_steps, batch_size, lr,
-                           seed, threads, preset_overrides={"tower_pretrain_epochs": tower_pretrain_epochs,
-                                                              "tower_lr_scale": tower_lr_scale})
+        result = train_mpm(config)
     except (TrainingError, DatasetError, CheckpointError) as exc:
         fail(str(exc))
     except KeyboardInterrupt:
