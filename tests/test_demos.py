@@ -104,7 +104,9 @@ def test_parallel_workers_write_a_valid_file(tmp_path):
 
 
 def test_an_interrupted_run_leaves_a_valid_file_with_the_finished_demos(tmp_path, monkeypatch):
-    real = demos.run_episode
+    from services.simulator.demos import collection
+
+    real = collection.run_episode
     calls = {"n": 0}
 
     def interrupted(env, seed, *args):
@@ -113,7 +115,7 @@ def test_an_interrupted_run_leaves_a_valid_file_with_the_finished_demos(tmp_path
             raise KeyboardInterrupt
         return real(env, seed, *args)
 
-    monkeypatch.setattr(demos, "run_episode", interrupted)
+    monkeypatch.setattr(collection, "run_episode", interrupted)
     out = tmp_path / "cut.hdf5"
     with pytest.raises(KeyboardInterrupt):
         collect(CollectConfig(task="Lift", n=3, out=out, image_size=32, cameras=("agentview",)))
