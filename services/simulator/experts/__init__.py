@@ -6,17 +6,21 @@
 
 Each call decides the phase from the current state (no timers, no step counts), so an expert
 can take over from any state, including after someone else's mistake.
+
+Modules are named like the environments' (services/simulator/envs/): coffee, needle_threading,
+three_piece; nut_assembly is robosuite's NutAssemblySquare (robosuite's nut_assembly.py);
+pick_place holds the pick-and-place family (Lift, Stack, StackThree, PickPlaceCan); base and
+motions are the shared building blocks.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from services.simulator.experts.assembly import ThreePieceAssemblyExpert
 from services.simulator.experts.base import Command, Expert, Phase, ScriptedExpert
 from services.simulator.experts.coffee import CoffeeExpert
+from services.simulator.experts.needle_threading import ThreadingExpert
 from services.simulator.experts.nut_assembly import NutAssemblyExpert
-from services.simulator.experts.threading import ThreadingExpert
 from services.simulator.experts.pick_place import (
     PICK_PLACE_EXPERTS,
     LiftExpert,
@@ -24,6 +28,7 @@ from services.simulator.experts.pick_place import (
     StackExpert,
     StackThreeExpert,
 )
+from services.simulator.experts.three_piece import ThreePieceAssemblyExpert
 from services.simulator.tasks import UnknownTaskError
 
 _FACTORIES = {
