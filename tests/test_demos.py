@@ -34,6 +34,9 @@ def test_file_has_the_robomimic_layout_and_our_labels(lift_file):
         data = f["data"]
         env_args = json.loads(data.attrs["env_args"])
         assert env_args["env_name"] == "Lift" and env_args["env_kwargs"]["control_freq"] == 20
+        assert env_args["env_kwargs"]["controller_configs"]["body_parts"]["right"]["type"] == "OSC_POSE"
+        assert "controller" not in env_args["env_kwargs"]  # robosuite.make rejects it
+        assert env_args["phoenix"]["env_module"] == "services.simulator.envs"
         assert sorted(data.keys()) == ["demo_0", "demo_1"]
         lengths = []
         for key in ("demo_0", "demo_1"):

@@ -25,6 +25,27 @@ def test_registry_names_horizons_and_descriptions():
         get_task("Foo")
 
 
+def test_every_task_names_a_robosuite_class_and_the_registry_itself_needs_no_robosuite():
+    import subprocess
+    import sys
+
+    from robosuite.environments.base import REGISTERED_ENVS
+
+    import services.simulator.envs as envs
+    from services.simulator.environment import ENV_MODULE
+
+    assert ENV_MODULE == envs.ENV_MODULE == envs.__name__
+    for spec in TASKS.values():
+        for variant in (None, *spec.variants):
+            name, kwargs = spec.environment(variant)
+            assert name in REGISTERED_ENVS, name
+            assert name in ("Lift", "PickPlaceCan", "NutAssemblySquare") or name == spec.name
+            assert all(isinstance(v, (str, int, float, bool, tuple, list)) for v in kwargs.values())  # JSON-able
+    assert set(envs.ENVIRONMENTS) == {s.env_name for s in TASKS.values()} - {"Lift", "PickPlaceCan", "NutAssemblySquare"}
+    check = "import sys, services.simulator.tasks; assert 'robosuite' not in sys.modules"
+    assert subprocess.run([sys.executable, "-c", check], capture_output=True).returncode == 0
+
+
 @pytest.mark.parametrize("task", list(TASKS))
 def test_every_task_resets_repeatably_from_a_seed(task):
     env = TaskEnv(task, cameras=())

@@ -48,7 +48,7 @@ def test_color_variant_makes_cube_a_blue_and_keeps_the_rest():
         assert make_expert("Stack_D0").phase(state).subgoal == "grasp the blue cube"
         args = blue.env_args()
         assert args["phoenix"]["description"] == "stack the blue cube on the green cube"
-        assert args["env_name"] == "StackRecoloured" and args["env_kwargs"]["cube_a_color"] == "blue"
+        assert args["env_name"] == "Stack_D0" and args["env_kwargs"]["cube_a_color"] == "blue"
     finally:
         plain.close()
         blue.close()
@@ -84,6 +84,13 @@ def test_position_variant_moves_the_coffee_machine_within_its_rectangle():
     assert np.ptp(moved, axis=0).min() > 0.01
     assert np.all((moved[:, 0] >= -0.10 - 1e-6) & (moved[:, 0] <= 0.04 + 1e-6))
     assert np.all((moved[:, 1] >= 0.06 - 1e-6) & (moved[:, 1] <= 0.20 + 1e-6))
+
+
+def test_position_variant_uses_coffee_d1s_machine_region():
+    from services.simulator.envs.coffee import MACHINE_WIDE, Coffee_D1
+
+    region = get_task("Coffee_D0", "position").environment("position")[1]["machine_region"]
+    assert tuple(region) == MACHINE_WIDE == Coffee_D1.MACHINE_REGION
 
 
 def test_variant_is_chosen_when_a_simulator_session_is_created():

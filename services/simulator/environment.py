@@ -3,6 +3,12 @@
 `TaskEnv` is what the server's sessions, the experts and the demo collector all use, so they
 see the same observations. Images come out upright (robosuite renders bottom-up: flipped here,
 once). Quaternions are xyzw, as robosuite's observations give them.
+
+`make_arguments` is the one place that says how a task's robosuite environment is built: TaskEnv
+calls `robosuite.make(env_name, **env_kwargs, seed=...)` with it, and `env_args` writes the same
+(JSON) into demo files, so `robosuite.make(env_name, **env_kwargs)` after
+`import services.simulator.envs` (ENV_MODULE, named in env_args["phoenix"]["env_module"])
+rebuilds the environment a file was collected in.
 """
 
 from __future__ import annotations
@@ -14,11 +20,61 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
+from services.simulator.robosuite_log import quiet_robosuite
 from services.simulator.tasks import CONTROL_FREQ, TaskSpec, get_task
+
+quiet_robosuite()
 
 ACTION_DIM = 7
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 MAX_IMAGE_SIZE = 512
+ROBOT = "Panda"
+CONTROLLER = "BASIC"  # robosuite's composite controller: OSC_POSE on the Panda's arm, the gripper
+ENV_MODULE = "services.simulator.envs"  # importing it registers our environment classes
+ROBOMIMIC_ROBOSUITE_TYPE = 1  # robomimic's EnvType.ROBOSUITE_TYPE
+
+
+def controller_configs() -> dict:
+    """robosuite's BASIC composite controller for the Panda, as robosuite's own demo files store
+    it (`load_composite_controller_config`; JSON)."""
+    from robosuite.controllers import load_composite_controller_config
+
+    return load_composite_controller_config(controller=CONTROLLER, robot=ROBOT)
+
+
+def _json_value(value):
+    if isinstance(value, (tuple, list)):
+        return [_json_value(v) for v in value]
+    return value
+
+
+def make_arguments(
+    task: str, variant: str | None, cameras: tuple[str, ...], image_size: int
+) -> tuple[str, dict]:
+    """(env_name, env_kwargs): what `robosuite.make` gets for a task (JSON-serialisable; the
+    episode seed is not in it)."""
+    spec = get_task(task, variant)
+    env_name, task_kwargs = spec.environment(variant)
+    render = bool(cameras)
+    kwargs = {
+        "robots": [ROBOT],
+        "controller_configs": controller_configs(),
+        "has_renderer": False,
+        "has_offscreen_renderer": render,
+        "use_camera_obs": render,
+        "use_object_obs": False,
+        "camera_names": list(cameras) or ["agentview"],
+        "camera_heights": image_size,
+        "camera_widths": image_size,
+        "control_freq": CONTROL_FREQ,
+        "horizon": spec.horizon,
+        "ignore_done": True,  # we own the horizon
+        "hard_reset": False,
+        "reward_shaping": False,
+        # The task's own arguments (a colour, regions): JSON lists where the registry has tuples.
+        **{k: _json_value(v) for k, v in task_kwargs.items()},
+    }
+    return env_name, kwargs
 
 
 @dataclass
@@ -106,35 +162,11 @@ class TaskEnv:
     # -- construction ---------------------------------------------------------------------------
     def _make(self, seed: int | None):
         import robosuite
-        from robosuite.controllers import load_composite_controller_config
 
-        from services.simulator.envs import register_all
+        import services.simulator.envs  # noqa: F401  (registers our environment classes)
 
-        register_all()
-        env_name, kwargs = self.spec.environment(self.variant)
-        if self.spec.placement is not None:
-            kwargs["placement_initializer"] = self.spec.placement()
-        render = bool(self.cameras)
-        env = robosuite.make(
-            env_name,
-            robots="Panda",
-            controller_configs=load_composite_controller_config(controller="BASIC", robot="Panda"),
-            has_renderer=False,
-            has_offscreen_renderer=render,
-            use_camera_obs=render,
-            use_object_obs=False,
-            camera_names=list(self.cameras) or "agentview",
-            camera_heights=self.image_size,
-            camera_widths=self.image_size,
-            control_freq=CONTROL_FREQ,
-            horizon=self.spec.horizon,
-            ignore_done=True,  # we own the horizon
-            hard_reset=False,
-            reward_shaping=False,
-            seed=seed,
-            **kwargs,
-        )
-        return env
+        env_name, kwargs = make_arguments(self.spec.name, self.variant, self.cameras, self.image_size)
+        return robosuite.make(env_name, seed=seed, **kwargs)
 
     def _make_context_current(self) -> None:
         """Several envs in one thread each own a GL context; render into ours."""
@@ -263,22 +295,18 @@ class TaskEnv:
 
 
 def env_args(task: str, variant: str | None, cameras: tuple[str, ...], image_size: int) -> dict:
-    """robomimic-style environment metadata (JSON-serialisable) for a dataset's `env_args`."""
+    """robomimic-style environment metadata (JSON-serialisable) for a dataset's `env_args`:
+    `env_name`, `env_version` (robosuite's), `type` and `env_kwargs` as robomimic writes them,
+    and ours under `phoenix` (task, variant, task text, and `env_module`: the module to import
+    before `robosuite.make(env_name, **env_kwargs)`)."""
+    from importlib.metadata import version
+
     spec = get_task(task, variant)
-    env_name, task_kwargs = spec.environment(variant)
+    env_name, env_kwargs = make_arguments(task, variant, cameras, image_size)
     return {
         "env_name": env_name,
-        "type": 1,  # robomimic's EnvType.ROBOSUITE_TYPE
-        "env_kwargs": {
-            "robots": ["Panda"],
-            "controller": "BASIC/OSC_POSE",
-            "control_freq": CONTROL_FREQ,
-            "camera_names": list(cameras),
-            "camera_heights": image_size,
-            "camera_widths": image_size,
-            "horizon": spec.horizon,
-            # Our envs' own arguments (regions, colours): JSON lists where the registry has tuples.
-            **{k: list(v) if isinstance(v, tuple) else v for k, v in task_kwargs.items()},
-        },
-        "phoenix": {"task": spec.name, "variant": variant, "description": spec.text(variant)},
+        "env_version": version("robosuite"),
+        "type": ROBOMIMIC_ROBOSUITE_TYPE,
+        "env_kwargs": env_kwargs,
+        "phoenix": {"task": spec.name, "variant": variant, "description": spec.text(variant), "env_module": ENV_MODULE},
     }

@@ -1,16 +1,19 @@
-"""The task registry: names, MPM task text, horizons, initial distributions and variants.
+"""The task registry: names, MPM task text, horizons, environments and variants.
 
 D0 / D1 follow MimicGen's meaning: D0 a narrow initial distribution, D1 a broad one.
 Every task uses the Panda with the OSC_POSE composite controller at 20 Hz.
+
+Each task's `env_name` is a robosuite environment class: robosuite's own (Lift, PickPlaceCan,
+NutAssemblySquare) or one of ours named like the task (Stack_D0, Coffee_D1, ...: registered by
+importing `services.simulator.envs`), which owns the task's initial distribution. So a task is
+fully described by JSON: `robosuite.make(env_name, **env_kwargs)` rebuilds it, and a variant is
+extra JSON arguments (`cube_a_color`, `machine_region`). This module does not import robosuite.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
-from typing import Any, Callable
-
-import numpy as np
+from typing import Any
 
 CONTROL_FREQ = 20
 
@@ -21,7 +24,7 @@ class Variant:
 
     name: str
     description: str  # the task text under this variant
-    env_kwargs: dict[str, Any] = field(default_factory=dict)  # on top of the task's own
+    env_kwargs: dict[str, Any] = field(default_factory=dict)  # on top of the task's own (JSON values)
     env_name: str | None = None  # a different environment class (None: the task's)
 
 
@@ -30,11 +33,10 @@ class TaskSpec:
     name: str
     description: str
     horizon: int
-    env_name: str  # robosuite registry name, or one of ours
+    env_name: str  # robosuite registry name: robosuite's, or ours (services/simulator/envs/)
     objects: dict[str, str]  # short name -> MuJoCo object name, for privileged state
-    placement: Callable[[], Any] | None = None  # builds the placement sampler (None: env default)
     variants: dict[str, Variant] = field(default_factory=dict)
-    env_kwargs: dict[str, Any] = field(default_factory=dict)  # extra robosuite.make arguments
+    env_kwargs: dict[str, Any] = field(default_factory=dict)  # extra robosuite.make arguments (JSON values)
 
     def text(self, variant: str | None = None) -> str:
         return self.variants[variant].description if variant else self.description
@@ -49,26 +51,6 @@ class TaskSpec:
         return chosen.env_name or self.env_name, kwargs
 
 
-def _uniform(half_range: float, z_offset: float = 0.01) -> Callable[[], Any]:
-    """Cubes anywhere in +/- half_range (m) around the table centre, any z-rotation."""
-
-    def build():
-        from robosuite.utils.placement_samplers import UniformRandomSampler
-
-        return UniformRandomSampler(
-            name="ObjectSampler",
-            x_range=[-half_range, half_range],
-            y_range=[-half_range, half_range],
-            rotation=None,
-            ensure_object_boundary_in_range=False,
-            ensure_valid_placement=True,
-            reference_pos=np.array((0, 0, 0.8)),
-            z_offset=z_offset,
-        )
-
-    return build
-
-
 _TWO = {"cubeA": "cubeA", "cubeB": "cubeB"}
 _THREE = {**_TWO, "cubeC": "cubeC"}
 _STACK = "stack the red cube on the green cube"
@@ -76,46 +58,35 @@ _STACK_BLUE = "stack the blue cube on the green cube"  # the colour disruption o
 _STACK_THREE = "stack the red cube on the green cube, then the blue cube on the red cube"
 _COFFEE = "put the coffee pod into the coffee machine and close the lid"
 _COFFEE_OBJECTS = {"pod": "pod", "machine": "coffee_machine"}
-# Regions (x_min, x_max, y_min, y_max) on the table, metres from its centre; the robot is at -x.
-_MACHINE_FIXED = (-0.02, -0.02, 0.12, 0.12)
+# Coffee_D1's machine region (services/simulator/envs/coffee.py MACHINE_WIDE; a test checks it):
+# x_min, x_max, y_min, y_max in metres from the table centre. JSON-able, as env_kwargs must be.
 _MACHINE_WIDE = (-0.10, 0.04, 0.06, 0.20)
-_COFFEE_D0 = {"machine_region": _MACHINE_FIXED, "pod_region": (-0.08, -0.02, -0.16, -0.10)}
 _THREADING = "pick up the needle and thread it through the ring of the tripod"
 _ASSEMBLY = "insert the red piece into the base, then the blue piece into the red piece"
 _ASSEMBLY_OBJECTS = {"base": "base", "piece1": "piece1", "piece2": "piece2"}
-_QUARTER = (-math.pi / 4, math.pi / 4)  # any yaw, for square parts
-_ASSEMBLY_D1 = {
-    "base_region": (-0.10, 0.06, -0.12, 0.12),
-    "base_yaw_range": _QUARTER,
-    "piece1_region": (-0.18, 0.10, -0.22, 0.22),
-    "piece2_region": (-0.18, 0.10, -0.22, 0.22),
-}
-# The pod stays >= 14 cm to the machine's right: the hand, ~20 cm wide along its fingers, then
-# never comes down on the open lid while grasping the pod.
-_COFFEE_D1 = {"machine_region": _MACHINE_WIDE, "pod_region": (-0.16, 0.06, -0.22, -0.08)}
 
 TASKS: dict[str, TaskSpec] = {
     spec.name: spec
     for spec in (
         TaskSpec("Lift", "lift the red cube", 400, "Lift", {"cube": "cube"}),
         TaskSpec(
-            "Stack_D0", _STACK, 400, "Stack", _TWO, _uniform(0.08),
-            variants={"color": Variant("color", _STACK_BLUE, {"cube_a_color": "blue"}, env_name="StackRecoloured")},
+            "Stack_D0", _STACK, 400, "Stack_D0", _TWO,
+            variants={"color": Variant("color", _STACK_BLUE, {"cube_a_color": "blue"})},
         ),
-        TaskSpec("Stack_D1", _STACK, 400, "Stack", _TWO, _uniform(0.20)),
-        TaskSpec("StackThree_D0", _STACK_THREE, 500, "StackThree", _THREE, _uniform(0.10)),
-        TaskSpec("StackThree_D1", _STACK_THREE, 500, "StackThree", _THREE, _uniform(0.20)),
+        TaskSpec("Stack_D1", _STACK, 400, "Stack_D1", _TWO),
+        TaskSpec("StackThree_D0", _STACK_THREE, 500, "StackThree_D0", _THREE),
+        TaskSpec("StackThree_D1", _STACK_THREE, 500, "StackThree_D1", _THREE),
         TaskSpec("PickPlaceCan", "pick up the can and place it in its bin", 400, "PickPlaceCan", {"can": "Can"}),
         TaskSpec("NutAssemblySquare", "fit the square nut onto the square peg", 500, "NutAssemblySquare", {"nut": "SquareNut"}),
         TaskSpec(
-            "Coffee_D0", _COFFEE, 400, "Coffee", _COFFEE_OBJECTS, env_kwargs=_COFFEE_D0,
+            "Coffee_D0", _COFFEE, 400, "Coffee_D0", _COFFEE_OBJECTS,
             # The position disruption: the machine anywhere in a rectangle, not at its fixed spot.
             variants={"position": Variant("position", _COFFEE, {"machine_region": _MACHINE_WIDE})},
         ),
-        TaskSpec("Coffee_D1", _COFFEE, 400, "Coffee", _COFFEE_OBJECTS, env_kwargs=_COFFEE_D1),
-        TaskSpec("Threading_D0", _THREADING, 400, "Threading", {"needle": "needle", "tripod": "tripod"}),
-        TaskSpec("ThreePieceAssembly_D0", _ASSEMBLY, 500, "ThreePieceAssembly", _ASSEMBLY_OBJECTS),
-        TaskSpec("ThreePieceAssembly_D1", _ASSEMBLY, 500, "ThreePieceAssembly", _ASSEMBLY_OBJECTS, env_kwargs=_ASSEMBLY_D1),
+        TaskSpec("Coffee_D1", _COFFEE, 400, "Coffee_D1", _COFFEE_OBJECTS),
+        TaskSpec("Threading_D0", _THREADING, 400, "Threading_D0", {"needle": "needle", "tripod": "tripod"}),
+        TaskSpec("ThreePieceAssembly_D0", _ASSEMBLY, 500, "ThreePieceAssembly_D0", _ASSEMBLY_OBJECTS),
+        TaskSpec("ThreePieceAssembly_D1", _ASSEMBLY, 500, "ThreePieceAssembly_D1", _ASSEMBLY_OBJECTS),
     )
 }
 

@@ -18,6 +18,12 @@ underside clears a seated pod by 3 mm, so it closes only on a pod that is all th
 
 Success: lid hinge under 15 degrees, the pod centred in the holder within the clearance (+2 mm),
 and seated (its centre within 5 mm of resting on the holder floor), i.e. under the closed lid.
+
+Placement (regions x_min, x_max, y_min, y_max in metres from the table centre; the robot is at
+-x): Coffee_D0 the machine at a fixed spot, the pod in a 6 cm square; Coffee_D1 the machine
+anywhere in 14 x 14 cm, the pod in 22 x 14 cm. Both are `machine_region` / `pod_region`
+arguments, so the position disruption (`Coffee_D0 --variant position`) is Coffee_D0 with
+Coffee_D1's machine region.
 """
 
 from __future__ import annotations
@@ -44,6 +50,13 @@ CLEARANCE = HOLDER_INNER - POD_RADIUS + 0.002
 SEATED_DZ = 0.005
 MACHINE_RADIUS = 0.10  # footprint radius, for keeping the pod's spawn clear of it
 POD_SPAWN_RADIUS = 0.03
+
+MACHINE_FIXED: Region = (-0.02, -0.02, 0.12, 0.12)
+MACHINE_WIDE: Region = (-0.10, 0.04, 0.06, 0.20)
+POD_D0: Region = (-0.08, -0.02, -0.16, -0.10)
+# The pod stays >= 14 cm to the machine's right: the hand, ~20 cm wide along its fingers, then
+# never comes down on the open lid while grasping the pod.
+POD_D1: Region = (-0.16, 0.06, -0.22, -0.08)
 
 _GREY, _DARK, _LID = (0.55, 0.55, 0.58, 1), (0.2, 0.2, 0.22, 1), (0.6, 0.1, 0.1, 1)
 
@@ -94,18 +107,20 @@ class CoffeeMachineObject(CompositeBodyObject):
 
 
 class Coffee(TabletopEnv):
-    """The pod (free) and the machine (slid to its spot); the lid starts open."""
+    """The pod (free) and the machine (slid to its spot); the lid starts open. D0's regions."""
+
+    MACHINE_REGION, POD_REGION = MACHINE_FIXED, POD_D0
 
     def __init__(
         self,
         robots,
-        machine_region: Region = (-0.02, -0.02, 0.12, 0.12),
-        pod_region: Region = (-0.08, -0.02, -0.16, -0.10),
+        machine_region: Region | None = None,
+        pod_region: Region | None = None,
         lid_open: float = LID_OPEN,
         **kwargs,
     ) -> None:
-        self.machine_region = tuple(machine_region)
-        self.pod_region = tuple(pod_region)
+        self.machine_region = tuple(self.MACHINE_REGION if machine_region is None else machine_region)
+        self.pod_region = tuple(self.POD_REGION if pod_region is None else pod_region)
         self.lid_open = float(lid_open)
         super().__init__(robots, **kwargs)
 
@@ -150,3 +165,13 @@ class Coffee(TabletopEnv):
 
     def _check_success(self) -> bool:
         return self.lid_angle() < LID_CLOSED_MAX and self.pod_seated()
+
+
+class Coffee_D0(Coffee):  # robosuite registers it by class name (MimicGen's task name)
+    """The machine at its fixed spot, the pod in a 6 cm square."""
+
+
+class Coffee_D1(Coffee):
+    """The machine anywhere in 14 x 14 cm, the pod in 22 x 14 cm."""
+
+    MACHINE_REGION, POD_REGION = MACHINE_WIDE, POD_D1

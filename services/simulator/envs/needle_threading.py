@@ -154,3 +154,8 @@ class Threading(TabletopEnv):
 
     def _check_success(self) -> bool:
         return self.threaded()
+
+
+class Threading_D0(Threading):  # robosuite registers it by class name (MimicGen's task name)
+    """Threading with its own (narrow) regions: the tripod at a fixed spot and yaw, the needle in
+    a 6 cm square, turned by up to +-0.4 rad."""

@@ -2,10 +2,14 @@
 
 Written from robosuite's Stack: same arena and cube sizes, one more cube. Success: A touches B,
 C touches A, both lifted off the table, and the gripper holds neither.
+
+Placement: the cubes anywhere in +/- HALF_RANGE (m) around the table centre, any yaw:
+StackThree_D0 0.10 (StackThree's own), StackThree_D1 0.20.
 """
 
 from __future__ import annotations
 
+import numpy as np
 from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
 from robosuite.environments.manipulation.stack import Stack
 from robosuite.models.arenas import TableArena
@@ -32,8 +36,25 @@ def make_cube(name: str, half: float, rgba: tuple, texture: str) -> BoxObject:
     return BoxObject(name=name, size_min=[half] * 3, size_max=[half] * 3, rgba=list(rgba), material=material)
 
 
-def load_cube_scene(env: Stack, specs) -> list[BoxObject]:
-    """Stack's table arena with the cubes of `specs` (name, half size, rgba, texture)."""
+def cube_sampler(half_range: float, rng: np.random.Generator, z_offset: float = 0.01) -> UniformRandomSampler:
+    """Cubes anywhere in +/- half_range (m) around the table centre, any z-rotation (the env's
+    `_load_model` adds the objects)."""
+    return UniformRandomSampler(
+        name="ObjectSampler",
+        x_range=[-half_range, half_range],
+        y_range=[-half_range, half_range],
+        rotation=None,
+        ensure_object_boundary_in_range=False,
+        ensure_valid_placement=True,
+        reference_pos=np.array((0, 0, 0.8)),
+        z_offset=z_offset,
+        rng=rng,
+    )
+
+
+def load_cube_scene(env: Stack, specs, half_range: float = 0.10) -> list[BoxObject]:
+    """Stack's table arena with the cubes of `specs` (name, half size, rgba, texture), placed by
+    the env's placement sampler (a `cube_sampler(half_range)` if it has none)."""
     ManipulationEnv._load_model(env)
     xpos = env.robots[0].robot_model.base_xpos_offset["table"](env.table_full_size[0])
     env.robots[0].robot_model.set_base_xpos(xpos)
@@ -44,22 +65,10 @@ def load_cube_scene(env: Stack, specs) -> list[BoxObject]:
     )
     arena.set_origin([0, 0, 0])
     cubes = [make_cube(*spec) for spec in specs]
-    if env.placement_initializer is not None:
-        env.placement_initializer.reset()
-        env.placement_initializer.add_objects(cubes)
-    else:
-        env.placement_initializer = UniformRandomSampler(
-            name="ObjectSampler",
-            mujoco_objects=cubes,
-            x_range=[-0.10, 0.10],
-            y_range=[-0.10, 0.10],
-            rotation=None,
-            ensure_object_boundary_in_range=False,
-            ensure_valid_placement=True,
-            reference_pos=env.table_offset,
-            z_offset=0.01,
-            rng=env.rng,
-        )
+    if env.placement_initializer is None:
+        env.placement_initializer = cube_sampler(half_range, env.rng)
+    env.placement_initializer.reset()
+    env.placement_initializer.add_objects(cubes)
     env.model = ManipulationTask(
         mujoco_arena=arena,
         mujoco_robots=[robot.robot_model for robot in env.robots],
@@ -69,10 +78,12 @@ def load_cube_scene(env: Stack, specs) -> list[BoxObject]:
 
 
 class StackThree(Stack):
-    """Three-cube stacking on robosuite's table arena."""
+    """Three-cube stacking on robosuite's table arena, cubes in +/- HALF_RANGE."""
+
+    HALF_RANGE = 0.10
 
     def _load_model(self) -> None:
-        self.cubeA, self.cubeB, self.cubeC = load_cube_scene(self, _CUBES)
+        self.cubeA, self.cubeB, self.cubeC = load_cube_scene(self, _CUBES, self.HALF_RANGE)
 
     def _setup_references(self) -> None:
         super()._setup_references()
@@ -93,3 +104,13 @@ class StackThree(Stack):
 
     def staged_rewards(self):  # Stack's shaped reward does not describe this task
         raise NotImplementedError("StackThree uses a sparse reward only")
+
+
+class StackThree_D0(StackThree):  # robosuite registers it by class name (MimicGen's task name)
+    """StackThree, cubes in +/- 0.10 m."""
+
+
+class StackThree_D1(StackThree):
+    """StackThree, cubes in +/- 0.20 m."""
+
+    HALF_RANGE = 0.20

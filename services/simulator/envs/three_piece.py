@@ -13,6 +13,10 @@ reset; the pieces are free. Each object's body origin is the centre of its bound
 
 Success: piece 1 within 2 cm (xy) of the base's centre at its seated height (+-8 mm), piece 2
 within 2 cm of piece 1's centre at its seated height, and the gripper holds neither.
+
+Placement: ThreePieceAssembly_D0 the base at a fixed spot and yaw, each piece in a 6 cm square;
+ThreePieceAssembly_D1 the base anywhere in 16 x 24 cm at any yaw, the pieces anywhere in
+28 x 44 cm.
 """
 
 from __future__ import annotations
@@ -97,22 +101,45 @@ def make_piece2(name: str = "piece2") -> CompositeObject:
     return _composite(name, (P2_HALF, P2_HALF, P2_HALF_Z), args)
 
 
+_QUARTER = (-math.pi / 4, math.pi / 4)  # any yaw, for square parts
+_D0 = {
+    "base_region": (0.02, 0.02, 0.0, 0.0),
+    "base_yaw_range": (0.0, 0.0),
+    "piece1_region": (-0.12, -0.06, 0.10, 0.16),
+    "piece2_region": (-0.12, -0.06, -0.16, -0.10),
+    "piece_yaw_range": _QUARTER,
+}
+_D1 = {
+    **_D0,
+    "base_region": (-0.10, 0.06, -0.12, 0.12),
+    "base_yaw_range": _QUARTER,
+    "piece1_region": (-0.18, 0.10, -0.22, 0.22),
+    "piece2_region": (-0.18, 0.10, -0.22, 0.22),
+}
+
+
 class ThreePieceAssembly(TabletopEnv):
-    """Base (fixture) and two free pieces, each in its own region; yaws drawn in `yaw_range`."""
+    """Base (fixture) and two free pieces, each in its own region; yaws drawn in the yaw ranges.
+    Unset arguments take the class's PLACEMENT (D0's)."""
+
+    PLACEMENT = _D0
 
     def __init__(
         self,
         robots,
-        base_region: Region = (0.02, 0.02, 0.0, 0.0),
-        base_yaw_range: tuple[float, float] = (0.0, 0.0),
-        piece1_region: Region = (-0.12, -0.06, 0.10, 0.16),
-        piece2_region: Region = (-0.12, -0.06, -0.16, -0.10),
-        piece_yaw_range: tuple[float, float] = (-math.pi / 4, math.pi / 4),
+        base_region: Region | None = None,
+        base_yaw_range: tuple[float, float] | None = None,
+        piece1_region: Region | None = None,
+        piece2_region: Region | None = None,
+        piece_yaw_range: tuple[float, float] | None = None,
         **kwargs,
     ) -> None:
-        self.base_region, self.base_yaw_range = tuple(base_region), tuple(base_yaw_range)
-        self.piece_regions = (tuple(piece1_region), tuple(piece2_region))
-        self.piece_yaw_range = tuple(piece_yaw_range)
+        given = {"base_region": base_region, "base_yaw_range": base_yaw_range, "piece1_region": piece1_region,
+                 "piece2_region": piece2_region, "piece_yaw_range": piece_yaw_range}
+        p = {k: tuple(self.PLACEMENT[k] if v is None else v) for k, v in given.items()}
+        self.base_region, self.base_yaw_range = p["base_region"], p["base_yaw_range"]
+        self.piece_regions = (p["piece1_region"], p["piece2_region"])
+        self.piece_yaw_range = p["piece_yaw_range"]
         super().__init__(robots, **kwargs)
 
     def _make_objects(self) -> list[MujocoObject]:
@@ -145,3 +172,13 @@ class ThreePieceAssembly(TabletopEnv):
         first = self._seated(p1, targets["base_socket"], P1_HALF_Z)
         second = self._seated(p2, targets["piece1_socket"], P2_HALF_Z)
         return bool(first and second and not self.held(self.piece1) and not self.held(self.piece2))
+
+
+class ThreePieceAssembly_D0(ThreePieceAssembly):  # robosuite registers it by class name
+    """The base at a fixed spot and yaw, each piece in a 6 cm square at any yaw."""
+
+
+class ThreePieceAssembly_D1(ThreePieceAssembly):
+    """The base anywhere in 16 x 24 cm at any yaw, the pieces anywhere in 28 x 44 cm."""
+
+    PLACEMENT = _D1
