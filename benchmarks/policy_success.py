@@ -14,7 +14,8 @@ from pathlib import Path
 
 import torch
 
-from orchestrator.evaluation import evaluate, follows, instruction_following
+from orchestrator.evaluation import evaluate
+from orchestrator.following import follows, instruction_following
 from services.policy.inference import PolicyRunner
 
 

@@ -120,7 +120,7 @@ def eval_policy_following(
     runner = _load_runner(checkpoint, threads)
     from rich.table import Table
 
-    from orchestrator.evaluation import follows, instruction_following
+    from orchestrator.following import follows, instruction_following
 
     moves = instruction_following(runner, task, list(range(200_000, 200_000 + seeds)), gripper=gripper, chunks=2)
     table = Table("instruction", "dx (mm)", "dy (mm)", "dz (mm)", "follows")

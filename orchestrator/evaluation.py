@@ -1,9 +1,10 @@
-"""Policy rollouts with oracle instructions (the paper's "Human Intervention (Oracle)" row) or
-with an MPM checkpoint's instructions (its motion-conditioned row, no correction).
+"""Evaluation: trials of the episode loop (`orchestrator/rollout.py`) from fixed seeds, their
+success rate with a 95% Wilson interval, a per-trial CSV and one success and one failure video.
 
-Every instruction tick (4 control steps) the oracle instruction is the annotation of what the
-scripted expert would do next from the *current* state, by simulated look-ahead in a shadow
-environment (`services.simulator.oracle.LookaheadOracle`, which says why a look-ahead).
+Instructions come from the oracle (the paper's "Human Intervention (Oracle)" row: every tick,
+the annotation of what the scripted expert would do next from the *current* state, by look-ahead
+in a shadow environment, `services.simulator.oracle.LookaheadOracle`) or from an MPM checkpoint
+(its motion-conditioned row, no correction).
 """
 
 from __future__ import annotations
@@ -16,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from phoenix.vocabulary import DIRECTION_AXES, VOCABULARY, direction_vector, instruction_index
+from orchestrator.rollout import Episode, run_episode
+from phoenix.vocabulary import VOCABULARY
 from services.policy.inference import PolicyRunner
-from services.simulator.oracle import LookaheadOracle
 
 
 @dataclass
@@ -58,31 +59,6 @@ def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-class MPMInstructor:
-    """The instruction a motion prediction module checkpoint gives for the current agentview
-    image: the paper's motion-conditioned row (MPM + policy, no correction).
-
-    The checkpoint runs in this process through the shared MLLM library; its image transform
-    resizes the simulator's frame exactly as the MPM's training data was resized.
-    """
-
-    def __init__(self, checkpoint: Path, task_text: str, camera: str = "agentview", decoding: str = "scored") -> None:
-        from phoenix.mllm.checkpoint import load_mllm
-        from phoenix.vocabulary import vocabulary_hash
-
-        self.mllm = load_mllm(checkpoint, expected_vocabulary_hash=vocabulary_hash())
-        self.mllm.model.eval()
-        self.task_text, self.camera, self.decoding = task_text, camera, decoding
-
-    def next_instruction(self, env, obs) -> int:
-        from phoenix.mllm.motion import predict_motion
-
-        return predict_motion(self.mllm, obs.images[self.camera], self.task_text, self.decoding).index
-
-    def close(self) -> None:
-        pass
-
-
 def _label(frame: np.ndarray, text: str, scale: int = 3) -> np.ndarray:
     """Upscale a frame (nearest) and print the instruction under it, for the videos."""
     from PIL import Image, ImageDraw
@@ -108,44 +84,17 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int = 20) -> Path:
     return path
 
 
-def run_trial(
-    runner: PolicyRunner,
-    env,
-    instructor,
-    seed: int,
-    *,
-    sampler: str | None = None,
-    steps: int | None = None,
-    record: bool = False,
-    max_steps: int | None = None,
-) -> tuple[TrialResult, list[np.ndarray]]:
-    camera = runner.config.image_key.removesuffix("_image")
-    start = time.perf_counter()
-    obs = env.reset(seed)
-    history = runner.new_history()
-    history.push(obs.images[camera], obs.proprio)
-    frames: list[np.ndarray] = []
-    ticks, success, done, instructions = 0, False, False, []
-    limit = min(env.horizon, max_steps or env.horizon)
-    while not done and env.step_count < limit:
-        index = instructor.next_instruction(env, obs)
-        instructions.append(index)
-        chunk = runner.act(history, index, sampler=sampler, steps=steps, seed=seed * 10_000 + ticks)
-        ticks += 1
-        for action in chunk:
-            if record:
-                frames.append(_label(obs.images[camera], VOCABULARY[index]))
-            obs, _, done, success = env.step(np.clip(action, -1.0, 1.0))
-            history.push(obs.images[camera], obs.proprio)
-            if done or env.step_count >= limit:
-                break
-    if record:
-        frames.append(_label(obs.images[camera], "success" if success else "failure"))
-    result = TrialResult(
-        trial=0, seed=seed, success=bool(success), steps=env.step_count, ticks=ticks,
-        seconds=time.perf_counter() - start, instructions=" ".join(map(str, instructions)),
+def video_frames(episode: Episode) -> list[np.ndarray]:
+    """Every recorded frame labelled with the instruction it ran under, the outcome last."""
+    final = "success" if episode.success else "failure"
+    return [_label(image, VOCABULARY[index] if index is not None else final) for image, index in episode.frames]
+
+
+def trial_result(trial: int, episode: Episode) -> TrialResult:
+    return TrialResult(
+        trial=trial, seed=episode.seed, success=episode.success, steps=episode.steps, ticks=len(episode.ticks),
+        seconds=episode.seconds, instructions=" ".join(map(str, episode.instructions)),
     )
-    return result, frames
 
 
 def evaluate(
@@ -175,17 +124,20 @@ def evaluate(
     """
     from tqdm import tqdm
 
-    from services.simulator.environment import TaskEnv
+    from orchestrator.local import LocalEnvironment, LocalPolicyActor, MPMInstructor, oracle_instructor
 
     cfg = runner.config
     camera = cfg.image_key.removesuffix("_image")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    env = TaskEnv(task, variant=variant, cameras=(camera,), image_size=cfg.image_size)
+    # Built from the first trial's seed, so the same command gives the same episodes (robosuite
+    # draws some object sizes when a model is built).
+    env = LocalEnvironment(task, variant=variant, cameras=(camera,), image_size=cfg.image_size, seed=seed)
     if mpm is not None:
-        instructor = MPMInstructor(mpm, env.spec.text(env.variant), camera, mpm_decoding)
+        instructor = MPMInstructor(mpm, env.task_text, camera, mpm_decoding)
     else:
-        instructor = LookaheadOracle(task, env.model_xml(), threshold, variant=variant)
+        instructor = oracle_instructor(env, task, threshold, variant)
+    actor = LocalPolicyActor(runner, sampler=sampler, steps=steps)
     label = f"{task}-{variant}" if variant else task  # names the output files
     summary = EvalSummary(
         task=label, instructions="mpm" if mpm is not None else "oracle",
@@ -196,21 +148,21 @@ def evaluate(
         with tqdm(total=trials, desc=f"eval {task}", unit="trial", disable=not progress) as bar:
             for i in range(trials):
                 need = {"success", "failure"} - set(summary.videos)
-                result, frames = run_trial(
-                    runner, env, instructor, seed + i, sampler=sampler, steps=steps, record=bool(need), max_steps=max_steps
-                )
-                result.trial = i
+                episode = run_episode(env, instructor, actor, seed + i, max_steps=max_steps,
+                                      record_camera=camera if need else None)
+                result = trial_result(i, episode)
                 summary.results.append(result)
                 summary.successes += int(result.success)
                 kind = "success" if result.success else "failure"
-                if kind in need and frames:
+                if kind in need and episode.frames:
                     name = f"{label}_{summary.instructions}_{kind}_seed{result.seed}.{video}"
-                    summary.videos[kind] = write_video(frames, out / name)
+                    summary.videos[kind] = write_video(video_frames(episode), out / name)
                 bar.update(1)
                 bar.set_postfix(success=f"{summary.successes}/{i + 1}")
     finally:
         env.close()
         instructor.close()
+        actor.close()
     summary.seconds = time.perf_counter() - start
     done = len(summary.results)
     summary.trials = done
@@ -223,42 +175,3 @@ def evaluate(
         for r in summary.results:
             writer.writerow(asdict(r))
     return summary
-
-
-# -- instruction following -----------------------------------------------------------------------
-SINGLE_DIRECTIONS: tuple[str, ...] = tuple(sorted(DIRECTION_AXES))
-
-
-def instruction_following(
-    runner: PolicyRunner, task: str, seeds: list[int], gripper: str = "open", chunks: int = 1
-) -> dict[str, np.ndarray]:
-    """Mean end-effector displacement (m) over `chunks` chunks for each single-direction command,
-    from the reset states of `seeds` (fixed states: every direction starts from the same ones)."""
-    from services.simulator.environment import TaskEnv
-
-    camera = runner.config.image_key.removesuffix("_image")
-    env = TaskEnv(task, cameras=(camera,), image_size=runner.config.image_size)
-    moves: dict[str, list[np.ndarray]] = {d: [] for d in SINGLE_DIRECTIONS}
-    try:
-        for seed in seeds:
-            for direction in SINGLE_DIRECTIONS:
-                obs = env.reset(seed)
-                history = runner.new_history()
-                history.push(obs.images[camera], obs.proprio)
-                before = obs.eef_pos.copy()
-                index = instruction_index((direction,), gripper)
-                for c in range(chunks):
-                    for action in runner.act(history, index, seed=seed * 100 + c):
-                        obs, *_ = env.step(np.clip(action, -1.0, 1.0))
-                        history.push(obs.images[camera], obs.proprio)
-                moves[direction].append(obs.eef_pos - before)
-    finally:
-        env.close()
-    return {d: np.mean(v, axis=0) for d, v in moves.items()}
-
-
-def follows(direction: str, displacement: np.ndarray) -> bool:
-    """The displacement points the commanded way and that axis dominates the motion."""
-    axis, sign = DIRECTION_AXES[direction]
-    along = float(np.dot(displacement, np.asarray(direction_vector(instruction_index((direction,), "open")))))
-    return along > 0 and abs(displacement[axis]) >= np.abs(displacement).max() - 1e-12 and sign * displacement[axis] > 0

@@ -17,7 +17,8 @@ from phoenix.annotation import annotate_actions
 from phoenix.cli import app
 from services.policy.checkpoint import CheckpointMeta, save_checkpoint
 from services.policy.configuration import TrainConfig, preset
-from orchestrator.evaluation import follows, wilson_interval
+from orchestrator.evaluation import wilson_interval
+from orchestrator.following import follows
 from services.simulator.oracle import LookaheadOracle
 from services.policy.policy import MotionDiffusionPolicy, Normalizer
 

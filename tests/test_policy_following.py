@@ -33,7 +33,7 @@ def moves():
         pytest.skip(f"no trained checkpoint at {CHECKPOINT} (set PHOENIX_POLICY_CHECKPOINT)")
     import torch
 
-    from orchestrator.evaluation import instruction_following
+    from orchestrator.following import instruction_following
     from services.policy.inference import PolicyRunner
 
     torch.set_num_threads(2)
@@ -43,7 +43,7 @@ def moves():
 
 @pytest.mark.parametrize("direction", ["backward", "downward", "forward", "left", "right", "upward"])
 def test_mean_displacement_points_the_commanded_way(moves, direction):
-    from orchestrator.evaluation import follows
+    from orchestrator.following import follows
 
     d = moves[direction]
     assert follows(direction, d), f"move arm {direction} with gripper {GRIPPER}: mean eef displacement {d * 1000} mm"

@@ -1,0 +1,95 @@
+"""HTTP implementations of the loop's interfaces, adapting the services' clients: the
+simulator (or anything that speaks its API, a robot bridge), the policy server and the MPM
+server. For the same seeds they give the same episode as `orchestrator/local.py`: frames travel
+as lossless PNG, actions and proprio as JSON floats, and the policy's sampling noise is seeded
+per tick by the loop.
+
+Which frames cross the wire: the simulator answers every executed step's observation
+(`return_observations="all"`), and the policy's session receives them all with the next act,
+oldest first, so its H-frame history holds consecutive 20 Hz frames as in training.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from orchestrator.rollout import Frame, StepOutcome
+from phoenix.schemas.observation import Observation
+from services.mpm.client import MPMClient
+from services.policy.client import PolicyClient, observation_from_arrays
+from services.simulator.client import SimulatorClient, decode_observation
+
+
+def _frame(obs: Observation) -> Frame:
+    decoded = decode_observation(obs)
+    return Frame(images=decoded.images, proprio=decoded.proprio, step=obs.step or 0, wire=obs)
+
+
+def _wire(frame: Frame) -> Observation:
+    return frame.wire if frame.wire is not None else observation_from_arrays(frame.images, frame.proprio, frame.step)
+
+
+class RemoteEnvironment:
+    """One simulator session; `sim_state` needs a server started with --privileged. `seed`
+    seeds the session's construction, as in `LocalEnvironment`."""
+
+    def __init__(self, client: SimulatorClient, task: str, *, variant: str | None = None,
+                 cameras: tuple[str, ...] = ("agentview",), image_size: int = 84, seed: int | None = None) -> None:
+        self.client = client
+        created = client.create_session(task, seed=seed, cameras=cameras, image_size=image_size, variant=variant)
+        self.session_id = created.session_id
+        self.horizon = created.horizon
+        self.task_text = created.description
+
+    def reset(self, seed: int) -> Frame:
+        return _frame(self.client.reset(self.session_id, seed).observation)
+
+    def step(self, actions: np.ndarray) -> StepOutcome:
+        answer = self.client.step(self.session_id, actions, return_observations="all")
+        return StepOutcome([_frame(o) for o in answer.observations], answer.done, answer.success)
+
+    def sim_state(self) -> np.ndarray:
+        return np.asarray(self.client.privileged(self.session_id).sim_state)
+
+    def close(self) -> None:
+        self.client.close_session(self.session_id)
+
+
+class RemotePolicyActor:
+    """A policy-server session: the frames observed since the last chunk go with the next act."""
+
+    def __init__(self, client: PolicyClient, *, sampler: str | None = None, steps: int | None = None) -> None:
+        self.client = client
+        self.options = {k: v for k, v in (("sampler", sampler), ("steps", steps)) if v is not None}
+        self.session_id = client.create_session()
+        self.pending: list[Observation] = []
+
+    def reset(self) -> None:
+        self.client.reset_session(self.session_id)
+        self.pending = []
+
+    def observe(self, frames: list[Frame]) -> None:
+        self.pending.extend(_wire(f) for f in frames)
+
+    def act(self, instruction: int, seed: int) -> np.ndarray:
+        # A frame sent is a frame in the server's history: send at most what it keeps (16).
+        sent, self.pending = self.pending[-16:], []
+        answer = self.client.act(sent, instruction=instruction, session_id=self.session_id, seed=seed, **self.options)
+        return np.asarray(answer.actions, dtype=np.float64)
+
+    def close(self) -> None:
+        self.client.delete_session(self.session_id)
+
+
+class RemoteMPMInstructor:
+    """The MPM server's instruction for the frame of `camera` (sent as the simulator's PNG)."""
+
+    def __init__(self, client: MPMClient, task_text: str, camera: str = "agentview", decoding: str | None = None) -> None:
+        self.client, self.task_text, self.camera, self.decoding = client, task_text, camera, decoding
+
+    def next_instruction(self, env, frame: Frame) -> int:
+        image = frame.wire.images[self.camera] if frame.wire is not None else frame.images[self.camera]
+        return self.client.motion(image, self.task_text, self.decoding).instruction.index
+
+    def close(self) -> None:
+        pass

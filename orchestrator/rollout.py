@@ -1,0 +1,176 @@
+"""The episode loop (Algorithm 1 of the paper) over four small interfaces.
+
+    Environment  the simulator or a robot: reset, step a chunk, horizon, privileged state
+    Instructor   the next motion instruction for the current frame (oracle, MPM, a person)
+    Corrector    checks a proposed instruction and may replace it (the MCM; optional)
+    Actor        the policy: observes every executed frame, acts on one instruction
+
+Each has an in-process implementation (`orchestrator/local.py`) and an HTTP one over the
+services' clients (`orchestrator/remote.py`); for the same seeds both give the same episode.
+Per instruction tick (4 control steps at 20 Hz, i.e. 5 Hz):
+
+    proposal = instructor(frame)
+    decided  = corrector(frame, proposal) if a corrector else proposal
+    chunk    = actor(decided)              # the actor has seen every frame since its last chunk
+    frames   = env.step(chunk)             # one frame per executed control step
+
+A 20 Hz policy was trained on consecutive 20 Hz frames, so the actor gets every executed
+step's frame (a real robot sends the frames of the chunk it just ran, oldest first).
+Evaluation, correction-data collection and the orchestrator server are callers of `run_episode`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from phoenix.schemas.observation import Observation
+
+
+@dataclass
+class Frame:
+    """One observation as arrays; `wire` keeps the message it came in as (so an HTTP actor
+    forwards the simulator's PNGs instead of encoding them again)."""
+
+    images: dict[str, np.ndarray]  # camera -> upright uint8 (S, S, 3)
+    proprio: np.ndarray  # (9,) eef pos, eef quat xyzw, gripper qpos
+    step: int
+    wire: Observation | None = None
+
+
+@dataclass
+class StepOutcome:
+    frames: list[Frame]  # one per executed control step, oldest first
+    done: bool
+    success: bool
+
+
+class Environment(Protocol):
+    horizon: int
+    task_text: str  # what the task says, e.g. "stack the red cube on the green cube"
+
+    def reset(self, seed: int) -> Frame: ...
+
+    def step(self, actions: np.ndarray) -> StepOutcome:
+        """Run the chunk (stopping early if the episode ends); every executed step's frame."""
+        ...
+
+    def sim_state(self) -> np.ndarray:
+        """The simulator's flattened state (privileged: scripted oracles and correctors only)."""
+        ...
+
+    def close(self) -> None: ...
+
+
+class Instructor(Protocol):
+    def next_instruction(self, env: Environment, frame: Frame) -> int: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class Correction:
+    failure: bool
+    instruction: int  # the decided instruction: the proposal when there is no failure
+    failure_type: str | None = None
+    reflection: str | None = None
+    goal: str | None = None
+
+
+class Corrector(Protocol):
+    def check(self, env: Environment, frame: Frame, proposal: int) -> Correction: ...
+
+    def close(self) -> None: ...
+
+
+class Actor(Protocol):
+    def reset(self) -> None:
+        """A new episode: forget the frame history."""
+        ...
+
+    def observe(self, frames: list[Frame]) -> None:
+        """Frames since the last call, oldest first."""
+        ...
+
+    def act(self, instruction: int, seed: int) -> np.ndarray:
+        """(chunk, 7) actions for the frames observed so far and one instruction."""
+        ...
+
+    def close(self) -> None: ...
+
+
+@dataclass
+class Tick:
+    tick: int
+    step: int  # control step at which the instruction was chosen
+    proposal: int
+    decided: int
+    correction: Correction | None = None
+
+
+@dataclass
+class Episode:
+    seed: int
+    success: bool
+    steps: int
+    ticks: list[Tick] = field(default_factory=list)
+    seconds: float = 0.0
+    frames: list[tuple[np.ndarray, int | None]] = field(default_factory=list)  # (image, decided) when recorded
+
+    @property
+    def instructions(self) -> list[int]:
+        return [t.decided for t in self.ticks]
+
+
+def policy_seed(seed: int, tick: int) -> int:
+    """The sampling-noise seed of a tick: the same episode gets the same noise in or out of process."""
+    return seed * 10_000 + tick
+
+
+def run_episode(
+    env: Environment,
+    instructor: Instructor,
+    actor: Actor,
+    seed: int,
+    *,
+    corrector: Corrector | None = None,
+    max_steps: int | None = None,
+    record_camera: str | None = None,
+    on_tick: Callable[[Tick], None] | None = None,
+) -> Episode:
+    """One episode from `seed`, cut at `max_steps` (default: the horizon; a cut episode that has
+    not succeeded is a failure). With `record_camera`, every step's frame of that camera is kept
+    with the instruction it was executed under (for videos)."""
+    start = time.perf_counter()
+    limit = min(env.horizon, max_steps or env.horizon)
+    frame = env.reset(seed)
+    actor.reset()
+    actor.observe([frame])
+    episode = Episode(seed=seed, success=False, steps=0)
+    done = False
+    while not done and episode.steps < limit:
+        index = len(episode.ticks)
+        proposal = instructor.next_instruction(env, frame)
+        correction = corrector.check(env, frame, proposal) if corrector is not None else None
+        decided = correction.instruction if correction is not None and correction.failure else proposal
+        chunk = actor.act(decided, policy_seed(seed, index))[: limit - episode.steps]
+        outcome = env.step(np.clip(chunk, -1.0, 1.0))
+        if record_camera is not None:
+            before = [frame, *outcome.frames[:-1]]  # the frame each action was chosen from
+            episode.frames.extend((f.images[record_camera], decided) for f in before)
+        actor.observe(outcome.frames)
+        tick = Tick(index, frame.step, proposal, decided, correction)
+        episode.ticks.append(tick)
+        if on_tick is not None:
+            on_tick(tick)
+        frame = outcome.frames[-1]
+        episode.steps = frame.step
+        done, episode.success = outcome.done, outcome.success
+    if record_camera is not None:
+        episode.frames.append((frame.images[record_camera], None))
+    episode.seconds = time.perf_counter() - start
+    return episode

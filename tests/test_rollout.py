@@ -1,0 +1,137 @@
+"""The episode loop runs the same episode in process and through real servers.
+
+Same seeds, same models: the simulator, the policy and the MPM as uvicorn processes against the
+in-process TaskEnv, PolicyRunner and MPM checkpoint. Frames travel as lossless PNG, actions and
+proprio as JSON floats, every executed step's frame reaches the policy's history, and the
+sampling noise is seeded per tick, so instructions, steps and the final state agree exactly.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import RunningServer
+from orchestrator.rollout import Correction, run_episode
+from support.mpm import shared_tiny_checkpoint
+
+TASK, SEED, STEPS = "Lift", 100_003, 14  # 14 steps: three full chunks and a cut one
+
+
+@pytest.fixture(scope="module")
+def policy_checkpoint(tmp_path_factory):
+    import torch
+
+    from services.policy.checkpoint import CheckpointMeta, save_checkpoint
+    from services.policy.configuration import TrainConfig, preset
+    from services.policy.policy import MotionDiffusionPolicy, Normalizer
+
+    torch.manual_seed(0)
+    cfg, _ = preset("cpu")
+    action = Normalizer(np.full(7, -1.0), np.full(7, 1.0))
+    proprio = Normalizer(np.array([-0.3, -0.3, 0.8, -1, -1, -1, -1, -0.05, -0.05]), np.array([0.3, 0.3, 1.2, 1, 1, 1, 1, 0.05, 0.05]))
+    directory = tmp_path_factory.mktemp("rollout_policy")
+    meta = CheckpointMeta(policy=cfg, train=TrainConfig(), action_norm=action, proprio_norm=proprio, tasks=[TASK])
+    save_checkpoint(directory, meta, MotionDiffusionPolicy(cfg, action, proprio).net.state_dict())
+    return directory
+
+
+@pytest.fixture(scope="module")
+def servers(policy_checkpoint):
+    started = {
+        "policy": RunningServer(["serve", "policy", "--checkpoint", str(policy_checkpoint), "--threads", "1"]),
+        "mpm": RunningServer(["serve", "mpm", "--checkpoint", str(shared_tiny_checkpoint())]),
+    }
+    yield {name: s.url for name, s in started.items()}
+    for s in started.values():
+        s.stop()
+
+
+@pytest.fixture()
+def one_thread():
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the servers run: the same kernels, the same floats
+    yield
+    torch.set_num_threads(before)
+
+
+class FlipGripperEveryThirdTick:
+    """A corrector stand-in: flags every third tick and decides another instruction."""
+
+    def check(self, env, frame, proposal: int) -> Correction:
+        self.calls = getattr(self, "calls", 0) + 1
+        if self.calls % 3:
+            return Correction(failure=False, instruction=proposal)
+        return Correction(failure=True, instruction=(proposal + 18) % 37, failure_type="test")
+
+    def close(self) -> None:
+        pass
+
+
+def _in_process(policy_checkpoint):
+    from orchestrator.local import LocalEnvironment, LocalPolicyActor, MPMInstructor
+    from services.policy.inference import PolicyRunner
+
+    runner = PolicyRunner.from_checkpoint(policy_checkpoint)
+    env = LocalEnvironment(TASK, image_size=runner.config.image_size, seed=SEED)
+    try:
+        instructor = MPMInstructor(shared_tiny_checkpoint(), env.task_text)
+        episode = run_episode(env, instructor, LocalPolicyActor(runner), SEED, max_steps=STEPS,
+                              corrector=FlipGripperEveryThirdTick())
+        return episode, env.env.observation().proprio
+    finally:
+        env.close()
+
+
+def _over_http(urls, simulator_url):
+    from orchestrator.remote import RemoteEnvironment, RemoteMPMInstructor, RemotePolicyActor
+    from services.mpm.client import MPMClient
+    from services.policy.client import PolicyClient
+    from services.simulator.client import SimulatorClient
+
+    with SimulatorClient(simulator_url) as sim, PolicyClient(urls["policy"]) as policy, MPMClient(urls["mpm"]) as mpm:
+        size = policy.info()["details"]["image_size"]
+        env = RemoteEnvironment(sim, TASK, image_size=size, seed=SEED)
+        actor = RemotePolicyActor(policy)
+        try:
+            episode = run_episode(env, RemoteMPMInstructor(mpm, env.task_text), actor, SEED, max_steps=STEPS,
+                                  corrector=FlipGripperEveryThirdTick())
+            return episode, sim.observation(env.session_id).proprio.flat()
+        finally:
+            env.close()
+            actor.close()
+
+
+def test_the_same_episode_in_process_and_through_the_servers(servers, simulator_server, policy_checkpoint, one_thread):
+    local, local_proprio = _in_process(policy_checkpoint)
+    remote, remote_proprio = _over_http(servers, simulator_server.url)
+    assert local.steps == remote.steps == STEPS and len(local.ticks) == 4
+    assert [t.proposal for t in local.ticks] == [t.proposal for t in remote.ticks]
+    assert local.instructions == remote.instructions
+    assert local.ticks[2].decided != local.ticks[2].proposal  # the corrector's tick ran its own instruction
+    assert local.success == remote.success
+    np.testing.assert_array_equal(local_proprio, remote_proprio)
+
+
+def test_record_keeps_every_step_with_its_instruction(policy_checkpoint, one_thread):
+    from orchestrator.local import LocalEnvironment, LocalPolicyActor
+    from services.policy.inference import PolicyRunner
+
+    class Constant:
+        def next_instruction(self, env, frame) -> int:
+            return 6
+
+        def close(self) -> None:
+            pass
+
+    runner = PolicyRunner.from_checkpoint(policy_checkpoint)
+    env = LocalEnvironment(TASK, image_size=runner.config.image_size)
+    try:
+        episode = run_episode(env, Constant(), LocalPolicyActor(runner), SEED, max_steps=10, record_camera="agentview")
+    finally:
+        env.close()
+    assert episode.steps == 10 and len(episode.ticks) == 3  # 4 + 4 + the 2 left
+    assert len(episode.frames) == 11 and [i for _, i in episode.frames] == [6] * 10 + [None]
+    assert episode.frames[0][0].shape == (84, 84, 3)
