@@ -1,14 +1,17 @@
-"""The `phoenix` command line. Subcommands import their service lazily, so `phoenix --help`
-stays fast and a command only loads what it runs."""
+"""The `phoenix` command line: the entry point, `annotate`, `up`, and the registry of the
+services' commands.
+
+This module imports no service: each service with commands ships `services/<name>/cli.py` with
+`register(groups: dict[str, typer.Typer])`, loaded here by name (SERVICE_CLIS, importlib) and
+importing its heavy modules inside its commands, so `phoenix --help` stays fast and a command
+only loads what it runs. A listed module that does not exist yet is skipped."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Optional
 
 import typer
-from rich.table import Table
 
 from phoenix.console import console, fail
 
@@ -16,21 +19,29 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 app = typer.Typer(help="Phoenix: motion-based self-reflection for robot action correction.", no_args_is_help=True)
 serve_app = typer.Typer(help="Run a service as a local process.", no_args_is_help=True)
-demos_app = typer.Typer(help="Collect and inspect demonstration datasets.", no_args_is_help=True)
-tasks_app = typer.Typer(help="The simulated tasks.", no_args_is_help=True)
 train_app = typer.Typer(help="Train a model.", no_args_is_help=True)
 eval_app = typer.Typer(help="Evaluate a model.", no_args_is_help=True)
 data_app = typer.Typer(help="Build training data for a model.", no_args_is_help=True)
 app.add_typer(serve_app, name="serve")
-app.add_typer(demos_app, name="demos")
-app.add_typer(tasks_app, name="tasks")
 app.add_typer(train_app, name="train")
 app.add_typer(eval_app, name="eval")
 app.add_typer(data_app, name="data")
 
 # Each service that has commands ships `services/<name>/cli.py` with
 # `register(groups: dict[str, typer.Typer])`, importing its heavy modules inside the commands.
-SERVICE_CLIS = ("services.policy.cli", "services.mpm.cli", "services.mcm.cli", "orchestrator.cli")
+SERVICE_CLIS = ("services.simulator.cli", "services.policy.cli", "services.mpm.cli", "services.mcm.cli", "orchestrator.cli")
+
+# Read by services/simulator/robosuite_log.py (and inherited by worker subprocesses).
+VERBOSE_ENV = "PHOENIX_VERBOSE"
+
+
+@app.callback()
+def main(
+    verbose: bool = typer.Option(False, "--verbose", help="show robosuite's own log lines (controller warnings, INFO)"),
+) -> None:
+    """Phoenix: motion-based self-reflection for robot action correction."""
+    if verbose:
+        os.environ[VERBOSE_ENV] = "1"
 
 
 @app.command()
@@ -48,23 +59,6 @@ def annotate(
         except DatasetError as exc:
             fail(str(exc))
         console.print(f"{path}: annotated {len(steps)} demos, {sum(steps.values())} steps (threshold {threshold})")
-
-
-@serve_app.command("simulator")
-def serve_simulator(
-    host: str = typer.Option("127.0.0.1"),
-    port: int = typer.Option(8004),
-    max_sessions: int = typer.Option(8, min=1, help="concurrent sessions, each its own environment"),
-    idle_timeout: float = typer.Option(600.0, min=1.0, help="seconds before an idle session expires"),
-    privileged: bool = typer.Option(False, help="expose simulator state and task phase (scripted corrector)"),
-) -> None:
-    """The robosuite simulator server."""
-    import uvicorn
-
-    from services.simulator.server import SimulatorConfig, create_app
-
-    config = SimulatorConfig(max_sessions=max_sessions, idle_timeout_s=idle_timeout, privileged=privileged)
-    uvicorn.run(create_app(config), host=host, port=port, log_level="warning")
 
 
 @app.command()
@@ -103,143 +97,6 @@ def up(
     finally:
         for p in running:
             p.stop()
-
-
-@tasks_app.command("list")
-def tasks_list() -> None:
-    """The tasks, their MPM text and horizons."""
-    from services.simulator.tasks import TASKS
-
-    table = Table("task", "description", "horizon", "variants")
-    for t in TASKS.values():
-        table.add_row(t.name, t.description, str(t.horizon), ", ".join(t.variants) or "-")
-    console.print(table)
-
-
-@tasks_app.command("render")
-def tasks_render(
-    out: Path = typer.Option(Path("docs/tasks.png"), help="PNG file to write"),
-    tasks: str = typer.Option("all", help="'all' (every task, then the variants) or a comma list of TASK or TASK:VARIANT"),
-    size: int = typer.Option(128, help="frame size (px)"),
-    seed: int = typer.Option(0, help="episode seed"),
-) -> None:
-    """One PNG mosaic: every task's initial agentview and a mid-episode frame of its expert."""
-    from services.simulator.experts import EXPERT_TASKS
-    from services.simulator.render import default_entries, parse_entry, render_tasks
-    from services.simulator.tasks import UnknownTaskError, get_task
-
-    names = default_entries() if tasks == "all" else [t.strip() for t in tasks.split(",") if t.strip()]
-    for name in names:
-        task, variant = parse_entry(name)
-        if task not in EXPERT_TASKS:
-            fail(f"--tasks: unknown task {task!r}; known: {', '.join(EXPERT_TASKS)}")
-        try:
-            get_task(task, variant)
-        except UnknownTaskError as exc:
-            fail(f"--tasks: {exc}")
-    if not 16 <= size <= 512:
-        fail(f"--size must be in 16..512, got {size}")
-
-    frames = render_tasks(out, names, size=size, seed=seed)
-    for f in frames:
-        console.print(f"{f.task}: expert {'succeeded' if f.success else 'failed'} in {f.steps} steps")
-    console.print(f"mosaic -> {out}")
-
-
-@demos_app.command("collect")
-def demos_collect(
-    task: str = typer.Option(..., help="task name (phoenix tasks list)"),
-    n: int = typer.Option(..., "--n", min=1, help="successful demonstrations to keep"),
-    out: Path = typer.Option(..., help="output HDF5 file (robomimic format)"),
-    workers: int = typer.Option(1, min=1, help="parallel worker processes"),
-    seed: int = typer.Option(0, min=0, help="first episode seed; episode i uses seed + i"),
-    image_size: int = typer.Option(84, min=8, max=512),
-    cameras: str = typer.Option("agentview,robot0_eye_in_hand", help="comma-separated camera names"),
-    variant: Optional[str] = typer.Option(None, help="task variant"),
-    threshold: float = typer.Option(0.3, help="annotation threshold for motion_index"),
-    overwrite: bool = typer.Option(False, help="replace OUT if it exists"),
-    noise: float = typer.Option(
-        0.0, min=0.0, max=1.0, help="std of Gaussian noise on the executed xyz action (recorded actions stay the expert's)"
-    ),
-    perturb: float = typer.Option(
-        0.0, min=0.0, max=1.0, help="chance per step of a short random push the expert must recover from"
-    ),
-    probe: float = typer.Option(
-        0.0, min=0.0, max=1.0,
-        help="chance per instruction tick of a one-tick move along a random vocabulary direction (marked in 'probes')",
-    ),
-) -> None:
-    """Run the scripted expert and keep its successful episodes.
-
-    --noise/--perturb record the expert recovering from states off its own path (DART-style),
-    which a policy trained on the demos will meet; the executed actions go to actions_executed.
-    --probe adds one-tick moves in every direction that train the policy to follow each instruction.
-    """
-    from services.simulator.demos import CollectConfig, Perturbation, collect
-    from services.simulator.tasks import UnknownTaskError, get_task
-
-    try:
-        get_task(task, variant)
-    except UnknownTaskError as exc:
-        fail(str(exc))
-    if out.exists() and not overwrite:
-        fail(f"{out} exists; pass --overwrite to replace it")
-    config = CollectConfig(
-        task=task, n=n, out=out, workers=workers, seed=seed, image_size=image_size,
-        cameras=tuple(c for c in cameras.split(",") if c), variant=variant, threshold=threshold,
-        perturbation=Perturbation(noise=noise, burst_prob=perturb, probe_prob=probe),
-    )
-    summary = collect(config)
-    console.print(
-        f"kept {summary.kept}/{summary.attempted} episodes ({summary.kept / max(summary.attempted, 1):.0%} expert success), "
-        f"{summary.steps} steps, {summary.seconds:.0f} s -> {out}"
-    )
-
-
-@demos_app.command("inspect")
-def demos_inspect(
-    file: Path = typer.Argument(..., help="robomimic-format HDF5 file"),
-    contact_sheet: Optional[Path] = typer.Option(None, help="write a PNG of one demo's frames with their instructions"),
-    demo: int = typer.Option(0, min=0, help="demo index for the contact sheet"),
-    every: int = typer.Option(4, min=1, help="frame spacing on the contact sheet (4 = the 5 Hz ticks)"),
-) -> None:
-    """Counts, lengths and the instruction histogram of a demonstration file."""
-    from phoenix.robomimic_io import DatasetError
-    from phoenix.dataset_report import inspect_file, write_contact_sheet
-
-    try:
-        report = inspect_file(file)
-        console.print(report.table())
-        console.print(report.histogram_table())
-        if contact_sheet is not None:
-            write_contact_sheet(file, demo, contact_sheet, every)
-            console.print(f"contact sheet -> {contact_sheet}")
-    except DatasetError as exc:
-        fail(str(exc))
-
-
-@demos_app.command("relabel")
-def demos_relabel(
-    file: Path = typer.Argument(..., help="demo file collected by `phoenix demos collect` (states + model_file)"),
-    key: str = typer.Option("motion_index_oracle", help="dataset written in each demo (must start with motion_index_)"),
-    overwrite: bool = typer.Option(False, help="recompute demos that hold KEY already"),
-) -> None:
-    """Write the oracle's instruction (the expert's look-ahead from each stored state) into KEY.
-
-    The trajectory annotation `motion_index` stays as it is; `phoenix data mpm --labels KEY`
-    trains on the oracle's. Resumable: finished demos are kept and skipped on the next run.
-    """
-    from phoenix.robomimic_io import DatasetError
-    from services.simulator.oracle import relabel_file
-
-    try:
-        summary = relabel_file(file, key, overwrite)
-    except DatasetError as exc:
-        fail(str(exc))
-    console.print(
-        f"{summary.relabelled}/{summary.demos} demos relabelled ({summary.steps} steps, {summary.seconds:.0f} s) -> {file}:{key}; "
-        f"oracle = motion_index on {summary.agreement:.1%} of those steps"
-    )
 
 
 def _register_service_commands() -> None:

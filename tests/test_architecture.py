@@ -1,5 +1,6 @@
 """The layout is the architecture: services never import each other (they talk HTTP), and the
-shared library never imports a service or the orchestrator (the CLI entry point excepted)."""
+shared library never imports a service or the orchestrator, not even lazily inside a function
+(the CLI entry point loads the services' commands with importlib, by name)."""
 
 from __future__ import annotations
 
@@ -31,16 +32,24 @@ def test_services_do_not_import_other_services_or_the_orchestrator():
     assert not offenders, "\n".join(offenders)
 
 
-# The command-line entry point wires every service's commands together; it is the one exception.
-ENTRY_POINT = ROOT / "phoenix" / "cli.py"
-
-
 def test_the_shared_library_imports_no_service():
     offenders = [
         f"{path.relative_to(ROOT)} imports {name}"
         for path in (ROOT / "phoenix").rglob("*.py")
-        if path != ENTRY_POINT
         for name in _imports(path)
         if name.split(".")[0] in ("services", "orchestrator")
     ]
     assert not offenders, "\n".join(offenders)
+
+
+def test_the_entry_point_finds_the_services_commands_by_name():
+    import typer
+
+    from phoenix import cli
+
+    assert "services.simulator.cli" in cli.SERVICE_CLIS
+    root = typer.main.get_command(cli.app)
+    assert {"annotate", "up", "serve", "demos", "tasks", "train", "eval", "data"} <= set(root.commands)
+    assert {"simulator", "policy", "mpm"} <= set(root.commands["serve"].commands)
+    assert set(root.commands["demos"].commands) == {"collect", "inspect", "relabel"}
+    assert set(root.commands["tasks"].commands) == {"list", "render"}
