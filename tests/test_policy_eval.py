@@ -11,32 +11,21 @@ import csv
 import numpy as np
 import pytest
 from PIL import Image
+from support.policy_data import write_untrained_checkpoint
 from typer.testing import CliRunner
 
-from phoenix.annotation import annotate_actions
-from phoenix.cli import app
-from services.policy.checkpoint import CheckpointMeta, save_checkpoint
-from services.policy.configuration import TrainConfig, preset
 from orchestrator.evaluation import wilson_interval
 from orchestrator.following import follows
+from phoenix.annotation import annotate_actions
+from phoenix.cli import app
 from services.simulator.oracle import LookaheadOracle
-from services.policy.policy import MotionDiffusionPolicy, Normalizer
 
 cli = CliRunner()
 
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    import torch
-
-    torch.manual_seed(0)
-    cfg, _ = preset("cpu")
-    action = Normalizer(np.full(7, -1.0), np.full(7, 1.0))
-    proprio = Normalizer(np.full(9, -1.0), np.full(9, 1.0))
-    directory = tmp_path_factory.mktemp("eval_ckpt")
-    meta = CheckpointMeta(policy=cfg, train=TrainConfig(), action_norm=action, proprio_norm=proprio)
-    save_checkpoint(directory, meta, MotionDiffusionPolicy(cfg, action, proprio).net.state_dict())
-    return directory
+    return write_untrained_checkpoint(tmp_path_factory.mktemp("eval_ckpt"), panda_proprio=False)
 
 
 def test_oracle_look_ahead_matches_the_experts_real_next_four_actions():

@@ -12,34 +12,22 @@ import io
 import httpx
 import numpy as np
 import pytest
-from PIL import Image
-
 from conftest import RunningServer
-from phoenix.imaging import encode_png
-from phoenix.vocabulary import VOCABULARY, vocabulary_hash
-from services.policy.checkpoint import CheckpointMeta, save_checkpoint
+from PIL import Image
+from support.policy_data import write_untrained_checkpoint
+
 from phoenix.client import ServiceClientError
+from phoenix.imaging import encode_png
 from phoenix.schemas.observation import Observation
+from phoenix.vocabulary import VOCABULARY, vocabulary_hash
 from services.policy.client import PolicyClient, observation_from_arrays
-from services.policy.configuration import TrainConfig, preset
-from services.policy.policy import MotionDiffusionPolicy, Normalizer
 
 UP_CLOSED = VOCABULARY.index("I need to move arm upward with gripper closed.")
 
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    import torch
-
-    torch.manual_seed(0)
-    cfg, _ = preset("cpu")
-    action = Normalizer(np.full(7, -1.0), np.full(7, 1.0))
-    proprio = Normalizer(np.array([-0.3, -0.3, 0.8, -1, -1, -1, -1, -0.05, -0.05]), np.array([0.3, 0.3, 1.2, 1, 1, 1, 1, 0.05, 0.05]))
-    policy = MotionDiffusionPolicy(cfg, action, proprio)
-    directory = tmp_path_factory.mktemp("policy_ckpt")
-    meta = CheckpointMeta(policy=cfg, train=TrainConfig(), action_norm=action, proprio_norm=proprio, step=0, tasks=["Lift"])
-    save_checkpoint(directory, meta, policy.net.state_dict())
-    return directory
+    return write_untrained_checkpoint(tmp_path_factory.mktemp("policy_ckpt"), tasks=["Lift"])
 
 
 @pytest.fixture(scope="module")

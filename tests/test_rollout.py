@@ -10,30 +10,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from conftest import RunningServer
-from orchestrator.rollout import Correction, run_episode
 from support.mpm import shared_tiny_checkpoint
+from support.policy_data import write_untrained_checkpoint
+
+from orchestrator.rollout import Correction, run_episode
 
 TASK, SEED, STEPS = "Lift", 100_003, 14  # 14 steps: three full chunks and a cut one
 
 
 @pytest.fixture(scope="module")
 def policy_checkpoint(tmp_path_factory):
-    import torch
-
-    from services.policy.checkpoint import CheckpointMeta, save_checkpoint
-    from services.policy.configuration import TrainConfig, preset
-    from services.policy.policy import MotionDiffusionPolicy, Normalizer
-
-    torch.manual_seed(0)
-    cfg, _ = preset("cpu")
-    action = Normalizer(np.full(7, -1.0), np.full(7, 1.0))
-    proprio = Normalizer(np.array([-0.3, -0.3, 0.8, -1, -1, -1, -1, -0.05, -0.05]), np.array([0.3, 0.3, 1.2, 1, 1, 1, 1, 0.05, 0.05]))
-    directory = tmp_path_factory.mktemp("rollout_policy")
-    meta = CheckpointMeta(policy=cfg, train=TrainConfig(), action_norm=action, proprio_norm=proprio, tasks=[TASK])
-    save_checkpoint(directory, meta, MotionDiffusionPolicy(cfg, action, proprio).net.state_dict())
-    return directory
+    return write_untrained_checkpoint(tmp_path_factory.mktemp("rollout_policy"), tasks=[TASK])
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +74,11 @@ def _in_process(policy_checkpoint):
 
 
 def _over_http(urls, simulator_url):
-    from orchestrator.remote import RemoteEnvironment, RemoteMPMInstructor, RemotePolicyActor
+    from orchestrator.remote import (
+        RemoteEnvironment,
+        RemoteMPMInstructor,
+        RemotePolicyActor,
+    )
     from services.mpm.client import MPMClient
     from services.policy.client import PolicyClient
     from services.simulator.client import SimulatorClient

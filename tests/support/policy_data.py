@@ -53,3 +53,32 @@ def write_synthetic_dataset(
         data.attrs["total"] = total
         write_motion_metadata(data, 0.3, 4)
     return path
+
+
+# Proprio ranges of the simulator's Panda (eef pos, quat xyzw, gripper qpos): normalisation that
+# keeps real observations inside [-1, 1].
+PANDA_PROPRIO_LOW = [-0.3, -0.3, 0.8, -1, -1, -1, -1, -0.05, -0.05]
+PANDA_PROPRIO_HIGH = [0.3, 0.3, 1.2, 1, 1, 1, 1, 0.05, 0.05]
+
+
+def write_untrained_checkpoint(directory: Path, preset_name: str = "cpu", tasks: list[str] | None = None,
+                               panda_proprio: bool = True, seed: int = 0) -> Path:
+    """A policy checkpoint with freshly initialised weights (seeded): everything about the wire,
+    the loop and the sessions can be tested without training."""
+    import torch
+
+    from services.policy.checkpoint import CheckpointMeta, save_checkpoint
+    from services.policy.configuration import TrainConfig, preset
+    from services.policy.policy import MotionDiffusionPolicy, Normalizer
+
+    torch.manual_seed(seed)
+    cfg, _ = preset(preset_name)
+    action = Normalizer(np.full(7, -1.0), np.full(7, 1.0))
+    if panda_proprio:
+        proprio = Normalizer(np.array(PANDA_PROPRIO_LOW), np.array(PANDA_PROPRIO_HIGH))
+    else:
+        proprio = Normalizer(np.full(9, -1.0), np.full(9, 1.0))
+    meta = CheckpointMeta(policy=cfg, train=TrainConfig(), action_norm=action, proprio_norm=proprio, step=0,
+                          tasks=tasks or [])
+    save_checkpoint(directory, meta, MotionDiffusionPolicy(cfg, action, proprio).net.state_dict())
+    return directory
