@@ -1,0 +1,231 @@
+"""The scripted corrector: the paper's human corrector, in simulation.
+
+From the privileged simulator state and a proposed instruction it gives a verdict: whether the
+proposal is a failure, what kind (a failure type from the taxonomy below, with a one-sentence
+reflection that names the objects and reads back to its type), the correction goal (the scripted
+expert's current subgoal) and the corrected instruction (the oracle look-ahead's).
+
+Two layers, kept apart on purpose:
+- the *disagreement* between proposal and oracle, mechanical and task-free (`disagreement`):
+  gripper state, opposite sign on an axis, slight adjustment vs a move, a missing or an extra
+  axis. The failure rule (`FailureRule`) says which of these kinds count as failures; it is set
+  from closed-loop measurements (docs/benchmarks.md, "MCM ceiling"), not from taste.
+- the *failure type*, semantic, from the expert's phase and the disagreement (`failure_type`):
+  what a person would say went wrong ("the gripper is not above the red cube").
+
+The corrector runs where the privileged state is (in process, or in the simulator service's
+`GET /v1/sessions/{id}/oracle`), never inside the MCM, which sees only what a robot gives it.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from phoenix.vocabulary import DIRECTION_AXES, SLIGHT_ADJUSTMENT_INDEX, decompose
+
+DISAGREEMENTS = ("slight_vs_move", "gripper", "opposite", "missing_axis", "extra_axis")  # in priority order
+
+
+def _axes(index: int) -> dict[int, int]:
+    """axis -> sign of an instruction's directions."""
+    return dict(DIRECTION_AXES[d] for d in decompose(index)[0])
+
+
+def disagreement(proposal: int, oracle: int) -> str | None:
+    """The first kind (in `DISAGREEMENTS` order) by which the proposal differs from the oracle."""
+    if proposal == oracle:
+        return None
+    if SLIGHT_ADJUSTMENT_INDEX in (proposal, oracle):
+        return "slight_vs_move"
+    if decompose(proposal)[1] != decompose(oracle)[1]:
+        return "gripper"
+    mine, wanted = _axes(proposal), _axes(oracle)
+    if any(axis in mine and mine[axis] != sign for axis, sign in wanted.items()):
+        return "opposite"
+    if set(wanted) - set(mine):
+        return "missing_axis"
+    return "extra_axis"
+
+
+@dataclass(frozen=True)
+class FailureRule:
+    """Which disagreement kinds are failures. `ALL` flags every disagreement."""
+
+    kinds: frozenset[str] = frozenset(DISAGREEMENTS)
+
+    def __post_init__(self) -> None:
+        unknown = set(self.kinds) - set(DISAGREEMENTS)
+        if unknown:
+            raise ValueError(f"unknown disagreement kind(s) {sorted(unknown)}; known: {', '.join(DISAGREEMENTS)}")
+
+    @classmethod
+    def parse(cls, text: str) -> "FailureRule":
+        """'all' or a comma-separated list of kinds."""
+        text = text.strip()
+        if text == "all":
+            return cls()
+        return cls(frozenset(k.strip() for k in text.split(",") if k.strip()))
+
+    def is_failure(self, kind: str | None) -> bool:
+        return kind is not None and kind in self.kinds
+
+
+# -- the taxonomy -------------------------------------------------------------------------------
+# Phases of the scripted experts (services/simulator/experts), grouped by what the gripper is doing.
+REACHING = {"approach", "descend", "approach_lid"}
+GRASPING = {"grasp"}
+REGRASPING = {"regrasp"}
+RELEASING = {"release"}
+CARRYING = {"lift", "carry", "align", "lower", "place", "insert", "back_off", "close_lid"}
+
+# failure type -> reflection template ({object}, {target}, {subgoal} from the expert's subgoal)
+REFLECTIONS: dict[str, str] = {
+    "not_above_object": "The gripper is not above {object}.",
+    "descending_before_aligned": "The gripper is descending before it is aligned with {object}.",
+    "not_descending": "The gripper is above {object} but is not going down to it.",
+    "closing_too_early": "The gripper is closing before it reaches {object}.",
+    "not_closing": "The gripper is around {object} but is not closing.",
+    "grasp_missed": "The grasp missed {object}.",
+    "released_too_early": "The gripper is opening before {object} is in place.",
+    "carrying_wrong_way": "{Object} is being moved away from {target}.",
+    "not_releasing": "{Object} is in place but the gripper is not opening.",
+    "idle": "The gripper is only adjusting its position when it needs to {subgoal}.",
+    "overshooting": "The gripper is moving on when only a slight adjustment is needed to {subgoal}.",
+    "wrong_direction": "The gripper is moving the wrong way to {subgoal}.",
+}
+FAILURE_TYPES = tuple(REFLECTIONS)
+
+_VERBS = ("grasp", "lift", "move", "insert", "release", "place", "put", "fit", "thread", "close", "open", "align",
+          "lower", "carry", "stack", "pick up", "push", "pull", "back off from", "retreat from")
+_RELATIONS = (" on top of ", " onto ", " on ", " into ", " in ", " above ", " over ", " through ", " to ", " from ",
+              " behind ", " under ")
+
+
+def subgoal_objects(subgoal: str) -> tuple[str, str]:
+    """(object, target) named in a subgoal: 'place the red cube on the green cube' ->
+    ('the red cube', 'the green cube'). Missing parts fall back to generic words."""
+    text = subgoal.strip().rstrip(".")
+    lowered = text.lower()
+    for verb in sorted(_VERBS, key=len, reverse=True):
+        if lowered.startswith(verb + " "):
+            text = text[len(verb) + 1:]
+            break
+    text = re.sub(r"^(away )", "", text)
+    for relation in _RELATIONS:
+        if relation in f" {text} ":
+            head, _, tail = f" {text} ".partition(relation)
+            head, tail = head.strip(), tail.strip()
+            if not head:  # "move away from the pod": the pod is what the subgoal is about
+                return (tail or "the object"), "its target"
+            return head, (tail or "its target")
+    return (text or "the object"), "its target"
+
+
+def failure_type(phase: str, kind: str, proposal: int, oracle: int) -> str:
+    """The semantic failure type of a disagreement in an expert phase."""
+    mine, wanted = decompose(proposal), decompose(oracle)
+    if kind == "slight_vs_move":
+        return "idle" if proposal == SLIGHT_ADJUSTMENT_INDEX else "overshooting"
+    if phase in REGRASPING:
+        return "grasp_missed"
+    if kind == "gripper":
+        if phase in REACHING:
+            return "closing_too_early" if mine[1] == "closed" else "wrong_direction"
+        if phase in GRASPING:
+            return "not_closing" if mine[1] == "open" else "wrong_direction"
+        if phase in CARRYING:
+            return "released_too_early" if mine[1] == "open" else "wrong_direction"
+        if phase in RELEASING:
+            return "not_releasing" if mine[1] == "closed" else "wrong_direction"
+        return "wrong_direction"
+    if phase in REACHING:
+        wants_down, goes_down = "downward" in wanted[0], "downward" in mine[0]
+        horizontal = [d for d in wanted[0] if DIRECTION_AXES[d][0] != 2]
+        if goes_down and horizontal:
+            return "descending_before_aligned"
+        if wants_down and not horizontal:
+            return "not_descending"
+        return "not_above_object"
+    if phase in CARRYING:
+        return "carrying_wrong_way"
+    return "wrong_direction"
+
+
+def reflection(failure: str, subgoal: str) -> str:
+    obj, target = subgoal_objects(subgoal)
+    text = REFLECTIONS[failure].format(object=obj, Object=obj[:1].upper() + obj[1:], target=target,
+                                       subgoal=subgoal.strip().rstrip("."))
+    return text
+
+
+def _pattern(template: str) -> re.Pattern:
+    escaped = re.escape(template)
+    for name in ("object", "Object", "target", "subgoal"):
+        escaped = escaped.replace(re.escape("{" + name + "}"), ".+?")
+    return re.compile(f"^{escaped}$")
+
+
+_PATTERNS = {name: _pattern(t) for name, t in REFLECTIONS.items()}
+
+
+def read_failure_type(sentence: str) -> str | None:
+    """The failure type a reflection sentence was written from (None: not one of ours)."""
+    sentence = sentence.strip()
+    for name, pattern in _PATTERNS.items():
+        if pattern.match(sentence):
+            return name
+    return None
+
+
+# -- the verdict --------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Verdict:
+    proposal: int
+    oracle: int  # the corrected instruction: the oracle look-ahead's
+    phase: str
+    goal: str  # the expert's current subgoal
+    disagreement: str | None
+    failure: bool
+    failure_type: str | None = None
+    reflection: str | None = None
+    decided: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "decided", self.oracle if self.failure else self.proposal)
+
+
+def judge(proposal: int, oracle: int, phase: str, goal: str, rule: FailureRule) -> Verdict:
+    kind = disagreement(proposal, oracle)
+    if not rule.is_failure(kind):
+        return Verdict(proposal, oracle, phase, goal, kind, False)
+    assert kind is not None
+    failure = failure_type(phase, kind, proposal, oracle)
+    return Verdict(proposal, oracle, phase, goal, kind, True, failure, reflection(failure, goal))
+
+
+class ScriptedCorrector:
+    """Judges proposals at simulator states: the oracle's look-ahead plus the expert's phase."""
+
+    def __init__(self, task: str, model_xml: str | None = None, *, threshold: float = 0.3,
+                 variant: str | None = None, rule: FailureRule = FailureRule()) -> None:
+        from services.simulator.experts import make_expert
+        from services.simulator.oracle import LookaheadOracle
+
+        self.oracle = LookaheadOracle(task, model_xml, threshold, variant=variant)
+        self.expert = make_expert(task)
+        self.rule = rule
+
+    def set_model(self, model_xml: str) -> None:
+        self.oracle.set_model(model_xml)
+
+    def verdict(self, sim_state: np.ndarray, proposal: int) -> Verdict:
+        self.oracle.shadow.set_sim_state(sim_state)
+        phase = self.expert.phase(self.oracle.shadow.privileged())
+        oracle = self.oracle.instruction(sim_state)
+        return judge(proposal, oracle, phase.name, phase.subgoal, self.rule)
+
+    def close(self) -> None:
+        self.oracle.close()

@@ -1,0 +1,114 @@
+"""The scripted corrector: disagreement kinds, the failure rule, the failure-type taxonomy and
+its reflections (which read back to their type), pinned on hand-made cases and real states."""
+
+from __future__ import annotations
+
+import pytest
+
+from phoenix.vocabulary import SLIGHT_ADJUSTMENT_INDEX, instruction_index
+from services.simulator.correction import (
+    DISAGREEMENTS,
+    FAILURE_TYPES,
+    FailureRule,
+    disagreement,
+    judge,
+    read_failure_type,
+    reflection,
+    subgoal_objects,
+)
+
+
+def ix(*directions: str, gripper: str = "open") -> int:
+    return instruction_index(tuple(sorted(directions)), gripper)
+
+
+@pytest.mark.parametrize(
+    "proposal, oracle, kind",
+    [
+        (ix("left"), ix("left"), None),
+        (SLIGHT_ADJUSTMENT_INDEX, ix("left"), "slight_vs_move"),
+        (ix("downward"), SLIGHT_ADJUSTMENT_INDEX, "slight_vs_move"),
+        (ix("left", gripper="closed"), ix("left"), "gripper"),
+        (ix("right", gripper="closed"), ix("left"), "gripper"),  # gripper outranks direction
+        (ix("right"), ix("left"), "opposite"),
+        (ix("right", "upward"), ix("left", "upward"), "opposite"),
+        (ix("upward"), ix("left", "upward"), "missing_axis"),
+        (ix("forward"), ix("left"), "missing_axis"),  # a swap misses the wanted axis
+        (ix("left", "upward"), ix("left"), "extra_axis"),
+    ],
+)
+def test_disagreement_kinds(proposal, oracle, kind):
+    assert disagreement(proposal, oracle) == kind
+
+
+def test_the_failure_rule_flags_only_its_kinds():
+    rule = FailureRule.parse("gripper,opposite")
+    assert rule.is_failure("gripper") and rule.is_failure("opposite")
+    assert not rule.is_failure("extra_axis") and not rule.is_failure(None)
+    assert FailureRule.parse("all").kinds == frozenset(DISAGREEMENTS)
+    with pytest.raises(ValueError, match="unknown disagreement kind"):
+        FailureRule.parse("gripper,sideways")
+
+
+@pytest.mark.parametrize(
+    "phase, proposal, oracle, expected",
+    [
+        ("approach", ix("upward"), ix("left"), "not_above_object"),
+        ("descend", ix("downward"), ix("left"), "descending_before_aligned"),
+        ("descend", ix("left"), ix("downward"), "not_descending"),
+        ("descend", ix("downward", gripper="closed"), ix("downward"), "closing_too_early"),
+        ("grasp", ix("downward"), ix("downward", gripper="closed"), "not_closing"),
+        ("regrasp", ix("left", gripper="closed"), ix("upward"), "grasp_missed"),
+        ("carry", ix("forward"), ix("forward", gripper="closed"), "released_too_early"),
+        ("carry", ix("backward", gripper="closed"), ix("forward", gripper="closed"), "carrying_wrong_way"),
+        ("release", ix("upward", gripper="closed"), ix("upward"), "not_releasing"),
+        ("carry", SLIGHT_ADJUSTMENT_INDEX, ix("forward", gripper="closed"), "idle"),
+        ("place", ix("downward", gripper="closed"), SLIGHT_ADJUSTMENT_INDEX, "overshooting"),
+        ("retreat", ix("downward"), ix("upward"), "wrong_direction"),
+    ],
+)
+def test_failure_types_from_phase_and_disagreement(phase, proposal, oracle, expected):
+    verdict = judge(proposal, oracle, phase, "place the red cube on the green cube", FailureRule())
+    assert verdict.failure and verdict.failure_type == expected and verdict.decided == oracle
+    assert read_failure_type(verdict.reflection) == expected  # the sentence reads back to its type
+
+
+def test_no_failure_keeps_the_proposal_and_an_unflagged_kind_is_not_a_failure():
+    same = judge(ix("left"), ix("left"), "approach", "grasp the red cube", FailureRule())
+    assert not same.failure and same.decided == same.proposal and same.reflection is None
+    unflagged = judge(ix("left", "upward"), ix("left"), "approach", "grasp the red cube", FailureRule.parse("gripper"))
+    assert unflagged.disagreement == "extra_axis" and not unflagged.failure and unflagged.decided == ix("left", "upward")
+    assert unflagged.goal == "grasp the red cube" and unflagged.oracle == ix("left")
+
+
+def test_reflections_name_the_objects_and_every_type_reads_back():
+    assert subgoal_objects("place the red cube on the green cube") == ("the red cube", "the green cube")
+    assert subgoal_objects("insert the pod into the holder") == ("the pod", "the holder")
+    assert subgoal_objects("move away from the pod")[0] == "the pod"
+    assert reflection("not_above_object", "grasp the red cube") == "The gripper is not above the red cube."
+    assert reflection("carrying_wrong_way", "place the red cube on the green cube") == (
+        "The red cube is being moved away from the green cube.")
+    for kind in FAILURE_TYPES:
+        for goal in ("grasp the red cube", "insert the pod into the holder", "close the lid of the coffee machine"):
+            assert read_failure_type(reflection(kind, goal)) == kind
+    assert read_failure_type("Everything is fine.") is None
+
+
+def test_the_scripted_corrector_at_a_real_state():
+    """Stack_D0 at reset: the expert approaches the red cube; going up instead is a failure."""
+    from services.simulator.correction import ScriptedCorrector
+    from services.simulator.environment import TaskEnv
+
+    env = TaskEnv("Stack_D0", cameras=(), seed=3)
+    corrector = ScriptedCorrector("Stack_D0", env.model_xml())
+    try:
+        env.reset(3)
+        state = env.sim_state()
+        agree = corrector.verdict(state, corrector.oracle.instruction(state))
+        assert not agree.failure and agree.phase == "approach" and "red cube" in agree.goal
+        wrong = corrector.verdict(state, ix("upward", gripper="closed"))
+        assert wrong.failure and wrong.decided == agree.oracle and wrong.failure_type == "closing_too_early"
+        assert "red cube" in wrong.reflection
+    finally:
+        corrector.close()
+        env.close()
