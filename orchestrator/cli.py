@@ -67,8 +67,16 @@ def eval_policy(
     ),
     mpm: Optional[Path] = typer.Option(None, help="MPM model directory (from `phoenix train mpm`) for --instructions mpm"),
     mpm_decoding: str = typer.Option("scored", help="MPM decoding: 'scored' (vocabulary-constrained) or 'greedy'"),
+    corrector: str = typer.Option("none", help="'none' or 'scripted': check every proposal at the privileged state and "
+                                  "replace failures by the oracle's instruction (the MCM's ceiling)"),
+    correct_kinds: str = typer.Option("all", help="scripted corrector: the disagreement kinds that count as failures, "
+                                      "'all' or a list of slight_vs_move,gripper,opposite,missing_axis,extra_axis"),
+    corrector_recall: float = typer.Option(1.0, min=0.0, max=1.0, help="degrade it: chance a true failure is flagged"),
+    corrector_accuracy: float = typer.Option(1.0, min=0.0, max=1.0, help="degrade it: chance a flagged failure is fixed right"),
+    corrector_false_alarms: float = typer.Option(0.0, min=0.0, max=1.0, help="degrade it: chance a right proposal is flagged"),
 ) -> None:
-    """Roll the policy out in the simulator, instructed by the oracle or by an MPM checkpoint."""
+    """Roll the policy out in the simulator, instructed by the oracle or by an MPM checkpoint
+    (optionally checked by the scripted corrector, Algorithm 1 with the MCM's ceiling)."""
     if instructions not in ("oracle", "mpm"):
         fail(f"--instructions: must be 'oracle' or 'mpm', got {instructions!r}")
     if instructions == "mpm" and mpm is None:
@@ -83,6 +91,18 @@ def eval_policy(
         fail(f"--video: must be 'mp4' or 'gif', got {video!r}")
     if sampler is not None and sampler not in ("ddpm", "ddim"):
         fail(f"--sampler: must be 'ddpm' or 'ddim', got {sampler!r}")
+    if corrector not in ("none", "scripted"):
+        fail(f"--corrector: must be 'none' or 'scripted', got {corrector!r}")
+    spec = None
+    if corrector == "scripted":
+        from orchestrator.evaluation import CorrectorSpec
+        from services.simulator.correction import FailureRule
+
+        try:
+            FailureRule.parse(correct_kinds)
+        except ValueError as exc:
+            fail(f"--correct-kinds: {exc}")
+        spec = CorrectorSpec("scripted", correct_kinds, corrector_recall, corrector_accuracy, corrector_false_alarms)
     _check_task(task, variant)
     runner = _load_runner(checkpoint, threads)
     if steps is not None and steps > runner.config.train_timesteps:
@@ -94,14 +114,20 @@ def eval_policy(
         summary = evaluate(
             runner, task, trials, out or checkpoint / "eval", seed=seed, sampler=sampler, steps=steps, video=video,
             threshold=threshold, max_steps=max_steps, mpm=mpm, mpm_decoding=mpm_decoding, variant=variant,
+            corrector=spec,
         )
     except _mpm_errors() as exc:  # the MPM checkpoint is read when the evaluation starts
         fail(f"--mpm: {exc}")
     label = "MPM-instruction" if mpm is not None else "oracle-instruction"
+    if spec is not None:
+        label = f"{label.split('-')[0]}+{spec.label}-instruction"
     console.print(
         f"{summary.task}: {label} success {summary.successes}/{summary.trials} = {summary.rate:.0%} "
         f"(95% CI {summary.low:.0%}-{summary.high:.0%}), {summary.seconds:.0f} s; per-trial CSV {summary.csv}"
     )
+    if spec is not None and summary.results:
+        per_episode = sum(r.corrections for r in summary.results) / len(summary.results)
+        console.print(f"  corrections per episode {per_episode:.1f}; per-tick verdicts {summary.ticks_csv}")
     for kind, path in sorted(summary.videos.items()):
         console.print(f"  {kind} video: {path}")
 

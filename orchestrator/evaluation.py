@@ -30,13 +30,39 @@ class TrialResult:
     steps: int
     ticks: int
     seconds: float
-    instructions: str = ""  # the tick instructions, as indices joined by spaces
+    instructions: str = ""  # the decided instruction of every tick, as indices joined by spaces
+    proposals: str = ""  # the instructor's proposal of every tick (differs where a corrector stepped in)
+    corrections: int = 0  # ticks whose proposal the corrector replaced
+    end_phase: str = ""  # the scripted expert's phase at the episode's last state (where it was lost)
+
+
+@dataclass(frozen=True)
+class CorrectorSpec:
+    """A corrector for an evaluation: the scripted one (its failure rule), optionally degraded
+    (recall, accuracy, false-alarm rate: see `orchestrator.local.DegradedCorrector`)."""
+
+    kind: str = "scripted"
+    rule: str = "all"  # FailureRule.parse text
+    recall: float = 1.0
+    accuracy: float = 1.0
+    false_alarms: float = 0.0
+
+    @property
+    def degraded(self) -> bool:
+        return (self.recall, self.accuracy, self.false_alarms) != (1.0, 1.0, 0.0)
+
+    @property
+    def label(self) -> str:
+        text = f"{self.kind}-{self.rule.replace(',', '+')}"
+        if self.degraded:
+            text += f"-r{self.recall:g}-a{self.accuracy:g}-f{self.false_alarms:g}"
+        return text
 
 
 @dataclass
 class EvalSummary:
     task: str
-    instructions: str  # oracle | mpm
+    instructions: str  # oracle | mpm | mpm+<corrector label>
     trials: int
     successes: int
     rate: float
@@ -44,6 +70,7 @@ class EvalSummary:
     high: float
     seconds: float
     csv: Path | None = None
+    ticks_csv: Path | None = None
     videos: dict[str, Path] = field(default_factory=dict)
     results: list[TrialResult] = field(default_factory=list)
 
@@ -90,11 +117,26 @@ def video_frames(episode: Episode) -> list[np.ndarray]:
     return [_label(image, VOCABULARY[index] if index is not None else final) for image, index in episode.frames]
 
 
-def trial_result(trial: int, episode: Episode) -> TrialResult:
+def trial_result(trial: int, episode: Episode, end_phase: str = "") -> TrialResult:
     return TrialResult(
         trial=trial, seed=episode.seed, success=episode.success, steps=episode.steps, ticks=len(episode.ticks),
         seconds=episode.seconds, instructions=" ".join(map(str, episode.instructions)),
+        proposals=" ".join(str(t.proposal) for t in episode.ticks),
+        corrections=sum(t.decided != t.proposal for t in episode.ticks), end_phase=end_phase,
     )
+
+
+TICK_FIELDS = ("trial", "seed", "tick", "step", "proposal", "decided", "failure", "disagreement", "failure_type", "phase")
+
+
+def tick_rows(trial: int, episode: Episode) -> list[dict]:
+    rows = []
+    for t in episode.ticks:
+        c = t.correction
+        rows.append(dict(trial=trial, seed=episode.seed, tick=t.tick, step=t.step, proposal=t.proposal, decided=t.decided,
+                         failure=int(bool(c and c.failure)), disagreement=(c.disagreement or "") if c else "",
+                         failure_type=(c.failure_type or "") if c else "", phase=(c.phase or "") if c else ""))
+    return rows
 
 
 def evaluate(
@@ -113,6 +155,7 @@ def evaluate(
     mpm: Path | None = None,
     mpm_decoding: str = "scored",
     variant: str | None = None,
+    corrector: CorrectorSpec | None = None,
 ) -> EvalSummary:
     """`trials` episodes from seeds seed, seed+1, ...; CSV and one success/failure video in `out`.
 
@@ -120,11 +163,21 @@ def evaluate(
     checkpoint `mpm` when given. The default seeds start at 100000, far from the demo
     collector's 0, 1, 2, ... so the evaluated initial states are not the training ones.
     `max_steps` cuts episodes short of the task's horizon (quick checks only: a cut episode
-    counts as a failure).
+    counts as a failure). With `corrector`, every proposal is checked and may be replaced
+    (Algorithm 1 with a scripted MCM); a per-tick CSV records proposal, verdict and decision.
     """
     from tqdm import tqdm
 
-    from orchestrator.local import LocalEnvironment, LocalPolicyActor, MPMInstructor, oracle_instructor
+    from orchestrator.local import (
+        DegradedCorrector,
+        LocalEnvironment,
+        LocalPolicyActor,
+        MPMInstructor,
+        ScriptedCorrectorAdapter,
+        expert_phase,
+        oracle_instructor,
+    )
+    from services.simulator.correction import FailureRule
 
     cfg = runner.config
     camera = cfg.image_key.removesuffix("_image")
@@ -138,9 +191,18 @@ def evaluate(
     else:
         instructor = oracle_instructor(env, task, threshold, variant)
     actor = LocalPolicyActor(runner, sampler=sampler, steps=steps)
+    checker = None
+    if corrector is not None:
+        checker = ScriptedCorrectorAdapter(env, task, threshold, variant, FailureRule.parse(corrector.rule))
+        if corrector.degraded:
+            checker = DegradedCorrector(checker, corrector.recall, corrector.accuracy, corrector.false_alarms, seed=seed)
     label = f"{task}-{variant}" if variant else task  # names the output files
+    method = "mpm" if mpm is not None else "oracle"
+    if corrector is not None:
+        method += f"+{corrector.label}"
+    ticks: list[dict] = []
     summary = EvalSummary(
-        task=label, instructions="mpm" if mpm is not None else "oracle",
+        task=label, instructions=method,
         trials=trials, successes=0, rate=0.0, low=0.0, high=1.0, seconds=0.0,
     )
     start = time.perf_counter()
@@ -148,9 +210,10 @@ def evaluate(
         with tqdm(total=trials, desc=f"eval {task}", unit="trial", disable=not progress) as bar:
             for i in range(trials):
                 need = {"success", "failure"} - set(summary.videos)
-                episode = run_episode(env, instructor, actor, seed + i, max_steps=max_steps,
+                episode = run_episode(env, instructor, actor, seed + i, max_steps=max_steps, corrector=checker,
                                       record_camera=camera if need else None)
-                result = trial_result(i, episode)
+                result = trial_result(i, episode, "" if episode.success else expert_phase(env, task))
+                ticks.extend(tick_rows(i, episode))
                 summary.results.append(result)
                 summary.successes += int(result.success)
                 kind = "success" if result.success else "failure"
@@ -163,6 +226,8 @@ def evaluate(
         env.close()
         instructor.close()
         actor.close()
+        if checker is not None:
+            checker.close()
     summary.seconds = time.perf_counter() - start
     done = len(summary.results)
     summary.trials = done
@@ -174,4 +239,9 @@ def evaluate(
         writer.writeheader()
         for r in summary.results:
             writer.writerow(asdict(r))
+    summary.ticks_csv = out / f"{label}_{summary.instructions}_ticks.csv"
+    with summary.ticks_csv.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(TICK_FIELDS))
+        writer.writeheader()
+        writer.writerows(ticks)
     return summary

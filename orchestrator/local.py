@@ -4,11 +4,12 @@ HTTP ones in `orchestrator/remote.py`, without the servers."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from orchestrator.rollout import Frame, StepOutcome
+from orchestrator.rollout import Correction, Frame, StepOutcome
 from services.policy.inference import PolicyRunner
 from services.simulator.environment import Observation, TaskEnv
 
@@ -100,3 +101,67 @@ def oracle_instructor(env: LocalEnvironment, task: str, threshold: float, varian
     from services.simulator.oracle import LookaheadOracle
 
     return LookaheadOracle(task, env.model_xml(), threshold, variant=variant)
+
+
+class ScriptedCorrectorAdapter:
+    """The scripted corrector (`services.simulator.correction`) as the loop's Corrector: it judges
+    each proposal at the environment's privileged state, with the oracle look-ahead's fix."""
+
+    def __init__(self, env: LocalEnvironment, task: str, threshold: float, variant: str | None = None,
+                 rule=None) -> None:
+        from services.simulator.correction import FailureRule, ScriptedCorrector
+
+        self.corrector = ScriptedCorrector(task, env.model_xml(), threshold=threshold, variant=variant,
+                                           rule=rule or FailureRule())
+
+    def check(self, env, frame: Frame, proposal: int) -> Correction:
+        v = self.corrector.verdict(env.sim_state(), proposal)
+        return Correction(failure=v.failure, instruction=v.decided, failure_type=v.failure_type, reflection=v.reflection,
+                          goal=v.goal, disagreement=v.disagreement, phase=v.phase)
+
+    def close(self) -> None:
+        self.corrector.close()
+
+
+class DegradedCorrector:
+    """A corrector made worse on purpose, to map what an MCM must reach (tolerance): a true
+    failure is flagged with probability `recall` and then fixed right with probability
+    `accuracy` (else replaced by another instruction drawn uniformly); a non-failure raises a
+    false alarm with probability `false_alarms` (the proposal replaced by another, uniformly)."""
+
+    def __init__(self, inner, recall: float, accuracy: float, false_alarms: float, seed: int = 0) -> None:
+        for name, value in (("recall", recall), ("accuracy", accuracy), ("false_alarms", false_alarms)):
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {value}")
+        self.inner, self.recall, self.accuracy, self.false_alarms = inner, recall, accuracy, false_alarms
+        self.rng = np.random.default_rng(seed)
+
+    def _other_than(self, index: int) -> int:
+        from phoenix.vocabulary import VOCABULARY_SIZE
+
+        pick = int(self.rng.integers(VOCABULARY_SIZE - 1))
+        return pick + int(pick >= index)
+
+    def check(self, env, frame: Frame, proposal: int) -> Correction:
+        truth = self.inner.check(env, frame, proposal)
+        if truth.failure:
+            if self.rng.random() >= self.recall:
+                return replace(truth, failure=False, instruction=proposal)
+            if self.rng.random() >= self.accuracy:
+                return replace(truth, instruction=self._other_than(truth.instruction))
+            return truth
+        if self.rng.random() < self.false_alarms:
+            return replace(truth, failure=True, instruction=self._other_than(proposal), failure_type="false_alarm")
+        return truth
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def expert_phase(env: LocalEnvironment, task: str) -> str:
+    """The scripted expert's phase at the environment's state ('none' without an expert)."""
+    from services.simulator.experts import EXPERT_TASKS, make_expert
+
+    if task not in EXPERT_TASKS:
+        return "none"
+    return make_expert(task).phase(env.env.privileged()).name

@@ -79,6 +79,8 @@ class Correction:
     failure_type: str | None = None
     reflection: str | None = None
     goal: str | None = None
+    disagreement: str | None = None  # scripted correctors: how the proposal differs from the oracle
+    phase: str | None = None  # scripted correctors: the expert's phase at this tick
 
 
 class Corrector(Protocol):

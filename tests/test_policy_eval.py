@@ -137,6 +137,29 @@ def test_eval_with_mpm_instructions_asks_the_mpm_every_tick(tmp_path, checkpoint
     assert ticks[0] == predict_motion(load_mllm(shared_tiny_checkpoint()), first, "lift the red cube").index
 
 
+def test_eval_with_the_scripted_corrector_records_every_verdict(tmp_path, checkpoint):
+    from support.mpm import shared_tiny_checkpoint
+
+    out = tmp_path / "eval_corrected"
+    result = cli.invoke(
+        app,
+        ["eval", "policy", "--checkpoint", str(checkpoint), "--task", "Lift", "--trials", "1", "--max-steps", "16",
+         "--out", str(out), "--video", "gif", "--instructions", "mpm", "--mpm", str(shared_tiny_checkpoint()),
+         "--corrector", "scripted"],
+    )
+    assert result.exit_code == 0, result.output
+    assert "Lift: MPM+scripted-all-instruction success 0/1" in result.output and "corrections per episode" in result.output
+    trial = next(csv.DictReader((out / "Lift_mpm+scripted-all_trials.csv").open()))
+    ticks = list(csv.DictReader((out / "Lift_mpm+scripted-all_ticks.csv").open()))
+    assert len(ticks) == 4 and trial["end_phase"]  # a failed episode says the phase it ended in
+    for row in ticks:
+        # every disagreement is a failure under rule 'all', replaced by the oracle's instruction
+        assert (row["failure"] == "1") == bool(row["disagreement"]) == (row["decided"] != row["proposal"])
+        assert row["phase"] and (row["failure_type"] != "") == (row["failure"] == "1")
+    assert int(trial["corrections"]) == sum(r["failure"] == "1" for r in ticks)
+    assert trial["instructions"].split() == [r["decided"] for r in ticks]
+
+
 @pytest.mark.parametrize(
     "args,message",
     [
@@ -147,6 +170,8 @@ def test_eval_with_mpm_instructions_asks_the_mpm_every_tick(tmp_path, checkpoint
         (["--task", "Lift", "--instructions", "mpm"], "--instructions mpm needs --mpm"),
         (["--task", "Lift", "--variant", "color"], "--variant: task 'Lift' has no variant 'color'"),
         (["--task", "Lift", "--instructions", "human"], "--instructions"),
+        (["--task", "Lift", "--corrector", "mcm"], "--corrector"),
+        (["--task", "Lift", "--corrector", "scripted", "--correct-kinds", "sideways"], "--correct-kinds"),
         (["--task", "Lift", "--instructions", "mpm", "--mpm", "/nonexistent"], "--mpm"),
     ],
 )

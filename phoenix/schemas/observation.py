@@ -43,7 +43,7 @@ class Proprio(StrictModel):
 
 class Observation(StrictModel):
     images: dict[CameraName, EncodedImage] = Field(
-        ..., min_length=1, max_length=MAX_CAMERAS, description="camera name -> upright base64 PNG (or JPEG)"
+        ..., max_length=MAX_CAMERAS, description="camera name -> upright base64 PNG (or JPEG); empty for a camera-less session"
     )
     proprio: Proprio
     step: int | None = Field(None, ge=0, description="control step of this observation in its episode (simulator: always set)")
