@@ -1,6 +1,6 @@
-"""`phoenix eval policy` (rollouts instructed by the oracle or an MPM checkpoint) and
-`phoenix eval policy-following`. Heavy modules are imported inside the commands, so
-`phoenix --help` stays fast."""
+"""`phoenix eval policy` (rollouts instructed by the oracle or an MPM checkpoint, optionally
+corrected), `phoenix eval policy-following` and `phoenix corrections collect|inspect|export`.
+Heavy modules are imported inside the commands, so `phoenix --help` stays fast."""
 
 from __future__ import annotations
 
@@ -155,6 +155,120 @@ def eval_policy_following(
     console.print(table)
 
 
+corrections_app = typer.Typer(help="The MCM's correction dataset: collect, inspect, export.", no_args_is_help=True)
+
+
+@corrections_app.command("collect")
+def corrections_collect(
+    source: str = typer.Option(..., help="online (the corrector's fix runs), offline (judged afterwards) or expert (demos)"),
+    task: str = typer.Option(..., help="task name (phoenix tasks list)"),
+    out: Path = typer.Option(..., help="dataset directory (created, or appended to: a rerun resumes)"),
+    episodes: int = typer.Option(10, min=1, max=100_000, help="rollouts (online/offline) or demos (expert)"),
+    policy: Optional[Path] = typer.Option(None, help="online/offline: policy checkpoint directory"),
+    mpm: Optional[Path] = typer.Option(None, help="online/offline: MPM model directory"),
+    demos: Optional[Path] = typer.Option(None, help="expert: a relabelled demo file (phoenix demos relabel)"),
+    seed: int = typer.Option(200_000, min=0, help="first episode's seed"),
+    every: int = typer.Option(30, min=1, help="offline: judge the tick at every N-th step"),
+    corrector: str = typer.Option("script", help="'script' (the scripted corrector) or 'human' (a terminal prompt)"),
+    operator: Optional[str] = typer.Option(None, help="human: the person's name, kept with each record"),
+    correct_kinds: str = typer.Option("all", help="scripted corrector: the failure rule (see eval policy --correct-kinds)"),
+    max_steps: Optional[int] = typer.Option(None, min=1, help="cut episodes at this many steps"),
+) -> None:
+    """Collect correction records from one of the paper's three sources."""
+    from orchestrator.corrections import CollectConfig, collect
+    from phoenix.correction_data import CorrectionDataError
+    from services.simulator.correction import FailureRule
+
+    if source not in ("online", "offline", "expert"):
+        fail(f"--source: must be online, offline or expert, got {source!r}")
+    if corrector not in ("script", "human"):
+        fail(f"--corrector: must be 'script' or 'human', got {corrector!r}")
+    if corrector == "human" and not operator:
+        fail("--corrector human needs --operator NAME (it is kept with every record)")
+    try:
+        FailureRule.parse(correct_kinds)
+    except ValueError as exc:
+        fail(f"--correct-kinds: {exc}")
+    _check_task(task)
+    for name, path in (("--policy", policy), ("--mpm", mpm)):
+        if path is not None and not path.is_dir():
+            fail(f"{name}: {path} is not a directory")
+    if demos is not None and not demos.is_file():
+        fail(f"--demos: {demos} is not a file")
+    config = CollectConfig(source=source, task=task, out=out, episodes=episodes, policy=policy, mpm=mpm, demos=demos,
+                           seed=seed, every=every, rule=correct_kinds, corrector=corrector, operator=operator,
+                           max_steps=max_steps)
+    try:
+        summary = collect(config)
+    except CorrectionDataError as exc:
+        fail(str(exc))
+    except _mpm_errors() as exc:
+        fail(f"--mpm: {exc}")
+    console.print(
+        f"{out}: {summary.episodes} episodes collected ({summary.skipped} already there), {summary.records} records, "
+        f"{summary.failures} failures; {summary.successes} episodes succeeded"
+    )
+
+
+def _dataset(path: Path):
+    from phoenix.correction_data import CorrectionDataError, CorrectionDataset
+
+    dataset = CorrectionDataset(path)
+    try:
+        return dataset, dataset.records()
+    except CorrectionDataError as exc:
+        fail(str(exc))
+
+
+@corrections_app.command("inspect")
+def corrections_inspect(
+    path: Path = typer.Argument(..., help="dataset directory"),
+    contact_sheet: Optional[Path] = typer.Option(None, help="write a PNG of failures with their reflections"),
+    balance: bool = typer.Option(False, "--balance", help="count after capping over-represented failure types"),
+    max_images: int = typer.Option(24, min=1, max=400),
+) -> None:
+    """Counts per source, task, failure type and corrector; a contact sheet of failures."""
+    from rich.table import Table
+
+    from phoenix import correction_data
+
+    dataset, records = _dataset(path)
+    if balance:
+        records = correction_data.balance(records)
+    episodes = len({r.episode for r in records})
+    console.print(f"{path}: {len(records)} records from {episodes} episodes, {sum(r.failure for r in records)} failures")
+    for name, counter in correction_data.counts(records).items():
+        table = Table(name, "records")
+        for key, n in counter.most_common():
+            table.add_row(str(key), str(n))
+        console.print(table)
+    if contact_sheet is not None:
+        from orchestrator.contact_sheet import failure_sheet
+
+        failures = [r for r in records if r.failure][:max_images]
+        if not failures:
+            fail("no failures to draw")
+        failure_sheet(dataset.root, failures, contact_sheet)
+        console.print(f"contact sheet: {contact_sheet}")
+
+
+@corrections_app.command("export")
+def corrections_export(
+    path: Path = typer.Argument(..., help="dataset directory"),
+    out: Path = typer.Option(..., help="where train.json and heldout.json go"),
+    heldout: float = typer.Option(0.2, min=0.0, max=0.9, help="fraction of episodes held out"),
+    seed: int = typer.Option(0),
+    balance: bool = typer.Option(False, "--balance", help="cap over-represented failure types first"),
+) -> None:
+    """LLaVA conversation JSON with the chain of thought, split held-out by episode."""
+    from phoenix.correction_data import export_conversations
+
+    dataset, _ = _dataset(path)
+    sizes = export_conversations(dataset, out, heldout=heldout, seed=seed, do_balance=balance)
+    console.print(f"{out}: {sizes['train']} training and {sizes['heldout']} held-out conversations")
+
+
 def register(groups: dict[str, typer.Typer]) -> None:
     groups["eval"].command("policy")(eval_policy)
     groups["eval"].command("policy-following")(eval_policy_following)
+    groups["root"].add_typer(corrections_app, name="corrections")

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from orchestrator.rollout import Frame, StepOutcome
+from orchestrator.rollout import Correction, Frame, StepOutcome
 from phoenix.schemas.observation import Observation
 from services.mpm.client import MPMClient
 from services.policy.client import PolicyClient, observation_from_arrays
@@ -90,6 +90,34 @@ class RemoteMPMInstructor:
     def next_instruction(self, env, frame: Frame) -> int:
         image = frame.wire.images[self.camera] if frame.wire is not None else frame.images[self.camera]
         return self.client.motion(image, self.task_text, self.decoding).instruction.index
+
+    def close(self) -> None:
+        pass
+
+
+class RemoteOracleInstructor:
+    """The scripted expert's next motion, from the simulator's oracle route (--privileged)."""
+
+    def __init__(self, threshold: float = 0.3) -> None:
+        self.threshold = threshold
+
+    def next_instruction(self, env: RemoteEnvironment, frame: Frame) -> int:
+        return env.client.oracle(env.session_id, threshold=self.threshold).oracle_index
+
+    def close(self) -> None:
+        pass
+
+
+class RemoteScriptedCorrector:
+    """The scripted corrector computed by the simulator server at the session's own state."""
+
+    def __init__(self, threshold: float = 0.3, kinds: str = "all") -> None:
+        self.threshold, self.kinds = threshold, kinds
+
+    def check(self, env: RemoteEnvironment, frame: Frame, proposal: int) -> Correction:
+        v = env.client.oracle(env.session_id, proposal, threshold=self.threshold, kinds=self.kinds)
+        return Correction(failure=bool(v.failure), instruction=int(v.decided), failure_type=v.failure_type,
+                          reflection=v.reflection, goal=v.goal, disagreement=v.disagreement, phase=v.phase)
 
     def close(self) -> None:
         pass

@@ -127,3 +127,48 @@ def test_record_keeps_every_step_with_its_instruction(policy_checkpoint, one_thr
     assert episode.steps == 10 and len(episode.ticks) == 3  # 4 + 4 + the 2 left
     assert len(episode.frames) == 11 and [i for _, i in episode.frames] == [6] * 10 + [None]
     assert episode.frames[0][0].shape == (84, 84, 3)
+
+
+def test_the_oracle_and_the_scripted_corrector_agree_in_process_and_over_http(
+        servers, privileged_server, policy_checkpoint, one_thread):
+    """Oracle instructions from the simulator's oracle route, checked by its scripted corrector,
+    are the in-process look-ahead's."""
+    from orchestrator.local import LocalEnvironment, LocalPolicyActor, ScriptedCorrectorAdapter, oracle_instructor
+    from orchestrator.remote import RemoteEnvironment, RemoteOracleInstructor, RemotePolicyActor, RemoteScriptedCorrector
+    from services.policy.client import PolicyClient
+    from services.policy.inference import PolicyRunner
+    from services.simulator.client import SimulatorClient
+
+    class Contrary:
+        """An instructor that is always wrong the same way: the oracle's instruction, mirrored."""
+
+        def __init__(self, inner) -> None:
+            self.inner = inner
+
+        def next_instruction(self, env, frame) -> int:
+            return (self.inner.next_instruction(env, frame) + 18) % 37
+
+        def close(self) -> None:
+            self.inner.close()
+
+    runner = PolicyRunner.from_checkpoint(policy_checkpoint)
+    env = LocalEnvironment("Stack_D0", image_size=runner.config.image_size, seed=SEED)
+    try:
+        local = run_episode(env, Contrary(oracle_instructor(env, "Stack_D0", 0.3)), LocalPolicyActor(runner), SEED,
+                            max_steps=12, corrector=ScriptedCorrectorAdapter(env, "Stack_D0", 0.3))
+    finally:
+        env.close()
+    with SimulatorClient(privileged_server.url) as sim, PolicyClient(servers["policy"]) as policy:
+        renv = RemoteEnvironment(sim, "Stack_D0", image_size=runner.config.image_size, seed=SEED)
+        actor = RemotePolicyActor(policy)
+        try:
+            remote = run_episode(renv, Contrary(RemoteOracleInstructor()), actor, SEED, max_steps=12,
+                                 corrector=RemoteScriptedCorrector())
+        finally:
+            renv.close()
+            actor.close()
+    assert [t.proposal for t in local.ticks] == [t.proposal for t in remote.ticks]
+    assert local.instructions == remote.instructions
+    assert all(t.correction.failure and t.decided != t.proposal for t in remote.ticks)  # every mirror is caught
+    assert [t.correction.failure_type for t in local.ticks] == [t.correction.failure_type for t in remote.ticks]
+    assert all("red cube" in t.correction.reflection for t in remote.ticks)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from phoenix.vocabulary import vocabulary_hash
+from phoenix.vocabulary import VOCABULARY, vocabulary_hash
 
 ZERO = [0.0] * 6 + [-1.0]
 
@@ -239,3 +239,30 @@ def test_the_client_drives_a_session_and_raises_readable_errors(simulator_server
             sim.close_session(sid)
         with pytest.raises(ServiceClientError, match="404"):
             sim.reset(sid)
+
+
+def test_the_oracle_route_judges_a_proposal_at_the_sessions_state(client, privileged_server):
+    sid = client.post("/v1/sessions", json={"task": "Stack_D0", "cameras": [], "seed": 1}).json()["session_id"]
+    try:
+        r = client.get(f"/v1/sessions/{sid}/oracle")
+        assert r.status_code == 403 and "--privileged" in r.json()["detail"]
+    finally:
+        client.delete(f"/v1/sessions/{sid}")
+    with httpx.Client(base_url=privileged_server.url, timeout=60) as c:
+        sid = c.post("/v1/sessions", json={"task": "Stack_D0", "seed": 5, "cameras": []}).json()["session_id"]
+        plain = c.get(f"/v1/sessions/{sid}/oracle").json()
+        assert plain["phase"] == "approach" and "red cube" in plain["goal"] and plain["proposal"] is None
+        assert plain["oracle_instruction"] == VOCABULARY[plain["oracle_index"]] and plain["step"] == 0
+        agree = c.get(f"/v1/sessions/{sid}/oracle", params={"proposal": plain["oracle_index"]}).json()
+        assert agree["failure"] is False and agree["decided"] == plain["oracle_index"]
+        wrong = (plain["oracle_index"] + 18) % 37  # the same motion with the other gripper state
+        judged = c.get(f"/v1/sessions/{sid}/oracle", params={"proposal": wrong}).json()
+        assert judged["failure"] and judged["disagreement"] == "gripper" and judged["decided"] == plain["oracle_index"]
+        assert "red cube" in judged["reflection"] and judged["failure_type"]
+        lenient = c.get(f"/v1/sessions/{sid}/oracle", params={"proposal": wrong, "kinds": "opposite"}).json()
+        assert lenient["failure"] is False and lenient["decided"] == wrong and lenient["rule"] == ["opposite"]
+        bad = c.get(f"/v1/sessions/{sid}/oracle", params={"kinds": "sideways"})
+        assert bad.status_code == 422 and bad.json()["errors"][0]["field"] == "kinds"
+        bad = c.get(f"/v1/sessions/{sid}/oracle", params={"proposal": 37})
+        assert bad.status_code == 422 and "proposal" in bad.json()["detail"]
+        c.delete(f"/v1/sessions/{sid}")

@@ -44,6 +44,11 @@ class MLLMMeta:
     extra: dict = field(default_factory=dict)
     format: str = META_FORMAT
 
+    @property
+    def checkpoint_id(self) -> str:
+        """Names this checkpoint in logs and correction records: purpose, preset, steps, creation."""
+        return f"{self.purpose}-{self.preset}-{self.trained_steps}-{int(self.created)}"
+
     def save(self, directory: Path) -> None:
         (Path(directory) / META_FILE).write_text(json.dumps(asdict(self), indent=2))
 

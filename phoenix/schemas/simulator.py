@@ -91,3 +91,23 @@ class PrivilegedStateResponse(BaseModel):
     subgoal: str
     sim_state: list[float]
     server_ms: float
+
+
+class OracleResponse(BaseModel):
+    """The scripted corrector at a session's current state (privileged; computed server-side
+    from the session's own model and state). Without a `proposal` only the oracle part is set."""
+
+    step: int
+    oracle_index: int = Field(description="the scripted expert's next motion (look-ahead annotation)")
+    oracle_instruction: str
+    phase: str = Field(description="the expert's phase, e.g. approach, grasp, carry")
+    goal: str = Field(description="the expert's current subgoal: the correction goal")
+    proposal: int | None = None
+    disagreement: str | None = Field(None, description="how the proposal differs from the oracle")
+    failure: bool | None = Field(None, description="the disagreement is a failure under the rule")
+    failure_type: str | None = None
+    reflection: str | None = None
+    decided: int | None = Field(None, description="the oracle's instruction on a failure, else the proposal")
+    rule: list[str] = Field(description="the disagreement kinds counted as failures")
+    threshold: float
+    server_ms: float

@@ -15,7 +15,7 @@ import numpy as np
 from phoenix.client import ServiceClient
 from phoenix.imaging import decode_image
 from phoenix.schemas.observation import Observation
-from phoenix.schemas.simulator import CreateSessionResponse, PrivilegedStateResponse, StepResponse
+from phoenix.schemas.simulator import CreateSessionResponse, OracleResponse, PrivilegedStateResponse, StepResponse
 
 
 @dataclass
@@ -59,6 +59,15 @@ class SimulatorClient(ServiceClient):
 
     def privileged(self, session_id: str) -> PrivilegedStateResponse:
         return PrivilegedStateResponse(**self.call("GET", f"/v1/sessions/{session_id}/privileged", idempotent=True))
+
+    def oracle(self, session_id: str, proposal: int | None = None, *, threshold: float = 0.3,
+               kinds: str = "all") -> OracleResponse:
+        """The scripted corrector at the current state: the oracle's instruction, the expert's
+        phase and subgoal, and with `proposal` its verdict (needs a --privileged server)."""
+        params: dict = {"threshold": threshold, "kinds": kinds}
+        if proposal is not None:
+            params["proposal"] = int(proposal)
+        return OracleResponse(**self.call("GET", f"/v1/sessions/{session_id}/oracle", params=params, idempotent=True))
 
     def close_session(self, session_id: str) -> None:
         self.call("DELETE", f"/v1/sessions/{session_id}")

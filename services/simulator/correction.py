@@ -221,11 +221,15 @@ class ScriptedCorrector:
     def set_model(self, model_xml: str) -> None:
         self.oracle.set_model(model_xml)
 
-    def verdict(self, sim_state: np.ndarray, proposal: int) -> Verdict:
+    def look(self, sim_state: np.ndarray) -> tuple[int, str, str]:
+        """(oracle instruction, expert phase, its subgoal) at a state."""
         self.oracle.shadow.set_sim_state(sim_state)
         phase = self.expert.phase(self.oracle.shadow.privileged())
-        oracle = self.oracle.instruction(sim_state)
-        return judge(proposal, oracle, phase.name, phase.subgoal, self.rule)
+        return self.oracle.instruction(sim_state), phase.name, phase.subgoal
+
+    def verdict(self, sim_state: np.ndarray, proposal: int, rule: FailureRule | None = None) -> Verdict:
+        oracle, phase, goal = self.look(sim_state)
+        return judge(proposal, oracle, phase, goal, rule or self.rule)
 
     def close(self) -> None:
         self.oracle.close()

@@ -9,7 +9,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from fastapi import FastAPI
+from fastapi import FastAPI, Query
 from fastapi.concurrency import run_in_threadpool
 
 from phoenix import __version__
@@ -20,6 +20,7 @@ from phoenix.schemas.simulator import (
     CreateSessionRequest,
     CreateSessionResponse,
     ObjectState,
+    OracleResponse,
     PrivilegedStateResponse,
     ResetRequest,
     StepRequest,
@@ -29,6 +30,7 @@ from phoenix.schemas.simulator import (
 from phoenix.serving import ServiceError, install_common, install_health_and_info
 from phoenix.sessions import SessionStore
 from phoenix.timing import elapsed_ms
+from phoenix.vocabulary import VOCABULARY, VOCABULARY_SIZE
 from services.simulator import environment
 from services.simulator.environment import TaskEnv
 from services.simulator.sessions import Session
@@ -211,5 +213,41 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
         start = time.perf_counter()
         state = sessions.get(session_id).run(_privileged)
         return PrivilegedStateResponse(**state, server_ms=elapsed_ms(start))
+
+    @app.get("/v1/sessions/{session_id}/oracle", response_model=OracleResponse,
+             responses={403: {"model": ErrorResponse}, **_ERRORS})
+    def oracle(
+        session_id: str,
+        proposal: int | None = Query(None, ge=0, le=VOCABULARY_SIZE - 1, description="an instruction index to judge"),
+        threshold: float = Query(0.3, gt=0.0, le=4.0, description="annotation threshold of the look-ahead"),
+        kinds: str = Query("all", max_length=200, description="failure rule: 'all' or disagreement kinds, comma-separated"),
+    ) -> OracleResponse:
+        """The scripted corrector (the paper's human, in simulation) at the current state."""
+        if not config.privileged:
+            raise ServiceError(403, None, "the oracle reads privileged state, which is disabled; start the server with --privileged")
+        from services.simulator.correction import FailureRule, judge
+        from services.simulator.experts import EXPERT_TASKS
+
+        try:
+            rule = FailureRule.parse(kinds)
+        except ValueError as exc:
+            raise ServiceError(422, "kinds", str(exc)) from None
+        start = time.perf_counter()
+        session = sessions.get(session_id)
+        if session.env.spec.name not in EXPERT_TASKS:
+            raise ServiceError(409, None, f"task {session.env.spec.name!r} has no scripted expert, so no oracle")
+
+        def look(env: TaskEnv) -> tuple[int, int, str, str]:
+            oracle, phase, goal = session.corrector(threshold).look(env.sim_state())
+            return env.step_count, oracle, phase, goal
+
+        step, oracle_index, phase, goal = session.run(look)
+        body = dict(step=step, oracle_index=oracle_index, oracle_instruction=VOCABULARY[oracle_index], phase=phase,
+                    goal=goal, rule=sorted(rule.kinds), threshold=threshold)
+        if proposal is not None:
+            v = judge(proposal, oracle_index, phase, goal, rule)
+            body.update(proposal=proposal, disagreement=v.disagreement, failure=v.failure, failure_type=v.failure_type,
+                        reflection=v.reflection, decided=v.decided)
+        return OracleResponse(**body, server_ms=elapsed_ms(start))
 
     return app

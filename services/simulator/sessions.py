@@ -24,6 +24,19 @@ class Session:
             self.executor.shutdown(wait=False)
             raise
         self.closed = False
+        self.correctors: dict[float, Any] = {}  # threshold -> ScriptedCorrector, built on first use
+
+    def corrector(self, threshold: float):
+        """The scripted corrector of this session's task and model (call on the session's thread)."""
+        from services.simulator.correction import ScriptedCorrector
+
+        if threshold not in self.correctors:
+            self.correctors[threshold] = ScriptedCorrector(
+                self.env.spec.name, self.env.model_xml(), threshold=threshold, variant=self.env.variant
+            )
+        corrector = self.correctors[threshold]
+        corrector.set_model(self.env.model_xml())
+        return corrector
 
     def run(self, fn: Callable[..., T], *args: Any) -> T:
         """Run fn(env, *args) on this session's thread."""
@@ -32,5 +45,7 @@ class Session:
     def close(self) -> None:
         if not self.closed:
             self.closed = True
+            for corrector in self.correctors.values():
+                self.executor.submit(corrector.close).result()
             self.executor.submit(self.env.close).result()
             self.executor.shutdown(wait=False)

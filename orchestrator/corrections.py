@@ -1,0 +1,246 @@
+"""Collecting the correction dataset (`phoenix corrections collect`) from the paper's sources.
+
+- online:  MPM + policy rollouts; every tick the corrector (scripted or a person) checks the MPM's
+           instruction, its fix is what the policy executes, and the tick is recorded -- so
+           recoveries happen on-policy, in the states the MPM's own mistakes lead to.
+- offline: MPM + policy rollouts without intervention; afterwards the tick at every `every`-th
+           step is judged from its stored simulator state (or shown to a person).
+- expert:  demonstration ticks from a robomimic file, recorded as "no failure" with the oracle
+           look-ahead label (`motion_index_oracle`), the one that labels the other sources.
+
+Episodes are seeded from `seed` on (200000 by default: apart from the demos' 0, 1, ... and the
+evaluations' 100000, ...). A finished episode is marked in the dataset, so an interrupted run
+keeps what it finished and a rerun goes on from there.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from orchestrator.rollout import Correction, Frame, run_episode
+from phoenix.correction_data import CorrectionDataError, CorrectionDataset, CorrectionRecord
+
+DEFAULT_SEED = 200_000
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    source: str  # online | offline | expert
+    task: str
+    out: Path
+    episodes: int = 10
+    policy: Path | None = None
+    mpm: Path | None = None
+    demos: Path | None = None  # expert: the robomimic file
+    seed: int = DEFAULT_SEED
+    every: int = 30  # offline: judge the tick at every `every`-th step
+    threshold: float = 0.3
+    rule: str = "all"  # the failure rule of the scripted corrector
+    corrector: str = "script"  # script | human
+    operator: str | None = None
+    max_steps: int | None = None
+    frames_dir: Path | None = None  # human: where the frames to look at are written
+    progress: bool = True
+
+
+@dataclass
+class CollectSummary:
+    episodes: int  # finished this run
+    skipped: int  # finished by an earlier run
+    records: int
+    failures: int
+    successes: int
+
+
+class _StoredState:
+    """Just enough of an environment for a scripted corrector judging a stored state."""
+
+    def __init__(self, state: np.ndarray) -> None:
+        self.state = state
+
+    def sim_state(self) -> np.ndarray:
+        return self.state
+
+
+class _Recorder:
+    """Wraps a corrector: each verdict becomes a record of the current episode."""
+
+    def __init__(self, inner, dataset: CorrectionDataset, base: dict) -> None:
+        self.inner, self.dataset, self.base = inner, dataset, base
+        self.episode = ""
+        self.records: list[CorrectionRecord] = []
+
+    def check(self, env, frame: Frame, proposal: int) -> Correction:
+        correction = self.inner.check(env, frame, proposal)
+        self.records.append(_record(self.dataset, self.base, self.episode, len(self.records), frame, proposal, correction, "online"))
+        return correction
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+class _Sampler:
+    """Wraps an instructor: keeps (frame, state, proposal) of the tick at every `every`-th step."""
+
+    def __init__(self, inner, every: int) -> None:
+        self.inner, self.every = inner, every
+        self.kept: list[tuple[Frame, np.ndarray, int]] = []
+        self._next = 0
+
+    def reset(self) -> None:
+        self.kept, self._next = [], 0
+
+    def next_instruction(self, env, frame: Frame) -> int:
+        proposal = self.inner.next_instruction(env, frame)
+        if frame.step >= self._next:
+            self.kept.append((frame, env.sim_state(), proposal))
+            self._next = (frame.step // self.every + 1) * self.every
+        return proposal
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def _record(dataset: CorrectionDataset, base: dict, episode: str, tick: int, frame: Frame, proposal: int,
+            correction: Correction, source: str) -> CorrectionRecord:
+    image = dataset.save_frame(episode, tick, frame.images[base["camera"]])
+    return CorrectionRecord(
+        task=base["task"], task_text=base["task_text"], episode=episode, tick=tick, step=frame.step, source=source,
+        image=image, proposal=proposal, failure=correction.failure,
+        corrected=correction.instruction if correction.failure else proposal,
+        goal=correction.goal or "", corrector=base["corrector"], failure_type=correction.failure_type,
+        reflection=correction.reflection, disagreement=correction.disagreement, phase=correction.phase,
+        operator=base.get("operator"), mpm=base.get("mpm"), policy=base.get("policy"), seed=base.get("seed"),
+    )
+
+
+def _corrector(config: CollectConfig, env):
+    if config.corrector == "human":
+        from orchestrator.human import TerminalCorrector
+
+        return TerminalCorrector(config.frames_dir or config.out / "to_judge")
+    from orchestrator.local import ScriptedCorrectorAdapter
+    from services.simulator.correction import FailureRule
+
+    return ScriptedCorrectorAdapter(env, config.task, config.threshold, rule=FailureRule.parse(config.rule))
+
+
+def collect_rollouts(config: CollectConfig) -> CollectSummary:
+    """The online or offline source: MPM + policy rollouts, judged during or after."""
+    import torch
+
+    from orchestrator.local import LocalEnvironment, LocalPolicyActor, MPMInstructor
+    from services.policy.inference import PolicyRunner
+
+    if config.policy is None or config.mpm is None:
+        raise CorrectionDataError(f"--source {config.source} needs --policy DIR and --mpm DIR")
+    torch.set_num_threads(1)
+    runner = PolicyRunner.from_checkpoint(config.policy)
+    camera = runner.config.image_key.removesuffix("_image")
+    dataset = CorrectionDataset.create(config.out, config.task, config.source)
+    done = dataset.finished_episodes()
+    env = LocalEnvironment(config.task, cameras=(camera,), image_size=runner.config.image_size, seed=config.seed)
+    mpm = MPMInstructor(config.mpm, env.task_text, camera)
+    base = dict(task=config.task, task_text=env.task_text, camera=camera, corrector=config.corrector,
+                operator=config.operator, mpm=mpm.mllm.meta.checkpoint_id if mpm.mllm.meta else str(config.mpm),
+                policy=runner.meta.checkpoint_id)
+    actor = LocalPolicyActor(runner)
+    corrector = _corrector(config, env)
+    summary = CollectSummary(0, 0, 0, 0, 0)
+    writer = dataset.writer(f"{config.source}-{config.seed}")
+    try:
+        with tqdm(total=config.episodes, desc=f"{config.source} {config.task}", unit="episode",
+                  disable=not config.progress) as bar:
+            for i in range(config.episodes):
+                seed = config.seed + i
+                episode_id = f"{config.source}-{config.task}-{seed}"
+                if episode_id in done:
+                    summary.skipped += 1
+                    bar.update(1)
+                    continue
+                base["seed"] = seed
+                if config.source == "online":
+                    recorder = _Recorder(corrector, dataset, base)
+                    recorder.episode = episode_id
+                    episode = run_episode(env, mpm, actor, seed, corrector=recorder, max_steps=config.max_steps)
+                    records = recorder.records
+                else:
+                    sampler = _Sampler(mpm, config.every)
+                    episode = run_episode(env, sampler, actor, seed, max_steps=config.max_steps)
+                    records = [
+                        _record(dataset, base, episode_id, tick, frame, proposal,
+                                corrector.check(_StoredState(state), frame, proposal), "offline")
+                        for tick, (frame, state, proposal) in enumerate(sampler.kept)
+                    ]
+                for record in records:
+                    writer.add(record)
+                writer.finish_episode(episode_id, success=episode.success, steps=episode.steps, seed=seed)
+                summary.episodes += 1
+                summary.records += len(records)
+                summary.failures += sum(r.failure for r in records)
+                summary.successes += int(episode.success)
+                bar.update(1)
+                bar.set_postfix(records=summary.records, failures=summary.failures)
+    finally:
+        writer.close()
+        env.close()
+        corrector.close()
+    return summary
+
+
+def collect_expert(config: CollectConfig) -> CollectSummary:
+    """Demonstration ticks (every 4th step) as "no failure", labelled by the oracle look-ahead."""
+    from phoenix.robomimic_io import demo_keys, open_data_group, open_dataset, read_env_args
+
+    if config.demos is None:
+        raise CorrectionDataError("--source expert needs --demos FILE.hdf5 (from `phoenix demos collect`)")
+    dataset = CorrectionDataset.create(config.out, config.task, "expert")
+    done = dataset.finished_episodes()
+    summary = CollectSummary(0, 0, 0, 0, 0)
+    with open_dataset(config.demos) as f, dataset.writer(f"expert-{Path(config.demos).stem}") as writer:
+        data = open_data_group(f, config.demos)
+        phoenix = read_env_args(data)["phoenix"]
+        if phoenix.get("task") and phoenix["task"] != config.task:
+            raise CorrectionDataError(f"{config.demos}: demos of task {phoenix['task']!r}, not {config.task!r}")
+        task_text = phoenix.get("description") or config.task
+        keys = demo_keys(data)[: config.episodes] if config.episodes else demo_keys(data)
+        for key in tqdm(keys, desc=f"expert {config.task}", unit="demo", disable=not config.progress):
+            episode_id = f"expert-{Path(config.demos).stem}-{key}"
+            if episode_id in done:
+                summary.skipped += 1
+                continue
+            demo = data[key]
+            if "motion_index_oracle" not in demo:
+                raise CorrectionDataError(
+                    f"{config.demos}: {key} has no motion_index_oracle; run `phoenix demos relabel {config.demos}` first "
+                    "(the expert source uses the oracle's labels, like the other sources)")
+            labels = demo["motion_index_oracle"][()]
+            images = demo["obs/agentview_image"]
+            subgoals = [s.decode() if isinstance(s, bytes) else str(s) for s in demo["subgoal"][()]] if "subgoal" in demo else []
+            count = 0
+            for tick, step in enumerate(range(0, len(labels), 4)):
+                image = dataset.save_frame(episode_id, tick, np.asarray(images[step]))
+                index = int(labels[step])
+                writer.add(CorrectionRecord(
+                    task=config.task, task_text=task_text, episode=episode_id, tick=tick, step=step, source="expert",
+                    image=image, proposal=index, failure=False, corrected=index,
+                    goal=subgoals[step] if step < len(subgoals) else "", corrector="script",
+                ))
+                count += 1
+            writer.finish_episode(episode_id, success=True, steps=len(labels))
+            summary.episodes += 1
+            summary.records += count
+            summary.successes += 1
+    return summary
+
+
+def collect(config: CollectConfig) -> CollectSummary:
+    if config.source == "expert":
+        return collect_expert(config)
+    if config.source in ("online", "offline"):
+        return collect_rollouts(config)
+    raise CorrectionDataError(f"--source: must be online, offline or expert, got {config.source!r}")

@@ -1,0 +1,297 @@
+"""The correction dataset: what the MCM learns from, from the paper's three sources.
+
+A dataset is a directory:
+
+    DIR/meta.json                 {"format": 1, "vocabulary_hash": ..., "task": ..., "sources": [...]}
+    DIR/records/*.jsonl           one record per line (one file per writer: a worker, a source)
+    DIR/episodes/*.jsonl          one line per *finished* episode; records of an episode that never
+                                  finished (an interrupted run) are ignored, so a run resumes cleanly
+    DIR/frames/<episode>/<tick>.png   the camera frame each record is about
+
+Sources: `online` (MPM + policy rollouts, the corrector checks every tick and its fix is what
+runs), `offline` (rollouts without intervention, annotated afterwards every N steps from the
+stored state) and `expert` (demonstration ticks, no failure, labelled with the same oracle
+look-ahead that labels the others). `corrector` says who judged: `script` or `human`.
+
+The export is LLaVA conversation JSON with the chain of thought (turn 1: is anything wrong with
+the proposal? -> "No." or "Yes. {reflection} I need to {goal}."; turn 2, failures only: the
+MPM question about the goal -> the corrected instruction), split held-out by episode.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+from collections import Counter
+from collections.abc import Iterable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from phoenix.vocabulary import VOCABULARY, VOCABULARY_SIZE, vocabulary_hash
+
+FORMAT = 1
+SOURCES = ("online", "offline", "expert")
+CORRECTORS = ("script", "human")
+
+
+class CorrectionDataError(ValueError):
+    """A dataset directory or record that cannot be used; the message names the file and field."""
+
+
+@dataclass
+class CorrectionRecord:
+    task: str
+    task_text: str
+    episode: str  # unique within the dataset, e.g. "online-100003" or "expert-demo_7"
+    tick: int
+    step: int
+    source: str  # online | offline | expert
+    image: str  # path of the frame, relative to the dataset directory
+    proposal: int  # the instruction under judgement (the MPM's, or the demo's own for expert ticks)
+    failure: bool
+    corrected: int  # the instruction that should run: the proposal when there is no failure
+    goal: str  # the correction goal: the expert's current subgoal
+    corrector: str = "script"  # script | human
+    failure_type: str | None = None
+    reflection: str | None = None
+    disagreement: str | None = None
+    phase: str | None = None
+    operator: str | None = None  # the person, when corrector is human
+    mpm: str | None = None  # checkpoint ids that produced the episode
+    policy: str | None = None
+    seed: int | None = None
+    extra: dict = field(default_factory=dict)
+
+    def validate(self, where: str) -> "CorrectionRecord":
+        def bad(name: str, why: str):
+            raise CorrectionDataError(f"{where}: {name}: {why}")
+
+        if self.source not in SOURCES:
+            bad("source", f"must be one of {', '.join(SOURCES)}, got {self.source!r}")
+        if self.corrector not in CORRECTORS:
+            bad("corrector", f"must be one of {', '.join(CORRECTORS)}, got {self.corrector!r}")
+        for name in ("proposal", "corrected"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or not 0 <= value < VOCABULARY_SIZE:
+                bad(name, f"must be an instruction index 0..{VOCABULARY_SIZE - 1}, got {value!r}")
+        if self.failure and not (self.reflection and self.goal):
+            bad("reflection", "a failure needs a reflection and a goal")
+        if not self.failure and self.corrected != self.proposal:
+            bad("corrected", "without a failure the corrected instruction is the proposal")
+        return self
+
+
+def _read_jsonl(path: Path) -> Iterator[tuple[int, dict]]:
+    with path.open() as f:
+        for n, line in enumerate(f, 1):
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                yield n, json.loads(line)
+            except json.JSONDecodeError:
+                # A line cut by a kill mid-write is the last one; anything else is corruption.
+                yield n, {"__corrupt__": line[:80]}
+
+
+class CorrectionDataset:
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+
+    # -- writing --------------------------------------------------------------------------------
+    @classmethod
+    def create(cls, root: Path, task: str, source: str) -> "CorrectionDataset":
+        """Open for appending; a new directory gets its meta.json, an existing one must match."""
+        dataset = cls(root)
+        meta_path = dataset.root / "meta.json"
+        if meta_path.exists():
+            meta = dataset.meta()
+            if meta.get("vocabulary_hash") != vocabulary_hash():
+                raise CorrectionDataError(f"{meta_path}: written for another motion vocabulary")
+            if source not in meta["sources"]:
+                meta["sources"].append(source)
+            if task not in meta["tasks"]:
+                meta["tasks"].append(task)
+        else:
+            meta = {"format": FORMAT, "vocabulary_hash": vocabulary_hash(), "tasks": [task], "sources": [source]}
+        for sub in ("records", "episodes", "frames"):
+            (dataset.root / sub).mkdir(parents=True, exist_ok=True)
+        meta_path.write_text(json.dumps(meta, indent=1))
+        return dataset
+
+    def meta(self) -> dict:
+        path = self.root / "meta.json"
+        if not path.is_file():
+            raise CorrectionDataError(f"{self.root}: not a correction dataset (no meta.json)")
+        try:
+            meta = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise CorrectionDataError(f"{path}: not JSON ({exc})") from None
+        if meta.get("format") != FORMAT:
+            raise CorrectionDataError(f"{path}: format {meta.get('format')!r}, this reader knows {FORMAT}")
+        return meta
+
+    def frame_path(self, episode: str, tick: int) -> Path:
+        return self.root / "frames" / episode / f"{tick:05d}.png"
+
+    def save_frame(self, episode: str, tick: int, image) -> str:
+        from PIL import Image
+
+        path = self.frame_path(episode, tick)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(image).save(path)
+        return str(path.relative_to(self.root))
+
+    def writer(self, name: str) -> "RecordWriter":
+        return RecordWriter(self, name)
+
+    # -- reading --------------------------------------------------------------------------------
+    def finished_episodes(self) -> dict[str, dict]:
+        done: dict[str, dict] = {}
+        for path in sorted((self.root / "episodes").glob("*.jsonl")):
+            for _, row in _read_jsonl(path):
+                if "episode" in row:
+                    done[row["episode"]] = row
+        return done
+
+    def records(self, *, sources: Iterable[str] | None = None) -> list[CorrectionRecord]:
+        """Every record of a finished episode (validated), optionally of some sources only."""
+        self.meta()
+        done = self.finished_episodes()
+        wanted = set(sources) if sources is not None else None
+        out: list[CorrectionRecord] = []
+        known = set(CorrectionRecord.__dataclass_fields__)
+        for path in sorted((self.root / "records").glob("*.jsonl")):
+            for n, row in _read_jsonl(path):
+                if "__corrupt__" in row or row.get("episode") not in done:
+                    continue
+                unknown = set(row) - known
+                if unknown:
+                    raise CorrectionDataError(f"{path}:{n}: unknown field(s) {sorted(unknown)}")
+                try:
+                    record = CorrectionRecord(**row)
+                except TypeError as exc:
+                    raise CorrectionDataError(f"{path}:{n}: {exc}") from None
+                record.validate(f"{path}:{n}")
+                if wanted is None or record.source in wanted:
+                    out.append(record)
+        return out
+
+
+class RecordWriter:
+    """Appends records and finished-episode lines, flushed as they are written."""
+
+    def __init__(self, dataset: CorrectionDataset, name: str) -> None:
+        self.dataset = dataset
+        self._records = (dataset.root / "records" / f"{name}.jsonl").open("a")
+        self._episodes = (dataset.root / "episodes" / f"{name}.jsonl").open("a")
+
+    def add(self, record: CorrectionRecord) -> None:
+        record.validate(f"record {record.episode}/{record.tick}")
+        self._records.write(json.dumps(asdict(record)) + "\n")
+        self._records.flush()
+
+    def finish_episode(self, episode: str, **summary) -> None:
+        self._episodes.write(json.dumps({"episode": episode, **summary}) + "\n")
+        self._episodes.flush()
+
+    def close(self) -> None:
+        self._records.close()
+        self._episodes.close()
+
+    def __enter__(self) -> "RecordWriter":
+        return self
+
+    def __exit__(self, *_) -> None:
+        self.close()
+
+
+# -- balance, counts, export ------------------------------------------------------------------------
+def balance(records: list[CorrectionRecord], cap: float = 3.0, seed: int = 0) -> list[CorrectionRecord]:
+    """Cap over-represented failure types (as the paper balances its correction data): no failure
+    type keeps more than `cap` times the median count of the failure types; "no failure" records
+    are capped at the number of failure records kept. Chosen at random, seeded."""
+    rng = random.Random(seed)
+    failures = [r for r in records if r.failure]
+    by_type: dict[str, list[CorrectionRecord]] = {}
+    for r in failures:
+        by_type.setdefault(r.failure_type or "unknown", []).append(r)
+    if by_type:
+        counts = sorted(len(v) for v in by_type.values())
+        limit = max(1, int(cap * counts[len(counts) // 2]))
+        kept = [r for group in by_type.values() for r in (rng.sample(group, limit) if len(group) > limit else group)]
+    else:
+        kept = []
+    negatives = [r for r in records if not r.failure]
+    if kept and len(negatives) > len(kept):
+        negatives = rng.sample(negatives, len(kept))
+    return sorted(kept + negatives, key=lambda r: (r.episode, r.tick))
+
+
+def counts(records: list[CorrectionRecord]) -> dict[str, Counter]:
+    return {
+        "source": Counter(r.source for r in records),
+        "task": Counter(r.task for r in records),
+        "failure_type": Counter(r.failure_type or "no failure" for r in records),
+        "corrector": Counter(r.corrector for r in records),
+    }
+
+
+MCM_QUESTION = "To {task}, {proposal} Is there anything wrong?"
+
+
+def mcm_question(task_text: str, proposal: int) -> str:
+    return MCM_QUESTION.format(task=" ".join(task_text.split()).rstrip("."), proposal=VOCABULARY[proposal])
+
+
+def mcm_answer(record: CorrectionRecord) -> str:
+    """Turn 1's answer: "No." or "Yes. {reflection} I need to {goal}." (the goal after the last
+    "I need to", as the released code reads it)."""
+    if not record.failure:
+        return "No."
+    goal = " ".join((record.goal or "").split()).rstrip(".")
+    return f"Yes. {record.reflection.strip()} I need to {goal}."
+
+
+def conversation(record: CorrectionRecord) -> dict:
+    """One LLaVA-format sample: the chain of thought over one frame."""
+    from phoenix.mllm.motion import mpm_question
+
+    turns = [
+        {"from": "human", "value": "<image>\n" + mcm_question(record.task_text, record.proposal)},
+        {"from": "gpt", "value": mcm_answer(record)},
+    ]
+    if record.failure:
+        turns += [
+            {"from": "human", "value": mpm_question(record.goal)},
+            {"from": "gpt", "value": VOCABULARY[record.corrected]},
+        ]
+    return {"id": f"{record.episode}-{record.tick}", "image": record.image, "conversations": turns,
+            "source": record.source, "failure_type": record.failure_type}
+
+
+def split_by_episode(records: list[CorrectionRecord], heldout: float = 0.2, seed: int = 0
+                     ) -> tuple[list[CorrectionRecord], list[CorrectionRecord]]:
+    """(train, held-out): whole episodes go to one side, so no held-out frame has a training twin."""
+    episodes = sorted({r.episode for r in records})
+    random.Random(seed).shuffle(episodes)
+    n = round(len(episodes) * heldout) if len(episodes) > 1 else 0
+    held = set(episodes[:n])
+    return [r for r in records if r.episode not in held], [r for r in records if r.episode in held]
+
+
+def export_conversations(dataset: CorrectionDataset, out: Path, *, heldout: float = 0.2, seed: int = 0,
+                         do_balance: bool = False) -> dict[str, int]:
+    """`train.json` and `heldout.json` in LLaVA's conversation format, images relative to the
+    dataset directory (recorded in `meta.json` of `out`)."""
+    records = dataset.records()
+    if do_balance:
+        records = balance(records, seed=seed)
+    train, held = split_by_episode(records, heldout, seed)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "train.json").write_text(json.dumps([conversation(r) for r in train], indent=1))
+    (out / "heldout.json").write_text(json.dumps([conversation(r) for r in held], indent=1))
+    (out / "meta.json").write_text(json.dumps({"image_root": str(dataset.root.resolve()), "vocabulary_hash": vocabulary_hash(),
+                                               "train": len(train), "heldout": len(held), "balanced": do_balance}, indent=1))
+    return {"train": len(train), "heldout": len(held)}

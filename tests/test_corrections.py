@@ -1,0 +1,163 @@
+"""The correction dataset: collecting from the three sources (with an untrained policy and the
+tiny MPM, episodes cut short), resuming, reading back, balancing, inspecting and the LLaVA
+chain-of-thought export."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+from support.mpm import shared_tiny_checkpoint, write_demo_file
+from support.policy_data import write_untrained_checkpoint
+from typer.testing import CliRunner
+
+from phoenix.cli import app
+from phoenix.correction_data import (
+    CorrectionDataError,
+    CorrectionDataset,
+    CorrectionRecord,
+    balance,
+    conversation,
+    mcm_answer,
+    split_by_episode,
+)
+from phoenix.vocabulary import VOCABULARY
+
+cli = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def policy(tmp_path_factory):
+    return write_untrained_checkpoint(tmp_path_factory.mktemp("corr_policy"), tasks=["Lift"])
+
+
+def _collect(out, source, policy=None, extra=()):
+    args = ["corrections", "collect", "--source", source, "--task", "Lift", "--out", str(out)]
+    if policy is not None:
+        args += ["--policy", str(policy), "--mpm", str(shared_tiny_checkpoint())]
+    return cli.invoke(app, [*args, *extra])
+
+
+def test_online_collection_records_every_tick_and_resumes(tmp_path, policy):
+    out = tmp_path / "corr"
+    result = _collect(out, "online", policy, ["--episodes", "2", "--max-steps", "12"])
+    assert result.exit_code == 0, result.output
+    records = CorrectionDataset(out).records()
+    assert len(records) == 6 and {r.episode for r in records} == {"online-Lift-200000", "online-Lift-200001"}
+    for r in records:
+        assert (out / r.image).is_file() and r.source == "online" and r.corrector == "script"
+        assert r.policy and r.mpm and r.goal and r.phase  # the expert's subgoal is every record's goal
+        assert r.failure == (r.corrected != r.proposal)
+        if r.failure:
+            assert r.reflection and r.failure_type and r.disagreement
+    # A rerun with more episodes keeps the two and adds one.
+    again = _collect(out, "online", policy, ["--episodes", "3", "--max-steps", "12"])
+    assert again.exit_code == 0 and "1 episodes collected (2 already there)" in " ".join(again.output.split())
+    assert len(CorrectionDataset(out).records()) == 9
+
+
+def test_an_unfinished_episode_is_ignored_when_read(tmp_path, policy):
+    out = tmp_path / "corr"
+    assert _collect(out, "online", policy, ["--episodes", "1", "--max-steps", "8"]).exit_code == 0
+    dataset = CorrectionDataset(out)
+    good = dataset.records()[0]
+    with dataset.writer("killed") as writer:  # a run killed mid-episode: records, no finish line
+        writer.add(CorrectionRecord(**{**good.__dict__, "episode": "online-Lift-999"}))
+    with (out / "records" / "killed.jsonl").open("a") as f:
+        f.write('{"task": "Lift", "episo')  # and a line cut by the kill
+    assert len(dataset.records()) == 2
+
+
+def test_offline_collection_judges_every_nth_step(tmp_path, policy):
+    out = tmp_path / "offline"
+    result = _collect(out, "offline", policy, ["--episodes", "1", "--max-steps", "20", "--every", "8"])
+    assert result.exit_code == 0, result.output
+    records = CorrectionDataset(out).records()
+    assert [r.step for r in records] == [0, 8, 16] and all(r.source == "offline" for r in records)
+
+
+def test_expert_source_uses_the_oracle_labels(tmp_path):
+    demos = write_demo_file(tmp_path / "demos.hdf5", n_demos=2, steps=12, image_size=32)
+    result = _collect(tmp_path / "exp", "expert", extra=["--demos", str(demos)])
+    assert result.exit_code == 2 and "demos relabel" in " ".join(result.output.split())  # no oracle labels yet
+    with h5py.File(demos, "a") as f:
+        for key in ("demo_0", "demo_1"):
+            n = len(f[f"data/{key}/actions"])
+            f[f"data/{key}"].create_dataset("motion_index_oracle", data=np.arange(n) % 37)
+            f[f"data/{key}"].create_dataset("subgoal", data=np.array(["lift the red cube"] * n, dtype=h5py.string_dtype()))
+    result = _collect(tmp_path / "exp", "expert", extra=["--demos", str(demos)])
+    assert result.exit_code == 0, result.output
+    records = CorrectionDataset(tmp_path / "exp").records()
+    assert [r.proposal for r in records[:3]] == [0, 4, 8] and not any(r.failure for r in records)
+    assert all(r.corrected == r.proposal and r.goal == "lift the red cube" for r in records)
+
+
+def _rec(episode: str, tick: int, failure: bool, kind: str | None = None) -> CorrectionRecord:
+    return CorrectionRecord(
+        task="Stack_D0", task_text="stack the red cube on the green cube", episode=episode, tick=tick, step=4 * tick,
+        source="online", image="x.png", proposal=3, failure=failure, corrected=5 if failure else 3,
+        goal="grasp the red cube", failure_type=kind, reflection="The gripper is not above the red cube." if failure else None,
+    )
+
+
+def test_the_chain_of_thought_export_format():
+    wrong = conversation(_rec("e1", 0, True, "not_above_object"))
+    turns = [t["value"] for t in wrong["conversations"]]
+    assert turns[0] == f"<image>\nTo stack the red cube on the green cube, {VOCABULARY[3]} Is there anything wrong?"
+    assert turns[1] == "Yes. The gripper is not above the red cube. I need to grasp the red cube."
+    assert turns[2] == "Suppose you are the robot to grasp the red cube, what would you do next?"
+    assert turns[3] == VOCABULARY[5]
+    right = conversation(_rec("e1", 1, False))
+    assert [t["value"] for t in right["conversations"]][1] == "No." and len(right["conversations"]) == 2
+    assert mcm_answer(_rec("e", 0, True, "x")).rsplit("I need to ", 1)[1] == "grasp the red cube."
+
+
+def test_balance_caps_types_and_split_keeps_episodes_whole():
+    records = [_rec(f"e{i % 5}", i, True, "common") for i in range(40)]
+    records += [_rec("e9", 100 + i, True, t) for i, t in enumerate(["rare_a", "rare_b", "rare_c"])]
+    records += [_rec(f"e{i % 3}", 200 + i, False) for i in range(100)]
+    kept = balance(records, cap=3.0)
+    kinds = [r.failure_type for r in kept if r.failure]
+    assert kinds.count("common") == 3 and kinds.count("rare_a") == 1
+    assert sum(not r.failure for r in kept) == sum(r.failure for r in kept)
+    train, held = split_by_episode(records, heldout=0.3, seed=1)
+    assert not {r.episode for r in train} & {r.episode for r in held} and held
+
+
+def test_inspect_and_export_commands(tmp_path, policy):
+    out = tmp_path / "corr"
+    assert _collect(out, "online", policy, ["--episodes", "2", "--max-steps", "12"]).exit_code == 0
+    result = cli.invoke(app, ["corrections", "inspect", str(out), "--contact-sheet", str(tmp_path / "sheet.png")])
+    failures = sum(r.failure for r in CorrectionDataset(out).records())
+    if failures:
+        assert result.exit_code == 0 and (tmp_path / "sheet.png").is_file(), result.output
+    assert "records from 2 episodes" in " ".join(result.output.split()) and "failure_type" in result.output
+    result = cli.invoke(app, ["corrections", "export", str(out), "--out", str(tmp_path / "llava"), "--heldout", "0.5"])
+    assert result.exit_code == 0, result.output
+    train = json.loads((tmp_path / "llava" / "train.json").read_text())
+    held = json.loads((tmp_path / "llava" / "heldout.json").read_text())
+    assert len(train) == len(held) == 3 and train[0]["conversations"][0]["value"].startswith("<image>\nTo lift")
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--source", "sideways"], "--source"),
+        (["--source", "online", "--corrector", "human"], "--operator"),
+        (["--source", "online"], "needs --policy DIR and --mpm DIR"),
+        (["--source", "online", "--correct-kinds", "upside"], "--correct-kinds"),
+        (["--source", "expert"], "--demos"),
+    ],
+)
+def test_collect_errors_exit_2(tmp_path, args, words):
+    result = cli.invoke(app, ["corrections", "collect", "--task", "Lift", "--out", str(tmp_path / "x"), *args])
+    assert result.exit_code == 2 and words in " ".join(result.output.split()), result.output
+
+
+def test_a_bad_dataset_is_refused(tmp_path):
+    with pytest.raises(CorrectionDataError, match="no meta.json"):
+        CorrectionDataset(tmp_path).records()
+    result = cli.invoke(app, ["corrections", "inspect", str(tmp_path)])
+    assert result.exit_code == 2 and "not a correction dataset" in " ".join(result.output.split())
