@@ -3,16 +3,19 @@ per-client state (the simulator's environments, the policy's frame histories).
 
 Slots are reserved before an item is built, so a slow build (an environment takes seconds)
 cannot let more sessions in than the bound. Expiry is checked on every create and get, and by
-`reap_idle`, which a server may also call periodically. Items with a `close()` are closed when
-deleted, expired or when the table is closed.
+`reap_idle`, which a server may also call periodically. A session in use (`with store.use(key)`)
+is never reaped, and its idle clock starts when the call ends: a long call (an environment step,
+a slow model) does not count as idle time. Items with a `close()` are closed when deleted,
+expired or when the table is closed.
 """
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Generic, TypeVar
 
 from phoenix.serving import ServiceError
@@ -26,6 +29,7 @@ class SessionStore(Generic[T]):
             raise ValueError(f"max_sessions must be >= 1, got {max_sessions}")
         self.max_sessions, self.idle_timeout_s, self.kind = max_sessions, idle_timeout_s, kind
         self._items: dict[str, tuple[T, float]] = {}
+        self._busy: dict[str, int] = {}  # key -> calls in progress
         self._reserved = 0
         self._lock = threading.Lock()
 
@@ -63,6 +67,22 @@ class SessionStore(Generic[T]):
             self._items[key] = (found[0], time.monotonic())
             return found[0]
 
+    @contextlib.contextmanager
+    def use(self, key: str) -> Iterator[T]:
+        """The item for the length of a call: not reaped meanwhile, idle clock restarted after."""
+        item = self.get(key)
+        with self._lock:
+            self._busy[key] = self._busy.get(key, 0) + 1
+        try:
+            yield item
+        finally:
+            with self._lock:
+                self._busy[key] -= 1
+                if not self._busy[key]:
+                    del self._busy[key]
+                if key in self._items:
+                    self._items[key] = (self._items[key][0], time.monotonic())
+
     def delete(self, key: str) -> None:
         with self._lock:
             found = self._items.pop(key, None)
@@ -73,7 +93,8 @@ class SessionStore(Generic[T]):
     def reap_idle(self) -> list[str]:
         now = time.monotonic()
         with self._lock:
-            expired = [k for k, (_, seen) in self._items.items() if now - seen > self.idle_timeout_s]
+            expired = [k for k, (_, seen) in self._items.items()
+                       if now - seen > self.idle_timeout_s and k not in self._busy]
             items = [self._items.pop(k)[0] for k in expired]
         for item in items:
             _close(item)

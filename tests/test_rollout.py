@@ -129,8 +129,15 @@ def test_record_keeps_every_step_with_its_instruction(policy_checkpoint, one_thr
     assert episode.frames[0][0].shape == (84, 84, 3)
 
 
+@pytest.fixture(scope="module")
+def oracle_simulator():
+    server = RunningServer(["serve", "simulator", "--max-sessions", "2", "--privileged"])
+    yield server
+    server.stop()
+
+
 def test_the_oracle_and_the_scripted_corrector_agree_in_process_and_over_http(
-        servers, privileged_server, policy_checkpoint, one_thread):
+        servers, oracle_simulator, policy_checkpoint, one_thread):
     """Oracle instructions from the simulator's oracle route, checked by its scripted corrector,
     are the in-process look-ahead's."""
     from orchestrator.local import LocalEnvironment, LocalPolicyActor, ScriptedCorrectorAdapter, oracle_instructor
@@ -158,7 +165,7 @@ def test_the_oracle_and_the_scripted_corrector_agree_in_process_and_over_http(
                             max_steps=12, corrector=ScriptedCorrectorAdapter(env, "Stack_D0", 0.3))
     finally:
         env.close()
-    with SimulatorClient(privileged_server.url) as sim, PolicyClient(servers["policy"]) as policy:
+    with SimulatorClient(oracle_simulator.url) as sim, PolicyClient(servers["policy"]) as policy:
         renv = RemoteEnvironment(sim, "Stack_D0", image_size=runner.config.image_size, seed=SEED)
         actor = RemotePolicyActor(policy)
         try:

@@ -68,6 +68,17 @@ def test_session_store_bounds_expires_and_closes():
     assert c.closed and len(store) == 0
 
 
+def test_a_session_in_use_is_not_reaped_and_its_idle_clock_starts_after_the_call():
+    store: SessionStore[Closable] = SessionStore(2, idle_timeout_s=0.2)
+    key, item = store.create(Closable)
+    with store.use(key):
+        time.sleep(0.4)  # a long call: longer than the idle timeout
+        assert store.reap_idle() == [] and not item.closed
+    assert store.reap_idle() == []  # the clock restarted when the call ended
+    time.sleep(0.3)
+    assert store.reap_idle() == [key] and item.closed
+
+
 def test_a_failed_build_frees_its_slot():
     store: SessionStore[Closable] = SessionStore(1, idle_timeout_s=60)
 

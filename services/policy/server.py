@@ -7,6 +7,7 @@ import binascii
 import io
 import os
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -139,10 +140,10 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
         if req.session_id is None and len(req.observations) > cfg.history:
             raise ServiceError(422, "observations", f"at most {cfg.history} frames (the policy's history H) without a session, got {len(req.observations)}")
         frames = [decode_frame(obs, f"observations.{i}", camera, cfg.image_size) for i, obs in enumerate(req.observations)]
-        history = sessions.get(req.session_id) if req.session_id is not None else History(cfg.history)
-        for frame in frames:
-            history.push(*frame)
-        actions = runner.act(history, index, sampler=req.sampler, steps=req.steps, seed=req.seed)
+        with sessions.use(req.session_id) if req.session_id is not None else nullcontext(History(cfg.history)) as history:
+            for frame in frames:
+                history.push(*frame)
+            actions = runner.act(history, index, sampler=req.sampler, steps=req.steps, seed=req.seed)
         return ActResponse(
             actions=actions.tolist(),
             instruction=MatchedInstruction(index=index, text=VOCABULARY[index], match=match, similarity=similarity),

@@ -179,7 +179,8 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
     @app.post("/v1/sessions/{session_id}/reset", response_model=StepResponse, responses=_ERRORS)
     def reset(session_id: str, req: ResetRequest | None = None) -> StepResponse:
         start = time.perf_counter()
-        obs = sessions.get(session_id).run(_reset, req.seed if req else None)
+        with sessions.use(session_id) as session:
+            obs = session.run(_reset, req.seed if req else None)
         return StepResponse(
             session_id=session_id, observations=[obs], reward=0.0, done=False, success=False, steps_executed=0,
             server_ms=elapsed_ms(start),
@@ -188,9 +189,8 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
     @app.post("/v1/sessions/{session_id}/step", response_model=StepResponse, responses=_ERRORS)
     def step(session_id: str, req: StepRequest) -> StepResponse:
         start = time.perf_counter()
-        observations, reward, done, success, executed = sessions.get(session_id).run(
-            _run_chunk, req.actions, req.return_observations
-        )
+        with sessions.use(session_id) as session:
+            observations, reward, done, success, executed = session.run(_run_chunk, req.actions, req.return_observations)
         return StepResponse(
             session_id=session_id, observations=observations, reward=reward, done=done, success=success,
             steps_executed=executed, server_ms=elapsed_ms(start),
@@ -198,7 +198,8 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
 
     @app.get("/v1/sessions/{session_id}/observation", response_model=Observation, responses=_ERRORS)
     def observation(session_id: str) -> Observation:
-        return sessions.get(session_id).run(lambda env: observation_message(env.observation()))
+        with sessions.use(session_id) as session:
+            return session.run(lambda env: observation_message(env.observation()))
 
     @app.delete("/v1/sessions/{session_id}", responses=_ERRORS)
     def delete(session_id: str) -> dict:
@@ -211,7 +212,8 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
         if not config.privileged:
             raise ServiceError(403, None, "privileged state is disabled; start the server with --privileged")
         start = time.perf_counter()
-        state = sessions.get(session_id).run(_privileged)
+        with sessions.use(session_id) as session:
+            state = session.run(_privileged)
         return PrivilegedStateResponse(**state, server_ms=elapsed_ms(start))
 
     @app.get("/v1/sessions/{session_id}/oracle", response_model=OracleResponse,
@@ -233,15 +235,15 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
         except ValueError as exc:
             raise ServiceError(422, "kinds", str(exc)) from None
         start = time.perf_counter()
-        session = sessions.get(session_id)
-        if session.env.spec.name not in EXPERT_TASKS:
-            raise ServiceError(409, None, f"task {session.env.spec.name!r} has no scripted expert, so no oracle")
+        with sessions.use(session_id) as session:
+            if session.env.spec.name not in EXPERT_TASKS:
+                raise ServiceError(409, None, f"task {session.env.spec.name!r} has no scripted expert, so no oracle")
 
-        def look(env: TaskEnv) -> tuple[int, int, str, str]:
-            oracle, phase, goal = session.corrector(threshold).look(env.sim_state())
-            return env.step_count, oracle, phase, goal
+            def look(env: TaskEnv) -> tuple[int, int, str, str]:
+                oracle, phase, goal = session.corrector(threshold).look(env.sim_state())
+                return env.step_count, oracle, phase, goal
 
-        step, oracle_index, phase, goal = session.run(look)
+            step, oracle_index, phase, goal = session.run(look)
         body = dict(step=step, oracle_index=oracle_index, oracle_instruction=VOCABULARY[oracle_index], phase=phase,
                     goal=goal, rule=sorted(rule.kinds), threshold=threshold)
         if proposal is not None:
