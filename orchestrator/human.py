@@ -33,7 +33,7 @@ class TerminalCorrector:
         return path
 
     def _choose_type(self) -> str:
-        from services.simulator.correction import FAILURE_TYPES
+        from phoenix.failures import FAILURE_TYPES
 
         self.say("failure types: " + ", ".join(f"{i}={name}" for i, name in enumerate(FAILURE_TYPES)))
         while True:
@@ -61,7 +61,7 @@ class TerminalCorrector:
             return snapped.index
 
     def check(self, env, frame: Frame, proposal: int) -> Correction:
-        from services.simulator.correction import reflection
+        from phoenix.failures import reflection
 
         path = self._save(frame)
         self.count += 1

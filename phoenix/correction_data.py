@@ -27,6 +27,9 @@ from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from phoenix.mllm.correction import mcm_question, turn1_answer
+from phoenix.mllm.motion import mpm_question
+from phoenix.mllm.prompting import user_prompt
 from phoenix.vocabulary import VOCABULARY, VOCABULARY_SIZE, vocabulary_hash
 
 FORMAT = 1
@@ -237,33 +240,20 @@ def counts(records: list[CorrectionRecord]) -> dict[str, Counter]:
     }
 
 
-MCM_QUESTION = "To {task}, {proposal} Is there anything wrong?"
-
-
-def mcm_question(task_text: str, proposal: int) -> str:
-    return MCM_QUESTION.format(task=" ".join(task_text.split()).rstrip("."), proposal=VOCABULARY[proposal])
-
-
 def mcm_answer(record: CorrectionRecord) -> str:
-    """Turn 1's answer: "No." or "Yes. {reflection} I need to {goal}." (the goal after the last
-    "I need to", as the released code reads it)."""
-    if not record.failure:
-        return "No."
-    goal = " ".join((record.goal or "").split()).rstrip(".")
-    return f"Yes. {record.reflection.strip()} I need to {goal}."
+    """Turn 1's answer: "No." or "Yes. {reflection} I need to {goal}."."""
+    return turn1_answer(record.failure, record.reflection, record.goal)
 
 
 def conversation(record: CorrectionRecord) -> dict:
     """One LLaVA-format sample: the chain of thought over one frame."""
-    from phoenix.mllm.motion import mpm_question
-
     turns = [
-        {"from": "human", "value": "<image>\n" + mcm_question(record.task_text, record.proposal)},
+        {"from": "human", "value": user_prompt(mcm_question(record.task_text, VOCABULARY[record.proposal]))},
         {"from": "gpt", "value": mcm_answer(record)},
     ]
     if record.failure:
         turns += [
-            {"from": "human", "value": mpm_question(record.goal)},
+            {"from": "human", "value": mpm_question(record.goal)},  # LLaVA: the image only in turn 1
             {"from": "gpt", "value": VOCABULARY[record.corrected]},
         ]
     return {"id": f"{record.episode}-{record.tick}", "image": record.image, "conversations": turns,

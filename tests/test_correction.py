@@ -5,17 +5,9 @@ from __future__ import annotations
 
 import pytest
 
+from phoenix.failures import FAILURE_TYPES, read_failure_type, reflection, subgoal_objects
 from phoenix.vocabulary import SLIGHT_ADJUSTMENT_INDEX, instruction_index
-from services.simulator.correction import (
-    DISAGREEMENTS,
-    FAILURE_TYPES,
-    FailureRule,
-    disagreement,
-    judge,
-    read_failure_type,
-    reflection,
-    subgoal_objects,
-)
+from services.simulator.correction import DISAGREEMENTS, FailureRule, disagreement, judge
 
 
 def ix(*directions: str, gripper: str = "open") -> int:

@@ -11,7 +11,8 @@ Two layers, kept apart on purpose:
   axis. The failure rule (`FailureRule`) says which of these kinds count as failures; it is set
   from closed-loop measurements (docs/benchmarks.md, "MCM ceiling"), not from taste.
 - the *failure type*, semantic, from the expert's phase and the disagreement (`failure_type`):
-  what a person would say went wrong ("the gripper is not above the red cube").
+  what a person would say went wrong ("the gripper is not above the red cube"); the types and
+  their reflection templates are shared in `phoenix/failures.py`.
 
 The corrector runs where the privileged state is (in process, or in the simulator service's
 `GET /v1/sessions/{id}/oracle`), never inside the MCM, which sees only what a robot gives it.
@@ -19,11 +20,11 @@ The corrector runs where the privileged state is (in process, or in the simulato
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from phoenix.failures import reflection
 from phoenix.vocabulary import DIRECTION_AXES, SLIGHT_ADJUSTMENT_INDEX, decompose
 
 DISAGREEMENTS = ("slight_vs_move", "gripper", "opposite", "missing_axis", "extra_axis")  # in priority order
@@ -81,49 +82,6 @@ REGRASPING = {"regrasp"}
 RELEASING = {"release"}
 CARRYING = {"lift", "carry", "align", "lower", "place", "insert", "back_off", "close_lid"}
 
-# failure type -> reflection template ({object}, {target}, {subgoal} from the expert's subgoal)
-REFLECTIONS: dict[str, str] = {
-    "not_above_object": "The gripper is not above {object}.",
-    "descending_before_aligned": "The gripper is descending before it is aligned with {object}.",
-    "not_descending": "The gripper is above {object} but is not going down to it.",
-    "closing_too_early": "The gripper is closing before it reaches {object}.",
-    "not_closing": "The gripper is around {object} but is not closing.",
-    "grasp_missed": "The grasp missed {object}.",
-    "released_too_early": "The gripper is opening before {object} is in place.",
-    "carrying_wrong_way": "{Object} is being moved away from {target}.",
-    "not_releasing": "{Object} is in place but the gripper is not opening.",
-    "idle": "The gripper is only adjusting its position when it needs to {subgoal}.",
-    "overshooting": "The gripper is moving on when only a slight adjustment is needed to {subgoal}.",
-    "wrong_direction": "The gripper is moving the wrong way to {subgoal}.",
-}
-FAILURE_TYPES = tuple(REFLECTIONS)
-
-_VERBS = ("grasp", "lift", "move", "insert", "release", "place", "put", "fit", "thread", "close", "open", "align",
-          "lower", "carry", "stack", "pick up", "push", "pull", "back off from", "retreat from")
-_RELATIONS = (" on top of ", " onto ", " on ", " into ", " in ", " above ", " over ", " through ", " to ", " from ",
-              " behind ", " under ")
-
-
-def subgoal_objects(subgoal: str) -> tuple[str, str]:
-    """(object, target) named in a subgoal: 'place the red cube on the green cube' ->
-    ('the red cube', 'the green cube'). Missing parts fall back to generic words."""
-    text = subgoal.strip().rstrip(".")
-    lowered = text.lower()
-    for verb in sorted(_VERBS, key=len, reverse=True):
-        if lowered.startswith(verb + " "):
-            text = text[len(verb) + 1:]
-            break
-    text = re.sub(r"^(away )", "", text)
-    for relation in _RELATIONS:
-        if relation in f" {text} ":
-            head, _, tail = f" {text} ".partition(relation)
-            head, tail = head.strip(), tail.strip()
-            if not head:  # "move away from the pod": the pod is what the subgoal is about
-                return (tail or "the object"), "its target"
-            return head, (tail or "its target")
-    return (text or "the object"), "its target"
-
-
 def failure_type(phase: str, kind: str, proposal: int, oracle: int) -> str:
     """The semantic failure type of a disagreement in an expert phase."""
     mine, wanted = decompose(proposal), decompose(oracle)
@@ -152,32 +110,6 @@ def failure_type(phase: str, kind: str, proposal: int, oracle: int) -> str:
     if phase in CARRYING:
         return "carrying_wrong_way"
     return "wrong_direction"
-
-
-def reflection(failure: str, subgoal: str) -> str:
-    obj, target = subgoal_objects(subgoal)
-    text = REFLECTIONS[failure].format(object=obj, Object=obj[:1].upper() + obj[1:], target=target,
-                                       subgoal=subgoal.strip().rstrip("."))
-    return text
-
-
-def _pattern(template: str) -> re.Pattern:
-    escaped = re.escape(template)
-    for name in ("object", "Object", "target", "subgoal"):
-        escaped = escaped.replace(re.escape("{" + name + "}"), ".+?")
-    return re.compile(f"^{escaped}$")
-
-
-_PATTERNS = {name: _pattern(t) for name, t in REFLECTIONS.items()}
-
-
-def read_failure_type(sentence: str) -> str | None:
-    """The failure type a reflection sentence was written from (None: not one of ours)."""
-    sentence = sentence.strip()
-    for name, pattern in _PATTERNS.items():
-        if pattern.match(sentence):
-            return name
-    return None
 
 
 # -- the verdict --------------------------------------------------------------------------------

@@ -1,0 +1,109 @@
+"""Motion correction out of an MLLM checkpoint (the MCM): the two-turn chain of thought.
+
+Turn 1 asks `To {task}, {proposal} Is there anything wrong?` and is answered "No." or
+"Yes. {reflection} I need to {goal}."; turn 2, on a failure only, asks the MPM question about
+the goal (`Suppose you are the robot to {goal}, what would you do next?`) and is answered with a
+vocabulary instruction. Turn 2 needs no history: the goal is in its question, as in the paper's
+released protocol.
+
+Decoding (`scored`, the default): turn 1 is a choice among "No." and the "Yes." answers seen
+in training (the checkpoint's `extra["turn1_answers"]`). Failure is decided by sequence
+probability: P("No.") against the total probability of the "Yes." answers (log-sum-exp), so
+answer length does not bias the verdict; among the "Yes." answers the one with the best mean
+log-probability per answer token is taken (length-normalised: answers differ by several
+tokens). Turn 2 scores the 37 instructions, as the MPM does. `greedy`: free generation of both
+turns; turn 1 counts as a failure when it starts with "Yes", the goal is the text after its last
+"I need to", turn 2 is snapped to the vocabulary.
+
+Here (not in services/mcm) because the closed-loop evaluation runs an MCM checkpoint in
+process too, and services must not import each other.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from phoenix.mllm.motion import MotionResult, predict_motion
+from phoenix.mllm.prompting import user_prompt
+from phoenix.vocabulary import VOCABULARY
+
+NO = "No."
+MCM_QUESTION = "To {task}, {proposal} Is there anything wrong?"
+GOAL_MARKER = "I need to "
+
+
+def mcm_question(task: str, proposal: str) -> str:
+    task = " ".join(task.split()).rstrip(".")
+    if not task:
+        raise ValueError("task is empty")
+    return MCM_QUESTION.format(task=task, proposal=proposal)
+
+
+def turn1_answer(failure: bool, reflection: str | None = None, goal: str | None = None) -> str:
+    if not failure:
+        return NO
+    goal_text = " ".join((goal or "").split()).rstrip(".")
+    return f"Yes. {(reflection or '').strip()} {GOAL_MARKER}{goal_text}."
+
+
+def parse_turn1(text: str) -> tuple[bool, str | None, str | None]:
+    """(failure, reflection, goal) from a turn-1 answer; the goal after the last "I need to"."""
+    text = text.strip()
+    if not text.lower().startswith("yes"):
+        return False, None, None
+    body = text[3:].lstrip(" .,:")
+    head, marker, goal = body.rpartition(GOAL_MARKER)
+    if not marker:
+        return True, body or None, None
+    return True, head.strip() or None, goal.strip().rstrip(".") or None
+
+
+@dataclass(frozen=True)
+class CorrectionResult:
+    failure: bool
+    reflection: str | None
+    goal: str | None
+    turn1_text: str
+    instruction: int  # the decided instruction: the correction on a failure, else the proposal
+    turn2: MotionResult | None  # the second turn (failures only)
+    failure_probability: float | None  # scored: the model's P(some "Yes." answer), renormalised with "No."
+    decoding: str
+
+
+def _logsumexp(values: np.ndarray) -> float:
+    top = float(np.max(values))
+    return top + float(np.log(np.exp(values - top).sum()))
+
+
+def correct(mllm, image: np.ndarray, task: str, proposal: int, decoding: str = "scored",
+            max_new_tokens: int = 48, snap=None) -> CorrectionResult:
+    """The MCM's verdict on `proposal` for `image` and the task, and its corrected instruction."""
+    from phoenix.mllm.decoding import generate, score_candidates
+
+    turn = user_prompt(mcm_question(task, VOCABULARY[proposal]))
+    failure_probability = None
+    if decoding == "scored":
+        yes = [a for a in (mllm.meta.extra.get("turn1_answers", []) if mllm.meta else []) if a != NO]
+        if not yes:
+            raise ValueError("this checkpoint has no turn-1 answers to score (extra.turn1_answers); use greedy decoding")
+        scores = score_candidates(mllm, image, turn, [NO, *yes])
+        p_no, p_yes = float(scores.logprobs[0]), _logsumexp(scores.logprobs[1:])
+        failure_probability = float(1.0 / (1.0 + np.exp(p_no - p_yes)))
+        failure = p_yes > p_no
+        text = NO
+        if failure:
+            from phoenix.mllm.decoding import _candidate_batch  # cached: the lengths come free
+
+            lengths = _candidate_batch(mllm.codec, turn, (NO, *yes))[1].sum(dim=1).numpy()[1:].astype(np.float64)
+            text = yes[int(np.argmax(scores.logprobs[1:] / lengths))]
+    elif decoding == "greedy":
+        text = generate(mllm, image, turn, max_new_tokens=max_new_tokens).text
+    else:
+        raise ValueError(f"decoding must be scored or greedy, got {decoding!r}")
+    failure, reflection, goal = parse_turn1(text)
+    if not failure:
+        return CorrectionResult(False, None, None, text, proposal, None, failure_probability, decoding)
+    second = predict_motion(mllm, image, goal or task, decoding, snap=snap)
+    return CorrectionResult(True, reflection, goal, text, second.index, second, failure_probability, decoding)
