@@ -63,10 +63,13 @@ def eval_policy(
     max_steps: Optional[int] = typer.Option(None, min=1, help="cut episodes at this many steps (quick checks; default: the task's horizon)"),
     threads: int = typer.Option(1, min=1, max=256, help="torch threads for the policy (the simulator renders meanwhile)"),
     instructions: str = typer.Option(
-        "oracle", help="'oracle' (the expert's own next motion, every tick) or 'mpm' (an MPM checkpoint's, via --mpm)"
+        "oracle", help="'oracle' (the expert's own next motion, every tick), 'mpm' (an MPM checkpoint's, via --mpm) "
+        "or 'phoenix' (the MPM's, checked and corrected by an MCM checkpoint, via --mpm and --mcm)"
     ),
     mpm: Optional[Path] = typer.Option(None, help="MPM model directory (from `phoenix train mpm`) for --instructions mpm"),
     mpm_decoding: str = typer.Option("scored", help="MPM decoding: 'scored' (vocabulary-constrained) or 'greedy'"),
+    mcm: Optional[Path] = typer.Option(None, help="MCM model directory (from `phoenix train mcm`) for --instructions phoenix"),
+    mcm_decoding: str = typer.Option("scored", help="MCM decoding: 'scored' or 'greedy'"),
     corrector: str = typer.Option("none", help="'none' or 'scripted': check every proposal at the privileged state and "
                                   "replace failures by the oracle's instruction (the MCM's ceiling)"),
     correct_kinds: str = typer.Option("all", help="scripted corrector: the disagreement kinds that count as failures, "
@@ -77,10 +80,18 @@ def eval_policy(
 ) -> None:
     """Roll the policy out in the simulator, instructed by the oracle or by an MPM checkpoint
     (optionally checked by the scripted corrector, Algorithm 1 with the MCM's ceiling)."""
-    if instructions not in ("oracle", "mpm"):
-        fail(f"--instructions: must be 'oracle' or 'mpm', got {instructions!r}")
-    if instructions == "mpm" and mpm is None:
-        fail("--instructions mpm needs --mpm DIR (a model directory from `phoenix train mpm`)")
+    if instructions not in ("oracle", "mpm", "phoenix"):
+        fail(f"--instructions: must be 'oracle', 'mpm' or 'phoenix', got {instructions!r}")
+    if instructions in ("mpm", "phoenix") and mpm is None:
+        fail(f"--instructions {instructions} needs --mpm DIR (a model directory from `phoenix train mpm`)")
+    if (instructions == "phoenix") != (mcm is not None):
+        fail("--instructions phoenix needs --mcm DIR, and --mcm is only used with it")
+    if mcm is not None and not mcm.is_dir():
+        fail(f"--mcm: {mcm} is not a directory")
+    if mcm_decoding not in ("scored", "greedy"):
+        fail(f"--mcm-decoding: must be 'scored' or 'greedy', got {mcm_decoding!r}")
+    if instructions == "phoenix" and corrector != "none":
+        fail("--corrector: the phoenix method's corrector is the MCM; use --instructions mpm --corrector scripted for the ceiling")
     if instructions == "oracle" and mpm is not None:
         fail("--mpm is only used with --instructions mpm")
     if mpm is not None and not mpm.is_dir():
@@ -114,18 +125,20 @@ def eval_policy(
         summary = evaluate(
             runner, task, trials, out or checkpoint / "eval", seed=seed, sampler=sampler, steps=steps, video=video,
             threshold=threshold, max_steps=max_steps, mpm=mpm, mpm_decoding=mpm_decoding, variant=variant,
-            corrector=spec,
+            corrector=spec, mcm=mcm, mcm_decoding=mcm_decoding,
         )
     except _mpm_errors() as exc:  # the MPM checkpoint is read when the evaluation starts
         fail(f"--mpm: {exc}")
     label = "MPM-instruction" if mpm is not None else "oracle-instruction"
+    if mcm is not None:
+        label = "Phoenix-instruction"
     if spec is not None:
         label = f"{label.split('-')[0]}+{spec.label}-instruction"
     console.print(
         f"{summary.task}: {label} success {summary.successes}/{summary.trials} = {summary.rate:.0%} "
         f"(95% CI {summary.low:.0%}-{summary.high:.0%}), {summary.seconds:.0f} s; per-trial CSV {summary.csv}"
     )
-    if spec is not None and summary.results:
+    if (spec is not None or mcm is not None) and summary.results:
         per_episode = sum(r.corrections for r in summary.results) / len(summary.results)
         console.print(f"  corrections per episode {per_episode:.1f}; per-tick verdicts {summary.ticks_csv}")
     for kind, path in sorted(summary.videos.items()):

@@ -156,6 +156,8 @@ def evaluate(
     mpm_decoding: str = "scored",
     variant: str | None = None,
     corrector: CorrectorSpec | None = None,
+    mcm: Path | None = None,
+    mcm_decoding: str = "scored",
 ) -> EvalSummary:
     """`trials` episodes from seeds seed, seed+1, ...; CSV and one success/failure video in `out`.
 
@@ -164,7 +166,8 @@ def evaluate(
     collector's 0, 1, 2, ... so the evaluated initial states are not the training ones.
     `max_steps` cuts episodes short of the task's horizon (quick checks only: a cut episode
     counts as a failure). With `corrector`, every proposal is checked and may be replaced
-    (Algorithm 1 with a scripted MCM); a per-tick CSV records proposal, verdict and decision.
+    (Algorithm 1 with a scripted MCM); with `mcm` (and `mpm`), an MCM checkpoint checks them
+    (Phoenix). A per-tick CSV records proposal, verdict and decision.
     """
     from tqdm import tqdm
 
@@ -172,6 +175,7 @@ def evaluate(
         DegradedCorrector,
         LocalEnvironment,
         LocalPolicyActor,
+        MCMCorrector,
         MPMInstructor,
         ScriptedCorrectorAdapter,
         expert_phase,
@@ -192,13 +196,17 @@ def evaluate(
         instructor = oracle_instructor(env, task, threshold, variant)
     actor = LocalPolicyActor(runner, sampler=sampler, steps=steps)
     checker = None
-    if corrector is not None:
+    if mcm is not None:
+        checker = MCMCorrector(mcm, env.task_text, camera, mcm_decoding)
+    elif corrector is not None:
         checker = ScriptedCorrectorAdapter(env, task, threshold, variant, FailureRule.parse(corrector.rule))
         if corrector.degraded:
             checker = DegradedCorrector(checker, corrector.recall, corrector.accuracy, corrector.false_alarms, seed=seed)
     label = f"{task}-{variant}" if variant else task  # names the output files
     method = "mpm" if mpm is not None else "oracle"
-    if corrector is not None:
+    if mcm is not None:
+        method = "phoenix"
+    elif corrector is not None:
         method += f"+{corrector.label}"
     ticks: list[dict] = []
     summary = EvalSummary(

@@ -165,3 +165,28 @@ def expert_phase(env: LocalEnvironment, task: str) -> str:
     if task not in EXPERT_TASKS:
         return "none"
     return make_expert(task).phase(env.env.privileged()).name
+
+
+class MCMCorrector:
+    """An MCM checkpoint in this process as the loop's Corrector (Algorithm 1's dual process):
+    turn 1 on every proposal, turn 2 on a failure. It sees only the frame, the task text and
+    the proposal, as the MCM server does."""
+
+    def __init__(self, checkpoint: Path, task_text: str, camera: str = "agentview", decoding: str = "scored") -> None:
+        from phoenix.mllm.checkpoint import load_mllm
+        from phoenix.vocabulary import vocabulary_hash
+
+        self.mllm = load_mllm(checkpoint, expected_vocabulary_hash=vocabulary_hash())
+        self.mllm.model.eval()
+        self.task_text, self.camera, self.decoding = task_text, camera, decoding
+
+    def check(self, env, frame: Frame, proposal: int) -> Correction:
+        from phoenix.failures import read_failure_type
+        from phoenix.mllm.correction import correct
+
+        r = correct(self.mllm, frame.images[self.camera], self.task_text, proposal, self.decoding)
+        return Correction(failure=r.failure, instruction=r.instruction, reflection=r.reflection, goal=r.goal,
+                          failure_type=read_failure_type(r.reflection or "") if r.failure else None)
+
+    def close(self) -> None:
+        pass

@@ -15,6 +15,8 @@ import numpy as np
 
 from orchestrator.rollout import Correction, Frame, StepOutcome
 from phoenix.schemas.observation import Observation
+from phoenix.client import ServiceClientError
+from services.mcm.client import MCMClient
 from services.mpm.client import MPMClient
 from services.policy.client import PolicyClient, observation_from_arrays
 from services.simulator.client import SimulatorClient, decode_observation
@@ -118,6 +120,26 @@ class RemoteScriptedCorrector:
         v = env.client.oracle(env.session_id, proposal, threshold=self.threshold, kinds=self.kinds)
         return Correction(failure=bool(v.failure), instruction=int(v.decided), failure_type=v.failure_type,
                           reflection=v.reflection, goal=v.goal, disagreement=v.disagreement, phase=v.phase)
+
+    def close(self) -> None:
+        pass
+
+
+class RemoteMCMCorrector:
+    """The MCM server as the loop's Corrector. An MCM that is down or refuses does not stop the
+    episode: the tick runs the MPM's proposal and the correction says why (`error`)."""
+
+    def __init__(self, client: MCMClient, task_text: str, camera: str = "agentview", decoding: str | None = None) -> None:
+        self.client, self.task_text, self.camera, self.decoding = client, task_text, camera, decoding
+
+    def check(self, env, frame: Frame, proposal: int) -> Correction:
+        image = frame.wire.images[self.camera] if frame.wire is not None else frame.images[self.camera]
+        try:
+            v = self.client.correct(image, self.task_text, proposal, self.decoding)
+        except ServiceClientError as exc:
+            return Correction(failure=False, instruction=proposal, error=str(exc))
+        return Correction(failure=v.failure, instruction=v.instruction.index, failure_type=v.failure_type,
+                          reflection=v.reflection, goal=v.goal)
 
     def close(self) -> None:
         pass

@@ -81,6 +81,7 @@ class Correction:
     goal: str | None = None
     disagreement: str | None = None  # scripted correctors: how the proposal differs from the oracle
     phase: str | None = None  # scripted correctors: the expert's phase at this tick
+    error: str | None = None  # the corrector failed (down, late): the proposal stood
 
 
 class Corrector(Protocol):

@@ -256,8 +256,13 @@ def conversation(record: CorrectionRecord) -> dict:
             {"from": "human", "value": mpm_question(record.goal)},  # LLaVA: the image only in turn 1
             {"from": "gpt", "value": VOCABULARY[record.corrected]},
         ]
+    # The record's fields ride along (LLaVA's loader ignores extra keys): the MCM trainer and its
+    # evaluation read them instead of parsing the text back.
+    fields = {k: getattr(record, k) for k in ("task", "task_text", "episode", "tick", "proposal", "failure",
+                                               "corrected", "goal", "reflection", "failure_type", "disagreement",
+                                               "corrector", "mpm", "policy")}
     return {"id": f"{record.episode}-{record.tick}", "image": record.image, "conversations": turns,
-            "source": record.source, "failure_type": record.failure_type}
+            "source": record.source, "record": fields}
 
 
 def split_by_episode(records: list[CorrectionRecord], heldout: float = 0.2, seed: int = 0

@@ -65,28 +65,10 @@ def majority_baseline(tasks: list[str], targets: list[int], train_tasks: list[st
 
 
 def plot_confusion(confusion: np.ndarray, path: Path, title: str) -> None:
-    import matplotlib
+    """The 37 x 37 instruction confusion (`phoenix.plots.plot_confusion` with vocabulary labels)."""
+    from phoenix.plots import plot_confusion as plot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = confusion.sum(axis=1, keepdims=True)
-    normalised = np.divide(confusion, rows, out=np.zeros_like(confusion, dtype=float), where=rows > 0)
-    labels = [_short(i) for i in range(VOCABULARY_SIZE)]
-    fig, ax = plt.subplots(figsize=(12, 11))
-    im = ax.imshow(normalised, cmap="Blues", vmin=0, vmax=1)
-    ax.set_xticks(range(VOCABULARY_SIZE), labels, rotation=90, fontsize=7)
-    ax.set_yticks(range(VOCABULARY_SIZE), [f"{l} ({int(n)})" for l, n in zip(labels, rows[:, 0])], fontsize=7)
-    ax.set_xlabel("predicted")
-    ax.set_ylabel("target (held-out count)")
-    ax.set_title(title)
-    for i, j in zip(*np.nonzero(confusion)):
-        ax.text(j, i, str(confusion[i, j]), ha="center", va="center", fontsize=5,
-                color="white" if normalised[i, j] > 0.5 else "black")
-    fig.colorbar(im, ax=ax, fraction=0.03, label="fraction of the target row")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    plot(confusion, [_short(i) for i in range(VOCABULARY_SIZE)], path, title)
 
 
 def _short(index: int) -> str:

@@ -1,0 +1,63 @@
+"""Wire types of the motion correction module (MCM) server."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, field_validator, model_validator
+
+from phoenix.schemas.common import MatchedInstruction, StrictModel
+from phoenix.schemas.mpm import MAX_TASK_CHARS, Decoding
+from phoenix.schemas.observation import MAX_IMAGE_CHARS
+from phoenix.vocabulary import VOCABULARY_SIZE
+
+MAX_INSTRUCTION_CHARS = 500
+
+
+class CorrectRequest(StrictModel):
+    image: str = Field(..., min_length=1, max_length=MAX_IMAGE_CHARS,
+                       description="the upright agentview frame: base64 PNG or JPEG, or a data: URI")
+    task: str = Field(..., max_length=MAX_TASK_CHARS, description='task text, e.g. "stack the red cube on the green cube"')
+    proposal: str | None = Field(None, max_length=MAX_INSTRUCTION_CHARS,
+                                 description="the MPM's instruction as text (snapped to the vocabulary)")
+    proposal_index: int | None = Field(None, ge=0, le=VOCABULARY_SIZE - 1, description="or as a vocabulary index")
+    decoding: Decoding | None = Field(None, description="scored (default) or greedy; default: the server's")
+
+    @field_validator("task")
+    @classmethod
+    def _task_not_empty(cls, value: str) -> str:
+        value = " ".join(value.split())
+        if not value:
+            raise ValueError("task is empty")
+        return value
+
+    @field_validator("proposal")
+    @classmethod
+    def _proposal_not_blank(cls, value: str | None) -> str | None:
+        if value is not None and not value.strip():
+            raise ValueError("proposal is empty")
+        return value
+
+    @model_validator(mode="after")
+    def _one_proposal(self) -> "CorrectRequest":
+        if (self.proposal is None) == (self.proposal_index is None):
+            raise ValueError("proposal / proposal_index: give exactly one of them")
+        return self
+
+
+class CorrectResponse(StrictModel):
+    failure: bool
+    failure_type: str | None = Field(None, description="the taxonomy type the reflection names (phoenix/failures.py)")
+    reflection: str | None
+    goal: str | None = Field(None, description="the correction goal (turn 1, after its last 'I need to')")
+    proposal: MatchedInstruction = Field(description="the proposal as understood")
+    instruction: MatchedInstruction = Field(description="the decided instruction: the correction, or the proposal")
+    turn1_text: str
+    turn2_text: str | None
+    failure_probability: float | None = Field(None, description="scored: P(some 'Yes.' answer) against 'No.'")
+    decoding: Literal["scored", "greedy", "remote"]
+    backend: str
+    model: str
+    checkpoint_id: str | None
+    server_ms: float
+    upstream_ms: float | None = None

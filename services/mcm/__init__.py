@@ -1,0 +1,1 @@
+"""The motion correction module (MCM): data, training, evaluation, server and client."""

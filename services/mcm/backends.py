@@ -1,0 +1,119 @@
+"""Where the MCM's answers come from: our checkpoint (`local`) or any OpenAI-compatible MLLM
+server (`openai`), asked the same two turns. Both return a `CorrectionResult`."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from phoenix.instruction_snap import EmbedderPreload
+from phoenix.mllm.correction import CorrectionResult, correct, mcm_question, parse_turn1
+from phoenix.mllm.motion import mpm_question
+from phoenix.mllm.openai_client import ChoiceField
+from phoenix.mllm.relay import OpenAIRelay, UnusableReply
+from phoenix.openai_routes import ChatResult
+from phoenix.vocabulary import VOCABULARY, vocabulary_hash
+
+
+class LocalBackend:
+    """An MCM checkpoint in this process; calls are serialised (2 cores: parallel passes contend)."""
+
+    name = "local"
+
+    def __init__(self, checkpoint: Path, default_decoding: str = "scored", threads: int = 1) -> None:
+        import torch
+
+        from phoenix.mllm.checkpoint import load_mllm
+
+        torch.set_num_threads(threads)
+        self.mllm = load_mllm(checkpoint, expected_vocabulary_hash=vocabulary_hash())
+        self.mllm.model.eval()
+        meta = self.mllm.meta
+        if meta is not None and meta.purpose != "mcm":
+            from phoenix.mllm.checkpoint import CheckpointError
+
+            raise CheckpointError(f"{checkpoint}: a {meta.purpose!r} checkpoint, not an MCM (train one with `phoenix train mcm`)")
+        self.checkpoint, self.default_decoding, self.threads = Path(checkpoint), default_decoding, threads
+        self.model = f"phoenix-mcm-{meta.preset}" if meta else "phoenix-mcm"
+        self.checkpoint_id = meta.checkpoint_id if meta else None
+        self.embedder = EmbedderPreload()
+        self._lock = threading.Lock()
+
+    def warm_up(self) -> None:
+        self.embedder.start()
+        image = np.zeros((self.mllm.transform.size,) * 2 + (3,), np.uint8)
+        for decoding in ("scored", "greedy"):
+            self.correct(image, "warm up", 1, decoding)
+
+    def correct(self, image: np.ndarray, task: str, proposal: int, decoding: str | None = None) -> CorrectionResult:
+        with self._lock:
+            return correct(self.mllm, image, task, proposal, decoding or self.default_decoding, snap=self.embedder.snap)
+
+    def chat(self, image: np.ndarray, text: str, max_tokens: int, temperature: float, seed: int | None,
+             choices: list[str] | None, history: tuple[tuple[str, str], ...] = ()) -> ChatResult:
+        """Either turn, by its question: the second turn's question carries the goal, so earlier
+        turns are not part of the prompt (as the paper's protocol asks it)."""
+        from phoenix.mllm.decoding import generate, score_candidates
+        from phoenix.mllm.prompting import user_prompt
+
+        turn = user_prompt(text)
+        with self._lock:
+            if choices:
+                scores = score_candidates(self.mllm, image, turn, choices)
+                answer = self.mllm.codec.answer_ids(turn, choices[scores.best])
+                return ChatResult(choices[scores.best], "stop", scores.prompt_tokens, len(answer))
+            out = generate(self.mllm, image, turn, max_new_tokens=max_tokens, temperature=temperature, seed=seed)
+        return ChatResult(out.text, "stop" if out.finished else "length", out.prompt_tokens, len(out.token_ids) + int(out.finished))
+
+    def info(self) -> dict:
+        meta = self.mllm.meta
+        extra = meta.extra if meta else {}
+        return {
+            "backend": self.name, "model": self.model, "preset": meta.preset if meta else "unknown",
+            "checkpoint": str(self.checkpoint), "checkpoint_id": self.checkpoint_id,
+            "trained_steps": meta.trained_steps if meta else None, "default_decoding": self.default_decoding,
+            "trained_against_mpm": extra.get("mpm", []), "tasks": extra.get("tasks", []),
+            "turn1_answers": len(extra.get("turn1_answers", [])), "image_size": self.mllm.transform.size,
+            "threads": self.threads, "embedder_ready": self.embedder.ready,
+        }
+
+    def close(self) -> None:
+        pass
+
+
+class OpenAIBackend:
+    """Any OpenAI-compatible MLLM server asked the two turns: turn 1 as free text (parsed like
+    ours), turn 2 with the vocabulary offered as a constrained choice, its reply snapped."""
+
+    name = "openai"
+
+    def __init__(self, base_url: str, model: str, api_key: str | None = None, timeout_s: float = 5.0,
+                 choice_field: ChoiceField = "structured_outputs", min_similarity: float = 0.5) -> None:
+        self.relay = OpenAIRelay(base_url, model, api_key, timeout_s, choice_field, min_similarity)
+        self.model, self.checkpoint_id, self.default_decoding = model, None, "remote"
+
+    def warm_up(self) -> None:
+        self.relay.warm_up()
+
+    def correct(self, image: np.ndarray, task: str, proposal: int, decoding: str | None = None) -> CorrectionResult:
+        question = mcm_question(task, VOCABULARY[proposal])
+        first = self.relay.chat(image, question, 96, 0.0, None, None)
+        failure, reflection, goal = parse_turn1(first.text)
+        if not failure:
+            return CorrectionResult(False, None, None, first.text, proposal, None, None, "remote")
+        if not goal:
+            raise UnusableReply(502, f"upstream {self.relay.client.url} said 'Yes' without a goal after 'I need to': {first.text[:120]!r}")
+        second = self.relay.ask_instruction(image, mpm_question(goal), history=(("user", question), ("assistant", first.text)))
+        return CorrectionResult(True, reflection, goal, first.text, second.index, second, None, "remote")
+
+    def chat(self, image: np.ndarray, text: str, max_tokens: int, temperature: float, seed: int | None,
+             choices: list[str] | None, history: tuple[tuple[str, str], ...] = ()) -> ChatResult:
+        return self.relay.chat(image, text, max_tokens, temperature, seed, choices, history)
+
+    def info(self) -> dict:
+        return {"backend": self.name, "model": self.model, "preset": "remote", **self.relay.info()}
+
+    def close(self) -> None:
+        self.relay.close()

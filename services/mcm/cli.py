@@ -1,0 +1,163 @@
+"""MCM commands for the `phoenix` CLI: `train mcm`, `eval mcm`, `serve mcm`.
+
+Heavy imports (torch, transformers) happen inside the commands so `phoenix --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from phoenix.console import console, err_console, fail
+
+
+def _require_export(data: Path) -> None:
+    if not (data / "meta.json").is_file() or not (data / "train.json").is_file():
+        fail(f"--data {data}: not a correction export; make one with `phoenix corrections export DATASET --out DIR`")
+
+
+def train_mcm_command(
+    data: Path = typer.Option(..., help="directory from `phoenix corrections export`"),
+    out: Path = typer.Option(..., help="run directory (checkpoints/, model/, loss_curve.png)"),
+    preset: str = typer.Option("cpu", help="cpu: small LLaVA from configs; paper: LoRA on --base"),
+    base: Optional[Path] = typer.Option(None, help="paper preset: a local LLaVA-1.5 checkpoint directory"),
+    init_from: Optional[Path] = typer.Option(None, help="start from an MLLM checkpoint (its tokenizer must cover the MCM's text)"),
+    resume: bool = typer.Option(False, help="continue OUT from its latest checkpoint (its own schedule)"),
+    overwrite: bool = typer.Option(False, help="replace a non-empty OUT"),
+    epochs: Optional[int] = typer.Option(None, min=1),
+    max_steps: Optional[int] = typer.Option(None, min=1),
+    batch_size: Optional[int] = typer.Option(None, min=1),
+    lr: Optional[float] = typer.Option(None, min=0.0),
+    tower_pretrain_epochs: Optional[int] = typer.Option(None, min=0, help="cpu preset: classifier pretraining of the tower"),
+    tower_lr_scale: Optional[float] = typer.Option(None, min=0.0, max=1.0, help="cpu preset: the tower's rate in the LLaVA stage"),
+    seed: int = typer.Option(0),
+    threads: int = typer.Option(1, min=1, max=64),
+) -> None:
+    """Train the motion correction module on correction data."""
+    if preset not in ("cpu", "paper"):
+        fail(f"--preset: must be cpu or paper, got {preset!r}")
+    if resume and init_from is not None:
+        fail("--resume continues OUT's own checkpoints; it cannot be combined with --init-from")
+    if preset == "paper" and base is None and init_from is None and not resume:
+        fail("the paper preset fine-tunes a LLaVA-1.5 checkpoint: pass --base DIR (nothing is downloaded)")
+    _require_export(data)
+    if out.is_dir() and any(out.iterdir()) and not (resume or overwrite):
+        fail(f"{out} is not empty; pass --resume to continue it or --overwrite to replace it")
+    for name, path in (("--base", base), ("--init-from", init_from)):
+        if path is not None and not path.is_dir():
+            fail(f"{name} {path}: no such checkpoint directory")
+    from phoenix.mllm.checkpoint import CheckpointError
+    from phoenix.mllm.training import TrainingError
+    from services.mcm.data import MCMDataError
+    from services.mcm.training import MCMTrainConfig, train_mcm
+
+    config = MCMTrainConfig(data=data, out=out, preset=preset, base=base, init_from=init_from, resume=resume,
+                            overwrite=overwrite, epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr,
+                            tower_pretrain_epochs=tower_pretrain_epochs, tower_lr_scale=tower_lr_scale, seed=seed,
+                            threads=threads)
+    try:
+        result = train_mcm(config)
+    except (TrainingError, CheckpointError, MCMDataError) as exc:
+        fail(str(exc))
+    except KeyboardInterrupt:
+        err_console.print(f"interrupted; a checkpoint was saved: continue with --resume --out {out}")
+        raise typer.Exit(130)
+    val = f", held-out loss {result.val_loss:.4f}" if result.val_loss is not None else ""
+    console.print(f"{result.steps}/{result.total_steps} steps in {result.seconds:.0f} s, final loss "
+                  f"{result.final_loss:.4f}{val} -> {result.model_dir}; loss curve {out / 'loss_curve.png'}")
+
+
+def eval_mcm_command(
+    checkpoint: Path = typer.Option(..., help="MCM checkpoint (a run directory or its model/)"),
+    data: Path = typer.Option(..., help="directory from `phoenix corrections export`"),
+    split: str = typer.Option("heldout", help="heldout or train"),
+    decoding: str = typer.Option("scored", help="scored or greedy"),
+    out: Optional[Path] = typer.Option(None, help="report and confusion PNG (default CHECKPOINT/eval)"),
+    limit: Optional[int] = typer.Option(None, min=1),
+    threads: int = typer.Option(1, min=1, max=64),
+) -> None:
+    """Failure detection P/R/F1, failure-type accuracy, corrected top-1, repeats of the proposal."""
+    if not checkpoint.is_dir():
+        fail(f"{checkpoint}: no such checkpoint directory")
+    if split not in ("heldout", "train"):
+        fail(f"--split: heldout or train, got {split!r}")
+    if decoding not in ("scored", "greedy"):
+        fail(f"--decoding: scored or greedy, got {decoding!r}")
+    _require_export(data)
+    import torch
+
+    from phoenix.mllm.checkpoint import CheckpointError
+    from services.mcm.data import MCMDataError
+    from services.mcm.evaluation import evaluate_mcm
+
+    torch.set_num_threads(threads)
+    try:
+        r = evaluate_mcm(checkpoint, data, split, decoding, out or checkpoint / "eval", limit)
+    except (CheckpointError, MCMDataError, ValueError) as exc:
+        fail(str(exc))
+
+    def pct(x):
+        return "n/a" if x is None else f"{x:.1%}"
+
+    console.print(f"{split} ({decoding}): {r.records} records, {r.failures} failures")
+    console.print(f"  detection precision {pct(r.precision)}, recall {pct(r.recall)}, F1 {pct(r.f1)}")
+    console.print(f"  failure type {pct(r.type_accuracy)}; corrected top-1 {pct(r.corrected_top1)} "
+                  f"(on flagged {pct(r.corrected_top1_flagged)}); repeats the proposal {pct(r.repeats_proposal)}")
+    console.print(f"  p50 {r.ms_p50:.1f} ms per record; confusion {r.confusion_png}")
+
+
+def serve_mcm(
+    host: str = typer.Option("127.0.0.1"),
+    port: int = typer.Option(8002),
+    checkpoint: Optional[Path] = typer.Option(None, help="local backend: the MCM checkpoint"),
+    backend: str = typer.Option("local", help="local: our checkpoint; openai: an OpenAI-compatible MLLM server"),
+    decoding: str = typer.Option("scored", help="default decoding of /v1/correct (local backend)"),
+    threads: int = typer.Option(1, min=1, max=64),
+    served_model_name: Optional[str] = typer.Option(None, help="model name on /v1/models and /v1/chat/completions"),
+    base_url: Optional[str] = typer.Option(None, help="openai backend: e.g. http://host:8000/v1"),
+    model: Optional[str] = typer.Option(None, help="openai backend: the upstream model name"),
+    api_key_env: Optional[str] = typer.Option(None, help="openai backend: environment variable holding the API key"),
+    timeout: float = typer.Option(5.0, min=0.05, help="openai backend: seconds to wait for the upstream"),
+    choice_field: str = typer.Option("structured_outputs", help="structured_outputs, guided_choice or none"),
+    min_similarity: float = typer.Option(0.5, min=0.0, max=1.0),
+) -> None:
+    """The motion correction module server."""
+    if backend not in ("local", "openai"):
+        fail(f"--backend: local or openai, got {backend!r}")
+    if decoding not in ("scored", "greedy"):
+        fail(f"--decoding: scored or greedy, got {decoding!r}")
+    if choice_field not in ("structured_outputs", "guided_choice", "none"):
+        fail(f"--choice-field: structured_outputs, guided_choice or none, got {choice_field!r}")
+    if backend == "local" and (checkpoint is None or not checkpoint.is_dir()):
+        fail("the local backend needs --checkpoint DIR (train one with `phoenix train mcm`)")
+    if backend == "openai" and (not base_url or not model):
+        fail("the openai backend needs --base-url URL and --model NAME")
+    if backend == "openai" and not base_url.startswith(("http://", "https://")):
+        fail(f"--base-url must start with http:// or https://, got {base_url!r}")
+    api_key = None
+    if api_key_env:
+        api_key = os.environ.get(api_key_env)
+        if not api_key:
+            fail(f"--api-key-env {api_key_env}: that environment variable is not set")
+    import uvicorn
+
+    from phoenix.mllm.checkpoint import CheckpointError
+    from services.mcm.server import MCMServerConfig, create_app
+
+    config = MCMServerConfig(backend=backend, checkpoint=checkpoint, decoding=decoding, threads=threads,
+                             served_model_name=served_model_name, base_url=base_url, remote_model=model, api_key=api_key,
+                             timeout_s=timeout, choice_field=choice_field, min_similarity=min_similarity)
+    try:
+        app = create_app(config)
+    except (CheckpointError, ValueError) as exc:
+        fail(str(exc))
+    uvicorn.run(app, host=host, port=port, log_level="warning")
+
+
+def register(groups: dict[str, typer.Typer]) -> None:
+    groups["train"].command("mcm")(train_mcm_command)
+    groups["eval"].command("mcm")(eval_mcm_command)
+    groups["serve"].command("mcm")(serve_mcm)

@@ -1,0 +1,91 @@
+"""MCM training data: the conversation export of a correction dataset
+(`phoenix corrections export`), read back as samples with their images.
+
+Every record gives a turn-1 sample (the question about its proposal, answered "No." or
+"Yes. {reflection} I need to {goal}."); a failure also gives a turn-2 sample (the MPM question
+about the goal, answered with the corrected instruction), each a single-turn sample over the same
+frame, as the two turns are asked at run time.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from phoenix.mllm.batching import Sample
+from phoenix.mllm.correction import NO, mcm_question, turn1_answer
+from phoenix.mllm.motion import mpm_human_turn
+from phoenix.mllm.prompting import user_prompt
+from phoenix.vocabulary import VOCABULARY, VOCABULARY_SIZE, vocabulary_hash
+
+
+class MCMDataError(ValueError):
+    """An export that cannot be used; the message names the file and entry."""
+
+
+@dataclass(frozen=True)
+class MCMItem:
+    id: str
+    episode: str
+    image: np.ndarray
+    task_text: str
+    proposal: int
+    failure: bool
+    corrected: int
+    goal: str | None
+    reflection: str | None
+    failure_type: str | None
+    source: str
+    mpm: str | None
+
+    def samples(self) -> list[Sample]:
+        first = Sample(self.image, user_prompt(mcm_question(self.task_text, VOCABULARY[self.proposal])),
+                       turn1_answer(self.failure, self.reflection, self.goal))
+        if not self.failure:
+            return [first]
+        return [first, Sample(self.image, mpm_human_turn(self.goal or self.task_text), VOCABULARY[self.corrected])]
+
+
+def read_export_meta(directory: Path) -> dict:
+    path = Path(directory) / "meta.json"
+    if not path.is_file():
+        raise MCMDataError(f"{directory}: no meta.json; make the data with `phoenix corrections export DATASET --out DIR`")
+    meta = json.loads(path.read_text())
+    if meta.get("vocabulary_hash") != vocabulary_hash():
+        raise MCMDataError(f"{path}: exported for another motion vocabulary")
+    return meta
+
+
+def load_items(directory: Path, split: str) -> list[MCMItem]:
+    from PIL import Image
+
+    directory = Path(directory)
+    meta = read_export_meta(directory)
+    root = Path(meta["image_root"])
+    path = directory / f"{split}.json"
+    if not path.is_file():
+        raise MCMDataError(f"{path}: no such file")
+    items = []
+    for i, entry in enumerate(json.loads(path.read_text())):
+        try:
+            r = entry["record"]
+            proposal, corrected = int(r["proposal"]), int(r["corrected"])
+            if not (0 <= proposal < VOCABULARY_SIZE and 0 <= corrected < VOCABULARY_SIZE):
+                raise ValueError("instruction index out of range")
+            with Image.open(root / entry["image"]) as img:
+                image = np.asarray(img.convert("RGB"))
+            items.append(MCMItem(str(entry["id"]), str(r["episode"]), image, str(r["task_text"]), proposal,
+                                 bool(r["failure"]), corrected, r.get("goal"), r.get("reflection"), r.get("failure_type"),
+                                 str(entry.get("source", "")), r.get("mpm")))
+        except (KeyError, TypeError, ValueError, OSError) as exc:
+            raise MCMDataError(f"{path}: entry {i}: {type(exc).__name__}: {exc}") from None
+    return items
+
+
+def turn1_answers(items: list[MCMItem]) -> list[str]:
+    """Every turn-1 answer seen: the scored decoding's candidates ("No." first)."""
+    yes = sorted({turn1_answer(True, it.reflection, it.goal) for it in items if it.failure})
+    return [NO, *yes]

@@ -1,0 +1,113 @@
+"""`phoenix eval mcm`: the MCM on held-out correction records (episodes it never saw).
+
+Failure detection precision, recall and F1 against the corrector's verdicts; failure-type
+accuracy on the true failures it caught (the type its reflection reads back to); the corrected
+instruction's top-1 against the corrector on true failures, overall and per failure type; how
+often a correction repeats the MPM's own (wrong) proposal; and a failure-type confusion PNG.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter, defaultdict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from phoenix.failures import FAILURE_TYPES, read_failure_type
+from phoenix.timing import elapsed_ms
+from services.mcm.data import load_items
+
+NONE = "no failure"
+
+
+@dataclass
+class MCMEvalResult:
+    split: str
+    decoding: str
+    records: int
+    failures: int
+    precision: float | None
+    recall: float | None
+    f1: float | None
+    type_accuracy: float | None  # on true failures it flagged
+    corrected_top1: float | None  # on true failures: its instruction == the corrector's
+    corrected_top1_flagged: float | None  # on true failures it flagged
+    repeats_proposal: float | None  # on true failures it flagged: its "correction" is the MPM's proposal
+    per_type_top1: dict[str, float] = field(default_factory=dict)
+    ms_p50: float = 0.0
+    confusion_png: str | None = None
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+def _ratio(num: int, den: int) -> float | None:
+    return num / den if den else None
+
+
+def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding: str = "scored",
+                 out: Path | None = None, limit: int | None = None, progress: bool = True) -> MCMEvalResult:
+    from phoenix.mllm.checkpoint import load_mllm
+    from phoenix.mllm.correction import correct
+    from phoenix.plots import plot_confusion
+    from phoenix.vocabulary import vocabulary_hash
+
+    mllm = load_mllm(checkpoint, expected_vocabulary_hash=vocabulary_hash())
+    mllm.model.eval()
+    items = load_items(data, split)[:limit] if limit else load_items(data, split)
+    tp = fp = fn = 0
+    typed = typed_right = 0
+    fixed = fixed_flagged = repeats = flagged_true = 0
+    per_type: dict[str, list[bool]] = defaultdict(list)
+    labels = [NONE, *FAILURE_TYPES, "unreadable"]
+    confusion = np.zeros((len(labels), len(labels)), dtype=np.int64)
+    times = []
+    for item in tqdm(items, desc=f"eval mcm {split}", unit="record", disable=not progress):
+        start = time.perf_counter()
+        result = correct(mllm, item.image, item.task_text, item.proposal, decoding)
+        times.append(elapsed_ms(start))
+        predicted_type = (read_failure_type(result.reflection or "") or "unreadable") if result.failure else NONE
+        truth_type = item.failure_type if item.failure and item.failure_type in FAILURE_TYPES else (NONE if not item.failure else "unreadable")
+        confusion[labels.index(truth_type), labels.index(predicted_type)] += 1
+        if item.failure:
+            right = result.instruction == item.corrected
+            fixed += right
+            per_type[item.failure_type or "unknown"].append(right)
+            if result.failure:
+                tp += 1
+                flagged_true += 1
+                fixed_flagged += right
+                repeats += result.instruction == item.proposal
+                typed += 1
+                typed_right += predicted_type == item.failure_type
+            else:
+                fn += 1
+        elif result.failure:
+            fp += 1
+    precision, recall = _ratio(tp, tp + fp), _ratio(tp, tp + fn)
+    f1 = 2 * precision * recall / (precision + recall) if precision and recall else (0.0 if tp + fp + fn else None)
+    failures = sum(it.failure for it in items)
+    png = None
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        png = str(plot_confusion(confusion, labels, out / f"mcm_confusion_{split}_{decoding}.png",
+                                 f"MCM failure types, {split} ({decoding})", ylabel="corrector's type (count)"))
+    result = MCMEvalResult(
+        split=split, decoding=decoding, records=len(items), failures=failures, precision=precision, recall=recall, f1=f1,
+        type_accuracy=_ratio(typed_right, typed), corrected_top1=_ratio(fixed, failures),
+        corrected_top1_flagged=_ratio(fixed_flagged, flagged_true), repeats_proposal=_ratio(repeats, flagged_true),
+        per_type_top1={k: float(np.mean(v)) for k, v in sorted(per_type.items())},
+        ms_p50=float(np.median(times)) if times else 0.0, confusion_png=png,
+    )
+    if out is not None:
+        (Path(out) / f"mcm_eval_{split}_{decoding}.json").write_text(json.dumps(result.to_json(), indent=1))
+    return result
+
+
+def source_counts(data: Path, split: str = "heldout") -> Counter:
+    return Counter(it.source for it in load_items(data, split))

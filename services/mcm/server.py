@@ -1,0 +1,136 @@
+"""FastAPI server of the motion correction module (`phoenix serve mcm`).
+
+- `POST /v1/correct`: image + task + proposed instruction -> failure flag, failure type,
+  reflection, goal and the corrected instruction (the proposal when there is no failure).
+- `POST /v1/chat/completions`, `GET /v1/models`: OpenAI-compatible (the shared routes); a request
+  carrying the first exchange as history gets the second answer.
+- `GET /v1/info`, `GET /healthz`.
+
+The MCM sees only what a robot gives it: the frame, the task text and the proposal. Bad input
+answers 4xx naming the field; an upstream failure of the `openai` backend answers 502 or 504.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from fastapi import FastAPI
+
+from phoenix import __version__
+from phoenix.failures import read_failure_type
+from phoenix.instruction_snap import snap_instruction
+from phoenix.openai_routes import attach_openai_routes, decode_field
+from phoenix.schemas.common import ErrorResponse, MatchedInstruction
+from phoenix.schemas.mcm import CorrectRequest, CorrectResponse
+from phoenix.serving import ServiceError, install_common, install_health_and_info
+from phoenix.timing import elapsed_ms
+from phoenix.vocabulary import VOCABULARY
+
+MAX_BODY_BYTES = 8 * 1024 * 1024
+_ERRORS = {422: {"model": ErrorResponse}, 502: {"model": ErrorResponse}, 504: {"model": ErrorResponse}}
+
+
+@dataclass(frozen=True)
+class MCMServerConfig:
+    backend: str = "local"  # local | openai
+    checkpoint: Path | None = None
+    decoding: str = "scored"
+    threads: int = 1
+    served_model_name: str | None = None
+    base_url: str | None = None
+    remote_model: str | None = None
+    api_key: str | None = None
+    timeout_s: float = 5.0
+    choice_field: str = "structured_outputs"
+    min_similarity: float = 0.5
+    warm_up: bool = True
+
+    @classmethod
+    def from_env(cls) -> "MCMServerConfig":
+        """PHOENIX_MCM_* variables; the upstream key is read from the variable PHOENIX_MCM_API_KEY_ENV names."""
+        env = os.environ.get
+        checkpoint, key_var = env("PHOENIX_MCM_CHECKPOINT"), env("PHOENIX_MCM_API_KEY_ENV")
+        return cls(
+            backend=env("PHOENIX_MCM_BACKEND", cls.backend),
+            checkpoint=Path(checkpoint) if checkpoint else None,
+            decoding=env("PHOENIX_MCM_DECODING", cls.decoding),
+            threads=int(env("PHOENIX_MCM_THREADS", cls.threads)),
+            served_model_name=env("PHOENIX_MCM_SERVED_MODEL_NAME") or None,
+            base_url=env("PHOENIX_MCM_BASE_URL") or None,
+            remote_model=env("PHOENIX_MCM_MODEL") or None,
+            api_key=os.environ.get(key_var) if key_var else None,
+            timeout_s=float(env("PHOENIX_MCM_TIMEOUT_S", cls.timeout_s)),
+            choice_field=env("PHOENIX_MCM_CHOICE_FIELD", cls.choice_field),
+            min_similarity=float(env("PHOENIX_MCM_MIN_SIMILARITY", cls.min_similarity)),
+        )
+
+
+def make_backend(config: MCMServerConfig):
+    from services.mcm.backends import LocalBackend, OpenAIBackend
+
+    if config.backend == "local":
+        if config.checkpoint is None:
+            raise ValueError("the local backend needs --checkpoint DIR")
+        return LocalBackend(config.checkpoint, config.decoding, config.threads)
+    if config.backend == "openai":
+        if not config.base_url or not config.remote_model:
+            raise ValueError("the openai backend needs --base-url URL and --model NAME")
+        return OpenAIBackend(config.base_url, config.remote_model, config.api_key, config.timeout_s,
+                             config.choice_field, config.min_similarity)  # type: ignore[arg-type]
+    raise ValueError(f"unknown backend {config.backend!r}; choose local or openai")
+
+
+def _proposal(req: CorrectRequest) -> MatchedInstruction:
+    if req.proposal_index is not None:
+        return MatchedInstruction(index=req.proposal_index, text=VOCABULARY[req.proposal_index], match="index")
+    snapped = snap_instruction(req.proposal or "")
+    if snapped.method == "embedding" and snapped.similarity < 0.5:
+        raise ServiceError(422, "proposal", f"{req.proposal[:80]!r} is not a motion instruction "
+                                            f"(nearest {snapped.instruction!r} at similarity {snapped.similarity:.2f})")
+    return MatchedInstruction(index=snapped.index, text=snapped.instruction, match=snapped.method,
+                              similarity=snapped.similarity if snapped.method == "embedding" else None)
+
+
+def create_app(config: MCMServerConfig | None = None, backend=None) -> FastAPI:
+    config = config or MCMServerConfig.from_env()
+    backend = backend or make_backend(config)
+    if config.warm_up:
+        backend.warm_up()
+    served_name = config.served_model_name or backend.model
+
+    @contextlib.asynccontextmanager
+    async def lifespan(_: FastAPI):
+        yield
+        backend.close()
+
+    app = FastAPI(title="Phoenix motion correction module", version=__version__, lifespan=lifespan)
+    app.state.backend = backend
+    install_common(app, max_body_bytes=MAX_BODY_BYTES)
+    install_health_and_info(app, "mcm", lambda: {**backend.info(), "served_model_name": served_name})
+
+    @app.post("/v1/correct", response_model=CorrectResponse, responses=_ERRORS)
+    def correct(req: CorrectRequest) -> CorrectResponse:
+        start = time.perf_counter()
+        proposal = _proposal(req)
+        image = decode_field("body.image", req.image)
+        result = backend.correct(image, req.task, proposal.index, req.decoding)
+        if result.failure and result.turn2 is not None:
+            instruction = result.turn2.matched()
+        else:
+            instruction = proposal
+        return CorrectResponse(
+            failure=result.failure,
+            failure_type=read_failure_type(result.reflection or "") if result.failure else None,
+            reflection=result.reflection, goal=result.goal, proposal=proposal, instruction=instruction,
+            turn1_text=result.turn1_text, turn2_text=result.turn2.raw_text if result.turn2 else None,
+            failure_probability=result.failure_probability, decoding=result.decoding, backend=backend.name,
+            model=backend.model, checkpoint_id=backend.checkpoint_id, server_ms=elapsed_ms(start),
+            upstream_ms=result.turn2.upstream_ms if result.turn2 else None,
+        )
+
+    attach_openai_routes(app, backend, served_name, _ERRORS)
+    return app

@@ -1,0 +1,81 @@
+"""`phoenix train mcm`: the MCM on a correction export, through the shared MLLM trainer."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from phoenix.mllm.presets import TrainPreset, get_preset
+from phoenix.mllm.training import RunConfig, TrainResult, saved_preset, train_mllm
+from phoenix.vocabulary import VOCABULARY, vocabulary_hash
+from services.mcm.data import MCMDataError, load_items, read_export_meta, turn1_answers
+
+
+@dataclass(frozen=True)
+class MCMTrainConfig:
+    """One `phoenix train mcm` run; options left None keep the preset's (or resumed run's) value."""
+
+    data: Path  # a directory from `phoenix corrections export`
+    out: Path
+    preset: str = "cpu"
+    base: Path | None = None  # paper preset: the LLaVA-1.5 checkpoint to adapt
+    init_from: Path | None = None  # start from an MLLM checkpoint whose tokenizer covers the MCM's text
+    resume: bool = False
+    overwrite: bool = False
+    epochs: int | None = None
+    max_steps: int | None = None
+    batch_size: int | None = None
+    lr: float | None = None
+    tower_pretrain_epochs: int | None = None
+    tower_lr_scale: float | None = None
+    seed: int = 0
+    threads: int = 1
+    progress: bool = True
+    train_preset: TrainPreset | None = None  # a preset built in Python, in place of the named one
+
+
+def _check_tokenizer_covers(init_from: Path, texts: list[str]) -> None:
+    """Starting from another checkpoint (the MPM) keeps its tokenizer: it must spell the MCM's text."""
+    from transformers import AutoTokenizer
+
+    tokenizer = AutoTokenizer.from_pretrained(str(init_from))
+    unk = tokenizer.unk_token_id
+    missing = [t for t in texts if unk is not None and unk in tokenizer(t, add_special_tokens=False)["input_ids"]]
+    if missing:
+        raise MCMDataError(
+            f"--init-from {init_from}: its tokenizer cannot spell {len(missing)} of the MCM's texts (e.g. {missing[0]!r}); "
+            "train from scratch, or from a checkpoint whose tokenizer was trained on both texts")
+
+
+def train_mcm(config: MCMTrainConfig) -> TrainResult:
+    data, out = Path(config.data), Path(config.out)
+    meta = read_export_meta(data)
+    train_items, held_items = load_items(data, "train"), load_items(data, "heldout")
+    if not train_items:
+        raise MCMDataError(f"{data}/train.json: no training records")
+    start = (saved_preset(out) if config.resume else None) or config.train_preset or get_preset(config.preset)
+    preset = start.with_overrides(epochs=config.epochs, batch_size=config.batch_size, lr=config.lr,
+                                  tower_pretrain_epochs=config.tower_pretrain_epochs, tower_lr_scale=config.tower_lr_scale)
+    if config.batch_size is not None:
+        preset = replace(preset, micro_batch_size=min(preset.micro_batch_size, config.batch_size))
+    size = int(train_items[0].image.shape[0])
+    if preset.small_model is not None and preset.small_model.image_size != size:
+        preset = replace(preset, small_model=replace(preset.small_model, image_size=size))
+    train = [s for it in train_items for s in it.samples()]
+    heldout = [s for it in held_items for s in it.samples()]
+    answers = turn1_answers(train_items)
+    if config.init_from is not None:
+        _check_tokenizer_covers(config.init_from, [s.human for s in train[:200]] + answers)
+    cfg = RunConfig(
+        preset=preset, out=out, purpose="mcm", vocabulary_hash=vocabulary_hash(), base=config.base,
+        init_from=config.init_from, resume=config.resume, overwrite=config.overwrite, seed=config.seed,
+        max_steps=config.max_steps, threads=config.threads, progress=config.progress,
+        tokenizer_corpus=list(VOCABULARY) + answers,
+        extra_meta={
+            "data": str(data.resolve()), "image_size": size, "turn1_answers": answers,
+            "tasks": sorted({it.task_text for it in train_items}),
+            "mpm": sorted({it.mpm for it in train_items if it.mpm}),  # the MPM(s) whose mistakes it learned
+            "train_records": meta.get("train"), "heldout_records": meta.get("heldout"),
+        },
+    )
+    return train_mllm(cfg, train, heldout)

@@ -1,0 +1,158 @@
+"""The motion correction module end to end on a synthetic correction task: training (a tiny MCM
+learns it in seconds), evaluation, the server's /v1/correct and OpenAI-compatible routes (the
+official `openai` SDK holding the two-turn conversation), the `openai` backend relaying to a
+second instance of our own server, bad input, and Phoenix (MPM + MCM) in the closed loop."""
+
+from __future__ import annotations
+
+import json
+
+import httpx
+import numpy as np
+import openai
+import pytest
+from conftest import RunningServer
+from support.mcm import TASK_TEXT, WRONG, train_tiny_mcm, write_mcm_export
+from support.mpm import CLASS_ANSWERS, class_image, shared_tiny_checkpoint
+from support.policy_data import write_untrained_checkpoint
+from typer.testing import CliRunner
+
+from phoenix.cli import app
+from phoenix.imaging import encode_png
+from phoenix.mllm.correction import mcm_question
+from phoenix.mllm.motion import mpm_question
+from phoenix.vocabulary import index_of, vocabulary_hash
+
+cli = CliRunner()
+RNG = np.random.default_rng(3)
+IMAGES = [class_image(k, rng=RNG) for k in range(4)]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mcm")
+    export = write_mcm_export(root)
+    return export, train_tiny_mcm(root / "run", export)
+
+
+@pytest.fixture(scope="module")
+def server(trained):
+    s = RunningServer(["serve", "mcm", "--checkpoint", str(trained[1])])
+    yield s
+    s.stop()
+
+
+def _correct(server, image, proposal, **extra) -> httpx.Response:
+    body = {"image": encode_png(image), "task": TASK_TEXT, **extra}
+    body.update({"proposal_index": proposal} if isinstance(proposal, int) else {"proposal": proposal})
+    return httpx.post(f"{server.url}/v1/correct", json=body, timeout=120)
+
+
+def test_training_records_what_scoring_needs_and_eval_reports_it(trained, tmp_path):
+    from phoenix.mllm.checkpoint import MLLMMeta
+
+    export, model = trained
+    meta = MLLMMeta.load(model)
+    assert meta.purpose == "mcm" and meta.extra["turn1_answers"][0] == "No." and meta.extra["mpm"] == ["mpm-test"]
+    result = cli.invoke(app, ["eval", "mcm", "--checkpoint", str(model), "--data", str(export), "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    report = json.loads((tmp_path / "mcm_eval_heldout_scored.json").read_text())
+    assert report["records"] == 16 and report["f1"] >= 0.8 and report["corrected_top1"] >= 0.7
+    assert (tmp_path / "mcm_confusion_heldout_scored.png").is_file() and "detection precision" in result.output
+
+
+def test_correct_flags_the_wrong_proposal_and_fixes_it(server):
+    for k in range(4):
+        right = _correct(server, IMAGES[k], index_of(CLASS_ANSWERS[k])).json()
+        assert right["failure"] is False and right["instruction"]["index"] == index_of(CLASS_ANSWERS[k])
+        assert right["turn1_text"] == "No." and right["decoding"] == "scored" and right["server_ms"] > 0
+        wrong_text, kind, goal = WRONG[k]
+        wrong = _correct(server, IMAGES[k], wrong_text).json()  # the proposal as text
+        assert wrong["proposal"]["match"] == "exact" and wrong["failure"] is True
+        assert wrong["failure_type"] == kind and wrong["goal"] == goal and "red cube" in wrong["reflection"]
+        assert wrong["instruction"]["text"] == CLASS_ANSWERS[k] and wrong["turn2_text"] == CLASS_ANSWERS[k]
+    info = httpx.get(f"{server.url}/v1/info").json()
+    assert info["service"] == "mcm" and info["vocabulary_hash"] == vocabulary_hash()
+    assert info["details"]["trained_against_mpm"] == ["mpm-test"] and info["details"]["backend"] == "local"
+
+
+@pytest.mark.parametrize(
+    "body, field",
+    [
+        ({"image": "not base64!", "task": TASK_TEXT, "proposal_index": 1}, "body.image"),
+        ({"image": None, "task": "  ", "proposal_index": 1}, "task"),
+        ({"image": None, "task": TASK_TEXT}, "proposal"),
+        ({"image": None, "task": TASK_TEXT, "proposal_index": 37}, "proposal_index"),
+        ({"image": None, "task": TASK_TEXT, "proposal": "bake a cake at two hundred degrees"}, "proposal"),
+        ({"image": None, "task": TASK_TEXT, "proposal_index": 1, "decoding": "beam"}, "decoding"),
+    ],
+)
+def test_bad_input_is_4xx_naming_the_field(server, body, field):
+    body = {**body, "image": body["image"] if body["image"] is not None else encode_png(IMAGES[0])}
+    r = httpx.post(f"{server.url}/v1/correct", json=body, timeout=60)
+    assert r.status_code == 422, r.text
+    assert field in r.json()["detail"]
+
+
+def test_the_openai_sdk_holds_the_two_turn_conversation(server):
+    client = openai.OpenAI(base_url=f"{server.url}/v1", api_key="x", max_retries=0, timeout=120)
+    name = client.models.list().data[0].id
+    uri = f"data:image/png;base64,{encode_png(IMAGES[2])}"
+    wrong_text, _, goal = WRONG[2]
+    first = [{"role": "user", "content": [{"type": "image_url", "image_url": {"url": uri}},
+                                          {"type": "text", "text": mcm_question(TASK_TEXT, wrong_text)}]}]
+    answer = client.chat.completions.create(model=name, messages=first, max_tokens=64).choices[0].message.content
+    assert answer.startswith("Yes.") and answer.endswith(f"I need to {goal}.")
+    second = first + [{"role": "assistant", "content": answer},
+                      {"role": "user", "content": mpm_question(goal)}]
+    fix = client.chat.completions.create(model=name, messages=second, max_tokens=32).choices[0].message.content
+    assert fix == CLASS_ANSWERS[2]
+
+
+def test_the_openai_backend_relays_both_turns_to_another_server(server):
+    name = httpx.get(f"{server.url}/v1/models").json()["data"][0]["id"]
+    relay = RunningServer(["serve", "mcm", "--backend", "openai", "--base-url", f"{server.url}/v1", "--model", name,
+                           "--timeout", "30"])
+    try:
+        for k in (0, 3):
+            remote = _correct(relay, IMAGES[k], WRONG[k][0]).json()
+            assert remote["failure"] and remote["decoding"] == "remote" and remote["backend"] == "openai"
+            assert remote["instruction"]["index"] == index_of(CLASS_ANSWERS[k]) and remote["goal"] == WRONG[k][2]
+            right = _correct(relay, IMAGES[k], index_of(CLASS_ANSWERS[k])).json()
+            assert right["failure"] is False and right["turn1_text"] == "No."
+    finally:
+        relay.stop()
+
+
+def test_phoenix_in_the_closed_loop_and_a_missing_mcm_is_survived(trained, tmp_path):
+    import csv
+
+    policy = write_untrained_checkpoint(tmp_path / "policy", tasks=["Lift"])
+    out = tmp_path / "eval"
+    result = cli.invoke(app, ["eval", "policy", "--checkpoint", str(policy), "--task", "Lift", "--trials", "1",
+                              "--max-steps", "8", "--out", str(out), "--video", "gif", "--instructions", "phoenix",
+                              "--mpm", str(shared_tiny_checkpoint()), "--mcm", str(trained[1])])
+    assert result.exit_code == 0, result.output
+    assert "Lift: Phoenix-instruction success 0/1" in result.output
+    ticks = list(csv.DictReader((out / "Lift_phoenix_ticks.csv").open()))
+    assert len(ticks) == 2 and all((t["failure"] == "1") or t["decided"] == t["proposal"] for t in ticks)
+
+    from orchestrator.remote import RemoteMCMCorrector
+    from orchestrator.rollout import Frame
+    from phoenix.launcher import free_port
+    from services.mcm.client import MCMClient
+
+    down = RemoteMCMCorrector(MCMClient(f"http://127.0.0.1:{free_port()}", timeout_s=1, retries=0), TASK_TEXT)
+    frame = Frame(images={"agentview": IMAGES[0]}, proprio=np.zeros(9, np.float32), step=0)
+    verdict = down.check(None, frame, 7)
+    assert not verdict.failure and verdict.instruction == 7 and "cannot reach" in verdict.error
+
+
+def test_bad_commands_exit_2(tmp_path, trained):
+    result = cli.invoke(app, ["train", "mcm", "--data", str(tmp_path), "--out", str(tmp_path / "o")])
+    assert result.exit_code == 2 and "not a correction export" in " ".join(result.output.split())
+    result = cli.invoke(app, ["serve", "mcm", "--checkpoint", str(shared_tiny_checkpoint())])
+    assert result.exit_code == 2 and "not an MCM" in " ".join(result.output.split())
+    result = cli.invoke(app, ["eval", "policy", "--checkpoint", str(tmp_path), "--task", "Lift", "--instructions", "phoenix",
+                              "--mpm", str(shared_tiny_checkpoint())])
+    assert result.exit_code == 2 and "--mcm" in result.output
