@@ -54,3 +54,18 @@ ENV PHOENIX_MPM_BACKEND=local \
 EXPOSE 8001
 HEALTHCHECK --interval=10s --timeout=3s --start-period=90s CMD curl -fsS http://127.0.0.1:8001/healthz || exit 1
 CMD ["sh", "-c", "if [ \"$PHOENIX_MPM_BACKEND\" = openai ]; then exec phoenix serve mpm --host 0.0.0.0 --port 8001 --backend openai --base-url \"$PHOENIX_MPM_BASE_URL\" --model \"$PHOENIX_MPM_MODEL\" --timeout \"$PHOENIX_MPM_TIMEOUT_S\" $( [ -n \"$PHOENIX_MPM_API_KEY_ENV\" ] && echo --api-key-env \"$PHOENIX_MPM_API_KEY_ENV\" ); else exec phoenix serve mpm --host 0.0.0.0 --port 8001 --checkpoint \"$PHOENIX_MPM_CHECKPOINT\" --decoding \"$PHOENIX_MPM_DECODING\" --threads \"$PHOENIX_MPM_THREADS\"; fi"]
+
+# The MCM: `local` serves a model directory from `phoenix train mcm` mounted at /checkpoint;
+# `openai` asks any OpenAI-compatible MLLM server the same two turns.
+FROM base AS mcm
+ENV PHOENIX_MCM_BACKEND=local \
+    PHOENIX_MCM_CHECKPOINT=/checkpoint \
+    PHOENIX_MCM_DECODING=scored \
+    PHOENIX_MCM_THREADS=1 \
+    PHOENIX_MCM_BASE_URL= \
+    PHOENIX_MCM_MODEL= \
+    PHOENIX_MCM_API_KEY_ENV= \
+    PHOENIX_MCM_TIMEOUT_S=5
+EXPOSE 8002
+HEALTHCHECK --interval=10s --timeout=3s --start-period=90s CMD curl -fsS http://127.0.0.1:8002/healthz || exit 1
+CMD ["sh", "-c", "if [ \"$PHOENIX_MCM_BACKEND\" = openai ]; then exec phoenix serve mcm --host 0.0.0.0 --port 8002 --backend openai --base-url \"$PHOENIX_MCM_BASE_URL\" --model \"$PHOENIX_MCM_MODEL\" --timeout \"$PHOENIX_MCM_TIMEOUT_S\" $( [ -n \"$PHOENIX_MCM_API_KEY_ENV\" ] && echo --api-key-env \"$PHOENIX_MCM_API_KEY_ENV\" ); else exec phoenix serve mcm --host 0.0.0.0 --port 8002 --checkpoint \"$PHOENIX_MCM_CHECKPOINT\" --decoding \"$PHOENIX_MCM_DECODING\" --threads \"$PHOENIX_MCM_THREADS\"; fi"]

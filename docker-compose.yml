@@ -1,6 +1,6 @@
 # `docker compose up`: the Phoenix services, one container each, built as stages of the root
-# Dockerfile (the project is installed once, in its `base` stage). The MCM and the orchestrator
-# join as their issues land. Checkpoints are mounted read-only from runs/.
+# Dockerfile (the project is installed once, in its `base` stage). The orchestrator
+# joins as its issue lands. Checkpoints are mounted read-only from runs/.
 services:
   simulator:
     build:
@@ -59,6 +59,30 @@ services:
       # PHOENIX_MPM_API_KEY_ENV: "OPENAI_API_KEY"
     healthcheck:
       test: ["CMD", "curl", "-fsS", "http://127.0.0.1:8001/healthz"]
+      interval: 10s
+      timeout: 3s
+      start_period: 90s
+      retries: 5
+    restart: unless-stopped
+
+  mcm:
+    build:
+      context: .
+      target: mcm
+    image: phoenix/mcm:latest
+    ports:
+      - "8002:8002"
+    volumes:
+      - ./runs/mcm/cpu/model:/checkpoint:ro   # the model/ directory written by `phoenix train mcm`
+    environment:
+      PHOENIX_MCM_BACKEND: "local"          # or "openai" with the three settings below
+      PHOENIX_MCM_DECODING: "scored"
+      PHOENIX_MCM_THREADS: "1"
+      # PHOENIX_MCM_BASE_URL: "http://vllm:8000/v1"
+      # PHOENIX_MCM_MODEL: "llava-hf/llava-1.5-7b-hf"
+      # PHOENIX_MCM_API_KEY_ENV: "OPENAI_API_KEY"
+    healthcheck:
+      test: ["CMD", "curl", "-fsS", "http://127.0.0.1:8002/healthz"]
       interval: 10s
       timeout: 3s
       start_period: 90s

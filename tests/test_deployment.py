@@ -24,7 +24,7 @@ def _stages(dockerfile: Path) -> dict[str, str]:
 
 def test_every_compose_service_builds_a_dockerfile_stage_with_a_healthcheck_and_its_server():
     compose = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
-    assert {"simulator", "policy", "mpm"} <= set(compose["services"])
+    assert {"simulator", "policy", "mpm", "mcm"} <= set(compose["services"])
     for name, service in compose["services"].items():
         build = service["build"]
         dockerfile = ROOT / build["context"] / build.get("dockerfile", "Dockerfile")
