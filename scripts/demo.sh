@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The main job (`make demo`): demonstrations -> motion-conditioned policy -> MPM -> rollouts.
+# The main job (`make demo`): demonstrations -> motion-conditioned policy -> MPM -> correction
+# data -> MCM -> rollouts with oracle, MPM and Phoenix (MPM + MCM) instructions on the same seeds.
 #
 # Every expensive product is cached under cache/demo/ and reused on the next run; an
 # interrupted training resumes from its last checkpoint. Times are for this repository's
@@ -8,10 +9,11 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 PHOENIX=".venv/bin/python -m phoenix.cli"
-TASK=${DEMO_TASK:-Lift}
+TASK=${DEMO_TASK:-Stack_D0}
 DEMOS=${DEMO_DEMOS:-200}
 POLICY_STEPS=${DEMO_POLICY_STEPS:-6000}
 TRIALS=${DEMO_TRIALS:-10}
+CORRECTION_EPISODES=${DEMO_CORRECTION_EPISODES:-30}
 CACHE=${DEMO_CACHE:-cache/demo}
 RUNS=${DEMO_RUNS:-runs/demo}
 mkdir -p "$CACHE" "$RUNS"
@@ -20,31 +22,33 @@ data="$CACHE/${TASK}_${DEMOS}_perturbed_probes.hdf5"
 policy="$CACHE/policy_cpu_${TASK}_${DEMOS}demos_${POLICY_STEPS}steps"
 mpm_data="$CACHE/mpm_data_${TASK}_${DEMOS}demos_every_step"
 mpm="$CACHE/mpm_cpu_${TASK}_${DEMOS}demos_every_step"
+corrections="$CACHE/corrections_${TASK}_${DEMOS}demos_${CORRECTION_EPISODES}online"
+mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${CORRECTION_EPISODES}online"
 
 step() { printf '\n== %s\n' "$*"; }
 
 if [[ ! -f "$data.done" ]]; then
-  step "1/5 collecting $DEMOS perturbed expert demos of $TASK with probes (about 10 min on 2 cores)"
+  step "1/7 collecting $DEMOS perturbed expert demos of $TASK with probes (about 10 min on 2 cores)"
   $PHOENIX demos collect --task "$TASK" --n "$DEMOS" --workers 2 --cameras agentview \
     --noise 0.2 --perturb 0.05 --probe 0.3 --out "$data" --overwrite
   touch "$data.done"
 else
-  step "1/5 demos: cached in $data"
+  step "1/7 demos: cached in $data"
 fi
 $PHOENIX demos inspect "$data" --contact-sheet "$RUNS/${TASK}_demo0.png"
 
 if [[ ! -f "$policy/.done" ]]; then
   resume=()
   [[ -f "$policy/config.json" ]] && resume=(--resume)
-  step "2/5 training the cpu policy, $POLICY_STEPS steps (about 35 min on 2 cores; Ctrl-C keeps a resumable checkpoint)"
+  step "2/7 training the cpu policy, $POLICY_STEPS steps (about 35 min on 2 cores; Ctrl-C keeps a resumable checkpoint)"
   $PHOENIX train policy --data "$data" --out "$policy" --preset cpu --steps "$POLICY_STEPS" "${resume[@]}"
   touch "$policy/.done"
 else
-  step "2/5 policy: cached in $policy"
+  step "2/7 policy: cached in $policy"
 fi
 
 if [[ ! -f "$mpm/.done" ]]; then
-  step "3/5 building and training the cpu MPM (15-20 min on 2 cores)"
+  step "3/7 building and training the cpu MPM (15-20 min on 2 cores)"
   # Every step a training frame (held-out stays the 5 Hz ticks): 4x the frames, measured worth it.
   $PHOENIX data mpm --demos "$data" --out "$mpm_data" --train-stride 1 --overwrite
   resume=(--overwrite)
@@ -52,17 +56,41 @@ if [[ ! -f "$mpm/.done" ]]; then
   $PHOENIX train mpm --data "$mpm_data" --out "$mpm" --preset cpu "${resume[@]}"
   touch "$mpm/.done"
 else
-  step "3/5 MPM: cached in $mpm"
+  step "3/7 MPM: cached in $mpm"
+fi
+
+if [[ ! -f "$corrections/.done" ]]; then
+  step "4/7 correction data: $CORRECTION_EPISODES online MPM + policy rollouts checked by the scripted corrector, plus the demos as expert ticks (about $((CORRECTION_EPISODES / 2 + 5)) min on 2 cores)"
+  $PHOENIX demos relabel "$data"
+  $PHOENIX corrections collect --source online --task "$TASK" --policy "$policy" --mpm "$mpm/model" \
+    --episodes "$CORRECTION_EPISODES" --out "$corrections"
+  $PHOENIX corrections collect --source expert --task "$TASK" --demos "$data" --episodes "$DEMOS" --out "$corrections"
+  $PHOENIX corrections export "$corrections" --out "$corrections/export" --balance
+  touch "$corrections/.done"
+else
+  step "4/7 correction data: cached in $corrections"
+fi
+$PHOENIX corrections inspect "$corrections" --contact-sheet "$RUNS/${TASK}_failures.png" || true
+
+if [[ ! -f "$mcm/.done" ]]; then
+  step "5/7 training the cpu MCM on the correction data (15-25 min on 2 cores)"
+  resume=(--overwrite)
+  [[ -d "$mcm/checkpoints" ]] && resume=(--resume)
+  $PHOENIX train mcm --data "$corrections/export" --out "$mcm" --preset cpu "${resume[@]}"
+  $PHOENIX eval mcm --checkpoint "$mcm/model" --data "$corrections/export" | tee "$RUNS/mcm_eval.txt"
+  touch "$mcm/.done"
+else
+  step "5/7 MCM: cached in $mcm"
 fi
 
 mkdir -p "$RUNS/eval"
-step "4/5 $TRIALS rollouts with oracle instructions (the policy's ceiling)"
+step "6/7 $TRIALS rollouts each with oracle, MPM and Phoenix (MPM + MCM) instructions, same seeds"
 $PHOENIX eval policy --checkpoint "$policy" --task "$TASK" --trials "$TRIALS" --out "$RUNS/eval" | tee "$RUNS/eval/oracle.txt"
-
-step "5/5 the same $TRIALS rollouts with the MPM's instructions (motion-conditioned, no correction)"
 $PHOENIX eval policy --checkpoint "$policy" --task "$TASK" --trials "$TRIALS" --out "$RUNS/eval" \
   --instructions mpm --mpm "$mpm/model" | tee "$RUNS/eval/mpm.txt"
+$PHOENIX eval policy --checkpoint "$policy" --task "$TASK" --trials "$TRIALS" --out "$RUNS/eval" \
+  --instructions phoenix --mpm "$mpm/model" --mcm "$mcm/model" | tee "$RUNS/eval/phoenix.txt"
 
-step "summary ($TASK, $TRIALS trials, same seeds)"
-grep -h "instruction success" "$RUNS/eval/oracle.txt" "$RUNS/eval/mpm.txt"
-echo "videos and per-trial CSVs: $RUNS/eval/"
+step "7/7 summary ($TASK, $TRIALS trials, same seeds)"
+grep -h "instruction success" "$RUNS/eval/oracle.txt" "$RUNS/eval/mpm.txt" "$RUNS/eval/phoenix.txt"
+echo "videos, per-trial and per-tick CSVs: $RUNS/eval/"
