@@ -4,9 +4,21 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+MAX_TASK_CHARS = 500
+
+
+def _task_text(value: str) -> str:
+    value = " ".join(value.split())
+    if not value:
+        raise ValueError("task is empty")
+    return value
+
+
+TaskText = Annotated[str, Field(max_length=MAX_TASK_CHARS, description='task text, e.g. "stack the red cube on the '
+                                                                       'green cube"'), AfterValidator(_task_text)]
 
 
 def vector(n: int) -> type:

@@ -6,8 +6,8 @@ from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from phoenix.schemas.common import MatchedInstruction, StrictModel
-from phoenix.schemas.mpm import MAX_TASK_CHARS, Decoding
+from phoenix.schemas.common import MatchedInstruction, StrictModel, TaskText
+from phoenix.schemas.mpm import Decoding
 from phoenix.schemas.observation import MAX_IMAGE_CHARS
 from phoenix.vocabulary import VOCABULARY_SIZE
 
@@ -17,19 +17,11 @@ MAX_INSTRUCTION_CHARS = 500
 class CorrectRequest(StrictModel):
     image: str = Field(..., min_length=1, max_length=MAX_IMAGE_CHARS,
                        description="the upright agentview frame: base64 PNG or JPEG, or a data: URI")
-    task: str = Field(..., max_length=MAX_TASK_CHARS, description='task text, e.g. "stack the red cube on the green cube"')
+    task: TaskText
     proposal: str | None = Field(None, max_length=MAX_INSTRUCTION_CHARS,
                                  description="the MPM's instruction as text (snapped to the vocabulary)")
     proposal_index: int | None = Field(None, ge=0, le=VOCABULARY_SIZE - 1, description="or as a vocabulary index")
     decoding: Decoding | None = Field(None, description="scored (default) or greedy; default: the server's")
-
-    @field_validator("task")
-    @classmethod
-    def _task_not_empty(cls, value: str) -> str:
-        value = " ".join(value.split())
-        if not value:
-            raise ValueError("task is empty")
-        return value
 
     @field_validator("proposal")
     @classmethod

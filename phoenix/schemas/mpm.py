@@ -4,13 +4,12 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field
 
-from phoenix.schemas.common import MatchedInstruction, StrictModel
+from phoenix.schemas.common import MatchedInstruction, StrictModel, TaskText
 from phoenix.schemas.observation import MAX_IMAGE_CHARS
 
 Decoding = Literal["scored", "greedy"]
-MAX_TASK_CHARS = 500
 
 
 class MotionRequest(StrictModel):
@@ -18,20 +17,12 @@ class MotionRequest(StrictModel):
         ..., min_length=1, max_length=MAX_IMAGE_CHARS,
         description="the upright agentview camera image: base64 PNG or JPEG, or a data: URI",
     )
-    task: str = Field(..., max_length=MAX_TASK_CHARS, description='task text, e.g. "stack the red cube on the green cube"')
+    task: TaskText
     decoding: Decoding | None = Field(
         None,
         description="scored: the 37 instructions scored in one pass, best taken; greedy: free generation snapped "
         "to the vocabulary. Default: the server's.",
     )
-
-    @field_validator("task")
-    @classmethod
-    def _task_not_empty(cls, value: str) -> str:
-        value = " ".join(value.split())
-        if not value:
-            raise ValueError("task is empty")
-        return value
 
 
 class MotionResponse(StrictModel):

@@ -13,6 +13,7 @@ from phoenix.mllm.correction import CorrectionResult, correct, mcm_question, par
 from phoenix.mllm.motion import mpm_question
 from phoenix.mllm.openai_client import ChoiceField
 from phoenix.mllm.relay import OpenAIRelay, UnusableReply
+from phoenix.mllm.chat import chat_answer
 from phoenix.openai_routes import ChatResult
 from phoenix.vocabulary import VOCABULARY, vocabulary_hash
 
@@ -55,17 +56,8 @@ class LocalBackend:
              choices: list[str] | None, history: tuple[tuple[str, str], ...] = ()) -> ChatResult:
         """Either turn, by its question: the second turn's question carries the goal, so earlier
         turns are not part of the prompt (as the paper's protocol asks it)."""
-        from phoenix.mllm.decoding import generate, score_candidates
-        from phoenix.mllm.prompting import user_prompt
-
-        turn = user_prompt(text)
         with self._lock:
-            if choices:
-                scores = score_candidates(self.mllm, image, turn, choices)
-                answer = self.mllm.codec.answer_ids(turn, choices[scores.best])
-                return ChatResult(choices[scores.best], "stop", scores.prompt_tokens, len(answer))
-            out = generate(self.mllm, image, turn, max_new_tokens=max_tokens, temperature=temperature, seed=seed)
-        return ChatResult(out.text, "stop" if out.finished else "length", out.prompt_tokens, len(out.token_ids) + int(out.finished))
+            return chat_answer(self.mllm, image, text, max_tokens, temperature, seed, choices)
 
     def info(self) -> dict:
         meta = self.mllm.meta

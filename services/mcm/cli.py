@@ -5,13 +5,13 @@ Heavy imports (torch, transformers) happen inside the commands so `phoenix --hel
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Optional
 
 import typer
 
-from phoenix.console import console, err_console, fail
+from phoenix.console import console, fail
+from phoenix.mllm.cli_support import backend_api_key, run_training
 
 
 def _require_export(data: Path) -> None:
@@ -49,8 +49,6 @@ def train_mcm_command(
     for name, path in (("--base", base), ("--init-from", init_from)):
         if path is not None and not path.is_dir():
             fail(f"{name} {path}: no such checkpoint directory")
-    from phoenix.mllm.checkpoint import CheckpointError
-    from phoenix.mllm.training import TrainingError
     from services.mcm.data import MCMDataError
     from services.mcm.training import MCMTrainConfig, train_mcm
 
@@ -58,16 +56,7 @@ def train_mcm_command(
                             overwrite=overwrite, epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr,
                             tower_pretrain_epochs=tower_pretrain_epochs, tower_lr_scale=tower_lr_scale, seed=seed,
                             threads=threads)
-    try:
-        result = train_mcm(config)
-    except (TrainingError, CheckpointError, MCMDataError) as exc:
-        fail(str(exc))
-    except KeyboardInterrupt:
-        err_console.print(f"interrupted; a checkpoint was saved: continue with --resume --out {out}")
-        raise typer.Exit(130)
-    val = f", held-out loss {result.val_loss:.4f}" if result.val_loss is not None else ""
-    console.print(f"{result.steps}/{result.total_steps} steps in {result.seconds:.0f} s, final loss "
-                  f"{result.final_loss:.4f}{val} -> {result.model_dir}; loss curve {out / 'loss_curve.png'}")
+    run_training(train_mcm, config, out, (MCMDataError,))
 
 
 def eval_mcm_command(
@@ -131,17 +120,7 @@ def serve_mcm(
         fail(f"--decoding: scored or greedy, got {decoding!r}")
     if choice_field not in ("structured_outputs", "guided_choice", "none"):
         fail(f"--choice-field: structured_outputs, guided_choice or none, got {choice_field!r}")
-    if backend == "local" and (checkpoint is None or not checkpoint.is_dir()):
-        fail("the local backend needs --checkpoint DIR (train one with `phoenix train mcm`)")
-    if backend == "openai" and (not base_url or not model):
-        fail("the openai backend needs --base-url URL and --model NAME")
-    if backend == "openai" and not base_url.startswith(("http://", "https://")):
-        fail(f"--base-url must start with http:// or https://, got {base_url!r}")
-    api_key = None
-    if api_key_env:
-        api_key = os.environ.get(api_key_env)
-        if not api_key:
-            fail(f"--api-key-env {api_key_env}: that environment variable is not set")
+    api_key = backend_api_key(backend, checkpoint, base_url, model, api_key_env, "phoenix train mcm")
     import uvicorn
 
     from phoenix.mllm.checkpoint import CheckpointError

@@ -13,16 +13,14 @@ answers 4xx naming the field; an upstream failure of the `openai` backend answer
 from __future__ import annotations
 
 import contextlib
-import os
 import time
-from dataclasses import dataclass
-from pathlib import Path
 
 from fastapi import FastAPI
 
 from phoenix import __version__
 from phoenix.failures import read_failure_type
 from phoenix.instruction_snap import snap_instruction
+from phoenix.mllm.server_config import MLLMServerConfig
 from phoenix.openai_routes import attach_openai_routes, decode_field
 from phoenix.schemas.common import ErrorResponse, MatchedInstruction
 from phoenix.schemas.mcm import CorrectRequest, CorrectResponse
@@ -34,54 +32,15 @@ MAX_BODY_BYTES = 8 * 1024 * 1024
 _ERRORS = {422: {"model": ErrorResponse}, 502: {"model": ErrorResponse}, 504: {"model": ErrorResponse}}
 
 
-@dataclass(frozen=True)
-class MCMServerConfig:
-    backend: str = "local"  # local | openai
-    checkpoint: Path | None = None
-    decoding: str = "scored"
-    threads: int = 1
-    served_model_name: str | None = None
-    base_url: str | None = None
-    remote_model: str | None = None
-    api_key: str | None = None
-    timeout_s: float = 5.0
-    choice_field: str = "structured_outputs"
-    min_similarity: float = 0.5
-    warm_up: bool = True
-
-    @classmethod
-    def from_env(cls) -> "MCMServerConfig":
-        """PHOENIX_MCM_* variables; the upstream key is read from the variable PHOENIX_MCM_API_KEY_ENV names."""
-        env = os.environ.get
-        checkpoint, key_var = env("PHOENIX_MCM_CHECKPOINT"), env("PHOENIX_MCM_API_KEY_ENV")
-        return cls(
-            backend=env("PHOENIX_MCM_BACKEND", cls.backend),
-            checkpoint=Path(checkpoint) if checkpoint else None,
-            decoding=env("PHOENIX_MCM_DECODING", cls.decoding),
-            threads=int(env("PHOENIX_MCM_THREADS", cls.threads)),
-            served_model_name=env("PHOENIX_MCM_SERVED_MODEL_NAME") or None,
-            base_url=env("PHOENIX_MCM_BASE_URL") or None,
-            remote_model=env("PHOENIX_MCM_MODEL") or None,
-            api_key=os.environ.get(key_var) if key_var else None,
-            timeout_s=float(env("PHOENIX_MCM_TIMEOUT_S", cls.timeout_s)),
-            choice_field=env("PHOENIX_MCM_CHOICE_FIELD", cls.choice_field),
-            min_similarity=float(env("PHOENIX_MCM_MIN_SIMILARITY", cls.min_similarity)),
-        )
+class MCMServerConfig(MLLMServerConfig):
+    ENV_PREFIX = "PHOENIX_MCM"
 
 
 def make_backend(config: MCMServerConfig):
     from services.mcm.backends import LocalBackend, OpenAIBackend
 
-    if config.backend == "local":
-        if config.checkpoint is None:
-            raise ValueError("the local backend needs --checkpoint DIR")
-        return LocalBackend(config.checkpoint, config.decoding, config.threads)
-    if config.backend == "openai":
-        if not config.base_url or not config.remote_model:
-            raise ValueError("the openai backend needs --base-url URL and --model NAME")
-        return OpenAIBackend(config.base_url, config.remote_model, config.api_key, config.timeout_s,
-                             config.choice_field, config.min_similarity)  # type: ignore[arg-type]
-    raise ValueError(f"unknown backend {config.backend!r}; choose local or openai")
+    arguments = config.backend_arguments()
+    return (LocalBackend if config.backend == "local" else OpenAIBackend)(*arguments)
 
 
 def _proposal(req: CorrectRequest) -> MatchedInstruction:

@@ -13,6 +13,7 @@ from phoenix.instruction_snap import EmbedderPreload
 from phoenix.mllm.motion import MotionResult, mpm_question, predict_motion
 from phoenix.mllm.openai_client import ChoiceField
 from phoenix.mllm.relay import OpenAIRelay
+from phoenix.mllm.chat import chat_answer
 from phoenix.openai_routes import ChatBackend, ChatResult
 from phoenix.vocabulary import vocabulary_hash
 
@@ -69,17 +70,8 @@ class LocalBackend:
     def chat(self, image: np.ndarray, text: str, max_tokens: int, temperature: float, seed: int | None,
              choices: list[str] | None, history: tuple[tuple[str, str], ...] = ()) -> ChatResult:
         """The MPM answers one question about one frame: earlier turns are not part of its prompt."""
-        from phoenix.mllm.decoding import generate, score_candidates
-        from phoenix.mllm.prompting import user_prompt
-
-        turn = user_prompt(text)
         with self._lock:
-            if choices:
-                scores = score_candidates(self.mllm, image, turn, choices)
-                answer = self.mllm.codec.answer_ids(turn, choices[scores.best])
-                return ChatResult(choices[scores.best], "stop", scores.prompt_tokens, len(answer))
-            out = generate(self.mllm, image, turn, max_new_tokens=max_tokens, temperature=temperature, seed=seed)
-        return ChatResult(out.text, "stop" if out.finished else "length", out.prompt_tokens, len(out.token_ids) + int(out.finished))
+            return chat_answer(self.mllm, image, text, max_tokens, temperature, seed, choices)
 
     def info(self) -> dict:
         meta = self.mllm.meta

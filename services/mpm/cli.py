@@ -5,14 +5,14 @@ Heavy imports (torch, transformers) happen inside the commands so `phoenix --hel
 
 from __future__ import annotations
 
-import os
 from enum import Enum
 from pathlib import Path
 from typing import Optional
 
 import typer
 
-from phoenix.console import SEVERAL_FILES, console, err_console, fail, with_trailing_files
+from phoenix.console import SEVERAL_FILES, console, fail, with_trailing_files
+from phoenix.mllm.cli_support import backend_api_key, run_training
 from rich.table import Table
 
 
@@ -124,8 +124,6 @@ def train_mpm_command(
         if path is not None and not path.is_dir():
             fail(f"{name} {path}: no such checkpoint directory")
 
-    from phoenix.mllm.checkpoint import CheckpointError
-    from phoenix.mllm.training import TrainingError
     from phoenix.robomimic_io import DatasetError
     from services.mpm.training import MPMTrainConfig, train_mpm
 
@@ -134,16 +132,7 @@ def train_mpm_command(
         epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, tower_pretrain_epochs=tower_pretrain_epochs,
         tower_lr_scale=tower_lr_scale, seed=seed, threads=threads,
     )
-    try:
-        result = train_mpm(config)
-    except (TrainingError, DatasetError, CheckpointError) as exc:
-        fail(str(exc))
-    except KeyboardInterrupt:
-        err_console.print(f"interrupted; a checkpoint was saved: continue with --resume --out {out}")
-        raise typer.Exit(130)
-    val = f", held-out loss {result.val_loss:.4f}" if result.val_loss is not None else ""
-    console.print(f"{result.steps}/{result.total_steps} steps in {result.seconds:.0f} s ({result.samples_per_s:.1f} samples/s), "
-                  f"final loss {result.final_loss:.4f}{val} -> {result.model_dir}; loss curve {out / 'loss_curve.png'}")
+    run_training(train_mpm, config, out, (DatasetError,))
 
 
 def eval_mpm_command(
@@ -197,19 +186,7 @@ def serve_mpm(
     min_similarity: float = typer.Option(0.5, min=0.0, max=1.0, help="openai backend: replies snapped below this are refused"),
 ) -> None:
     """The motion prediction module server."""
-    if backend == Backend.local and checkpoint is None:
-        fail("the local backend needs --checkpoint DIR (train one with `phoenix train mpm`)")
-    if backend == Backend.local and not checkpoint.is_dir():
-        fail(f"{checkpoint}: no such checkpoint directory")
-    if backend == Backend.openai and (not base_url or not model):
-        fail("the openai backend needs --base-url URL and --model NAME")
-    if backend == Backend.openai and not base_url.startswith(("http://", "https://")):
-        fail(f"--base-url must start with http:// or https://, got {base_url!r}")
-    api_key = None
-    if api_key_env:
-        api_key = os.environ.get(api_key_env)
-        if not api_key:
-            fail(f"--api-key-env {api_key_env}: that environment variable is not set")
+    api_key = backend_api_key(backend.value, checkpoint, base_url, model, api_key_env, "phoenix train mpm")
     import uvicorn
 
     from phoenix.mllm.checkpoint import CheckpointError

@@ -12,14 +12,12 @@ Bad input answers 422 naming the field; an upstream failure of the `openai` back
 from __future__ import annotations
 
 import contextlib
-import os
 import time
-from dataclasses import dataclass
-from pathlib import Path
 
 from fastapi import FastAPI
 
 from phoenix import __version__
+from phoenix.mllm.server_config import MLLMServerConfig
 from phoenix.openai_routes import attach_openai_routes, decode_field
 from phoenix.schemas.common import ErrorResponse
 from phoenix.schemas.mpm import MotionRequest, MotionResponse
@@ -30,56 +28,15 @@ MAX_BODY_BYTES = 8 * 1024 * 1024
 _ERRORS = {422: {"model": ErrorResponse}, 502: {"model": ErrorResponse}, 504: {"model": ErrorResponse}}
 
 
-@dataclass(frozen=True)
-class MPMServerConfig:
-    backend: str = "local"  # local | openai
-    checkpoint: Path | None = None
-    decoding: str = "scored"
-    threads: int = 1
-    served_model_name: str | None = None  # the `model` name clients use on /v1/chat/completions
-    base_url: str | None = None
-    remote_model: str | None = None
-    api_key: str | None = None
-    timeout_s: float = 5.0
-    choice_field: str = "structured_outputs"
-    min_similarity: float = 0.5
-    warm_up: bool = True
-
-    @classmethod
-    def from_env(cls) -> "MPMServerConfig":
-        """PHOENIX_MPM_* variables (the container's configuration); the upstream's key is read
-        from the variable PHOENIX_MPM_API_KEY_ENV names, never stored in the config itself."""
-        env = os.environ.get
-        checkpoint = env("PHOENIX_MPM_CHECKPOINT")
-        key_var = env("PHOENIX_MPM_API_KEY_ENV")
-        return cls(
-            backend=env("PHOENIX_MPM_BACKEND", cls.backend),
-            checkpoint=Path(checkpoint) if checkpoint else None,
-            decoding=env("PHOENIX_MPM_DECODING", cls.decoding),
-            threads=int(env("PHOENIX_MPM_THREADS", cls.threads)),
-            served_model_name=env("PHOENIX_MPM_SERVED_MODEL_NAME") or None,
-            base_url=env("PHOENIX_MPM_BASE_URL") or None,
-            remote_model=env("PHOENIX_MPM_MODEL") or None,
-            api_key=os.environ.get(key_var) if key_var else None,
-            timeout_s=float(env("PHOENIX_MPM_TIMEOUT_S", cls.timeout_s)),
-            choice_field=env("PHOENIX_MPM_CHOICE_FIELD", cls.choice_field),
-            min_similarity=float(env("PHOENIX_MPM_MIN_SIMILARITY", cls.min_similarity)),
-        )
+class MPMServerConfig(MLLMServerConfig):
+    ENV_PREFIX = "PHOENIX_MPM"
 
 
 def make_backend(config: MPMServerConfig):
     from services.mpm.backends import LocalBackend, OpenAIBackend
 
-    if config.backend == "local":
-        if config.checkpoint is None:
-            raise ValueError("the local backend needs --checkpoint DIR")
-        return LocalBackend(config.checkpoint, config.decoding, config.threads)
-    if config.backend == "openai":
-        if not config.base_url or not config.remote_model:
-            raise ValueError("the openai backend needs --base-url URL and --model NAME")
-        return OpenAIBackend(config.base_url, config.remote_model, config.api_key, config.timeout_s,
-                             config.choice_field, config.min_similarity)  # type: ignore[arg-type]
-    raise ValueError(f"unknown backend {config.backend!r}; choose local or openai")
+    arguments = config.backend_arguments()
+    return (LocalBackend if config.backend == "local" else OpenAIBackend)(*arguments)
 
 
 def create_app(config: MPMServerConfig | None = None, backend=None) -> FastAPI:
