@@ -35,6 +35,7 @@ def train_mcm_command(
     tower_lr_scale: Optional[float] = typer.Option(None, min=0.0, max=1.0, help="cpu preset: the tower's rate in the LLaVA stage"),
     seed: int = typer.Option(0),
     threads: int = typer.Option(1, min=1, max=64),
+    image_size: int = typer.Option(64, min=8, max=1024, help="frames are resized to this (as `phoenix data mpm` does)"),
 ) -> None:
     """Train the motion correction module on correction data."""
     if preset not in ("cpu", "paper"):
@@ -55,7 +56,7 @@ def train_mcm_command(
     config = MCMTrainConfig(data=data, out=out, preset=preset, base=base, init_from=init_from, resume=resume,
                             overwrite=overwrite, epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr,
                             tower_pretrain_epochs=tower_pretrain_epochs, tower_lr_scale=tower_lr_scale, seed=seed,
-                            threads=threads)
+                            threads=threads, image_size=image_size)
     run_training(train_mcm, config, out, (MCMDataError,))
 
 

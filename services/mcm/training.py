@@ -32,6 +32,7 @@ class MCMTrainConfig:
     threads: int = 1
     progress: bool = True
     train_preset: TrainPreset | None = None  # a preset built in Python, in place of the named one
+    image_size: int = 64  # frames are resized to this (centre crop, bicubic), as the MPM's data is
 
 
 def _check_tokenizer_covers(init_from: Path, texts: list[str]) -> None:
@@ -47,6 +48,14 @@ def _check_tokenizer_covers(init_from: Path, texts: list[str]) -> None:
             "train from scratch, or from a checkpoint whose tokenizer was trained on both texts")
 
 
+def resized(item, size: int):
+    from dataclasses import replace as with_image
+
+    from phoenix.mllm.images import square_resize
+
+    return item if item.image.shape[:2] == (size, size) else with_image(item, image=square_resize(item.image, size))
+
+
 def train_mcm(config: MCMTrainConfig) -> TrainResult:
     data, out = Path(config.data), Path(config.out)
     meta = read_export_meta(data)
@@ -58,7 +67,9 @@ def train_mcm(config: MCMTrainConfig) -> TrainResult:
                                   tower_pretrain_epochs=config.tower_pretrain_epochs, tower_lr_scale=config.tower_lr_scale)
     if config.batch_size is not None:
         preset = replace(preset, micro_batch_size=min(preset.micro_batch_size, config.batch_size))
-    size = int(train_items[0].image.shape[0])
+    size = config.image_size
+    train_items = [resized(it, size) for it in train_items]
+    held_items = [resized(it, size) for it in held_items]
     if preset.small_model is not None and preset.small_model.image_size != size:
         preset = replace(preset, small_model=replace(preset.small_model, image_size=size))
     train = [s for it in train_items for s in it.samples()]

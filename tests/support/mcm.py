@@ -57,4 +57,5 @@ def train_tiny_mcm(out: Path, export: Path, steps: int = 240) -> Path:
     from services.mcm.training import MCMTrainConfig, train_mcm
 
     preset = tiny_preset(epochs=400, tower_pretrain_epochs=0)
-    return train_mcm(MCMTrainConfig(export, out, train_preset=preset, max_steps=steps, overwrite=True, progress=False)).model_dir
+    return train_mcm(MCMTrainConfig(export, out, train_preset=preset, max_steps=steps, overwrite=True, progress=False,
+                                    image_size=32)).model_dir

@@ -1,0 +1,102 @@
+"""The MCM's ceiling, measured before any MCM is trained (issue: "measure first").
+
+    .venv/bin/python benchmarks/correction_ceiling.py --policy DIR --mpm DIR --task Stack_D0 --trials 20 --workers 2 --out runs/ceiling
+
+Rows, all on the same policy, MPM and seeds (100000, ...): the MPM alone; the MPM with the
+scripted corrector fixing every disagreement with the oracle; the same fixing only one
+disagreement kind (slight_vs_move, gripper, opposite, missing_axis, extra_axis); the oracle
+alone. With --tolerance, degraded correctors too (recall r, accuracy a, false-alarm rate f).
+Each row is one `phoenix eval policy` process; `--workers` run side by side. Prints a markdown
+table: success with its 95% Wilson interval, median steps of the successes, corrections per
+episode, and the expert phases the failures ended in. Rows already in OUT are reused (resume).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import statistics
+import subprocess
+import sys
+from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from orchestrator.evaluation import wilson_interval  # noqa: E402
+from services.simulator.correction import DISAGREEMENTS  # noqa: E402
+
+TOLERANCE = [(1.0, 1.0, 0.05), (1.0, 1.0, 0.2), (0.8, 1.0, 0.0), (0.6, 1.0, 0.0), (1.0, 0.8, 0.0), (1.0, 0.6, 0.0),
+             (0.8, 0.8, 0.05)]
+
+
+def rows(tolerance: bool) -> list[tuple[str, list[str]]]:
+    out = [("MPM alone", ["--instructions", "mpm"]),
+           ("MPM + scripted corrector (all kinds)", ["--instructions", "mpm", "--corrector", "scripted"])]
+    out += [(f"MPM + scripted, {kind} only", ["--instructions", "mpm", "--corrector", "scripted", "--correct-kinds", kind])
+            for kind in DISAGREEMENTS]
+    out.append(("oracle", ["--instructions", "oracle"]))
+    if tolerance:
+        for r, a, f in TOLERANCE:
+            out.append((f"scripted, r={r:g} a={a:g} f={f:g}",
+                        ["--instructions", "mpm", "--corrector", "scripted", "--corrector-recall", str(r),
+                         "--corrector-accuracy", str(a), "--corrector-false-alarms", str(f)]))
+    return out
+
+
+def run(label: str, extra: list[str], args, out: Path) -> Path:
+    folder = out / label.replace(" ", "_").replace(",", "").replace("=", "").replace("+", "plus").replace("(", "").replace(")", "")
+    done = list(folder.glob("*_trials.csv"))
+    if done:
+        return done[0]
+    folder.mkdir(parents=True, exist_ok=True)
+    command = [sys.executable, "-m", "phoenix.cli", "eval", "policy", "--checkpoint", str(args.policy), "--task", args.task,
+               "--trials", str(args.trials), "--seed", str(args.seed), "--out", str(folder), *extra]
+    if "mpm" in extra:
+        command += ["--mpm", str(args.mpm)]
+    with (folder / "log.txt").open("w") as log:
+        subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, check=True, cwd=ROOT)
+    return next(folder.glob("*_trials.csv"))
+
+
+def summarise(label: str, path: Path) -> str:
+    trials = list(csv.DictReader(path.open()))
+    wins = [t for t in trials if t["success"] == "True"]
+    low, high = wilson_interval(len(wins), len(trials))
+    steps = statistics.median(int(t["steps"]) for t in wins) if wins else float("nan")
+    corrections = statistics.mean(int(t["corrections"]) for t in trials) if trials else 0.0
+    phases = Counter(t["end_phase"] for t in trials if t["success"] != "True")
+    lost = ", ".join(f"{p} {n}" for p, n in phases.most_common()) or "-"
+    return (f"| {label} | {len(wins)}/{len(trials)} = {len(wins) / len(trials):.0%} ({low:.0%}-{high:.0%}) | "
+            f"{steps:.0f} | {corrections:.1f} | {lost} |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policy", type=Path, required=True)
+    parser.add_argument("--mpm", type=Path, required=True)
+    parser.add_argument("--task", default="Stack_D0")
+    parser.add_argument("--trials", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=100_000)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=Path("runs/ceiling"))
+    parser.add_argument("--tolerance", action="store_true", help="add the degraded-corrector rows")
+    parser.add_argument("--only", default=None, help="comma-separated row numbers to run (default all)")
+    args = parser.parse_args()
+    todo = rows(args.tolerance)
+    if args.only:
+        keep = {int(i) for i in args.only.split(",")}
+        todo = [r for i, r in enumerate(todo) if i in keep]
+    with ThreadPoolExecutor(args.workers) as pool:
+        paths = list(pool.map(lambda r: run(r[0], r[1], args, args.out), todo))
+    print(f"{args.task}, policy {args.policy}, MPM {args.mpm}, seeds {args.seed}..{args.seed + args.trials - 1}")
+    print("| row | success (95% CI) | median steps of successes | corrections / episode | failures ended in |")
+    print("|---|---|---|---|---|")
+    for (label, _), path in zip(todo, paths):
+        print(summarise(label, path))
+
+
+if __name__ == "__main__":
+    main()
