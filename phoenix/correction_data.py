@@ -267,11 +267,16 @@ def conversation(record: CorrectionRecord) -> dict:
 
 def split_by_episode(records: list[CorrectionRecord], heldout: float = 0.2, seed: int = 0
                      ) -> tuple[list[CorrectionRecord], list[CorrectionRecord]]:
-    """(train, held-out): whole episodes go to one side, so no held-out frame has a training twin."""
-    episodes = sorted({r.episode for r in records})
-    random.Random(seed).shuffle(episodes)
-    n = round(len(episodes) * heldout) if len(episodes) > 1 else 0
-    held = set(episodes[:n])
+    """(train, held-out): whole episodes go to one side, so no held-out frame has a training twin.
+    Stratified by source, so online, offline and expert episodes are all held out in proportion
+    (a source with two or more episodes keeps at least one out)."""
+    rng = random.Random(seed)
+    held: set[str] = set()
+    for source in sorted({r.source for r in records}):
+        episodes = sorted({r.episode for r in records if r.source == source})
+        rng.shuffle(episodes)
+        n = max(1, round(len(episodes) * heldout)) if len(episodes) > 1 and heldout > 0 else 0
+        held.update(episodes[:n])
     return [r for r in records if r.episode not in held], [r for r in records if r.episode in held]
 
 
