@@ -46,3 +46,16 @@ def backend_api_key(backend: str, checkpoint: Path | None, base_url: str | None,
     if not api_key:
         fail(f"--api-key-env {api_key_env}: that environment variable is not set")
     return api_key
+
+
+def serve(create_app, config, host: str, port: int) -> None:
+    """Build the app (a bad checkpoint or backend exits 2 with the reason) and run it."""
+    import uvicorn
+
+    from phoenix.mllm.checkpoint import CheckpointError
+
+    try:
+        app = create_app(config)
+    except (CheckpointError, ValueError) as exc:
+        fail(str(exc))
+    uvicorn.run(app, host=host, port=port, log_level="warning")

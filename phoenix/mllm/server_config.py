@@ -57,3 +57,30 @@ class MLLMServerConfig:
                 raise ValueError("the openai backend needs --base-url URL and --model NAME")
             return (self.base_url, self.remote_model, self.api_key, self.timeout_s, self.choice_field, self.min_similarity)
         raise ValueError(f"unknown backend {self.backend!r}; choose local or openai")
+
+
+def mllm_app(title: str, service: str, config: MLLMServerConfig, backend, max_body_bytes: int):
+    """The FastAPI app both MLLM servers start from: the backend warmed up before `/healthz`
+    says ready (first-call costs, the snapping embedder), closed at shutdown, the shared error
+    handling, health and info. Returns (app, the model name served on the OpenAI routes)."""
+    import contextlib
+
+    from fastapi import FastAPI
+
+    from phoenix import __version__
+    from phoenix.serving import install_common, install_health_and_info
+
+    if config.warm_up:
+        backend.warm_up()
+    served_name = config.served_model_name or backend.model
+
+    @contextlib.asynccontextmanager
+    async def lifespan(_: FastAPI):
+        yield
+        backend.close()
+
+    app = FastAPI(title=title, version=__version__, lifespan=lifespan)
+    app.state.backend = backend
+    install_common(app, max_body_bytes=max_body_bytes)
+    install_health_and_info(app, service, lambda: {**backend.info(), "served_model_name": served_name})
+    return app, served_name

@@ -11,7 +11,7 @@ from typing import Optional
 import typer
 
 from phoenix.console import console, fail
-from phoenix.mllm.cli_support import backend_api_key, run_training
+from phoenix.mllm.cli_support import backend_api_key, run_training, serve
 
 
 def _require_export(data: Path) -> None:
@@ -122,19 +122,12 @@ def serve_mcm(
     if choice_field not in ("structured_outputs", "guided_choice", "none"):
         fail(f"--choice-field: structured_outputs, guided_choice or none, got {choice_field!r}")
     api_key = backend_api_key(backend, checkpoint, base_url, model, api_key_env, "phoenix train mcm")
-    import uvicorn
-
-    from phoenix.mllm.checkpoint import CheckpointError
     from services.mcm.server import MCMServerConfig, create_app
 
     config = MCMServerConfig(backend=backend, checkpoint=checkpoint, decoding=decoding, threads=threads,
                              served_model_name=served_model_name, base_url=base_url, remote_model=model, api_key=api_key,
                              timeout_s=timeout, choice_field=choice_field, min_similarity=min_similarity)
-    try:
-        app = create_app(config)
-    except (CheckpointError, ValueError) as exc:
-        fail(str(exc))
-    uvicorn.run(app, host=host, port=port, log_level="warning")
+    serve(create_app, config, host, port)
 
 
 def register(groups: dict[str, typer.Typer]) -> None:

@@ -12,19 +12,17 @@ answers 4xx naming the field; an upstream failure of the `openai` backend answer
 
 from __future__ import annotations
 
-import contextlib
 import time
 
 from fastapi import FastAPI
 
-from phoenix import __version__
 from phoenix.failures import read_failure_type
 from phoenix.instruction_snap import snap_instruction
-from phoenix.mllm.server_config import MLLMServerConfig
+from phoenix.mllm.server_config import MLLMServerConfig, mllm_app
 from phoenix.openai_routes import attach_openai_routes, decode_field
 from phoenix.schemas.common import ErrorResponse, MatchedInstruction
 from phoenix.schemas.mcm import CorrectRequest, CorrectResponse
-from phoenix.serving import ServiceError, install_common, install_health_and_info
+from phoenix.serving import ServiceError
 from phoenix.timing import elapsed_ms
 from phoenix.vocabulary import VOCABULARY
 
@@ -56,20 +54,8 @@ def _proposal(req: CorrectRequest) -> MatchedInstruction:
 
 def create_app(config: MCMServerConfig | None = None, backend=None) -> FastAPI:
     config = config or MCMServerConfig.from_env()
-    backend = backend or make_backend(config)
-    if config.warm_up:
-        backend.warm_up()
-    served_name = config.served_model_name or backend.model
-
-    @contextlib.asynccontextmanager
-    async def lifespan(_: FastAPI):
-        yield
-        backend.close()
-
-    app = FastAPI(title="Phoenix motion correction module", version=__version__, lifespan=lifespan)
-    app.state.backend = backend
-    install_common(app, max_body_bytes=MAX_BODY_BYTES)
-    install_health_and_info(app, "mcm", lambda: {**backend.info(), "served_model_name": served_name})
+    app, served_name = mllm_app("Phoenix motion correction module", "mcm", config, backend or make_backend(config), MAX_BODY_BYTES)
+    backend = app.state.backend
 
     @app.post("/v1/correct", response_model=CorrectResponse, responses=_ERRORS)
     def correct(req: CorrectRequest) -> CorrectResponse:

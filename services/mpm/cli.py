@@ -12,7 +12,7 @@ from typing import Optional
 import typer
 
 from phoenix.console import SEVERAL_FILES, console, fail, with_trailing_files
-from phoenix.mllm.cli_support import backend_api_key, run_training
+from phoenix.mllm.cli_support import backend_api_key, run_training, serve
 from rich.table import Table
 
 
@@ -187,9 +187,6 @@ def serve_mpm(
 ) -> None:
     """The motion prediction module server."""
     api_key = backend_api_key(backend.value, checkpoint, base_url, model, api_key_env, "phoenix train mpm")
-    import uvicorn
-
-    from phoenix.mllm.checkpoint import CheckpointError
     from services.mpm.server import MPMServerConfig, create_app
 
     config = MPMServerConfig(
@@ -197,11 +194,7 @@ def serve_mpm(
         served_model_name=served_model_name, base_url=base_url, remote_model=model, api_key=api_key,
         timeout_s=timeout, choice_field=choice_field.value, min_similarity=min_similarity,
     )
-    try:
-        app = create_app(config)
-    except (CheckpointError, ValueError) as exc:
-        fail(str(exc))
-    uvicorn.run(app, host=host, port=port, log_level="warning")
+    serve(create_app, config, host, port)
 
 
 def register(groups: dict[str, typer.Typer]) -> None:

@@ -11,17 +11,14 @@ Bad input answers 422 naming the field; an upstream failure of the `openai` back
 
 from __future__ import annotations
 
-import contextlib
 import time
 
 from fastapi import FastAPI
 
-from phoenix import __version__
-from phoenix.mllm.server_config import MLLMServerConfig
+from phoenix.mllm.server_config import MLLMServerConfig, mllm_app
 from phoenix.openai_routes import attach_openai_routes, decode_field
 from phoenix.schemas.common import ErrorResponse
 from phoenix.schemas.mpm import MotionRequest, MotionResponse
-from phoenix.serving import install_common, install_health_and_info
 from phoenix.timing import elapsed_ms
 
 MAX_BODY_BYTES = 8 * 1024 * 1024
@@ -41,20 +38,8 @@ def make_backend(config: MPMServerConfig):
 
 def create_app(config: MPMServerConfig | None = None, backend=None) -> FastAPI:
     config = config or MPMServerConfig.from_env()
-    backend = backend or make_backend(config)
-    if config.warm_up:
-        backend.warm_up()  # first-call costs (lazy init, allocator) before /healthz says ready
-    served_name = config.served_model_name or backend.model
-
-    @contextlib.asynccontextmanager
-    async def lifespan(_: FastAPI):
-        yield
-        backend.close()
-
-    app = FastAPI(title="Phoenix motion prediction module", version=__version__, lifespan=lifespan)
-    app.state.backend = backend
-    install_common(app, max_body_bytes=MAX_BODY_BYTES)
-    install_health_and_info(app, "mpm", lambda: {**backend.info(), "served_model_name": served_name})
+    app, served_name = mllm_app("Phoenix motion prediction module", "mpm", config, backend or make_backend(config), MAX_BODY_BYTES)
+    backend = app.state.backend
 
     @app.post("/v1/motion", response_model=MotionResponse, responses=_ERRORS)
     def motion(req: MotionRequest) -> MotionResponse:
