@@ -161,3 +161,19 @@ def test_a_bad_dataset_is_refused(tmp_path):
         CorrectionDataset(tmp_path).records()
     result = cli.invoke(app, ["corrections", "inspect", str(tmp_path)])
     assert result.exit_code == 2 and "not a correction dataset" in " ".join(result.output.split())
+
+
+def test_an_mpm_dataset_co_trained_on_the_corrections(tmp_path, policy):
+    """`phoenix data mpm --corrections`: the rollout records join training with their fix."""
+    out = tmp_path / "corr"
+    assert _collect(out, "online", policy, ["--episodes", "1", "--max-steps", "12"]).exit_code == 0
+    demos = write_demo_file(tmp_path / "demos.hdf5", n_demos=3, steps=8, image_size=32)
+    result = cli.invoke(app, ["data", "mpm", "--demos", str(demos), "--out", str(tmp_path / "mpm"), "--corrections", str(out)])
+    assert result.exit_code == 0, result.output
+    train = json.loads((tmp_path / "mpm" / "train.json").read_text())
+    fixes = [c for c in train if c["id"].startswith("corrections/")]
+    records = CorrectionDataset(out).records()
+    assert len(fixes) == len(records) == 3
+    assert [c["conversations"][1]["value"] for c in fixes] == [VOCABULARY[r.corrected] for r in records]
+    held = json.loads((tmp_path / "mpm" / "heldout.json").read_text())
+    assert not any(c["id"].startswith("corrections/") for c in held)  # held-out stays the demos' ticks

@@ -62,6 +62,9 @@ def build_mpm_data(
     ),
     task_text: Optional[str] = typer.Option(None, help="task description for files that carry none"),
     overwrite: bool = typer.Option(False, help="replace OUT if it is an MPM dataset"),
+    corrections: Optional[list[Path]] = typer.Option(
+        None, "--corrections", help="correction dataset(s) whose rollout records join training with their corrected "
+        "instruction (the co-trained MPM: corrections learned without an MCM)"),
     labels: str = typer.Option(
         "motion_index", help="per-step instruction dataset of each demo: motion_index (trajectory annotation) "
         "or motion_index_oracle (`phoenix demos relabel`)",
@@ -72,7 +75,8 @@ def build_mpm_data(
     from services.mpm.data import BuildConfig, build_mpm_dataset
 
     demos = with_trailing_files(ctx, demos)
-    cfg = BuildConfig(tuple(demos), out, image_size, heldout_fraction, seed, camera, train_stride, task_text, overwrite, labels)
+    cfg = BuildConfig(tuple(demos), out, image_size, heldout_fraction, seed, camera, train_stride, task_text, overwrite, labels,
+                      tuple(corrections or ()))
     try:
         summary = build_mpm_dataset(cfg)
     except DatasetError as exc:

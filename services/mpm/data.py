@@ -53,6 +53,10 @@ class BuildConfig:
     task_text: str | None = None  # for files whose env_args carry no task description
     overwrite: bool = False
     labels: str = "motion_index"  # or e.g. motion_index_oracle (`phoenix demos relabel`)
+    # Correction datasets (`phoenix corrections collect`) whose online/offline records join the
+    # training split with their corrected instruction: the paper's co-trained MPM (Table 2's
+    # control), which learns the corrections without an MCM. Held-out stays the demos' ticks.
+    corrections: tuple[Path, ...] = ()
 
 
 @dataclass
@@ -118,6 +122,31 @@ def _prepare_out(cfg: BuildConfig) -> None:
             raise DatasetError(f"{cfg.out} holds files that are not an MPM dataset; refusing to overwrite it")
         shutil.rmtree(cfg.out)
     cfg.out.mkdir(parents=True, exist_ok=True)
+
+
+def _correction_samples(root: Path, cfg: BuildConfig, train: list[Conversation]) -> int:
+    """Append the rollout records of a correction dataset (frame -> corrected instruction)."""
+    from phoenix.correction_data import CorrectionDataError, CorrectionDataset
+
+    dataset = CorrectionDataset(root)
+    try:
+        records = dataset.records(sources=("online", "offline"))
+    except CorrectionDataError as exc:
+        raise DatasetError(str(exc)) from None
+    folder = cfg.out / "images" / f"corrections-{root.name}"
+    folder.mkdir(parents=True, exist_ok=True)
+    for r in records:
+        rel = f"images/corrections-{root.name}/{r.episode}-{r.tick:05d}.png"
+        with Image.open(root / r.image) as im:
+            image = np.asarray(im.convert("RGB"), np.uint8)
+        Image.fromarray(square_resize(image, cfg.image_size)).save(cfg.out / rel, compress_level=1)
+        train.append(Conversation(
+            id=f"corrections/{r.episode}/{r.tick}", image=rel, human=mpm_human_turn(r.task_text),
+            answer=VOCABULARY[r.corrected],
+            extra={"motion_index": r.corrected, "task": r.task, "demo": f"corrections/{r.episode}", "step": r.step,
+                   "tick": True, "correction": r.failure},
+        ))
+    return len(records)
 
 
 def build_mpm_dataset(cfg: BuildConfig, progress: bool = True) -> BuildSummary:
@@ -189,6 +218,9 @@ def build_mpm_dataset(cfg: BuildConfig, progress: bool = True) -> BuildSummary:
             summary.sources.append(
                 SourceSummary(str(path), task, description, len(keys), sorted(heldout), source_size, upscaled)
             )
+    for root in map(Path, cfg.corrections):
+        added = _correction_samples(root, cfg, samples["train"])
+        summary.sources.append(SourceSummary(str(root), "corrections", "correction records", added, [], cfg.image_size, False))
     for split in SPLITS:
         write_conversations(cfg.out / f"{split}.json", samples[split])
         summary.counts[split] = len(samples[split])
