@@ -1,0 +1,113 @@
+"""Can a cheap model see what the scripted corrector flags? (issue: "measure first", item 3)
+
+    .venv/bin/python benchmarks/mcm_learnability.py DATASET [--epochs 20] [--heldout 0.25] [--sources online]
+
+A three-layer CNN (the `cnn` reference of benchmarks/mpm_baselines.py) on the frame, with the
+proposal as a learned embedding added to its features, trained with two heads: failure yes/no
+(detector) and the corrected instruction (corrector), on the online records of a correction
+dataset, held out by episode. It reports, on held-out episodes, the quantities the tolerance
+rows are mapped in: r (recall: a true failure is flagged), a (a flagged true failure is fixed
+right), f (false alarms: a right proposal is flagged), and how often the "fix" repeats the MPM's
+own wrong proposal. Not part of Phoenix: a stand-in for the MCM, to see early whether the
+approach can hold.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image
+from torch import nn
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from phoenix.correction_data import CorrectionDataset, split_by_episode  # noqa: E402
+from phoenix.mllm.images import square_resize  # noqa: E402
+from phoenix.vocabulary import VOCABULARY_SIZE  # noqa: E402
+
+
+class StandIn(nn.Module):
+    def __init__(self, size: int) -> None:
+        super().__init__()
+        side = -(-size // 8)
+        self.conv = nn.Sequential(nn.Conv2d(3, 32, 3, 2, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(),
+                                  nn.Conv2d(64, 64, 3, 2, 1), nn.ReLU(), nn.Flatten(), nn.Linear(64 * side * side, 256))
+        self.proposal = nn.Embedding(VOCABULARY_SIZE, 256)
+        self.failure = nn.Sequential(nn.ReLU(), nn.Linear(256, 1))
+        self.corrected = nn.Sequential(nn.ReLU(), nn.Linear(256, VOCABULARY_SIZE))
+
+    def forward(self, x: torch.Tensor, proposal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.conv(x) + self.proposal(proposal)
+        return self.failure(h)[:, 0], self.corrected(h)
+
+
+def tensors(dataset: CorrectionDataset, records, size: int):
+    images = []
+    for r in records:
+        with Image.open(dataset.root / r.image) as im:
+            images.append(square_resize(np.asarray(im.convert("RGB")), size))
+    x = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255.0
+    proposal = torch.tensor([r.proposal for r in records])
+    failure = torch.tensor([float(r.failure) for r in records])
+    corrected = torch.tensor([r.corrected for r in records])
+    return x, proposal, failure, corrected
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("dataset", type=Path)
+    parser.add_argument("--epochs", type=int, default=20)
+    parser.add_argument("--heldout", type=float, default=0.25)
+    parser.add_argument("--sources", default="online")
+    parser.add_argument("--size", type=int, default=64)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(1)
+    dataset = CorrectionDataset(args.dataset)
+    records = dataset.records(sources=args.sources.split(","))
+    train, held = split_by_episode(records, args.heldout, args.seed)
+    print(f"{len(records)} records ({sum(r.failure for r in records)} failures) from "
+          f"{len({r.episode for r in records})} episodes; train {len(train)}, held-out {len(held)} "
+          f"({len({r.episode for r in held})} episodes)")
+    xtr, ptr, ftr, ctr = tensors(dataset, train, args.size)
+    xte, pte, fte, cte = tensors(dataset, held, args.size)
+    net = StandIn(args.size)
+    opt = torch.optim.AdamW(net.parameters(), 1e-3, weight_decay=1e-4)
+    pos_weight = ((len(ftr) - ftr.sum()) / ftr.sum().clamp(min=1.0)).detach()  # failures are the rarer class
+    start = time.perf_counter()
+    for epoch in range(args.epochs):
+        net.train()
+        for b in torch.randperm(len(xtr)).split(64):
+            flog, clog = net(xtr[b], ptr[b])
+            loss = F.binary_cross_entropy_with_logits(flog, ftr[b], pos_weight=pos_weight)
+            mask = ftr[b] > 0
+            if mask.any():
+                loss = loss + F.cross_entropy(clog[mask], ctr[b][mask])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        net.eval()
+        with torch.no_grad():
+            flog, clog = net(xte, pte)
+        flagged, truth = flog > 0, fte > 0
+        fixed = clog.argmax(1)
+        r = (flagged & truth).sum().item() / max(truth.sum().item(), 1)
+        caught = flagged & truth
+        a = (fixed[caught] == cte[caught]).float().mean().item() if caught.any() else float("nan")
+        f = (flagged & ~truth).sum().item() / max((~truth).sum().item(), 1)
+        repeats = (fixed[caught] == pte[caught]).float().mean().item() if caught.any() else float("nan")
+        top1 = (fixed[truth] == cte[truth]).float().mean().item() if truth.any() else float("nan")
+        print(f"epoch {epoch + 1}: r {r:.3f} a {a:.3f} f {f:.3f} | corrected top-1 on failures {top1:.3f}, "
+              f"repeats the proposal {repeats:.3f} ({time.perf_counter() - start:.0f} s)", flush=True)
+
+
+if __name__ == "__main__":
+    main()
