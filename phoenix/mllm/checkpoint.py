@@ -1,10 +1,15 @@
 """Saving and loading MLLM checkpoints: a full model directory or a LoRA adapter on a base.
 
-A Phoenix checkpoint is what `save_pretrained` writes (config.json, model.safetensors or
-adapter_model.safetensors, tokenizer files, preprocessor_config.json) plus
-`phoenix_mllm.json`: the purpose, preset, prompt format and the motion vocabulary hash. A
-checkpoint trained on another vocabulary is refused: its indices would mean other motions.
-Nothing is fetched from a hub; paths must be local directories.
+A Phoenix checkpoint is what `save_pretrained` writes (config.json, generation_config.json,
+model.safetensors or adapter_model.safetensors, tokenizer files, preprocessor_config.json) plus
+`phoenix_mllm.json`: the purpose, preset, prompt format and the motion vocabulary hash. A full
+model also gets what stock tooling needs (`phoenix.mllm.hf_export`): a LlavaProcessor with our
+chat template (processor_config.json, chat_template.jinja) and, for the conv-stem tower, the
+model code (modeling_phoenix_llava.py) with config.json's `auto_map`, so plain transformers and
+`transformers serve` load it with `trust_remote_code=True`. A checkpoint trained on another
+vocabulary is refused: its indices would mean other motions. Nothing is fetched from a hub;
+paths must be local directories. Checkpoints saved before the stock files existed (a `llava`
+config.json naming the tower's model type) still load here.
 """
 
 from __future__ import annotations
@@ -112,12 +117,18 @@ class MLLM:
         return self.transform(images).to(self.device, self.dtype)
 
     def save(self, directory: Path, meta: MLLMMeta) -> None:
-        """save_pretrained of the model (or only the adapter of a LoRA model) + tokenizer + meta."""
+        """save_pretrained of the model (or only the adapter of a LoRA model) + tokenizer + meta;
+        for a full model also the processor and model code stock tooling loads it with."""
+        from phoenix.mllm.hf_export import write_stock_files
+        from phoenix.mllm.lora import is_adapter
+
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         self.model.save_pretrained(directory)
         self.tokenizer.save_pretrained(directory)
         self.transform.save(directory)
+        if not is_adapter(self.model):
+            write_stock_files(directory, self.llava_config, self.tokenizer, self.transform)
         meta.save(directory)
         self.meta = meta
 
@@ -141,19 +152,30 @@ def check_vocabulary(meta: MLLMMeta | None, path: Path, expected_hash: str | Non
 
 
 def load_base(path: Path | str, dtype: torch.dtype | None = None):
-    """(model, tokenizer, transform) of a full LLaVA directory (ours or a downloaded LLaVA-1.5)."""
+    """(model, tokenizer, transform) of a full LLaVA directory (ours or a downloaded LLaVA-1.5).
+    Our own classes load a `phoenix_llava` checkpoint: the code it ships is never executed here."""
     from transformers import AutoTokenizer, LlavaForConditionalGeneration
 
     path = resolve_model_dir(path)
     if not (path / "config.json").is_file():
         raise CheckpointError(f"{path}: a LoRA adapter, not a base model")
+    model_class = LlavaForConditionalGeneration
+    if _model_type(path) == phoenix.mllm.conv_stem_clip.LLAVA_MODEL_TYPE:
+        model_class = phoenix.mllm.conv_stem_clip.PhoenixLlavaForConditionalGeneration
     try:
-        model = LlavaForConditionalGeneration.from_pretrained(path, dtype=dtype, local_files_only=True)
+        model = model_class.from_pretrained(path, dtype=dtype, local_files_only=True)
         tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True)
     except (OSError, ValueError) as exc:
         raise CheckpointError(f"{path}: cannot load as a LLaVA checkpoint ({exc})") from None
     transform = ImageTransform.from_directory(path, model.config.vision_config.image_size)
     return model, tokenizer, transform
+
+
+def _model_type(path: Path) -> str | None:
+    try:
+        return json.loads((path / "config.json").read_text()).get("model_type")
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return None  # from_pretrained says what is wrong with it
 
 
 def load_mllm(
@@ -188,6 +210,19 @@ def load_mllm(
     model.to(device)
     model.train(trainable)
     return MLLM(model, tokenizer, transform, meta, path)
+
+
+def export_stock_files(path: Path | str) -> list[str]:
+    """Write what stock tooling needs (phoenix.mllm.hf_export) into an existing full checkpoint,
+    e.g. one saved before those files existed; the weights are not rewritten. Returns the names
+    written or changed."""
+    from phoenix.mllm.hf_export import write_stock_files
+
+    directory = resolve_model_dir(path)
+    if not (directory / "config.json").is_file():
+        raise CheckpointError(f"{directory}: a LoRA adapter; the base model it adapts carries the stock files")
+    mllm = load_mllm(directory)
+    return write_stock_files(directory, mllm.llava_config, mllm.tokenizer, mllm.transform)
 
 
 def _adapter_base(path: Path, meta: MLLMMeta | None) -> Path:

@@ -1,6 +1,11 @@
 """Build the `cpu` preset's small LLaVA from configs: a small CLIP vision tower at the MLLM
 image size, a two-layer projector and a few-layer Llama, with a tokenizer trained here.
-Random weights: it is trained from scratch."""
+Random weights: it is trained from scratch.
+
+With a convolutional stem (the preset's default) the model is a `PhoenixLlavaForConditionalGeneration`
+with a `PhoenixLlavaConfig` (model type `phoenix_llava`, phoenix.mllm.conv_stem_clip): LLaVA's own
+classes, with the tower's config built by the config class itself, so the checkpoint can ship them
+for stock transformers. Without one it is a stock LLaVA."""
 
 from __future__ import annotations
 
@@ -23,10 +28,12 @@ def small_llava_config(size: SmallModelSize, tokenizer) -> LlavaConfig:
         patch_size=size.patch_size,
         projection_dim=size.vision_hidden,
     )
+    config_class = LlavaConfig
     if size.conv_stem:
-        from phoenix.mllm.conv_stem_clip import ConvStemCLIPVisionConfig
+        from phoenix.mllm.conv_stem_clip import ConvStemCLIPVisionConfig, PhoenixLlavaConfig
 
         vision = ConvStemCLIPVisionConfig(stem_channels=size.conv_stem, **tower)
+        config_class = PhoenixLlavaConfig
     else:
         vision = CLIPVisionConfig(**tower)
     text = LlamaConfig(
@@ -42,7 +49,7 @@ def small_llava_config(size: SmallModelSize, tokenizer) -> LlavaConfig:
         eos_token_id=tokenizer.eos_token_id,
         tie_word_embeddings=False,
     )
-    return LlavaConfig(
+    return config_class(
         vision_config=vision,
         text_config=text,
         image_token_index=tokenizer.convert_tokens_to_ids(IMAGE_TOKEN),
@@ -56,8 +63,16 @@ def small_llava_config(size: SmallModelSize, tokenizer) -> LlavaConfig:
 
 def build_small_llava(size: SmallModelSize, tokenizer, seed: int = 0) -> LlavaForConditionalGeneration:
     torch.manual_seed(seed)
-    model = LlavaForConditionalGeneration(small_llava_config(size, tokenizer))
+    config = small_llava_config(size, tokenizer)
+    model = model_class_for(config)(config)
     model.generation_config.pad_token_id = tokenizer.pad_token_id
     model.generation_config.eos_token_id = tokenizer.eos_token_id
     model.generation_config.bos_token_id = tokenizer.bos_token_id
     return model
+
+
+def model_class_for(config) -> type[LlavaForConditionalGeneration]:
+    """The LLaVA class of a config: Phoenix's for `phoenix_llava`, else the stock one."""
+    from phoenix.mllm.conv_stem_clip import PhoenixLlavaConfig, PhoenixLlavaForConditionalGeneration
+
+    return PhoenixLlavaForConditionalGeneration if isinstance(config, PhoenixLlavaConfig) else LlavaForConditionalGeneration
