@@ -351,3 +351,42 @@ def test_an_old_checkpoint_still_loads_and_gets_the_stock_files(checkpoint, mllm
         assert (old / name).read_text() == (checkpoint / name).read_text(), name
     again = load_mllm(old, vocabulary_hash())
     assert type(again.model).__name__ == "PhoenixLlavaForConditionalGeneration"
+
+
+@pytest.mark.slow
+def test_an_mcm_checkpoint_served_by_transformers_answers_both_turns_as_ours(tmp_path):
+    """The MCM is saved the same way: `transformers serve` behind our `openai` MCM backend gives
+    our greedy two-turn answers (the second turn's history is dropped by the chat template, as
+    our own chat routes drop it)."""
+    from phoenix.imaging import encode_png
+    from phoenix.mllm.correction import correct
+    from phoenix.vocabulary import VOCABULARY, index_of
+    from support.mcm import TASK_TEXT, WRONG, train_tiny_mcm, write_mcm_export
+
+    model_dir = train_tiny_mcm(tmp_path / "run", write_mcm_export(tmp_path))
+    assert {*SHIPPED_FILES, "processor_config.json", "chat_template.jinja"} <= {p.name for p in model_dir.iterdir()}
+    mcm = load_mllm(model_dir, vocabulary_hash())
+    serve = TransformersServe(model_dir, tmp_path)
+    gateway = None
+    try:
+        gateway = RunningServer(["serve", "mcm", "--backend", "openai", "--base-url", f"{serve.url}/v1",
+                                 "--model", str(model_dir), "--choice-field", "none", "--timeout", "60"])
+        rng, failures = np.random.default_rng(5), 0
+        for k in range(4):
+            image = class_image(k, rng=rng)
+            for proposal in (index_of(CLASS_ANSWERS[k]), index_of(WRONG[k][0])):
+                r = httpx.post(f"{gateway.url}/v1/correct", timeout=120,
+                               json={"image": encode_png(image), "task": TASK_TEXT, "proposal_index": proposal})
+                assert r.status_code == 200, (r.text, serve.log())
+                remote, local = r.json(), correct(mcm, image, TASK_TEXT, proposal, "greedy")
+                assert remote["turn1_text"] == local.turn1_text and remote["failure"] == local.failure
+                assert remote["goal"] == local.goal and remote["instruction"]["text"] == VOCABULARY[local.instruction]
+                if local.failure:  # the relay asks turn 2 for up to 48 tokens, `correct` for 32
+                    turn2 = generate(mcm, image, user_prompt(mpm_question(local.goal)), max_new_tokens=48).text
+                    assert remote["turn2_text"] == turn2
+                    failures += 1
+        assert failures >= 2  # both turns were compared
+    finally:
+        if gateway is not None:
+            gateway.stop()
+        serve.stop()

@@ -7,19 +7,23 @@
   `vision_feature_select_strategy`: the count `image_token_count` gives), and an image processor
   that crops, resizes and normalises as `ImageTransform` does.
 - For a tower with a convolutional stem: the code in `phoenix.mllm.remote_code`, copied into the
-  directory, and config.json's `auto_map` pointing at it; the image processor is then the shipped
+  directory, and config.json's `auto_map` pointing at it. The image processor is then the shipped
   `PhoenixLlavaImageProcessor` (pixel values equal to ours for any frame; its `auto_map` is in
-  processor_config.json and preprocessor_config.json). A plain CLIP tower is a stock LLaVA with
-  a stock `LlavaImageProcessor`, equal to ours for square frames (it resizes before cropping). config.json keeps `architectures` at the
-  stock `LlavaForConditionalGeneration`: `transformers serve` loads the class of that name from
-  `transformers` itself (and tells a vision-language model by it), after reading the config through
-  `AutoConfig`, which has imported the shipped module and so registered the tower's config type.
+  processor_config.json and preprocessor_config.json). config.json keeps `architectures` at the
+  stock `LlavaForConditionalGeneration`: `transformers serve` instantiates the class of that name
+  from `transformers` itself (and tells a vision-language model by it), after reading the config
+  through `AutoConfig`, which has imported the shipped module and so registered the tower's type.
+- A plain CLIP tower is a stock LLaVA: no code shipped, LLaVA's own image processor (equal to ours
+  for square frames; it resizes before it crops).
 
 Stock loading (no Phoenix installed; paths only, nothing downloaded):
 
     AutoModelForImageTextToText.from_pretrained(DIR, trust_remote_code=True)
     AutoProcessor.from_pretrained(DIR, trust_remote_code=True)
     transformers serve --trust-remote-code --host 127.0.0.1 --port 8000 DIR
+
+`transformers serve` refuses the constrained-choice fields (422 for `structured_outputs` and
+`guided_choice`): point our `openai` backends at it with `--choice-field none`.
 
 LoRA adapter directories (the `paper` preset) get none of this: the base LLaVA-1.5 they adapt is a
 stock model with its own processor, and it stays one. A checkpoint written before these files existed

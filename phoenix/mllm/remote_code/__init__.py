@@ -16,8 +16,9 @@ SHIPPED_FILES = ("modeling_phoenix_llava.py", "image_processing_phoenix_llava.py
 _MODULE = "modeling_phoenix_llava"
 _MODEL = f"{_MODULE}.PhoenixLlavaForConditionalGeneration"
 # config.json's `auto_map`: AutoConfig, and the Auto classes transformers 5 loads a LLaVA with
-# (AutoModelForVision2Seq is gone from transformers 5; AutoModelForMultimodalLM is what
-# `transformers serve` uses for the multimodal model types it knows).
+# (AutoModelForVision2Seq is gone from transformers 5; AutoModelForMultimodalLM is its class for
+# any multimodal LM). `transformers serve` uses neither for a model type it does not know: it
+# instantiates config.json's `architectures` by name (see phoenix.mllm.hf_export).
 AUTO_MAP = {
     "AutoConfig": f"{_MODULE}.PhoenixLlavaConfig",
     "AutoModelForImageTextToText": _MODEL,
