@@ -22,7 +22,8 @@ from phoenix.mllm.motion import mpm_human_turn
 from support.mpm import CLASS_ANSWERS, TASK, TINY_SIZE, class_image, class_samples, shared_tiny_checkpoint, tiny_preset
 
 TURN = mpm_human_turn(TASK)
-ALLOWED_SUFFIXES = {".json", ".safetensors", ".png", ".md", ".txt", ".jinja"}
+# .py: the model code shipped for stock `trust_remote_code` loading; our own loader never runs it.
+ALLOWED_SUFFIXES = {".json", ".safetensors", ".png", ".md", ".txt", ".jinja", ".py"}
 
 
 @pytest.fixture(scope="module")

@@ -105,5 +105,5 @@ def correct(mllm, image: np.ndarray, task: str, proposal: int, decoding: str = "
     failure, reflection, goal = parse_turn1(text)
     if not failure:
         return CorrectionResult(False, None, None, text, proposal, None, failure_probability, decoding)
-    second = predict_motion(mllm, image, goal or task, decoding, snap=snap)
+    second = predict_motion(mllm, image, goal or task, decoding, max_new_tokens, snap=snap)
     return CorrectionResult(True, reflection, goal, text, second.index, second, failure_probability, decoding)

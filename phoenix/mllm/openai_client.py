@@ -110,8 +110,9 @@ class OpenAICompatibleClient:
         body = self._body(image_uri, text, max_tokens, temperature, choices, history)
         constrained = "structured_outputs" in body or "guided_choice" in body
         response = self._post(body)
-        if response.status_code == 400 and constrained:
-            # A server without constrained decoding may refuse the field: ask once more without
+        if response.status_code in (400, 422) and constrained:
+            # A server without constrained decoding may refuse the field (vLLM-less servers answer
+            # 400; `transformers serve` answers 422 "Unexpected fields"): ask once more without
             # it and stop sending it; the reply is then snapped like free text.
             self.choice_supported = False
             constrained = False
