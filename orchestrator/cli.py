@@ -186,9 +186,10 @@ def corrections_collect(
     operator: Optional[str] = typer.Option(None, help="human: the person's name, kept with each record"),
     correct_kinds: str = typer.Option("all", help="scripted corrector: the failure rule (see eval policy --correct-kinds)"),
     max_steps: Optional[int] = typer.Option(None, min=1, help="cut episodes at this many steps"),
+    workers: int = typer.Option(1, min=1, max=32, help="online/offline: processes, each a share of the seeds"),
 ) -> None:
     """Collect correction records from one of the paper's three sources."""
-    from orchestrator.corrections import CollectConfig, collect
+    from orchestrator.corrections import CollectConfig, collect, collect_parallel
     from phoenix.correction_data import CorrectionDataError
     from services.simulator.correction import FailureRule
 
@@ -208,11 +209,13 @@ def corrections_collect(
             fail(f"{name}: {path} is not a directory")
     if demos is not None and not demos.is_file():
         fail(f"--demos: {demos} is not a file")
+    if workers > 1 and (source == "expert" or corrector == "human"):
+        fail("--workers: only for the scripted online and offline sources (a person answers one prompt at a time)")
     config = CollectConfig(source=source, task=task, out=out, episodes=episodes, policy=policy, mpm=mpm, demos=demos,
                            seed=seed, every=every, rule=correct_kinds, corrector=corrector, operator=operator,
                            max_steps=max_steps)
     try:
-        summary = collect(config)
+        summary = collect(config) if workers == 1 else collect_parallel(config, workers)
     except CorrectionDataError as exc:
         fail(str(exc))
     except _mpm_errors() as exc:

@@ -244,3 +244,42 @@ def collect(config: CollectConfig) -> CollectSummary:
     if config.source in ("online", "offline"):
         return collect_rollouts(config)
     raise CorrectionDataError(f"--source: must be online, offline or expert, got {config.source!r}")
+
+
+def _worker_command(config: CollectConfig, seed: int, episodes: int) -> list[str]:
+    import sys
+
+    command = [sys.executable, "-m", "phoenix.cli", "corrections", "collect", "--source", config.source,
+               "--task", config.task, "--out", str(config.out), "--episodes", str(episodes), "--seed", str(seed),
+               "--policy", str(config.policy), "--mpm", str(config.mpm), "--every", str(config.every),
+               "--correct-kinds", config.rule]
+    if config.max_steps is not None:
+        command += ["--max-steps", str(config.max_steps)]
+    return command
+
+
+def collect_parallel(config: CollectConfig, workers: int) -> CollectSummary:
+    """The seeds split into `workers` contiguous shares, each collected by its own process into
+    the same dataset (each writes its own record files; episodes are keyed by seed, so a rerun
+    resumes every share). The summary is read back from the dataset."""
+    import subprocess
+
+    if config.policy is None or config.mpm is None:
+        raise CorrectionDataError(f"--source {config.source} needs --policy DIR and --mpm DIR")
+    before = set(CorrectionDataset.create(config.out, config.task, config.source).finished_episodes())
+    shares = [len(range(i, config.episodes, workers)) for i in range(workers)]
+    starts = [config.seed + sum(shares[:i]) for i in range(workers)]
+    procs = [subprocess.Popen(_worker_command(config, start, n), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+             for start, n in zip(starts, shares) if n]
+    errors = [p.communicate()[1].decode(errors="replace")[-500:] for p in procs]
+    failed = [e for p, e in zip(procs, errors) if p.returncode != 0]
+    if failed:
+        raise CorrectionDataError(f"a collection worker failed: {failed[0]}")
+    dataset = CorrectionDataset(config.out)
+    mine = {f"{config.source}-{config.task}-{config.seed + i}" for i in range(config.episodes)}
+    finished = {k: v for k, v in dataset.finished_episodes().items() if k in mine}
+    records = [r for r in dataset.records() if r.episode in finished and r.episode not in before]
+    new = set(finished) - before
+    return CollectSummary(episodes=len(new), skipped=len(mine & before), records=len(records),
+                          failures=sum(r.failure for r in records),
+                          successes=sum(bool(finished[e].get("success")) for e in new))

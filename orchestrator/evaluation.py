@@ -86,12 +86,13 @@ def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def _label(frame: np.ndarray, text: str, scale: int = 3) -> np.ndarray:
-    """Upscale a frame (nearest) and print the instruction under it, for the videos."""
+def _label(frame: np.ndarray, text: str, scale: int = 3, corrected: bool = False) -> np.ndarray:
+    """Upscale a frame (nearest) and print the instruction under it, for the videos; a tick whose
+    proposal the corrector replaced shows its instruction on orange."""
     from PIL import Image, ImageDraw
 
     big = Image.fromarray(frame).resize((frame.shape[1] * scale, frame.shape[0] * scale), Image.NEAREST)
-    canvas = Image.new("RGB", (big.width, big.height + 28), (0, 0, 0))
+    canvas = Image.new("RGB", (big.width, big.height + 28), (200, 90, 0) if corrected else (0, 0, 0))
     canvas.paste(big, (0, 0))
     draw = ImageDraw.Draw(canvas)
     short = text.replace("I need to ", "").rstrip(".")
@@ -114,7 +115,8 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int = 20) -> Path:
 def video_frames(episode: Episode) -> list[np.ndarray]:
     """Every recorded frame labelled with the instruction it ran under, the outcome last."""
     final = "success" if episode.success else "failure"
-    return [_label(image, VOCABULARY[index] if index is not None else final) for image, index in episode.frames]
+    return [_label(image, ("corrected: " if fixed else "") + VOCABULARY[index] if index is not None else final, corrected=fixed)
+            for image, index, fixed in episode.frames]
 
 
 def trial_result(trial: int, episode: Episode, end_phase: str = "") -> TrialResult:

@@ -122,7 +122,9 @@ class Episode:
     steps: int
     ticks: list[Tick] = field(default_factory=list)
     seconds: float = 0.0
-    frames: list[tuple[np.ndarray, int | None]] = field(default_factory=list)  # (image, decided) when recorded
+    # When recorded: (image, decided instruction, corrected?) per executed step; the last frame
+    # (the outcome) has instruction None.
+    frames: list[tuple[np.ndarray, int | None, bool]] = field(default_factory=list)
 
     @property
     def instructions(self) -> list[int]:
@@ -164,7 +166,7 @@ def run_episode(
         outcome = env.step(np.clip(chunk, -1.0, 1.0))
         if record_camera is not None:
             before = [frame, *outcome.frames[:-1]]  # the frame each action was chosen from
-            episode.frames.extend((f.images[record_camera], decided) for f in before)
+            episode.frames.extend((f.images[record_camera], decided, decided != proposal) for f in before)
         actor.observe(outcome.frames)
         tick = Tick(index, frame.step, proposal, decided, correction)
         episode.ticks.append(tick)
@@ -174,6 +176,6 @@ def run_episode(
         episode.steps = frame.step
         done, episode.success = outcome.done, outcome.success
     if record_camera is not None:
-        episode.frames.append((frame.images[record_camera], None))
+        episode.frames.append((frame.images[record_camera], None, False))
     episode.seconds = time.perf_counter() - start
     return episode

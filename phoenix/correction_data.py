@@ -21,6 +21,7 @@ MPM question about the goal -> the corrected instruction), split held-out by epi
 from __future__ import annotations
 
 import json
+import os
 import random
 from collections import Counter
 from collections.abc import Iterable, Iterator
@@ -119,7 +120,10 @@ class CorrectionDataset:
             meta = {"format": FORMAT, "vocabulary_hash": vocabulary_hash(), "tasks": [task], "sources": [source]}
         for sub in ("records", "episodes", "frames"):
             (dataset.root / sub).mkdir(parents=True, exist_ok=True)
-        meta_path.write_text(json.dumps(meta, indent=1))
+        # Written whole and renamed: parallel collectors never leave a half-written meta.json.
+        tmp = meta_path.with_name(f".meta.{os.getpid()}.json")
+        tmp.write_text(json.dumps(meta, indent=1))
+        os.replace(tmp, meta_path)
         return dataset
 
     def meta(self) -> dict:

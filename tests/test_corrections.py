@@ -177,3 +177,13 @@ def test_an_mpm_dataset_co_trained_on_the_corrections(tmp_path, policy):
     assert [c["conversations"][1]["value"] for c in fixes] == [VOCABULARY[r.corrected] for r in records]
     held = json.loads((tmp_path / "mpm" / "heldout.json").read_text())
     assert not any(c["id"].startswith("corrections/") for c in held)  # held-out stays the demos' ticks
+
+
+def test_parallel_workers_share_the_seeds(tmp_path, policy):
+    out = tmp_path / "corr"
+    result = _collect(out, "online", policy, ["--episodes", "3", "--max-steps", "8", "--workers", "2"])
+    assert result.exit_code == 0, result.output
+    episodes = {r.episode for r in CorrectionDataset(out).records()}
+    assert episodes == {f"online-Lift-{200_000 + i}" for i in range(3)}
+    assert "3 episodes collected (0 already there)" in " ".join(result.output.split())
+    assert sorted(p.name for p in (out / "records").glob("*.jsonl")) == ["online-200000.jsonl", "online-200002.jsonl"]

@@ -125,7 +125,8 @@ def test_record_keeps_every_step_with_its_instruction(policy_checkpoint, one_thr
     finally:
         env.close()
     assert episode.steps == 10 and len(episode.ticks) == 3  # 4 + 4 + the 2 left
-    assert len(episode.frames) == 11 and [i for _, i in episode.frames] == [6] * 10 + [None]
+    assert len(episode.frames) == 11 and [i for _, i, _ in episode.frames] == [6] * 10 + [None]
+    assert not any(fixed for *_, fixed in episode.frames)  # no corrector: nothing corrected
     assert episode.frames[0][0].shape == (84, 84, 3)
 
 
