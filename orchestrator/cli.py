@@ -77,6 +77,7 @@ def eval_policy(
     corrector_recall: float = typer.Option(1.0, min=0.0, max=1.0, help="degrade it: chance a true failure is flagged"),
     corrector_accuracy: float = typer.Option(1.0, min=0.0, max=1.0, help="degrade it: chance a flagged failure is fixed right"),
     corrector_false_alarms: float = typer.Option(0.0, min=0.0, max=1.0, help="degrade it: chance a right proposal is flagged"),
+    log_frames: bool = typer.Option(True, help="keep every tick's frame in the correction log (OUT/frames)"),
 ) -> None:
     """Roll the policy out in the simulator, instructed by the oracle or by an MPM checkpoint
     (optionally checked by the scripted corrector, Algorithm 1 with the MCM's ceiling)."""
@@ -125,7 +126,7 @@ def eval_policy(
         summary = evaluate(
             runner, task, trials, out or checkpoint / "eval", seed=seed, sampler=sampler, steps=steps, video=video,
             threshold=threshold, max_steps=max_steps, mpm=mpm, mpm_decoding=mpm_decoding, variant=variant,
-            corrector=spec, mcm=mcm, mcm_decoding=mcm_decoding,
+            corrector=spec, mcm=mcm, mcm_decoding=mcm_decoding, log_frames=log_frames,
         )
     except _mpm_errors() as exc:  # the MPM checkpoint is read when the evaluation starts
         fail(f"--mpm: {exc}")
@@ -284,7 +285,82 @@ def corrections_export(
     console.print(f"{out}: {sizes['train']} training and {sizes['heldout']} held-out conversations")
 
 
+log_app = typer.Typer(help="The correction log of a run directory: show it, export it as training data.", no_args_is_help=True)
+
+
+def _open_log(run: Path):
+    from orchestrator.correction_log import LogError, open_log
+
+    try:
+        return open_log(run)
+    except LogError as exc:
+        fail(str(exc))
+
+
+@log_app.command("show")
+def log_show(run: Path = typer.Argument(..., help="run directory (holds log.sqlite)")) -> None:
+    """Success per task and method, corrections per episode, latency per part, where failures ended."""
+    import numpy as np
+    from rich.table import Table
+
+    from orchestrator.evaluation import wilson_interval
+
+    log = _open_log(run)
+    episodes, ticks = log.episodes(), log.ticks()
+    by_episode: dict[int, list[dict]] = {}
+    for t in ticks:
+        by_episode.setdefault(t["episode_id"], []).append(t)
+    table = Table("task", "method", "episodes", "success (95% CI)", "corrections / episode", "failures ended in")
+    groups: dict[tuple, list[dict]] = {}
+    for e in episodes:
+        groups.setdefault((e["task"], e["method"]), []).append(e)
+    for (task, method), group in sorted(groups.items()):
+        done = [e for e in group if e["success"] is not None]
+        wins = sum(e["success"] for e in done)
+        low, high = wilson_interval(wins, len(done))
+        fixes = np.mean([sum(t["failure"] for t in by_episode.get(e["id"], [])) for e in group]) if group else 0.0
+        phases: dict[str, int] = {}
+        for e in done:
+            if not e["success"]:
+                phases[e["end_phase"] or "?"] = phases.get(e["end_phase"] or "?", 0) + 1
+        lost = ", ".join(f"{k} {v}" for k, v in sorted(phases.items(), key=lambda kv: -kv[1])) or "-"
+        rate = f"{wins}/{len(done)} ({low:.0%}-{high:.0%})" if done else "running"
+        table.add_row(task, method, str(len(group)), rate, f"{fixes:.1f}", lost)
+    console.print(table)
+    parts = sorted({k for t in ticks for k in t["latency"]})
+    if parts:
+        lat = Table("part", "ticks", "p50 ms", "p90 ms", "p99 ms")
+        for part in parts:
+            ms = np.array([t["latency"][part] for t in ticks if part in t["latency"]])
+            lat.add_row(part, str(len(ms)), *(f"{np.percentile(ms, q):.1f}" for q in (50, 90, 99)))
+        console.print(lat)
+    log.close()
+
+
+@log_app.command("export")
+def log_export(
+    run: Path = typer.Argument(..., help="run directory (holds log.sqlite)"),
+    to: str = typer.Option(..., help="corrections: the MCM's correction dataset; mpm: successful episodes' decided "
+                           "instructions, for `phoenix data mpm --corrections`"),
+    out: Path = typer.Option(..., help="the correction dataset directory written (appended to)"),
+) -> None:
+    """Turn a run's log into training data (every run feeds training)."""
+    from orchestrator.log_export import export_log
+
+    if to not in ("corrections", "mpm"):
+        fail(f"--to: corrections or mpm, got {to!r}")
+    log = _open_log(run)
+    try:
+        n = export_log(log, out, to)
+    except ValueError as exc:
+        fail(str(exc))
+    finally:
+        log.close()
+    console.print(f"{out}: {n} records from {run}")
+
+
 def register(groups: dict[str, typer.Typer]) -> None:
     groups["eval"].command("policy")(eval_policy)
     groups["eval"].command("policy-following")(eval_policy_following)
     groups["root"].add_typer(corrections_app, name="corrections")
+    groups["root"].add_typer(log_app, name="log")

@@ -119,6 +119,17 @@ def video_frames(episode: Episode) -> list[np.ndarray]:
             for image, index, fixed in episode.frames]
 
 
+def _mllm_ids(component) -> dict | None:
+    """Checkpoint id, vocabulary hash and (for an MCM) the MPM it learned from, of an in-process MLLM part."""
+    inner = getattr(component, "inner", component)
+    inner = getattr(inner, "corrector", inner)
+    mllm = getattr(inner, "mllm", None)
+    if mllm is None or mllm.meta is None:
+        return None
+    return {"checkpoint_id": mllm.meta.checkpoint_id, "vocabulary_hash": mllm.meta.vocabulary_hash,
+            "trained_against_mpm": mllm.meta.extra.get("mpm")}
+
+
 def trial_result(trial: int, episode: Episode, end_phase: str = "") -> TrialResult:
     return TrialResult(
         trial=trial, seed=episode.seed, success=episode.success, steps=episode.steps, ticks=len(episode.ticks),
@@ -160,6 +171,7 @@ def evaluate(
     corrector: CorrectorSpec | None = None,
     mcm: Path | None = None,
     mcm_decoding: str = "scored",
+    log_frames: bool = True,
 ) -> EvalSummary:
     """`trials` episodes from seeds seed, seed+1, ...; CSV and one success/failure video in `out`.
 
@@ -169,7 +181,8 @@ def evaluate(
     `max_steps` cuts episodes short of the task's horizon (quick checks only: a cut episode
     counts as a failure). With `corrector`, every proposal is checked and may be replaced
     (Algorithm 1 with a scripted MCM); with `mcm` (and `mpm`), an MCM checkpoint checks them
-    (Phoenix). A per-tick CSV records proposal, verdict and decision.
+    (Phoenix). A per-tick CSV records proposal, verdict and decision, and every tick goes to the
+    correction log `out/log.sqlite` (with its frame unless `log_frames` is off).
     """
     from tqdm import tqdm
 
@@ -211,6 +224,15 @@ def evaluate(
     elif corrector is not None:
         method += f"+{corrector.label}"
     ticks: list[dict] = []
+    from orchestrator.correction_log import CorrectionLog, TickLogger
+
+    log = CorrectionLog(out)
+    run_id = log.start_run(
+        {"task": task, "task_text": env.task_text, "variant": variant, "method": method, "trials": trials, "seed": seed, "sampler": sampler,
+         "steps": steps, "max_steps": max_steps, "threshold": threshold, "corrector": corrector.label if corrector else None},
+        {"policy": {"checkpoint_id": runner.meta.checkpoint_id, "tasks": runner.meta.tasks},
+         "mpm": _mllm_ids(instructor), "mcm": _mllm_ids(checker)},
+    )
     summary = EvalSummary(
         task=label, instructions=method,
         trials=trials, successes=0, rate=0.0, low=0.0, high=1.0, seconds=0.0,
@@ -220,9 +242,13 @@ def evaluate(
         with tqdm(total=trials, desc=f"eval {task}", unit="trial", disable=not progress) as bar:
             for i in range(trials):
                 need = {"success", "failure"} - set(summary.videos)
+                episode_id = log.start_episode(run_id, task, seed + i, method, variant)
                 episode = run_episode(env, instructor, actor, seed + i, max_steps=max_steps, corrector=checker,
-                                      record_camera=camera if need else None)
+                                      record_camera=camera if need else None,
+                                      on_tick=TickLogger(log, episode_id, camera, log_frames))
                 result = trial_result(i, episode, "" if episode.success else expert_phase(env, task))
+                reason = "success" if episode.success else ("max_steps" if max_steps and episode.steps >= max_steps else "horizon")
+                log.end_episode(episode_id, episode.success, episode.steps, reason, result.end_phase or None)
                 ticks.extend(tick_rows(i, episode))
                 summary.results.append(result)
                 summary.successes += int(result.success)
@@ -238,6 +264,7 @@ def evaluate(
         actor.close()
         if checker is not None:
             checker.close()
+        log.close()
     summary.seconds = time.perf_counter() - start
     done = len(summary.results)
     summary.trials = done

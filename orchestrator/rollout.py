@@ -113,6 +113,9 @@ class Tick:
     proposal: int
     decided: int
     correction: Correction | None = None
+    frame: Frame | None = None  # the frame the instruction was chosen from
+    latency: dict[str, float] = field(default_factory=dict)  # ms: instructor, corrector, actor, env
+    success: bool = False  # the task's success check after this tick's chunk
 
 
 @dataclass
@@ -159,16 +162,24 @@ def run_episode(
     done = False
     while not done and episode.steps < limit:
         index = len(episode.ticks)
+        t0 = time.perf_counter()
         proposal = instructor.next_instruction(env, frame)
+        t1 = time.perf_counter()
         correction = corrector.check(env, frame, proposal) if corrector is not None else None
         decided = correction.instruction if correction is not None and correction.failure else proposal
+        t2 = time.perf_counter()
         chunk = actor.act(decided, policy_seed(seed, index))[: limit - episode.steps]
+        t3 = time.perf_counter()
         outcome = env.step(np.clip(chunk, -1.0, 1.0))
+        t4 = time.perf_counter()
+        latency = {"instructor": (t1 - t0) * 1e3, "actor": (t3 - t2) * 1e3, "env": (t4 - t3) * 1e3}
+        if corrector is not None:
+            latency["corrector"] = (t2 - t1) * 1e3
         if record_camera is not None:
             before = [frame, *outcome.frames[:-1]]  # the frame each action was chosen from
             episode.frames.extend((f.images[record_camera], decided, decided != proposal) for f in before)
         actor.observe(outcome.frames)
-        tick = Tick(index, frame.step, proposal, decided, correction)
+        tick = Tick(index, frame.step, proposal, decided, correction, frame, latency, outcome.success)
         episode.ticks.append(tick)
         if on_tick is not None:
             on_tick(tick)
