@@ -28,3 +28,16 @@ def with_trailing_files(ctx: typer.Context, given: list[Path]) -> list[Path]:
     if unknown:
         fail(f"unknown option(s): {' '.join(unknown)}")
     return list(given) + [Path(a) for a in ctx.args]
+
+
+def exposure_token(host: str, auth_token_env: str | None, insecure: bool) -> str | None:
+    """A serve command's bearer token from `--auth-token-env`, refusing (exit 2) to expose a
+    server beyond loopback without one unless `--insecure`."""
+    from phoenix.serving import check_exposure, token_from_env
+
+    try:
+        token = token_from_env(auth_token_env)
+        check_exposure(host, token, insecure)
+    except ValueError as exc:
+        fail(str(exc))
+    return token

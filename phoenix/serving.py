@@ -129,3 +129,55 @@ def install_health_and_info(app: FastAPI, service: str, details: Callable[[], di
             vocabulary_size=VOCABULARY_SIZE,
             details=details(),
         )
+
+
+# -- authentication -----------------------------------------------------------------------------
+OPEN_PATHS = ("/healthz",)  # a load balancer's health check needs no token
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
+class BearerAuth:
+    """Every route but /healthz needs `Authorization: Bearer <token>` when a token is set."""
+
+    def __init__(self, app: ASGIApp, token: str) -> None:
+        import hmac
+
+        self.app, self.token, self._compare = app, token.encode(), hmac.compare_digest
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope.get("path") in OPEN_PATHS:
+            await self.app(scope, receive, send)
+            return
+        header = dict(scope.get("headers", [])).get(b"authorization", b"")
+        scheme, _, given = header.partition(b" ")
+        if scheme.lower() == b"bearer" and self._compare(given.strip(), self.token):
+            await self.app(scope, receive, send)
+            return
+        why = "missing" if not header else "wrong"
+        response = JSONResponse(status_code=401, headers={"WWW-Authenticate": "Bearer"}, content={
+            "detail": f"authorization: {why} bearer token", "errors": [{"field": "authorization", "message": f"{why} bearer token"}]})
+        await response(scope, receive, send)
+
+
+def install_auth(app: FastAPI, token: str | None) -> None:
+    if token:
+        app.add_middleware(BearerAuth, token=token)
+
+
+def check_exposure(host: str, token: str | None, insecure: bool) -> None:
+    """Binding beyond loopback without a token takes an explicit --insecure (ValueError otherwise)."""
+    if host not in LOOPBACK and not token and not insecure:
+        raise ValueError(f"--host {host} exposes this server beyond loopback without a token: set --auth-token-env VAR "
+                         "(a bearer token every client must send), or pass --insecure on a trusted network")
+
+
+def token_from_env(variable: str | None) -> str | None:
+    """The token held by environment variable `variable` (ValueError when it is named but unset)."""
+    import os
+
+    if not variable:
+        return None
+    value = os.environ.get(variable, "").strip()
+    if not value:
+        raise ValueError(f"--auth-token-env {variable}: that environment variable is not set")
+    return value

@@ -43,3 +43,10 @@ def test_ci_runs_the_readme_test_command():
     readme = (ROOT / "README.md").read_text().splitlines()
     head = "\n".join(readme[:6])
     assert "make demo" in head and "make test" in head
+
+
+def test_every_container_binds_with_a_token_or_says_insecure():
+    stages = _stages(ROOT / "Dockerfile")
+    for name in ("simulator", "policy", "mpm", "mcm"):
+        cmd = next(line for line in stages[name].splitlines() if line.startswith("CMD"))
+        assert cmd.count("--host 0.0.0.0") == cmd.count("--auth-token-env") == cmd.count("--insecure") >= 1, name

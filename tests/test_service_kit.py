@@ -142,3 +142,57 @@ def test_a_server_that_is_not_there_is_unavailable_not_refused():
         with pytest.raises(ServiceUnavailable) as down:
             client.info()
     assert down.value.status == 0 and "cannot reach" in down.value.detail
+
+
+def test_a_bearer_token_guards_every_route_but_healthz():
+    from phoenix.serving import install_auth, install_health_and_info
+
+    app = FastAPI()
+    install_common(app)
+    install_auth(app, "s3cret")
+    install_health_and_info(app, "test", dict)
+    with TestClient(app) as client:
+        assert client.get("/healthz").status_code == 200
+        missing = client.get("/v1/info")
+        assert missing.status_code == 401 and missing.json()["errors"][0]["field"] == "authorization"
+        assert missing.headers["www-authenticate"] == "Bearer"
+        assert client.get("/v1/info", headers={"Authorization": "Bearer nope"}).status_code == 401
+        assert client.get("/v1/info", headers={"Authorization": "Bearer s3cret"}).json()["service"] == "test"
+
+
+def test_exposing_a_server_beyond_loopback_needs_a_token_or_insecure(monkeypatch):
+    from typer.testing import CliRunner
+
+    from phoenix.cli import app
+    from phoenix.serving import check_exposure
+
+    check_exposure("127.0.0.1", None, False)
+    check_exposure("0.0.0.0", "t", False)
+    check_exposure("0.0.0.0", None, True)
+    with pytest.raises(ValueError, match="--insecure"):
+        check_exposure("0.0.0.0", None, False)
+    runner = CliRunner()
+    for command in (["serve", "simulator"], ["serve", "policy", "--checkpoint", "x"], ["serve", "mpm", "--checkpoint", "x"],
+                    ["serve", "mcm", "--checkpoint", "x"]):
+        result = runner.invoke(app, [*command, "--host", "0.0.0.0"])
+        assert result.exit_code == 2 and "--insecure" in " ".join(result.output.split()), command
+    monkeypatch.delenv("NO_SUCH_TOKEN", raising=False)
+    result = runner.invoke(app, ["serve", "simulator", "--auth-token-env", "NO_SUCH_TOKEN"])
+    assert result.exit_code == 2 and "not set" in result.output
+
+
+def test_a_real_server_with_a_token_and_a_client_that_sends_it(monkeypatch):
+    from conftest import RunningServer
+
+    from services.simulator.client import SimulatorClient
+
+    monkeypatch.setenv("PHOENIX_TEST_TOKEN", "tok-123")
+    server = RunningServer(["serve", "simulator", "--auth-token-env", "PHOENIX_TEST_TOKEN", "--max-sessions", "1"])
+    try:
+        with SimulatorClient(server.url, api_key="tok-123") as good, SimulatorClient(server.url) as anonymous:
+            assert good.info()["service"] == "simulator" and anonymous.health()
+            with pytest.raises(ServiceClientError) as refused:
+                anonymous.tasks()
+            assert refused.value.status == 401 and refused.value.field == "authorization"
+    finally:
+        server.stop()

@@ -9,6 +9,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
+from phoenix.serving import token_from_env
+
 
 @dataclass(frozen=True)
 class MLLMServerConfig:
@@ -24,6 +26,7 @@ class MLLMServerConfig:
     choice_field: str = "structured_outputs"
     min_similarity: float = 0.5
     warm_up: bool = True
+    auth_token: str | None = None  # this server's own bearer token (api_key is the upstream's)
 
     ENV_PREFIX: ClassVar[str] = "PHOENIX_MLLM"
 
@@ -44,6 +47,7 @@ class MLLMServerConfig:
             api_key=os.environ.get(key_var) if key_var else None, timeout_s=float(env("TIMEOUT_S", cls.timeout_s)),
             choice_field=env("CHOICE_FIELD", cls.choice_field),
             min_similarity=float(env("MIN_SIMILARITY", cls.min_similarity)),
+            auth_token=token_from_env(os.environ.get("PHOENIX_AUTH_TOKEN_ENV")),
         )
 
     def backend_arguments(self) -> tuple:
@@ -68,7 +72,7 @@ def mllm_app(title: str, service: str, config: MLLMServerConfig, backend, max_bo
     from fastapi import FastAPI
 
     from phoenix import __version__
-    from phoenix.serving import install_common, install_health_and_info
+    from phoenix.serving import install_auth, install_common, install_health_and_info
 
     if config.warm_up:
         backend.warm_up()
@@ -82,5 +86,6 @@ def mllm_app(title: str, service: str, config: MLLMServerConfig, backend, max_bo
     app = FastAPI(title=title, version=__version__, lifespan=lifespan)
     app.state.backend = backend
     install_common(app, max_body_bytes=max_body_bytes)
+    install_auth(app, config.auth_token)
     install_health_and_info(app, service, lambda: {**backend.info(), "served_model_name": served_name})
     return app, served_name

@@ -10,7 +10,7 @@ from typing import Optional
 
 import typer
 
-from phoenix.console import console, fail
+from phoenix.console import exposure_token, console, fail
 from phoenix.mllm.cli_support import backend_api_key, run_training, serve
 
 
@@ -113,8 +113,11 @@ def serve_mcm(
     timeout: float = typer.Option(5.0, min=0.05, help="openai backend: seconds to wait for the upstream"),
     choice_field: str = typer.Option("structured_outputs", help="structured_outputs, guided_choice or none"),
     min_similarity: float = typer.Option(0.5, min=0.0, max=1.0),
+    auth_token_env: Optional[str] = typer.Option(None, help="environment variable holding a bearer token every route but /healthz requires"),
+    insecure: bool = typer.Option(False, help="allow a non-loopback --host without a token"),
 ) -> None:
     """The motion correction module server."""
+    token = exposure_token(host, auth_token_env, insecure)
     if backend not in ("local", "openai"):
         fail(f"--backend: local or openai, got {backend!r}")
     if decoding not in ("scored", "greedy"):
@@ -124,7 +127,7 @@ def serve_mcm(
     api_key = backend_api_key(backend, checkpoint, base_url, model, api_key_env, "phoenix train mcm")
     from services.mcm.server import MCMServerConfig, create_app
 
-    config = MCMServerConfig(backend=backend, checkpoint=checkpoint, decoding=decoding, threads=threads,
+    config = MCMServerConfig(auth_token=token, backend=backend, checkpoint=checkpoint, decoding=decoding, threads=threads,
                              served_model_name=served_model_name, base_url=base_url, remote_model=model, api_key=api_key,
                              timeout_s=timeout, choice_field=choice_field, min_similarity=min_similarity)
     serve(create_app, config, host, port)

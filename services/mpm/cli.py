@@ -11,7 +11,7 @@ from typing import Optional
 
 import typer
 
-from phoenix.console import SEVERAL_FILES, console, fail, with_trailing_files
+from phoenix.console import exposure_token, SEVERAL_FILES, console, fail, with_trailing_files
 from phoenix.mllm.cli_support import backend_api_key, run_training, serve
 from rich.table import Table
 
@@ -188,12 +188,15 @@ def serve_mpm(
         ChoiceField.structured_outputs, help="how to ask for the vocabulary as a constrained choice (vLLM >= 0.12: structured_outputs)"
     ),
     min_similarity: float = typer.Option(0.5, min=0.0, max=1.0, help="openai backend: replies snapped below this are refused"),
+    auth_token_env: Optional[str] = typer.Option(None, help="environment variable holding a bearer token every route but /healthz requires"),
+    insecure: bool = typer.Option(False, help="allow a non-loopback --host without a token"),
 ) -> None:
     """The motion prediction module server."""
+    token = exposure_token(host, auth_token_env, insecure)
     api_key = backend_api_key(backend.value, checkpoint, base_url, model, api_key_env, "phoenix train mpm")
     from services.mpm.server import MPMServerConfig, create_app
 
-    config = MPMServerConfig(
+    config = MPMServerConfig(auth_token=token, 
         backend=backend.value, checkpoint=checkpoint, decoding=decoding.value, threads=threads,
         served_model_name=served_model_name, base_url=base_url, remote_model=model, api_key=api_key,
         timeout_s=timeout, choice_field=choice_field.value, min_similarity=min_similarity,

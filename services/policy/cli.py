@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from phoenix.console import SEVERAL_FILES, console, err_console, fail, with_trailing_files
+from phoenix.console import exposure_token, SEVERAL_FILES, console, err_console, fail, with_trailing_files
 
 
 def _user_errors() -> tuple[type[Exception], ...]:
@@ -95,14 +95,17 @@ def serve_policy(
     max_sessions: int = typer.Option(64, min=1, max=10_000),
     idle_timeout: float = typer.Option(600.0, min=1.0, help="seconds before an idle session's history is dropped"),
     threads: int = typer.Option(1, min=1, max=256, help="torch threads (a chunk is ~150 tiny ops: 1 is usually fastest)"),
+    auth_token_env: Optional[str] = typer.Option(None, help="environment variable holding a bearer token every route but /healthz requires"),
+    insecure: bool = typer.Option(False, help="allow a non-loopback --host without a token"),
 ) -> None:
     """The policy server: POST /v1/act -> a chunk of actions."""
+    token = exposure_token(host, auth_token_env, insecure)
     import uvicorn
 
     from services.policy.server import PolicyServerConfig, create_app
 
     try:
-        app = create_app(PolicyServerConfig(checkpoint, max_sessions, idle_timeout, threads))
+        app = create_app(PolicyServerConfig(checkpoint, max_sessions, idle_timeout, threads, auth_token=token))
     except _user_errors() as exc:
         fail(str(exc))
     uvicorn.run(app, host=host, port=port, log_level="warning")

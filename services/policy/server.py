@@ -21,7 +21,7 @@ from phoenix.instruction_snap import snap_instruction
 from phoenix.schemas.common import ErrorResponse, MatchedInstruction
 from phoenix.schemas.observation import Observation
 from phoenix.schemas.policy import ActRequest, ActResponse, PolicySessionResponse
-from phoenix.serving import ServiceError, install_common, install_health_and_info
+from phoenix.serving import ServiceError, install_auth, install_common, install_health_and_info, token_from_env
 from phoenix.sessions import SessionStore
 from phoenix.timing import elapsed_ms
 from phoenix.vocabulary import VOCABULARY
@@ -38,6 +38,8 @@ class PolicyServerConfig:
     idle_timeout_s: float = 600.0
     threads: int = 1
 
+    auth_token: str | None = None  # bearer token every route but /healthz requires
+
     @classmethod
     def from_env(cls) -> "PolicyServerConfig":
         return cls(
@@ -45,6 +47,7 @@ class PolicyServerConfig:
             max_sessions=int(os.environ.get("PHOENIX_POLICY_MAX_SESSIONS", cls.max_sessions)),
             idle_timeout_s=float(os.environ.get("PHOENIX_POLICY_IDLE_TIMEOUT_S", cls.idle_timeout_s)),
             threads=int(os.environ.get("PHOENIX_POLICY_THREADS", cls.threads)),
+            auth_token=token_from_env(os.environ.get("PHOENIX_AUTH_TOKEN_ENV")),
         )
 
 
@@ -84,6 +87,7 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
     app = FastAPI(title="Phoenix motion-conditioned diffusion policy", version=__version__)
     app.state.runner = runner
     install_common(app, max_body_bytes=MAX_BODY_BYTES)
+    install_auth(app, config.auth_token)
 
     install_health_and_info(
         app,

@@ -14,7 +14,7 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from phoenix.console import console, fail
+from phoenix.console import exposure_token, console, fail
 
 
 def serve_simulator(
@@ -23,13 +23,16 @@ def serve_simulator(
     max_sessions: int = typer.Option(8, min=1, help="concurrent sessions, each its own environment"),
     idle_timeout: float = typer.Option(600.0, min=1.0, help="seconds before an idle session expires"),
     privileged: bool = typer.Option(False, help="expose simulator state and task phase (scripted corrector)"),
+    auth_token_env: Optional[str] = typer.Option(None, help="environment variable holding a bearer token every route but /healthz requires"),
+    insecure: bool = typer.Option(False, help="allow a non-loopback --host without a token"),
 ) -> None:
     """The robosuite simulator server."""
     import uvicorn
 
     from services.simulator.server import SimulatorConfig, create_app
 
-    config = SimulatorConfig(max_sessions=max_sessions, idle_timeout_s=idle_timeout, privileged=privileged)
+    token = exposure_token(host, auth_token_env, insecure)
+    config = SimulatorConfig(max_sessions=max_sessions, idle_timeout_s=idle_timeout, privileged=privileged, auth_token=token)
     uvicorn.run(create_app(config), host=host, port=port, log_level="warning")
 
 

@@ -27,7 +27,7 @@ from phoenix.schemas.simulator import (
     StepResponse,
     TaskDescription,
 )
-from phoenix.serving import ServiceError, install_common, install_health_and_info
+from phoenix.serving import ServiceError, install_auth, install_common, install_health_and_info, token_from_env
 from phoenix.sessions import SessionStore
 from phoenix.timing import elapsed_ms
 from phoenix.vocabulary import VOCABULARY, VOCABULARY_SIZE
@@ -46,12 +46,15 @@ class SimulatorConfig:
     idle_timeout_s: float = 600.0
     privileged: bool = False  # expose simulator truth (for the scripted corrector only)
 
+    auth_token: str | None = None  # bearer token every route but /healthz requires
+
     @classmethod
     def from_env(cls) -> "SimulatorConfig":
         return cls(
             max_sessions=int(os.environ.get("PHOENIX_SIM_MAX_SESSIONS", cls.max_sessions)),
             idle_timeout_s=float(os.environ.get("PHOENIX_SIM_IDLE_TIMEOUT_S", cls.idle_timeout_s)),
             privileged=os.environ.get("PHOENIX_SIM_PRIVILEGED", "0").lower() in ("1", "true", "yes"),
+            auth_token=token_from_env(os.environ.get("PHOENIX_AUTH_TOKEN_ENV")),
         )
 
 
@@ -129,6 +132,7 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
     app = FastAPI(title="Phoenix simulator", version=__version__, lifespan=lifespan)
     app.state.sessions = sessions
     install_common(app, max_body_bytes=1024 * 1024)
+    install_auth(app, config.auth_token)
 
     install_health_and_info(
         app,
