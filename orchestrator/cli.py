@@ -285,6 +285,44 @@ def corrections_export(
     console.print(f"{out}: {sizes['train']} training and {sizes['heldout']} held-out conversations")
 
 
+def eval_table(
+    tasks: str = typer.Option(..., help="comma-separated tasks, e.g. Lift,Stack_D0"),
+    methods: str = typer.Option("motion,phoenix,oracle", help="comma-separated: motion, phoenix, oracle"),
+    trials: int = typer.Option(50, min=1, max=10_000),
+    seed: int = typer.Option(100_000, min=0),
+    workers: int = typer.Option(1, min=1, max=64, help="episodes in parallel (a simulator and a policy session each)"),
+    out: Path = typer.Option(Path("runs/table"), help="run directory: log.sqlite, frames, table.md/.csv/.png"),
+    max_steps: Optional[int] = typer.Option(None, min=1),
+    config: Optional[Path] = typer.Option(None, help="JSON file with simulator/policy/mpm/mcm URLs and api_key"),
+    simulator: Optional[str] = typer.Option(None, help="simulator URL (needs --privileged for the oracle method)"),
+    policy: Optional[str] = typer.Option(None, help="policy server URL"),
+    mpm: Optional[str] = typer.Option(None, help="MPM server URL"),
+    mcm: Optional[str] = typer.Option(None, help="MCM server URL"),
+) -> None:
+    """The paper's Table 1 through the servers: tasks x methods on fixed seeds; resumes from the log."""
+    from orchestrator.table_eval import METHODS, Servers, evaluate_table
+
+    task_list = [t for t in tasks.split(",") if t]
+    method_list = [m for m in methods.split(",") if m]
+    bad = [m for m in method_list if m not in METHODS]
+    if bad:
+        fail(f"--methods: unknown {bad}; known: {', '.join(METHODS)}")
+    for t in task_list:
+        _check_task(t)
+    try:
+        servers = Servers.resolve(config, simulator=simulator, policy=policy, mpm=mpm, mcm=mcm)
+    except ValueError as exc:
+        fail(str(exc))
+    from phoenix.client import ServiceClientError
+
+    try:
+        evaluate_table(servers, task_list, method_list, trials, out, seed=seed, workers=workers, max_steps=max_steps)
+    except ServiceClientError as exc:
+        fail(str(exc))
+    console.print((out / "table.md").read_text())
+    console.print(f"table {out / 'table.md'}, {out / 'table.csv'}, {out / 'table.png'}; log {out / 'log.sqlite'}")
+
+
 log_app = typer.Typer(help="The correction log of a run directory: show it, export it as training data.", no_args_is_help=True)
 
 
@@ -362,5 +400,6 @@ def log_export(
 def register(groups: dict[str, typer.Typer]) -> None:
     groups["eval"].command("policy")(eval_policy)
     groups["eval"].command("policy-following")(eval_policy_following)
+    groups["eval"].command("table")(eval_table)
     groups["root"].add_typer(corrections_app, name="corrections")
     groups["root"].add_typer(log_app, name="log")

@@ -67,7 +67,9 @@ class CorrectionLog:
         self.root.mkdir(parents=True, exist_ok=True)
         self.path = self.root / "log.sqlite"
         try:
-            self.db = sqlite3.connect(self.path, timeout=30, isolation_level=None)  # autocommit; explicit BEGINs
+            # Autocommit (each statement its own transaction); callers that write from several
+            # threads serialise their calls (orchestrator/table_eval.py holds a lock).
+            self.db = sqlite3.connect(self.path, timeout=30, isolation_level=None, check_same_thread=False)
             self.db.execute("PRAGMA journal_mode=WAL")
             self.db.execute("PRAGMA synchronous=NORMAL")
             self.db.executescript(SCHEMA)

@@ -1,0 +1,76 @@
+"""`phoenix eval table`: Algorithm 1 over the four servers, tasks x methods, episodes in parallel
+worker threads, every tick logged, an interrupted evaluation resumed from the log."""
+
+from __future__ import annotations
+
+import pytest
+from conftest import RunningServer
+from support.mcm import train_tiny_mcm, write_mcm_export
+from support.mpm import shared_tiny_checkpoint
+from support.policy_data import write_untrained_checkpoint
+from typer.testing import CliRunner
+
+from orchestrator.correction_log import open_log
+from orchestrator.table_eval import Servers
+from phoenix.cli import app
+
+cli = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def servers(tmp_path_factory):
+    root = tmp_path_factory.mktemp("table")
+    policy = write_untrained_checkpoint(root / "policy", tasks=["Lift"])
+    mcm = train_tiny_mcm(root / "mcm", write_mcm_export(root / "data"), steps=40)
+    started = {
+        "simulator": RunningServer(["serve", "simulator", "--privileged", "--max-sessions", "4"]),
+        "policy": RunningServer(["serve", "policy", "--checkpoint", str(policy)]),
+        "mpm": RunningServer(["serve", "mpm", "--checkpoint", str(shared_tiny_checkpoint())]),
+        "mcm": RunningServer(["serve", "mcm", "--checkpoint", str(mcm)]),
+    }
+    yield {k: s.url for k, s in started.items()}
+    for s in started.values():
+        s.stop()
+
+
+def _table(servers, out, trials):
+    args = ["eval", "table", "--tasks", "Lift", "--methods", "motion,phoenix,oracle", "--trials", str(trials),
+            "--max-steps", "8", "--workers", "2", "--out", str(out)]
+    for name, url in servers.items():
+        args += [f"--{name}", url]
+    return cli.invoke(app, args, env={"COLUMNS": "200"})
+
+
+def test_the_table_runs_every_method_through_the_servers_and_resumes(servers, tmp_path):
+    out = tmp_path / "run"
+    result = _table(servers, out, 2)
+    assert result.exit_code == 0, result.output
+    table = (out / "table.md").read_text()
+    assert "Phoenix (MPM + MCM)" in table and "n=2" in table and (out / "table.png").is_file()
+    log = open_log(out)
+    episodes = log.episodes()
+    assert sorted((e["method"], e["seed"]) for e in episodes) == sorted(
+        (m, s) for m in ("motion", "phoenix", "oracle") for s in (100_000, 100_001))
+    ticks = log.ticks()
+    assert len(ticks) == 6 * 2 and all(t["frame"] for t in ticks)
+    phoenix = [t for t in ticks if "corrector" in t["latency"]]
+    assert len(phoenix) == 4  # only the phoenix episodes ask the MCM
+    log.close()
+    again = _table(servers, out, 3)  # one more seed: only three new episodes run
+    assert again.exit_code == 0, again.output
+    log = open_log(out)
+    assert len(log.episodes()) == 9 and "n=3" in (out / "table.md").read_text()
+    log.close()
+
+
+def test_addresses_come_from_flags_environment_or_a_file(tmp_path, monkeypatch):
+    config = tmp_path / "servers.json"
+    config.write_text('{"simulator": "http://sim:1", "mpm": "http://mpm:2"}')
+    monkeypatch.setenv("PHOENIX_MPM_URL", "http://env-mpm:3")
+    resolved = Servers.resolve(config, policy="http://flag-policy:4")
+    assert (resolved.simulator, resolved.mpm, resolved.policy) == ("http://sim:1", "http://env-mpm:3", "http://flag-policy:4")
+    config.write_text('{"simulatr": "x"}')
+    with pytest.raises(ValueError, match="unknown key"):
+        Servers.resolve(config)
+    result = cli.invoke(app, ["eval", "table", "--tasks", "Lift", "--methods", "motion,magic"])
+    assert result.exit_code == 2 and "--methods" in result.output
