@@ -247,8 +247,7 @@ def evaluate(
                                       record_camera=camera if need else None,
                                       on_tick=TickLogger(log, episode_id, camera, log_frames))
                 result = trial_result(i, episode, "" if episode.success else expert_phase(env, task))
-                reason = "success" if episode.success else ("max_steps" if max_steps and episode.steps >= max_steps else "horizon")
-                log.end_episode(episode_id, episode.success, episode.steps, reason, result.end_phase or None)
+                log.end_episode(episode_id, episode.success, episode.steps, episode.reason, result.end_phase or None)
                 ticks.extend(tick_rows(i, episode))
                 summary.results.append(result)
                 summary.successes += int(result.success)

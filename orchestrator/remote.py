@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from orchestrator.rollout import Correction, Frame, StepOutcome
+from orchestrator.rollout import Correction, EpisodeAborted, Frame, StepOutcome, Unavailable
 from phoenix.schemas.observation import Observation
 from phoenix.client import ServiceClientError
 from services.mcm.client import MCMClient
@@ -47,7 +47,10 @@ class RemoteEnvironment:
         return _frame(self.client.reset(self.session_id, seed).observation)
 
     def step(self, actions: np.ndarray) -> StepOutcome:
-        answer = self.client.step(self.session_id, actions, return_observations="all")
+        try:
+            answer = self.client.step(self.session_id, actions, return_observations="all")
+        except ServiceClientError as exc:  # never retried: the chunk may have run
+            raise EpisodeAborted(f"simulator step failed: {exc}") from None
         return StepOutcome([_frame(o) for o in answer.observations], answer.done, answer.success)
 
     def sim_state(self) -> np.ndarray:
@@ -76,7 +79,10 @@ class RemotePolicyActor:
     def act(self, instruction: int, seed: int) -> np.ndarray:
         # A frame sent is a frame in the server's history: send at most what it keeps (16).
         sent, self.pending = self.pending[-16:], []
-        answer = self.client.act(sent, instruction=instruction, session_id=self.session_id, seed=seed, **self.options)
+        try:
+            answer = self.client.act(sent, instruction=instruction, session_id=self.session_id, seed=seed, **self.options)
+        except ServiceClientError as exc:
+            raise EpisodeAborted(f"policy failed: {exc}") from None
         return np.asarray(answer.actions, dtype=np.float64)
 
     def close(self) -> None:
@@ -91,7 +97,10 @@ class RemoteMPMInstructor:
 
     def next_instruction(self, env, frame: Frame) -> int:
         image = frame.wire.images[self.camera] if frame.wire is not None else frame.images[self.camera]
-        return self.client.motion(image, self.task_text, self.decoding).instruction.index
+        try:
+            return self.client.motion(image, self.task_text, self.decoding).instruction.index
+        except ServiceClientError as exc:  # down, late or refusing: the loop may hold the last instruction
+            raise Unavailable(str(exc)) from None
 
     def close(self) -> None:
         pass
@@ -104,7 +113,10 @@ class RemoteOracleInstructor:
         self.threshold = threshold
 
     def next_instruction(self, env: RemoteEnvironment, frame: Frame) -> int:
-        return env.client.oracle(env.session_id, threshold=self.threshold).oracle_index
+        try:
+            return env.client.oracle(env.session_id, threshold=self.threshold).oracle_index
+        except ServiceClientError as exc:
+            raise EpisodeAborted(f"oracle failed (is the simulator --privileged?): {exc}") from None
 
     def close(self) -> None:
         pass

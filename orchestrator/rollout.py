@@ -31,6 +31,15 @@ import numpy as np
 from phoenix.schemas.observation import Observation
 
 
+class EpisodeAborted(Exception):
+    """A part failed so that the episode cannot go on (the simulator or the policy refused, the
+    MPM stayed away too long); the episode ends cleanly with this reason."""
+
+
+class Unavailable(Exception):
+    """A part gave no answer this tick (down, late); the loop may hold on (`HoldLast`)."""
+
+
 @dataclass
 class Frame:
     """One observation as arrays; `wire` keeps the message it came in as (so an HTTP actor
@@ -125,6 +134,7 @@ class Episode:
     steps: int
     ticks: list[Tick] = field(default_factory=list)
     seconds: float = 0.0
+    reason: str = ""  # success | horizon | max_steps | aborted: <why>
     # When recorded: (image, decided instruction, corrected?) per executed step; the last frame
     # (the outcome) has instruction None.
     frames: list[tuple[np.ndarray, int | None, bool]] = field(default_factory=list)
@@ -159,6 +169,18 @@ def run_episode(
     actor.reset()
     actor.observe([frame])
     episode = Episode(seed=seed, success=False, steps=0)
+    try:
+        _loop(env, instructor, actor, corrector, seed, limit, frame, episode, record_camera, on_tick)
+    except EpisodeAborted as exc:
+        episode.reason = f"aborted: {exc}"
+    if not episode.reason:
+        episode.reason = "success" if episode.success else ("horizon" if episode.steps >= env.horizon else "max_steps")
+    episode.seconds = time.perf_counter() - start
+    return episode
+
+
+def _loop(env: Environment, instructor: Instructor, actor: Actor, corrector: Corrector | None, seed: int, limit: int,
+          frame: Frame, episode: Episode, record_camera: str | None, on_tick: Callable[[Tick], None] | None) -> None:
     done = False
     while not done and episode.steps < limit:
         index = len(episode.ticks)
@@ -188,5 +210,29 @@ def run_episode(
         done, episode.success = outcome.done, outcome.success
     if record_camera is not None:
         episode.frames.append((frame.images[record_camera], None, False))
-    episode.seconds = time.perf_counter() - start
-    return episode
+
+
+class HoldLast:
+    """An instructor that survives its inner one going quiet: when it is `Unavailable`, the last
+    instruction is held for at most `max_held` ticks in a row, then the episode is aborted."""
+
+    def __init__(self, inner: Instructor, max_held: int = 5) -> None:
+        self.inner, self.max_held = inner, max_held
+        self.last: int | None = None
+        self.held = 0
+        self.held_total = 0
+
+    def next_instruction(self, env: Environment, frame: Frame) -> int:
+        try:
+            self.last = self.inner.next_instruction(env, frame)
+            self.held = 0
+            return self.last
+        except Unavailable as exc:
+            self.held += 1
+            self.held_total += 1
+            if self.last is None or self.held > self.max_held:
+                raise EpisodeAborted(f"instructor unavailable for {self.held} tick(s): {exc}") from None
+            return self.last
+
+    def close(self) -> None:
+        self.inner.close()

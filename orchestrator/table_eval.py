@@ -22,7 +22,7 @@ from pathlib import Path
 
 from orchestrator.correction_log import CorrectionLog, TickLogger
 from orchestrator.evaluation import wilson_interval
-from orchestrator.rollout import run_episode
+from orchestrator.rollout import HoldLast, run_episode
 
 METHODS = ("motion", "phoenix", "oracle")
 METHOD_NAMES = {"motion": "Motion-conditioned (MPM alone)", "phoenix": "Phoenix (MPM + MCM)",
@@ -68,7 +68,7 @@ class Cell:
 
 
 def _episode(servers: Servers, log: CorrectionLog, lock: threading.Lock, run_id: int, task: str, method: str,
-             seed: int, max_steps: int | None, local, opened: list) -> tuple[bool, int]:
+             seed: int, max_steps: int | None, local, opened: list, max_held: int = 5) -> tuple[bool, int]:
     from orchestrator.remote import (RemoteEnvironment, RemoteMCMCorrector, RemoteMPMInstructor, RemoteOracleInstructor,
                                      RemotePolicyActor)
     from services.mcm.client import MCMClient
@@ -91,7 +91,7 @@ def _episode(servers: Servers, log: CorrectionLog, lock: threading.Lock, run_id:
         if method == "oracle":
             instructor = RemoteOracleInstructor()
         else:
-            instructor = RemoteMPMInstructor(local.mpm, env.task_text)
+            instructor = HoldLast(RemoteMPMInstructor(local.mpm, env.task_text), max_held)
             if method == "phoenix":
                 corrector = RemoteMCMCorrector(local.mcm, env.task_text)
         with lock:
@@ -104,7 +104,7 @@ def _episode(servers: Servers, log: CorrectionLog, lock: threading.Lock, run_id:
 
         episode = run_episode(env, instructor, local.actor, seed, corrector=corrector, max_steps=max_steps, on_tick=on_tick)
         with lock:
-            log.end_episode(episode_id, episode.success, episode.steps, "success" if episode.success else "horizon")
+            log.end_episode(episode_id, episode.success, episode.steps, episode.reason)
         return episode.success, episode.steps
     finally:
         env.close()

@@ -180,3 +180,35 @@ def test_the_oracle_and_the_scripted_corrector_agree_in_process_and_over_http(
     assert all(t.correction.failure and t.decided != t.proposal for t in remote.ticks)  # every mirror is caught
     assert [t.correction.failure_type for t in local.ticks] == [t.correction.failure_type for t in remote.ticks]
     assert all("red cube" in t.correction.reflection for t in remote.ticks)
+
+
+def test_an_instructor_that_goes_quiet_is_held_then_the_episode_ends_with_the_reason(policy_checkpoint, one_thread):
+    from orchestrator.local import LocalEnvironment, LocalPolicyActor
+    from orchestrator.rollout import HoldLast, Unavailable
+    from services.policy.inference import PolicyRunner
+
+    class Flaky:
+        """Answers 6 twice, then never again."""
+
+        def __init__(self) -> None:
+            self.calls = 0
+
+        def next_instruction(self, env, frame) -> int:
+            self.calls += 1
+            if self.calls > 2:
+                raise Unavailable("MPM server answered 503")
+            return 6
+
+        def close(self) -> None:
+            pass
+
+    runner = PolicyRunner.from_checkpoint(policy_checkpoint)
+    env = LocalEnvironment(TASK, image_size=runner.config.image_size, seed=SEED)
+    try:
+        held = HoldLast(Flaky(), max_held=3)
+        episode = run_episode(env, held, LocalPolicyActor(runner), SEED, max_steps=60)
+    finally:
+        env.close()
+    assert episode.instructions == [6] * 5 and held.held_total == 4  # 2 answered, 3 held, the 4th aborts
+    assert episode.reason.startswith("aborted: instructor unavailable for 4 tick(s)") and not episode.success
+    assert episode.steps == 20
