@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Optional
 
 import typer
 
@@ -63,21 +64,34 @@ def annotate(
 
 @app.command()
 def up(
-    services: str = typer.Option("simulator", help="comma-separated services to start"),
+    services: Optional[str] = typer.Option(None, help="comma-separated services to start (default: the simulator and "
+                                           "every model whose checkpoint is given)"),
     host: str = typer.Option("127.0.0.1"),
     log_dir: Path = typer.Option(Path("runs/logs"), help="one log file per service"),
-    privileged: bool = typer.Option(True, help="simulator: expose task phases for the scripted corrector"),
+    privileged: bool = typer.Option(True, help="simulator: expose task phases and the oracle for the scripted corrector"),
+    policy_checkpoint: Optional[Path] = typer.Option(None, help="policy checkpoint directory"),
+    mpm_checkpoint: Optional[Path] = typer.Option(None, help="MPM model directory"),
+    mcm_checkpoint: Optional[Path] = typer.Option(None, help="MCM model directory"),
 ) -> None:
     """Start the services as local processes (the no-Docker equivalent of `docker compose up`)."""
     import time
 
     from phoenix.launcher import DEFAULT_PORTS, ServiceProcess
 
-    extra = {"simulator": ["--privileged"] if privileged else []}
-    names = [s for s in services.split(",") if s]
+    checkpoints = {"policy": policy_checkpoint, "mpm": mpm_checkpoint, "mcm": mcm_checkpoint}
+    extra: dict[str, list[str]] = {"simulator": ["--privileged"] if privileged else []}
+    for name, path in checkpoints.items():
+        if path is not None:
+            if not path.is_dir():
+                fail(f"--{name}-checkpoint: {path} is not a directory")
+            extra[name] = ["--checkpoint", str(path)]
+    names = [s for s in services.split(",") if s] if services else ["simulator", *(n for n, p in checkpoints.items() if p)]
     unknown = [s for s in names if s not in DEFAULT_PORTS]
     if unknown:
         fail(f"unknown service(s) {unknown}; known: {', '.join(DEFAULT_PORTS)}")
+    missing = [n for n in names if n in checkpoints and checkpoints[n] is None]
+    if missing:
+        fail(f"{', '.join(missing)}: pass --{missing[0]}-checkpoint DIR")
     log_dir.mkdir(parents=True, exist_ok=True)
     running = []
     try:

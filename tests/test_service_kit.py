@@ -196,3 +196,17 @@ def test_a_real_server_with_a_token_and_a_client_that_sends_it(monkeypatch):
             assert refused.value.status == 401 and refused.value.field == "authorization"
     finally:
         server.stop()
+
+
+def test_phoenix_up_checks_its_options_before_starting_anything(tmp_path):
+    from typer.testing import CliRunner
+
+    from phoenix.cli import app
+
+    runner = CliRunner()
+    result = runner.invoke(app, ["up", "--services", "simulator,policy"])
+    assert result.exit_code == 2 and "--policy-checkpoint" in result.output
+    result = runner.invoke(app, ["up", "--mpm-checkpoint", str(tmp_path / "nope")])
+    assert result.exit_code == 2 and "is not a directory" in " ".join(result.output.split())
+    result = runner.invoke(app, ["up", "--services", "simulator,teleporter"])
+    assert result.exit_code == 2 and "unknown service" in result.output
