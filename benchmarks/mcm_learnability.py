@@ -10,6 +10,12 @@ rows are mapped in: r (recall: a true failure is flagged), a (a flagged true fai
 right), f (false alarms: a right proposal is flagged), and how often the "fix" repeats the MPM's
 own wrong proposal. Not part of Phoenix: a stand-in for the MCM, to see early whether the
 approach can hold.
+
+`--by-disagreement`: the corrector head learns the right instruction on every record (not only
+on failures) and a failure is predicted when its answer differs from the proposal (the
+detector head is not used); `--extra-mpm-data DIR` adds an MPM dataset's training frames
+(`phoenix data mpm`, demo frames with their labels) to that head's data: does more data of the
+kind the MPM learned from make the stand-in a better judge than the MPM?
 """
 
 from __future__ import annotations
@@ -68,6 +74,8 @@ def main() -> None:
     parser.add_argument("--sources", default="online")
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--by-disagreement", action="store_true")
+    parser.add_argument("--extra-mpm-data", type=Path, default=None)
     args = parser.parse_args()
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)
@@ -79,6 +87,15 @@ def main() -> None:
           f"({len({r.episode for r in held})} episodes)")
     xtr, ptr, ftr, ctr = tensors(dataset, train, args.size)
     xte, pte, fte, cte = tensors(dataset, held, args.size)
+    if args.extra_mpm_data is not None:
+        from services.mpm.data import load_split
+
+        extra = load_split(args.extra_mpm_data, "train")
+        ex = torch.from_numpy(np.stack([square_resize(e.image, args.size) for e in extra])).permute(0, 3, 1, 2).float() / 255
+        ey = torch.tensor([e.target for e in extra])
+        print(f"+ {len(extra)} MPM training frames for the corrector head")
+    else:
+        ex = ey = None
     net = StandIn(args.size)
     opt = torch.optim.AdamW(net.parameters(), 1e-3, weight_decay=1e-4)
     pos_weight = ((len(ftr) - ftr.sum()) / ftr.sum().clamp(min=1.0)).detach()  # failures are the rarer class
@@ -88,17 +105,21 @@ def main() -> None:
         for b in torch.randperm(len(xtr)).split(64):
             flog, clog = net(xtr[b], ptr[b])
             loss = F.binary_cross_entropy_with_logits(flog, ftr[b], pos_weight=pos_weight)
-            mask = ftr[b] > 0
+            mask = torch.ones_like(ftr[b], dtype=torch.bool) if args.by_disagreement else ftr[b] > 0
             if mask.any():
                 loss = loss + F.cross_entropy(clog[mask], ctr[b][mask])
+            if ex is not None:
+                pick = torch.randint(len(ex), (64,))
+                _, elog = net(ex[pick], torch.zeros(64, dtype=torch.long))
+                loss = loss + F.cross_entropy(elog, ey[pick])
             opt.zero_grad()
             loss.backward()
             opt.step()
         net.eval()
         with torch.no_grad():
             flog, clog = net(xte, pte)
-        flagged, truth = flog > 0, fte > 0
         fixed = clog.argmax(1)
+        flagged, truth = (fixed != pte) if args.by_disagreement else (flog > 0), fte > 0
         r = (flagged & truth).sum().item() / max(truth.sum().item(), 1)
         caught = flagged & truth
         a = (fixed[caught] == cte[caught]).float().mean().item() if caught.any() else float("nan")
