@@ -185,7 +185,8 @@ def corrections_collect(
     every: int = typer.Option(30, min=1, help="offline: judge the tick at every N-th step"),
     corrector: str = typer.Option("script", help="'script' (the scripted corrector) or 'human' (a terminal prompt)"),
     operator: Optional[str] = typer.Option(None, help="human: the person's name, kept with each record"),
-    correct_kinds: str = typer.Option("all", help="scripted corrector: the failure rule (see eval policy --correct-kinds)"),
+    correct_kinds: str = typer.Option("gripper", help="scripted corrector: the failure rule (see eval policy "
+                                      "--correct-kinds); default: the frozen rule measured by the ceiling rows"),
     max_steps: Optional[int] = typer.Option(None, min=1, help="cut episodes at this many steps"),
     workers: int = typer.Option(1, min=1, max=32, help="online/offline: processes, each a share of the seeds"),
 ) -> None:
@@ -276,12 +277,21 @@ def corrections_export(
     heldout: float = typer.Option(0.2, min=0.0, max=0.9, help="fraction of episodes held out"),
     seed: int = typer.Option(0),
     balance: bool = typer.Option(False, "--balance", help="cap over-represented failure types first"),
+    rule: Optional[str] = typer.Option(None, help="re-judge scripted records under this failure rule (e.g. gripper, "
+                                       "or all) from their recorded disagreement; default: as collected"),
 ) -> None:
     """LLaVA conversation JSON with the chain of thought, split held-out by episode."""
     from phoenix.correction_data import export_conversations
 
+    if rule is not None:
+        from services.simulator.correction import FailureRule
+
+        try:
+            FailureRule.parse(rule)
+        except ValueError as exc:
+            fail(f"--rule: {exc}")
     dataset, _ = _dataset(path)
-    sizes = export_conversations(dataset, out, heldout=heldout, seed=seed, do_balance=balance)
+    sizes = export_conversations(dataset, out, heldout=heldout, seed=seed, do_balance=balance, rule=rule)
     console.print(f"{out}: {sizes['train']} training and {sizes['heldout']} held-out conversations")
 
 

@@ -284,11 +284,35 @@ def split_by_episode(records: list[CorrectionRecord], heldout: float = 0.2, seed
     return [r for r in records if r.episode not in held], [r for r in records if r.episode in held]
 
 
+def rejudge(records: list[CorrectionRecord], kinds: set[str]) -> list[CorrectionRecord]:
+    """Scripted records under another failure rule, from their recorded disagreement kind: a
+    failure whose kind is not in `kinds` becomes "no failure" (its proposal stands); a record whose
+    kind is in `kinds` but was not judged a failure when collected is dropped (its fix and
+    reflection were never recorded). A person's records are kept as they are."""
+    from dataclasses import replace
+
+    out = []
+    for r in records:
+        if r.corrector != "script" or r.disagreement is None:
+            out.append(r)
+        elif r.disagreement in kinds:
+            if r.failure:
+                out.append(r)
+        else:
+            out.append(replace(r, failure=False, corrected=r.proposal, failure_type=None, reflection=None))
+    return out
+
+
 def export_conversations(dataset: CorrectionDataset, out: Path, *, heldout: float = 0.2, seed: int = 0,
-                         do_balance: bool = False) -> dict[str, int]:
+                         do_balance: bool = False, rule: str | None = None) -> dict[str, int]:
     """`train.json` and `heldout.json` in LLaVA's conversation format, images relative to the
-    dataset directory (recorded in `meta.json` of `out`)."""
+    dataset directory (recorded in `meta.json` of `out`). `rule` ('all' or kinds) re-judges the
+    scripted records from their recorded disagreement (`rejudge`)."""
     records = dataset.records()
+    if rule is not None:
+        from phoenix.failures import DISAGREEMENTS
+
+        records = rejudge(records, set(DISAGREEMENTS) if rule == "all" else {k.strip() for k in rule.split(",")})
     if do_balance:
         records = balance(records, seed=seed)
     train, held = split_by_episode(records, heldout, seed)

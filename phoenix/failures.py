@@ -10,6 +10,10 @@ from __future__ import annotations
 
 import re
 
+# How a proposal can differ from the oracle's instruction, in priority order (the scripted
+# corrector, services/simulator/correction.py, says which applies; its failure rule says which count).
+DISAGREEMENTS = ("slight_vs_move", "gripper", "opposite", "missing_axis", "extra_axis")
+
 # failure type -> reflection template ({object}, {target}, {subgoal} from the expert's subgoal)
 REFLECTIONS: dict[str, str] = {
     "not_above_object": "The gripper is not above {object}.",

@@ -187,3 +187,16 @@ def test_parallel_workers_share_the_seeds(tmp_path, policy):
     assert episodes == {f"online-Lift-{200_000 + i}" for i in range(3)}
     assert "3 episodes collected (0 already there)" in " ".join(result.output.split())
     assert sorted(p.name for p in (out / "records").glob("*.jsonl")) == ["online-200000.jsonl", "online-200002.jsonl"]
+
+
+def test_export_rejudges_scripted_records_under_another_rule(tmp_path):
+    from phoenix.correction_data import rejudge
+
+    wrong_way = _rec("e1", 0, True, "carrying_wrong_way")
+    wrong_way.disagreement = "opposite"
+    gripper = _rec("e1", 1, True, "released_too_early")
+    gripper.disagreement = "gripper"
+    unjudged = _rec("e1", 2, False)
+    unjudged.disagreement, unjudged.corrected = "gripper", unjudged.proposal
+    kept = rejudge([wrong_way, gripper, unjudged], {"gripper"})
+    assert [(r.tick, r.failure, r.corrected == r.proposal) for r in kept] == [(0, False, True), (1, True, False)]

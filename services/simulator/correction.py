@@ -24,10 +24,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from phoenix.failures import reflection
+from phoenix.failures import DISAGREEMENTS, reflection
 from phoenix.vocabulary import DIRECTION_AXES, SLIGHT_ADJUSTMENT_INDEX, decompose
 
-DISAGREEMENTS = ("slight_vs_move", "gripper", "opposite", "missing_axis", "extra_axis")  # in priority order
+
+# The frozen failure rule, from the ceiling rows (docs/benchmarks.md, "MCM ceiling", Stack_D0,
+# seeds 100000-100019, 2026-12-15): correcting only the gripper disagreements took the MPM from
+# 11/20 to 20/20, as correcting everything did; each direction kind alone left success within
+# its interval (11-12/20). A kind whose correction does not change success is not a failure.
+FROZEN_RULE = "gripper"
 
 
 def _axes(index: int) -> dict[int, int]:
