@@ -76,11 +76,16 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--by-disagreement", action="store_true")
     parser.add_argument("--extra-mpm-data", type=Path, default=None)
+    parser.add_argument("--rule", default=None, help="re-judge the records under this failure rule first, e.g. gripper")
     args = parser.parse_args()
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)
     dataset = CorrectionDataset(args.dataset)
     records = dataset.records(sources=args.sources.split(","))
+    if args.rule:
+        from phoenix.correction_data import rejudge
+
+        records = rejudge(records, set(args.rule.split(",")))
     train, held = split_by_episode(records, args.heldout, args.seed)
     print(f"{len(records)} records ({sum(r.failure for r in records)} failures) from "
           f"{len({r.episode for r in records})} episodes; train {len(train)}, held-out {len(held)} "
