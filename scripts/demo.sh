@@ -60,10 +60,10 @@ else
 fi
 
 if [[ ! -f "$corrections/.done" ]]; then
-  step "4/7 correction data: $CORRECTION_EPISODES online MPM + policy rollouts checked by the scripted corrector, plus the demos as expert ticks (about $((CORRECTION_EPISODES / 2 + 5)) min on 2 cores)"
+  step "4/7 correction data: $CORRECTION_EPISODES online MPM + policy rollouts checked by the scripted corrector, plus the demos as expert ticks (about $((CORRECTION_EPISODES / 10 + 15)) min on 2 cores, most of it relabelling the demos)"
   $PHOENIX demos relabel "$data"
   $PHOENIX corrections collect --source online --task "$TASK" --policy "$policy" --mpm "$mpm/model" \
-    --episodes "$CORRECTION_EPISODES" --out "$corrections"
+    --episodes "$CORRECTION_EPISODES" --workers 2 --out "$corrections"
   $PHOENIX corrections collect --source expert --task "$TASK" --demos "$data" --episodes "$DEMOS" --out "$corrections"
   $PHOENIX corrections export "$corrections" --out "$corrections/export" --balance
   touch "$corrections/.done"
