@@ -32,6 +32,13 @@ class SnapResult:
     def in_vocabulary(self) -> bool:
         return self.method == "exact"
 
+    def matched(self):
+        """The wire form (`phoenix.schemas.common.MatchedInstruction`)."""
+        from phoenix.schemas.common import MatchedInstruction
+
+        return MatchedInstruction(index=self.index, text=self.instruction, match=self.method,
+                                  similarity=self.similarity if self.method == "embedding" else None)
+
 
 class InstructionEmbedder:
     """Sentence embeddings of the vocabulary and of queries, computed on the CPU."""

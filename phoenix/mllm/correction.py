@@ -94,9 +94,7 @@ def correct(mllm, image: np.ndarray, task: str, proposal: int, decoding: str = "
         failure = p_yes > p_no
         text = NO
         if failure:
-            from phoenix.mllm.decoding import _candidate_batch  # cached: the lengths come free
-
-            lengths = _candidate_batch(mllm.codec, turn, (NO, *yes))[1].sum(dim=1).numpy()[1:].astype(np.float64)
+            lengths = scores.token_counts[1:].astype(np.float64)
             text = yes[int(np.argmax(scores.logprobs[1:] / lengths))]
     elif decoding == "greedy":
         text = generate(mllm, image, turn, max_new_tokens=max_new_tokens).text

@@ -34,6 +34,7 @@ class CandidateScores:
     logprobs: np.ndarray  # (n,) total log-probability of each candidate continuation
     probabilities: np.ndarray  # (n,) softmax of logprobs over the candidates
     prompt_tokens: int
+    token_counts: np.ndarray | None = None  # (n,) answer tokens of each candidate (EOS included)
 
     @property
     def best(self) -> int:
@@ -122,4 +123,4 @@ def score_candidates(mllm: MLLM, image: np.ndarray, human_turn: str, candidates:
         total = total + (following * mask[:, 1:]).sum(dim=1)
     logprobs = total.cpu().numpy().astype(np.float64)
     probabilities = np.exp(logprobs - logprobs.max())
-    return CandidateScores(logprobs, probabilities / probabilities.sum(), n_prompt)
+    return CandidateScores(logprobs, probabilities / probabilities.sum(), n_prompt, mask.sum(dim=1).cpu().numpy())

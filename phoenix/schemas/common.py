@@ -69,3 +69,10 @@ class MatchedInstruction(BaseModel):
     text: str = Field(..., description="the vocabulary entry")
     match: MatchMethod
     similarity: float | None = Field(None, description="text-embedding similarity, when match is embedding")
+
+    @classmethod
+    def of_index(cls, index: int) -> "MatchedInstruction":
+        """An entry given by its index."""
+        from phoenix.vocabulary import VOCABULARY
+
+        return cls(index=index, text=VOCABULARY[index], match="index")

@@ -24,7 +24,6 @@ from phoenix.schemas.common import ErrorResponse, MatchedInstruction
 from phoenix.schemas.mcm import CorrectRequest, CorrectResponse
 from phoenix.serving import ServiceError
 from phoenix.timing import elapsed_ms
-from phoenix.vocabulary import VOCABULARY
 
 MAX_BODY_BYTES = 8 * 1024 * 1024
 _ERRORS = {422: {"model": ErrorResponse}, 502: {"model": ErrorResponse}, 504: {"model": ErrorResponse}}
@@ -43,13 +42,12 @@ def make_backend(config: MCMServerConfig):
 
 def _proposal(req: CorrectRequest) -> MatchedInstruction:
     if req.proposal_index is not None:
-        return MatchedInstruction(index=req.proposal_index, text=VOCABULARY[req.proposal_index], match="index")
+        return MatchedInstruction.of_index(req.proposal_index)
     snapped = snap_instruction(req.proposal or "")
     if snapped.method == "embedding" and snapped.similarity < 0.5:
         raise ServiceError(422, "proposal", f"{req.proposal[:80]!r} is not a motion instruction "
                                             f"(nearest {snapped.instruction!r} at similarity {snapped.similarity:.2f})")
-    return MatchedInstruction(index=snapped.index, text=snapped.instruction, match=snapped.method,
-                              similarity=snapped.similarity if snapped.method == "embedding" else None)
+    return snapped.matched()
 
 
 def create_app(config: MCMServerConfig | None = None, backend=None) -> FastAPI:

@@ -24,7 +24,6 @@ from phoenix.schemas.policy import ActRequest, ActResponse, PolicySessionRespons
 from phoenix.serving import ServiceError, install_auth, install_common, install_health_and_info, token_from_env
 from phoenix.sessions import SessionStore
 from phoenix.timing import elapsed_ms
-from phoenix.vocabulary import VOCABULARY
 from services.policy.inference import History, PolicyRunner
 
 MAX_BODY_BYTES = 8 * 1024 * 1024  # 16 frames of 84x84 PNG are ~0.5 MB; this leaves room for bigger cameras
@@ -136,21 +135,19 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
         # Instruction and frames are checked before anything is pushed: a bad request must not
         # leave half its frames in a session's history.
         if req.instruction_index is not None:
-            index, match, similarity = req.instruction_index, "index", None
+            instruction = MatchedInstruction.of_index(req.instruction_index)
         else:
-            snapped = snap_instruction(req.instruction or "")
-            index, match = snapped.index, snapped.method
-            similarity = snapped.similarity if snapped.method == "embedding" else None
+            instruction = snap_instruction(req.instruction or "").matched()
         if req.session_id is None and len(req.observations) > cfg.history:
             raise ServiceError(422, "observations", f"at most {cfg.history} frames (the policy's history H) without a session, got {len(req.observations)}")
         frames = [decode_frame(obs, f"observations.{i}", camera, cfg.image_size) for i, obs in enumerate(req.observations)]
         with sessions.use(req.session_id) if req.session_id is not None else nullcontext(History(cfg.history)) as history:
             for frame in frames:
                 history.push(*frame)
-            actions = runner.act(history, index, sampler=req.sampler, steps=req.steps, seed=req.seed)
+            actions = runner.act(history, instruction.index, sampler=req.sampler, steps=req.steps, seed=req.seed)
         return ActResponse(
             actions=actions.tolist(),
-            instruction=MatchedInstruction(index=index, text=VOCABULARY[index], match=match, similarity=similarity),
+            instruction=instruction,
             session_id=req.session_id,
             frames=len(history),
             sampler=req.sampler or cfg.sampler,
