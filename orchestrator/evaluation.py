@@ -120,10 +120,9 @@ def video_frames(episode: Episode) -> list[np.ndarray]:
 
 
 def _mllm_ids(component) -> dict | None:
-    """Checkpoint id, vocabulary hash and (for an MCM) the MPM it learned from, of an in-process MLLM part."""
-    inner = getattr(component, "inner", component)
-    inner = getattr(inner, "corrector", inner)
-    mllm = getattr(inner, "mllm", None)
+    """Checkpoint id, vocabulary hash and (for an MCM) the MPM it learned from, of an in-process
+    MLLM part (the MPM instructor, the MCM corrector); None for the scripted parts."""
+    mllm = getattr(component, "mllm", None)
     if mllm is None or mllm.meta is None:
         return None
     return {"checkpoint_id": mllm.meta.checkpoint_id, "vocabulary_hash": mllm.meta.vocabulary_hash,
