@@ -54,10 +54,10 @@ class StandIn(nn.Module):
         return self.failure(h)[:, 0], self.corrected(h)
 
 
-def tensors(dataset: CorrectionDataset, records, size: int):
+def tensors(dataset: CorrectionDataset, records, size: int, camera: str | None = None):
     images = []
     for r in records:
-        with Image.open(dataset.root / r.image) as im:
+        with Image.open(dataset.root / (r.extra["views"][camera] if camera else r.image)) as im:
             images.append(square_resize(np.asarray(im.convert("RGB")), size))
     x = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255.0
     proposal = torch.tensor([r.proposal for r in records])
@@ -76,6 +76,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--by-disagreement", action="store_true")
     parser.add_argument("--extra-mpm-data", type=Path, default=None)
+    parser.add_argument("--camera", default=None, help="an extra view of the records (collect --view) instead of their frame")
     parser.add_argument("--rule", default=None, help="re-judge the records under this failure rule first, e.g. gripper")
     args = parser.parse_args()
     torch.manual_seed(args.seed)
@@ -90,8 +91,8 @@ def main() -> None:
     print(f"{len(records)} records ({sum(r.failure for r in records)} failures) from "
           f"{len({r.episode for r in records})} episodes; train {len(train)}, held-out {len(held)} "
           f"({len({r.episode for r in held})} episodes)")
-    xtr, ptr, ftr, ctr = tensors(dataset, train, args.size)
-    xte, pte, fte, cte = tensors(dataset, held, args.size)
+    xtr, ptr, ftr, ctr = tensors(dataset, train, args.size, args.camera)
+    xte, pte, fte, cte = tensors(dataset, held, args.size, args.camera)
     if args.extra_mpm_data is not None:
         from services.mpm.data import load_split
 

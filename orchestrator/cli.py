@@ -189,6 +189,8 @@ def corrections_collect(
                                       "--correct-kinds); default: the frozen rule measured by the ceiling rows"),
     max_steps: Optional[int] = typer.Option(None, min=1, help="cut episodes at this many steps"),
     workers: int = typer.Option(1, min=1, max=32, help="online/offline: processes, each a share of the seeds"),
+    view: list[str] = typer.Option([], help="online/offline: an extra camera kept with each record (repeat for "
+                                   "more), e.g. robot0_eye_in_hand for an MCM that looks through the wrist"),
 ) -> None:
     """Collect correction records from one of the paper's three sources."""
     from orchestrator.corrections import CollectConfig, collect, collect_parallel
@@ -211,11 +213,18 @@ def corrections_collect(
             fail(f"{name}: {path} is not a directory")
     if demos is not None and not demos.is_file():
         fail(f"--demos: {demos} is not a file")
+    from services.simulator.environment import CAMERAS
+
+    unknown_views = [v for v in view if v not in CAMERAS]
+    if unknown_views:
+        fail(f"--view: unknown camera(s) {unknown_views}; known: {list(CAMERAS)}")
+    if view and source == "expert":
+        fail("--view: only for the online and offline sources (a demo file holds the cameras it was recorded with)")
     if workers > 1 and (source == "expert" or corrector == "human"):
         fail("--workers: only for the scripted online and offline sources (a person answers one prompt at a time)")
     config = CollectConfig(source=source, task=task, out=out, episodes=episodes, policy=policy, mpm=mpm, demos=demos,
                            seed=seed, every=every, rule=correct_kinds, corrector=corrector, operator=operator,
-                           max_steps=max_steps)
+                           max_steps=max_steps, views=tuple(view))
     try:
         summary = collect(config) if workers == 1 else collect_parallel(config, workers)
     except CorrectionDataError as exc:

@@ -43,6 +43,7 @@ class CollectConfig:
     corrector: str = "script"  # script | human
     operator: str | None = None
     max_steps: int | None = None
+    views: tuple[str, ...] = ()  # online/offline: extra cameras kept with each record (extra["views"])
     frames_dir: Path | None = None  # human: where the frames to look at are written
     progress: bool = True
 
@@ -108,6 +109,7 @@ class _Sampler:
 def _record(dataset: CorrectionDataset, base: dict, episode: str, tick: int, frame: Frame, proposal: int,
             correction: Correction, source: str) -> CorrectionRecord:
     image = dataset.save_frame(episode, tick, frame.images[base["camera"]])
+    views = {camera: dataset.save_frame(episode, tick, frame.images[camera], camera) for camera in base["views"]}
     return CorrectionRecord(
         task=base["task"], task_text=base["task_text"], episode=episode, tick=tick, step=frame.step, source=source,
         image=image, proposal=proposal, failure=correction.failure,
@@ -115,6 +117,7 @@ def _record(dataset: CorrectionDataset, base: dict, episode: str, tick: int, fra
         goal=correction.goal or "", corrector=base["corrector"], failure_type=correction.failure_type,
         reflection=correction.reflection, disagreement=correction.disagreement, phase=correction.phase,
         operator=base.get("operator"), mpm=base.get("mpm"), policy=base.get("policy"), seed=base.get("seed"),
+        extra={"views": views} if views else {},
     )
 
 
@@ -143,9 +146,10 @@ def collect_rollouts(config: CollectConfig) -> CollectSummary:
     camera = runner.config.image_key.removesuffix("_image")
     dataset = CorrectionDataset.create(config.out, config.task, config.source)
     done = dataset.finished_episodes()
-    env = LocalEnvironment(config.task, cameras=(camera,), image_size=runner.config.image_size, seed=config.seed)
+    views = tuple(v for v in dict.fromkeys(config.views) if v != camera)
+    env = LocalEnvironment(config.task, cameras=(camera, *views), image_size=runner.config.image_size, seed=config.seed)
     mpm = MPMInstructor(config.mpm, env.task_text, camera)
-    base = dict(task=config.task, task_text=env.task_text, camera=camera, corrector=config.corrector,
+    base = dict(task=config.task, task_text=env.task_text, camera=camera, views=views, corrector=config.corrector,
                 operator=config.operator, mpm=mpm.mllm.meta.checkpoint_id if mpm.mllm.meta else str(config.mpm),
                 policy=runner.meta.checkpoint_id)
     actor = LocalPolicyActor(runner)
@@ -253,6 +257,8 @@ def _worker_command(config: CollectConfig, seed: int, episodes: int) -> list[str
                "--task", config.task, "--out", str(config.out), "--episodes", str(episodes), "--seed", str(seed),
                "--policy", str(config.policy), "--mpm", str(config.mpm), "--every", str(config.every),
                "--correct-kinds", config.rule]
+    for view in config.views:
+        command += ["--view", view]
     if config.max_steps is not None:
         command += ["--max-steps", str(config.max_steps)]
     return command

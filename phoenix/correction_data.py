@@ -138,13 +138,15 @@ class CorrectionDataset:
             raise CorrectionDataError(f"{path}: format {meta.get('format')!r}, this reader knows {FORMAT}")
         return meta
 
-    def frame_path(self, episode: str, tick: int) -> Path:
-        return self.root / "frames" / episode / f"{tick:05d}.png"
+    def frame_path(self, episode: str, tick: int, camera: str | None = None) -> Path:
+        """The record's own frame; `camera` names an extra view kept beside it (`extra["views"]`)."""
+        folder = self.root / "frames" / episode
+        return (folder / camera if camera else folder) / f"{tick:05d}.png"
 
-    def save_frame(self, episode: str, tick: int, image) -> str:
+    def save_frame(self, episode: str, tick: int, image, camera: str | None = None) -> str:
         from PIL import Image
 
-        path = self.frame_path(episode, tick)
+        path = self.frame_path(episode, tick, camera)
         path.parent.mkdir(parents=True, exist_ok=True)
         Image.fromarray(image).save(path)
         return str(path.relative_to(self.root))

@@ -78,6 +78,19 @@ def test_offline_collection_judges_every_nth_step(tmp_path, policy):
     assert [r.step for r in records] == [0, 8, 16] and all(r.source == "offline" for r in records)
 
 
+def test_an_extra_view_is_kept_beside_each_record(tmp_path, policy):
+    out = tmp_path / "views"
+    result = _collect(out, "offline", policy, ["--episodes", "1", "--max-steps", "8", "--every", "4",
+                                              "--view", "robot0_eye_in_hand"])
+    assert result.exit_code == 0, result.output
+    records = CorrectionDataset(out).records()
+    assert len(records) == 2
+    for r in records:
+        wrist = out / r.extra["views"]["robot0_eye_in_hand"]
+        assert wrist.is_file() and wrist.parent.name == "robot0_eye_in_hand"
+        assert wrist.read_bytes() != (out / r.image).read_bytes()  # another camera, not a copy
+
+
 def test_expert_source_uses_the_oracle_labels(tmp_path):
     demos = write_demo_file(tmp_path / "demos.hdf5", n_demos=2, steps=12, image_size=32)
     result = _collect(tmp_path / "exp", "expert", extra=["--demos", str(demos)])
@@ -149,6 +162,8 @@ def test_inspect_and_export_commands(tmp_path, policy):
         (["--source", "online"], "needs --policy DIR and --mpm DIR"),
         (["--source", "online", "--correct-kinds", "upside"], "--correct-kinds"),
         (["--source", "expert"], "--demos"),
+        (["--source", "online", "--view", "ceiling"], "--view: unknown camera"),
+        (["--source", "expert", "--view", "robot0_eye_in_hand"], "--view: only for the online and offline"),
     ],
 )
 def test_collect_errors_exit_2(tmp_path, args, words):
