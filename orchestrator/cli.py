@@ -288,9 +288,11 @@ def corrections_export(
     balance: bool = typer.Option(False, "--balance", help="cap over-represented failure types first"),
     rule: Optional[str] = typer.Option(None, help="re-judge scripted records under this failure rule (e.g. gripper, "
                                        "or all) from their recorded disagreement; default: as collected"),
+    camera: Optional[str] = typer.Option(None, help="export this extra view of the records (collect --view) instead "
+                                         "of their own frames: the camera the MCM will look through"),
 ) -> None:
     """LLaVA conversation JSON with the chain of thought, split held-out by episode."""
-    from phoenix.correction_data import export_conversations
+    from phoenix.correction_data import CorrectionDataError, export_conversations
 
     if rule is not None:
         from services.simulator.correction import FailureRule
@@ -300,8 +302,12 @@ def corrections_export(
         except ValueError as exc:
             fail(f"--rule: {exc}")
     dataset, _ = _dataset(path)
-    sizes = export_conversations(dataset, out, heldout=heldout, seed=seed, do_balance=balance, rule=rule)
-    console.print(f"{out}: {sizes['train']} training and {sizes['heldout']} held-out conversations")
+    try:
+        sizes = export_conversations(dataset, out, heldout=heldout, seed=seed, do_balance=balance, rule=rule, camera=camera)
+    except CorrectionDataError as exc:
+        fail(f"--camera: {exc}")
+    console.print(f"{out}: {sizes['train']} training and {sizes['heldout']} held-out conversations"
+                  + (f" ({sizes['without_view']} records without the {camera} view left out)" if sizes["without_view"] else ""))
 
 
 def eval_table(

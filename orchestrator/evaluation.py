@@ -193,6 +193,7 @@ def evaluate(
         MPMInstructor,
         ScriptedCorrectorAdapter,
         expert_phase,
+        mcm_camera,
         oracle_instructor,
     )
     from services.simulator.correction import FailureRule
@@ -203,7 +204,10 @@ def evaluate(
     out.mkdir(parents=True, exist_ok=True)
     # Built from the first trial's seed, so the same command gives the same episodes (robosuite
     # draws some object sizes when a model is built).
-    env = LocalEnvironment(task, variant=variant, cameras=(camera,), image_size=cfg.image_size, seed=seed)
+    # An MCM may look through another camera than the policy's and the MPM's (collect --view).
+    mcm_view = mcm_camera(mcm) if mcm is not None else camera
+    cameras = tuple(dict.fromkeys((camera, mcm_view)))
+    env = LocalEnvironment(task, variant=variant, cameras=cameras, image_size=cfg.image_size, seed=seed)
     if mpm is not None:
         instructor = MPMInstructor(mpm, env.task_text, camera, mpm_decoding)
     else:
@@ -211,7 +215,7 @@ def evaluate(
     actor = LocalPolicyActor(runner, sampler=sampler, steps=steps)
     checker = None
     if mcm is not None:
-        checker = MCMCorrector(mcm, env.task_text, camera, mcm_decoding)
+        checker = MCMCorrector(mcm, env.task_text, mcm_view, mcm_decoding)
     elif corrector is not None:
         checker = ScriptedCorrectorAdapter(env, task, threshold, variant, FailureRule.parse(corrector.rule))
         if corrector.degraded:

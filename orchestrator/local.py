@@ -78,13 +78,14 @@ class MPMInstructor:
     the paper's motion-conditioned row (MPM + policy, no correction). The checkpoint's image
     transform resizes the frame exactly as its training data was resized."""
 
-    def __init__(self, checkpoint: Path, task_text: str, camera: str = "agentview", decoding: str = "scored") -> None:
+    def __init__(self, checkpoint: Path, task_text: str, camera: str | None = None, decoding: str = "scored") -> None:
         from phoenix.mllm.checkpoint import load_mllm
         from phoenix.vocabulary import vocabulary_hash
 
         self.mllm = load_mllm(checkpoint, expected_vocabulary_hash=vocabulary_hash())
         self.mllm.model.eval()
-        self.task_text, self.camera, self.decoding = task_text, camera, decoding
+        self.task_text, self.decoding = task_text, decoding
+        self.camera = camera or mcm_camera(checkpoint)
 
     def next_instruction(self, env, frame: Frame) -> int:
         from phoenix.mllm.motion import predict_motion
@@ -167,18 +168,27 @@ def expert_phase(env: LocalEnvironment, task: str) -> str:
     return make_expert(task).phase(env.env.privileged()).name
 
 
+def mcm_camera(checkpoint: Path) -> str:
+    """The camera an MCM checkpoint learned from (its export's view; agentview before views)."""
+    from phoenix.mllm.checkpoint import MLLMMeta, resolve_model_dir
+
+    meta = MLLMMeta.load(resolve_model_dir(checkpoint))
+    return (meta.extra.get("camera") if meta else None) or "agentview"
+
+
 class MCMCorrector:
     """An MCM checkpoint in this process as the loop's Corrector (Algorithm 1's dual process):
     turn 1 on every proposal, turn 2 on a failure. It sees only the frame, the task text and
     the proposal, as the MCM server does."""
 
-    def __init__(self, checkpoint: Path, task_text: str, camera: str = "agentview", decoding: str = "scored") -> None:
+    def __init__(self, checkpoint: Path, task_text: str, camera: str | None = None, decoding: str = "scored") -> None:
         from phoenix.mllm.checkpoint import load_mllm
         from phoenix.vocabulary import vocabulary_hash
 
         self.mllm = load_mllm(checkpoint, expected_vocabulary_hash=vocabulary_hash())
         self.mllm.model.eval()
-        self.task_text, self.camera, self.decoding = task_text, camera, decoding
+        self.task_text, self.decoding = task_text, decoding
+        self.camera = camera or mcm_camera(checkpoint)
 
     def check(self, env, frame: Frame, proposal: int) -> Correction:
         from phoenix.failures import read_failure_type

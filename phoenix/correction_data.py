@@ -251,8 +251,9 @@ def mcm_answer(record: CorrectionRecord) -> str:
     return turn1_answer(record.failure, record.reflection, record.goal)
 
 
-def conversation(record: CorrectionRecord) -> dict:
-    """One LLaVA-format sample: the chain of thought over one frame."""
+def conversation(record: CorrectionRecord, camera: str | None = None) -> dict:
+    """One LLaVA-format sample: the chain of thought over one frame (the record's own, or its
+    extra view `camera`)."""
     turns = [
         {"from": "human", "value": user_prompt(mcm_question(record.task_text, VOCABULARY[record.proposal]))},
         {"from": "gpt", "value": mcm_answer(record)},
@@ -267,7 +268,8 @@ def conversation(record: CorrectionRecord) -> dict:
     fields = {k: getattr(record, k) for k in ("task", "task_text", "episode", "tick", "proposal", "failure",
                                                "corrected", "goal", "reflection", "failure_type", "disagreement",
                                                "corrector", "mpm", "policy")}
-    return {"id": f"{record.episode}-{record.tick}", "image": record.image, "conversations": turns,
+    image = record.extra["views"][camera] if camera else record.image
+    return {"id": f"{record.episode}-{record.tick}", "image": image, "conversations": turns,
             "source": record.source, "record": fields}
 
 
@@ -306,11 +308,20 @@ def rejudge(records: list[CorrectionRecord], kinds: set[str]) -> list[Correction
 
 
 def export_conversations(dataset: CorrectionDataset, out: Path, *, heldout: float = 0.2, seed: int = 0,
-                         do_balance: bool = False, rule: str | None = None) -> dict[str, int]:
+                         do_balance: bool = False, rule: str | None = None, camera: str | None = None) -> dict[str, int]:
     """`train.json` and `heldout.json` in LLaVA's conversation format, images relative to the
     dataset directory (recorded in `meta.json` of `out`). `rule` ('all' or kinds) re-judges the
-    scripted records from their recorded disagreement (`rejudge`)."""
+    scripted records from their recorded disagreement (`rejudge`). `camera` exports an extra view
+    (`collect --view`) instead of the records' own frames; records without it are left out and
+    counted (`without_view`), as demo ticks are: a demo file holds only its recorded cameras."""
     records = dataset.records()
+    without_view = 0
+    if camera is not None:
+        kept = [r for r in records if camera in r.extra.get("views", {})]
+        without_view = len(records) - len(kept)
+        if not kept:
+            raise CorrectionDataError(f"{dataset.root}: no record has the view {camera!r} (collect with --view {camera})")
+        records = kept
     if rule is not None:
         from phoenix.failures import DISAGREEMENTS
 
@@ -320,8 +331,10 @@ def export_conversations(dataset: CorrectionDataset, out: Path, *, heldout: floa
     train, held = split_by_episode(records, heldout, seed)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "train.json").write_text(json.dumps([conversation(r) for r in train], indent=1))
-    (out / "heldout.json").write_text(json.dumps([conversation(r) for r in held], indent=1))
+    (out / "train.json").write_text(json.dumps([conversation(r, camera) for r in train], indent=1))
+    (out / "heldout.json").write_text(json.dumps([conversation(r, camera) for r in held], indent=1))
     (out / "meta.json").write_text(json.dumps({"image_root": str(dataset.root.resolve()), "vocabulary_hash": vocabulary_hash(),
-                                               "train": len(train), "heldout": len(held), "balanced": do_balance}, indent=1))
-    return {"train": len(train), "heldout": len(held)}
+                                               "train": len(train), "heldout": len(held), "balanced": do_balance,
+                                               "camera": camera or dataset.meta().get("camera", "agentview"),
+                                               "without_view": without_view}, indent=1))
+    return {"train": len(train), "heldout": len(held), "without_view": without_view}

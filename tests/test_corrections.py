@@ -89,6 +89,15 @@ def test_an_extra_view_is_kept_beside_each_record(tmp_path, policy):
         wrist = out / r.extra["views"]["robot0_eye_in_hand"]
         assert wrist.is_file() and wrist.parent.name == "robot0_eye_in_hand"
         assert wrist.read_bytes() != (out / r.image).read_bytes()  # another camera, not a copy
+    # Exported through the wrist: the conversations' images are the view, and meta says which.
+    result = cli.invoke(app, ["corrections", "export", str(out), "--out", str(tmp_path / "x"), "--camera",
+                              "robot0_eye_in_hand", "--heldout", "0"])
+    assert result.exit_code == 0, result.output
+    exported = json.loads((tmp_path / "x" / "train.json").read_text())
+    assert [e["image"] for e in exported] == [r.extra["views"]["robot0_eye_in_hand"] for r in records]
+    assert json.loads((tmp_path / "x" / "meta.json").read_text())["camera"] == "robot0_eye_in_hand"
+    result = cli.invoke(app, ["corrections", "export", str(out), "--out", str(tmp_path / "y"), "--camera", "agentview"])
+    assert result.exit_code == 2 and "no record has the view 'agentview'" in result.output
 
 
 def test_expert_source_uses_the_oracle_labels(tmp_path):
