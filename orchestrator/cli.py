@@ -189,8 +189,9 @@ def corrections_collect(
                                       "--correct-kinds); default: the frozen rule measured by the ceiling rows"),
     max_steps: Optional[int] = typer.Option(None, min=1, help="cut episodes at this many steps"),
     workers: int = typer.Option(1, min=1, max=32, help="online/offline: processes, each a share of the seeds"),
-    view: list[str] = typer.Option([], help="online/offline: an extra camera kept with each record (repeat for "
-                                   "more), e.g. robot0_eye_in_hand for an MCM that looks through the wrist"),
+    view: list[str] = typer.Option([], help="an extra camera kept with each record (repeat for more), e.g. "
+                                   "robot0_eye_in_hand for an MCM that looks through the wrist; expert: "
+                                   "rendered from the demos' stored states"),
 ) -> None:
     """Collect correction records from one of the paper's three sources."""
     from orchestrator.corrections import CollectConfig, collect, collect_parallel
@@ -218,8 +219,6 @@ def corrections_collect(
     unknown_views = [v for v in view if v not in CAMERAS]
     if unknown_views:
         fail(f"--view: unknown camera(s) {unknown_views}; known: {list(CAMERAS)}")
-    if view and source == "expert":
-        fail("--view: only for the online and offline sources (a demo file holds the cameras it was recorded with)")
     if workers > 1 and (source == "expert" or corrector == "human"):
         fail("--workers: only for the scripted online and offline sources (a person answers one prompt at a time)")
     config = CollectConfig(source=source, task=task, out=out, episodes=episodes, policy=policy, mpm=mpm, demos=demos,

@@ -205,6 +205,7 @@ def collect_expert(config: CollectConfig) -> CollectSummary:
     dataset = CorrectionDataset.create(config.out, config.task, "expert")
     done = dataset.finished_episodes()
     summary = CollectSummary(0, 0, 0, 0, 0)
+    renderer = None
     with open_dataset(config.demos) as f, dataset.writer(f"expert-{Path(config.demos).stem}") as writer:
         data = open_data_group(f, config.demos)
         phoenix = read_env_args(data)["phoenix"]
@@ -224,22 +225,54 @@ def collect_expert(config: CollectConfig) -> CollectSummary:
                     "(the expert source uses the oracle's labels, like the other sources)")
             labels = demo["motion_index_oracle"][()]
             images = demo["obs/agentview_image"]
+            if config.views and renderer is None:
+                renderer = _ViewRenderer(config.task, phoenix.get("variant"), config.views, int(images.shape[1]))
+            if renderer is not None:
+                renderer.set_model(str(demo.attrs["model_file"]))
+                states = demo["states"]
             subgoals = [s.decode() if isinstance(s, bytes) else str(s) for s in demo["subgoal"][()]] if "subgoal" in demo else []
             count = 0
             for tick, step in enumerate(range(0, len(labels), 4)):
                 image = dataset.save_frame(episode_id, tick, np.asarray(images[step]))
+                views = {} if renderer is None else {
+                    camera: dataset.save_frame(episode_id, tick, frame, camera)
+                    for camera, frame in renderer.render(states[step]).items()}
                 index = int(labels[step])
                 writer.add(CorrectionRecord(
                     task=config.task, task_text=task_text, episode=episode_id, tick=tick, step=step, source="expert",
                     image=image, proposal=index, failure=False, corrected=index,
                     goal=subgoals[step] if step < len(subgoals) else "", corrector="script",
+                    extra={"views": views} if views else {},
                 ))
                 count += 1
             writer.finish_episode(episode_id, success=True, steps=len(labels))
             summary.episodes += 1
             summary.records += count
             summary.successes += 1
+    if renderer is not None:
+        renderer.close()
     return summary
+
+
+class _ViewRenderer:
+    """Renders cameras a demo file was not recorded with, from its stored states and model."""
+
+    def __init__(self, task: str, variant: str | None, cameras: tuple[str, ...], image_size: int) -> None:
+        from services.simulator.environment import TaskEnv
+
+        self.env = TaskEnv(task, variant=variant, cameras=tuple(dict.fromkeys(cameras)), image_size=image_size)
+        self.model_xml: str | None = None
+
+    def set_model(self, model_xml: str) -> None:
+        if model_xml != self.model_xml:
+            self.env.env.reset_from_xml_string(model_xml)
+            self.model_xml = model_xml
+
+    def render(self, state: np.ndarray) -> dict[str, np.ndarray]:
+        return self.env.set_sim_state(state).images
+
+    def close(self) -> None:
+        self.env.close()
 
 
 def collect(config: CollectConfig) -> CollectSummary:

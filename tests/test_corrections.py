@@ -172,7 +172,6 @@ def test_inspect_and_export_commands(tmp_path, policy):
         (["--source", "online", "--correct-kinds", "upside"], "--correct-kinds"),
         (["--source", "expert"], "--demos"),
         (["--source", "online", "--view", "ceiling"], "--view: unknown camera"),
-        (["--source", "expert", "--view", "robot0_eye_in_hand"], "--view: only for the online and offline"),
     ],
 )
 def test_collect_errors_exit_2(tmp_path, args, words):
@@ -224,3 +223,33 @@ def test_export_rejudges_scripted_records_under_another_rule(tmp_path):
     unjudged.disagreement, unjudged.corrected = "gripper", unjudged.proposal
     kept = rejudge([wrong_way, gripper, unjudged], {"gripper"})
     assert [(r.tick, r.failure, r.corrected == r.proposal) for r in kept] == [(0, False, True), (1, True, False)]
+
+
+def test_expert_views_are_rendered_from_the_demos_states(tmp_path):
+    from services.simulator.demos import CollectConfig as DemoConfig
+    from services.simulator.demos import collect as collect_demos
+    from services.simulator.oracle import relabel_file
+
+    demos = tmp_path / "lift.hdf5"
+    collect_demos(DemoConfig(task="Lift", n=1, out=demos, image_size=32, cameras=("agentview",)))
+    relabel_file(demos, progress=False)
+    result = _collect(tmp_path / "exp", "expert", extra=["--demos", str(demos), "--view", "robot0_eye_in_hand"])
+    assert result.exit_code == 0, result.output
+    records = CorrectionDataset(tmp_path / "exp").records()
+    with h5py.File(demos) as f:
+        recorded = f["data/demo_0/obs/agentview_image"][()]
+    from PIL import Image
+
+    for r in records[:3]:
+        with Image.open(tmp_path / "exp" / r.extra["views"]["robot0_eye_in_hand"]) as wrist:
+            wrist = np.asarray(wrist)
+        assert wrist.shape == recorded[r.step].shape and not np.array_equal(wrist, recorded[r.step])
+    # The replay is the recorded state: rendered again, the recorded camera gives the recorded frame.
+    from orchestrator.corrections import _ViewRenderer
+
+    with h5py.File(demos) as f:
+        renderer = _ViewRenderer("Lift", None, ("agentview",), 32)
+        renderer.set_model(str(f["data/demo_0"].attrs["model_file"]))
+        again = renderer.render(f["data/demo_0/states"][8])["agentview"]
+        renderer.close()
+    assert np.abs(again.astype(int) - recorded[8].astype(int)).mean() < 2.0
