@@ -5,7 +5,11 @@
 Rows, all on the same policy, MPM and seeds (100000, ...): the MPM alone; the MPM with the
 scripted corrector fixing every disagreement with the oracle; the same fixing only one
 disagreement kind (slight_vs_move, gripper, opposite, missing_axis, extra_axis); the oracle
-alone. With --tolerance, degraded correctors too (recall r, accuracy a, false-alarm rate f).
+alone. With --tolerance, degraded correctors too (recall r, accuracy a, false-alarm rate f);
+`--tolerance-kinds gripper` degrades the corrector of the frozen rule instead (the one an MCM
+is trained to be), at the points a trained detector lands near. `--mcm DIR` adds Phoenix (the
+MPM with that MCM) and `--cotrained-mpm DIR` the MPM co-trained on the correction data alone
+(the paper's Table 2 control), so the section-4 table comes from one run.
 Each row is one `phoenix eval policy` process; `--workers` run side by side. Prints a markdown
 table: success with its 95% Wilson interval, median steps of the successes, corrections per
 episode, and the expert phases the failures ended in. Rows already in OUT are reused (resume).
@@ -30,19 +34,27 @@ from services.simulator.correction import DISAGREEMENTS  # noqa: E402
 
 TOLERANCE = [(1.0, 1.0, 0.05), (1.0, 1.0, 0.2), (0.8, 1.0, 0.0), (0.6, 1.0, 0.0), (1.0, 0.8, 0.0), (1.0, 0.6, 0.0),
              (0.8, 0.8, 0.05)]
+# Under the frozen rule, around where the stand-in and the MCM land (r ~0.6, a ~0.3, f ~0.1).
+TOLERANCE_GRIPPER = [(0.6, 1.0, 0.0), (1.0, 0.3, 0.0), (1.0, 1.0, 0.1), (0.6, 0.3, 0.1), (0.8, 0.6, 0.05)]
 
 
-def rows(tolerance: bool) -> list[tuple[str, list[str]]]:
+def rows(tolerance: bool, kinds: str = "all", mcm: Path | None = None, cotrained: Path | None = None
+         ) -> list[tuple[str, list[str]]]:
     out = [("MPM alone", ["--instructions", "mpm"]),
            ("MPM + scripted corrector (all kinds)", ["--instructions", "mpm", "--corrector", "scripted"])]
     out += [(f"MPM + scripted, {kind} only", ["--instructions", "mpm", "--corrector", "scripted", "--correct-kinds", kind])
             for kind in DISAGREEMENTS]
     out.append(("oracle", ["--instructions", "oracle"]))
     if tolerance:
-        for r, a, f in TOLERANCE:
-            out.append((f"scripted, r={r:g} a={a:g} f={f:g}",
-                        ["--instructions", "mpm", "--corrector", "scripted", "--corrector-recall", str(r),
-                         "--corrector-accuracy", str(a), "--corrector-false-alarms", str(f)]))
+        points, name = (TOLERANCE, "scripted") if kinds == "all" else (TOLERANCE_GRIPPER, f"scripted {kinds}")
+        for r, a, f in points:
+            out.append((f"{name}, r={r:g} a={a:g} f={f:g}",
+                        ["--instructions", "mpm", "--corrector", "scripted", "--correct-kinds", kinds,
+                         "--corrector-recall", str(r), "--corrector-accuracy", str(a), "--corrector-false-alarms", str(f)]))
+    if cotrained is not None:
+        out.append(("MPM co-trained on the corrections", ["--instructions", "mpm", "--mpm", str(cotrained)]))
+    if mcm is not None:
+        out.append(("Phoenix (MPM + MCM)", ["--instructions", "phoenix", "--mcm", str(mcm)]))
     return out
 
 
@@ -54,7 +66,7 @@ def run(label: str, extra: list[str], args, out: Path) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     command = [sys.executable, "-m", "phoenix.cli", "eval", "policy", "--checkpoint", str(args.policy), "--task", args.task,
                "--trials", str(args.trials), "--seed", str(args.seed), "--out", str(folder), *extra]
-    if "mpm" in extra:
+    if extra[1] in ("mpm", "phoenix") and "--mpm" not in extra:
         command += ["--mpm", str(args.mpm)]
     with (folder / "log.txt").open("w") as log:
         subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, check=True, cwd=ROOT)
@@ -83,9 +95,12 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("runs/ceiling"))
     parser.add_argument("--tolerance", action="store_true", help="add the degraded-corrector rows")
+    parser.add_argument("--tolerance-kinds", default="all", help="the rule of the degraded rows: all, or e.g. gripper")
+    parser.add_argument("--mcm", type=Path, default=None, help="add the Phoenix row with this MCM")
+    parser.add_argument("--cotrained-mpm", type=Path, default=None, help="add the row of an MPM co-trained on the corrections")
     parser.add_argument("--only", default=None, help="comma-separated row numbers to run (default all)")
     args = parser.parse_args()
-    todo = rows(args.tolerance)
+    todo = rows(args.tolerance, args.tolerance_kinds, args.mcm, args.cotrained_mpm)
     if args.only:
         keep = {int(i) for i in args.only.split(",")}
         todo = [r for i, r in enumerate(todo) if i in keep]
