@@ -13,51 +13,17 @@ log holds as finished, so an interrupted evaluation resumes. Writes `table.md`, 
 from __future__ import annotations
 
 import csv
-import json
-import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from orchestrator.correction_log import CorrectionLog, TickLogger
+from orchestrator.correction_log import CorrectionLog
+from orchestrator.episodes import METHODS, ServerClients, Servers, run_logged_episode  # noqa: F401 (METHODS: the CLI's)
 from orchestrator.evaluation import wilson_interval
-from orchestrator.rollout import HoldLast, run_episode
 
-METHODS = ("motion", "phoenix", "oracle")
 METHOD_NAMES = {"motion": "Motion-conditioned (MPM alone)", "phoenix": "Phoenix (MPM + MCM)",
                 "oracle": "Human intervention (oracle)"}
-
-
-@dataclass(frozen=True)
-class Servers:
-    simulator: str
-    policy: str
-    mpm: str | None = None
-    mcm: str | None = None
-    api_key: str | None = None  # the bearer token the servers were started with, if any
-
-    @classmethod
-    def resolve(cls, config_file: Path | None = None, **flags) -> "Servers":
-        """Flags over environment (PHOENIX_SIMULATOR_URL, PHOENIX_POLICY_URL, PHOENIX_MPM_URL,
-        PHOENIX_MCM_URL, PHOENIX_API_KEY) over a JSON config file over the local defaults."""
-        values = {"simulator": "http://127.0.0.1:8004", "policy": "http://127.0.0.1:8003",
-                  "mpm": "http://127.0.0.1:8001", "mcm": "http://127.0.0.1:8002", "api_key": None}
-        if config_file is not None:
-            try:
-                loaded = json.loads(Path(config_file).read_text())
-            except (OSError, json.JSONDecodeError) as exc:
-                raise ValueError(f"--config {config_file}: {exc}") from None
-            unknown = set(loaded) - set(values)
-            if unknown:
-                raise ValueError(f"--config {config_file}: unknown key(s) {sorted(unknown)}; known: {sorted(values)}")
-            values.update(loaded)
-        for name in values:
-            env = os.environ.get("PHOENIX_API_KEY" if name == "api_key" else f"PHOENIX_{name.upper()}_URL")
-            if env:
-                values[name] = env
-        values.update({k: v for k, v in flags.items() if v is not None})
-        return cls(**values)
 
 
 @dataclass
@@ -68,46 +34,13 @@ class Cell:
 
 
 def _episode(servers: Servers, log: CorrectionLog, lock: threading.Lock, run_id: int, task: str, method: str,
-             seed: int, max_steps: int | None, local, opened: list, max_held: int = 5) -> tuple[bool, int]:
-    from orchestrator.remote import (RemoteEnvironment, RemoteMCMCorrector, RemoteMPMInstructor, RemoteOracleInstructor,
-                                     RemotePolicyActor)
-    from services.mcm.client import MCMClient
-    from services.mpm.client import MPMClient
-    from services.policy.client import PolicyClient
-    from services.simulator.client import SimulatorClient
-
-    if not hasattr(local, "policy"):  # one client (and policy session) of each server per worker thread
-        local.sim = SimulatorClient(servers.simulator, api_key=servers.api_key)
-        local.policy = PolicyClient(servers.policy, api_key=servers.api_key)
-        local.actor = RemotePolicyActor(local.policy)
-        local.size = local.policy.info()["details"]["image_size"]
-        local.mpm = MPMClient(servers.mpm, api_key=servers.api_key) if servers.mpm else None
-        local.mcm = MCMClient(servers.mcm, api_key=servers.api_key) if servers.mcm else None
+             seed: int, max_steps: int | None, local, opened: list) -> tuple[bool, int]:
+    if not hasattr(local, "clients"):  # one client (and policy session) of each server per worker thread
+        local.clients = ServerClients.open(servers)
         with lock:
-            opened.append(local.__dict__.copy())
-    env = RemoteEnvironment(local.sim, task, image_size=local.size, seed=seed)
-    try:
-        corrector = None
-        if method == "oracle":
-            instructor = RemoteOracleInstructor()
-        else:
-            instructor = HoldLast(RemoteMPMInstructor(local.mpm, env.task_text), max_held)
-            if method == "phoenix":
-                corrector = RemoteMCMCorrector(local.mcm, env.task_text)
-        with lock:
-            episode_id = log.start_episode(run_id, task, seed, method)
-        logger = TickLogger(log, episode_id, "agentview", frames=True, decided_by="mcm" if method == "phoenix" else "corrector")
-
-        def on_tick(tick) -> None:
-            with lock:
-                logger(tick)
-
-        episode = run_episode(env, instructor, local.actor, seed, corrector=corrector, max_steps=max_steps, on_tick=on_tick)
-        with lock:
-            log.end_episode(episode_id, episode.success, episode.steps, episode.reason)
-        return episode.success, episode.steps
-    finally:
-        env.close()
+            opened.append(local.clients)
+    episode = run_logged_episode(local.clients, log, lock, run_id, task, method, seed, max_steps=max_steps)
+    return episode.success, episode.steps
 
 
 def evaluate_table(servers: Servers, tasks: list[str], methods: list[str], trials: int, out: Path, *,
@@ -119,7 +52,7 @@ def evaluate_table(servers: Servers, tasks: list[str], methods: list[str], trial
     lock = threading.Lock()
     with lock:
         run_id = log.start_run({"tasks": tasks, "methods": methods, "trials": trials, "seed": seed, "max_steps": max_steps},
-                               {"servers": {k: v for k, v in servers.__dict__.items() if k != "api_key"}})
+                               {"servers": servers.urls()})
     done = {(e["task"], e["method"], e["seed"]): e for e in log.episodes() if e["success"] is not None}
     jobs = [(t, m, seed + i) for t in tasks for m in methods for i in range(trials) if (t, m, seed + i) not in done]
     local, opened = threading.local(), []
@@ -132,10 +65,7 @@ def evaluate_table(servers: Servers, tasks: list[str], methods: list[str], trial
                 bar.update(1)
     finally:
         for clients in opened:
-            clients["actor"].close()
-            for name in ("sim", "policy", "mpm", "mcm"):
-                if clients.get(name) is not None:
-                    clients[name].close()
+            clients.close()
         log.close()
     cells: dict[tuple[str, str], Cell] = {}
     for (task, method, s), (success, steps) in results.items():

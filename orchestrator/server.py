@@ -1,0 +1,255 @@
+"""The orchestrator as a FastAPI server (`phoenix serve orchestrator`): Algorithm 1 against the
+simulator, policy, MPM and MCM servers, and a control endpoint for external robot controllers.
+Every tick goes to the correction log of the run directory (one run per server start).
+
+- `POST /v1/episodes` {task, variant?, method, seed, max_steps?} -> the episode's id; it runs in a
+  background thread. `GET /v1/episodes`, `GET /v1/episodes/{id}` (state and ticks),
+  `GET /v1/episodes/{id}/events` (server-sent events: the ticks so far, then each new one, then
+  `end`; `Last-Event-ID` resumes after that tick), `GET /v1/episodes/{id}/frames/{tick}.png`,
+  `POST /v1/episodes/{id}/stop` (ends after the current tick, reason "stopped").
+- `POST /v1/control/sessions`, `POST /v1/control/sessions/{id}/step`, `POST .../{id}/stop`,
+  `DELETE /v1/control/sessions/{id}` (orchestrator/control.py).
+- `GET /healthz`, `GET /v1/info`.
+
+An episode whose simulator or policy fails ends with the reason recorded; the request that
+started it has already been answered, so no failure of a server it calls becomes a 500 here.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from fastapi import FastAPI, Header, Path as PathParam, Request
+from fastapi.responses import FileResponse, StreamingResponse
+
+from phoenix import __version__
+from phoenix.client import ServiceClientError
+from phoenix.schemas.common import ErrorResponse
+from phoenix.schemas.orchestrator import (ControlSessionRequest, ControlSessionResponse, ControlStepRequest,
+                                          ControlStepResponse, EpisodeDetail, EpisodeList, StartEpisodeRequest,
+                                          StopResponse)
+from phoenix.serving import ServiceError, install_auth, install_common, install_health_and_info, token_from_env
+from phoenix.sessions import SessionStore
+from orchestrator.control import ControlSession
+from orchestrator.correction_log import CorrectionLog
+from orchestrator.episodes import EpisodeBoard, Servers
+from services.mcm.client import MCMClient
+from services.mpm.client import MPMClient
+from services.policy.client import PolicyClient
+
+MAX_BODY_BYTES = 8 * 1024 * 1024  # a control step carries up to 16 frames
+POLL_S = 0.05  # how often an event stream looks for new ticks (a copy of a list: costs the episode nothing)
+KEEPALIVE_S = 15.0  # a comment line this often keeps idle proxies from closing a quiet stream
+_ERRORS = {404: {"model": ErrorResponse}, 422: {"model": ErrorResponse}, 429: {"model": ErrorResponse},
+           503: {"model": ErrorResponse}}
+ENV = "PHOENIX_ORCHESTRATOR"
+
+
+@dataclass(frozen=True)
+class OrchestratorServerConfig:
+    servers: Servers = field(default_factory=Servers.resolve)
+    run_dir: Path = Path("runs/orchestrator")
+    host: str = "127.0.0.1"
+    port: int = 8000
+    max_episodes: int = 2  # running at once: each holds a simulator and a policy session
+    max_control_sessions: int = 8
+    idle_timeout_s: float = 600.0  # control sessions
+    chunk_budget_s: float = 0.5  # a chunk's deadline: its answer's time plus this
+    max_held: int = 5  # ticks the last instruction is held while the MPM is away
+    keep_episodes: int = 256  # finished episodes kept in memory (the log keeps them all)
+    timeout_s: float = 30.0  # per call to a server
+    auth_token: str | None = None  # this server's bearer token (servers.api_key is the one it sends)
+    insecure: bool = False
+
+    @classmethod
+    def from_env(cls, **overrides) -> "OrchestratorServerConfig":
+        """PHOENIX_ORCHESTRATOR_{HOST, PORT, RUN_DIR, MAX_EPISODES, MAX_CONTROL_SESSIONS, IDLE_TIMEOUT_S,
+        CHUNK_BUDGET_S, MAX_HELD, KEEP_EPISODES, TIMEOUT_S, INSECURE, SERVERS_CONFIG (a JSON file of
+        URLs)}; the servers' URLs as `Servers.resolve` reads them (unless `servers` is given); the
+        token from the variable that PHOENIX_AUTH_TOKEN_ENV names. `overrides` (flags) win."""
+        def env(name: str, default, kind=str):
+            value = os.environ.get(f"{ENV}_{name}")
+            return kind(value) if value not in (None, "") else default
+
+        servers = overrides.pop("servers", None) or Servers.resolve(env("SERVERS_CONFIG", None, Path))
+        values = dict(
+            servers=servers,
+            run_dir=env("RUN_DIR", cls.run_dir, Path), host=env("HOST", cls.host), port=env("PORT", cls.port, int),
+            max_episodes=env("MAX_EPISODES", cls.max_episodes, int),
+            max_control_sessions=env("MAX_CONTROL_SESSIONS", cls.max_control_sessions, int),
+            idle_timeout_s=env("IDLE_TIMEOUT_S", cls.idle_timeout_s, float),
+            chunk_budget_s=env("CHUNK_BUDGET_S", cls.chunk_budget_s, float), max_held=env("MAX_HELD", cls.max_held, int),
+            keep_episodes=env("KEEP_EPISODES", cls.keep_episodes, int), timeout_s=env("TIMEOUT_S", cls.timeout_s, float),
+            insecure=env("INSECURE", "0") in ("1", "true", "yes"),
+            auth_token=token_from_env(os.environ.get("PHOENIX_AUTH_TOKEN_ENV")),
+        )
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(**values)
+
+
+def _server_infos(servers: Servers) -> dict:
+    """Each server's /v1/info for the run row (checkpoint ids, vocabulary hashes), or why not."""
+    from services.simulator.client import SimulatorClient
+
+    kinds = {"simulator": SimulatorClient, "policy": PolicyClient, "mpm": MPMClient, "mcm": MCMClient}
+    infos: dict = {}
+    for name, url in servers.urls().items():
+        if url is None:
+            continue
+        try:
+            with kinds[name](url, timeout_s=3.0, api_key=servers.api_key, retries=0) as client:
+                infos[name] = {"url": url, "info": client.info()}
+        except ServiceClientError as exc:
+            infos[name] = {"url": url, "error": str(exc)}
+    return infos
+
+
+def _sse(event: str, data: str, event_id: int) -> str:
+    return f"id: {event_id}\nevent: {event}\ndata: {data}\n\n"
+
+
+def create_app(config: OrchestratorServerConfig | None = None) -> FastAPI:
+    config = config or OrchestratorServerConfig.from_env()
+    servers = config.servers
+    log = CorrectionLog(config.run_dir)
+    log_lock = threading.Lock()  # one SQLite connection, written by every episode thread and control step
+    infos = _server_infos(servers)
+    run_id = log.start_run({"server": "orchestrator", "max_episodes": config.max_episodes,
+                            "chunk_budget_s": config.chunk_budget_s, "max_held": config.max_held},
+                           {"servers": servers.urls(), **infos})
+    # What a robot must send: the camera and frame size the policy was trained on.
+    policy_details = infos.get("policy", {}).get("info", {}).get("details", {})
+    expects = {k: policy_details[k] for k in ("camera", "image_size", "chunk") if k in policy_details}
+    board = EpisodeBoard(servers, log, log_lock, run_id, max_running=config.max_episodes, keep=config.keep_episodes,
+                         max_held=config.max_held)
+    controls: SessionStore[ControlSession] = SessionStore(config.max_control_sessions, config.idle_timeout_s,
+                                                          kind="control session")
+    key, timeout = servers.api_key, config.timeout_s
+    policy = PolicyClient(servers.policy, timeout, api_key=key)  # httpx clients are thread-safe: shared by sessions
+    mpm = MPMClient(servers.mpm, timeout, api_key=key) if servers.mpm else None
+    mcm = MCMClient(servers.mcm, timeout, api_key=key) if servers.mcm else None
+
+    @contextlib.asynccontextmanager
+    async def lifespan(_: FastAPI):
+        yield
+        # Shutdown (Ctrl-C): running episodes end after their current tick with everything written.
+        await asyncio.to_thread(board.close)
+        controls.close_all()
+        for client in (policy, mpm, mcm):
+            if client is not None:
+                client.close()
+        log.close()
+
+    app = FastAPI(title="Phoenix orchestrator", version=__version__, lifespan=lifespan)
+    app.state.board, app.state.controls, app.state.log = board, controls, log
+    install_common(app, max_body_bytes=MAX_BODY_BYTES)
+    install_auth(app, config.auth_token)
+    install_health_and_info(app, "orchestrator", lambda: {
+        "servers": servers.urls(), "run_dir": str(config.run_dir), "run_id": run_id,
+        "episodes_running": sum(e.reason is None for e in board.list()), "max_episodes": config.max_episodes,
+        "control_sessions": len(controls), "max_control_sessions": config.max_control_sessions,
+        "chunk_budget_s": config.chunk_budget_s, "policy_expects": expects,
+    })
+
+    # -- episodes -------------------------------------------------------------------------------
+    @app.post("/v1/episodes", response_model=EpisodeDetail, status_code=201, responses=_ERRORS)
+    def start_episode(req: StartEpisodeRequest) -> EpisodeDetail:
+        if req.method in ("motion", "phoenix") and servers.mpm is None:
+            raise ServiceError(422, "method", f"{req.method} needs an MPM server; this orchestrator has none configured")
+        if req.method == "phoenix" and servers.mcm is None:
+            raise ServiceError(422, "method", "phoenix needs an MCM server; this orchestrator has none configured")
+        return board.start(req).detail()
+
+    @app.get("/v1/episodes", response_model=EpisodeList)
+    def list_episodes() -> EpisodeList:
+        return EpisodeList(episodes=[e.summary() for e in board.list()])
+
+    @app.get("/v1/episodes/{episode_id}", response_model=EpisodeDetail, responses=_ERRORS)
+    def get_episode(episode_id: int) -> EpisodeDetail:
+        return board.get(episode_id).detail()
+
+    @app.post("/v1/episodes/{episode_id}/stop", response_model=StopResponse, responses=_ERRORS)
+    def stop_episode(episode_id: int) -> StopResponse:
+        episode = board.get(episode_id)
+        episode.stop.set()
+        summary = episode.summary()
+        return StopResponse(id=str(episode_id), state="stopping" if summary.state == "running" else summary.state)
+
+    @app.get("/v1/episodes/{episode_id}/events", responses={**_ERRORS, 200: {"content": {"text/event-stream": {}}}})
+    async def episode_events(episode_id: int, request: Request,
+                             last_event_id: str | None = Header(None, description="resume after this tick")):
+        episode = board.get(episode_id)
+        first = 0
+        if last_event_id is not None:
+            if not last_event_id.strip().lstrip("-").isdigit():
+                raise ServiceError(422, "last-event-id", f"a tick number, got {last_event_id[:40]!r}")
+            first = max(0, int(last_event_id) + 1)
+
+        async def stream():
+            nonlocal first
+            quiet_since = time.monotonic()
+            while True:
+                events, end = episode.since(first)
+                for e in events:
+                    yield _sse("tick", e.model_dump_json(), e.tick)
+                    first = e.tick + 1
+                if end is not None:
+                    yield _sse("end", end.model_dump_json(), first)
+                    return
+                if events:
+                    quiet_since = time.monotonic()
+                elif time.monotonic() - quiet_since > KEEPALIVE_S:
+                    yield ": keepalive\n\n"
+                    quiet_since = time.monotonic()
+                if await request.is_disconnected():
+                    return
+                await asyncio.sleep(POLL_S)
+
+        return StreamingResponse(stream(), media_type="text/event-stream",
+                                 headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+
+    @app.get("/v1/episodes/{episode_id}/frames/{tick}.png", response_class=FileResponse,
+             responses={**_ERRORS, 200: {"content": {"image/png": {}}}})
+    def episode_frame(episode_id: int, tick: int = PathParam(ge=0)) -> FileResponse:
+        # From the log, so control sessions' frames (their log episode id) are served the same way.
+        with log_lock:
+            row = log.db.execute("SELECT frame FROM ticks WHERE episode_id=? AND tick=?", (episode_id, tick)).fetchone()
+        if row is None:
+            raise ServiceError(404, "tick", f"episode {episode_id} has no tick {tick} in this server's log")
+        if row[0] is None:
+            raise ServiceError(404, "tick", f"tick {tick} of episode {episode_id} was logged without a frame")
+        return FileResponse(config.run_dir / row[0], media_type="image/png")
+
+    # -- control sessions for external robot controllers ---------------------------------------
+    @app.post("/v1/control/sessions", response_model=ControlSessionResponse, status_code=201, responses=_ERRORS)
+    def create_control_session(req: ControlSessionRequest) -> ControlSessionResponse:
+        if mpm is None:
+            raise ServiceError(422, "method", "control needs an MPM server; this orchestrator has none configured")
+        if req.method == "phoenix" and mcm is None:
+            raise ServiceError(422, "method", "phoenix needs an MCM server; this orchestrator has none configured")
+        session_id, session = controls.create(lambda: ControlSession(
+            req, policy, mpm, mcm, log, log_lock, run_id, chunk_budget_s=config.chunk_budget_s, max_held=config.max_held))
+        return session.describe(session_id)
+
+    @app.post("/v1/control/sessions/{session_id}/step", response_model=ControlStepResponse, responses=_ERRORS)
+    def control_step(session_id: str, req: ControlStepRequest) -> ControlStepResponse:
+        with controls.use(session_id) as session:
+            return session.step(req.observations)
+
+    @app.post("/v1/control/sessions/{session_id}/stop", response_model=StopResponse, responses=_ERRORS)
+    def stop_control_session(session_id: str) -> StopResponse:
+        controls.get(session_id).stop()
+        return StopResponse(id=session_id, state="stopped")
+
+    @app.delete("/v1/control/sessions/{session_id}", response_model=StopResponse, responses=_ERRORS)
+    def delete_control_session(session_id: str) -> StopResponse:
+        controls.delete(session_id)
+        return StopResponse(id=session_id, state="deleted")
+
+    return app

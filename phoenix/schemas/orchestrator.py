@@ -1,0 +1,150 @@
+"""The orchestrator's wire: episodes it runs against the simulator (their state, their tick
+events), and control sessions through which an external robot controller sends its own
+observations and gets action chunks back.
+
+Episodes: `POST /v1/episodes` starts one in the background; `GET /v1/episodes/{id}/events` is a
+server-sent-event stream of `TickEvent`s (`event: tick`, `id:` the tick index) ending with one
+`EndEvent` (`event: end`). Control: `POST /v1/control/sessions`, then per chunk
+`POST /v1/control/sessions/{id}/step` with the frames observed since the last call (the shared
+`Observation`, what the simulator returns) -> `ControlStepResponse`: the chunk, already clipped to
+the session's workspace and per-step limit, and a deadline after which the robot must hold.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field, model_validator
+
+from phoenix.schemas.common import MatchedInstruction, StrictModel, TaskText, vector
+from phoenix.schemas.observation import CameraName, Observation
+
+Method = Literal["motion", "phoenix", "oracle"]
+ControlMethod = Literal["motion", "phoenix"]
+EpisodeState = Literal["running", "done", "stopped", "failed"]
+MAX_CONTROL_FRAMES = 16  # what the policy keeps of a history; more would be dropped unseen
+
+
+class StartEpisodeRequest(StrictModel):
+    task: str = Field(min_length=1, max_length=64, description="a simulator task name, e.g. Lift (the simulator's GET /v1/tasks)")
+    variant: str | None = Field(default=None, max_length=32)
+    method: Method = Field(description="motion: the MPM alone; phoenix: MPM + MCM; oracle: the scripted expert's "
+                                       "instruction every tick (needs a --privileged simulator)")
+    seed: int = Field(ge=0, le=2**31 - 1)
+    max_steps: int | None = Field(default=None, ge=1, le=10_000, description="cut the episode here (default: the task's horizon)")
+
+
+class TickEvent(BaseModel):
+    tick: int
+    step: int = Field(description="control step at which the instruction was chosen")
+    proposal: MatchedInstruction = Field(description="the instructor's instruction (MPM or oracle)")
+    decided: MatchedInstruction = Field(description="the instruction the policy ran: the correction on a failure")
+    decided_by: str = Field(description="instructor, or the corrector that replaced the proposal")
+    failure: bool
+    failure_type: str | None = None
+    reflection: str | None = None
+    goal: str | None = None
+    corrector_error: str | None = Field(default=None, description="the MCM did not answer: the proposal stood")
+    latency_ms: dict[str, float] = Field(description="instructor, corrector, actor, env")
+    success: bool = Field(description="the task's success check after this tick's chunk")
+    frame_url: str | None = Field(default=None, description="the frame the instruction was chosen from (PNG)")
+
+
+class EndEvent(BaseModel):
+    state: EpisodeState
+    success: bool
+    steps: int
+    reason: str
+
+
+class EpisodeSummary(BaseModel):
+    episode_id: int = Field(description="the episode's id in the correction log")
+    task: str
+    variant: str | None
+    method: Method
+    seed: int
+    max_steps: int | None
+    state: EpisodeState
+    success: bool | None = Field(description="None while running")
+    steps: int = Field(description="control steps run; while running, the step the latest tick started at")
+    reason: str | None = Field(description="success | horizon | max_steps | stopped | aborted: ... | failed: ...")
+    tick_count: int
+    started: float = Field(description="server wall-clock time (s since the epoch)")
+    ended: float | None
+
+
+class EpisodeDetail(EpisodeSummary):
+    ticks: list[TickEvent]
+
+
+class EpisodeList(BaseModel):
+    episodes: list[EpisodeSummary]
+
+
+class Workspace(StrictModel):
+    """An axis-aligned box for the end effector, in metres in the robot base frame (`eef_pos`)."""
+
+    min: vector(3)  # type: ignore[valid-type]
+    max: vector(3)  # type: ignore[valid-type]
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "Workspace":
+        if any(lo >= hi for lo, hi in zip(self.min, self.max)):
+            raise ValueError(f"min must be below max on every axis, got min {self.min} max {self.max}")
+        return self
+
+
+class ControlSessionRequest(StrictModel):
+    task: TaskText
+    method: ControlMethod = Field(default="motion", description="motion: the MPM's instruction; phoenix: checked by the MCM")
+    camera: CameraName = Field(default="agentview", description="the camera the MPM and MCM look at")
+    workspace: Workspace | None = Field(default=None, description="clip every chunk so the end effector stays inside")
+    max_delta: float | None = Field(default=None, gt=0.0, le=1.0, description="per-step limit on each arm component "
+                                    "(xyz, rotation) of an action, in the action's normalised units")
+    position_scale_m: float = Field(default=0.05, gt=0.0, le=1.0, description="metres of travel per unit of xyz action "
+                                    "(robosuite's OSC_POSE output_max); predicts positions for the workspace check")
+    seed: int = Field(default=0, ge=0, le=2**31 - 1, description="seeds the policy's sampling noise, per tick")
+
+
+class ControlSessionResponse(BaseModel):
+    session_id: str
+    episode_id: int = Field(description="where this session's ticks are in the correction log (method 'control')")
+    task: str
+    method: ControlMethod
+    chunk_budget_s: float = Field(description="each chunk's deadline is its answer's time plus this")
+    workspace: Workspace | None
+    max_delta: float | None
+
+
+class ControlStepRequest(StrictModel):
+    observations: list[Observation] = Field(min_length=1, max_length=MAX_CONTROL_FRAMES,
+                                            description="every frame since the last call, oldest first")
+
+
+class CorrectionInfo(BaseModel):
+    failure: bool
+    failure_type: str | None = None
+    reflection: str | None = None
+    goal: str | None = None
+    error: str | None = Field(default=None, description="the MCM did not answer: the proposal stood")
+
+
+class ControlStepResponse(BaseModel):
+    hold: bool = Field(description="true: execute nothing (the session was stopped, or no chunk could be made)")
+    reason: str | None = None
+    tick: int | None = None
+    actions: list[list[float]] = Field(default_factory=list, description="chunk x 7, after clipping; run at 20 Hz")
+    clipped: bool = Field(default=False, description="the workspace or the per-step limit changed some action")
+    proposal: MatchedInstruction | None = None
+    instruction: MatchedInstruction | None = Field(default=None, description="the instruction the chunk was made for")
+    correction: CorrectionInfo | None = None
+    latency_ms: dict[str, float] = Field(default_factory=dict, description="round trip per server: mpm, mcm, policy")
+    server_ms: float | None = None
+    deadline: float | None = Field(default=None, description="server wall-clock time (s since the epoch) after which "
+                                   "the robot must hold instead of running what is left of the chunk")
+    budget_s: float | None = Field(default=None, description="the same deadline as seconds from this answer")
+
+
+class StopResponse(BaseModel):
+    id: str
+    state: str
