@@ -71,3 +71,14 @@ ENV PHOENIX_MCM_BACKEND=local \
 EXPOSE 8002
 HEALTHCHECK --interval=10s --timeout=3s --start-period=90s CMD curl -fsS http://127.0.0.1:8002/healthz || exit 1
 CMD ["sh", "-c", "if [ \"$PHOENIX_MCM_BACKEND\" = openai ]; then exec phoenix serve mcm --host 0.0.0.0 --port 8002 $( [ -n \"$PHOENIX_AUTH_TOKEN_ENV\" ] && echo --auth-token-env \"$PHOENIX_AUTH_TOKEN_ENV\" || echo --insecure ) --backend openai --base-url \"$PHOENIX_MCM_BASE_URL\" --model \"$PHOENIX_MCM_MODEL\" --timeout \"$PHOENIX_MCM_TIMEOUT_S\" $( [ -n \"$PHOENIX_MCM_API_KEY_ENV\" ] && echo --api-key-env \"$PHOENIX_MCM_API_KEY_ENV\" ); else exec phoenix serve mcm --host 0.0.0.0 --port 8002 $( [ -n \"$PHOENIX_AUTH_TOKEN_ENV\" ] && echo --auth-token-env \"$PHOENIX_AUTH_TOKEN_ENV\" || echo --insecure ) --checkpoint \"$PHOENIX_MCM_CHECKPOINT\" --decoding \"$PHOENIX_MCM_DECODING\" --threads \"$PHOENIX_MCM_THREADS\"; fi"]
+
+# The orchestrator: episodes against the simulator and control sessions for robots, over HTTP
+# only (no torch or robosuite in use); the servers' URLs come from PHOENIX_{SIMULATOR,POLICY,MPM,MCM}_URL
+# and the correction log goes to /runs.
+FROM base AS orchestrator
+ENV PHOENIX_ORCHESTRATOR_RUN_DIR=/runs \
+    PHOENIX_ORCHESTRATOR_MAX_EPISODES=2 \
+    PHOENIX_ORCHESTRATOR_CHUNK_BUDGET_S=0.5
+EXPOSE 8000
+HEALTHCHECK --interval=10s --timeout=3s --start-period=30s CMD curl -fsS http://127.0.0.1:8000/healthz || exit 1
+CMD ["sh", "-c", "phoenix serve orchestrator --host 0.0.0.0 --port 8000 $( [ -n \"$PHOENIX_AUTH_TOKEN_ENV\" ] && echo --auth-token-env \"$PHOENIX_AUTH_TOKEN_ENV\" || echo --insecure ) --run-dir \"$PHOENIX_ORCHESTRATOR_RUN_DIR\""]

@@ -1,6 +1,6 @@
 # `docker compose up`: the Phoenix services, one container each, built as stages of the root
-# Dockerfile (the project is installed once, in its `base` stage). The orchestrator
-# joins as its issue lands. Checkpoints are mounted read-only from runs/.
+# Dockerfile (the project is installed once, in its `base` stage). Checkpoints are mounted
+# read-only from runs/; the orchestrator writes its correction log to runs/orchestrator.
 services:
   simulator:
     build:
@@ -86,5 +86,39 @@ services:
       interval: 10s
       timeout: 3s
       start_period: 90s
+      retries: 5
+    restart: unless-stopped
+
+  orchestrator:
+    build:
+      context: .
+      target: orchestrator
+    image: phoenix/orchestrator:latest
+    ports:
+      - "8000:8000"
+    volumes:
+      - ./runs/orchestrator:/runs   # log.sqlite and frames/, one run per start
+    environment:
+      PHOENIX_SIMULATOR_URL: "http://simulator:8004"
+      PHOENIX_POLICY_URL: "http://policy:8003"
+      PHOENIX_MPM_URL: "http://mpm:8001"
+      PHOENIX_MCM_URL: "http://mcm:8002"
+      PHOENIX_ORCHESTRATOR_MAX_EPISODES: "2"
+      PHOENIX_ORCHESTRATOR_CHUNK_BUDGET_S: "0.5"
+      # PHOENIX_API_KEY: "..."   # the token the four servers were started with, if any
+    depends_on:
+      simulator:
+        condition: service_healthy
+      policy:
+        condition: service_healthy
+      mpm:
+        condition: service_healthy
+      mcm:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "curl", "-fsS", "http://127.0.0.1:8000/healthz"]
+      interval: 10s
+      timeout: 3s
+      start_period: 30s
       retries: 5
     restart: unless-stopped

@@ -65,14 +65,16 @@ def annotate(
 
 @app.command()
 def up(
-    services: Optional[str] = typer.Option(None, help="comma-separated services to start (default: the simulator and "
-                                           "every model whose checkpoint is given)"),
+    services: Optional[str] = typer.Option(None, help="comma-separated services to start (default: the simulator, "
+                                           "every model whose checkpoint is given, and the orchestrator when the "
+                                           "policy and MPM are among them)"),
     host: str = typer.Option("127.0.0.1"),
     log_dir: Path = typer.Option(Path("runs/logs"), help="one log file per service"),
     privileged: bool = typer.Option(True, help="simulator: expose task phases and the oracle for the scripted corrector"),
     policy_checkpoint: Optional[Path] = typer.Option(None, help="policy checkpoint directory"),
     mpm_checkpoint: Optional[Path] = typer.Option(None, help="MPM model directory"),
     mcm_checkpoint: Optional[Path] = typer.Option(None, help="MCM model directory"),
+    run_dir: Path = typer.Option(Path("runs/orchestrator"), help="orchestrator: its correction log and frames"),
 ) -> None:
     """Start the services as local processes (the no-Docker equivalent of `docker compose up`)."""
     import time
@@ -80,25 +82,16 @@ def up(
     from phoenix.launcher import DEFAULT_PORTS, ServiceProcess
 
     checkpoints = {"policy": policy_checkpoint, "mpm": mpm_checkpoint, "mcm": mcm_checkpoint}
-    extra: dict[str, list[str]] = {"simulator": ["--privileged"] if privileged else []}
-    for name, path in checkpoints.items():
-        if path is not None:
-            if not path.is_dir():
-                fail(f"--{name}-checkpoint: {path} is not a directory")
-            extra[name] = ["--checkpoint", str(path)]
-    names = [s for s in services.split(",") if s] if services else ["simulator", *(n for n, p in checkpoints.items() if p)]
-    unknown = [s for s in names if s not in DEFAULT_PORTS]
-    if unknown:
-        fail(f"unknown service(s) {unknown}; known: {', '.join(DEFAULT_PORTS)}")
-    missing = [n for n in names if n in checkpoints and checkpoints[n] is None]
-    if missing:
-        fail(f"{', '.join(missing)}: pass --{missing[0]}-checkpoint DIR")
+    try:
+        plan = up_plan(services, host, privileged, checkpoints, run_dir)
+    except ValueError as exc:
+        fail(str(exc))
     log_dir.mkdir(parents=True, exist_ok=True)
     running = []
     try:
-        for name in names:
+        for name, args in plan:
             console.print(f"starting {name} ...")
-            running.append(ServiceProcess(["serve", name, *extra.get(name, [])], port=DEFAULT_PORTS[name], host=host,
+            running.append(ServiceProcess(["serve", name, *args], port=DEFAULT_PORTS[name], host=host,
                                           log_path=log_dir / f"{name}.log"))
             console.print(f"  {name}: {running[-1].url}  (log {log_dir / f'{name}.log'})")
         console.print("all healthy; Ctrl-C stops them")
@@ -112,6 +105,35 @@ def up(
     finally:
         for p in running:
             p.stop()
+
+
+def up_plan(services: str | None, host: str, privileged: bool, checkpoints: dict[str, Path | None],
+            run_dir: Path) -> list[tuple[str, list[str]]]:
+    """What `phoenix up` starts, in order: (service, its `serve` arguments); ValueError naming the
+    option at fault. By default the simulator, every model given, then the orchestrator when the
+    policy and the MPM are there (last: it records the others' /v1/info as it starts)."""
+    from phoenix.launcher import DEFAULT_PORTS
+
+    extra: dict[str, list[str]] = {"simulator": ["--privileged"] if privileged else []}
+    for name, path in checkpoints.items():
+        if path is not None:
+            if not path.is_dir():
+                raise ValueError(f"--{name}-checkpoint: {path} is not a directory")
+            extra[name] = ["--checkpoint", str(path)]
+    names = [s for s in services.split(",") if s] if services else ["simulator", *(n for n, p in checkpoints.items() if p)]
+    if not services and checkpoints.get("policy") and checkpoints.get("mpm"):
+        names.append("orchestrator")
+    unknown = [s for s in names if s not in DEFAULT_PORTS]
+    if unknown:
+        raise ValueError(f"unknown service(s) {unknown}; known: {', '.join(DEFAULT_PORTS)}")
+    missing = [n for n in names if n in checkpoints and checkpoints[n] is None]
+    if missing:
+        raise ValueError(f"{', '.join(missing)}: pass --{missing[0]}-checkpoint DIR")
+    # The orchestrator reaches the others where this command starts them.
+    reach = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+    extra["orchestrator"] = ["--run-dir", str(run_dir), *(
+        arg for n in ("simulator", "policy", "mpm", "mcm") for arg in (f"--{n}", f"http://{reach}:{DEFAULT_PORTS[n]}"))]
+    return [(name, extra.get(name, [])) for name in names]
 
 
 def _register_service_commands() -> None:

@@ -24,7 +24,7 @@ def _stages(dockerfile: Path) -> dict[str, str]:
 
 def test_every_compose_service_builds_a_dockerfile_stage_with_a_healthcheck_and_its_server():
     compose = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
-    assert {"simulator", "policy", "mpm", "mcm"} <= set(compose["services"])
+    assert {"simulator", "policy", "mpm", "mcm", "orchestrator"} <= set(compose["services"])
     for name, service in compose["services"].items():
         build = service["build"]
         dockerfile = ROOT / build["context"] / build.get("dockerfile", "Dockerfile")
@@ -38,6 +38,18 @@ def test_every_compose_service_builds_a_dockerfile_stage_with_a_healthcheck_and_
     assert "COPY orchestrator" in stages["base"] and "pip install" in stages["base"]
 
 
+def test_the_orchestrator_waits_for_the_four_healthy_servers_and_keeps_its_runs():
+    compose = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+    orchestrator = compose["services"]["orchestrator"]
+    assert orchestrator["depends_on"] == {n: {"condition": "service_healthy"} for n in ("simulator", "policy", "mpm", "mcm")}
+    environment = orchestrator["environment"]
+    for name in ("simulator", "policy", "mpm", "mcm"):
+        port = compose["services"][name]["ports"][0].split(":")[-1]
+        assert environment[f"PHOENIX_{name.upper()}_URL"] == f"http://{name}:{port}"  # compose's network names
+    run_dir = _stages(ROOT / "Dockerfile")["orchestrator"].split("PHOENIX_ORCHESTRATOR_RUN_DIR=")[1].split()[0]
+    assert any(v.split(":")[1] == run_dir for v in orchestrator["volumes"])  # the log outlives the container
+
+
 def test_ci_runs_the_readme_test_command():
     assert "make test" in (ROOT / ".ci/run").read_text()
     readme = (ROOT / "README.md").read_text().splitlines()
@@ -47,6 +59,6 @@ def test_ci_runs_the_readme_test_command():
 
 def test_every_container_binds_with_a_token_or_says_insecure():
     stages = _stages(ROOT / "Dockerfile")
-    for name in ("simulator", "policy", "mpm", "mcm"):
+    for name in ("simulator", "policy", "mpm", "mcm", "orchestrator"):
         cmd = next(line for line in stages[name].splitlines() if line.startswith("CMD"))
         assert cmd.count("--host 0.0.0.0") == cmd.count("--auth-token-env") == cmd.count("--insecure") >= 1, name

@@ -247,3 +247,18 @@ def test_the_served_app_refuses_without_its_token(servers, tmp_path):  # noqa: F
         assert client.get("/healthz").status_code == 200
         assert client.get("/v1/episodes").status_code == 401
         assert client.get("/v1/episodes", headers={"Authorization": "Bearer s3cret"}).json() == {"episodes": []}
+
+
+def test_phoenix_up_starts_the_orchestrator_last_pointed_at_the_others(tmp_path):
+    from phoenix.cli import up_plan
+
+    policy, mpm = tmp_path / "policy", tmp_path / "mpm"
+    policy.mkdir()
+    mpm.mkdir()
+    plan = up_plan(None, "0.0.0.0", True, {"policy": policy, "mpm": mpm, "mcm": None}, tmp_path / "runs")
+    assert [name for name, _ in plan] == ["simulator", "policy", "mpm", "orchestrator"]
+    args = dict(zip(plan[-1][1][::2], plan[-1][1][1::2]))
+    assert args["--policy"] == "http://127.0.0.1:8003" and args["--simulator"] == "http://127.0.0.1:8004"
+    assert args["--run-dir"] == str(tmp_path / "runs")
+    assert [n for n, _ in up_plan(None, "127.0.0.1", True, {"policy": policy, "mpm": None, "mcm": None}, tmp_path)] == [
+        "simulator", "policy"]  # no MPM: nothing for an orchestrator to run
