@@ -103,6 +103,9 @@ def main() -> None:
     todo = rows(args.tolerance, args.tolerance_kinds, args.mcm, args.cotrained_mpm)
     if args.only:
         keep = {int(i) for i in args.only.split(",")}
+        if not keep <= set(range(len(todo))):
+            parser.error(f"--only: rows are 0..{len(todo) - 1} with these flags: "
+                         + "; ".join(f"{i} {label}" for i, (label, _) in enumerate(todo)))
         todo = [r for i, r in enumerate(todo) if i in keep]
     with ThreadPoolExecutor(args.workers) as pool:
         paths = list(pool.map(lambda r: run(r[0], r[1], args, args.out), todo))
