@@ -117,7 +117,7 @@ def _record(dataset: CorrectionDataset, base: dict, episode: str, tick: int, fra
         goal=correction.goal or "", corrector=base["corrector"], failure_type=correction.failure_type,
         reflection=correction.reflection, disagreement=correction.disagreement, phase=correction.phase,
         operator=base.get("operator"), mpm=base.get("mpm"), policy=base.get("policy"), seed=base.get("seed"),
-        extra={"views": views} if views else {},
+        oracle=correction.oracle, extra={"views": views} if views else {},
     )
 
 
@@ -241,7 +241,7 @@ def collect_expert(config: CollectConfig) -> CollectSummary:
                 writer.add(CorrectionRecord(
                     task=config.task, task_text=task_text, episode=episode_id, tick=tick, step=step, source="expert",
                     image=image, proposal=index, failure=False, corrected=index,
-                    goal=subgoals[step] if step < len(subgoals) else "", corrector="script",
+                    goal=subgoals[step] if step < len(subgoals) else "", corrector="script", oracle=index,
                     extra={"views": views} if views else {},
                 ))
                 count += 1

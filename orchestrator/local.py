@@ -118,7 +118,7 @@ class ScriptedCorrectorAdapter:
     def check(self, env, frame: Frame, proposal: int) -> Correction:
         v = self.corrector.verdict(env.sim_state(), proposal)
         return Correction(failure=v.failure, instruction=v.decided, failure_type=v.failure_type, reflection=v.reflection,
-                          goal=v.goal, disagreement=v.disagreement, phase=v.phase)
+                          goal=v.goal, disagreement=v.disagreement, phase=v.phase, oracle=v.oracle)
 
     def close(self) -> None:
         self.corrector.close()

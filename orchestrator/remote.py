@@ -131,7 +131,8 @@ class RemoteScriptedCorrector:
     def check(self, env: RemoteEnvironment, frame: Frame, proposal: int) -> Correction:
         v = env.client.oracle(env.session_id, proposal, threshold=self.threshold, kinds=self.kinds)
         return Correction(failure=bool(v.failure), instruction=int(v.decided), failure_type=v.failure_type,
-                          reflection=v.reflection, goal=v.goal, disagreement=v.disagreement, phase=v.phase)
+                          reflection=v.reflection, goal=v.goal, disagreement=v.disagreement, phase=v.phase,
+                          oracle=v.oracle_index)
 
     def close(self) -> None:
         pass

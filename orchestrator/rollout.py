@@ -90,6 +90,7 @@ class Correction:
     goal: str | None = None
     disagreement: str | None = None  # scripted correctors: how the proposal differs from the oracle
     phase: str | None = None  # scripted correctors: the expert's phase at this tick
+    oracle: int | None = None  # scripted correctors: the oracle look-ahead's instruction, failure or not
     error: str | None = None  # the corrector failed (down, late): the proposal stood
 
 

@@ -64,6 +64,7 @@ class CorrectionRecord:
     mpm: str | None = None  # checkpoint ids that produced the episode
     policy: str | None = None
     seed: int | None = None
+    oracle: int | None = None  # scripted records: the oracle look-ahead's instruction at this tick, failure or not
     extra: dict = field(default_factory=dict)
 
     def validate(self, where: str) -> "CorrectionRecord":
@@ -74,8 +75,10 @@ class CorrectionRecord:
             bad("source", f"must be one of {', '.join(SOURCES)}, got {self.source!r}")
         if self.corrector not in CORRECTORS:
             bad("corrector", f"must be one of {', '.join(CORRECTORS)}, got {self.corrector!r}")
-        for name in ("proposal", "corrected"):
+        for name in ("proposal", "corrected", "oracle"):
             value = getattr(self, name)
+            if name == "oracle" and value is None:
+                continue
             if not isinstance(value, int) or not 0 <= value < VOCABULARY_SIZE:
                 bad(name, f"must be an instruction index 0..{VOCABULARY_SIZE - 1}, got {value!r}")
         if self.failure and not (self.reflection and self.goal):

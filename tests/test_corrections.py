@@ -50,6 +50,7 @@ def test_online_collection_records_every_tick_and_resumes(tmp_path, policy):
         assert (out / r.image).is_file() and r.source == "online" and r.corrector == "script"
         assert r.policy and r.mpm and r.goal and r.phase  # the expert's subgoal is every record's goal
         assert r.failure == (r.corrected != r.proposal)
+        assert r.oracle is not None and (r.corrected == r.oracle if r.failure else True)  # kept, failure or not
         if r.failure:
             assert r.reflection and r.failure_type and r.disagreement
     # A rerun with more episodes keeps the two and adds one.
@@ -113,7 +114,7 @@ def test_expert_source_uses_the_oracle_labels(tmp_path):
     assert result.exit_code == 0, result.output
     records = CorrectionDataset(tmp_path / "exp").records()
     assert [r.proposal for r in records[:3]] == [0, 4, 8] and not any(r.failure for r in records)
-    assert all(r.corrected == r.proposal and r.goal == "lift the red cube" for r in records)
+    assert all(r.corrected == r.proposal == r.oracle and r.goal == "lift the red cube" for r in records)
 
 
 def _rec(episode: str, tick: int, failure: bool, kind: str | None = None) -> CorrectionRecord:
