@@ -270,7 +270,7 @@ def conversation(record: CorrectionRecord, camera: str | None = None) -> dict:
     # evaluation read them instead of parsing the text back.
     fields = {k: getattr(record, k) for k in ("task", "task_text", "episode", "tick", "proposal", "failure",
                                                "corrected", "goal", "reflection", "failure_type", "disagreement",
-                                               "corrector", "mpm", "policy")}
+                                               "corrector", "mpm", "policy", "oracle")}
     image = record.extra["views"][camera] if camera else record.image
     return {"id": f"{record.episode}-{record.tick}", "image": image, "conversations": turns,
             "source": record.source, "record": fields}

@@ -156,3 +156,21 @@ def test_bad_commands_exit_2(tmp_path, trained):
     result = cli.invoke(app, ["eval", "policy", "--checkpoint", str(tmp_path), "--task", "Lift", "--instructions", "phoenix",
                               "--mpm", str(shared_tiny_checkpoint())])
     assert result.exit_code == 2 and "--mcm" in result.output
+
+
+def test_turn2_all_learns_the_oracle_at_every_tick_that_recorded_it():
+    from services.mcm.data import MCMItem
+
+    def item(failure: bool, oracle: int | None) -> MCMItem:
+        return MCMItem("e-0", "e", IMAGES[0], TASK_TEXT, proposal=3, failure=failure, corrected=7 if failure else 3,
+                       goal="grasp the red cube", reflection="The gripper is closing before it reached the red cube."
+                       if failure else None, failure_type="closing_too_early" if failure else None, source="online",
+                       mpm=None, oracle=oracle)
+
+    failure, right, unknown = item(True, 7), item(False, 5), item(False, None)
+    assert [len(x.samples()) for x in (failure, right, unknown)] == [2, 1, 1]  # the paper's: turn 2 on failures
+    assert [len(x.samples("all")) for x in (failure, right, unknown)] == [2, 2, 1]
+    from phoenix.vocabulary import VOCABULARY
+
+    assert failure.samples("all")[1].answer == VOCABULARY[7]
+    assert right.samples("all")[1].answer == VOCABULARY[5]  # the oracle's, not the proposal that stood

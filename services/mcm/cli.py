@@ -36,8 +36,12 @@ def train_mcm_command(
     seed: int = typer.Option(0),
     threads: int = typer.Option(1, min=1, max=64),
     image_size: int = typer.Option(64, min=8, max=1024, help="frames are resized to this (as `phoenix data mpm` does)"),
+    turn2: str = typer.Option("failures", help="turn-2 samples from the failures (the paper's), or from every tick "
+                              "whose oracle instruction was recorded ('all')"),
 ) -> None:
     """Train the motion correction module on correction data."""
+    if turn2 not in ("failures", "all"):
+        fail(f"--turn2: failures or all, got {turn2!r}")
     if preset not in ("cpu", "paper"):
         fail(f"--preset: must be cpu or paper, got {preset!r}")
     if resume and init_from is not None:
@@ -56,7 +60,7 @@ def train_mcm_command(
     config = MCMTrainConfig(data=data, out=out, preset=preset, base=base, init_from=init_from, resume=resume,
                             overwrite=overwrite, epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr,
                             tower_pretrain_epochs=tower_pretrain_epochs, tower_lr_scale=tower_lr_scale, seed=seed,
-                            threads=threads, image_size=image_size)
+                            threads=threads, image_size=image_size, turn2=turn2)
     run_training(train_mcm, config, out, (MCMDataError,))
 
 

@@ -4,7 +4,10 @@
 Every record gives a turn-1 sample (the question about its proposal, answered "No." or
 "Yes. {reflection} I need to {goal}."); a failure also gives a turn-2 sample (the MPM question
 about the goal, answered with the corrected instruction), each a single-turn sample over the same
-frame, as the two turns are asked at run time.
+frame, as the two turns are asked at run time. With `turn2="all"` every record whose oracle
+instruction was recorded gives a turn-2 sample (the question about its goal, answered with the
+oracle's instruction: what the corrector would have answered had it been asked there), so
+turn 2 learns from every tick, not only from the few failures.
 """
 
 from __future__ import annotations
@@ -40,13 +43,18 @@ class MCMItem:
     failure_type: str | None
     source: str
     mpm: str | None
+    oracle: int | None = None  # the oracle look-ahead's instruction at this tick, when recorded
 
-    def samples(self) -> list[Sample]:
+    def samples(self, turn2: str = "failures") -> list[Sample]:
         first = Sample(self.image, user_prompt(mcm_question(self.task_text, VOCABULARY[self.proposal])),
                        turn1_answer(self.failure, self.reflection, self.goal))
-        if not self.failure:
+        if self.failure:
+            answer = self.corrected
+        elif turn2 == "all" and self.oracle is not None and self.goal:
+            answer = self.oracle
+        else:
             return [first]
-        return [first, Sample(self.image, mpm_human_turn(self.goal or self.task_text), VOCABULARY[self.corrected])]
+        return [first, Sample(self.image, mpm_human_turn(self.goal or self.task_text), VOCABULARY[answer])]
 
 
 def read_export_meta(directory: Path) -> dict:
@@ -73,13 +81,14 @@ def load_items(directory: Path, split: str) -> list[MCMItem]:
         try:
             r = entry["record"]
             proposal, corrected = int(r["proposal"]), int(r["corrected"])
-            if not (0 <= proposal < VOCABULARY_SIZE and 0 <= corrected < VOCABULARY_SIZE):
+            oracle = None if r.get("oracle") is None else int(r["oracle"])
+            if not all(0 <= i < VOCABULARY_SIZE for i in (proposal, corrected, oracle if oracle is not None else 0)):
                 raise ValueError("instruction index out of range")
             with Image.open(root / entry["image"]) as img:
                 image = np.asarray(img.convert("RGB"))
             items.append(MCMItem(str(entry["id"]), str(r["episode"]), image, str(r["task_text"]), proposal,
                                  bool(r["failure"]), corrected, r.get("goal"), r.get("reflection"), r.get("failure_type"),
-                                 str(entry.get("source", "")), r.get("mpm")))
+                                 str(entry.get("source", "")), r.get("mpm"), oracle))
         except (KeyError, TypeError, ValueError, OSError) as exc:
             raise MCMDataError(f"{path}: entry {i}: {type(exc).__name__}: {exc}") from None
     return items

@@ -33,6 +33,7 @@ class MCMTrainConfig:
     progress: bool = True
     train_preset: TrainPreset | None = None  # a preset built in Python, in place of the named one
     image_size: int = 64  # frames are resized to this (centre crop, bicubic), as the MPM's data is
+    turn2: str = "failures"  # failures (the paper's) | all: every tick with a recorded oracle instruction
 
 
 def _check_tokenizer_covers(init_from: Path, texts: list[str]) -> None:
@@ -72,8 +73,10 @@ def train_mcm(config: MCMTrainConfig) -> TrainResult:
     held_items = [resized(it, size) for it in held_items]
     if preset.small_model is not None and preset.small_model.image_size != size:
         preset = replace(preset, small_model=replace(preset.small_model, image_size=size))
-    train = [s for it in train_items for s in it.samples()]
-    heldout = [s for it in held_items for s in it.samples()]
+    if config.turn2 not in ("failures", "all"):
+        raise MCMDataError(f"turn2: failures or all, got {config.turn2!r}")
+    train = [s for it in train_items for s in it.samples(config.turn2)]
+    heldout = [s for it in held_items for s in it.samples()]  # held-out loss stays the paper's two turns
     answers = turn1_answers(train_items)
     if config.init_from is not None:
         _check_tokenizer_covers(config.init_from, [s.human for s in train[:200]] + answers)
@@ -84,7 +87,7 @@ def train_mcm(config: MCMTrainConfig) -> TrainResult:
         tokenizer_corpus=list(VOCABULARY) + answers,
         extra_meta={
             "data": str(data.resolve()), "image_size": size, "turn1_answers": answers,
-            "camera": meta.get("camera", "agentview"),  # the view it learned from: the one it must be shown
+            "camera": meta.get("camera", "agentview"), "turn2": config.turn2,  # the view it learned from: the one it must be shown
             "tasks": sorted({it.task_text for it in train_items}),
             "mpm": sorted({it.mpm for it in train_items if it.mpm}),  # the MPM(s) whose mistakes it learned
             "train_records": meta.get("train"), "heldout_records": meta.get("heldout"),
