@@ -33,7 +33,7 @@ from services.simulator.client import SimulatorClient
 METHODS = ("motion", "phoenix", "oracle")
 CAMERA = "agentview"
 STOPPED = "stopped"
-log = logging.getLogger("phoenix.orchestrator")
+_log = logging.getLogger("phoenix.orchestrator")
 
 
 @dataclass(frozen=True)
@@ -122,11 +122,11 @@ class _Stoppable:
         self.inner.close()
 
 
-def run_logged_episode(clients: ServerClients, log_: CorrectionLog, lock: threading.Lock, run_id: int, task: str,
+def run_logged_episode(clients: ServerClients, log: CorrectionLog, lock: threading.Lock, run_id: int, task: str,
                        method: str, seed: int, *, variant: str | None = None, max_steps: int | None = None,
                        max_held: int = 5, episode_id: int | None = None, on_tick=None,
                        stop: threading.Event | None = None) -> Episode:
-    """One episode of `method` through the servers, each tick committed to `log_` (calls to it
+    """One episode of `method` through the servers, each tick committed to `log` (calls to it
     hold `lock`, shared by every thread writing that log). `episode_id`: a row already started;
     `stop`: once set, the episode ends before its next tick with reason "stopped"."""
     env = RemoteEnvironment(clients.sim, task, variant=variant, image_size=clients.image_size, seed=seed)
@@ -142,8 +142,8 @@ def run_logged_episode(clients: ServerClients, log_: CorrectionLog, lock: thread
             instructor = _Stoppable(instructor, stop)
         if episode_id is None:
             with lock:
-                episode_id = log_.start_episode(run_id, task, seed, method, variant)
-        logger = TickLogger(log_, episode_id, CAMERA, frames=True, decided_by="mcm" if method == "phoenix" else "corrector")
+                episode_id = log.start_episode(run_id, task, seed, method, variant)
+        logger = TickLogger(log, episode_id, CAMERA, frames=True, decided_by="mcm" if method == "phoenix" else "corrector")
 
         def logged(tick: Tick) -> None:
             with lock:
@@ -155,7 +155,7 @@ def run_logged_episode(clients: ServerClients, log_: CorrectionLog, lock: thread
         if stop is not None and episode.reason == f"aborted: {STOPPED}":
             episode.reason = STOPPED
         with lock:
-            log_.end_episode(episode_id, episode.success, episode.steps, episode.reason)
+            log.end_episode(episode_id, episode.success, episode.steps, episode.reason)
         return episode
     finally:
         try:
@@ -214,7 +214,7 @@ class ServedEpisode:
         """The events from tick `first` on, and the end event when the episode has ended (taken
         together, so an end seen here comes after every tick)."""
         with self.lock:
-            events = self.events[first:] if first >= 0 else list(self.events)
+            events = self.events[first:]
             end = None if self.reason is None else EndEvent(state=state_of(self.reason), success=bool(self.success),
                                                            steps=self.steps, reason=self.reason)
             return events, end
@@ -237,9 +237,9 @@ class EpisodeBoard:
     its own clients and sessions. Finished episodes beyond `keep` are forgotten (oldest first);
     their rows stay in the log."""
 
-    def __init__(self, servers: Servers, log_: CorrectionLog, lock: threading.Lock, run_id: int, *,
+    def __init__(self, servers: Servers, log: CorrectionLog, lock: threading.Lock, run_id: int, *,
                  max_running: int = 2, keep: int = 256, max_held: int = 5) -> None:
-        self.servers, self.log, self.lock, self.run_id = servers, log_, lock, run_id
+        self.servers, self.log, self.lock, self.run_id = servers, log, lock, run_id
         self.max_running, self.keep, self.max_held = max_running, keep, max_held
         self._episodes: dict[int, ServedEpisode] = {}
         self._table_lock = threading.Lock()
@@ -296,7 +296,7 @@ class EpisodeBoard:
             if isinstance(exc, ServiceClientError):
                 reason = f"failed: {exc}"
             else:  # a bug: keep the traceback in the server's log
-                log.exception("episode %s failed", episode.episode_id)
+                _log.exception("episode %s failed", episode.episode_id)
                 reason = f"failed: {type(exc).__name__}: {exc}"
             with self.lock:
                 self.log.end_episode(episode.episode_id, False, episode.steps, reason)
