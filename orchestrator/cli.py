@@ -70,6 +70,9 @@ def eval_policy(
     mpm_decoding: str = typer.Option("scored", help="MPM decoding: 'scored' (vocabulary-constrained) or 'greedy'"),
     mcm: Optional[Path] = typer.Option(None, help="MCM model directory (from `phoenix train mcm`) for --instructions phoenix"),
     mcm_decoding: str = typer.Option("scored", help="MCM decoding: 'scored' or 'greedy'"),
+    judge: str = typer.Option("gripper", help="with --mcm: judge every MCM verdict by the scripted corrector under this "
+                              "failure rule (privileged, evaluation only; the MCM still decides) and report its r, a, f "
+                              "in closed loop; 'none' to skip"),
     corrector: str = typer.Option("none", help="'none' or 'scripted': check every proposal at the privileged state and "
                                   "replace failures by the oracle's instruction (the MCM's ceiling)"),
     correct_kinds: str = typer.Option("all", help="scripted corrector: the disagreement kinds that count as failures, "
@@ -91,6 +94,13 @@ def eval_policy(
         fail(f"--mcm: {mcm} is not a directory")
     if mcm_decoding not in ("scored", "greedy"):
         fail(f"--mcm-decoding: must be 'scored' or 'greedy', got {mcm_decoding!r}")
+    if judge != "none":
+        from services.simulator.correction import FailureRule
+
+        try:
+            FailureRule.parse(judge)
+        except ValueError as exc:
+            fail(f"--judge: {exc}")
     if instructions == "phoenix" and corrector != "none":
         fail("--corrector: the phoenix method's corrector is the MCM; use --instructions mpm --corrector scripted for the ceiling")
     if instructions == "oracle" and mpm is not None:
@@ -127,6 +137,7 @@ def eval_policy(
             runner, task, trials, out or checkpoint / "eval", seed=seed, sampler=sampler, steps=steps, video=video,
             threshold=threshold, max_steps=max_steps, mpm=mpm, mpm_decoding=mpm_decoding, variant=variant,
             corrector=spec, mcm=mcm, mcm_decoding=mcm_decoding, log_frames=log_frames,
+            judge=None if judge == "none" else judge,
         )
     except _mpm_errors() as exc:  # the MPM checkpoint is read when the evaluation starts
         fail(f"--mpm: {exc}")
@@ -142,6 +153,10 @@ def eval_policy(
     if (spec is not None or mcm is not None) and summary.results:
         per_episode = sum(r.corrections for r in summary.results) / len(summary.results)
         console.print(f"  corrections per episode {per_episode:.1f}; per-tick verdicts {summary.ticks_csv}")
+    if summary.judged:
+        j = summary.judged
+        console.print(f"  MCM against the scripted judge ({judge}) over {j['ticks']} ticks, {j['failures']} failures: "
+                      f"r {j['r']:.2f}, a {j['a']:.2f}, f {j['f']:.2f}")
     for kind, path in sorted(summary.videos.items()):
         console.print(f"  {kind} video: {path}")
 

@@ -71,6 +71,7 @@ class EvalSummary:
     seconds: float
     csv: Path | None = None
     ticks_csv: Path | None = None
+    judged: dict | None = None  # judged_scores of the run's ticks (an MCM under a privileged judge)
     videos: dict[str, Path] = field(default_factory=dict)
     results: list[TrialResult] = field(default_factory=list)
 
@@ -138,7 +139,8 @@ def trial_result(trial: int, episode: Episode, end_phase: str = "") -> TrialResu
     )
 
 
-TICK_FIELDS = ("trial", "seed", "tick", "step", "proposal", "decided", "failure", "disagreement", "failure_type", "phase")
+TICK_FIELDS = ("trial", "seed", "tick", "step", "proposal", "decided", "failure", "disagreement", "failure_type", "phase",
+               "judged", "oracle")
 
 
 def tick_rows(trial: int, episode: Episode) -> list[dict]:
@@ -147,8 +149,26 @@ def tick_rows(trial: int, episode: Episode) -> list[dict]:
         c = t.correction
         rows.append(dict(trial=trial, seed=episode.seed, tick=t.tick, step=t.step, proposal=t.proposal, decided=t.decided,
                          failure=int(bool(c and c.failure)), disagreement=(c.disagreement or "") if c else "",
-                         failure_type=(c.failure_type or "") if c else "", phase=(c.phase or "") if c else ""))
+                         failure_type=(c.failure_type or "") if c else "", phase=(c.phase or "") if c else "",
+                         judged="" if c is None or c.judged is None else int(c.judged),
+                         oracle="" if c is None or c.oracle is None else c.oracle))
     return rows
+
+
+def judged_scores(ticks: list[dict]) -> dict[str, float | int] | None:
+    """The corrector against the privileged judge over the ticks of a run: r (a failure the
+    judge sees is flagged), a (a flagged one is replaced by the oracle's instruction), f (a
+    proposal the judge accepts is flagged); None without judged ticks."""
+    judged = [t for t in ticks if t["judged"] != ""]
+    if not judged:
+        return None
+    failures = [t for t in judged if t["judged"] == 1]
+    caught = [t for t in failures if t["failure"]]
+    right = [t for t in judged if t["judged"] == 0]
+    return {"ticks": len(judged), "failures": len(failures),
+            "r": len(caught) / len(failures) if failures else float("nan"),
+            "a": sum(t["decided"] == t["oracle"] for t in caught) / len(caught) if caught else float("nan"),
+            "f": sum(t["failure"] for t in right) / len(right) if right else float("nan")}
 
 
 def evaluate(
@@ -171,6 +191,7 @@ def evaluate(
     mcm: Path | None = None,
     mcm_decoding: str = "scored",
     log_frames: bool = True,
+    judge: str | None = None,
 ) -> EvalSummary:
     """`trials` episodes from seeds seed, seed+1, ...; CSV and one success/failure video in `out`.
 
@@ -192,6 +213,7 @@ def evaluate(
         MCMCorrector,
         MPMInstructor,
         ScriptedCorrectorAdapter,
+        JudgedCorrector,
         expert_phase,
         mcm_camera,
         oracle_instructor,
@@ -216,6 +238,8 @@ def evaluate(
     checker = None
     if mcm is not None:
         checker = MCMCorrector(mcm, env.task_text, mcm_view, mcm_decoding)
+        if judge is not None:  # the MCM's verdicts scored against the scripted corrector's, under rule `judge`
+            checker = JudgedCorrector(checker, ScriptedCorrectorAdapter(env, task, threshold, variant, FailureRule.parse(judge)))
     elif corrector is not None:
         checker = ScriptedCorrectorAdapter(env, task, threshold, variant, FailureRule.parse(corrector.rule))
         if corrector.degraded:
@@ -278,6 +302,7 @@ def evaluate(
         writer.writeheader()
         for r in summary.results:
             writer.writerow(asdict(r))
+    summary.judged = judged_scores(ticks)
     summary.ticks_csv = out / f"{label}_{summary.instructions}_ticks.csv"
     with summary.ticks_csv.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(TICK_FIELDS))

@@ -124,6 +124,29 @@ class ScriptedCorrectorAdapter:
         self.corrector.close()
 
 
+class JudgedCorrector:
+    """An MCM (or any corrector) whose every verdict is also judged by the scripted corrector at
+    the privileged state, for evaluation only: the decision stays the inner corrector's, and
+    the tick carries the judge's verdict, disagreement, phase and oracle instruction, so an
+    evaluation measures the MCM's recall, fixes and false alarms at the states Phoenix visits."""
+
+    def __init__(self, inner, judge: ScriptedCorrectorAdapter) -> None:
+        self.inner, self.judge = inner, judge
+        self.mllm = getattr(inner, "mllm", None)  # the run log names the MCM's checkpoint through it
+
+    def check(self, env, frame: Frame, proposal: int) -> Correction:
+        from dataclasses import replace
+
+        decision = self.inner.check(env, frame, proposal)
+        verdict = self.judge.check(env, frame, proposal)
+        return replace(decision, disagreement=verdict.disagreement, phase=verdict.phase, oracle=verdict.oracle,
+                       judged=verdict.failure)
+
+    def close(self) -> None:
+        self.inner.close()
+        self.judge.close()
+
+
 class DegradedCorrector:
     """A corrector made worse on purpose, to map what an MCM must reach (tolerance): a true
     failure is flagged with probability `recall` and then fixed right with probability

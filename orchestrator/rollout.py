@@ -91,6 +91,7 @@ class Correction:
     disagreement: str | None = None  # scripted correctors: how the proposal differs from the oracle
     phase: str | None = None  # scripted correctors: the expert's phase at this tick
     oracle: int | None = None  # scripted correctors: the oracle look-ahead's instruction, failure or not
+    judged: bool | None = None  # evaluation only: a privileged judge's verdict on the proposal (JudgedCorrector)
     error: str | None = None  # the corrector failed (down, late): the proposal stood
 
 

@@ -136,6 +136,9 @@ def test_phoenix_in_the_closed_loop_and_a_missing_mcm_is_survived(trained, tmp_p
     assert "Lift: Phoenix-instruction success 0/1" in result.output
     ticks = list(csv.DictReader((out / "Lift_phoenix_ticks.csv").open()))
     assert len(ticks) == 2 and all((t["failure"] == "1") or t["decided"] == t["proposal"] for t in ticks)
+    # Every verdict was also judged by the scripted corrector at the privileged state (--judge, default gripper).
+    assert all(t["judged"] in ("0", "1") and t["oracle"] != "" and t["phase"] for t in ticks)
+    assert "MCM against the scripted judge (gripper) over 2 ticks" in " ".join(result.output.split())
 
     from orchestrator.remote import RemoteMCMCorrector
     from orchestrator.rollout import Frame
@@ -174,3 +177,15 @@ def test_turn2_all_learns_the_oracle_at_every_tick_that_recorded_it():
 
     assert failure.samples("all")[1].answer == VOCABULARY[7]
     assert right.samples("all")[1].answer == VOCABULARY[5]  # the oracle's, not the proposal that stood
+
+
+def test_judged_scores_count_recall_fixes_and_false_alarms():
+    from orchestrator.evaluation import judged_scores
+
+    def tick(judged, failure, decided, oracle):
+        return {"judged": judged, "failure": failure, "decided": decided, "oracle": oracle}
+
+    ticks = [tick(1, 1, 5, 5), tick(1, 1, 6, 5), tick(1, 0, 3, 5), tick(1, 0, 3, 5),  # 4 failures: 2 caught, 1 fixed
+             tick(0, 1, 9, 3), tick(0, 0, 3, 3), tick(0, 0, 3, 3), tick(0, 0, 3, 3)]  # 4 right: 1 false alarm
+    assert judged_scores(ticks) == {"ticks": 8, "failures": 4, "r": 0.5, "a": 0.5, "f": 0.25}
+    assert judged_scores([{"judged": "", "failure": 0, "decided": 1, "oracle": ""}]) is None
