@@ -4,7 +4,9 @@ server's table of episodes running in background threads (`EpisodeBoard`).
 
 Methods: `motion` (the MPM alone, its last instruction held while it is briefly away), `phoenix`
 (MPM + MCM), `oracle` (the scripted expert's look-ahead every tick, from the simulator's oracle
-route: the human-intervention row).
+route: the human-intervention row), `human` (the MPM proposes, the MCM advises, a person at the
+console decides: orchestrator/human_console.py). Every served episode, whatever its method, can
+be paused, stepped and overridden from the console.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from orchestrator.correction_log import CorrectionLog, TickLogger
+from orchestrator.human_console import STOPPED, ConsoleCorrector, EpisodeConsole, TickDecision
 from orchestrator.remote import (RemoteEnvironment, RemoteMCMCorrector, RemoteMPMInstructor, RemoteOracleInstructor,
                                  RemotePolicyActor)
 from orchestrator.rollout import EpisodeAborted, Episode, HoldLast, Tick, run_episode
@@ -30,9 +33,8 @@ from services.mpm.client import MPMClient
 from services.policy.client import PolicyClient
 from services.simulator.client import SimulatorClient
 
-METHODS = ("motion", "phoenix", "oracle")
+METHODS = ("motion", "phoenix", "oracle")  # what a table evaluates; the server also runs "human"
 CAMERA = "agentview"
-STOPPED = "stopped"
 _log = logging.getLogger("phoenix.orchestrator")
 
 
@@ -125,10 +127,12 @@ class _Stoppable:
 def run_logged_episode(clients: ServerClients, log: CorrectionLog, lock: threading.Lock, run_id: int, task: str,
                        method: str, seed: int, *, variant: str | None = None, max_steps: int | None = None,
                        max_held: int = 5, episode_id: int | None = None, on_tick=None,
-                       stop: threading.Event | None = None) -> Episode:
+                       stop: threading.Event | None = None, console: EpisodeConsole | None = None) -> Episode:
     """One episode of `method` through the servers, each tick committed to `log` (calls to it
     hold `lock`, shared by every thread writing that log). `episode_id`: a row already started;
-    `stop`: once set, the episode ends before its next tick with reason "stopped"."""
+    `stop`: once set, the episode ends before its next tick with reason "stopped"; `console`: a
+    person may pause, step and decide ticks (`on_tick` then also gets the tick's `TickDecision`:
+    who decided it)."""
     env = RemoteEnvironment(clients.sim, task, variant=variant, image_size=clients.image_size, seed=seed)
     try:
         corrector = None
@@ -136,8 +140,11 @@ def run_logged_episode(clients: ServerClients, log: CorrectionLog, lock: threadi
             instructor = RemoteOracleInstructor()
         else:
             instructor = HoldLast(RemoteMPMInstructor(clients.mpm, env.task_text), max_held)
-            if method == "phoenix":
+            if method == "phoenix" or (method == "human" and clients.mcm is not None):
                 corrector = RemoteMCMCorrector(clients.mcm, env.task_text)
+        gate = None
+        if console is not None:  # the one place a person enters the loop
+            corrector = gate = ConsoleCorrector(corrector, console, stop)
         if stop is not None:
             instructor = _Stoppable(instructor, stop)
         if episode_id is None:
@@ -146,10 +153,15 @@ def run_logged_episode(clients: ServerClients, log: CorrectionLog, lock: threadi
         logger = TickLogger(log, episode_id, CAMERA, frames=True, decided_by="mcm" if method == "phoenix" else "corrector")
 
         def logged(tick: Tick) -> None:
+            decision = None
+            if gate is not None:
+                gate.fix_latency(tick)
             with lock:
                 logger(tick)
+                if gate is not None:
+                    decision = gate.console.tick_logged(tick)
             if on_tick is not None:
-                on_tick(tick)
+                on_tick(tick, decision) if gate is not None else on_tick(tick)
 
         episode = run_episode(env, instructor, clients.actor, seed, corrector=corrector, max_steps=max_steps, on_tick=logged)
         if stop is not None and episode.reason == f"aborted: {STOPPED}":
@@ -173,14 +185,16 @@ def state_of(reason: str | None) -> str:
     return "failed" if reason.startswith(("aborted", "failed")) else "done"
 
 
-def tick_event(tick: Tick, decided_by: str, frame_url: str | None) -> TickEvent:
+def tick_event(tick: Tick, decided_by: str, frame_url: str | None, who: TickDecision = TickDecision()) -> TickEvent:
     c = tick.correction
+    by = "human" if who.action else (decided_by if c is not None and c.failure else "instructor")
     return TickEvent(
         tick=tick.tick, step=tick.step, proposal=MatchedInstruction.of_index(tick.proposal),
-        decided=MatchedInstruction.of_index(tick.decided), decided_by=decided_by if c is not None and c.failure else "instructor",
+        decided=MatchedInstruction.of_index(tick.decided), decided_by=by,
         failure=bool(c and c.failure), failure_type=c.failure_type if c else None, reflection=c.reflection if c else None,
         goal=c.goal if c else None, corrector_error=c.error if c else None,
         latency_ms={k: round(v, 2) for k, v in tick.latency.items()}, success=tick.success, frame_url=frame_url,
+        operator=who.operator, human_action=who.action, advice=who.advice,
     )
 
 
@@ -191,6 +205,7 @@ class ServedEpisode:
 
     episode_id: int
     request: StartEpisodeRequest
+    console: EpisodeConsole
     started: float = field(default_factory=time.time)
     ended: float | None = None
     success: bool | None = None
@@ -243,19 +258,24 @@ class EpisodeBoard:
         self.max_running, self.keep, self.max_held = max_running, keep, max_held
         self._episodes: dict[int, ServedEpisode] = {}
         self._table_lock = threading.Lock()
-        self._tasks: dict[str, list[str]] | None = None  # simulator task -> its variants, asked once
+        self._tasks: list[dict] | None = None  # the simulator's GET /v1/tasks, asked once
 
-    def _check_task(self, req: StartEpisodeRequest) -> None:
+    def tasks(self) -> list[dict]:
+        """The simulator's tasks (name, description, variants, ...), asked once."""
         if self._tasks is None:
             try:
                 with SimulatorClient(self.servers.simulator, timeout_s=10.0, api_key=self.servers.api_key) as sim:
-                    self._tasks = {t["name"]: list(t["variants"]) for t in sim.tasks()}
+                    self._tasks = list(sim.tasks())
             except ServiceClientError as exc:
                 raise ServiceError(503, None, f"cannot list the simulator's tasks: {exc}") from None
-        if req.task not in self._tasks:
-            raise ServiceError(422, "task", f"unknown task {req.task!r}; the simulator has {', '.join(self._tasks)}")
-        if req.variant is not None and req.variant not in self._tasks[req.task]:
-            raise ServiceError(422, "variant", f"{req.task} has no variant {req.variant!r}; it has {self._tasks[req.task] or 'none'}")
+        return self._tasks
+
+    def _check_task(self, req: StartEpisodeRequest) -> None:
+        variants = {t["name"]: list(t["variants"]) for t in self.tasks()}
+        if req.task not in variants:
+            raise ServiceError(422, "task", f"unknown task {req.task!r}; the simulator has {', '.join(variants)}")
+        if req.variant is not None and req.variant not in variants[req.task]:
+            raise ServiceError(422, "variant", f"{req.task} has no variant {req.variant!r}; it has {variants[req.task] or 'none'}")
 
     def start(self, req: StartEpisodeRequest) -> ServedEpisode:
         self._check_task(req)
@@ -266,7 +286,9 @@ class EpisodeBoard:
                                               "wait for one to end or stop one")
             with self.lock:
                 episode_id = self.log.start_episode(self.run_id, req.task, req.seed, req.method, req.variant)
-            episode = ServedEpisode(episode_id, req)
+            console = EpisodeConsole(episode_id, req.method, self.log, self.lock, every=req.human_every,
+                                     timeout_s=req.human_timeout_s, camera=CAMERA)
+            episode = ServedEpisode(episode_id, req, console)
             self._episodes[episode_id] = episode
             self._forget_old()
         episode.thread = threading.Thread(target=self._run, args=(episode,), name=f"episode-{episode_id}", daemon=True)
@@ -282,15 +304,16 @@ class EpisodeBoard:
         req, base = episode.request, f"/v1/episodes/{episode.episode_id}/frames"
         decided_by = "mcm" if req.method == "phoenix" else "corrector"
 
-        def on_tick(tick: Tick) -> None:  # called after the tick's row and frame are committed
-            episode.add(tick_event(tick, decided_by, f"{base}/{tick.tick}.png"), tick.step)
+        def on_tick(tick: Tick, who: TickDecision) -> None:  # called after the tick's row and frame are committed
+            episode.add(tick_event(tick, decided_by, f"{base}/{tick.tick}.png", who), tick.step)
 
         clients = None
         try:
             clients = ServerClients.open(self.servers)
             result = run_logged_episode(clients, self.log, self.lock, self.run_id, req.task, req.method, req.seed,
                                         variant=req.variant, max_steps=req.max_steps, max_held=self.max_held,
-                                        episode_id=episode.episode_id, on_tick=on_tick, stop=episode.stop)
+                                        episode_id=episode.episode_id, on_tick=on_tick, stop=episode.stop,
+                                        console=episode.console)
             episode.finish(result.success, result.steps, result.reason)
         except Exception as exc:  # a server refused or vanished before the loop could: end with the reason, stay up
             if isinstance(exc, ServiceClientError):
@@ -322,6 +345,7 @@ class EpisodeBoard:
         episodes = self.list()
         for e in episodes:
             e.stop.set()
+            e.console.wake()
         deadline = time.monotonic() + timeout_s
         for e in episodes:
             if e.thread is not None:

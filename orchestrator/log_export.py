@@ -1,5 +1,7 @@
 """A run's correction log as training data: the MCM's correction dataset, or the MPM's
-co-training records (the decided instructions of successful episodes)."""
+co-training records (the decided instructions of successful episodes). A tick a person decided
+at the console (override, accept, reject) becomes a record with corrector `human` and the
+operator's name, beside the corrector's own, like the paper's online human-intervention data."""
 
 from __future__ import annotations
 
@@ -7,6 +9,7 @@ import shutil
 from pathlib import Path
 
 from orchestrator.correction_log import CorrectionLog
+from orchestrator.human_console import tick_decisions
 from phoenix.correction_data import CorrectionDataset, CorrectionRecord
 
 
@@ -24,6 +27,7 @@ def export_log(log: CorrectionLog, out: Path, to: str) -> int:
         dataset = CorrectionDataset.create(out, e["task"], "online")
         name = f"log-{log.root.name}-{e['id']}"
         servers = runs[e["run_id"]]["servers"]
+        people = tick_decisions(log, e["id"])
         with dataset.writer(name) as writer:
             for t in log.ticks(e["id"]):
                 if not t["frame"]:
@@ -33,10 +37,13 @@ def export_log(log: CorrectionLog, out: Path, to: str) -> int:
                 shutil.copyfile(log.root / t["frame"], target)
                 image = str(target.relative_to(dataset.root))
                 failure = bool(t["failure"]) and to == "corrections"
+                person = people.get(t["tick"])
+                human = person is not None or t["decided_by"] == "human"
                 writer.add(CorrectionRecord(
                     task=e["task"], task_text=task_text, episode=name, tick=t["tick"], step=t["step"], source="online",
                     image=image, proposal=t["proposal"] if to == "corrections" else t["decided"], failure=failure,
-                    corrected=t["decided"], goal=t["goal"] or "", corrector="human" if t["decided_by"] == "human" else "script",
+                    corrected=t["decided"], goal=t["goal"] or "", corrector="human" if human else "script",
+                    operator=person["operator"] if person else None,
                     failure_type=t["failure_type"] if failure else None, reflection=t["reflection"] if failure else None,
                     disagreement=t["disagreement"], phase=t["phase"],
                     mpm=(servers.get("mpm") or {}).get("checkpoint_id"), policy=(servers.get("policy") or {}).get("checkpoint_id"),

@@ -9,6 +9,10 @@ Every tick goes to the correction log of the run directory (one run per server s
   `POST /v1/episodes/{id}/stop` (ends after the current tick, reason "stopped").
 - `POST /v1/control/sessions`, `POST /v1/control/sessions/{id}/step`, `POST .../{id}/stop`,
   `DELETE /v1/control/sessions/{id}` (orchestrator/control.py).
+- The operator console, `GET /console`, and its routes: take the controls of an episode, pause,
+  step, override, accept or reject; review the log (orchestrator/console/). With `?state=true`
+  the event stream also sends `event: state` (no id) whenever the console state changes.
+- `POST /v1/auth/session` {token} -> a session cookie for browsers (with a token configured).
 - `GET /healthz`, `GET /v1/info`.
 
 An episode whose simulator or policy fails ends with the reason recorded; the request that
@@ -25,8 +29,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from fastapi import FastAPI, Header, Path as PathParam, Request
-from fastapi.responses import FileResponse, StreamingResponse
+from fastapi import FastAPI, Header, Path as PathParam, Query, Request
+from fastapi.responses import FileResponse, Response, StreamingResponse
 
 from phoenix import __version__
 from phoenix.client import ServiceClientError
@@ -34,8 +38,10 @@ from phoenix.schemas.common import ErrorResponse
 from phoenix.schemas.orchestrator import (ControlSessionRequest, ControlSessionResponse, ControlStepRequest,
                                           ControlStepResponse, EpisodeDetail, EpisodeList, StartEpisodeRequest,
                                           StopResponse)
-from phoenix.serving import ServiceError, install_auth, install_common, install_health_and_info, token_from_env
+from phoenix.serving import (BrowserSessions, ServiceError, install_auth, install_common, install_health_and_info,
+                             token_from_env)
 from phoenix.sessions import SessionStore
+from orchestrator.console import PAGE_PATHS, PAGE_PREFIXES, install_console
 from orchestrator.control import ControlSession
 from orchestrator.correction_log import CorrectionLog
 from orchestrator.episodes import EpisodeBoard, Servers
@@ -66,6 +72,7 @@ class OrchestratorServerConfig:
     timeout_s: float = 30.0  # per call to a server
     auth_token: str | None = None  # this server's bearer token (servers.api_key is the one it sends)
     insecure: bool = False
+    browser_session_s: float = 12 * 3600.0  # how long a console sign-in lasts
 
     @classmethod
     def from_env(cls, **overrides) -> "OrchestratorServerConfig":
@@ -110,6 +117,23 @@ def _server_infos(servers: Servers) -> dict:
     return infos
 
 
+def _waiting_frame(board: EpisodeBoard, episode_id: int, tick: int) -> bytes | None:
+    """The PNG of a tick waiting for a person (its frame is logged only once it runs)."""
+    import io
+
+    from PIL import Image
+
+    try:
+        image = board.get(episode_id).console.pending_image(tick)
+    except ServiceError:
+        return None
+    if image is None:
+        return None
+    buffer = io.BytesIO()
+    Image.fromarray(image).save(buffer, format="PNG", compress_level=1)
+    return buffer.getvalue()
+
+
 def _sse(event: str, data: str, event_id: int) -> str:
     return f"id: {event_id}\nevent: {event}\ndata: {data}\n\n"
 
@@ -149,7 +173,8 @@ def create_app(config: OrchestratorServerConfig | None = None) -> FastAPI:
     app = FastAPI(title="Phoenix orchestrator", version=__version__, lifespan=lifespan)
     app.state.board, app.state.controls, app.state.log = board, controls, log
     install_common(app, max_body_bytes=MAX_BODY_BYTES)
-    install_auth(app, config.auth_token)
+    install_auth(app, config.auth_token, browser_sessions=BrowserSessions(config.browser_session_s),
+                 open_paths=PAGE_PATHS, open_prefixes=PAGE_PREFIXES)
     install_health_and_info(app, "orchestrator", lambda: {
         "servers": servers.urls(), "run_dir": str(config.run_dir), "run_id": run_id,
         "episodes_running": sum(e.reason is None for e in board.list()), "max_episodes": config.max_episodes,
@@ -160,10 +185,12 @@ def create_app(config: OrchestratorServerConfig | None = None) -> FastAPI:
     # -- episodes -------------------------------------------------------------------------------
     @app.post("/v1/episodes", response_model=EpisodeDetail, status_code=201, responses=_ERRORS)
     def start_episode(req: StartEpisodeRequest) -> EpisodeDetail:
-        if req.method in ("motion", "phoenix") and servers.mpm is None:
+        if req.method in ("motion", "phoenix", "human") and servers.mpm is None:
             raise ServiceError(422, "method", f"{req.method} needs an MPM server; this orchestrator has none configured")
         if req.method == "phoenix" and servers.mcm is None:
             raise ServiceError(422, "method", "phoenix needs an MCM server; this orchestrator has none configured")
+        if req.method == "human" and servers.mcm is None and req.human_every == 0:
+            raise ServiceError(422, "human_every", "without an MCM to flag ticks, human needs human_every >= 1")
         return board.start(req).detail()
 
     @app.get("/v1/episodes", response_model=EpisodeList)
@@ -178,12 +205,15 @@ def create_app(config: OrchestratorServerConfig | None = None) -> FastAPI:
     def stop_episode(episode_id: int) -> StopResponse:
         episode = board.get(episode_id)
         episode.stop.set()
+        episode.console.wake()  # a tick waiting for a person ends now
         summary = episode.summary()
         return StopResponse(id=str(episode_id), state="stopping" if summary.state == "running" else summary.state)
 
     @app.get("/v1/episodes/{episode_id}/events", responses={**_ERRORS, 200: {"content": {"text/event-stream": {}}}})
     async def episode_events(episode_id: int, request: Request,
-                             last_event_id: str | None = Header(None, description="resume after this tick")):
+                             last_event_id: str | None = Header(None, description="resume after this tick"),
+                             state: bool = Query(False, description="also send `event: state` (the console state, "
+                                                                    "no id) on every change")):
         episode = board.get(episode_id)
         first = 0
         if last_event_id is not None:
@@ -194,8 +224,13 @@ def create_app(config: OrchestratorServerConfig | None = None) -> FastAPI:
         async def stream():
             nonlocal first
             quiet_since = time.monotonic()
+            version = -1
             while True:
                 events, end = episode.since(first)
+                if state and episode.console.version != version and end is None:
+                    snapshot = episode.console.state()
+                    version = snapshot.version
+                    yield f"event: state\ndata: {snapshot.model_dump_json()}\n\n"
                 for e in events:
                     yield _sse("tick", e.model_dump_json(), e.tick)
                     first = e.tick + 1
@@ -216,15 +251,21 @@ def create_app(config: OrchestratorServerConfig | None = None) -> FastAPI:
 
     @app.get("/v1/episodes/{episode_id}/frames/{tick}.png", response_class=FileResponse,
              responses={**_ERRORS, 200: {"content": {"image/png": {}}}})
-    def episode_frame(episode_id: int, tick: int = PathParam(ge=0)) -> FileResponse:
+    def episode_frame(episode_id: int, tick: int = PathParam(ge=0)) -> Response:
         # From the log, so control sessions' frames (their log episode id) are served the same way.
         with log_lock:
             row = log.db.execute("SELECT frame FROM ticks WHERE episode_id=? AND tick=?", (episode_id, tick)).fetchone()
         if row is None:
+            waiting = _waiting_frame(board, episode_id, tick)
+            if waiting is not None:
+                return Response(waiting, media_type="image/png", headers={"Cache-Control": "no-store"})
             raise ServiceError(404, "tick", f"episode {episode_id} has no tick {tick} in this server's log")
         if row[0] is None:
             raise ServiceError(404, "tick", f"tick {tick} of episode {episode_id} was logged without a frame")
         return FileResponse(config.run_dir / row[0], media_type="image/png")
+
+    methods = ["oracle"] + (["motion", "human"] if servers.mpm else []) + (["phoenix"] if servers.mpm and servers.mcm else [])
+    install_console(app, board, log, log_lock, methods)
 
     # -- control sessions for external robot controllers ---------------------------------------
     @app.post("/v1/control/sessions", response_model=ControlSessionResponse, status_code=201, responses=_ERRORS)

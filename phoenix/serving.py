@@ -134,34 +134,146 @@ def install_health_and_info(app: FastAPI, service: str, details: Callable[[], di
 # -- authentication -----------------------------------------------------------------------------
 OPEN_PATHS = ("/healthz",)  # a load balancer's health check needs no token
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
+SESSION_COOKIE = "phoenix_session"
+SESSION_PATH = "/v1/auth/session"
+
+
+class BrowserSessions:
+    """Session cookies for browsers, which cannot send a bearer header on a page load or an
+    EventSource: `POST /v1/auth/session` exchanges the token for one, valid `ttl_s`."""
+
+    def __init__(self, ttl_s: float = 12 * 3600.0, max_sessions: int = 1024) -> None:
+        import threading
+
+        self.ttl_s, self.max_sessions = ttl_s, max_sessions
+        self._expiry: dict[str, float] = {}
+        self._lock = threading.Lock()
+
+    def issue(self) -> tuple[str, float]:
+        import secrets
+        import time
+
+        session, expires = secrets.token_urlsafe(32), time.time() + self.ttl_s
+        with self._lock:
+            self._drop_expired()
+            if len(self._expiry) >= self.max_sessions:  # the oldest goes: a flood of sign-ins cannot grow it
+                del self._expiry[min(self._expiry, key=self._expiry.__getitem__)]
+            self._expiry[session] = expires
+        return session, expires
+
+    def valid(self, session: str) -> bool:
+        import time
+
+        with self._lock:
+            expires = self._expiry.get(session)
+            if expires is not None and expires <= time.time():
+                del self._expiry[session]
+                return False
+            return expires is not None
+
+    def revoke(self, session: str) -> None:
+        with self._lock:
+            self._expiry.pop(session, None)
+
+    def _drop_expired(self) -> None:
+        import time
+
+        now = time.time()
+        for session in [k for k, t in self._expiry.items() if t <= now]:
+            del self._expiry[session]
+
+
+def _cookie(headers: dict, name: str) -> str | None:
+    from http.cookies import CookieError, SimpleCookie
+
+    raw = headers.get(b"cookie")
+    if not raw:
+        return None
+    try:
+        jar = SimpleCookie(raw.decode("latin-1"))
+    except CookieError:
+        return None
+    return jar[name].value if name in jar else None
 
 
 class BearerAuth:
-    """Every route but /healthz needs `Authorization: Bearer <token>` when a token is set."""
+    """Every route but /healthz (and `open_paths`, `open_prefixes`) needs `Authorization: Bearer
+    <token>` when a token is set, or, with `sessions`, a valid session cookie."""
 
-    def __init__(self, app: ASGIApp, token: str) -> None:
+    def __init__(self, app: ASGIApp, token: str, sessions: BrowserSessions | None = None,
+                 open_paths: tuple[str, ...] = OPEN_PATHS, open_prefixes: tuple[str, ...] = ()) -> None:
         import hmac
 
         self.app, self.token, self._compare = app, token.encode(), hmac.compare_digest
+        self.sessions, self.open_paths, self.open_prefixes = sessions, open_paths, open_prefixes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope.get("path") in OPEN_PATHS:
+        path = scope.get("path", "")
+        opened = path in self.open_paths or bool(self.open_prefixes and path.startswith(self.open_prefixes))
+        if scope["type"] != "http" or opened:
             await self.app(scope, receive, send)
             return
-        header = dict(scope.get("headers", [])).get(b"authorization", b"")
+        headers = dict(scope.get("headers", []))
+        header = headers.get(b"authorization", b"")
         scheme, _, given = header.partition(b" ")
         if scheme.lower() == b"bearer" and self._compare(given.strip(), self.token):
             await self.app(scope, receive, send)
             return
-        why = "missing" if not header else "wrong"
+        session = _cookie(headers, SESSION_COOKIE) if self.sessions is not None else None
+        if session is not None and self.sessions.valid(session):
+            await self.app(scope, receive, send)
+            return
+        why = ("wrong" if header else "missing") + " bearer token"
+        if session is not None and not header:
+            why = "session expired (sign in again) and no bearer token"
         response = JSONResponse(status_code=401, headers={"WWW-Authenticate": "Bearer"}, content={
-            "detail": f"authorization: {why} bearer token", "errors": [{"field": "authorization", "message": f"{why} bearer token"}]})
+            "detail": f"authorization: {why}", "errors": [{"field": "authorization", "message": why}]})
         await response(scope, receive, send)
 
 
-def install_auth(app: FastAPI, token: str | None) -> None:
-    if token:
-        app.add_middleware(BearerAuth, token=token)
+def install_auth(app: FastAPI, token: str | None, *, browser_sessions: BrowserSessions | None = None,
+                 open_paths: tuple[str, ...] = (), open_prefixes: tuple[str, ...] = ()) -> None:
+    """The bearer token guard; with `browser_sessions`, also `POST /v1/auth/session` ({"token"}
+    -> an HttpOnly, SameSite=Strict session cookie the guard accepts) and `DELETE` (sign out).
+    `open_paths`/`open_prefixes`: what needs no token (a sign-in page's static files)."""
+    if not token:
+        return
+    opened = OPEN_PATHS + tuple(open_paths) + ((SESSION_PATH,) if browser_sessions is not None else ())
+    app.add_middleware(BearerAuth, token=token, sessions=browser_sessions, open_paths=opened, open_prefixes=open_prefixes)
+    if browser_sessions is not None:
+        _install_session_routes(app, token, browser_sessions)
+
+
+def _install_session_routes(app: FastAPI, token: str, sessions: BrowserSessions) -> None:
+    import hmac
+
+    from pydantic import BaseModel, ConfigDict, Field
+
+    class SessionRequest(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        token: str = Field(min_length=1, max_length=4096, description="the server's bearer token")
+
+    class SessionResponse(BaseModel):
+        expires: float = Field(description="server time (s since the epoch) when the cookie stops working")
+
+    @app.post(SESSION_PATH, response_model=SessionResponse)
+    def sign_in(req: SessionRequest, request: Request) -> JSONResponse:
+        if not hmac.compare_digest(req.token.strip().encode(), token.encode()):
+            raise ServiceError(401, "token", "not this server's token")
+        session, expires = sessions.issue()
+        response = JSONResponse(SessionResponse(expires=expires).model_dump())
+        response.set_cookie(SESSION_COOKIE, session, max_age=int(sessions.ttl_s), httponly=True, samesite="strict",
+                            secure=request.url.scheme == "https", path="/")
+        return response
+
+    @app.delete(SESSION_PATH, response_model=SessionResponse)
+    def sign_out(request: Request) -> JSONResponse:
+        session = request.cookies.get(SESSION_COOKIE)
+        if session:
+            sessions.revoke(session)
+        response = JSONResponse(SessionResponse(expires=0.0).model_dump())
+        response.delete_cookie(SESSION_COOKIE, path="/", httponly=True, samesite="strict")
+        return response
 
 
 def check_exposure(host: str, token: str | None, insecure: bool) -> None:

@@ -31,3 +31,25 @@ def privileged_server() -> Iterator[RunningServer]:
     server = RunningServer(["serve", "simulator", "--max-sessions", "2", "--idle-timeout", "3", "--privileged"])
     yield server
     server.stop()
+
+
+@pytest.fixture(scope="session")
+def servers(tmp_path_factory) -> Iterator[dict[str, str]]:
+    """The four servers with tiny models (an untrained Lift policy, the shared tiny MPM, an MCM
+    trained for 40 steps), for whatever drives them: the table, the orchestrator, the console."""
+    from support.mcm import train_tiny_mcm, write_mcm_export
+    from support.mpm import shared_tiny_checkpoint
+    from support.policy_data import write_untrained_checkpoint
+
+    root = tmp_path_factory.mktemp("table")
+    policy = write_untrained_checkpoint(root / "policy", tasks=["Lift"])
+    mcm = train_tiny_mcm(root / "mcm", write_mcm_export(root / "data"), steps=40)
+    started = {
+        "simulator": RunningServer(["serve", "simulator", "--privileged", "--max-sessions", "4"]),
+        "policy": RunningServer(["serve", "policy", "--checkpoint", str(policy)]),
+        "mpm": RunningServer(["serve", "mpm", "--checkpoint", str(shared_tiny_checkpoint())]),
+        "mcm": RunningServer(["serve", "mcm", "--checkpoint", str(mcm)]),
+    }
+    yield {k: s.url for k, s in started.items()}
+    for s in started.values():
+        s.stop()

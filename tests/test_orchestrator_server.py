@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 from conftest import RunningServer
 from fastapi.testclient import TestClient
-from test_table_eval import servers  # noqa: F401 (the four servers with tiny models: a module fixture)
 
 from orchestrator.client import OrchestratorClient
 from orchestrator.control import limit_chunk
@@ -26,7 +25,7 @@ SHORT = 12  # control steps: three ticks
 
 
 @pytest.fixture(scope="module")
-def orchestrator(servers, tmp_path_factory):  # noqa: F811
+def orchestrator(servers, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("orchestrator")
     args = ["serve", "orchestrator", "--run-dir", str(run_dir), "--max-episodes", "2"]
     for name, url in servers.items():
@@ -101,7 +100,7 @@ def test_stop_ends_a_running_episode_after_the_current_tick_with_everything_writ
         log.close()
 
 
-def test_a_server_that_fails_ends_the_episode_with_its_reason(servers, tmp_path):  # noqa: F811
+def test_a_server_that_fails_ends_the_episode_with_its_reason(servers, tmp_path):
     from orchestrator.episodes import Servers
     from orchestrator.server import OrchestratorServerConfig, create_app
 
@@ -150,7 +149,7 @@ def test_bad_input_names_the_field_and_unknown_ids_answer_404(orchestrator):
     refused("GET", f"/v1/episodes/{first}/events", 422, "last-event-id", headers={"Last-Event-ID": "soon"})
 
 
-def test_a_control_session_clips_every_chunk_gives_a_deadline_and_holds_once_stopped(orchestrator, servers):  # noqa: F811
+def test_a_control_session_clips_every_chunk_gives_a_deadline_and_holds_once_stopped(orchestrator, servers):
     orch, run_dir = orchestrator
     size = orch.info()["details"]["policy_expects"]["image_size"]
     with SimulatorClient(servers["simulator"]) as sim:
@@ -195,7 +194,7 @@ def test_a_control_session_clips_every_chunk_gives_a_deadline_and_holds_once_sto
     assert orch.frame(session.episode_id, 0)[:4] == b"\x89PNG"
 
 
-def test_the_example_robot_client_holds_when_late_and_ends_when_stopped(orchestrator, servers):  # noqa: F811
+def test_the_example_robot_client_holds_when_late_and_ends_when_stopped(orchestrator, servers):
     orch, _ = orchestrator
     spec = importlib.util.spec_from_file_location("robot_client", ROOT / "examples" / "robot_client.py")
     example = importlib.util.module_from_spec(spec)
@@ -238,7 +237,7 @@ def test_orchestrator_config_reads_the_environment(monkeypatch, tmp_path):
     assert config.servers.mpm == "http://mpm:9" and config.host == "127.0.0.1" and config.port == 8000
 
 
-def test_the_served_app_refuses_without_its_token(servers, tmp_path):  # noqa: F811
+def test_the_served_app_refuses_without_its_token(servers, tmp_path):
     from orchestrator.episodes import Servers
     from orchestrator.server import OrchestratorServerConfig, create_app
 

@@ -4,10 +4,6 @@ worker threads, every tick logged, an interrupted evaluation resumed from the lo
 from __future__ import annotations
 
 import pytest
-from conftest import RunningServer
-from support.mcm import train_tiny_mcm, write_mcm_export
-from support.mpm import shared_tiny_checkpoint
-from support.policy_data import write_untrained_checkpoint
 from typer.testing import CliRunner
 
 from orchestrator.correction_log import open_log
@@ -15,22 +11,6 @@ from orchestrator.table_eval import Servers
 from phoenix.cli import app
 
 cli = CliRunner()
-
-
-@pytest.fixture(scope="module")
-def servers(tmp_path_factory):
-    root = tmp_path_factory.mktemp("table")
-    policy = write_untrained_checkpoint(root / "policy", tasks=["Lift"])
-    mcm = train_tiny_mcm(root / "mcm", write_mcm_export(root / "data"), steps=40)
-    started = {
-        "simulator": RunningServer(["serve", "simulator", "--privileged", "--max-sessions", "4"]),
-        "policy": RunningServer(["serve", "policy", "--checkpoint", str(policy)]),
-        "mpm": RunningServer(["serve", "mpm", "--checkpoint", str(shared_tiny_checkpoint())]),
-        "mcm": RunningServer(["serve", "mcm", "--checkpoint", str(mcm)]),
-    }
-    yield {k: s.url for k, s in started.items()}
-    for s in started.values():
-        s.stop()
 
 
 def _table(servers, out, trials):

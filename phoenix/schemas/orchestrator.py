@@ -12,14 +12,14 @@ the session's workspace and per-step limit, and a deadline after which the robot
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, Field, model_validator
 
 from phoenix.schemas.common import MatchedInstruction, StrictModel, TaskText, vector
 from phoenix.schemas.observation import CameraName, Observation
 
-Method = Literal["motion", "phoenix", "oracle"]
+Method = Literal["motion", "phoenix", "oracle", "human"]
 ControlMethod = Literal["motion", "phoenix"]
 EpisodeState = Literal["running", "done", "stopped", "failed"]
 MAX_CONTROL_FRAMES = 16  # what the policy keeps of a history; more would be dropped unseen
@@ -29,9 +29,26 @@ class StartEpisodeRequest(StrictModel):
     task: str = Field(min_length=1, max_length=64, description="a simulator task name, e.g. Lift (the simulator's GET /v1/tasks)")
     variant: str | None = Field(default=None, max_length=32)
     method: Method = Field(description="motion: the MPM alone; phoenix: MPM + MCM; oracle: the scripted expert's "
-                                       "instruction every tick (needs a --privileged simulator)")
+                                       "instruction every tick (needs a --privileged simulator); human: the MPM proposes, "
+                                       "the MCM advises and a person at the console decides")
     seed: int = Field(ge=0, le=2**31 - 1)
     max_steps: int | None = Field(default=None, ge=1, le=10_000, description="cut the episode here (default: the task's horizon)")
+    human_every: int = Field(default=0, ge=0, le=10_000, description="human: also wait for the person every k ticks "
+                             "(0: only at the ticks the MCM flags)")
+    human_timeout_s: float = Field(default=10.0, gt=0.0, le=600.0, description="human: how long a tick waits for the "
+                                   "person before the proposal stands")
+
+
+class Verdict(BaseModel):
+    """A corrector's answer about one proposal (the MCM's, when it advises a person)."""
+
+    failure: bool
+    instruction: MatchedInstruction | None = Field(default=None, description="the corrected instruction (the proposal "
+                                                   "when there is no failure)")
+    failure_type: str | None = None
+    reflection: str | None = None
+    goal: str | None = None
+    error: str | None = Field(default=None, description="the corrector did not answer")
 
 
 class TickEvent(BaseModel):
@@ -48,6 +65,9 @@ class TickEvent(BaseModel):
     latency_ms: dict[str, float] = Field(description="instructor, corrector, actor, env")
     success: bool = Field(description="the task's success check after this tick's chunk")
     frame_url: str | None = Field(default=None, description="the frame the instruction was chosen from (PNG)")
+    operator: str | None = Field(default=None, description="the person who decided this tick (decided_by human)")
+    human_action: str | None = Field(default=None, description="override | accept | reject, when a person decided")
+    advice: Verdict | None = Field(default=None, description="the MCM's own verdict, when a person could overrule it")
 
 
 class EndEvent(BaseModel):
@@ -148,3 +168,155 @@ class ControlStepResponse(BaseModel):
 class StopResponse(BaseModel):
     id: str
     state: str
+
+
+# -- the operator console: human decisions ------------------------------------------------------
+OperatorName = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[^\x00-\x1f<>]+$",
+                                    description="the person's name, kept with every action in the log")]
+ControlKey = Annotated[str, Field(min_length=8, max_length=128, description="the key POST .../controls gave the holder")]
+
+
+class TakeControlsRequest(StrictModel):
+    operator: OperatorName
+    force: bool = Field(default=False, description="take the controls from whoever holds them")
+
+
+class ControlsRequest(StrictModel):
+    """Any action of the holder of an episode's controls (pause, resume, step, accept, reject, release)."""
+
+    key: ControlKey
+
+
+class OverrideRequest(StrictModel):
+    """A full correction of the next (or the waiting) tick: what runs and why."""
+
+    key: ControlKey
+    instruction: int = Field(ge=0, le=36, description="the vocabulary index to run")
+    failure_type: str = Field(min_length=1, max_length=64, description="one of the taxonomy's failure types "
+                              "(GET /v1/console/taxonomy)")
+    goal: str = Field(min_length=1, max_length=200, description="the correction goal, e.g. a subgoal of the task")
+    reflection: str | None = Field(default=None, max_length=400, description="default: the failure type's template "
+                                   "filled from the goal")
+
+
+class PendingTick(BaseModel):
+    """A tick waiting for the person: the proposal and the MCM's verdict are in, nothing has run."""
+
+    tick: int
+    step: int
+    proposal: MatchedInstruction
+    advice: Verdict | None = Field(description="the MCM's verdict (None: no MCM in this episode)")
+    why: Literal["paused", "flagged", "every"]
+    deadline: float | None = Field(description="server time (s since the epoch) after which the default stands; "
+                                   "None: paused, waits until told")
+    default: MatchedInstruction = Field(description="what runs when the tick is released without a decision")
+    frame_url: str
+
+
+class ConsoleState(BaseModel):
+    episode_id: int
+    method: Method
+    paused: bool
+    operator: str | None = Field(description="who holds the controls (None: nobody)")
+    operator_since: float | None
+    waiting: PendingTick | None
+    queued_override: MatchedInstruction | None = Field(description="an override waiting for the next tick")
+    human_every: int
+    human_timeout_s: float
+    version: int = Field(description="increases with every change (the event stream sends `state` on each)")
+
+
+class ControlsResponse(BaseModel):
+    state: ConsoleState
+    key: str | None = Field(default=None, description="only to the taker: send it with every action")
+
+
+class VocabularyEntry(BaseModel):
+    index: int
+    text: str
+    directions: list[str] = Field(description="one or two direction words; empty for the slight adjustment")
+    gripper: Literal["open", "closed"] | None
+
+
+class FailureTypeInfo(BaseModel):
+    name: str
+    template: str
+
+
+class TaskInfo(BaseModel):
+    name: str
+    description: str
+    variants: list[str]
+
+
+class ConsoleOptions(BaseModel):
+    vocabulary: list[VocabularyEntry]
+    directions: list[str]
+    failure_types: list[FailureTypeInfo]
+    tasks: list[TaskInfo]
+    methods: list[Method] = Field(description="what this orchestrator's servers can run")
+
+
+class Taxonomy(BaseModel):
+    task: str
+    variant: str | None
+    failure_types: list[FailureTypeInfo]
+    subgoals: list[str] = Field(description="the task's expert subgoals, then goals seen in this log")
+
+
+class ReflectionResponse(BaseModel):
+    failure_type: str
+    goal: str
+    reflection: str
+
+
+# -- review: the log --------------------------------------------------------------------------
+class LogEpisode(BaseModel):
+    episode_id: int
+    run_id: int
+    task: str
+    variant: str | None
+    seed: int
+    method: str
+    started: float
+    ended: float | None
+    success: bool | None
+    steps: int | None
+    reason: str | None
+    ticks: int
+    corrections: int = Field(description="ticks whose instruction was replaced (by the MCM or a person)")
+    human_decisions: int
+    operators: list[str]
+
+
+class LogEpisodeList(BaseModel):
+    episodes: list[LogEpisode]
+
+
+class HumanActionInfo(BaseModel):
+    action: str
+    operator: str
+    time: float
+    advice: Verdict | None = None
+
+
+class TimelineTick(BaseModel):
+    tick: int
+    step: int
+    proposal: MatchedInstruction
+    decided: MatchedInstruction
+    decided_by: str
+    failure: bool
+    failure_type: str | None
+    reflection: str | None
+    goal: str | None
+    corrector_error: str | None
+    latency_ms: dict[str, float]
+    success: bool
+    frame_url: str | None
+    human: HumanActionInfo | None
+
+
+class Timeline(BaseModel):
+    episode: LogEpisode
+    ticks: list[TimelineTick]
