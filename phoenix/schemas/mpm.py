@@ -39,3 +39,20 @@ class MotionResponse(StrictModel):
     model: str
     server_ms: float
     upstream_ms: float | None = None
+
+
+class ReloadRequest(StrictModel):
+    checkpoint: str = Field(
+        ..., min_length=1, max_length=4096,
+        description="an MPM checkpoint directory on the server's own disk (a run directory or its model/)",
+    )
+
+
+class ReloadResponse(StrictModel):
+    checkpoint: str = Field(..., description="the model directory now served")
+    checkpoint_id: str | None = Field(None, description="the new checkpoint's id (what /v1/info and the logs name)")
+    previous_checkpoint_id: str | None = None
+    trained_steps: int | None = None
+    reloads: int = Field(..., description="reloads since the server started")
+    load_ms: float = Field(..., description="loading and warming up the new checkpoint, before the swap")
+    server_ms: float

@@ -190,14 +190,17 @@ def serve_mpm(
     min_similarity: float = typer.Option(0.5, min=0.0, max=1.0, help="openai backend: replies snapped below this are refused"),
     auth_token_env: Optional[str] = typer.Option(None, help="environment variable holding a bearer token every route but /healthz requires"),
     insecure: bool = typer.Option(False, help="allow a non-loopback --host without a token"),
+    allow_reload: bool = typer.Option(
+        False, help="allow POST /v1/admin/reload (another checkpoint without a restart) without a token; with "
+        "--auth-token-env it is allowed to holders of the token"),
 ) -> None:
     """The motion prediction module server."""
     token = exposure_token(host, auth_token_env, insecure)
     api_key = backend_api_key(backend.value, checkpoint, base_url, model, api_key_env, "phoenix train mpm")
     from services.mpm.server import MPMServerConfig, create_app
 
-    config = MPMServerConfig(auth_token=token, 
-        backend=backend.value, checkpoint=checkpoint, decoding=decoding.value, threads=threads,
+    config = MPMServerConfig(
+        auth_token=token, allow_reload=allow_reload, backend=backend.value, checkpoint=checkpoint, decoding=decoding.value, threads=threads,
         served_model_name=served_model_name, base_url=base_url, remote_model=model, api_key=api_key,
         timeout_s=timeout, choice_field=choice_field.value, min_similarity=min_similarity,
     )

@@ -5,16 +5,19 @@
         answer.instruction.index, answer.instruction.text
 
 Only numpy, httpx and the shared schemas. A motion query is stateless, so it is retried on no
-answer like health and info.
+answer like health and info. `reload(checkpoint)` makes the server serve another checkpoint
+(lifelong learning's new MPM; the server needs a token or `--allow-reload`).
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 
 from phoenix.client import ServiceClient
 from phoenix.imaging import encode_png
-from phoenix.schemas.mpm import MotionResponse
+from phoenix.schemas.mpm import MotionResponse, ReloadResponse
 
 
 class MPMClient(ServiceClient):
@@ -29,3 +32,9 @@ class MPMClient(ServiceClient):
         if decoding is not None:
             body["decoding"] = decoding
         return MotionResponse(**self.call("POST", "/v1/motion", json=body, idempotent=True))
+
+    def reload(self, checkpoint: Path | str, timeout_s: float = 300.0) -> ReloadResponse:
+        """Serve `checkpoint` (a directory on the server's disk) from now on; the new checkpoint id.
+        Not retried: a reload that timed out may still finish, and a second would load it again."""
+        body = {"checkpoint": str(checkpoint)}
+        return ReloadResponse(**self.call("POST", "/v1/admin/reload", json=body, timeout=timeout_s))
