@@ -31,7 +31,7 @@ app.add_typer(data_app, name="data")
 # Each service that has commands ships `services/<name>/cli.py` with
 # `register(groups: dict[str, typer.Typer])`, importing its heavy modules inside the commands.
 SERVICE_CLIS = ("services.simulator.cli", "services.policy.cli", "services.mpm.cli", "services.mcm.cli", "orchestrator.cli",
-               "orchestrator.serve_cli")
+               "orchestrator.serve_cli", "orchestrator.lifelong_cli")
 
 # Read by services/simulator/robosuite_log.py (and inherited by worker subprocesses).
 VERBOSE_ENV = "PHOENIX_VERBOSE"

@@ -22,6 +22,7 @@ import random
 import shutil
 import time
 from collections import Counter
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -57,6 +58,21 @@ class BuildConfig:
     # training split with their corrected instruction: the paper's co-trained MPM (Table 2's
     # control), which learns the corrections without an MCM. Held-out stays the demos' ticks.
     corrections: tuple[Path, ...] = ()
+    # Per-file exceptions, keyed by the path as given in `demos` (lifelong learning: its rollouts
+    # all train under their own labels; the expert demos' training frames are subsampled to a mix).
+    files: Mapping[str, FileOptions] = field(default_factory=dict)
+
+    def options(self, path: Path) -> FileOptions:
+        return self.files.get(str(path), FileOptions())
+
+
+@dataclass(frozen=True)
+class FileOptions:
+    """How one demo file of a build differs from the build's defaults."""
+
+    labels: str | None = None  # its per-step label dataset (None: the build's `labels`)
+    heldout: bool = True  # False: every demo of it trains (none held out)
+    train_samples: int | None = None  # keep a seeded choice of this many of its training frames
 
 
 @dataclass
@@ -68,6 +84,7 @@ class SourceSummary:
     heldout_demos: list[str]
     image_size: int
     upscaled: bool
+    train_samples: int = 0
 
 
 @dataclass
@@ -149,6 +166,18 @@ def _correction_samples(root: Path, cfg: BuildConfig, train: list[Conversation])
     return len(records)
 
 
+def _chosen_train_frames(data: h5py.Group, keys: list[str], heldout: set[str], label_key: str, cfg: BuildConfig,
+                         path: Path, count: int | None) -> set[tuple[str, int]] | None:
+    """A seeded choice of `count` of a file's training frames (None: all of them)."""
+    if count is None:
+        return None
+    window = int(data.attrs.get("motion_window", DEFAULT_WINDOW))
+    stride = cfg.train_stride or window
+    frames = [(key, step) for key in keys if key not in heldout and label_key in data[key]
+              for step in range(0, len(data[key][label_key]), stride)]
+    return set(random.Random(f"{cfg.seed}:train:{path.name}").sample(frames, min(count, len(frames))))
+
+
 def build_mpm_dataset(cfg: BuildConfig, progress: bool = True) -> BuildSummary:
     if not cfg.demos:
         raise DatasetError("no demonstration files given")
@@ -176,23 +205,26 @@ def build_mpm_dataset(cfg: BuildConfig, progress: bool = True) -> BuildSummary:
             keys = demo_keys(data)
             if not keys:
                 raise DatasetError(f"{path}: 'data' has no demo_* groups")
-            heldout = split_demos(keys, cfg.heldout_fraction, cfg.seed, path)
-            source_size, upscaled = 0, False
+            options = cfg.options(path)
+            label_key = options.labels or cfg.labels
+            heldout = split_demos(keys, cfg.heldout_fraction, cfg.seed, path) if options.heldout else set()
+            chosen = _chosen_train_frames(data, keys, heldout, label_key, cfg, path, options.train_samples)
+            source_size, upscaled, trained = 0, False, 0
             for key in tqdm(keys, desc=f"{path.name}", unit="demo", disable=not progress, leave=False):
                 demo = data[key]
                 image_key = f"obs/{cfg.camera}_image"
                 if image_key not in demo:
                     have = sorted(k for k in demo.get("obs", {}).keys() if k.endswith("_image"))
                     raise DatasetError(f"{path}: {key} has no {image_key} (images: {have or 'none'})")
-                if cfg.labels not in demo:
-                    how = f"phoenix annotate {path}" if cfg.labels == "motion_index" else f"phoenix demos relabel {path} --key {cfg.labels}"
-                    raise DatasetError(f"{path}: {key} has no {cfg.labels}; run `{how}` first")
-                labels = demo[cfg.labels][()]
+                if label_key not in demo:
+                    how = f"phoenix annotate {path}" if label_key == "motion_index" else f"phoenix demos relabel {path} --key {label_key}"
+                    raise DatasetError(f"{path}: {key} has no {label_key}; run `{how}` first")
+                labels = demo[label_key][()]
                 images = demo[image_key]
                 if images.ndim != 4 or images.shape[-1] != 3 or len(images) != len(labels):
                     raise DatasetError(f"{path}: {key}/{image_key} has shape {images.shape}, expected ({len(labels)}, H, W, 3)")
                 if labels.min(initial=0) < 0 or labels.max(initial=0) >= VOCABULARY_SIZE:
-                    raise DatasetError(f"{path}: {key}/{cfg.labels} outside 0..{VOCABULARY_SIZE - 1}")
+                    raise DatasetError(f"{path}: {key}/{label_key} outside 0..{VOCABULARY_SIZE - 1}")
                 split = "heldout" if key in heldout else "train"
                 stride = window if split == "heldout" else (cfg.train_stride or window)
                 source_size = min(images.shape[1], images.shape[2])
@@ -200,6 +232,9 @@ def build_mpm_dataset(cfg: BuildConfig, progress: bool = True) -> BuildSummary:
                 folder = cfg.out / "images" / path.stem / key
                 folder.mkdir(parents=True, exist_ok=True)
                 for step in range(0, len(labels), stride):
+                    if split == "train" and chosen is not None and (key, step) not in chosen:
+                        continue
+                    trained += split == "train"
                     rel = f"images/{path.stem}/{key}/{step:04d}.png"
                     Image.fromarray(square_resize(np.asarray(images[step], np.uint8), cfg.image_size)).save(
                         cfg.out / rel, compress_level=1
@@ -216,11 +251,12 @@ def build_mpm_dataset(cfg: BuildConfig, progress: bool = True) -> BuildSummary:
                         )
                     )
             summary.sources.append(
-                SourceSummary(str(path), task, description, len(keys), sorted(heldout), source_size, upscaled)
+                SourceSummary(str(path), task, description, len(keys), sorted(heldout), source_size, upscaled, trained)
             )
     for root in map(Path, cfg.corrections):
         added = _correction_samples(root, cfg, samples["train"])
-        summary.sources.append(SourceSummary(str(root), "corrections", "correction records", added, [], cfg.image_size, False))
+        summary.sources.append(SourceSummary(str(root), "corrections", "correction records", added, [], cfg.image_size, False,
+                                             added))
     for split in SPLITS:
         write_conversations(cfg.out / f"{split}.json", samples[split])
         summary.counts[split] = len(samples[split])
@@ -236,6 +272,7 @@ def build_mpm_dataset(cfg: BuildConfig, progress: bool = True) -> BuildSummary:
         "seed": cfg.seed,
         "train_stride": cfg.train_stride,
         "labels": cfg.labels,
+        "files": {name: asdict(options) for name, options in cfg.files.items()},
         "counts": summary.counts,
         "histogram": summary.histogram,
         "sources": [asdict(s) for s in summary.sources],

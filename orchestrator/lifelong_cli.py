@@ -1,0 +1,81 @@
+"""`phoenix lifelong`: the MPM fine-tuned stage by stage on Phoenix's own corrected rollouts
+(orchestrator/lifelong.py, which says what each stage does and where it is kept)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from phoenix.console import console, err_console, fail
+
+
+def _counts(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        fail(f"--rollouts {text!r}: comma-separated whole numbers, e.g. 10,30,50")
+        raise  # unreachable: fail exits
+
+
+def lifelong_command(
+    task: str = typer.Option(..., help="the task, e.g. Stack_D0"),
+    policy: Path = typer.Option(..., help="policy checkpoint directory"),
+    mpm: Path = typer.Option(..., help="the MPM to start from (stage 0)"),
+    mcm: Path = typer.Option(..., help="the MCM that checks every proposal of the rollouts"),
+    demos: Path = typer.Option(..., help="the expert demonstrations mixed into every fine-tuning (annotated HDF5)"),
+    rollouts: str = typer.Option(..., help="cumulative rollouts after each stage, e.g. 10,30,50"),
+    out: Path = typer.Option(..., help="run directory: every stage's rollouts, data, checkpoint and numbers"),
+    mix: float = typer.Option(1.0, help="demo frames per rollout frame in each fine-tuning (0: rollouts only)"),
+    trials: int = typer.Option(50, help="evaluation episodes of the MPM alone after each stage"),
+    seed: int = typer.Option(100_000, help="first evaluation seed (the same seeds every stage)"),
+    rollout_seed: int = typer.Option(300_000, help="first rollout seed (kept apart from the evaluation's)"),
+    labels: str = typer.Option("tick", help="label of the steps between ticks: tick (the tick's decided instruction) "
+                               "or hindsight (the annotation of the executed actions)"),
+    keep: str = typer.Option("success", help="rollouts to learn from: success (the paper's) or all"),
+    replay: bool = typer.Option(True, help="each stage learns from the kept rollouts of every stage so far"),
+    demo_labels: str = typer.Option("motion_index", help="the demos' label dataset (motion_index_oracle after "
+                                    "`phoenix demos relabel`)"),
+    train_stride: int = typer.Option(1, help="steps between training frames (1: a frame at every control step)"),
+    epochs: int = typer.Option(2, help="fine-tuning epochs per stage"),
+    train_steps: Optional[int] = typer.Option(None, min=1, help="cap on optimizer steps per stage (quick checks)"),
+    lr: Optional[float] = typer.Option(None, min=0.0, help="fine-tuning learning rate (default: the preset's)"),
+    batch_size: Optional[int] = typer.Option(None, min=1, help="fine-tuning global batch (default: the preset's)"),
+    max_steps: Optional[int] = typer.Option(None, min=1, help="cut every episode after this many steps (quick checks)"),
+    workers: int = typer.Option(1, help="processes for the rollouts and the evaluation"),
+    threads: int = typer.Option(1, min=1, max=64, help="torch CPU threads of the fine-tuning"),
+    video: str = typer.Option("mp4", help="evaluation videos: mp4 or gif"),
+    mpm_url: Optional[str] = typer.Option(None, help="a running MPM server to serve each new MPM (POST /v1/admin/reload)"),
+    mpm_token_env: Optional[str] = typer.Option(None, help="environment variable holding that server's bearer token"),
+) -> None:
+    """Lifelong learning: Phoenix rollouts -> co-fine-tune the MPM -> evaluate it alone, stage by stage."""
+    from phoenix.serving import token_from_env
+
+    from orchestrator.lifelong import LifelongConfig, LifelongError, run_lifelong
+
+    try:
+        token = token_from_env(mpm_token_env)
+    except ValueError as exc:
+        fail(str(exc).replace("--auth-token-env", "--mpm-token-env"))
+    cfg = LifelongConfig(
+        task=task, policy=policy, mpm=mpm, mcm=mcm, demos=demos, rollouts=_counts(rollouts), out=out, mix=mix,
+        trials=trials, seed=seed, rollout_seed=rollout_seed, labels=labels, keep=keep, replay=replay,
+        demo_labels=demo_labels, train_stride=train_stride, epochs=epochs, train_steps=train_steps, lr=lr,
+        batch_size=batch_size, max_steps=max_steps, workers=workers, threads=threads, video=video, mpm_url=mpm_url,
+        mpm_token=token,
+    )
+    try:
+        result = run_lifelong(cfg, say=lambda line: console.print(line, soft_wrap=True))
+    except LifelongError as exc:
+        fail(str(exc))
+    except KeyboardInterrupt:
+        err_console.print(f"interrupted; what finished is kept: rerun the same command to go on in {out}")
+        raise typer.Exit(130)
+    typer.echo(result.table.read_text())  # markdown as is: no wrapping, no rich markup
+    console.print(f"stages run now: {result.ran or 'none (all finished before)'}; curve {result.plot}; "
+                  f"numbers {out / 'lifelong.json'}")
+
+
+def register(groups: dict[str, typer.Typer]) -> None:
+    groups["root"].command("lifelong")(lifelong_command)
