@@ -13,7 +13,8 @@ TASK=${DEMO_TASK:-Stack_D0}
 DEMOS=${DEMO_DEMOS:-200}
 POLICY_STEPS=${DEMO_POLICY_STEPS:-6000}
 TRIALS=${DEMO_TRIALS:-10}
-CORRECTION_EPISODES=${DEMO_CORRECTION_EPISODES:-30}
+CORRECTION_EPISODES=${DEMO_CORRECTION_EPISODES:-80}
+MCM_VIEW=robot0_eye_in_hand  # the MCM looks through the wrist (held-out F1 82.6% against 63.9% through agentview)
 CACHE=${DEMO_CACHE:-cache/demo}
 RUNS=${DEMO_RUNS:-runs/demo}
 mkdir -p "$CACHE" "$RUNS"
@@ -22,8 +23,8 @@ data="$CACHE/${TASK}_${DEMOS}_perturbed_probes.hdf5"
 policy="$CACHE/policy_cpu_${TASK}_${DEMOS}demos_${POLICY_STEPS}steps"
 mpm_data="$CACHE/mpm_data_${TASK}_${DEMOS}demos_every_step"
 mpm="$CACHE/mpm_cpu_${TASK}_${DEMOS}demos_every_step"
-corrections="$CACHE/corrections_${TASK}_${DEMOS}demos_${CORRECTION_EPISODES}online"
-mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${CORRECTION_EPISODES}online"
+corrections="$CACHE/corrections_${TASK}_${DEMOS}demos_${CORRECTION_EPISODES}online_wrist"
+mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${CORRECTION_EPISODES}online_wrist"
 
 step() { printf '\n== %s\n' "$*"; }
 
@@ -60,12 +61,13 @@ else
 fi
 
 if [[ ! -f "$corrections/.done" ]]; then
-  step "4/7 correction data: $CORRECTION_EPISODES online MPM + policy rollouts checked by the scripted corrector, plus the demos as expert ticks (about $((CORRECTION_EPISODES / 10 + 15)) min on 2 cores, most of it relabelling the demos)"
-  $PHOENIX demos relabel "$data"
+  step "4/7 correction data: $CORRECTION_EPISODES online MPM + policy rollouts, the scripted corrector fixing the MPM's gripper mistakes (the frozen rule), wrist frames kept for the MCM (about $((CORRECTION_EPISODES / 4)) min on 2 cores)"
+  # Online only: the expert source (`phoenix demos relabel` + `--source expert --view ...`) is not
+  # in the measured recipe yet. No --balance: it would cap the mistake that costs episodes
+  # (closing too early) at a few dozen records (docs/benchmarks.md).
   $PHOENIX corrections collect --source online --task "$TASK" --policy "$policy" --mpm "$mpm/model" \
-    --episodes "$CORRECTION_EPISODES" --workers 2 --out "$corrections"
-  $PHOENIX corrections collect --source expert --task "$TASK" --demos "$data" --episodes "$DEMOS" --out "$corrections"
-  $PHOENIX corrections export "$corrections" --out "$corrections/export" --balance
+    --episodes "$CORRECTION_EPISODES" --workers 2 --view "$MCM_VIEW" --out "$corrections"
+  $PHOENIX corrections export "$corrections" --out "$corrections/export" --camera "$MCM_VIEW"
   touch "$corrections/.done"
 else
   step "4/7 correction data: cached in $corrections"
