@@ -1,0 +1,240 @@
+"""Lifelong learning at tiny scale: `phoenix lifelong` runs two stages end to end on Lift with an
+untrained policy and tiny MPM/MCM checkpoints (episodes cut at 8 steps, 2 evaluation trials),
+keeps every stage's outputs, resumes without redoing a finished stage, labels the steps
+between ticks both ways, refuses bad input with exit 2, and reloads a running MPM server;
+the MPM server's reload route is checked on real `phoenix serve mpm` processes."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import h5py
+import httpx
+import numpy as np
+import pytest
+from conftest import RunningServer
+from support.mcm import train_tiny_mcm, write_mcm_export
+from support.mpm import class_image, train_tiny_mpm, write_demo_file
+from support.policy_data import write_untrained_checkpoint
+from typer.testing import CliRunner
+
+from orchestrator.lifelong import tick_labels
+from phoenix.annotation import annotate_actions
+from phoenix.cli import app
+from phoenix.imaging import encode_png
+from phoenix.mllm.checkpoint import MLLMMeta
+
+cli = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    root = tmp_path_factory.mktemp("lifelong-models")
+    mcm = train_tiny_mcm(root / "mcm", write_mcm_export(root / "corrections"), steps=10)
+    return {"policy": write_untrained_checkpoint(root / "policy", tasks=["Lift"]), "mpm": train_tiny_mpm(root / "mpm", steps=10),
+            "other_mpm": train_tiny_mpm(root / "mpm2", steps=5), "mcm": mcm, "demos": write_demo_file(root / "demos.hdf5")}
+
+
+def _args(models, out, rollouts: str, *extra: str) -> list[str]:
+    # keep=all: the untrained policy never succeeds, and the MPM must have something to learn from
+    return ["lifelong", "--task", "Lift", "--policy", str(models["policy"]), "--mpm", str(models["mpm"]),
+            "--mcm", str(models["mcm"]), "--demos", str(models["demos"]), "--rollouts", rollouts, "--out", str(out),
+            "--trials", "2", "--max-steps", "8", "--train-steps", "3", "--keep", "all", "--video", "gif", *extra]
+
+
+@pytest.fixture(scope="module")
+def first_stage(models, tmp_path_factory):
+    out = tmp_path_factory.mktemp("lifelong") / "run"
+    result = cli.invoke(app, _args(models, out, "2"))
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def _samples(out, stage: int, source: str) -> dict[tuple[str, int], int]:
+    """(demo, step) -> label of a stage dataset's training samples from one source file."""
+    train = json.loads((out / f"stage_{stage}" / "data" / "train.json").read_text())
+    return {(c["demo"].split("/")[1], c["step"]): c["motion_index"] for c in train if c["demo"].startswith(source + "/")}
+
+
+def test_tick_labels_give_each_step_its_ticks_decision():
+    assert tick_labels([0, 4, 8], [5, 7, 2], 10).tolist() == [5, 5, 5, 5, 7, 7, 7, 7, 2, 2]
+    with pytest.raises(ValueError):
+        tick_labels([4], [1], 8)
+
+
+def test_two_stages_keep_everything_and_a_finished_stage_is_not_redone(models, first_stage, monkeypatch):
+    from orchestrator.lifelong import _Run
+
+    out = first_stage
+    stage1 = (out / "stage_1" / "stage.json").read_text()
+    rollout_file = out / "stage_1" / "rollouts" / "seed_300000.hdf5"
+    written = rollout_file.stat().st_mtime_ns
+
+    def interrupted(self, k, init_from):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as patch:  # Ctrl-C in stage 2's training: its rollouts and data stay
+        patch.setattr(_Run, "train", interrupted)
+        result = cli.invoke(app, _args(models, out, "2,4"))
+    assert result.exit_code == 130 and "rerun the same command" in result.output
+    assert not (out / "stage_2" / "stage.json").exists() and (out / "stage_2" / "data" / "dataset.json").is_file()
+    data_written = (out / "stage_2" / "data" / "dataset.json").stat().st_mtime_ns
+    result = cli.invoke(app, _args(models, out, "2,4"))
+    assert result.exit_code == 0, result.output
+    text = " ".join(result.output.split())
+    assert "stages run now: [2]" in text and "2 phoenix rollouts (seeds 300002..300003, 2 done before)" in text
+    assert (out / "stage_2" / "data" / "dataset.json").stat().st_mtime_ns == data_written
+    assert (out / "stage_1" / "stage.json").read_text() == stage1 and rollout_file.stat().st_mtime_ns == written
+
+    record = json.loads((out / "lifelong.json").read_text())
+    assert [s["stage"] for s in record["stages"]] == [0, 1, 2] and [s["rollouts"] for s in record["stages"]] == [0, 2, 4]
+    ids = [s["mpm_checkpoint_id"] for s in record["stages"]]
+    assert len(set(ids)) == 3 and ids[0] == MLLMMeta.load(models["mpm"]).checkpoint_id
+    for k in (1, 2):
+        s = record["stages"][k]
+        assert s["trained"] and s["eval"]["trials"] == 2 and len(s["eval"]["results"]) == 2
+        assert s["new_rollouts"] == 2 and s["seeds"] == [300000 + 2 * (k - 1), 300001 + 2 * (k - 1)]
+        assert (out / f"stage_{k}" / "mpm" / "model" / "config.json").is_file()
+        # mixed one demo frame per rollout frame: 8 steps x 2 rollouts per stage, stage 2 replays stage 1's
+        assert s["samples"] == {"rollouts": 16 * k, "demos": 16 * k}
+    # each stage starts from the one before
+    assert MLLMMeta.load(out / "stage_2" / "mpm" / "model").extra["init_from"] == str(out / "stage_1" / "mpm" / "model")
+    assert record["stages"][2]["learned_from_stages"] == [1, 2]
+    assert (out / "lifelong.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    table = (out / "lifelong.md").read_text()
+    assert table.count("| 0/2 (0%) |") == 3 and "| 2 | 4 | 0/2 | 2 | 32 + 32 |" in table
+    again = cli.invoke(app, _args(models, out, "2,4"))
+    assert again.exit_code == 0 and "none (all finished before)" in again.output
+
+
+def test_every_step_is_kept_rerendered_and_labelled_by_its_tick(first_stage):
+    out = first_stage
+    with h5py.File(out / "stage_1" / "rollouts" / "seed_300000.hdf5") as f:
+        demo = f["demo"]
+        assert demo.attrs["steps"] == 8 and demo["states"].shape[0] == 8 and demo["actions"].shape == (8, 7)
+        steps, decided = demo["ticks/step"][()], demo["ticks/decided"][()]
+        assert steps.tolist() == [0, 4] and "model_file" in demo.attrs
+    with h5py.File(out / "stage_1" / "lifelong_rollouts_stage1.hdf5") as f:
+        frames = f["data/demo_0/obs/agentview_image"][()]
+    assert frames.shape == (8, 48, 48, 3)  # every control step, at the demos' image size
+    labels = _samples(out, 1, "lifelong_rollouts_stage1")
+    assert [labels[("demo_0", t)] for t in range(8)] == tick_labels(steps, decided, 8).tolist()
+    assert len([key for key in labels if key[0] == "demo_1"]) == 8
+
+    # The re-rendered first frame is the one the rollout started from.
+    from orchestrator.local import LocalEnvironment
+
+    env = LocalEnvironment("Lift", image_size=48, seed=300000)
+    try:
+        seen = env.reset(300000).images["agentview"]
+    finally:
+        env.close()
+    assert np.abs(seen.astype(int) - frames[0].astype(int)).mean() < 2.0
+
+    from orchestrator.correction_log import open_log
+
+    log = open_log(out / "stage_1" / "rollouts")
+    try:
+        assert [e["seed"] for e in log.episodes()] == [300000, 300001] and len(log.ticks()) == 4
+    finally:
+        log.close()
+
+
+def test_hindsight_labels_are_the_annotation_of_what_was_executed_and_the_server_is_reloaded(models, first_stage, tmp_path):
+    server = RunningServer(["serve", "mpm", "--checkpoint", str(models["mpm"]), "--allow-reload"])
+    try:
+        out = tmp_path / "hindsight"
+        result = cli.invoke(app, _args(models, out, "2", "--labels", "hindsight", "--mpm-url", server.url))
+        assert result.exit_code == 0, result.output
+        info = httpx.get(f"{server.url}/v1/info").json()["details"]
+    finally:
+        server.stop()
+    with h5py.File(out / "stage_1" / "rollouts" / "seed_300001.hdf5") as f, \
+            h5py.File(first_stage / "stage_1" / "rollouts" / "seed_300001.hdf5") as g:
+        actions = f["demo/actions"][()]
+        # the labels are chosen after the rollouts: the same rollouts as under tick labels
+        assert np.array_equal(f["demo/states"][()], g["demo/states"][()])
+    labels = _samples(out, 1, "lifelong_rollouts_stage1")
+    assert [labels[("demo_1", t)] for t in range(8)] == annotate_actions(actions, 0.3, 4).tolist()
+    assert labels != _samples(first_stage, 1, "lifelong_rollouts_stage1")
+    record = json.loads((out / "lifelong.json").read_text())
+    stage = record["stages"][1]
+    assert stage["reload"]["answer"]["checkpoint_id"] == stage["mpm_checkpoint_id"] == info["checkpoint_id"]
+    assert record["reloads"] == [stage["reload"]] and info["reloads"] == 1
+
+
+def test_bad_input_exits_2_with_the_reason(models, first_stage, tmp_path, monkeypatch):
+    def refused(args, *needles):
+        result = cli.invoke(app, args)
+        text = " ".join(result.output.split())
+        assert result.exit_code == 2 and all(n in text for n in needles), result.output
+
+    fresh = tmp_path / "fresh"
+    refused(_args(models, fresh, "3,2"), "--rollouts 3,2", "increasing")
+    refused(_args(models, fresh, "ten"), "comma-separated whole numbers")
+    refused(_args(models, fresh, "2", "--mix", "-1"), "--mix")
+    refused(_args(models, fresh, "2", "--labels", "oracle"), "--labels", "tick, hindsight")
+    refused(_args(models, fresh, "2", "--rollout-seed", "100001"), "overlap the evaluation")
+    refused([a if a != "Lift" else "Lifting" for a in _args(models, fresh, "2")], "--task 'Lifting'")
+    refused(_args(models, fresh, "2", "--mcm", str(models["mpm"])), "--mcm", "not an MCM")
+    refused(_args(models, fresh, "2", "--mpm-token-env", "PHOENIX_NO_SUCH_VARIABLE"), "--mpm-token-env")
+    not_a_run = tmp_path / "busy"
+    not_a_run.mkdir()
+    (not_a_run / "notes.txt").write_text("mine")
+    refused(_args(models, not_a_run, "2"), "not a lifelong run")
+    refused(_args(models, first_stage, "2", "--mix", "0.5"), "other settings", "mix: 1.0 -> 0.5")
+    refused(_args(models, first_stage, "3"), "must begin with them")
+    stack = [a if a != "Lift" else "Stack_D0" for a in _args(models, fresh, "2")]
+    refused(stack, "demonstrations of 'Lift'")
+    assert not fresh.exists()  # refused before anything was written
+
+
+def test_the_mpm_server_reloads_only_when_allowed_and_swaps_between_requests(models, monkeypatch):
+    new_id = MLLMMeta.load(models["other_mpm"]).checkpoint_id
+    closed = RunningServer(["serve", "mpm", "--checkpoint", str(models["mpm"])])
+    try:
+        r = httpx.post(f"{closed.url}/v1/admin/reload", json={"checkpoint": str(models["other_mpm"])}, timeout=60)
+        assert r.status_code == 403 and "--allow-reload" in r.json()["detail"]
+    finally:
+        closed.stop()
+
+    from phoenix.client import ServiceClientError
+    from services.mpm.client import MPMClient
+
+    monkeypatch.setenv("PHOENIX_TEST_MPM_TOKEN", "lifelong-secret")
+    server = RunningServer(["serve", "mpm", "--checkpoint", str(models["mpm"]), "--auth-token-env", "PHOENIX_TEST_MPM_TOKEN"])
+    headers = {"Authorization": "Bearer lifelong-secret"}
+    answers: list[int] = []
+    stop = threading.Event()
+
+    def ask() -> None:  # motion requests all through the reload: each must be answered
+        body = {"image": encode_png(class_image(1)), "task": "lift the red cube"}
+        while not stop.is_set():
+            answers.append(httpx.post(f"{server.url}/v1/motion", json=body, headers=headers, timeout=60).status_code)
+
+    try:
+        with pytest.raises(ServiceClientError) as refused:
+            MPMClient(server.url).reload(models["other_mpm"])
+        assert refused.value.status == 401
+        client = MPMClient(server.url, api_key="lifelong-secret")
+        with pytest.raises(ServiceClientError) as bad:
+            client.reload(models["mcm"])
+        assert bad.value.status == 422 and bad.value.field == "body.checkpoint" and "not an MPM" in bad.value.detail
+        with pytest.raises(ServiceClientError) as missing:
+            client.reload(models["mpm"].parent / "nowhere")
+        assert missing.value.status == 422 and missing.value.field == "body.checkpoint"
+        asker = threading.Thread(target=ask)
+        asker.start()
+        answer = client.reload(models["other_mpm"])
+        stop.set()
+        asker.join()
+        assert answer.checkpoint_id == new_id and answer.previous_checkpoint_id == MLLMMeta.load(models["mpm"]).checkpoint_id
+        assert answer.reloads == 1 and answer.trained_steps == 5 and answer.load_ms > 0
+        details = client.info()["details"]
+        assert details["checkpoint_id"] == new_id and details["checkpoint"] == str(models["other_mpm"]) and details["reloads"] == 1
+        assert answers and set(answers) == {200}
+        client.close()
+    finally:
+        stop.set()
+        server.stop()
