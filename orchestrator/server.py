@@ -227,13 +227,13 @@ def create_app(config: OrchestratorServerConfig | None = None) -> FastAPI:
             version = -1
             while True:
                 events, end = episode.since(first)
-                if state and episode.console.version != version and end is None:
-                    snapshot = episode.console.state()
-                    version = snapshot.version
-                    yield f"event: state\ndata: {snapshot.model_dump_json()}\n\n"
                 for e in events:
                     yield _sse("tick", e.model_dump_json(), e.tick)
                     first = e.tick + 1
+                if state and episode.console.version != version and end is None:  # after the ticks it follows
+                    snapshot = episode.console.state()
+                    version = snapshot.version
+                    yield f"event: state\ndata: {snapshot.model_dump_json()}\n\n"
                 if end is not None:
                     yield _sse("end", end.model_dump_json(), first)
                     return

@@ -17,6 +17,7 @@ from typing import Callable
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ConfigDict, Field
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 DEFAULT_MAX_BODY_BYTES = 16 * 1024 * 1024
@@ -244,17 +245,17 @@ def install_auth(app: FastAPI, token: str | None, *, browser_sessions: BrowserSe
         _install_session_routes(app, token, browser_sessions)
 
 
+class SessionRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    token: str = Field(min_length=1, max_length=4096, description="the server's bearer token")
+
+
+class SessionResponse(BaseModel):
+    expires: float = Field(description="server time (s since the epoch) when the cookie stops working")
+
+
 def _install_session_routes(app: FastAPI, token: str, sessions: BrowserSessions) -> None:
     import hmac
-
-    from pydantic import BaseModel, ConfigDict, Field
-
-    class SessionRequest(BaseModel):
-        model_config = ConfigDict(extra="forbid")
-        token: str = Field(min_length=1, max_length=4096, description="the server's bearer token")
-
-    class SessionResponse(BaseModel):
-        expires: float = Field(description="server time (s since the epoch) when the cookie stops working")
 
     @app.post(SESSION_PATH, response_model=SessionResponse)
     def sign_in(req: SessionRequest, request: Request) -> JSONResponse:

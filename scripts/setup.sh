@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
-# Idempotent environment setup: Debian packages for headless MuJoCo (EGL), then the venv.
+# Idempotent environment setup: Debian packages for headless MuJoCo (EGL) and the console's
+# browser tests (chromium, which Playwright drives: it downloads no browser), then the venv.
 # Fast when everything is already there: apt is skipped when the packages are installed, pip
 # when pyproject.toml has not changed since the last install.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-APT_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libglib2.0-0)
+APT_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libglib2.0-0 chromium)
 missing=()
 for pkg in "${APT_PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")

@@ -113,7 +113,7 @@ def install_console(app: FastAPI, board: EpisodeBoard, log: CorrectionLog, log_l
         for i, text in enumerate(VOCABULARY):
             words, gripper = decompose(i)
             vocabulary.append(VocabularyEntry(index=i, text=text, directions=list(words), gripper=gripper))
-        tasks = [TaskInfo(name=t["name"], description=t.get("description", ""), variants=list(t.get("variants", [])))
+        tasks = [TaskInfo(name=t["name"], description=t["description"], horizon=t["horizon"], variants=list(t["variants"]))
                  for t in board.tasks()]
         return ConsoleOptions(vocabulary=vocabulary, directions=list(DIRECTIONS), failure_types=_failure_types(),
                               tasks=tasks, methods=methods)

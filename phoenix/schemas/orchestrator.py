@@ -246,6 +246,7 @@ class FailureTypeInfo(BaseModel):
 class TaskInfo(BaseModel):
     name: str
     description: str
+    horizon: int
     variants: list[str]
 
 
