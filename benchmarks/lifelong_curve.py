@@ -1,0 +1,113 @@
+"""The lifelong-learning curve (issue 13, section 4), for both labelings of the steps between ticks.
+
+Not run yet (hours on 2 cores). With the `make demo` models of Stack_D0:
+
+    .venv/bin/python benchmarks/lifelong_curve.py --task Stack_D0 \\
+        --policy cache/demo/policy_cpu_Stack_D0_200demos_6000steps \\
+        --mpm cache/demo/mpm_cpu_Stack_D0_200demos_every_step/model \\
+        --mcm cache/views/mcm_agentview/model \\
+        --demos cache/demo/Stack_D0_200_perturbed_probes.hdf5 \\
+        --rollouts 10,30,50 --trials 50 --workers 2 --out runs/lifelong_curve
+
+runs `phoenix lifelong` once per labeling (`--labels tick` into OUT/tick, `--labels hindsight`
+into OUT/hindsight; the same starting MPM, seeds, mix and rollouts), one after the other so
+each has the machine's cores, then writes OUT/curve.md (MPM-alone success after 0, 10, 30, 50
+rollouts for both, with 95% Wilson intervals and the gain over stage 0) and OUT/curve.png (both
+curves). Each run resumes where it stopped, so an interrupted benchmark is rerun as it was
+started; `--report` only redraws the table and the plot from what OUT holds. Options after `--`
+go to both `phoenix lifelong` runs (e.g. `-- --mix 0.5 --epochs 3`). The issue's target: the
+MPM alone gains at least 15 points on Stack_D0 after 50 rollouts.
+
+What it costs here (estimate from the parts' measured speeds, 2 cores shared): an evaluation of
+50 Stack_D0 episodes about 25 min with 1 worker, rollouts about 30 s each, re-rendering about
+0.07 s per frame, a fine-tuning a few minutes per 10k frames: 2-3 h per labeling.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+LABELINGS = ("tick", "hindsight")
+
+
+def run(args: argparse.Namespace, labels: str, extra: list[str]) -> None:
+    command = [sys.executable, "-m", "phoenix.cli", "lifelong", "--task", args.task, "--policy", str(args.policy),
+               "--mpm", str(args.mpm), "--mcm", str(args.mcm), "--demos", str(args.demos), "--rollouts", args.rollouts,
+               "--trials", str(args.trials), "--workers", str(args.workers), "--labels", labels,
+               "--out", str(args.out / labels), *extra]
+    print("+", " ".join(command), flush=True)
+    subprocess.run(command, cwd=ROOT, check=True)
+
+
+def report(out: Path) -> tuple[Path, Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = {labels: json.loads((out / labels / "lifelong.json").read_text())
+               for labels in LABELINGS if (out / labels / "lifelong.json").is_file()}
+    if not records:
+        raise SystemExit(f"{out}: no lifelong run yet (run without --report first)")
+    columns = sorted({s["rollouts"] for r in records.values() for s in r["stages"]})
+    lines = ["| labels between ticks | " + " | ".join(f"after {n}" for n in columns) + " | gain |",
+             "|---" * (len(columns) + 2) + "|"]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for labels, record in records.items():
+        stages = record["stages"]
+        at = {s["rollouts"]: s["eval"] for s in stages}
+        cells = [f"{at[n]['rate']:.0%} ({at[n]['low']:.0%}-{at[n]['high']:.0%})" if n in at else "-" for n in columns]
+        gain = (stages[-1]["eval"]["rate"] - stages[0]["eval"]["rate"]) * 100
+        lines.append(f"| {labels} | " + " | ".join(cells) + f" | {gain:+.0f} points |")
+        x = [s["rollouts"] for s in stages]
+        rate = [s["eval"]["rate"] * 100 for s in stages]
+        yerr = [[r - s["eval"]["low"] * 100 for r, s in zip(rate, stages)],
+                [s["eval"]["high"] * 100 - r for r, s in zip(rate, stages)]]
+        ax.errorbar(x, rate, yerr=yerr, marker="o", capsize=4, label=f"labels {labels}")
+    task, trials = next(iter(records.values()))["config"]["task"], next(iter(records.values()))["config"]["trials"]
+    ax.set(xlabel="cumulative Phoenix rollouts", ylabel=f"MPM alone: success over {trials} trials (%)", ylim=(0, 100),
+           title=f"Lifelong learning on {task} (95% intervals)")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    plot = out / "curve.png"
+    fig.savefig(plot, dpi=110)
+    plt.close(fig)
+    table = out / "curve.md"
+    table.write_text(f"MPM alone on {task}, {trials} fixed seeds, after each stage of lifelong learning\n\n"
+                     + "\n".join(lines) + "\n")
+    return table, plot
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--task", default="Stack_D0")
+    parser.add_argument("--policy", type=Path)
+    parser.add_argument("--mpm", type=Path)
+    parser.add_argument("--mcm", type=Path)
+    parser.add_argument("--demos", type=Path)
+    parser.add_argument("--rollouts", default="10,30,50")
+    parser.add_argument("--trials", type=int, default=50)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=Path("runs/lifelong_curve"))
+    parser.add_argument("--report", action="store_true", help="only redraw curve.md and curve.png from OUT")
+    args, extra = parser.parse_known_args()
+    extra = [a for a in extra if a != "--"]
+    if not args.report:
+        missing = [name for name in ("policy", "mpm", "mcm", "demos") if getattr(args, name) is None]
+        if missing:
+            parser.error(f"--{missing[0]} is required (or --report)")
+        for labels in LABELINGS:
+            run(args, labels, extra)
+    table, plot = report(args.out)
+    print(table.read_text())
+    print(f"plot: {plot}")
+
+
+if __name__ == "__main__":
+    main()
