@@ -61,7 +61,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestrator.rollout import Episode, Frame, StepOutcome
+from orchestrator.rollout import Episode
 
 DEFAULT_ROLLOUT_SEED = 300_000
 LABELS = {"tick": "motion_index_tick", "hindsight": "motion_index"}  # label mode -> rollout file dataset
@@ -136,50 +136,39 @@ def tick_labels(tick_steps: Sequence[int], decided: Sequence[int], length: int) 
 
 
 # -- recording rollouts -------------------------------------------------------------------------
-class RecordingEnvironment:
-    """A LocalEnvironment that keeps, for every executed control step, the simulator state it
-    started from, the proprio there and the executed action: enough to re-render its frame
-    (from the model XML) and to label it."""
+class StepRecorder:
+    """Stands in for a LocalEnvironment's TaskEnv and keeps, for every control step, the
+    simulator state it started from, the proprio there and the executed action: enough to
+    re-render the step's frame (with the model XML) and to label it. Everything else is the
+    TaskEnv's own."""
 
-    def __init__(self, env) -> None:
-        self.env = env
-        self.horizon, self.task_text = env.horizon, env.task_text
+    def __init__(self, task_env) -> None:
+        self.inner = task_env
         self.states: list[np.ndarray] = []
         self.proprio: list[np.ndarray] = []
         self.actions: list[np.ndarray] = []
-        self._frame: Frame | None = None
 
-    def reset(self, seed: int) -> Frame:
-        self._frame = self.env.reset(seed)
+    def reset(self, seed: int | None = None):
         self.states, self.proprio, self.actions = [], [], []
-        return self._frame
+        return self.inner.reset(seed)
 
-    def step(self, actions: np.ndarray) -> StepOutcome:
-        frames: list[Frame] = []
-        done = success = False
-        for action in actions:  # one at a time: the state before each step is what its frame shows
-            self.states.append(self.env.sim_state())
-            self.proprio.append(np.asarray(self._frame.proprio, np.float64))
-            self.actions.append(np.asarray(action, np.float64))
-            outcome = self.env.step(np.asarray(action)[None])
-            frames.extend(outcome.frames)
-            self._frame = outcome.frames[-1]
-            done, success = outcome.done, outcome.success
-            if done:
-                break
-        return StepOutcome(frames, done, success)
+    def step(self, action: np.ndarray):
+        self.states.append(self.inner.sim_state())
+        self.proprio.append(np.asarray(self.inner.observation().proprio, np.float64))
+        self.actions.append(np.asarray(action, np.float64))
+        return self.inner.step(action)
 
-    def sim_state(self) -> np.ndarray:
-        return self.env.sim_state()
-
-    def model_xml(self) -> str:
-        return self.env.model_xml()
-
-    def close(self) -> None:
-        self.env.close()
+    def __getattr__(self, name: str):
+        return getattr(self.inner, name)
 
 
-def write_rollout(path: Path, episode: Episode, env: RecordingEnvironment, threshold: float, attrs: dict) -> None:
+def recording(env) -> StepRecorder:
+    """Make a LocalEnvironment record its steps; the recorder it now steps through."""
+    env.env = StepRecorder(env.env)
+    return env.env
+
+
+def write_rollout(path: Path, episode: Episode, steps_of: StepRecorder, threshold: float, attrs: dict) -> None:
     """One rollout as a robomimic demo group `demo` (states, actions, proprio, `motion_index` =
     the hindsight labels, the model XML) plus its ticks and `motion_index_tick`; written to a
     temporary file and renamed, so a file that exists is whole."""
@@ -189,22 +178,22 @@ def write_rollout(path: Path, episode: Episode, env: RecordingEnvironment, thres
     from services.simulator.demos.episode import Episode as DemoEpisode
     from services.simulator.demos.writer import write_episode
 
-    length = len(env.actions)
-    proprio = np.asarray(env.proprio).reshape(length, 9)
+    length = len(steps_of.actions)
+    proprio = np.asarray(steps_of.proprio).reshape(length, 9)
     steps = [t.step for t in episode.ticks]
     goals = [""] * length
     for t, end in zip(episode.ticks, [*steps[1:], length]):
         if t.correction is not None and t.correction.failure and t.correction.goal:
             goals[t.step:end] = [t.correction.goal] * (end - t.step)
     demo = DemoEpisode(
-        seed=episode.seed, success=episode.success, states=np.asarray(env.states), actions=np.asarray(env.actions),
+        seed=episode.seed, success=episode.success, states=np.asarray(steps_of.states), actions=np.asarray(steps_of.actions),
         rewards=np.zeros(length), images={}, subgoals=goals,
         proprio={"robot0_eef_pos": proprio[:, :3], "robot0_eef_quat": proprio[:, 3:7], "robot0_gripper_qpos": proprio[:, 7:9]},
     )
     tmp = path.with_name(path.name + ".tmp")
     with h5py.File(tmp, "w") as f:
         group = f.create_group("demo")
-        write_episode(group, demo, threshold, env.model_xml())
+        write_episode(group, demo, threshold, steps_of.model_xml())
         group.create_dataset("motion_index_tick", data=tick_labels(steps, [t.decided for t in episode.ticks], length))
         ticks = group.create_group("ticks")
         ticks.create_dataset("step", data=np.asarray(steps, np.int64))
@@ -239,8 +228,9 @@ def rollout_share(task: str, policy: Path, mpm: Path, mcm: Path, seeds: Sequence
     view = mcm_camera(mcm)
     # Built from the lifelong run's rollout seed in every stage and worker, so a rollout does
     # not depend on how the seeds were split (robosuite draws some sizes when a model is built).
-    env = RecordingEnvironment(LocalEnvironment(task, cameras=tuple(dict.fromkeys((camera, view))),
-                                                image_size=runner.config.image_size, seed=env_seed))
+    env = LocalEnvironment(task, cameras=tuple(dict.fromkeys((camera, view))), image_size=runner.config.image_size,
+                           seed=env_seed)
+    steps_of = recording(env)
     instructor = MPMInstructor(mpm, env.task_text, camera)
     corrector = MCMCorrector(mcm, env.task_text, view)
     actor = LocalPolicyActor(runner)
@@ -256,7 +246,7 @@ def rollout_share(task: str, policy: Path, mpm: Path, mcm: Path, seeds: Sequence
             episode = run_episode(env, instructor, actor, seed, corrector=corrector, max_steps=max_steps,
                                   on_tick=TickLogger(log, episode_id, camera, frames=False))
             log.end_episode(episode_id, episode.success, episode.steps, episode.reason)
-            write_rollout(out / f"seed_{seed}.hdf5", episode, env, threshold,
+            write_rollout(out / f"seed_{seed}.hdf5", episode, steps_of, threshold,
                           {"seed": seed, "task": task, **{f"{k}_checkpoint_id": v or "" for k, v in ids.items()}})
     finally:
         log.close()
@@ -613,7 +603,7 @@ class _Run:
                                     progress=self.cfg.progress)
         return path
 
-    def build_data(self, k: int, files: list[Path], facts: DemoFacts, mpm: Path) -> dict:
+    def build_data(self, k: int, files: list[Path], mpm: Path) -> dict:
         """The MPM dataset of stage k: the rollout files' every frame (all training, under the
         chosen labels) and `mix` times as many of the demos' training frames."""
         from phoenix.mllm.checkpoint import resolve_model_dir
@@ -711,12 +701,12 @@ def _finished_trials(dirs: Sequence[Path]) -> int:
 def run_lifelong(cfg: LifelongConfig, say: Callable[[str], None] = print) -> LifelongResult:
     """Every stage of `cfg` not finished yet in `cfg.out`; see the module docstring."""
     check_config(cfg)
-    record = _open_record(cfg)
     run = _Run(cfg, say)
+    facts = demo_facts(Path(cfg.demos), cfg.task, run.camera, cfg.demo_labels)
+    record = _open_record(cfg)
     stages = {s["stage"]: s for s in record["stages"]}
-    facts = None
     ran: list[int] = []
-    for k in range(0, len(cfg.rollouts) + 1):
+    for k in range(len(cfg.rollouts) + 1):
         if k in stages:
             continue
         start = time.perf_counter()
@@ -724,8 +714,6 @@ def run_lifelong(cfg: LifelongConfig, say: Callable[[str], None] = print) -> Lif
         if stage_file.is_file():  # finished, but killed before the record was written
             stages[k] = json.loads(stage_file.read_text())
             continue
-        if facts is None:
-            facts = demo_facts(Path(cfg.demos), cfg.task, run.camera, cfg.demo_labels)
         entry: dict = {"stage": k, "rollouts": cfg.rollouts[k - 1] if k else 0}
         if k == 0:
             mpm, _ = _mpm_meta(cfg.mpm, "--mpm", "mpm")
@@ -744,7 +732,7 @@ def run_lifelong(cfg: LifelongConfig, say: Callable[[str], None] = print) -> Lif
             else:
                 learned = [*(j for j in range(1, k) if cfg.replay and stages[j].get("kept")), k]
                 files = [run.training_file(j, facts) for j in learned]
-                samples = run.build_data(k, files, facts, previous)
+                samples = run.build_data(k, files, previous)
                 training = run.train(k, previous)
                 mpm = run.out / training["model"]
                 entry.update(mpm=str(mpm), trained=True, training=training, samples=samples, learned_from_stages=learned,
@@ -776,9 +764,9 @@ def run_lifelong(cfg: LifelongConfig, say: Callable[[str], None] = print) -> Lif
 def write_table(record: dict, path: Path) -> Path:
     cfg = record["config"]
     lines = [f"# Lifelong learning: {cfg['task']}", "",
-             f"MPM alone (`motion`) on seeds {cfg['seed']}..{cfg['seed'] + cfg['trials'] - 1} after each stage; "
-             f"`phoenix` rollouts from seed {cfg['rollout_seed']}, kept: {cfg['keep']}, labels between ticks: "
-             f"{cfg['labels']}, {cfg['mix']:g} demo frame(s) per rollout frame, replay: {cfg['replay']}.", "",
+             (f"MPM alone (`motion`) on seeds {cfg['seed']}..{cfg['seed'] + cfg['trials'] - 1} after each stage; "
+              f"`phoenix` rollouts from seed {cfg['rollout_seed']}, kept: {cfg['keep']}, labels between ticks: "
+              f"{cfg['labels']}, {cfg['mix']:g} demo frame(s) per rollout frame, replay: {cfg['replay']}."), "",
              "| stage | rollouts | Phoenix rollout successes | kept (this stage) | train frames (rollouts + demos) | MPM alone | 95% interval | MPM checkpoint |",
              "|---|---|---|---|---|---|---|---|"]
     for s in record["stages"]:
