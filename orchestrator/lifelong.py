@@ -76,6 +76,10 @@ class LifelongError(ValueError):
     """Bad input or an output directory that belongs to another run; the message says which."""
 
 
+class WorkerFailed(RuntimeError):
+    """A rollout or evaluation worker process failed; the message holds the end of its log."""
+
+
 @dataclass(frozen=True)
 class LifelongConfig:
     task: str
@@ -381,7 +385,7 @@ def _run_workers(specs: list[dict], folder: Path, done: Callable[[], int], total
     failed = [(i, log) for i, (p, log) in enumerate(procs) if p.returncode != 0]
     if failed:
         i, log = failed[0]
-        raise RuntimeError(f"lifelong worker {i} failed (log {log}):\n{log.read_text()[-2000:]}")
+        raise WorkerFailed(f"lifelong worker {i} failed (log {log}):\n{log.read_text()[-2000:]}")
 
 
 def _shares(items: Sequence[int], workers: int) -> list[list[int]]:
@@ -520,9 +524,13 @@ class _Run:
     @property
     def runner(self):
         if self._runner is None:
+            from services.policy.checkpoint import CheckpointError
             from services.policy.inference import PolicyRunner
 
-            self._runner = PolicyRunner.from_checkpoint(self.cfg.policy)
+            try:
+                self._runner = PolicyRunner.from_checkpoint(self.cfg.policy)
+            except CheckpointError as exc:
+                raise LifelongError(f"--policy {exc}") from None
         return self._runner
 
     @property
@@ -630,8 +638,9 @@ class _Run:
         return {"rollouts": sum(s["train_samples"] for s in sources) - demos, "demos": demos}
 
     def train(self, k: int, init_from: Path) -> dict:
-        from phoenix.mllm.checkpoint import MLLMMeta, resolve_model_dir
+        from phoenix.mllm.checkpoint import CheckpointError, MLLMMeta, resolve_model_dir
         from phoenix.mllm.run_checkpoints import list_checkpoints
+        from phoenix.mllm.training import TrainingError
         from services.mpm.training import MPMTrainConfig, train_mpm
 
         cfg, stage = self.cfg, self.stage_dir(k)
@@ -642,10 +651,13 @@ class _Run:
         resume = bool(list_checkpoints(run)) if run.is_dir() else False
         preset = MLLMMeta.load(resolve_model_dir(init_from)).preset
         self.say(f"stage {k}: co-fine-tuning the MPM from {init_from}{' (resumed)' if resume else ''}")
-        result = train_mpm(MPMTrainConfig(
-            data=stage / "data", out=run, preset=preset, init_from=None if resume else resolve_model_dir(init_from),
-            resume=resume, overwrite=not resume, epochs=cfg.epochs, max_steps=cfg.train_steps, batch_size=cfg.batch_size,
-            lr=cfg.lr, seed=k, threads=cfg.threads, progress=cfg.progress))
+        try:
+            result = train_mpm(MPMTrainConfig(
+                data=stage / "data", out=run, preset=preset, init_from=None if resume else resolve_model_dir(init_from),
+                resume=resume, overwrite=not resume, epochs=cfg.epochs, max_steps=cfg.train_steps,
+                batch_size=cfg.batch_size, lr=cfg.lr, seed=k, threads=cfg.threads, progress=cfg.progress))
+        except (TrainingError, CheckpointError) as exc:
+            raise LifelongError(f"stage {k}: fine-tuning the MPM: {exc}") from None
         trained = {"model": os.path.relpath(result.model_dir, self.out), "steps": result.steps,
                    "total_steps": result.total_steps, "final_loss": result.final_loss, "val_loss": result.val_loss,
                    "seconds": result.seconds}

@@ -46,13 +46,14 @@ def lifelong_command(
     workers: int = typer.Option(1, help="processes for the rollouts and the evaluation"),
     threads: int = typer.Option(1, min=1, max=64, help="torch CPU threads of the fine-tuning"),
     video: str = typer.Option("mp4", help="evaluation videos: mp4 or gif"),
-    mpm_url: Optional[str] = typer.Option(None, help="a running MPM server to serve each new MPM (POST /v1/admin/reload)"),
+    mpm_url: Optional[str] = typer.Option(None, help="a running MPM server on this machine to serve each new MPM "
+                                          "(POST /v1/admin/reload; it needs a token or --allow-reload)"),
     mpm_token_env: Optional[str] = typer.Option(None, help="environment variable holding that server's bearer token"),
 ) -> None:
     """Lifelong learning: Phoenix rollouts -> co-fine-tune the MPM -> evaluate it alone, stage by stage."""
     from phoenix.serving import token_from_env
 
-    from orchestrator.lifelong import LifelongConfig, LifelongError, run_lifelong
+    from orchestrator.lifelong import LifelongConfig, LifelongError, WorkerFailed, run_lifelong
 
     try:
         token = token_from_env(mpm_token_env)
@@ -69,6 +70,11 @@ def lifelong_command(
         result = run_lifelong(cfg, say=lambda line: console.print(line, soft_wrap=True))
     except LifelongError as exc:
         fail(str(exc))
+    except WorkerFailed as exc:  # not the input's fault: exit 1, with the worker's own words
+        from rich.markup import escape
+
+        err_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)
+        raise typer.Exit(1)
     except KeyboardInterrupt:
         err_console.print(f"interrupted; what finished is kept: rerun the same command to go on in {out}")
         raise typer.Exit(130)

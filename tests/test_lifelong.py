@@ -178,6 +178,7 @@ def test_bad_input_exits_2_with_the_reason(models, first_stage, tmp_path, monkey
     refused(_args(models, fresh, "2", "--rollout-seed", "100001"), "overlap the evaluation")
     refused([a if a != "Lift" else "Lifting" for a in _args(models, fresh, "2")], "--task 'Lifting'")
     refused(_args(models, fresh, "2", "--mcm", str(models["mpm"])), "--mcm", "not an MCM")
+    refused([a if a != str(models["policy"]) else str(tmp_path) for a in _args(models, fresh, "2")], "--policy", "not found")
     refused(_args(models, fresh, "2", "--mpm-token-env", "PHOENIX_NO_SUCH_VARIABLE"), "--mpm-token-env")
     not_a_run = tmp_path / "busy"
     not_a_run.mkdir()
