@@ -239,3 +239,18 @@ def test_the_mpm_server_reloads_only_when_allowed_and_swaps_between_requests(mod
     finally:
         stop.set()
         server.stop()
+
+
+@pytest.mark.slow
+def test_workers_give_the_same_rollouts_and_split_the_evaluation(models, first_stage, tmp_path):
+    out = tmp_path / "workers"
+    result = cli.invoke(app, _args(models, out, "2", "--workers", "2"))
+    assert result.exit_code == 0, result.output
+    for seed in (300000, 300001):
+        with h5py.File(out / "stage_1" / "rollouts" / f"seed_{seed}.hdf5") as f, \
+                h5py.File(first_stage / "stage_1" / "rollouts" / f"seed_{seed}.hdf5") as g:
+            assert np.array_equal(f["demo/states"][()], g["demo/states"][()])
+    record = json.loads((out / "lifelong.json").read_text())
+    assert record["config"]["workers"] == 2
+    for stage in record["stages"]:
+        assert [r["seed"] for r in stage["eval"]["results"]] == [100000, 100001] and len(stage["eval"]["csv"]) == 2
