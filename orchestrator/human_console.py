@@ -171,8 +171,10 @@ class EpisodeConsole:
                 decision = self._decision
                 self.pending, self._decision = None, None
                 self._waited_ms[tick] = (time.perf_counter() - start) * 1e3
+                self._changed()
+            elif decision is not None:  # a queued override was used up
+                self._changed()
             self.next_tick = tick + 1
-            self._changed()
         if decision is None or decision.action == "default":
             return self._default(proposal, advice)
         if decision.action == "timeout":

@@ -203,7 +203,8 @@ class _LiveOrchestrator:
 
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        self.server = uvicorn.Server(uvicorn.Config(create_app(config), host="127.0.0.1", port=self.port, log_level="warning"))
+        self.server = uvicorn.Server(uvicorn.Config(create_app(config), host="127.0.0.1", port=self.port, log_level="warning",
+                                                    timeout_graceful_shutdown=2))  # open event streams end then
         self.thread = threading.Thread(target=self.server.run, name="console-orchestrator", daemon=True)
         self.thread.start()
         _wait(lambda: self.server.started, 30, "the orchestrator to listen")
@@ -232,9 +233,23 @@ def browser():
         chromium.close()
 
 
-def _signed_in_page(browser, live):
+@pytest.fixture()
+def open_page(browser, live):
+    """Signed-in console pages, each in its own browser context (its own cookie), closed after
+    the test whatever happened (an open event stream would hold the server's shutdown)."""
+    contexts = []
+
+    def open_one():
+        contexts.append(browser.new_context(viewport={"width": 1280, "height": 900}))
+        return _signed_in_page(contexts[-1].new_page(), live)
+
+    yield open_one
+    for context in contexts:
+        context.close()
+
+
+def _signed_in_page(page, live):
     server, _ = live
-    page = browser.new_context(viewport={"width": 1280, "height": 900}).new_page()
     page.goto(f"{server.url}/console")
     page.wait_for_selector("#signin[open]")  # the API answered 401: the page asks for the token
     page.fill("#signin-token", TOKEN)
@@ -249,9 +264,9 @@ def _tick_shown(page) -> int:
     return int(text) if text and text.strip().isdigit() else -1
 
 
-def test_an_operator_watches_pauses_and_overrides_by_keyboard_and_the_log_says_who(browser, live, tmp_path):
+def test_an_operator_watches_pauses_and_overrides_by_keyboard_and_the_log_says_who(open_page, live, tmp_path):
     server, run_dir = live
-    page = _signed_in_page(browser, live)
+    page = open_page()
     cookies = page.context.cookies()
     assert any(c["name"] == SESSION_COOKIE and c["httpOnly"] and c["sameSite"] == "Strict" for c in cookies)
     page.select_option("#start-task", "Lift")
@@ -321,7 +336,6 @@ def test_an_operator_watches_pauses_and_overrides_by_keyboard_and_the_log_says_w
     for _ in range(paused_at):
         page.keyboard.press("ArrowRight")
     assert "Grace" in page.text_content("#timeline-detail")
-    page.context.close()
 
 
 def log_text(index: int) -> str:
@@ -330,9 +344,9 @@ def log_text(index: int) -> str:
     return VOCABULARY[index]
 
 
-def test_a_person_answers_flagged_ticks_in_human_mode_and_watchers_see_who_holds_the_controls(browser, live):
+def test_a_person_answers_ticks_in_human_mode_and_watchers_see_who_holds_the_controls(open_page, live):
     server, _ = live
-    operator, watcher = _signed_in_page(browser, live), _signed_in_page(browser, live)
+    operator, watcher = open_page(), open_page()
     operator.select_option("#start-task", "Lift")
     operator.select_option("#start-method", "human")
     operator.fill("#start-every", "1")
@@ -348,15 +362,17 @@ def test_a_person_answers_flagged_ticks_in_human_mode_and_watchers_see_who_holds
     watcher.wait_for_selector("#holder:has-text('Hopper holds the controls')")
     assert watcher.is_disabled("#accept")  # a watcher cannot act
     operator.evaluate("document.activeElement.blur()")
-    operator.keyboard.press("y")  # accept tick 0
-    operator.wait_for_selector("#ticks tr.human")
-    operator.keyboard.press("r")  # reject tick 1 once it waits
-    operator.wait_for_function("document.querySelectorAll('#ticks tr.human').length >= 2", timeout=30_000)
-    operator.keyboard.press("x")
-    operator.keyboard.press("Enter")  # the slight adjustment for tick 2
+
+    def when_waiting(tick: int, *keys: str) -> None:
+        operator.wait_for_selector(f"#waiting[data-tick='{tick}']:not([hidden])", timeout=30_000)
+        operator.wait_for_function("!document.getElementById('accept').disabled")
+        for key in keys:
+            operator.keyboard.press(key)
+
+    when_waiting(0, "y")  # accept
+    when_waiting(1, "r")  # reject
+    when_waiting(2, "x", "Enter")  # override: the slight adjustment
     operator.wait_for_selector("#outcome:has-text('done')", timeout=60_000)
     watcher.wait_for_selector("#outcome:has-text('done')", timeout=30_000)
     rows = watcher.locator("#ticks tr.human")
     assert rows.count() == 3 and "Hopper, override" in rows.nth(0).text_content()
-    operator.context.close()
-    watcher.context.close()
