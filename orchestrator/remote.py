@@ -142,8 +142,16 @@ class RemoteMCMCorrector:
     """The MCM server as the loop's Corrector. An MCM that is down or refuses does not stop the
     episode: the tick runs the MPM's proposal and the correction says why (`error`)."""
 
-    def __init__(self, client: MCMClient, task_text: str, camera: str = "agentview", decoding: str | None = None) -> None:
-        self.client, self.task_text, self.camera, self.decoding = client, task_text, camera, decoding
+    def __init__(self, client: MCMClient, task_text: str, camera: str | None = None, decoding: str | None = None) -> None:
+        """`camera` None: the one the server's MCM learned from (its `/v1/info`); the environment
+        must render it."""
+        self.client, self.task_text, self.decoding = client, task_text, decoding
+        if camera is None:
+            try:
+                camera = client.camera()
+            except ServiceClientError:  # down now: its checks will say so; agentview until then
+                camera = "agentview"
+        self.camera = camera
 
     def check(self, env, frame: Frame, proposal: int) -> Correction:
         image = frame.wire.images[self.camera] if frame.wire is not None else frame.images[self.camera]

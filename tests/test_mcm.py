@@ -61,6 +61,16 @@ def test_training_records_what_scoring_needs_and_eval_reports_it(trained, tmp_pa
     assert (tmp_path / "mcm_confusion_heldout_scored.png").is_file() and "detection precision" in result.output
 
 
+def test_the_server_names_the_camera_its_mcm_learned_from(server):
+    from orchestrator.remote import RemoteMCMCorrector
+    from services.mcm.client import MCMClient
+
+    # The synthetic export names no view: the records' own frames, agentview.
+    assert MCMClient(server.url).camera() == "agentview"
+    assert RemoteMCMCorrector(MCMClient(server.url), TASK_TEXT).camera == "agentview"
+    assert RemoteMCMCorrector(MCMClient(server.url), TASK_TEXT, camera="robot0_eye_in_hand").camera == "robot0_eye_in_hand"
+
+
 def test_correct_flags_the_wrong_proposal_and_fixes_it(server):
     for k in range(4):
         right = _correct(server, IMAGES[k], index_of(CLASS_ANSWERS[k])).json()
