@@ -264,7 +264,7 @@ def create_app(config: OrchestratorServerConfig | None = None) -> FastAPI:
             raise ServiceError(404, "tick", f"tick {tick} of episode {episode_id} was logged without a frame")
         return FileResponse(config.run_dir / row[0], media_type="image/png")
 
-    methods = ["oracle"] + (["motion", "human"] if servers.mpm else []) + (["phoenix"] if servers.mpm and servers.mcm else [])
+    methods = (["phoenix"] if servers.mpm and servers.mcm else []) + (["motion", "human"] if servers.mpm else []) + ["oracle"]
     install_console(app, board, log, log_lock, methods)
 
     # -- control sessions for external robot controllers ---------------------------------------

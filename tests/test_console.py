@@ -91,6 +91,8 @@ def test_a_person_decides_ticks_and_every_decision_lands_in_the_log_and_its_expo
     assert client.post(f"{base}/stop").json()["state"] == "stopping"
     _wait(lambda: client.get(base).json()["state"] == "stopped", what="the stop")
     _refused(client.post(f"{base}/resume", json={"key": key}), 409, "episode_id")
+    released = client.request("DELETE", f"{base}/controls", json={"key": key})
+    assert released.status_code == 200 and released.json()["state"]["operator"] is None
 
     ticks = client.get(base).json()["ticks"]
     assert [t["tick"] for t in ticks] == [0, 1, 2, 3]
@@ -167,6 +169,32 @@ def test_the_console_helpers_and_bad_input(api):
     page = client.get("/console")
     assert page.status_code == 200 and "<script" in page.text and "http" not in page.text.split("<body")[0].replace(
         "http-equiv", "")  # nothing fetched from elsewhere
+
+
+def test_in_human_mode_only_flagged_ticks_wait_and_accepting_runs_the_mcm_correction(tmp_path):
+    import numpy as np
+
+    from orchestrator.correction_log import CorrectionLog
+    from orchestrator.human_console import EpisodeConsole
+    from orchestrator.rollout import Correction, Frame
+
+    log = CorrectionLog(tmp_path)
+    console = EpisodeConsole(1, "human", log, threading.Lock(), every=0, timeout_s=30)
+    frame = Frame(images={"agentview": np.zeros((8, 8, 3), np.uint8)}, proprio=np.zeros(9), step=0)
+    fine = Correction(failure=False, instruction=3)
+    assert console.decide(0, frame, 3, fine, None) is None and console.state().waiting is None  # not flagged: no wait
+    flagged = Correction(failure=True, instruction=7, failure_type="not_closing", reflection="r", goal="g")
+    answer: list = []
+    worker = threading.Thread(target=lambda: answer.append(console.decide(1, frame, 3, flagged, None)))
+    worker.start()
+    waiting = _wait(lambda: console.state().waiting, 10, "the flagged tick to wait")
+    assert (waiting.why, waiting.default.index, waiting.advice.instruction.index) == ("flagged", 3, 7)  # the proposal stands by default
+    assert console.pending_image(1).shape == (8, 8, 3)
+    key = console.take("Ada")
+    console.accept(key)
+    worker.join(10)
+    assert answer == [flagged]
+    log.close()
 
 
 def test_a_browser_signs_in_once_for_a_session_cookie(servers, tmp_path):
