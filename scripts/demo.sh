@@ -75,10 +75,12 @@ fi
 $PHOENIX corrections inspect "$corrections" --contact-sheet "$RUNS/${TASK}_failures.png" || true
 
 if [[ ! -f "$mcm/.done" ]]; then
-  step "5/7 training the cpu MCM on the correction data (15-25 min on 2 cores)"
+  step "5/7 training the cpu MCM on the correction data, turn 2 on every tick (10-30 min on 2 cores)"
   resume=(--overwrite)
   [[ -d "$mcm/checkpoints" ]] && resume=(--resume)
-  $PHOENIX train mcm --data "$corrections/export" --out "$mcm" --preset cpu "${resume[@]}"
+  # --turn2 all: turn 2 learns the oracle's answer at every tick, not only at the failures
+  # (held-out F1 88.6% against 80.2%; docs/benchmarks.md).
+  $PHOENIX train mcm --data "$corrections/export" --out "$mcm" --preset cpu --turn2 all --threads 2 "${resume[@]}"
   $PHOENIX eval mcm --checkpoint "$mcm/model" --data "$corrections/export" | tee "$RUNS/mcm_eval.txt"
   touch "$mcm/.done"
 else
