@@ -70,6 +70,8 @@ def eval_policy(
     mpm_decoding: str = typer.Option("scored", help="MPM decoding: 'scored' (vocabulary-constrained) or 'greedy'"),
     mcm: Optional[Path] = typer.Option(None, help="MCM model directory (from `phoenix train mcm`) for --instructions phoenix"),
     mcm_decoding: str = typer.Option("scored", help="MCM decoding: 'scored' or 'greedy'"),
+    mcm_threshold: float = typer.Option(0.5, min=0.01, max=0.99, help="MCM, scored decoding: flag a failure when "
+                                        "P(Yes) reaches this (lower: more recall, more false alarms)"),
     judge: str = typer.Option("gripper", help="with --mcm: judge every MCM verdict by the scripted corrector under this "
                               "failure rule (privileged, evaluation only; the MCM still decides) and report its r, a, f "
                               "in closed loop; 'none' to skip"),
@@ -137,7 +139,7 @@ def eval_policy(
             runner, task, trials, out or checkpoint / "eval", seed=seed, sampler=sampler, steps=steps, video=video,
             threshold=threshold, max_steps=max_steps, mpm=mpm, mpm_decoding=mpm_decoding, variant=variant,
             corrector=spec, mcm=mcm, mcm_decoding=mcm_decoding, log_frames=log_frames,
-            judge=None if judge == "none" else judge,
+            judge=None if judge == "none" else judge, mcm_threshold=mcm_threshold,
         )
     except _mpm_errors() as exc:  # the MPM checkpoint is read when the evaluation starts
         fail(f"--mpm: {exc}")
@@ -156,7 +158,7 @@ def eval_policy(
     if summary.judged:
         j = summary.judged
         console.print(f"  MCM against the scripted judge ({judge}) over {j['ticks']} ticks, {j['failures']} failures: "
-                      f"r {j['r']:.2f}, a {j['a']:.2f}, f {j['f']:.2f}")
+                      f"r {j['r']:.2f}, a {j['a']:.2f} (no failure under the rule: {j['a_rule']:.2f}), f {j['f']:.2f}")
     for kind, path in sorted(summary.videos.items()):
         console.print(f"  {kind} video: {path}")
 

@@ -155,20 +155,29 @@ def tick_rows(trial: int, episode: Episode) -> list[dict]:
     return rows
 
 
-def judged_scores(ticks: list[dict]) -> dict[str, float | int] | None:
+def judged_scores(ticks: list[dict], rule: str | None = None) -> dict[str, float | int] | None:
     """The corrector against the privileged judge over the ticks of a run: r (a failure the
     judge sees is flagged), a (a flagged one is replaced by the oracle's instruction), f (a
-    proposal the judge accepts is flagged); None without judged ticks."""
+    proposal the judge accepts is flagged); with the judge's `rule`, a_rule (a flagged one is
+    replaced by an instruction that is no failure under the rule: for `gripper`, the right
+    gripper state whatever the direction); None without judged ticks."""
     judged = [t for t in ticks if t["judged"] != ""]
     if not judged:
         return None
     failures = [t for t in judged if t["judged"] == 1]
     caught = [t for t in failures if t["failure"]]
     right = [t for t in judged if t["judged"] == 0]
-    return {"ticks": len(judged), "failures": len(failures),
-            "r": len(caught) / len(failures) if failures else float("nan"),
-            "a": sum(t["decided"] == t["oracle"] for t in caught) / len(caught) if caught else float("nan"),
-            "f": sum(t["failure"] for t in right) / len(right) if right else float("nan")}
+    scores = {"ticks": len(judged), "failures": len(failures),
+              "r": len(caught) / len(failures) if failures else float("nan"),
+              "a": sum(t["decided"] == t["oracle"] for t in caught) / len(caught) if caught else float("nan"),
+              "f": sum(t["failure"] for t in right) / len(right) if right else float("nan")}
+    if rule is not None:
+        from services.simulator.correction import FailureRule, disagreement
+
+        parsed = FailureRule.parse(rule)
+        fine = sum(not parsed.is_failure(disagreement(int(t["decided"]), int(t["oracle"]))) for t in caught)
+        scores["a_rule"] = fine / len(caught) if caught else float("nan")
+    return scores
 
 
 def evaluate(
@@ -192,6 +201,7 @@ def evaluate(
     mcm_decoding: str = "scored",
     log_frames: bool = True,
     judge: str | None = None,
+    mcm_threshold: float = 0.5,
 ) -> EvalSummary:
     """`trials` episodes from seeds seed, seed+1, ...; CSV and one success/failure video in `out`.
 
@@ -237,7 +247,7 @@ def evaluate(
     actor = LocalPolicyActor(runner, sampler=sampler, steps=steps)
     checker = None
     if mcm is not None:
-        checker = MCMCorrector(mcm, env.task_text, mcm_view, mcm_decoding)
+        checker = MCMCorrector(mcm, env.task_text, mcm_view, mcm_decoding, mcm_threshold)
         if judge is not None:  # the MCM's verdicts scored against the scripted corrector's, under rule `judge`
             checker = JudgedCorrector(checker, ScriptedCorrectorAdapter(env, task, threshold, variant, FailureRule.parse(judge)))
     elif corrector is not None:
@@ -302,7 +312,7 @@ def evaluate(
         writer.writeheader()
         for r in summary.results:
             writer.writerow(asdict(r))
-    summary.judged = judged_scores(ticks)
+    summary.judged = judged_scores(ticks, judge)
     summary.ticks_csv = out / f"{label}_{summary.instructions}_ticks.csv"
     with summary.ticks_csv.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(TICK_FIELDS))

@@ -73,19 +73,24 @@ class LocalPolicyActor:
         pass
 
 
+def _load_mllm(checkpoint: Path):
+    """An MLLM checkpoint of our vocabulary, in eval mode (the MPM's and the MCM's)."""
+    from phoenix.mllm.checkpoint import load_mllm
+    from phoenix.vocabulary import vocabulary_hash
+
+    mllm = load_mllm(checkpoint, expected_vocabulary_hash=vocabulary_hash())
+    mllm.model.eval()
+    return mllm
+
+
 class MPMInstructor:
     """The instruction an MPM checkpoint gives for the current agentview frame, in this process:
     the paper's motion-conditioned row (MPM + policy, no correction). The checkpoint's image
     transform resizes the frame exactly as its training data was resized."""
 
-    def __init__(self, checkpoint: Path, task_text: str, camera: str | None = None, decoding: str = "scored") -> None:
-        from phoenix.mllm.checkpoint import load_mllm
-        from phoenix.vocabulary import vocabulary_hash
-
-        self.mllm = load_mllm(checkpoint, expected_vocabulary_hash=vocabulary_hash())
-        self.mllm.model.eval()
-        self.task_text, self.decoding = task_text, decoding
-        self.camera = camera or mcm_camera(checkpoint)
+    def __init__(self, checkpoint: Path, task_text: str, camera: str = "agentview", decoding: str = "scored") -> None:
+        self.mllm = _load_mllm(checkpoint)
+        self.task_text, self.camera, self.decoding = task_text, camera, decoding
 
     def next_instruction(self, env, frame: Frame) -> int:
         from phoenix.mllm.motion import predict_motion
@@ -204,20 +209,18 @@ class MCMCorrector:
     turn 1 on every proposal, turn 2 on a failure. It sees only the frame, the task text and
     the proposal, as the MCM server does."""
 
-    def __init__(self, checkpoint: Path, task_text: str, camera: str | None = None, decoding: str = "scored") -> None:
-        from phoenix.mllm.checkpoint import load_mllm
-        from phoenix.vocabulary import vocabulary_hash
-
-        self.mllm = load_mllm(checkpoint, expected_vocabulary_hash=vocabulary_hash())
-        self.mllm.model.eval()
-        self.task_text, self.decoding = task_text, decoding
+    def __init__(self, checkpoint: Path, task_text: str, camera: str | None = None, decoding: str = "scored",
+                 threshold: float = 0.5) -> None:
+        """`camera` None: the one the checkpoint learned from (`mcm_camera`)."""
+        self.mllm = _load_mllm(checkpoint)
+        self.task_text, self.decoding, self.threshold = task_text, decoding, threshold
         self.camera = camera or mcm_camera(checkpoint)
 
     def check(self, env, frame: Frame, proposal: int) -> Correction:
         from phoenix.failures import read_failure_type
         from phoenix.mllm.correction import correct
 
-        r = correct(self.mllm, frame.images[self.camera], self.task_text, proposal, self.decoding)
+        r = correct(self.mllm, frame.images[self.camera], self.task_text, proposal, self.decoding, threshold=self.threshold)
         return Correction(failure=r.failure, instruction=r.instruction, reflection=r.reflection, goal=r.goal,
                           failure_type=read_failure_type(r.reflection or "") if r.failure else None)
 

@@ -198,4 +198,25 @@ def test_judged_scores_count_recall_fixes_and_false_alarms():
     ticks = [tick(1, 1, 5, 5), tick(1, 1, 6, 5), tick(1, 0, 3, 5), tick(1, 0, 3, 5),  # 4 failures: 2 caught, 1 fixed
              tick(0, 1, 9, 3), tick(0, 0, 3, 3), tick(0, 0, 3, 3), tick(0, 0, 3, 3)]  # 4 right: 1 false alarm
     assert judged_scores(ticks) == {"ticks": 8, "failures": 4, "r": 0.5, "a": 0.5, "f": 0.25}
+    from phoenix.vocabulary import instruction_index
+
+    down_open, down_closed = (instruction_index(("downward",), "open"), instruction_index(("downward",), "closed"))
+    left_open = instruction_index(("left",), "open")
+    gripper = [tick(1, 1, left_open, down_open), tick(1, 1, down_closed, down_open)]  # right gripper, wrong; wrong gripper
+    assert judged_scores(gripper, "gripper")["a_rule"] == 0.5 and judged_scores(gripper, "gripper")["a"] == 0.0
     assert judged_scores([{"judged": "", "failure": 0, "decided": 1, "oracle": ""}]) is None
+
+
+def test_the_failure_threshold_decides_on_the_scored_probability(server):
+    wrong_text = WRONG[0][0]
+    first = _correct(server, IMAGES[0], wrong_text).json()
+    p = first["failure_probability"]
+    assert first["failure_threshold"] == 0.5 and first["failure"] == (p >= 0.5)
+    above = min(0.99, p + 0.005)
+    if above > p:  # a threshold above the model's probability lets the proposal stand
+        strict = _correct(server, IMAGES[0], wrong_text, failure_threshold=above).json()
+        assert strict["failure"] is False and strict["failure_threshold"] == above
+        assert strict["instruction"]["index"] == strict["proposal"]["index"]
+    lenient = _correct(server, IMAGES[0], wrong_text, failure_threshold=max(0.01, p - 0.005)).json()
+    assert lenient["failure"] is True
+    assert _correct(server, IMAGES[0], wrong_text, failure_threshold=1.5).status_code == 422

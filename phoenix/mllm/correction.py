@@ -78,8 +78,10 @@ def _logsumexp(values: np.ndarray) -> float:
 
 
 def correct(mllm, image: np.ndarray, task: str, proposal: int, decoding: str = "scored",
-            max_new_tokens: int = 48, snap=None) -> CorrectionResult:
-    """The MCM's verdict on `proposal` for `image` and the task, and its corrected instruction."""
+            max_new_tokens: int = 48, snap=None, threshold: float = 0.5) -> CorrectionResult:
+    """The MCM's verdict on `proposal` for `image` and the task, and its corrected instruction.
+    Scored decoding flags a failure when P(some "Yes." answer) >= `threshold` (0.5: the more
+    probable of "No." and the "Yes." answers; lower trades false alarms for recall)."""
     from phoenix.mllm.decoding import generate, score_candidates
 
     turn = user_prompt(mcm_question(task, VOCABULARY[proposal]))
@@ -91,7 +93,7 @@ def correct(mllm, image: np.ndarray, task: str, proposal: int, decoding: str = "
         scores = score_candidates(mllm, image, turn, [NO, *yes])
         p_no, p_yes = float(scores.logprobs[0]), _logsumexp(scores.logprobs[1:])
         failure_probability = float(1.0 / (1.0 + np.exp(p_no - p_yes)))
-        failure = p_yes > p_no
+        failure = failure_probability >= threshold
         text = NO
         if failure:
             lengths = scores.token_counts[1:].astype(np.float64)

@@ -22,6 +22,7 @@ class CorrectRequest(StrictModel):
                                  description="the MPM's instruction as text (snapped to the vocabulary)")
     proposal_index: int | None = Field(None, ge=0, le=VOCABULARY_SIZE - 1, description="or as a vocabulary index")
     decoding: Decoding | None = Field(None, description="scored (default) or greedy; default: the server's")
+    failure_threshold: float = Field(0.5, gt=0.0, lt=1.0, description="scored: flag a failure when P(Yes) reaches this")
 
     @field_validator("proposal")
     @classmethod
@@ -47,6 +48,7 @@ class CorrectResponse(StrictModel):
     turn1_text: str
     turn2_text: str | None
     failure_probability: float | None = Field(None, description="scored: P(some 'Yes.' answer) against 'No.'")
+    failure_threshold: float | None = Field(None, description="scored: the P(Yes) at which a failure was flagged")
     decoding: Literal["scored", "greedy", "remote"]
     backend: str
     model: str

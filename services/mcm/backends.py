@@ -48,9 +48,11 @@ class LocalBackend:
         for decoding in ("scored", "greedy"):
             self.correct(image, "warm up", 1, decoding)
 
-    def correct(self, image: np.ndarray, task: str, proposal: int, decoding: str | None = None) -> CorrectionResult:
+    def correct(self, image: np.ndarray, task: str, proposal: int, decoding: str | None = None,
+                threshold: float = 0.5) -> CorrectionResult:
         with self._lock:
-            return correct(self.mllm, image, task, proposal, decoding or self.default_decoding, snap=self.embedder.snap)
+            return correct(self.mllm, image, task, proposal, decoding or self.default_decoding, snap=self.embedder.snap,
+                           threshold=threshold)
 
     def chat(self, image: np.ndarray, text: str, max_tokens: int, temperature: float, seed: int | None,
              choices: list[str] | None, history: tuple[tuple[str, str], ...] = ()) -> ChatResult:
@@ -89,7 +91,8 @@ class OpenAIBackend:
     def warm_up(self) -> None:
         self.relay.warm_up()
 
-    def correct(self, image: np.ndarray, task: str, proposal: int, decoding: str | None = None) -> CorrectionResult:
+    def correct(self, image: np.ndarray, task: str, proposal: int, decoding: str | None = None,
+                threshold: float = 0.5) -> CorrectionResult:  # threshold: scored decoding only, not a relay's
         question = mcm_question(task, VOCABULARY[proposal])
         first = self.relay.chat(image, question, 96, 0.0, None, None)
         failure, reflection, goal = parse_turn1(first.text)

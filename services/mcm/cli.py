@@ -72,6 +72,7 @@ def eval_mcm_command(
     out: Optional[Path] = typer.Option(None, help="report and confusion PNG (default CHECKPOINT/eval)"),
     limit: Optional[int] = typer.Option(None, min=1),
     threads: int = typer.Option(1, min=1, max=64),
+    threshold: float = typer.Option(0.5, min=0.01, max=0.99, help="scored: flag a failure when P(Yes) reaches this"),
 ) -> None:
     """Failure detection P/R/F1, failure-type accuracy, corrected top-1, repeats of the proposal."""
     if not checkpoint.is_dir():
@@ -89,7 +90,7 @@ def eval_mcm_command(
 
     torch.set_num_threads(threads)
     try:
-        r = evaluate_mcm(checkpoint, data, split, decoding, out or checkpoint / "eval", limit)
+        r = evaluate_mcm(checkpoint, data, split, decoding, out or checkpoint / "eval", limit, threshold=threshold)
     except (CheckpointError, MCMDataError, ValueError) as exc:
         fail(str(exc))
 

@@ -20,7 +20,8 @@ class MCMClient(ServiceClient):
     def __init__(self, base_url: str, timeout_s: float = 10.0, **kwargs) -> None:
         super().__init__(base_url, timeout_s, **kwargs)
 
-    def correct(self, image: np.ndarray | str, task: str, proposal: int | str, decoding: str | None = None) -> CorrectResponse:
+    def correct(self, image: np.ndarray | str, task: str, proposal: int | str, decoding: str | None = None,
+                failure_threshold: float | None = None) -> CorrectResponse:
         """Stateless, so retried on no answer."""
         body: dict = {"image": image if isinstance(image, str) else encode_png(np.asarray(image)), "task": task}
         if isinstance(proposal, (int, np.integer)) and not isinstance(proposal, bool):
@@ -29,6 +30,8 @@ class MCMClient(ServiceClient):
             body["proposal"] = str(proposal)
         if decoding is not None:
             body["decoding"] = decoding
+        if failure_threshold is not None:
+            body["failure_threshold"] = failure_threshold
         return CorrectResponse(**self.call("POST", "/v1/correct", json=body, idempotent=True))
 
     def camera(self) -> str:

@@ -40,6 +40,7 @@ class MCMEvalResult:
     per_type_top1: dict[str, float] = field(default_factory=dict)
     ms_p50: float = 0.0
     confusion_png: str | None = None
+    threshold: float = 0.5  # scored decoding's failure threshold on P(Yes)
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -50,7 +51,8 @@ def _ratio(num: int, den: int) -> float | None:
 
 
 def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding: str = "scored",
-                 out: Path | None = None, limit: int | None = None, progress: bool = True) -> MCMEvalResult:
+                 out: Path | None = None, limit: int | None = None, progress: bool = True,
+                 threshold: float = 0.5) -> MCMEvalResult:
     from phoenix.mllm.checkpoint import load_mllm
     from phoenix.mllm.correction import correct
     from phoenix.plots import plot_confusion
@@ -68,7 +70,7 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
     times = []
     for item in tqdm(items, desc=f"eval mcm {split}", unit="record", disable=not progress):
         start = time.perf_counter()
-        result = correct(mllm, item.image, item.task_text, item.proposal, decoding)
+        result = correct(mllm, item.image, item.task_text, item.proposal, decoding, threshold=threshold)
         times.append(elapsed_ms(start))
         predicted_type = (read_failure_type(result.reflection or "") or "unreadable") if result.failure else NONE
         truth_type = item.failure_type if item.failure and item.failure_type in FAILURE_TYPES else (NONE if not item.failure else "unreadable")
@@ -102,7 +104,7 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
         type_accuracy=_ratio(typed_right, typed), corrected_top1=_ratio(fixed, failures),
         corrected_top1_flagged=_ratio(fixed_flagged, flagged_true), repeats_proposal=_ratio(repeats, flagged_true),
         per_type_top1={k: float(np.mean(v)) for k, v in sorted(per_type.items())},
-        ms_p50=float(np.median(times)) if times else 0.0, confusion_png=png,
+        ms_p50=float(np.median(times)) if times else 0.0, confusion_png=png, threshold=threshold,
     )
     if out is not None:
         (Path(out) / f"mcm_eval_{split}_{decoding}.json").write_text(json.dumps(result.to_json(), indent=1))
