@@ -108,6 +108,15 @@ class ServerClients:
                 client.close()
 
 
+def _mcm_camera(mcm: MCMClient | None) -> str:
+    """The camera the served MCM learned from; agentview when it cannot say now (down: its
+    checks will report that, tick by tick, while the MPM's instruction stands)."""
+    try:
+        return mcm.camera() if mcm is not None else CAMERA
+    except ServiceClientError:
+        return CAMERA
+
+
 class _Stoppable:
     """An instructor that ends the episode before its next tick once `stop` is set, so a stop
     lands between ticks: the tick in flight finishes and is logged."""
@@ -133,15 +142,19 @@ def run_logged_episode(clients: ServerClients, log: CorrectionLog, lock: threadi
     `stop`: once set, the episode ends before its next tick with reason "stopped"; `console`: a
     person may pause, step and decide ticks (`on_tick` then also gets the tick's `TickDecision`:
     who decided it)."""
-    env = RemoteEnvironment(clients.sim, task, variant=variant, image_size=clients.image_size, seed=seed)
+    use_mcm = method == "phoenix" or (method == "human" and clients.mcm is not None)
+    mcm_camera = _mcm_camera(clients.mcm) if use_mcm else None
+    # The MCM may look through another camera than the policy and the MPM: the session renders both.
+    cameras = tuple(dict.fromkeys((CAMERA, mcm_camera or CAMERA)))
+    env = RemoteEnvironment(clients.sim, task, variant=variant, cameras=cameras, image_size=clients.image_size, seed=seed)
     try:
         corrector = None
         if method == "oracle":
             instructor = RemoteOracleInstructor()
         else:
             instructor = HoldLast(RemoteMPMInstructor(clients.mpm, env.task_text), max_held)
-            if method == "phoenix" or (method == "human" and clients.mcm is not None):
-                corrector = RemoteMCMCorrector(clients.mcm, env.task_text)
+            if use_mcm:
+                corrector = RemoteMCMCorrector(clients.mcm, env.task_text, mcm_camera)
         gate = None
         if console is not None:  # the one place a person enters the loop
             corrector = gate = ConsoleCorrector(corrector, console, stop)
