@@ -21,6 +21,9 @@ def serve_orchestrator(
     mcm: Optional[str] = typer.Option(None, help="MCM server URL (PHOENIX_MCM_URL, else 127.0.0.1:8002)"),
     config: Optional[Path] = typer.Option(None, help="JSON file with simulator/policy/mpm/mcm URLs and api_key"),
     run_dir: Optional[Path] = typer.Option(None, help="where the correction log and frames go (default runs/orchestrator)"),
+    results: Optional[list[Path]] = typer.Option(None, help="a folder of evaluation tables and lifelong curves "
+                                                 "(`phoenix eval table`, `phoenix lifelong`) for the console's review; "
+                                                 "repeatable (the run directory is always searched)"),
     max_episodes: Optional[int] = typer.Option(None, min=1, max=64, help="episodes running at once (default 2)"),
     max_control_sessions: Optional[int] = typer.Option(None, min=1, max=1024, help="robot control sessions (default 8)"),
     chunk_budget: Optional[float] = typer.Option(None, min=0.01, max=60.0,
@@ -38,7 +41,8 @@ def serve_orchestrator(
     try:
         servers = Servers.resolve(config, simulator=simulator, policy=policy, mpm=mpm, mcm=mcm)
         settings = OrchestratorServerConfig.from_env(
-            servers=servers, host=host, port=port, run_dir=run_dir, max_episodes=max_episodes,
+            servers=servers, host=host, port=port, run_dir=run_dir, results=tuple(results) if results else None,
+            max_episodes=max_episodes,
             max_control_sessions=max_control_sessions, chunk_budget_s=chunk_budget, insecure=insecure or None)
         app = create_app(replace(settings, auth_token=token))  # the token comes from the flag, as for every server
     except ValueError as exc:

@@ -12,6 +12,9 @@ Every tick goes to the correction log of the run directory (one run per server s
 - The operator console, `GET /console`, and its routes: take the controls of an episode, pause,
   step, override, accept or reject; review the log (orchestrator/console/). With `?state=true`
   the event stream also sends `event: state` (no id) whenever the console state changes.
+- `GET /v1/results`: the pictures under the run directory and each `--results` folder (evaluation
+  tables, lifelong curves, any PNG) with the markdown table beside each; `GET /v1/results/{index}`
+  or `GET /v1/results/{root}/{path}` serves one (nothing outside those folders).
 - `POST /v1/auth/session` {token} -> a session cookie for browsers (with a token configured).
 - `GET /healthz`, `GET /v1/info`.
 
@@ -36,8 +39,8 @@ from phoenix import __version__
 from phoenix.client import ServiceClientError
 from phoenix.schemas.common import ErrorResponse
 from phoenix.schemas.orchestrator import (ControlSessionRequest, ControlSessionResponse, ControlStepRequest,
-                                          ControlStepResponse, EpisodeDetail, EpisodeList, StartEpisodeRequest,
-                                          StopResponse)
+                                          ControlStepResponse, EpisodeDetail, EpisodeList, ResultList,
+                                          ResultPicture, StartEpisodeRequest, StopResponse)
 from phoenix.serving import (BrowserSessions, ServiceError, install_auth, install_common, install_health_and_info,
                              token_from_env)
 from phoenix.sessions import SessionStore
@@ -73,6 +76,7 @@ class OrchestratorServerConfig:
     auth_token: str | None = None  # this server's bearer token (servers.api_key is the one it sends)
     insecure: bool = False
     browser_session_s: float = 12 * 3600.0  # how long a console sign-in lasts
+    results: tuple[Path, ...] = ()  # folders whose pictures (eval tables, lifelong curves) the review shows
 
     @classmethod
     def from_env(cls, **overrides) -> "OrchestratorServerConfig":
@@ -132,6 +136,69 @@ def _waiting_frame(board: EpisodeBoard, episode_id: int, tick: int) -> bytes | N
     buffer = io.BytesIO()
     Image.fromarray(image).save(buffer, format="PNG", compress_level=1)
     return buffer.getvalue()
+
+
+MAX_RESULTS = 500  # pictures listed; a results folder is a handful of tables and curves
+MAX_MARKDOWN = 64 * 1024
+_RESULT_KINDS = {"table.png": "table", "lifelong.png": "lifelong"}
+
+
+def _result_pictures(roots: list[Path]) -> list[ResultPicture]:
+    """Every PNG under the roots (the run directory's own tick frames left out), newest first."""
+    found: list[tuple[float, int, str, Path]] = []
+    for root_index, root in enumerate(roots):
+        if not root.is_dir():
+            continue
+        base = root.resolve()
+        for file in root.rglob("*.png"):
+            rel = file.relative_to(root)
+            if root_index == 0 and rel.parts[0] == "frames":
+                continue
+            try:
+                if not file.is_file() or not file.resolve().is_relative_to(base):
+                    continue  # a link that leads outside the folder
+                found.append((file.stat().st_mtime, root_index, rel.as_posix(), file))
+            except OSError:
+                continue
+    found.sort(key=lambda f: (-f[0], f[1], f[2]))
+    pictures = []
+    for index, (modified, root_index, rel, file) in enumerate(found[:MAX_RESULTS]):
+        markdown = file.with_suffix(".md")
+        text = None
+        if markdown.is_file() and markdown.resolve().is_relative_to(roots[root_index].resolve()):
+            with contextlib.suppress(OSError, UnicodeDecodeError):
+                text = markdown.read_bytes()[:MAX_MARKDOWN].decode("utf-8")
+        pictures.append(ResultPicture(index=index, root=root_index, path=rel, kind=_RESULT_KINDS.get(file.name, "other"),
+                                      modified=modified, url=f"/v1/results/{index}", markdown=text))
+    return pictures
+
+
+def _result_file(roots: list[Path], ref: str) -> Path:
+    """The file that `ref` (a listing index, or ROOT/PATH) names, never one outside its folder."""
+    if ref.isdigit():
+        pictures = _result_pictures(roots)
+        if int(ref) >= len(pictures):
+            raise ServiceError(404, "index", f"no result {ref}: GET /v1/results lists {len(pictures)}")
+        picture = pictures[int(ref)]
+        root_text, rel = str(picture.root), picture.path
+    else:
+        root_text, _, rel = ref.partition("/")
+    if not root_text.isdigit() or int(root_text) >= len(roots):
+        raise ServiceError(422, "root", f"a folder number below {len(roots)} (0 the run directory), got {root_text[:40]!r}")
+    root = roots[int(root_text)].resolve()
+    parts = Path(rel).parts
+    if not rel or rel.startswith("/") or "\\" in rel or ".." in parts:
+        raise ServiceError(422, "path", "a path inside the results folder (no '..', not absolute)")
+    file = (root / rel).resolve()
+    if not file.is_relative_to(root):
+        raise ServiceError(422, "path", "that path leads outside the results folder")
+    if file.suffix not in (".png", ".md"):
+        raise ServiceError(422, "path", "only the pictures (.png) and their tables (.md) are served")
+    if int(root_text) == 0 and file.relative_to(root).parts[:1] == ("frames",):
+        raise ServiceError(404, "path", "tick frames are served by /v1/episodes/{id}/frames/{tick}.png")
+    if not file.is_file():
+        raise ServiceError(404, "path", f"no file {rel[:200]!r} in results folder {root_text}")
+    return file
 
 
 def _sse(event: str, data: str, event_id: int) -> str:
@@ -263,6 +330,20 @@ def create_app(config: OrchestratorServerConfig | None = None) -> FastAPI:
         if row[0] is None:
             raise ServiceError(404, "tick", f"tick {tick} of episode {episode_id} was logged without a frame")
         return FileResponse(config.run_dir / row[0], media_type="image/png")
+
+    # -- review: result pictures ------------------------------------------------------------------
+    result_roots = [config.run_dir, *config.results]
+
+    @app.get("/v1/results", response_model=ResultList)
+    def list_results() -> ResultList:
+        return ResultList(roots=[str(r) for r in result_roots], results=_result_pictures(result_roots))
+
+    @app.get("/v1/results/{ref:path}", response_class=FileResponse,
+             responses={**_ERRORS, 200: {"content": {"image/png": {}, "text/markdown": {}}}})
+    def result_file(ref: str) -> Response:
+        file = _result_file(result_roots, ref)
+        media = "image/png" if file.suffix == ".png" else "text/markdown; charset=utf-8"
+        return FileResponse(file, media_type=media, headers={"Cache-Control": "no-cache"})
 
     methods = (["phoenix"] if servers.mpm and servers.mcm else []) + (["motion", "human"] if servers.mpm else []) + ["oracle"]
     install_console(app, board, log, log_lock, methods)

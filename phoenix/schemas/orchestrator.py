@@ -321,3 +321,23 @@ class TimelineTick(BaseModel):
 class Timeline(BaseModel):
     episode: LogEpisode
     ticks: list[TimelineTick]
+
+
+# -- review: result pictures (evaluation tables, lifelong curves) ------------------------------
+ResultKind = Literal["table", "lifelong", "other"]
+
+
+class ResultPicture(BaseModel):
+    index: int = Field(description="its place in this listing: `GET /v1/results/{index}` serves it")
+    root: int = Field(description="which folder it was found under: 0 the run directory, then each --results in order")
+    path: str = Field(description="relative to that folder (`GET /v1/results/{root}/{path}` serves it too)")
+    kind: ResultKind = Field(description="table: `phoenix eval table`'s table.png; lifelong: `phoenix lifelong`'s "
+                                         "lifelong.png; other: any other PNG")
+    modified: float = Field(description="the file's modification time, seconds since the epoch")
+    url: str
+    markdown: str | None = Field(default=None, description="the table beside it (table.md, lifelong.md), when present")
+
+
+class ResultList(BaseModel):
+    roots: list[str] = Field(description="the folders searched, the run directory first")
+    results: list[ResultPicture] = Field(description="newest first")
