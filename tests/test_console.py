@@ -218,6 +218,59 @@ def test_a_browser_signs_in_once_for_a_session_cookie(servers, tmp_path):
     assert not sessions.valid(session)  # sessions expire
 
 
+def _write_results(folder: Path) -> None:
+    """What `phoenix eval table` writes (table.md, table.csv, table.png), by its own writer."""
+    from orchestrator.table_eval import Cell, write_table
+
+    folder.mkdir(parents=True, exist_ok=True)
+    write_table({("Lift", "motion"): Cell(3, 5), ("Lift", "phoenix"): Cell(4, 5)}, ["Lift"], ["motion", "phoenix"], folder)
+
+
+def test_the_review_serves_the_evaluation_tables_and_lifelong_curves_and_nothing_outside_their_folders(servers, tmp_path):
+    from PIL import Image
+
+    run_dir, extra = tmp_path / "run", tmp_path / "results"
+    _write_results(extra / "eval")
+    (extra / "curve").mkdir(parents=True)
+    Image.new("RGB", (20, 10), "white").save(extra / "curve" / "lifelong.png")
+    (extra / "curve" / "lifelong.md").write_text("# Lifelong learning: Lift\n")
+    (tmp_path / "secret.png").write_bytes(b"\x89PNG not for you")
+    (extra / "escape.png").symlink_to(tmp_path / "secret.png")  # a link out of the folder is neither listed nor served
+    config = OrchestratorServerConfig(servers=Servers(**servers), run_dir=run_dir, results=(extra,))
+    with TestClient(create_app(config)) as client:
+        (run_dir / "frames" / "1").mkdir(parents=True)
+        Image.new("RGB", (4, 4)).save(run_dir / "frames" / "1" / "00000.png")  # tick frames are not results
+        Image.new("RGB", (4, 4)).save(run_dir / "plot.png")
+        listed = client.get("/v1/results").json()
+        assert listed["roots"] == [str(run_dir), str(extra)]
+        by_path = {(r["root"], r["path"]): r for r in listed["results"]}
+        assert set(by_path) == {(0, "plot.png"), (1, "eval/table.png"), (1, "curve/lifelong.png")}
+        table, curve, other = by_path[(1, "eval/table.png")], by_path[(1, "curve/lifelong.png")], by_path[(0, "plot.png")]
+        assert (table["kind"], curve["kind"], other["kind"]) == ("table", "lifelong", "other")
+        assert "| Method | Lift | Mean |" in table["markdown"] and curve["markdown"].startswith("# Lifelong")
+        assert other["markdown"] is None and abs(table["modified"] - (extra / "eval" / "table.png").stat().st_mtime) < 1e-3
+        assert [r["index"] for r in listed["results"]] == [0, 1, 2]
+        assert [r["modified"] for r in listed["results"]] == sorted((r["modified"] for r in listed["results"]), reverse=True)
+
+        served = client.get(table["url"])
+        assert served.status_code == 200 and served.headers["content-type"] == "image/png"
+        assert served.content == (extra / "eval" / "table.png").read_bytes()
+        assert client.get("/v1/results/1/eval/table.png").content == served.content  # by folder and path
+        assert client.get("/v1/results/1/eval/table.md").text.startswith("| Method")
+        assert client.get("/v1/results/1/curve/lifelong.png").content[:4] == b"\x89PNG"
+
+        _refused(client.get("/v1/results/1/..%2Fsecret.png"), 422, "path")
+        _refused(client.get("/v1/results/1/eval/..%2F..%2Fsecret.png"), 422, "path")
+        _refused(client.get("/v1/results/1/%2Fetc%2Fpasswd"), 422, "path")
+        _refused(client.get("/v1/results/1/escape.png"), 422, "path")  # the link resolves outside
+        _refused(client.get("/v1/results/1/eval/table.csv"), 422, "path")  # pictures and their tables only
+        _refused(client.get("/v1/results/0/frames/1/00000.png"), 404, "path")
+        _refused(client.get("/v1/results/7/table.png"), 422, "root")
+        _refused(client.get("/v1/results/x/table.png"), 422, "root")
+        _refused(client.get("/v1/results/99"), 404, "index")
+        _refused(client.get("/v1/results/1/eval/nothing.png"), 404, "path")
+
+
 # -- the page in a real browser ---------------------------------------------------------------
 TOKEN = "console-test-token"
 
@@ -236,6 +289,11 @@ class _LiveOrchestrator:
         self.thread = threading.Thread(target=self.server.run, name="console-orchestrator", daemon=True)
         self.thread.start()
         _wait(lambda: self.server.started, 30, "the orchestrator to listen")
+
+    def drop_connections(self) -> None:
+        """Cut every open connection (the event streams among them), as a lost network would."""
+        for connection in list(self.server.server_state.connections):
+            connection.loop.call_soon_threadsafe(connection.transport.close)
 
     def stop(self) -> None:
         self.server.should_exit = True
@@ -404,3 +462,49 @@ def test_a_person_answers_ticks_in_human_mode_and_watchers_see_who_holds_the_con
     watcher.wait_for_selector("#outcome:has-text('done')", timeout=30_000)
     rows = watcher.locator("#ticks tr.human")
     assert rows.count() == 3 and "Hopper, override" in rows.nth(0).text_content()
+
+
+def test_the_review_shows_the_evaluation_table_as_a_picture_with_its_markdown(open_page, live):
+    _, run_dir = live
+    _write_results(run_dir / "tables")
+    page = open_page()
+    page.click("#tab-review")
+    page.wait_for_function("(img => img && img.complete && img.naturalWidth > 100)"
+                           "(document.querySelector('#results figure.table img'))", timeout=30_000)
+    figure = page.locator("#results figure.table")
+    assert figure.get_attribute("data-path") == "tables/table.png"
+    assert "| Method | Lift | Mean |" in figure.locator("pre").text_content()
+    assert "evaluation table" in figure.locator("img").get_attribute("alt")
+
+
+def test_the_page_catches_up_with_every_tick_once_after_a_dropped_connection(open_page, live):
+    import httpx
+
+    server, _ = live
+    page = open_page()
+    page.select_option("#start-task", "Lift")
+    page.select_option("#start-method", "motion")
+    page.fill("#start-seed", "77")
+    page.fill("#start-max-steps", "160")
+    page.click("#start-button")
+    page.wait_for_function("Number(document.getElementById('tick-number').textContent) >= 2", timeout=60_000)
+    episode = int(page.evaluate("location.hash").split("=")[1])
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+
+    def server_ticks() -> int:
+        return httpx.get(f"{server.url}/v1/episodes/{episode}", headers=auth).json()["tick_count"]
+
+    page.context.set_offline(True)  # the network goes (a reconnect fails) ...
+    server.drop_connections()  # ... and the open stream with it
+    page.wait_for_function("ui.drops > 0", timeout=15_000)
+    seen_offline = page.evaluate("ui.ticks.length")
+    _wait(lambda: server_ticks() >= seen_offline + 3, 60, "ticks while the page is offline")
+    page.context.set_offline(False)
+    page.wait_for_selector("#outcome:has-text('done')", timeout=120_000)
+    total = server_ticks()
+    assert total > seen_offline + 2
+    shown = page.evaluate("ui.ticks.map((t) => t.tick)")
+    assert shown == list(range(total))  # every tick, none twice, in order
+    rows = page.evaluate("[...document.querySelectorAll('#ticks tbody tr')].map((r) => Number(r.cells[0].textContent))")
+    assert rows == list(range(total))[::-1]
+    assert page.evaluate("ui.drops") >= 1

@@ -122,6 +122,7 @@ async function attach(id) {
   if (ui.source) ui.source.close();
   ui.episode = id;
   ui.ticks = [];
+  ui.ended = null;
   ui.console = null;
   ui.key = sessionStorage.getItem(`phoenix-key-${id}`);
   history.replaceState(null, "", `#episode=${id}`);
@@ -137,24 +138,52 @@ async function attach(id) {
 }
 
 // The stream sends every tick so far, then each new one, and `state` on every console change.
-// A dropped connection reconnects by itself with Last-Event-ID, so only missed ticks come.
+// A dropped connection reconnects by itself with Last-Event-ID, so only missed ticks come. If
+// the browser gives up on it (it closes the stream), or a tick ever arrives out of order, the
+// page opens a new stream: that one starts from tick 0 and the ticks already shown are skipped,
+// so the page ends up with every tick once.
 function listen(id) {
+  if (ui.source) ui.source.close();
+  clearTimeout(ui.reopen);
   const source = new EventSource(`/v1/episodes/${id}/events?state=true`);
   ui.source = source;
-  source.addEventListener("tick", (ev) => onTick(JSON.parse(ev.data)));
+  ui.streams = (ui.streams || 0) + 1;
+  source.addEventListener("tick", (ev) => {
+    const t = JSON.parse(ev.data);
+    if (t.tick > ui.ticks.length) return reopen(id, 0); // a gap: start over rather than skip ticks
+    onTick(t);
+  });
   source.addEventListener("state", (ev) => onState(JSON.parse(ev.data)));
   source.addEventListener("end", (ev) => {
+    ui.ended = id;
     onEnd(JSON.parse(ev.data));
     source.close();
   });
   source.addEventListener("open", () => say(`watching episode ${id}`));
   source.addEventListener("error", () => {
+    ui.drops = (ui.drops || 0) + 1;
     if (source.readyState === EventSource.CLOSED) {
-      api("GET", `/v1/episodes/${id}`).then(() => say("the event stream closed", true)).catch(failed);
+      say("the event stream closed: reconnecting…", true);
+      reopen(id, 1000);
     } else {
       say("connection lost: reconnecting…", true);
     }
   });
+}
+
+function reopen(id, delay_ms) {
+  if (ui.source) ui.source.close();
+  clearTimeout(ui.reopen);
+  ui.reopen = setTimeout(async () => {
+    if (ui.episode !== id || ui.ended === id) return;
+    try {
+      await api("GET", `/v1/episodes/${id}`); // still there, and still signed in
+    } catch (err) {
+      if (err instanceof TypeError) return reopen(id, 2000); // the network is still away: try again
+      return failed(err); // gone, or signed out: the page says so
+    }
+    listen(id);
+  }, delay_ms);
 }
 
 // -- what the episode does ---------------------------------------------------------------------
@@ -494,6 +523,34 @@ async function refreshReview() {
     return row;
   });
   $("episodes").tBodies[0].replaceChildren(...rows);
+  await refreshResults();
+}
+
+// The evaluation tables and lifelong curves: pictures with their markdown table beside them.
+async function refreshResults() {
+  const { results } = await api("GET", "/v1/results");
+  $("results-empty").hidden = results.length > 0;
+  $("results").replaceChildren(...results.map((r) => {
+    const item = document.createElement("figure");
+    item.className = `result ${r.kind}`;
+    item.dataset.path = r.path;
+    const img = document.createElement("img");
+    img.src = `${r.url}?t=${r.modified}`; // a rewritten picture is fetched again
+    const what = { table: "evaluation table", lifelong: "lifelong curve", other: "picture" }[r.kind];
+    img.alt = `${what} ${r.path}`;
+    const caption = document.createElement("figcaption");
+    caption.textContent = `${what}: ${r.path} (folder ${r.root}), ${new Date(r.modified * 1000).toLocaleString()}`;
+    const side = document.createElement("div");
+    side.append(caption);
+    if (r.markdown) {
+      const pre = document.createElement("pre");
+      pre.textContent = r.markdown;
+      pre.setAttribute("aria-label", `the table of ${r.path}`);
+      side.append(pre);
+    }
+    item.append(img, side);
+    return item;
+  }));
 }
 
 async function openTimeline(id) {
