@@ -485,7 +485,7 @@ def test_the_page_catches_up_with_every_tick_once_after_a_dropped_connection(ope
     page.select_option("#start-task", "Lift")
     page.select_option("#start-method", "motion")
     page.fill("#start-seed", "77")
-    page.fill("#start-max-steps", "160")
+    page.fill("#start-max-steps", "240")
     page.click("#start-button")
     page.wait_for_function("Number(document.getElementById('tick-number').textContent) >= 2", timeout=60_000)
     episode = int(page.evaluate("location.hash").split("=")[1])
@@ -499,7 +499,11 @@ def test_the_page_catches_up_with_every_tick_once_after_a_dropped_connection(ope
     page.wait_for_function("ui.drops > 0", timeout=15_000)
     seen_offline = page.evaluate("ui.ticks.length")
     _wait(lambda: server_ticks() >= seen_offline + 3, 60, "ticks while the page is offline")
-    page.context.set_offline(False)
+    page.context.set_offline(False)  # the browser's own retry resumes after the last tick seen (Last-Event-ID)
+    page.wait_for_function(f"ui.ticks.length > {seen_offline + 2}", timeout=60_000)
+    # A stream the browser gave up on: the page opens a new one, which starts from tick 0.
+    page.evaluate("ui.source.close(); ui.source.dispatchEvent(new Event('error'))")
+    page.wait_for_function("ui.streams === 2", timeout=15_000)
     page.wait_for_selector("#outcome:has-text('done')", timeout=120_000)
     total = server_ticks()
     assert total > seen_offline + 2
@@ -507,4 +511,4 @@ def test_the_page_catches_up_with_every_tick_once_after_a_dropped_connection(ope
     assert shown == list(range(total))  # every tick, none twice, in order
     rows = page.evaluate("[...document.querySelectorAll('#ticks tbody tr')].map((r) => Number(r.cells[0].textContent))")
     assert rows == list(range(total))[::-1]
-    assert page.evaluate("ui.drops") >= 1
+    assert page.evaluate("ui.drops") >= 2
