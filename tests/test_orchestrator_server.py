@@ -79,6 +79,20 @@ def test_an_episode_streams_its_ticks_then_end_and_a_reconnect_gets_only_later_o
         log.close()
 
 
+def test_a_stalled_event_reader_does_not_hold_the_episode_back(orchestrator):
+    """A watcher that opens the stream and never reads (a frozen browser tab) is no part of the
+    loop: the episode runs to its end while that connection sits unread."""
+    import httpx
+
+    orch, _ = orchestrator
+    started = orch.start_episode("Lift", "oracle", seed=100_002, max_steps=40)
+    with httpx.Client(base_url=orch.base_url, timeout=120) as stalled:
+        with stalled.stream("GET", f"/v1/episodes/{started.episode_id}/events") as response:
+            assert response.status_code == 200  # headers read; the body never is
+            done = _wait(lambda: (d := orch.episode(started.episode_id)).state != "running" and d, timeout_s=120)
+            assert (done.state, done.steps, done.tick_count) == ("done", 40, 10)
+
+
 def test_stop_ends_a_running_episode_after_the_current_tick_with_everything_written(orchestrator):
     orch, run_dir = orchestrator
     started = orch.start_episode("Lift", "oracle", seed=100_001, max_steps=400)
