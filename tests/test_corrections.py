@@ -203,6 +203,7 @@ def test_an_mpm_dataset_co_trained_on_the_corrections(tmp_path, policy):
     assert not any(c["id"].startswith("corrections/") for c in held)  # held-out stays the demos' ticks
 
 
+@pytest.mark.slow  # two collector subprocesses (~30 s); `make demo` runs this path on every fresh clone
 def test_parallel_workers_share_the_seeds(tmp_path, policy):
     out = tmp_path / "corr"
     result = _collect(out, "online", policy, ["--episodes", "3", "--max-steps", "8", "--workers", "2"])
