@@ -5,7 +5,6 @@ Chromium through Playwright (Debian's chromium: no browser download)."""
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import threading
@@ -14,6 +13,7 @@ from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
+from support.waiting import wait_until
 from typer.testing import CliRunner
 
 from orchestrator.correction_log import open_log
@@ -22,20 +22,10 @@ from orchestrator.human_console import human_actions
 from orchestrator.server import OrchestratorServerConfig, create_app
 from phoenix.cli import app as cli_app
 from phoenix.correction_data import CorrectionDataset
-from phoenix.launcher import ROOT, free_port
+from phoenix.launcher import free_port
 from phoenix.serving import SESSION_COOKIE, BrowserSessions
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-
-
-def _wait(predicate, timeout_s: float = 60.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        found = predicate()
-        if found:
-            return found
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 @pytest.fixture()
@@ -54,7 +44,7 @@ def _waiting(client, episode_id: int, tick: int) -> dict:
     def found():
         state = client.get(f"/v1/episodes/{episode_id}/console").json()
         return state if state["waiting"] and state["waiting"]["tick"] == tick else None
-    return _wait(found, what=f"tick {tick} to wait")
+    return wait_until(found, what=f"tick {tick} to wait")
 
 
 def test_a_person_decides_ticks_and_every_decision_lands_in_the_log_and_its_export(api, tmp_path):
@@ -89,7 +79,7 @@ def test_a_person_decides_ticks_and_every_decision_lands_in_the_log_and_its_expo
     assert client.post(f"{base}/step", json={"key": key}).status_code == 200
     _waiting(client, eid, 4)
     assert client.post(f"{base}/stop").json()["state"] == "stopping"
-    _wait(lambda: client.get(base).json()["state"] == "stopped", what="the stop")
+    wait_until(lambda: client.get(base).json()["state"] == "stopped", what="the stop")
     _refused(client.post(f"{base}/resume", json={"key": key}), 409, "episode_id")
     released = client.request("DELETE", f"{base}/controls", json={"key": key})
     assert released.status_code == 200 and released.json()["state"]["operator"] is None
@@ -132,7 +122,7 @@ def test_an_unanswered_tick_runs_its_proposal_and_a_queued_override_takes_the_ne
     client, _ = api
     eid = client.post("/v1/episodes", json={"task": "Lift", "method": "human", "seed": 8, "max_steps": 8,
                                             "human_every": 1, "human_timeout_s": 0.3}).json()["episode_id"]
-    done = _wait(lambda: (d := client.get(f"/v1/episodes/{eid}").json())["state"] != "running" and d, what="the end")
+    done = wait_until(lambda: (d := client.get(f"/v1/episodes/{eid}").json())["state"] != "running" and d, what="the end")
     assert done["state"] == "done" and [t["decided"] == t["proposal"] for t in done["ticks"]] == [True, True]
     assert all("no decision from the console" in t["corrector_error"] for t in done["ticks"])
 
@@ -142,13 +132,13 @@ def test_an_unanswered_tick_runs_its_proposal_and_a_queued_override_takes_the_ne
         "key": key, "instruction": 0, "failure_type": "overshooting", "goal": "lift the red cube",
         "reflection": "Too far, slow down."}).json()
     ticks_then = client.get(f"/v1/episodes/{eid}").json()["tick_count"]
-    decided = _wait(lambda: [t for t in client.get(f"/v1/episodes/{eid}").json()["ticks"] if t["human_action"]],
+    decided = wait_until(lambda: [t for t in client.get(f"/v1/episodes/{eid}").json()["ticks"] if t["human_action"]],
                     what="the override to run")
     assert queued["queued_override"] is None or queued["queued_override"]["index"] == 0
     assert decided[0]["tick"] >= ticks_then and decided[0]["decided"]["index"] == 0
     assert decided[0]["reflection"] == "Too far, slow down." and decided[0]["operator"] == "Cy"
     client.post(f"/v1/episodes/{eid}/stop")
-    _wait(lambda: client.get(f"/v1/episodes/{eid}").json()["state"] == "stopped", what="the stop")
+    wait_until(lambda: client.get(f"/v1/episodes/{eid}").json()["state"] == "stopped", what="the stop")
 
 
 def test_the_console_helpers_and_bad_input(api):
@@ -187,7 +177,7 @@ def test_in_human_mode_only_flagged_ticks_wait_and_accepting_runs_the_mcm_correc
     answer: list = []
     worker = threading.Thread(target=lambda: answer.append(console.decide(1, frame, 3, flagged, None)))
     worker.start()
-    waiting = _wait(lambda: console.state().waiting, 10, "the flagged tick to wait")
+    waiting = wait_until(lambda: console.state().waiting, 10, "the flagged tick to wait")
     assert (waiting.why, waiting.default.index, waiting.advice.instruction.index) == ("flagged", 3, 7)  # the proposal stands by default
     assert console.pending_image(1).shape == (8, 8, 3)
     key = console.take("Ada")
@@ -288,7 +278,7 @@ class _LiveOrchestrator:
                                                     timeout_graceful_shutdown=2))  # open event streams end then
         self.thread = threading.Thread(target=self.server.run, name="console-orchestrator", daemon=True)
         self.thread.start()
-        _wait(lambda: self.server.started, 30, "the orchestrator to listen")
+        wait_until(lambda: self.server.started, 30, "the orchestrator to listen")
 
     def drop_connections(self) -> None:
         """Cut every open connection (the event streams among them), as a lost network would."""
@@ -345,6 +335,16 @@ def _signed_in_page(page, live):
     return page
 
 
+def _start(page, method: str, task: str = "Lift", **fields: str) -> None:
+    """Start an episode from the page's form; `fields` fill the `#start-*` inputs (max_steps ->
+    #start-max-steps)."""
+    page.select_option("#start-task", task)
+    page.select_option("#start-method", method)
+    for name, value in fields.items():
+        page.fill(f"#start-{name.replace('_', '-')}", value)
+    page.click("#start-button")
+
+
 def _tick_shown(page) -> int:
     text = page.text_content("#tick-number")
     return int(text) if text and text.strip().isdigit() else -1
@@ -355,10 +355,7 @@ def test_an_operator_watches_pauses_and_overrides_by_keyboard_and_the_log_says_w
     page = open_page()
     cookies = page.context.cookies()
     assert any(c["name"] == SESSION_COOKIE and c["httpOnly"] and c["sameSite"] == "Strict" for c in cookies)
-    page.select_option("#start-task", "Lift")
-    page.select_option("#start-method", "phoenix")
-    page.fill("#start-seed", "4242")
-    page.click("#start-button")
+    _start(page, "phoenix", seed="4242")
     page.wait_for_function("Number(document.getElementById('tick-number').textContent) >= 2", timeout=60_000)
     first_src = page.get_attribute("#frame", "src")
     page.wait_for_function(f"(img => img.src.includes('/frames/') && !img.src.endsWith('{first_src}') && img.complete "
@@ -433,12 +430,7 @@ def log_text(index: int) -> str:
 def test_a_person_answers_ticks_in_human_mode_and_watchers_see_who_holds_the_controls(open_page, live):
     server, _ = live
     operator, watcher = open_page(), open_page()
-    operator.select_option("#start-task", "Lift")
-    operator.select_option("#start-method", "human")
-    operator.fill("#start-every", "1")
-    operator.fill("#start-timeout", "60")
-    operator.fill("#start-max-steps", "12")
-    operator.click("#start-button")
+    _start(operator, "human", every="1", timeout="60", max_steps="12")
     operator.wait_for_selector("#waiting:not([hidden])", timeout=60_000)
     episode = operator.evaluate("location.hash")
     watcher.goto(f"{server.url}/console{episode}")
@@ -482,11 +474,7 @@ def test_the_page_catches_up_with_every_tick_once_after_a_dropped_connection(ope
 
     server, _ = live
     page = open_page()
-    page.select_option("#start-task", "Lift")
-    page.select_option("#start-method", "motion")
-    page.fill("#start-seed", "77")
-    page.fill("#start-max-steps", "240")
-    page.click("#start-button")
+    _start(page, "motion", seed="77", max_steps="240")
     page.wait_for_function("Number(document.getElementById('tick-number').textContent) >= 2", timeout=60_000)
     episode = int(page.evaluate("location.hash").split("=")[1])
     auth = {"Authorization": f"Bearer {TOKEN}"}
@@ -498,7 +486,7 @@ def test_the_page_catches_up_with_every_tick_once_after_a_dropped_connection(ope
     server.drop_connections()  # ... and the open stream with it
     page.wait_for_function("ui.drops > 0", timeout=15_000)
     seen_offline = page.evaluate("ui.ticks.length")
-    _wait(lambda: server_ticks() >= seen_offline + 3, 60, "ticks while the page is offline")
+    wait_until(lambda: server_ticks() >= seen_offline + 3, 60, "ticks while the page is offline")
     page.context.set_offline(False)  # the browser's own retry resumes after the last tick seen (Last-Event-ID)
     page.wait_for_function(f"ui.ticks.length > {seen_offline + 2}", timeout=60_000)
     # A stream the browser gave up on: the page opens a new one, which starts from tick 0.

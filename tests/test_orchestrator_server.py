@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from conftest import RunningServer
 from fastapi.testclient import TestClient
+from support.waiting import wait_until
 
 from orchestrator.client import OrchestratorClient
 from orchestrator.control import limit_chunk
@@ -34,16 +35,6 @@ def orchestrator(servers, tmp_path_factory):
     with OrchestratorClient(server.url) as client:
         yield client, run_dir
     server.stop()
-
-
-def _wait(predicate, timeout_s: float = 60.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        found = predicate()
-        if found:
-            return found
-        time.sleep(0.1)
-    raise AssertionError("timed out")
 
 
 def test_an_episode_streams_its_ticks_then_end_and_a_reconnect_gets_only_later_ones(orchestrator):
@@ -86,11 +77,11 @@ def test_a_stalled_event_reader_does_not_hold_the_episode_back(orchestrator):
 
     orch, _ = orchestrator
     started = orch.start_episode("Lift", "oracle", seed=100_002, max_steps=40)
-    with httpx.Client(base_url=orch.base_url, timeout=120) as stalled:
-        with stalled.stream("GET", f"/v1/episodes/{started.episode_id}/events") as response:
-            assert response.status_code == 200  # headers read; the body never is
-            done = _wait(lambda: (d := orch.episode(started.episode_id)).state != "running" and d, timeout_s=120)
-            assert (done.state, done.steps, done.tick_count) == ("done", 40, 10)
+    with httpx.Client(base_url=orch.base_url, timeout=120) as stalled, \
+            stalled.stream("GET", f"/v1/episodes/{started.episode_id}/events") as response:
+        assert response.status_code == 200  # headers read; the body never is
+        done = wait_until(lambda: (d := orch.episode(started.episode_id)).state != "running" and d, timeout_s=120)
+        assert (done.state, done.steps, done.tick_count) == ("done", 40, 10)
 
 
 def test_stop_ends_a_running_episode_after_the_current_tick_with_everything_written(orchestrator):
@@ -125,7 +116,7 @@ def test_a_server_that_fails_ends_the_episode_with_its_reason(servers, tmp_path)
         answer = client.post("/v1/episodes", json={"task": "Lift", "method": "motion", "seed": 1, "max_steps": 8})
         assert answer.status_code == 201, answer.text
         episode_id = answer.json()["episode_id"]
-        state = _wait(lambda: (s := client.get(f"/v1/episodes/{episode_id}").json())["state"] != "running" and s)
+        state = wait_until(lambda: (s := client.get(f"/v1/episodes/{episode_id}").json())["state"] != "running" and s)
         assert state["state"] == "failed" and "policy" in state["reason"] and "cannot reach" in state["reason"]
         body = client.get(f"/v1/episodes/{episode_id}/events").text
         assert body.rstrip().splitlines()[-1].startswith("data: ") and "event: end" in body
