@@ -16,17 +16,24 @@ human`; pause, resume, step, take and release with the tick they happened before
 
 from __future__ import annotations
 
+import contextlib
 import json
 import secrets
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 from orchestrator.correction_log import CorrectionLog
 from orchestrator.rollout import Correction, Corrector, EpisodeAborted, Frame, Tick
 from phoenix.failures import FAILURE_TYPES, reflection
 from phoenix.schemas.common import MatchedInstruction
-from phoenix.schemas.orchestrator import ConsoleState, OverrideRequest, PendingTick, Verdict
+from phoenix.schemas.orchestrator import (
+    ConsoleState,
+    OverrideRequest,
+    PendingTick,
+    Verdict,
+)
 from phoenix.serving import ServiceError
 
 HUMAN_ACTIONS_TABLE = """
@@ -221,42 +228,40 @@ class EpisodeConsole:
                                            "take the controls first")
         return self.operator or ""
 
-    def release(self, key: str) -> None:
+    @contextlib.contextmanager
+    def _acting(self, key: str, action: str) -> Iterator[str]:
+        """The body of a holder's action: under the lock, with the holder's name (403 for any
+        other key); then the state's version moves on and the action is logged, outside the lock."""
         with self._cond:
             operator = self._holder(key)
-            self.operator = self.operator_since = self._key = None
+            yield operator
             self._changed()
-        self._log_action(operator, "release")
+        self._log_action(operator, action)
+
+    def release(self, key: str) -> None:
+        with self._acting(key, "release"):
+            self.operator = self.operator_since = self._key = None
 
     def pause(self, key: str) -> None:
-        with self._cond:
-            operator = self._holder(key)
+        with self._acting(key, "pause"):
             self.paused = True
             if self.pending is not None:
                 self.pending.deadline = None  # a paused tick waits until told
                 self.pending.why = "paused"
-            self._changed()
-        self._log_action(operator, "pause")
 
     def resume(self, key: str) -> None:
         """Unpause; a tick waiting because of the pause runs its default."""
-        with self._cond:
-            operator = self._holder(key)
+        with self._acting(key, "resume") as operator:
             self.paused = False
             if self.pending is not None and self.pending.why == "paused":
                 self._decision = _Decision("default", operator)
-            self._changed()
-        self._log_action(operator, "resume")
 
     def step(self, key: str) -> None:
         """Run the waiting tick with its default and stop at the next one (pauses if running)."""
-        with self._cond:
-            operator = self._holder(key)
+        with self._acting(key, "step") as operator:
             self.paused = True
             if self.pending is not None:
                 self._decision = _Decision("default", operator)
-            self._changed()
-        self._log_action(operator, "step")
 
     def _decide_pending(self, key: str, action: str) -> None:
         with self._cond:
