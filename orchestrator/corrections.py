@@ -226,7 +226,7 @@ def collect_expert(config: CollectConfig) -> CollectSummary:
             labels = demo["motion_index_oracle"][()]
             images = demo["obs/agentview_image"]
             if config.views and renderer is None:
-                renderer = _ViewRenderer(config.task, phoenix.get("variant"), config.views, int(images.shape[1]))
+                renderer = ViewRenderer(config.task, phoenix.get("variant"), config.views, int(images.shape[1]))
             if renderer is not None:
                 renderer.set_model(str(demo.attrs["model_file"]))
                 states = demo["states"]
@@ -254,19 +254,16 @@ def collect_expert(config: CollectConfig) -> CollectSummary:
     return summary
 
 
-class _ViewRenderer:
+class ViewRenderer:
     """Renders cameras a demo file was not recorded with, from its stored states and model."""
 
     def __init__(self, task: str, variant: str | None, cameras: tuple[str, ...], image_size: int) -> None:
         from services.simulator.environment import TaskEnv
 
         self.env = TaskEnv(task, variant=variant, cameras=tuple(dict.fromkeys(cameras)), image_size=image_size)
-        self.model_xml: str | None = None
 
     def set_model(self, model_xml: str) -> None:
-        if model_xml != self.model_xml:
-            self.env.env.reset_from_xml_string(model_xml)
-            self.model_xml = model_xml
+        self.env.use_model(model_xml)
 
     def render(self, state: np.ndarray) -> dict[str, np.ndarray]:
         return self.env.set_sim_state(state).images

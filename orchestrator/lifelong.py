@@ -284,12 +284,12 @@ def write_training_rollouts(path: Path, rollouts: Sequence[Path], env_args: dict
     step's stored state and model; returns its steps."""
     from tqdm import tqdm
 
-    from orchestrator.corrections import _ViewRenderer
+    from orchestrator.corrections import ViewRenderer
     from services.simulator.demos.writer import DemoWriter
 
     tmp = path.with_name(path.name + ".tmp")
     writer = DemoWriter(tmp, env_args, threshold)
-    renderer = _ViewRenderer(env_args["phoenix"]["task"], variant, (camera,), image_size)
+    renderer = ViewRenderer(env_args["phoenix"]["task"], variant, (camera,), image_size)
     total = 0
     try:
         with tqdm(total=len(rollouts), desc="re-render rollout frames", unit="rollout", disable=not progress) as bar:

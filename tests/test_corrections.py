@@ -247,10 +247,10 @@ def test_expert_views_are_rendered_from_the_demos_states(tmp_path):
             wrist = np.asarray(wrist)
         assert wrist.shape == recorded[r.step].shape and not np.array_equal(wrist, recorded[r.step])
     # The replay is the recorded state: rendered again, the recorded camera gives the recorded frame.
-    from orchestrator.corrections import _ViewRenderer
+    from orchestrator.corrections import ViewRenderer
 
     with h5py.File(demos) as f:
-        renderer = _ViewRenderer("Lift", None, ("agentview",), 32)
+        renderer = ViewRenderer("Lift", None, ("agentview",), 32)
         renderer.set_model(str(f["data/demo_0"].attrs["model_file"]))
         again = renderer.render(f["data/demo_0/states"][8])["agentview"]
         renderer.close()

@@ -158,6 +158,7 @@ class TaskEnv:
         self._step = 0
         self._objects = {o.name: o for o in self.env.model.mujoco_objects}
         self._last_obs: dict | None = None
+        self._model_xml: str | None = None  # the model `use_model` loaded, until a reset rebuilds it
 
     # -- construction ---------------------------------------------------------------------------
     def _make(self, seed: int | None):
@@ -188,6 +189,13 @@ class TaskEnv:
             ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(self.reflections)
             ctx.scn.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0
 
+    def use_model(self, model_xml: str) -> None:
+        """Rebuild on this exact MJCF model (an episode's object sizes and placements), to set its
+        stored states; nothing to do when it is the model this call loaded last."""
+        if model_xml != self._model_xml:
+            self.env.reset_from_xml_string(model_xml)
+            self._model_xml = model_xml
+
     # -- episode --------------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> Observation:
         if seed is not None:
@@ -196,6 +204,7 @@ class TaskEnv:
         self._apply_render_options()
         self._make_context_current()
         self._last_obs = self.env.reset()
+        self._model_xml = None  # a reset may rebuild the model from the task's own
         self._apply_render_options()
         self._step = 0
         return self.observation()

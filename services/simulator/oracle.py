@@ -46,7 +46,6 @@ class LookaheadOracle:
         from services.simulator.experts import make_expert
 
         self.shadow = TaskEnv(task, variant=variant, cameras=())
-        self.model_xml: str | None = None
         if model_xml is not None:
             self.set_model(model_xml)
         self.expert = make_expert(task)
@@ -54,9 +53,7 @@ class LookaheadOracle:
 
     def set_model(self, model_xml: str) -> None:
         """Use this exact MJCF model (an episode's object sizes and placements)."""
-        if model_xml != self.model_xml:
-            self.shadow.env.reset_from_xml_string(model_xml)
-            self.model_xml = model_xml
+        self.shadow.use_model(model_xml)
 
     def instruction(self, sim_state: np.ndarray) -> int:
         self.shadow.set_sim_state(sim_state)
