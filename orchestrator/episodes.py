@@ -22,7 +22,7 @@ from pathlib import Path
 from orchestrator.correction_log import CorrectionLog, TickLogger
 from orchestrator.human_console import STOPPED, ConsoleCorrector, EpisodeConsole, TickDecision
 from orchestrator.remote import (RemoteEnvironment, RemoteMCMCorrector, RemoteMPMInstructor, RemoteOracleInstructor,
-                                 RemotePolicyActor)
+                                 RemotePolicyActor, served_mcm_camera)
 from orchestrator.rollout import EpisodeAborted, Episode, HoldLast, Tick, run_episode
 from phoenix.client import ServiceClientError
 from phoenix.schemas.common import MatchedInstruction
@@ -108,15 +108,6 @@ class ServerClients:
                 client.close()
 
 
-def _mcm_camera(mcm: MCMClient | None) -> str:
-    """The camera the served MCM learned from; agentview when it cannot say now (down: its
-    checks will report that, tick by tick, while the MPM's instruction stands)."""
-    try:
-        return mcm.camera() if mcm is not None else CAMERA
-    except ServiceClientError:
-        return CAMERA
-
-
 class _Stoppable:
     """An instructor that ends the episode before its next tick once `stop` is set, so a stop
     lands between ticks: the tick in flight finishes and is logged."""
@@ -143,9 +134,9 @@ def run_logged_episode(clients: ServerClients, log: CorrectionLog, lock: threadi
     person may pause, step and decide ticks (`on_tick` then also gets the tick's `TickDecision`:
     who decided it)."""
     use_mcm = method == "phoenix" or (method == "human" and clients.mcm is not None)
-    mcm_camera = _mcm_camera(clients.mcm) if use_mcm else None
+    mcm_camera = served_mcm_camera(clients.mcm) if use_mcm else CAMERA
     # The MCM may look through another camera than the policy and the MPM: the session renders both.
-    cameras = tuple(dict.fromkeys((CAMERA, mcm_camera or CAMERA)))
+    cameras = tuple(dict.fromkeys((CAMERA, mcm_camera)))
     env = RemoteEnvironment(clients.sim, task, variant=variant, cameras=cameras, image_size=clients.image_size, seed=seed)
     try:
         corrector = None

@@ -138,6 +138,15 @@ class RemoteScriptedCorrector:
         pass
 
 
+def served_mcm_camera(client: MCMClient | None) -> str:
+    """The camera the served MCM learned from; agentview without an MCM, or when it cannot say
+    now (down: its checks will report that, tick by tick, while the MPM's instruction stands)."""
+    try:
+        return client.camera() if client is not None else "agentview"
+    except ServiceClientError:
+        return "agentview"
+
+
 class RemoteMCMCorrector:
     """The MCM server as the loop's Corrector. An MCM that is down or refuses does not stop the
     episode: the tick runs the MPM's proposal and the correction says why (`error`)."""
@@ -146,12 +155,7 @@ class RemoteMCMCorrector:
         """`camera` None: the one the server's MCM learned from (its `/v1/info`); the environment
         must render it."""
         self.client, self.task_text, self.decoding = client, task_text, decoding
-        if camera is None:
-            try:
-                camera = client.camera()
-            except ServiceClientError:  # down now: its checks will say so; agentview until then
-                camera = "agentview"
-        self.camera = camera
+        self.camera = camera or served_mcm_camera(client)
 
     def check(self, env, frame: Frame, proposal: int) -> Correction:
         image = frame.wire.images[self.camera] if frame.wire is not None else frame.images[self.camera]
