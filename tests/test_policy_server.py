@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import base64
 import io
+from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import numpy as np
@@ -107,6 +108,18 @@ def test_instruction_text_is_matched_exactly_parsed_or_by_embedding(http):
     assert parsed["match"] == "parsed" and parsed["index"] == UP_CLOSED
     odd = act(http, instruction="nudge the end effector a tiny bit", observations=obs).json()["instruction"]
     assert odd["match"] == "embedding" and odd["text"] in VOCABULARY and 0 < odd["similarity"] < 1
+
+
+def test_concurrent_requests_each_get_the_chunk_they_get_alone(http, server):
+    """Batched or not, a seeded request's chunk is its own (to float rounding)."""
+    bodies = [dict(instruction_index=i, observations=[frame(i), frame(i + 1)], seed=i) for i in range(8)]
+    alone = [act(http, **b).json()["actions"] for b in bodies]
+    with httpx.Client(base_url=server.url, timeout=120) as other, ThreadPoolExecutor(8) as pool:
+        together = list(pool.map(lambda b: other.post("/v1/act", json=b).json()["actions"], bodies))
+    for a, b in zip(alone, together):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+    batching = http.get("/v1/info").json()["details"]["batching"]
+    assert batching["max_batch"] == 32 and batching["batches"] >= 1 and batching["mean_batch"] >= 1
 
 
 # -- session mode --------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ from typing import Optional
 
 import typer
 
+from phoenix.batching import MAX_BATCH_HELP, WINDOW_HELP, BatchSettings
 from phoenix.console import exposure_token, SEVERAL_FILES, console, err_console, fail, with_trailing_files
 
 
@@ -95,6 +96,8 @@ def serve_policy(
     max_sessions: int = typer.Option(64, min=1, max=10_000),
     idle_timeout: float = typer.Option(600.0, min=1.0, help="seconds before an idle session's history is dropped"),
     threads: int = typer.Option(1, min=1, max=256, help="torch threads (a chunk is ~150 tiny ops: 1 is usually fastest)"),
+    max_batch: int = typer.Option(32, min=1, max=1024, help=MAX_BATCH_HELP),
+    batch_window_ms: float = typer.Option(2.0, min=0.0, max=1000.0, help=WINDOW_HELP),
     auth_token_env: Optional[str] = typer.Option(None, help="environment variable holding a bearer token every route but /healthz requires"),
     insecure: bool = typer.Option(False, help="allow a non-loopback --host without a token"),
 ) -> None:
@@ -105,7 +108,8 @@ def serve_policy(
     from services.policy.server import PolicyServerConfig, create_app
 
     try:
-        app = create_app(PolicyServerConfig(checkpoint, max_sessions, idle_timeout, threads, auth_token=token))
+        app = create_app(PolicyServerConfig(checkpoint, max_sessions, idle_timeout, threads,
+                                            BatchSettings(max_batch, batch_window_ms), auth_token=token))
     except _user_errors() as exc:
         fail(str(exc))
     uvicorn.run(app, host=host, port=port, log_level="warning")

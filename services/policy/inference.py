@@ -5,11 +5,14 @@ from __future__ import annotations
 
 import threading
 from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from phoenix.batching import grouped
 from services.policy.checkpoint import CheckpointMeta, load_policy
 from services.policy.policy import MotionDiffusionPolicy
 
@@ -43,6 +46,18 @@ class History:
         return np.stack(images), np.stack(proprio)
 
 
+@dataclass(frozen=True)
+class ChunkRequest:
+    """One chunk to sample: a stacked history, an instruction and the sampling settings."""
+
+    images: np.ndarray  # (H, S, S, 3) uint8
+    proprio: np.ndarray  # (H, 9)
+    motion_index: int
+    sampler: str | None = None
+    steps: int | None = None
+    seed: int | None = None
+
+
 class PolicyRunner:
     """A loaded policy behind a lock (torch runs one chunk at a time; threads would only contend)."""
 
@@ -70,14 +85,24 @@ class PolicyRunner:
     ) -> np.ndarray:
         """(chunk, 7) float64 actions for the history's newest frame and one instruction."""
         images, proprio = history.stacked()
-        generator = torch.Generator().manual_seed(seed) if seed is not None else None
+        return self.act_many([ChunkRequest(images, proprio, motion_index, sampler, steps, seed)])[0]
+
+    def act_many(self, requests: Sequence[ChunkRequest]) -> list[np.ndarray]:
+        """One chunk per request; requests with the same sampler and step count share a forward
+        pass. Each keeps its own noise (its seed, else a draw from torch's global generator), so
+        its chunk is the one it would get alone, up to float rounding."""
+        return grouped(requests, lambda r: (r.sampler, r.steps), self._act_group)
+
+    def _act_group(self, requests: list[ChunkRequest]) -> list[np.ndarray]:
+        seeds = [r.seed if r.seed is not None else int(torch.randint(2**62, ())) for r in requests]
+        generators = [torch.Generator().manual_seed(s) for s in seeds]
         with self._lock, torch.inference_mode():
             actions = self.policy.predict_chunk(
-                torch.from_numpy(images)[None],
-                torch.from_numpy(proprio)[None],
-                torch.tensor([motion_index]),
-                sampler=sampler,
-                steps=steps,
-                generator=generator,
+                torch.from_numpy(np.stack([r.images for r in requests])),
+                torch.from_numpy(np.stack([r.proprio for r in requests])),
+                torch.tensor([r.motion_index for r in requests]),
+                sampler=requests[0].sampler,
+                steps=requests[0].steps,
+                generator=generators,
             )
-        return actions[0].double().numpy()
+        return list(actions.double().numpy())

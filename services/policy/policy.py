@@ -126,9 +126,13 @@ class MotionDiffusionPolicy(nn.Module):
         *,
         sampler: str | None = None,
         steps: int | None = None,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | list[torch.Generator] | None = None,
     ) -> torch.Tensor:
-        """(B, H, S, S, 3) uint8, (B, H, 9), (B,) indices -> (B, chunk, 7) actions, unnormalised."""
+        """(B, H, S, S, 3) uint8, (B, H, 9), (B,) indices -> (B, chunk, 7) actions, unnormalised.
+        A list of B generators gives every sample its own noise, so a request's chunk does not
+        depend on which other requests it was batched with."""
+        from diffusers.utils.torch_utils import randn_tensor
+
         sampler = sampler or self.config.sampler
         steps = steps or self.config.inference_steps
         if not 1 <= steps <= self.config.train_timesteps:
@@ -137,7 +141,7 @@ class MotionDiffusionPolicy(nn.Module):
         x_img, x_prop = self.prepare(images, proprio)
         obs, motion_feat = self.net.encode(x_img, x_prop, motion.long())
         b = images.shape[0]
-        x = torch.randn((b, self.config.chunk, self.config.action_dim), generator=generator)
+        x = randn_tensor((b, self.config.chunk, self.config.action_dim), generator=generator)
         films = self.net.film_schedule(scheduler.timesteps, obs, motion_feat)
         traced = self.__dict__.get("_traced_unet") if b == 1 and not self.training else None
         for t, film in zip(scheduler.timesteps, films):

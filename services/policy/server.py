@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+import contextlib
 import io
 import os
 import time
@@ -16,6 +17,7 @@ from fastapi import FastAPI
 from PIL import Image
 
 from phoenix import __version__
+from phoenix.batching import BatchSettings, MicroBatcher
 from phoenix.imaging import ImageDecodeError, decode_image
 from phoenix.instruction_snap import snap_instruction
 from phoenix.schemas.common import ErrorResponse, MatchedInstruction
@@ -24,7 +26,7 @@ from phoenix.schemas.policy import ActRequest, ActResponse, PolicySessionRespons
 from phoenix.serving import ServiceError, install_auth, install_common, install_health_and_info, token_from_env
 from phoenix.sessions import SessionStore
 from phoenix.timing import elapsed_ms
-from services.policy.inference import History, PolicyRunner
+from services.policy.inference import ChunkRequest, History, PolicyRunner
 
 MAX_BODY_BYTES = 8 * 1024 * 1024  # 16 frames of 84x84 PNG are ~0.5 MB; this leaves room for bigger cameras
 _ERRORS = {404: {"model": ErrorResponse}, 422: {"model": ErrorResponse}, 429: {"model": ErrorResponse}}
@@ -36,6 +38,7 @@ class PolicyServerConfig:
     max_sessions: int = 64
     idle_timeout_s: float = 600.0
     threads: int = 1
+    batch: BatchSettings = BatchSettings()  # concurrent /v1/act requests share a forward pass
 
     auth_token: str | None = None  # bearer token every route but /healthz requires
 
@@ -46,6 +49,7 @@ class PolicyServerConfig:
             max_sessions=int(os.environ.get("PHOENIX_POLICY_MAX_SESSIONS", cls.max_sessions)),
             idle_timeout_s=float(os.environ.get("PHOENIX_POLICY_IDLE_TIMEOUT_S", cls.idle_timeout_s)),
             threads=int(os.environ.get("PHOENIX_POLICY_THREADS", cls.threads)),
+            batch=BatchSettings.from_env("PHOENIX_POLICY"),
             auth_token=token_from_env(os.environ.get("PHOENIX_AUTH_TOKEN_ENV")),
         )
 
@@ -80,10 +84,16 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
     warm = runner.new_history()
     warm.push(np.zeros((cfg.image_size, cfg.image_size, 3), np.uint8), np.zeros(cfg.proprio_dim, np.float32))
     runner.act(warm, 0)  # first-call allocations happen now, not in a client's request
+    batcher = MicroBatcher(runner.act_many, config.batch, name="policy-batcher")
     camera = cfg.image_key.removesuffix("_image")
     sessions: SessionStore[History] = SessionStore(config.max_sessions, config.idle_timeout_s, kind="policy session")
 
-    app = FastAPI(title="Phoenix motion-conditioned diffusion policy", version=__version__)
+    @contextlib.asynccontextmanager
+    async def lifespan(_: FastAPI):
+        yield
+        batcher.close()
+
+    app = FastAPI(title="Phoenix motion-conditioned diffusion policy", version=__version__, lifespan=lifespan)
     app.state.runner = runner
     install_common(app, max_body_bytes=MAX_BODY_BYTES)
     install_auth(app, config.auth_token)
@@ -106,6 +116,7 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
             "tasks": meta.tasks,
             "sessions": len(sessions),
             "max_sessions": config.max_sessions,
+            "batching": batcher.info(),
         },
     )
 
@@ -144,7 +155,8 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
         with sessions.use(req.session_id) if req.session_id is not None else nullcontext(History(cfg.history)) as history:
             for frame in frames:
                 history.push(*frame)
-            actions = runner.act(history, instruction.index, sampler=req.sampler, steps=req.steps, seed=req.seed)
+            images, proprio = history.stacked()
+            actions = batcher.run(ChunkRequest(images, proprio, instruction.index, req.sampler, req.steps, req.seed))
         return ActResponse(
             actions=actions.tolist(),
             instruction=instruction,

@@ -1,0 +1,137 @@
+"""Micro-batching for model servers: concurrent requests share one forward pass.
+
+FastAPI runs sync routes in a thread pool, so N robots calling `/v1/act` at once are N threads.
+Each submits its item and waits; one worker thread takes the first waiting item, gathers
+whatever else arrives within a short window (bounded by `max_batch`), runs the batch function
+once and hands every caller its own result (or its own exception). A lone client pays at most
+the window; with many, the per-call overhead of a small model (hundreds of tiny ops) is paid
+once per batch instead of once per request.
+
+`window_s = 0` still batches what is already queued; `max_batch = 1` turns batching off.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future
+from dataclasses import dataclass
+from typing import Generic, TypeVar
+
+In = TypeVar("In")
+Out = TypeVar("Out")
+
+
+MAX_BATCH_HELP = "concurrent requests answered in one forward pass at most (1: no batching)"
+WINDOW_HELP = "milliseconds the first waiting request waits for others to join its batch"
+
+
+@dataclass(frozen=True)
+class BatchSettings:
+    max_batch: int = 32
+    window_ms: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.max_batch < 1:
+            raise ValueError(f"max_batch must be >= 1, got {self.max_batch}")
+        if self.window_ms < 0:
+            raise ValueError(f"window_ms must be >= 0, got {self.window_ms}")
+
+    @classmethod
+    def from_env(cls, prefix: str) -> "BatchSettings":
+        """`{prefix}_MAX_BATCH` and `{prefix}_BATCH_WINDOW_MS`, else the defaults."""
+        import os
+
+        return cls(int(os.environ.get(f"{prefix}_MAX_BATCH", cls.max_batch)),
+                   float(os.environ.get(f"{prefix}_BATCH_WINDOW_MS", cls.window_ms)))
+
+
+class MicroBatcher(Generic[In, Out]):
+    """`run(item)` from any thread; `fn(items) -> results` (same length, same order) runs on the
+    worker thread, one batch at a time. An exception from `fn` goes to every caller of that batch."""
+
+    def __init__(self, fn: Callable[[Sequence[In]], Sequence[Out]], settings: BatchSettings = BatchSettings(),
+                 name: str = "batcher") -> None:
+        self.fn, self.settings = fn, settings
+        self._queue: queue.Queue[tuple[In, Future] | None] = queue.Queue()
+        self._closed = False
+        self.batches = 0  # counters for /v1/info and benchmarks
+        self.items = 0
+        self._worker = threading.Thread(target=self._serve, name=name, daemon=True)
+        self._worker.start()
+
+    def run(self, item: In) -> Out:
+        if self._closed:
+            raise RuntimeError("batcher is closed")
+        future: Future = Future()
+        self._queue.put((item, future))
+        return future.result()
+
+    @property
+    def mean_batch(self) -> float:
+        return self.items / self.batches if self.batches else 0.0
+
+    def info(self) -> dict:
+        return {"max_batch": self.settings.max_batch, "window_ms": self.settings.window_ms,
+                "batches": self.batches, "mean_batch": round(self.mean_batch, 2)}
+
+    def close(self) -> None:
+        self._closed = True
+        self._queue.put(None)
+        self._worker.join(timeout=5)
+
+    def _gather(self, first: tuple[In, Future]) -> tuple[list[tuple[In, Future]], bool]:
+        batch, stop = [first], False
+        deadline = time.perf_counter() + self.settings.window_ms / 1e3
+        while len(batch) < self.settings.max_batch:
+            remaining = deadline - time.perf_counter()
+            try:
+                entry = self._queue.get(timeout=remaining) if remaining > 0 else self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if entry is None:
+                stop = True
+                break
+            batch.append(entry)
+        return batch, stop
+
+    def _serve(self) -> None:
+        while True:
+            first = self._queue.get()
+            if first is None:
+                return
+            batch, stop = self._gather(first)
+            live = [(item, future) for item, future in batch if future.set_running_or_notify_cancel()]
+            if live:
+                self._run(live)
+            if stop:
+                return
+
+    def _run(self, batch: list[tuple[In, Future]]) -> None:
+        try:
+            results = self.fn([item for item, _ in batch])
+            if len(results) != len(batch):
+                raise RuntimeError(f"batch function returned {len(results)} results for {len(batch)} items")
+        except BaseException as exc:  # noqa: BLE001  (every waiting caller gets the error)
+            for _, future in batch:
+                future.set_exception(exc)
+            return
+        self.batches += 1
+        self.items += len(batch)
+        for (_, future), result in zip(batch, results):
+            future.set_result(result)
+
+
+def grouped(items: Sequence[In], key: Callable[[In], object], fn: Callable[[list[In]], list[Out]]) -> list[Out]:
+    """`fn` over each group of items with equal `key` (items that can share one forward pass),
+    results back in the items' order."""
+    groups: dict[object, list[int]] = {}
+    for i, item in enumerate(items):
+        groups.setdefault(key(item), []).append(i)
+    results: list[Out | None] = [None] * len(items)
+    for index in groups.values():
+        for i, out in zip(index, fn([items[i] for i in index])):
+            results[i] = out
+    return results  # type: ignore[return-value]
