@@ -16,7 +16,10 @@ Per instruction tick (4 control steps at 20 Hz, i.e. 5 Hz):
 
 A 20 Hz policy was trained on consecutive 20 Hz frames, so the actor gets every executed
 step's frame (a real robot sends the frames of the chunk it just ran, oldest first).
-Evaluation, correction-data collection and the orchestrator server are callers of `run_episode`.
+Evaluation, correction-data collection and the orchestrator server are callers of `run_episode`
+(the `stepped` clock: the simulator waits for the models) or of `orchestrator.realtime`'s
+`run_episode_realtime` (the `realtime` clock: a wall-clock control loop, the models planning the
+next tick in a thread while the current chunk runs).
 """
 
 from __future__ import annotations
@@ -127,6 +130,7 @@ class Tick:
     frame: Frame | None = None  # the frame the instruction was chosen from
     latency: dict[str, float] = field(default_factory=dict)  # ms: instructor, corrector, actor, env
     success: bool = False  # the task's success check after this tick's chunk
+    late: bool = False  # realtime clock: its chunk missed its deadline, or a step of it fell behind the clock
 
 
 @dataclass
@@ -140,6 +144,11 @@ class Episode:
     # When recorded: (image, decided instruction, corrected?) per executed step; the last frame
     # (the outcome) has instruction None.
     frames: list[tuple[np.ndarray, int | None, bool]] = field(default_factory=list)
+    # The realtime clock (orchestrator/realtime.py); all 0 in a stepped episode.
+    late_ticks: int = 0  # ticks marked late
+    held_steps: int = 0  # steps that ran a hold action while a chunk was late
+    tail_steps: int = 0  # steps that repeated the previous chunk's last action while a chunk was late
+    behind_steps: int = 0  # steps that started half a period or more after their time (the step or the machine was slow)
 
     @property
     def instructions(self) -> list[int]:
@@ -164,21 +173,48 @@ def run_episode(
 ) -> Episode:
     """One episode from `seed`, cut at `max_steps` (default: the horizon; a cut episode that has
     not succeeded is a failure). With `record_camera`, every step's frame of that camera is kept
-    with the instruction it was executed under (for videos)."""
+    with the instruction it was executed under (for videos). The simulator waits for the models:
+    the `stepped` clock (`orchestrator.realtime.run_episode_realtime` is the wall-clock one)."""
     start = time.perf_counter()
-    limit = min(env.horizon, max_steps or env.horizon)
-    frame = env.reset(seed)
-    actor.reset()
-    actor.observe([frame])
-    episode = Episode(seed=seed, success=False, steps=0)
+    limit, frame, episode = begin_episode(env, actor, seed, max_steps)
     try:
         _loop(env, instructor, actor, corrector, seed, limit, frame, episode, record_camera, on_tick)
     except EpisodeAborted as exc:
         episode.reason = f"aborted: {exc}"
+    return finish_episode(episode, env, start)
+
+
+def begin_episode(env: Environment, actor: Actor, seed: int, max_steps: int | None) -> tuple[int, Frame, Episode]:
+    """Reset the environment and the actor (which sees the first frame): the step limit, the
+    first frame and the empty episode."""
+    limit = min(env.horizon, max_steps or env.horizon)
+    frame = env.reset(seed)
+    actor.reset()
+    actor.observe([frame])
+    return limit, frame, Episode(seed=seed, success=False, steps=0)
+
+
+def finish_episode(episode: Episode, env: Environment, start: float) -> Episode:
+    """The reason an episode that was not aborted ended, and its wall time since `start`."""
     if not episode.reason:
         episode.reason = "success" if episode.success else ("horizon" if episode.steps >= env.horizon else "max_steps")
     episode.seconds = time.perf_counter() - start
     return episode
+
+
+def decide(env: Environment, instructor: Instructor, corrector: Corrector | None,
+           frame: Frame) -> tuple[int, Correction | None, int, dict[str, float]]:
+    """One tick's instruction: the instructor's proposal, the corrector's verdict on it (None
+    without a corrector), the decided instruction, and the ms each took."""
+    t0 = time.perf_counter()
+    proposal = instructor.next_instruction(env, frame)
+    t1 = time.perf_counter()
+    correction = corrector.check(env, frame, proposal) if corrector is not None else None
+    decided = correction.instruction if correction is not None and correction.failure else proposal
+    latency = {"instructor": (t1 - t0) * 1e3}
+    if corrector is not None:
+        latency["corrector"] = (time.perf_counter() - t1) * 1e3
+    return proposal, correction, decided, latency
 
 
 def _loop(env: Environment, instructor: Instructor, actor: Actor, corrector: Corrector | None, seed: int, limit: int,
@@ -186,19 +222,13 @@ def _loop(env: Environment, instructor: Instructor, actor: Actor, corrector: Cor
     done = False
     while not done and episode.steps < limit:
         index = len(episode.ticks)
-        t0 = time.perf_counter()
-        proposal = instructor.next_instruction(env, frame)
-        t1 = time.perf_counter()
-        correction = corrector.check(env, frame, proposal) if corrector is not None else None
-        decided = correction.instruction if correction is not None and correction.failure else proposal
+        proposal, correction, decided, latency = decide(env, instructor, corrector, frame)
         t2 = time.perf_counter()
         chunk = actor.act(decided, policy_seed(seed, index))[: limit - episode.steps]
         t3 = time.perf_counter()
         outcome = env.step(np.clip(chunk, -1.0, 1.0))
         t4 = time.perf_counter()
-        latency = {"instructor": (t1 - t0) * 1e3, "actor": (t3 - t2) * 1e3, "env": (t4 - t3) * 1e3}
-        if corrector is not None:
-            latency["corrector"] = (t2 - t1) * 1e3
+        latency.update(actor=(t3 - t2) * 1e3, env=(t4 - t3) * 1e3)
         if record_camera is not None:
             before = [frame, *outcome.frames[:-1]]  # the frame each action was chosen from
             episode.frames.extend((f.images[record_camera], decided, decided != proposal) for f in before)

@@ -1,0 +1,235 @@
+"""The realtime clock (orchestrator/realtime.py) over fakes: no rendering, no models.
+
+Timing is asserted loosely (a lower bound the absolute deadlines guarantee, a generous upper
+one for a loaded 2-core machine); what runs, in which order, and what is counted is asserted
+exactly from the fake environment's log of executed actions."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from orchestrator.realtime import hold_action, run_episode_realtime
+from orchestrator.rollout import EpisodeAborted, Frame, StepOutcome, policy_seed, run_episode
+
+CHUNK = 4
+SEED = 7
+
+
+def _frame(step: int) -> Frame:
+    return Frame(images={"agentview": np.full((2, 2, 3), step % 256, np.uint8)}, proprio=np.zeros(9), step=step)
+
+
+class FakeEnv:
+    """Steps instantly; logs every executed action and when; succeeds at `succeed_at`."""
+
+    task_text = "do the thing"
+
+    def __init__(self, horizon: int = 24, succeed_at: int | None = None, fail_at: int | None = None) -> None:
+        self.horizon, self.succeed_at, self.fail_at = horizon, succeed_at, fail_at
+        self.actions: list[np.ndarray] = []
+        self.times: list[float] = []
+        self.chunks: list[int] = []  # actions per env.step call
+        self.stepping = threading.Event()  # set while a step runs (sim_state must never see one)
+
+    def reset(self, seed: int) -> Frame:
+        self.step_count = 0
+        return _frame(0)
+
+    def step(self, actions: np.ndarray) -> StepOutcome:
+        self.stepping.set()
+        frames, success = [], False
+        for action in actions:
+            if self.fail_at is not None and self.step_count == self.fail_at:
+                raise EpisodeAborted("the robot refused")
+            self.times.append(time.perf_counter())
+            self.actions.append(action.copy())
+            self.step_count += 1
+            frames.append(_frame(self.step_count))
+            success = self.succeed_at is not None and self.step_count >= self.succeed_at
+            if success or self.step_count >= self.horizon:
+                break
+        self.chunks.append(len(frames))
+        self.stepping.clear()
+        return StepOutcome(frames, success or self.step_count >= self.horizon, success)
+
+    def sim_state(self) -> np.ndarray:
+        assert not self.stepping.is_set()
+        return np.array([self.step_count], float)
+
+    def close(self) -> None:
+        pass
+
+
+class FakeInstructor:
+    """Instruction = 3 (privileged state read, as a scripted oracle would); may raise at a tick."""
+
+    def __init__(self, raise_at: int | None = None, error: Exception | None = None) -> None:
+        self.raise_at, self.error, self.calls = raise_at, error, 0
+
+    def next_instruction(self, env, frame: Frame) -> int:
+        env.sim_state()
+        if self.calls == self.raise_at:
+            raise self.error
+        self.calls += 1
+        return 3
+
+    def close(self) -> None:
+        pass
+
+
+class FakeActor:
+    """Chunk of tick k: x delta 0.01 (k + 1), y delta 0.001 (j + 1) for its j-th action, gripper
+    -1 on even ticks and +1 on odd ones; `delay(k)` seconds to think; logs seeds and frames."""
+
+    def __init__(self, delay=lambda tick: 0.0, raise_at: int | None = None, error: Exception | None = None) -> None:
+        self.delay, self.raise_at, self.error = delay, raise_at, error
+        self.seeds: list[int] = []
+        self.observed: list[int] = []
+        self.threads: set[str] = set()
+
+    def reset(self) -> None:
+        self.observed = []
+
+    def observe(self, frames: list[Frame]) -> None:
+        self.observed.extend(f.step for f in frames)
+
+    def act(self, instruction: int, seed: int) -> np.ndarray:
+        tick = seed - policy_seed(SEED, 0)
+        self.seeds.append(seed)
+        self.threads.add(threading.current_thread().name)
+        time.sleep(self.delay(tick))
+        if tick == self.raise_at:
+            raise self.error
+        return chunk_of(tick)
+
+    def close(self) -> None:
+        pass
+
+
+def chunk_of(tick: int) -> np.ndarray:
+    chunk = np.zeros((CHUNK, 7))
+    chunk[:, 0] = 0.01 * (tick + 1)
+    chunk[:, 1] = 0.001 * np.arange(1, CHUNK + 1)
+    chunk[:, 6] = 1.0 if tick % 2 else -1.0
+    return chunk
+
+
+def source(action: np.ndarray) -> tuple[int, int] | None:
+    """(tick, position) of an action the fake actor made; None for a hold action."""
+    if not action[:6].any():
+        return None
+    return round(action[0] / 0.01) - 1, round(action[1] / 0.001) - 1
+
+
+def planner_threads() -> list[threading.Thread]:
+    return [t for t in threading.enumerate() if t.name.startswith("planner")]
+
+
+def test_actions_run_one_per_period_in_chunk_order_while_the_next_tick_is_planned():
+    env, actor, rate = FakeEnv(horizon=24), FakeActor(), 40.0
+    episode = run_episode_realtime(env, FakeInstructor(), actor, SEED, rate_hz=rate, record_camera="agentview")
+    assert episode.reason == "horizon" and episode.steps == 24 and len(env.actions) == 24
+    assert env.chunks == [1] * 24  # one action per period, each its own env.step
+    # the planner keeps up: nothing substituted (a loaded machine may still start a step late)
+    assert episode.held_steps == episode.tail_steps == 0 and episode.late_ticks <= episode.behind_steps
+    # every chunk whole, in tick order
+    assert [source(a) for a in env.actions] == [(k, j) for k in range(6) for j in range(CHUNK)]
+    # absolute deadlines: never faster than the rate; loosely not much slower
+    elapsed = env.times[-1] - env.times[0]
+    assert elapsed >= 23 / rate - 1e-3
+    assert elapsed < 3 * 24 / rate + 1.0
+    # the pipeline: tick 0 from the reset frame, tick 1 after the first step, tick k+1 from the
+    # frame at which chunk k started; all planning off the clock's thread
+    assert [t.step for t in episode.ticks] == [0, 1, 4, 8, 12, 16]
+    assert actor.threads - {threading.current_thread().name} and not planner_threads()
+    assert all(t.latency.keys() >= {"instructor", "actor", "env"} for t in episode.ticks)
+    assert len(episode.frames) == 25 and episode.frames[-1][1] is None
+
+
+def test_a_slow_actor_makes_late_ticks_whose_steps_hold_still_with_the_gripper_kept():
+    period = 1 / 50.0
+    env = FakeEnv(horizon=30)
+    actor = FakeActor(delay=lambda tick: 0.0 if tick == 0 else 7 * period)  # the budget is 3-4 periods
+    episode = run_episode_realtime(env, FakeInstructor(), actor, SEED, rate_hz=50.0)
+    assert episode.steps == 30 and episode.tail_steps == 0
+    kinds = [source(a) for a in env.actions]
+    holds = [i for i, k in enumerate(kinds) if k is None]
+    assert len(holds) == episode.held_steps > 0
+    assert episode.late_ticks == sum(t.late for t in episode.ticks) >= 2
+    assert all(t.late for t in episode.ticks[1:])  # each needs more than its chunk's time
+    for i in holds:  # zero deltas, the gripper of the action before
+        assert not env.actions[i][:6].any() and env.actions[i][6] == env.actions[i - 1][6]
+        np.testing.assert_array_equal(env.actions[i], hold_action(env.actions[i - 1]))
+    # a late chunk runs whole once it comes, in order
+    executed = [k for k in kinds if k is not None]
+    assert executed == [(k, j) for k in range(len(episode.ticks)) for j in range(CHUNK)][: len(executed)]
+    assert episode.steps == episode.held_steps + len(executed)
+
+
+def test_tail_repeats_the_previous_chunks_last_action_while_a_chunk_is_late():
+    period = 1 / 50.0
+    env = FakeEnv(horizon=30)
+    actor = FakeActor(delay=lambda tick: 0.0 if tick == 0 else 7 * period)
+    episode = run_episode_realtime(env, FakeInstructor(), actor, SEED, rate_hz=50.0, late="tail")
+    assert episode.held_steps == 0 and episode.tail_steps > 0 and episode.late_ticks >= 2
+    kinds = [source(a) for a in env.actions]
+    repeats = [i for i in range(1, len(kinds)) if kinds[i] == kinds[i - 1]]
+    assert len(repeats) == episode.tail_steps
+    for i in repeats:  # the tail of the chunk before: its last action again
+        assert kinds[i][1] == CHUNK - 1
+        np.testing.assert_array_equal(env.actions[i], env.actions[i - 1])
+
+
+@pytest.mark.parametrize("where", ["actor", "instructor"])
+def test_an_abort_in_the_planner_ends_the_episode_with_its_reason_and_joins_the_thread(where):
+    error = EpisodeAborted("the policy refused")
+    actor = FakeActor(raise_at=2, error=error) if where == "actor" else FakeActor()
+    instructor = FakeInstructor(raise_at=2, error=error) if where == "instructor" else FakeInstructor()
+    env = FakeEnv(horizon=40)
+    episode = run_episode_realtime(env, instructor, actor, SEED, rate_hz=50.0)
+    assert episode.reason == "aborted: the policy refused"
+    assert not episode.success and 4 < episode.steps < 40 and len(episode.ticks) <= 2
+    assert not planner_threads()
+
+
+def test_a_bug_in_the_planner_is_raised_to_the_caller_and_the_thread_is_joined():
+    actor = FakeActor(raise_at=3, error=RuntimeError("bug"))
+    with pytest.raises(RuntimeError, match="bug"):
+        run_episode_realtime(FakeEnv(horizon=40), FakeInstructor(), actor, SEED, rate_hz=50.0)
+    assert not planner_threads()
+
+
+def test_an_abort_by_the_environment_waits_for_the_plan_in_flight():
+    actor = FakeActor(delay=lambda tick: 0.1 if tick == 1 else 0.0)
+    episode = run_episode_realtime(FakeEnv(horizon=40, fail_at=2), FakeInstructor(), actor, SEED, rate_hz=50.0)
+    assert episode.reason == "aborted: the robot refused" and episode.steps == 2
+    assert not planner_threads() and actor.seeds == [policy_seed(SEED, 0), policy_seed(SEED, 1)]
+
+
+def test_the_seeds_and_frames_flow_as_in_the_stepped_loop():
+    stepped_actor, realtime_actor = FakeActor(), FakeActor()
+    stepped = run_episode(FakeEnv(horizon=40, succeed_at=18), FakeInstructor(), stepped_actor, SEED)
+    env = FakeEnv(horizon=40, succeed_at=18)
+    realtime = run_episode_realtime(env, FakeInstructor(), realtime_actor, SEED, rate_hz=50.0)
+    assert stepped.reason == realtime.reason == "success" and stepped.steps == realtime.steps == 18
+    ticks = len(realtime.ticks)
+    assert [t.tick for t in realtime.ticks] == list(range(ticks)) and ticks == len(stepped.ticks) == 5
+    assert realtime_actor.seeds[:ticks] == stepped_actor.seeds == [policy_seed(SEED, k) for k in range(ticks)]
+    assert len(realtime_actor.seeds) <= ticks + 1  # at most one plan dropped at the end, never run
+    # the actor saw every executed frame once, oldest first (up to the last plan)
+    seen = realtime_actor.observed
+    assert seen == list(range(len(seen))) and len(seen) >= 4 * (ticks - 1) - 3
+    assert realtime.instructions == stepped.instructions
+
+
+def test_max_steps_cuts_the_episode_and_bad_arguments_are_refused():
+    episode = run_episode_realtime(FakeEnv(horizon=40), FakeInstructor(), FakeActor(), SEED, rate_hz=100.0, max_steps=10)
+    assert episode.steps == 10 and episode.reason == "max_steps"
+    with pytest.raises(ValueError, match="rate_hz"):
+        run_episode_realtime(FakeEnv(), FakeInstructor(), FakeActor(), SEED, rate_hz=0)
+    with pytest.raises(ValueError, match="late"):
+        run_episode_realtime(FakeEnv(), FakeInstructor(), FakeActor(), SEED, late="skip")
