@@ -83,9 +83,20 @@ def eval_policy(
     corrector_accuracy: float = typer.Option(1.0, min=0.0, max=1.0, help="degrade it: chance a flagged failure is fixed right"),
     corrector_false_alarms: float = typer.Option(0.0, min=0.0, max=1.0, help="degrade it: chance a right proposal is flagged"),
     log_frames: bool = typer.Option(True, help="keep every tick's frame in the correction log (OUT/frames)"),
+    clock: str = typer.Option("stepped", help="'stepped' (the simulator waits for the models) or 'realtime' (a "
+                              "wall-clock loop at --rate-hz, the next tick planned while the current chunk runs)"),
+    rate_hz: float = typer.Option(20.0, help="realtime: actions per second"),
+    late: str = typer.Option("hold", help="realtime: while a chunk is late, 'hold' still (gripper kept) or repeat the "
+                             "previous chunk's 'tail' (its last action)"),
 ) -> None:
     """Roll the policy out in the simulator, instructed by the oracle or by an MPM checkpoint
     (optionally checked by the scripted corrector, Algorithm 1 with the MCM's ceiling)."""
+    if clock not in ("stepped", "realtime"):
+        fail(f"--clock: must be 'stepped' or 'realtime', got {clock!r}")
+    if not 0 < rate_hz <= 1000:
+        fail(f"--rate-hz: must be above 0 and at most 1000 actions per second, got {rate_hz:g}")
+    if late not in ("hold", "tail"):
+        fail(f"--late: must be 'hold' or 'tail', got {late!r}")
     if instructions not in ("oracle", "mpm", "phoenix"):
         fail(f"--instructions: must be 'oracle', 'mpm' or 'phoenix', got {instructions!r}")
     if instructions in ("mpm", "phoenix") and mpm is None:
@@ -140,6 +151,7 @@ def eval_policy(
             threshold=threshold, max_steps=max_steps, mpm=mpm, mpm_decoding=mpm_decoding, variant=variant,
             corrector=spec, mcm=mcm, mcm_decoding=mcm_decoding, log_frames=log_frames,
             judge=None if judge == "none" else judge, mcm_threshold=mcm_threshold,
+            clock=clock, rate_hz=rate_hz, late=late,
         )
     except _mpm_errors() as exc:  # the MPM checkpoint is read when the evaluation starts
         fail(f"--mpm: {exc}")
@@ -152,6 +164,12 @@ def eval_policy(
         f"{summary.task}: {label} success {summary.successes}/{summary.trials} = {summary.rate:.0%} "
         f"(95% CI {summary.low:.0%}-{summary.high:.0%}), {summary.seconds:.0f} s; per-trial CSV {summary.csv}"
     )
+    if clock == "realtime" and summary.results:
+        r = summary.results
+        ticks, late_ticks = sum(t.ticks for t in r), sum(t.late_ticks for t in r)
+        console.print(f"  realtime at {rate_hz:g} Hz: {summary.on_time:.0%} of ticks on time ({late_ticks} of {ticks} late); "
+                      f"{sum(t.held_steps for t in r)} held, {sum(t.tail_steps for t in r)} tail and "
+                      f"{sum(t.behind_steps for t in r)} behind-the-clock steps")
     if (spec is not None or mcm is not None) and summary.results:
         per_episode = sum(r.corrections for r in summary.results) / len(summary.results)
         console.print(f"  corrections per episode {per_episode:.1f}; per-tick verdicts {summary.ticks_csv}")

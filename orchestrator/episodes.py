@@ -11,6 +11,7 @@ be paused, stepped and overridden from the console.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -21,6 +22,7 @@ from pathlib import Path
 
 from orchestrator.correction_log import CorrectionLog, TickLogger
 from orchestrator.human_console import STOPPED, ConsoleCorrector, EpisodeConsole, TickDecision
+from orchestrator.realtime import run_episode_realtime
 from orchestrator.remote import (RemoteEnvironment, RemoteMCMCorrector, RemoteMPMInstructor, RemoteOracleInstructor,
                                  RemotePolicyActor, served_mcm_camera)
 from orchestrator.rollout import EpisodeAborted, Episode, HoldLast, Tick, run_episode
@@ -127,12 +129,14 @@ class _Stoppable:
 def run_logged_episode(clients: ServerClients, log: CorrectionLog, lock: threading.Lock, run_id: int, task: str,
                        method: str, seed: int, *, variant: str | None = None, max_steps: int | None = None,
                        max_held: int = 5, episode_id: int | None = None, on_tick=None,
-                       stop: threading.Event | None = None, console: EpisodeConsole | None = None) -> Episode:
+                       stop: threading.Event | None = None, console: EpisodeConsole | None = None,
+                       clock: str = "stepped", rate_hz: float = 20.0) -> Episode:
     """One episode of `method` through the servers, each tick committed to `log` (calls to it
     hold `lock`, shared by every thread writing that log). `episode_id`: a row already started;
     `stop`: once set, the episode ends before its next tick with reason "stopped"; `console`: a
     person may pause, step and decide ticks (`on_tick` then also gets the tick's `TickDecision`:
-    who decided it)."""
+    who decided it); `clock` "realtime": on the wall clock at `rate_hz`, a late chunk replaced by
+    holding still (orchestrator/realtime.py)."""
     use_mcm = method == "phoenix" or (method == "human" and clients.mcm is not None)
     mcm_camera = served_mcm_camera(clients.mcm) if use_mcm else CAMERA
     # The MCM may look through another camera than the policy and the MPM: the session renders both.
@@ -167,7 +171,8 @@ def run_logged_episode(clients: ServerClients, log: CorrectionLog, lock: threadi
             if on_tick is not None:
                 on_tick(tick, decision) if gate is not None else on_tick(tick)
 
-        episode = run_episode(env, instructor, clients.actor, seed, corrector=corrector, max_steps=max_steps, on_tick=logged)
+        run = run_episode if clock == "stepped" else functools.partial(run_episode_realtime, rate_hz=rate_hz)
+        episode = run(env, instructor, clients.actor, seed, corrector=corrector, max_steps=max_steps, on_tick=logged)
         if stop is not None and episode.reason == f"aborted: {STOPPED}":
             episode.reason = STOPPED
         with lock:
@@ -197,7 +202,8 @@ def tick_event(tick: Tick, decided_by: str, frame_url: str | None, who: TickDeci
         decided=MatchedInstruction.of_index(tick.decided), decided_by=by,
         failure=bool(c and c.failure), failure_type=c.failure_type if c else None, reflection=c.reflection if c else None,
         goal=c.goal if c else None, corrector_error=c.error if c else None,
-        latency_ms={k: round(v, 2) for k, v in tick.latency.items()}, success=tick.success, frame_url=frame_url,
+        latency_ms={k: round(v, 2) for k, v in tick.latency.items()}, success=tick.success, late=tick.late,
+        frame_url=frame_url,
         operator=who.operator, human_action=who.action, advice=who.advice,
     )
 
@@ -242,7 +248,7 @@ class ServedEpisode:
         r = self.request
         with self.lock:
             return EpisodeSummary(episode_id=self.episode_id, task=r.task, variant=r.variant, method=r.method, seed=r.seed,
-                                  max_steps=r.max_steps, state=state_of(self.reason), success=self.success, steps=self.steps,
+                                  max_steps=r.max_steps, clock=r.clock, state=state_of(self.reason), success=self.success, steps=self.steps,
                                   reason=self.reason, tick_count=len(self.events), started=self.started, ended=self.ended)
 
     def detail(self) -> EpisodeDetail:
@@ -317,7 +323,7 @@ class EpisodeBoard:
             result = run_logged_episode(clients, self.log, self.lock, self.run_id, req.task, req.method, req.seed,
                                         variant=req.variant, max_steps=req.max_steps, max_held=self.max_held,
                                         episode_id=episode.episode_id, on_tick=on_tick, stop=episode.stop,
-                                        console=episode.console)
+                                        console=episode.console, clock=req.clock, rate_hz=req.rate_hz)
             episode.finish(result.success, result.steps, result.reason)
         except Exception as exc:  # a server refused or vanished before the loop could: end with the reason, stay up
             if isinstance(exc, ServiceClientError):

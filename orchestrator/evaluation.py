@@ -10,6 +10,7 @@ in a shadow environment, `services.simulator.oracle.LookaheadOracle`) or from an
 from __future__ import annotations
 
 import csv
+import functools
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -34,6 +35,14 @@ class TrialResult:
     proposals: str = ""  # the instructor's proposal of every tick (differs where a corrector stepped in)
     corrections: int = 0  # ticks whose proposal the corrector replaced
     end_phase: str = ""  # the scripted expert's phase at the episode's last state (where it was lost)
+    # The realtime clock only (left out of a stepped run's CSV): see orchestrator/realtime.py.
+    late_ticks: int = 0  # ticks whose chunk missed its deadline or fell behind the clock
+    held_steps: int = 0  # steps that held still while a chunk was late
+    tail_steps: int = 0  # steps that repeated the previous chunk's last action while a chunk was late
+    behind_steps: int = 0  # steps that started half a period or more late
+
+
+REALTIME_FIELDS = ("late_ticks", "held_steps", "tail_steps", "behind_steps")
 
 
 @dataclass(frozen=True)
@@ -74,6 +83,14 @@ class EvalSummary:
     judged: dict | None = None  # judged_scores of the run's ticks (an MCM under a privileged judge)
     videos: dict[str, Path] = field(default_factory=dict)
     results: list[TrialResult] = field(default_factory=list)
+    clock: str = "stepped"  # or "realtime" (at rate_hz)
+    rate_hz: float | None = None
+
+    @property
+    def on_time(self) -> float:
+        """The fraction of ticks on time (1 for the stepped clock, which waits for the models)."""
+        ticks = sum(r.ticks for r in self.results)
+        return 1.0 - sum(r.late_ticks for r in self.results) / ticks if ticks else 1.0
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
@@ -136,6 +153,8 @@ def trial_result(trial: int, episode: Episode, end_phase: str = "") -> TrialResu
         seconds=episode.seconds, instructions=" ".join(map(str, episode.instructions)),
         proposals=" ".join(str(t.proposal) for t in episode.ticks),
         corrections=sum(t.decided != t.proposal for t in episode.ticks), end_phase=end_phase,
+        late_ticks=episode.late_ticks, held_steps=episode.held_steps, tail_steps=episode.tail_steps,
+        behind_steps=episode.behind_steps,
     )
 
 
@@ -202,6 +221,9 @@ def evaluate(
     log_frames: bool = True,
     judge: str | None = None,
     mcm_threshold: float = 0.5,
+    clock: str = "stepped",
+    rate_hz: float = 20.0,
+    late: str = "hold",
 ) -> EvalSummary:
     """`trials` episodes from seeds seed, seed+1, ...; CSV and one success/failure video in `out`.
 
@@ -212,9 +234,14 @@ def evaluate(
     counts as a failure). With `corrector`, every proposal is checked and may be replaced
     (Algorithm 1 with a scripted MCM); with `mcm` (and `mpm`), an MCM checkpoint checks them
     (Phoenix). A per-tick CSV records proposal, verdict and decision, and every tick goes to the
-    correction log `out/log.sqlite` (with its frame unless `log_frames` is off).
+    correction log `out/log.sqlite` (with its frame unless `log_frames` is off). `clock`
+    "realtime" runs every episode on the wall clock at `rate_hz` (`late`: what runs while a
+    chunk is late; orchestrator/realtime.py), and its files are named for it.
     """
     from tqdm import tqdm
+
+    if clock not in ("stepped", "realtime"):
+        raise ValueError(f"clock: must be 'stepped' or 'realtime', got {clock!r}")
 
     from orchestrator.local import (
         DegradedCorrector,
@@ -266,23 +293,31 @@ def evaluate(
     log = CorrectionLog(out)
     run_id = log.start_run(
         {"task": task, "task_text": env.task_text, "variant": variant, "method": method, "trials": trials, "seed": seed, "sampler": sampler,
-         "steps": steps, "max_steps": max_steps, "threshold": threshold, "corrector": corrector.label if corrector else None},
+         "steps": steps, "max_steps": max_steps, "threshold": threshold, "corrector": corrector.label if corrector else None,
+         "clock": clock, **({"rate_hz": rate_hz, "late": late} if clock == "realtime" else {})},
         {"policy": {"checkpoint_id": runner.meta.checkpoint_id, "tasks": runner.meta.tasks},
          "mpm": _mllm_ids(instructor), "mcm": _mllm_ids(checker)},
     )
     summary = EvalSummary(
         task=label, instructions=method,
         trials=trials, successes=0, rate=0.0, low=0.0, high=1.0, seconds=0.0,
+        clock=clock, rate_hz=rate_hz if clock == "realtime" else None,
     )
+    name = f"{label}_{method}" if clock == "stepped" else f"{label}_{method}_realtime{rate_hz:g}hz"  # of the files
+    run = run_episode
+    if clock == "realtime":
+        from orchestrator.realtime import run_episode_realtime
+
+        run = functools.partial(run_episode_realtime, rate_hz=rate_hz, late=late)
     start = time.perf_counter()
     try:
         with tqdm(total=trials, desc=f"eval {task}", unit="trial", disable=not progress) as bar:
             for i in range(trials):
                 need = {"success", "failure"} - set(summary.videos)
                 episode_id = log.start_episode(run_id, task, seed + i, method, variant)
-                episode = run_episode(env, instructor, actor, seed + i, max_steps=max_steps, corrector=checker,
-                                      record_camera=camera if need else None,
-                                      on_tick=TickLogger(log, episode_id, camera, log_frames))
+                episode = run(env, instructor, actor, seed + i, max_steps=max_steps, corrector=checker,
+                              record_camera=camera if need else None,
+                              on_tick=TickLogger(log, episode_id, camera, log_frames))
                 result = trial_result(i, episode, "" if episode.success else expert_phase(env, task))
                 log.end_episode(episode_id, episode.success, episode.steps, episode.reason, result.end_phase or None)
                 ticks.extend(tick_rows(i, episode))
@@ -290,8 +325,7 @@ def evaluate(
                 summary.successes += int(result.success)
                 kind = "success" if result.success else "failure"
                 if kind in need and episode.frames:
-                    name = f"{label}_{summary.instructions}_{kind}_seed{result.seed}.{video}"
-                    summary.videos[kind] = write_video(video_frames(episode), out / name)
+                    summary.videos[kind] = write_video(video_frames(episode), out / f"{name}_{kind}_seed{result.seed}.{video}")
                 bar.update(1)
                 bar.set_postfix(success=f"{summary.successes}/{i + 1}")
     finally:
@@ -306,14 +340,16 @@ def evaluate(
     summary.trials = done
     summary.rate = summary.successes / done if done else 0.0
     summary.low, summary.high = wilson_interval(summary.successes, done)
-    summary.csv = out / f"{label}_{summary.instructions}_trials.csv"
+    summary.csv = out / f"{name}_trials.csv"
+    rows = [asdict(r) for r in summary.results]
+    if clock == "stepped":  # the realtime counts are all 0
+        rows = [{k: v for k, v in row.items() if k not in REALTIME_FIELDS} for row in rows]
     with summary.csv.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(asdict(summary.results[0]).keys()) if summary.results else ["trial"])
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["trial"])
         writer.writeheader()
-        for r in summary.results:
-            writer.writerow(asdict(r))
+        writer.writerows(rows)
     summary.judged = judged_scores(ticks, judge)
-    summary.ticks_csv = out / f"{label}_{summary.instructions}_ticks.csv"
+    summary.ticks_csv = out / f"{name}_ticks.csv"
     with summary.ticks_csv.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(TICK_FIELDS))
         writer.writeheader()

@@ -2,8 +2,9 @@
 simulator, policy, MPM and MCM servers, and a control endpoint for external robot controllers.
 Every tick goes to the correction log of the run directory (one run per server start).
 
-- `POST /v1/episodes` {task, variant?, method, seed, max_steps?} -> the episode's id; it runs in a
-  background thread. `GET /v1/episodes`, `GET /v1/episodes/{id}` (state and ticks),
+- `POST /v1/episodes` {task, variant?, method, seed, max_steps?, clock?, rate_hz?} -> the episode's
+  id; it runs in a background thread, on the `stepped` clock (default) or the `realtime` one at
+  `rate_hz` (orchestrator/realtime.py). `GET /v1/episodes`, `GET /v1/episodes/{id}` (state and ticks),
   `GET /v1/episodes/{id}/events` (server-sent events: the ticks so far, then each new one, then
   `end`; `Last-Event-ID` resumes after that tick), `GET /v1/episodes/{id}/frames/{tick}.png`,
   `POST /v1/episodes/{id}/stop` (ends after the current tick, reason "stopped").

@@ -233,3 +233,34 @@ def test_max_steps_cuts_the_episode_and_bad_arguments_are_refused():
         run_episode_realtime(FakeEnv(), FakeInstructor(), FakeActor(), SEED, rate_hz=0)
     with pytest.raises(ValueError, match="late"):
         run_episode_realtime(FakeEnv(), FakeInstructor(), FakeActor(), SEED, late="skip")
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--clock", "sundial"], "--clock: must be 'stepped' or 'realtime'"),
+    (["--clock", "realtime", "--rate-hz", "0"], "--rate-hz"),
+    (["--clock", "realtime", "--late", "skip"], "--late: must be 'hold' or 'tail'"),
+])
+def test_eval_refuses_a_bad_clock_rate_or_late_rule(tmp_path, args, message):
+    from typer.testing import CliRunner
+
+    from phoenix.cli import app
+
+    # refused before the checkpoint is read
+    result = CliRunner().invoke(app, ["eval", "policy", "--checkpoint", str(tmp_path), "--task", "Lift", *args])
+    assert result.exit_code == 2 and message in result.output, result.output
+
+
+def test_the_server_refuses_a_bad_clock_or_rate_naming_the_field(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from orchestrator.episodes import Servers
+    from orchestrator.server import OrchestratorServerConfig, create_app
+    from phoenix.launcher import free_port
+
+    dead = f"http://127.0.0.1:{free_port()}"  # refused before any server is asked
+    config = OrchestratorServerConfig(servers=Servers(simulator=dead, policy=dead, mpm=dead), run_dir=tmp_path)
+    with TestClient(create_app(config)) as client:
+        for body, field in (({"clock": "sundial"}, "body.clock"), ({"clock": "realtime", "rate_hz": 0}, "body.rate_hz")):
+            answer = client.post("/v1/episodes", json={"task": "Lift", "method": "motion", "seed": 1, **body})
+            assert answer.status_code == 422, answer.text
+            assert [e["field"] for e in answer.json()["errors"]] == [field], answer.json()

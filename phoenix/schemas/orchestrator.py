@@ -20,6 +20,7 @@ from phoenix.schemas.common import MatchedInstruction, StrictModel, TaskText, ve
 from phoenix.schemas.observation import CameraName, Observation
 
 Method = Literal["motion", "phoenix", "oracle", "human"]
+Clock = Literal["stepped", "realtime"]
 ControlMethod = Literal["motion", "phoenix"]
 EpisodeState = Literal["running", "done", "stopped", "failed"]
 MAX_CONTROL_FRAMES = 16  # what the policy keeps of a history; more would be dropped unseen
@@ -37,6 +38,10 @@ class StartEpisodeRequest(StrictModel):
                              "(0: only at the ticks the MCM flags)")
     human_timeout_s: float = Field(default=10.0, gt=0.0, le=600.0, description="human: how long a tick waits for the "
                                    "person before the proposal stands")
+    clock: Clock = Field(default="stepped", description="stepped: the simulator waits for the models; realtime: a "
+                         "wall-clock loop at rate_hz, the next tick planned while the current chunk runs, a late chunk "
+                         "replaced by holding still")
+    rate_hz: float = Field(default=20.0, gt=0.0, le=1000.0, description="realtime: actions per second")
 
 
 class Verdict(BaseModel):
@@ -64,6 +69,7 @@ class TickEvent(BaseModel):
     corrector_error: str | None = Field(default=None, description="the MCM did not answer: the proposal stood")
     latency_ms: dict[str, float] = Field(description="instructor, corrector, actor, env")
     success: bool = Field(description="the task's success check after this tick's chunk")
+    late: bool = Field(default=False, description="realtime clock: the chunk missed its deadline or fell behind the clock")
     frame_url: str | None = Field(default=None, description="the frame the instruction was chosen from (PNG)")
     operator: str | None = Field(default=None, description="the person who decided this tick (decided_by human)")
     human_action: str | None = Field(default=None, description="override | accept | reject, when a person decided")
@@ -84,6 +90,7 @@ class EpisodeSummary(BaseModel):
     method: Method
     seed: int
     max_steps: int | None
+    clock: Clock = "stepped"
     state: EpisodeState
     success: bool | None = Field(description="None while running")
     steps: int = Field(description="control steps run; while running, the step the latest tick started at")
