@@ -57,17 +57,23 @@ class MicroBatcher(Generic[In, Out]):
         self.fn, self.settings = fn, settings
         self._queue: queue.Queue[tuple[In, Future] | None] = queue.Queue()
         self._closed = False
+        self._closing = threading.Lock()
         self.batches = 0  # counters for /v1/info and benchmarks
         self.items = 0
         self._worker = threading.Thread(target=self._serve, name=name, daemon=True)
         self._worker.start()
 
     def run(self, item: In) -> Out:
-        if self._closed:
-            raise RuntimeError("batcher is closed")
         future: Future = Future()
-        self._queue.put((item, future))
+        with self._closing:  # nothing is queued behind the worker's stop mark
+            if self._closed:
+                raise RuntimeError("batcher is closed")
+            self._queue.put((item, future))
         return future.result()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
 
     @property
     def mean_batch(self) -> float:
@@ -78,9 +84,13 @@ class MicroBatcher(Generic[In, Out]):
                 "batches": self.batches, "mean_batch": round(self.mean_batch, 2)}
 
     def close(self) -> None:
-        self._closed = True
-        self._queue.put(None)
-        self._worker.join(timeout=5)
+        """Answer what is queued, then stop the worker; later `run` calls raise RuntimeError."""
+        with self._closing:
+            if self._closed:
+                return
+            self._closed = True
+            self._queue.put(None)
+        self._worker.join(timeout=30)
 
     def _gather(self, first: tuple[In, Future]) -> tuple[list[tuple[In, Future]], bool]:
         batch, stop = [first], False

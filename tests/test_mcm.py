@@ -86,6 +86,18 @@ def test_correct_flags_the_wrong_proposal_and_fixes_it(server):
     assert info["details"]["trained_against_mpm"] == ["mpm-test"] and info["details"]["backend"] == "local"
 
 
+def test_concurrent_corrections_are_batched_and_each_gets_its_own_verdict(server):
+    from concurrent.futures import ThreadPoolExecutor
+
+    jobs = [(k, index_of(CLASS_ANSWERS[k]), False) for k in range(4)] + [(k, index_of(WRONG[k][0]), True) for k in range(4)]
+    with ThreadPoolExecutor(8) as pool:
+        bodies = list(pool.map(lambda job: _correct(server, IMAGES[job[0]], job[1]).json(), jobs * 2))
+    assert [b["failure"] for b in bodies] == [failure for _, _, failure in jobs * 2]
+    assert [b["instruction"]["text"] for b in bodies] == [CLASS_ANSWERS[k] for k, _, _ in jobs * 2]
+    batching = httpx.get(f"{server.url}/v1/info").json()["details"]["batching"]
+    assert batching["batches"] >= 1 and batching["mean_batch"] >= 1
+
+
 @pytest.mark.parametrize(
     "body, field",
     [

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from phoenix.mllm.checkpoint import META_FILE, MLLM, CheckpointError, MLLMMeta, load_mllm
-from phoenix.mllm.decoding import generate, score_candidates
+from phoenix.mllm.decoding import ScoreRequest, generate, score_candidates, score_candidates_many
 from phoenix.mllm.images import ImageTransform
 from phoenix.mllm.presets import SmallModelSize
 from phoenix.mllm.small_llava import build_small_llava
@@ -124,6 +124,43 @@ def test_batched_scoring_equals_teacher_forcing_each_candidate(random_mllm):
         logp = torch.log_softmax(logits.float(), -1)
         expected = sum(float(logp[len(prompt) - 1 + j, t]) for j, t in enumerate(answer))
         assert scores.logprobs[k] == pytest.approx(expected, abs=1e-3)
+
+
+def test_scoring_many_frames_at_once_equals_scoring_each_alone(random_mllm):
+    """Same-length prompts share one pass; a different prompt length is its own group."""
+    mllm, _ = random_mllm
+    rng = np.random.default_rng(4)
+    other = mpm_human_turn("lift the red cube off the table and hold it up high")
+    assert len(mllm.codec.prompt_ids(other)) != len(mllm.codec.prompt_ids(TURN))
+    requests = [ScoreRequest(class_image(k % 3, rng=rng), turn, tuple(VOCABULARY))
+                for k, turn in enumerate([TURN, TURN, other, TURN, other])]
+    together = score_candidates_many(mllm, requests)
+    for request, scores in zip(requests, together):
+        alone = score_candidates(mllm, request.image, request.human_turn, VOCABULARY)
+        np.testing.assert_allclose(scores.logprobs, alone.logprobs, atol=1e-4)
+        np.testing.assert_allclose(scores.probabilities, alone.probabilities, atol=1e-5)
+        assert scores.prompt_tokens == alone.prompt_tokens and list(scores.token_counts) == list(alone.token_counts)
+    assert not np.allclose(together[0].logprobs, together[1].logprobs)  # different frames, different scores
+
+
+def test_the_scoring_batcher_answers_concurrent_callers_and_stragglers_after_close(random_mllm):
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from phoenix.batching import BatchSettings
+    from phoenix.mllm.scoring_batcher import ScoringBatcher
+
+    mllm, _ = random_mllm
+    images = [class_image(k % 3, rng=np.random.default_rng(k)) for k in range(6)]
+    scorer = ScoringBatcher(mllm, BatchSettings(max_batch=4, window_ms=30), threading.Lock())
+    with ThreadPoolExecutor(6) as pool:
+        batched = list(pool.map(lambda im: scorer(mllm, im, TURN, VOCABULARY), images))
+    for image, scores in zip(images, batched):
+        np.testing.assert_allclose(scores.logprobs, score_candidates(mllm, image, TURN, VOCABULARY).logprobs, atol=1e-4)
+    assert scorer.info()["batches"] < 6  # some requests shared a pass
+    scorer.close()  # a reloaded server closes the old model's batcher; late calls are answered alone
+    late = scorer(mllm, images[0], TURN, VOCABULARY)
+    np.testing.assert_allclose(late.logprobs, batched[0].logprobs, atol=1e-4)
 
 
 def test_greedy_decoding_equals_uncached_argmax(random_mllm):

@@ -156,6 +156,20 @@ def test_motion_answers_what_the_model_learned(mpm, decoding):
         assert 0.5 < body["score"] <= 1.0 and body["server_ms"] > 0
 
 
+def test_concurrent_scored_and_greedy_requests_get_their_own_answers(mpm):
+    """Scored requests go through the server's batcher, greedy ones beside it under the model
+    lock: mixed and concurrent, every answer is the one the request gets alone."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    jobs = [(image, answer, decoding) for image, answer in zip(IMAGES, CLASS_ANSWERS) for decoding in ("scored", "greedy")] * 2
+    with ThreadPoolExecutor(8) as pool:
+        bodies = list(pool.map(lambda job: _motion(mpm, job[0], decoding=job[2]).json(), jobs))
+    assert [b["instruction"]["text"] for b in bodies] == [answer for _, answer, _ in jobs]
+    assert [b["decoding"] for b in bodies] == [decoding for _, _, decoding in jobs]
+    batching = httpx.get(f"{mpm.url}/v1/info").json()["details"]["batching"]
+    assert batching["max_batch"] == 32 and batching["batches"] >= 1
+
+
 def test_default_decoding_is_scored_and_jpeg_and_data_uri_accepted(mpm):
     buf = io.BytesIO()
     Image.fromarray(IMAGES[1]).save(buf, format="JPEG", quality=95)

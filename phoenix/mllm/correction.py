@@ -78,10 +78,11 @@ def _logsumexp(values: np.ndarray) -> float:
 
 
 def correct(mllm, image: np.ndarray, task: str, proposal: int, decoding: str = "scored",
-            max_new_tokens: int = 48, snap=None, threshold: float = 0.5) -> CorrectionResult:
+            max_new_tokens: int = 48, snap=None, threshold: float = 0.5, scorer=None) -> CorrectionResult:
     """The MCM's verdict on `proposal` for `image` and the task, and its corrected instruction.
     Scored decoding flags a failure when P(some "Yes." answer) >= `threshold` (0.5: the more
-    probable of "No." and the "Yes." answers; lower trades false alarms for recall)."""
+    probable of "No." and the "Yes." answers; lower trades false alarms for recall). `scorer`
+    replaces `score_candidates` in both turns (a server's `ScoringBatcher`)."""
     from phoenix.mllm.decoding import generate, score_candidates
 
     turn = user_prompt(mcm_question(task, VOCABULARY[proposal]))
@@ -90,7 +91,7 @@ def correct(mllm, image: np.ndarray, task: str, proposal: int, decoding: str = "
         yes = [a for a in (mllm.meta.extra.get("turn1_answers", []) if mllm.meta else []) if a != NO]
         if not yes:
             raise ValueError("this checkpoint has no turn-1 answers to score (extra.turn1_answers); use greedy decoding")
-        scores = score_candidates(mllm, image, turn, [NO, *yes])
+        scores = (scorer or score_candidates)(mllm, image, turn, [NO, *yes])
         p_no, p_yes = float(scores.logprobs[0]), _logsumexp(scores.logprobs[1:])
         failure_probability = float(1.0 / (1.0 + np.exp(p_no - p_yes)))
         failure = failure_probability >= threshold
@@ -105,5 +106,5 @@ def correct(mllm, image: np.ndarray, task: str, proposal: int, decoding: str = "
     failure, reflection, goal = parse_turn1(text)
     if not failure:
         return CorrectionResult(False, None, None, text, proposal, None, failure_probability, decoding)
-    second = predict_motion(mllm, image, goal or task, decoding, max_new_tokens, snap=snap)
+    second = predict_motion(mllm, image, goal or task, decoding, max_new_tokens, snap=snap, scorer=scorer)
     return CorrectionResult(True, reflection, goal, text, second.index, second, failure_probability, decoding)

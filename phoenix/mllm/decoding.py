@@ -103,24 +103,57 @@ def _candidate_batch(codec, human_turn: str, candidates: tuple[str, ...]) -> tup
     return ids, mask
 
 
-@torch.inference_mode()
+@dataclass(frozen=True)
+class ScoreRequest:
+    """One scoring question: a frame, the human turn about it and the answers to score."""
+
+    image: np.ndarray
+    human_turn: str
+    candidates: tuple[str, ...]
+
+
 def score_candidates(mllm: MLLM, image: np.ndarray, human_turn: str, candidates: Sequence[str]) -> CandidateScores:
     """Total log-probability of each candidate answer (EOS included), one batched pass."""
-    if not candidates:
-        raise ValueError("no candidates to score")
-    ids, mask = _candidate_batch(mllm.codec, human_turn, tuple(candidates))
+    return score_candidates_many(mllm, [ScoreRequest(image, human_turn, tuple(candidates))])[0]
+
+
+def score_candidates_many(mllm: MLLM, requests: Sequence[ScoreRequest]) -> list[CandidateScores]:
+    """`score_candidates` for several frames at once: requests whose prompts have the same token
+    length and whose candidates tokenise the same share one prefill and one continuation pass
+    (same-length prompts need no padding, so each request's scores are the ones it gets alone)."""
+    from phoenix.batching import grouped
+
+    for r in requests:
+        if not r.candidates:
+            raise ValueError("no candidates to score")
+
+    def key(r: ScoreRequest):
+        ids, _ = _candidate_batch(mllm.codec, r.human_turn, r.candidates)
+        return len(mllm.codec.prompt_ids(r.human_turn)), ids.shape, ids.numpy().tobytes()
+
+    return grouped(requests, key, lambda group: _score_group(mllm, group))
+
+
+@torch.inference_mode()
+def _score_group(mllm: MLLM, group: list[ScoreRequest]) -> list[CandidateScores]:
+    ids, mask = _candidate_batch(mllm.codec, group[0].human_turn, group[0].candidates)
     ids, mask = ids.to(mllm.device), mask.to(mllm.device)
-    first_logits, cache, n_prompt = _prefill(mllm, image, human_turn)
-    n = ids.shape[0]
-    first = torch.log_softmax(first_logits, dim=-1)[ids[:, 0]]  # log P(token 1 | prompt)
-    total = first
+    prompts = torch.tensor([mllm.codec.prompt_ids(r.human_turn) for r in group], device=mllm.device)
+    out = mllm.model(input_ids=prompts, pixel_values=mllm.pixel_values([r.image for r in group]), use_cache=True,
+                     logits_to_keep=1)
+    b, n = len(group), ids.shape[0]
+    total = torch.log_softmax(out.logits[:, -1].float(), dim=-1)[:, ids[:, 0]]  # (b, n): log P(token 1 | prompt)
     if ids.shape[1] > 1:
-        cache.batch_repeat_interleave(n)
+        cache = out.cache
+        cache.batch_repeat_interleave(n)  # (b * n): every prompt's cache once per candidate, prompt-major
         # Right padding needs no attention mask: real tokens never attend to later positions.
-        out = mllm.model(input_ids=ids[:, :-1], cache=cache, use_cache=True)
-        logp = torch.log_softmax(out.logits.float(), dim=-1)
-        following = logp.gather(-1, ids[:, 1:, None])[..., 0]  # log P(token j+1 | prompt, <=j)
-        total = total + (following * mask[:, 1:]).sum(dim=1)
-    logprobs = total.cpu().numpy().astype(np.float64)
-    probabilities = np.exp(logprobs - logprobs.max())
-    return CandidateScores(logprobs, probabilities / probabilities.sum(), n_prompt, mask.sum(dim=1).cpu().numpy())
+        follow = mllm.model(input_ids=ids[:, :-1].repeat(b, 1), cache=cache, use_cache=True)
+        logp = torch.log_softmax(follow.logits.float(), dim=-1)
+        following = logp.gather(-1, ids[:, 1:].repeat(b, 1)[..., None])[..., 0]  # log P(token j+1 | prompt, <=j)
+        total = total + (following * mask[:, 1:].repeat(b, 1)).sum(dim=1).view(b, n)
+    counts = mask.sum(dim=1).cpu().numpy()
+    results = []
+    for row in total.cpu().numpy().astype(np.float64):
+        probabilities = np.exp(row - row.max())
+        results.append(CandidateScores(row, probabilities / probabilities.sum(), prompts.shape[1], counts))
+    return results

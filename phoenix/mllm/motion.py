@@ -66,15 +66,17 @@ def predict_motion(
     decoding: str = "scored",
     max_new_tokens: int = 32,
     snap: Callable | None = None,
+    scorer: Callable | None = None,
 ) -> MotionResult:
     """scored: the 37 instructions scored in one batched pass, the best taken (probability
     renormalised over the vocabulary); greedy: generated text snapped to the vocabulary (its
-    score is the model's probability of that text). An empty generation falls back to scored."""
+    score is the model's probability of that text). An empty generation falls back to scored.
+    `scorer` replaces `score_candidates` (a server's `ScoringBatcher`)."""
     from phoenix.mllm.decoding import generate, score_candidates
 
     turn = mpm_human_turn(task)
     if decoding == "scored":
-        scores = score_candidates(mllm, image, turn, VOCABULARY)
+        scores = (scorer or score_candidates)(mllm, image, turn, VOCABULARY)
         best = scores.best
         return MotionResult(best, VOCABULARY[best], scores.best_probability, VOCABULARY[best], True, "none", None, "scored")
     if decoding != "greedy":

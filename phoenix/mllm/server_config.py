@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
+from phoenix.batching import BatchSettings
 from phoenix.serving import token_from_env
 
 
@@ -27,13 +28,14 @@ class MLLMServerConfig:
     min_similarity: float = 0.5
     warm_up: bool = True
     auth_token: str | None = None  # this server's own bearer token (api_key is the upstream's)
+    batch: BatchSettings = BatchSettings()  # concurrent scored requests share forward passes (local backend)
 
     ENV_PREFIX: ClassVar[str] = "PHOENIX_MLLM"
 
     @classmethod
     def from_env(cls):
         """{PREFIX}_BACKEND, _CHECKPOINT, _DECODING, _THREADS, _SERVED_MODEL_NAME, _BASE_URL, _MODEL,
-        _TIMEOUT_S, _CHOICE_FIELD, _MIN_SIMILARITY; the upstream's key is read from the variable
+        _TIMEOUT_S, _CHOICE_FIELD, _MIN_SIMILARITY, _MAX_BATCH, _BATCH_WINDOW_MS; the upstream's key is read from the variable
         that {PREFIX}_API_KEY_ENV names, never stored in the environment of the config itself."""
         def env(name: str, default=None):
             value = os.environ.get(f"{cls.ENV_PREFIX}_{name}")
@@ -48,6 +50,7 @@ class MLLMServerConfig:
             choice_field=env("CHOICE_FIELD", cls.choice_field),
             min_similarity=float(env("MIN_SIMILARITY", cls.min_similarity)),
             auth_token=token_from_env(os.environ.get("PHOENIX_AUTH_TOKEN_ENV")),
+            batch=BatchSettings.from_env(cls.ENV_PREFIX),
         )
 
     def backend_arguments(self) -> tuple:
@@ -55,7 +58,7 @@ class MLLMServerConfig:
         if self.backend == "local":
             if self.checkpoint is None:
                 raise ValueError("the local backend needs --checkpoint DIR")
-            return (self.checkpoint, self.decoding, self.threads)
+            return (self.checkpoint, self.decoding, self.threads, self.batch)
         if self.backend == "openai":
             if not self.base_url or not self.remote_model:
                 raise ValueError("the openai backend needs --base-url URL and --model NAME")

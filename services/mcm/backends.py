@@ -8,11 +8,13 @@ from pathlib import Path
 
 import numpy as np
 
+from phoenix.batching import BatchSettings
 from phoenix.instruction_snap import EmbedderPreload
 from phoenix.mllm.correction import CorrectionResult, correct, mcm_question, parse_turn1
 from phoenix.mllm.motion import mpm_question
 from phoenix.mllm.openai_client import ChoiceField
 from phoenix.mllm.relay import OpenAIRelay, UnusableReply
+from phoenix.mllm.scoring_batcher import ScoringBatcher
 from phoenix.mllm.chat import chat_answer
 from phoenix.openai_routes import ChatResult
 from phoenix.vocabulary import VOCABULARY, vocabulary_hash
@@ -23,7 +25,8 @@ class LocalBackend:
 
     name = "local"
 
-    def __init__(self, checkpoint: Path, default_decoding: str = "scored", threads: int = 1) -> None:
+    def __init__(self, checkpoint: Path, default_decoding: str = "scored", threads: int = 1,
+                 batch: BatchSettings | None = None) -> None:
         import torch
 
         from phoenix.mllm.checkpoint import load_mllm
@@ -41,6 +44,8 @@ class LocalBackend:
         self.checkpoint_id = meta.checkpoint_id if meta else None
         self.embedder = EmbedderPreload()
         self._lock = threading.Lock()
+        # A server batches concurrent scored requests (both turns); in-process callers score directly.
+        self.scorer = ScoringBatcher(self.mllm, batch, self._lock) if batch is not None else None
 
     def warm_up(self) -> None:
         self.embedder.start()
@@ -50,9 +55,12 @@ class LocalBackend:
 
     def correct(self, image: np.ndarray, task: str, proposal: int, decoding: str | None = None,
                 threshold: float = 0.5) -> CorrectionResult:
+        decoding = decoding or self.default_decoding
+        if decoding == "scored" and self.scorer is not None:  # the batcher takes the lock for its batch
+            return correct(self.mllm, image, task, proposal, decoding, snap=self.embedder.snap, threshold=threshold,
+                           scorer=self.scorer)
         with self._lock:
-            return correct(self.mllm, image, task, proposal, decoding or self.default_decoding, snap=self.embedder.snap,
-                           threshold=threshold)
+            return correct(self.mllm, image, task, proposal, decoding, snap=self.embedder.snap, threshold=threshold)
 
     def chat(self, image: np.ndarray, text: str, max_tokens: int, temperature: float, seed: int | None,
              choices: list[str] | None, history: tuple[tuple[str, str], ...] = ()) -> ChatResult:
@@ -71,10 +79,12 @@ class LocalBackend:
             "trained_against_mpm": extra.get("mpm", []), "tasks": extra.get("tasks", []),
             "turn1_answers": len(extra.get("turn1_answers", [])), "image_size": self.mllm.transform.size,
             "camera": extra.get("camera", "agentview"), "threads": self.threads, "embedder_ready": self.embedder.ready,
+            "batching": self.scorer.info() if self.scorer is not None else None,
         }
 
     def close(self) -> None:
-        pass
+        if self.scorer is not None:
+            self.scorer.close()
 
 
 class OpenAIBackend:

@@ -9,10 +9,12 @@ from typing import Protocol
 
 import numpy as np
 
+from phoenix.batching import BatchSettings
 from phoenix.instruction_snap import EmbedderPreload
 from phoenix.mllm.motion import MotionResult, mpm_question, predict_motion
 from phoenix.mllm.openai_client import ChoiceField
 from phoenix.mllm.relay import OpenAIRelay
+from phoenix.mllm.scoring_batcher import ScoringBatcher
 from phoenix.mllm.chat import chat_answer
 from phoenix.openai_routes import ChatBackend, ChatResult
 from phoenix.vocabulary import vocabulary_hash
@@ -38,7 +40,8 @@ class LocalBackend:
 
     name = "local"
 
-    def __init__(self, checkpoint: Path, default_decoding: str = "scored", threads: int = 1, max_new_tokens: int = 32):
+    def __init__(self, checkpoint: Path, default_decoding: str = "scored", threads: int = 1,
+                 batch: BatchSettings | None = None, max_new_tokens: int = 32):
         import torch
 
         from phoenix.mllm.checkpoint import load_mllm
@@ -55,6 +58,8 @@ class LocalBackend:
         self.model = f"phoenix-mpm-{meta.preset}" if meta else "phoenix-mpm"
         self.preset = meta.preset if meta else "unknown"
         self.embedder = EmbedderPreload()
+        # A server batches concurrent scored requests; in-process callers score directly.
+        self.scorer = ScoringBatcher(self.mllm, batch, self._lock) if batch is not None else None
 
     def warm_up(self) -> None:
         self.embedder.start()
@@ -63,9 +68,12 @@ class LocalBackend:
         self.predict(image, "warm up", "greedy")
 
     def predict(self, image: np.ndarray, task: str, decoding: str | None = None) -> MotionResult:
+        decoding = decoding or self.default_decoding
+        if decoding == "scored" and self.scorer is not None:  # the batcher takes the lock for its batch
+            return predict_motion(self.mllm, image, task, decoding, self.max_new_tokens, snap=self.embedder.snap,
+                                  scorer=self.scorer)
         with self._lock:
-            return predict_motion(self.mllm, image, task, decoding or self.default_decoding, self.max_new_tokens,
-                                  snap=self.embedder.snap)
+            return predict_motion(self.mllm, image, task, decoding, self.max_new_tokens, snap=self.embedder.snap)
 
     def chat(self, image: np.ndarray, text: str, max_tokens: int, temperature: float, seed: int | None,
              choices: list[str] | None, history: tuple[tuple[str, str], ...] = ()) -> ChatResult:
@@ -87,10 +95,12 @@ class LocalBackend:
             "threads": self.threads,
             "embedder_ready": self.embedder.ready,
             "embedder_error": self.embedder.error,
+            "batching": self.scorer.info() if self.scorer is not None else None,
         }
 
     def close(self) -> None:
-        pass
+        if self.scorer is not None:
+            self.scorer.close()
 
 
 class OpenAIBackend:
