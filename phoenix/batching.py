@@ -5,9 +5,11 @@ Each submits its item and waits; one worker thread takes the first waiting item,
 whatever else arrives within a short window (bounded by `max_batch`), runs the batch function
 once and hands every caller its own result (or its own exception). A lone client pays at most
 the window; with many, the per-call overhead of a small model (hundreds of tiny ops) is paid
-once per batch instead of once per request.
+once per batch instead of once per request. While one batch runs, the next callers queue, so
+batches form by themselves under load; the window only lets a batch's callers, answered
+together, rejoin together.
 
-`window_s = 0` still batches what is already queued; `max_batch = 1` turns batching off.
+`window_ms = 0` still batches what is already queued; `max_batch = 1` turns batching off.
 """
 
 from __future__ import annotations
@@ -58,6 +60,7 @@ class MicroBatcher(Generic[In, Out]):
         self._queue: queue.Queue[tuple[In, Future] | None] = queue.Queue()
         self._closed = False
         self._closing = threading.Lock()
+        self._last_size = 0
         self.batches = 0  # counters for /v1/info and benchmarks
         self.items = 0
         self._worker = threading.Thread(target=self._serve, name=name, daemon=True)
@@ -81,7 +84,7 @@ class MicroBatcher(Generic[In, Out]):
 
     def info(self) -> dict:
         return {"max_batch": self.settings.max_batch, "window_ms": self.settings.window_ms,
-                "batches": self.batches, "mean_batch": round(self.mean_batch, 2)}
+                "batches": self.batches, "items": self.items, "mean_batch": round(self.mean_batch, 2)}
 
     def close(self) -> None:
         """Answer what is queued, then stop the worker; later `run` calls raise RuntimeError."""
@@ -93,10 +96,13 @@ class MicroBatcher(Generic[In, Out]):
         self._worker.join(timeout=30)
 
     def _gather(self, first: tuple[In, Future]) -> tuple[list[tuple[In, Future]], bool]:
+        """The first item, everything already queued, and for at most the window the callers the
+        last batch served (they tend to come back together); a lone client never waits."""
         batch, stop = [first], False
         deadline = time.perf_counter() + self.settings.window_ms / 1e3
+        expected = min(self.settings.max_batch, max(1, self._last_size))
         while len(batch) < self.settings.max_batch:
-            remaining = deadline - time.perf_counter()
+            remaining = deadline - time.perf_counter() if len(batch) < expected else 0.0
             try:
                 entry = self._queue.get(timeout=remaining) if remaining > 0 else self._queue.get_nowait()
             except queue.Empty:
@@ -128,6 +134,7 @@ class MicroBatcher(Generic[In, Out]):
             for _, future in batch:
                 future.set_exception(exc)
             return
+        self._last_size = len(batch)
         self.batches += 1
         self.items += len(batch)
         for (_, future), result in zip(batch, results):
