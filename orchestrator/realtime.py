@@ -25,8 +25,9 @@ late, and moves the clock on from now rather than running the missed periods bac
 
 The seeds are the stepped loop's (`policy_seed(seed, tick)`), and so are the step limit, the
 reasons an episode ends and `EpisodeAborted`: raised by the environment or in the planner, it
-ends the episode with its reason; any other exception of the planner is re-raised here. The
-planner thread is joined before this returns, whatever happened. A plan still in flight when the
+ends the episode with its reason (the tick whose chunk was running is kept: some of its steps
+ran); any other exception of the planner is re-raised here. The planner thread is joined
+before this returns, whatever happened. A plan still in flight when the
 episode ends is waited for and dropped (its tick never ran). The planner reads privileged state
 (`env.sim_state()`, for a scripted oracle or corrector) between steps, never during one, so
 it may be a step or two newer than its frame.
@@ -190,12 +191,16 @@ def _clock(env: Environment, lock: threading.Lock, plan: Callable[..., _Running]
             episode.steps = frame.step
             done, success = outcome.done, outcome.success
             episode.success = success
-        finish(running)
+    except EpisodeAborted:
+        if running.position:  # some of its steps ran: the tick is kept
+            finish(running)
+        raise
     finally:
         if pending is not None:  # planned for a step that never came: wait for it, drop it
             try:
                 pending.result()
             except EpisodeAborted:
                 pass  # the episode has ended already (or ends with the exception in flight)
+    finish(running)
     if record_camera is not None:
         episode.frames.append((frame.images[record_camera], None, False))

@@ -192,7 +192,8 @@ def test_an_abort_in_the_planner_ends_the_episode_with_its_reason_and_joins_the_
     env = FakeEnv(horizon=40)
     episode = run_episode_realtime(env, instructor, actor, SEED, rate_hz=50.0)
     assert episode.reason == "aborted: the policy refused"
-    assert not episode.success and 4 < episode.steps < 40 and len(episode.ticks) <= 2
+    assert not episode.success and 4 < episode.steps < 40
+    assert [t.tick for t in episode.ticks] == [0, 1]  # tick 1 was running when tick 2's plan failed
     assert not planner_threads()
 
 
