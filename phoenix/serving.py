@@ -245,6 +245,21 @@ def install_auth(app: FastAPI, token: str | None, *, browser_sessions: BrowserSe
         _install_session_routes(app, token, browser_sessions)
 
 
+def client_identity(request: Request) -> str:
+    """Who is asking, for per-client session bounds: a digest of the bearer token or of the
+    browser session cookie, else the client's address. (Behind one shared token, every client
+    of that token is one client; the table's idle reclaim still protects them from each other.)"""
+    import hashlib
+
+    header = request.headers.get("authorization", "")
+    if header.lower().startswith("bearer "):
+        return "token:" + hashlib.sha256(header[7:].strip().encode()).hexdigest()[:16]
+    cookie = request.cookies.get(SESSION_COOKIE)
+    if cookie:
+        return "browser:" + hashlib.sha256(cookie.encode()).hexdigest()[:16]
+    return "address:" + (request.client.host if request.client else "unknown")
+
+
 class SessionRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     token: str = Field(min_length=1, max_length=4096, description="the server's bearer token")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import base64
 import io
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import httpx
@@ -163,6 +164,28 @@ def test_client_round_trip_and_errors(server):
         with pytest.raises(ServiceClientError) as err:
             client.delete_session(sid)
         assert err.value.status == 404 and err.value.field == "session_id" and "session_id" in err.value.detail
+
+
+def test_sessions_are_bounded_per_client_and_idle_ones_reclaimed(checkpoint):
+    """Two clients (told apart by their bearer tokens): one at its bound is refused while the
+    other still gets sessions; once its sessions sit idle, it takes one of its own back."""
+    s = RunningServer(["serve", "policy", "--checkpoint", str(checkpoint), "--max-sessions", "4",
+                       "--max-sessions-per-client", "2", "--reclaim-idle", "1"])
+    try:
+        fuzzer = httpx.Client(base_url=s.url, timeout=60, headers={"Authorization": "Bearer fuzz"})
+        robot = httpx.Client(base_url=s.url, timeout=60, headers={"Authorization": "Bearer robot"})
+        first = [fuzzer.post("/v1/sessions").json()["session_id"] for _ in range(2)]
+        refused = fuzzer.post("/v1/sessions")
+        assert refused.status_code == 429 and "this client holds 2 policy sessions" in refused.json()["detail"]
+        assert robot.post("/v1/sessions").status_code == 200
+        time.sleep(1.2)
+        assert fuzzer.post("/v1/sessions").status_code == 200  # its longest-idle session was taken back
+        gone = fuzzer.post("/v1/act", json={"session_id": first[0], "observations": [frame(0)], "instruction_index": 1})
+        assert gone.status_code == 404 and "reclaimed" in gone.json()["detail"]
+        details = robot.get("/v1/info").json()["details"]
+        assert details["reclaims"] == 1 and details["max_sessions_per_client"] == 2
+    finally:
+        s.stop()
 
 
 def test_session_limit_is_a_429(http):

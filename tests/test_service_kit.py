@@ -68,6 +68,51 @@ def test_session_store_bounds_expires_and_closes():
     assert c.closed and len(store) == 0
 
 
+def test_one_client_cannot_take_every_session_and_idle_ones_are_reclaimed():
+    """The fuzzing story: a client that opened its bound of sessions and went quiet neither
+    blocks other clients nor itself past `reclaim_idle_s`; sessions in use are never reclaimed."""
+    store: SessionStore[Closable] = SessionStore(4, idle_timeout_s=600, kind="widget session", max_per_client=2,
+                                                 reclaim_idle_s=0.2)
+    a1, _ = store.create(Closable, "fuzzer")
+    a2, item2 = store.create(Closable, "fuzzer")
+    with pytest.raises(ServiceError) as bound:
+        store.create(Closable, "fuzzer")
+    assert bound.value.status == 429 and "this client holds 2 widget sessions" in bound.value.message
+    b1, _ = store.create(Closable, "robot")  # another client still gets sessions
+    b2, _ = store.create(Closable, "robot")
+    time.sleep(0.3)
+    with store.use(a1):  # in use: not reclaimable, however long it sat idle before
+        a3, _ = store.create(Closable, "fuzzer")  # the fuzzer's own idle a2 is taken back
+    assert item2.closed and store.reclaims == 1 and len(store) == 4
+    with pytest.raises(ServiceError) as gone:
+        store.get(a2)
+    assert gone.value.status == 404 and "reclaimed" in gone.value.message
+    # A full table: a new client takes the longest-idle session of anyone.
+    time.sleep(0.3)
+    c1, _ = store.create(Closable, "newcomer")
+    assert len(store) == 4 and store.reclaims == 2
+    survivors = {k for k in (a1, a3, b1, b2) if _exists(store, k)}
+    assert len(survivors) == 3 and store.get(c1) is not None
+
+
+def test_a_full_table_with_only_busy_or_fresh_sessions_still_refuses():
+    store: SessionStore[Closable] = SessionStore(1, idle_timeout_s=600, reclaim_idle_s=60)
+    store.create(Closable, "a")
+    with pytest.raises(ServiceError) as full:
+        store.create(Closable, "b")
+    assert full.value.status == 429 and "all 1 sessions are in use" in full.value.message
+    with pytest.raises(ValueError, match="max_per_client"):
+        SessionStore(2, 1.0, max_per_client=0)
+
+
+def _exists(store, key) -> bool:
+    try:
+        store.get(key)
+        return True
+    except ServiceError:
+        return False
+
+
 def test_a_session_in_use_is_not_reaped_and_its_idle_clock_starts_after_the_call():
     store: SessionStore[Closable] = SessionStore(2, idle_timeout_s=0.2)
     key, item = store.create(Closable)

@@ -11,6 +11,7 @@ import typer
 
 from phoenix.batching import MAX_BATCH_HELP, WINDOW_HELP, BatchSettings
 from phoenix.console import exposure_token, SEVERAL_FILES, console, err_console, fail, with_trailing_files
+from phoenix.sessions import PER_CLIENT_HELP, RECLAIM_HELP
 
 
 def _user_errors() -> tuple[type[Exception], ...]:
@@ -95,6 +96,8 @@ def serve_policy(
     port: int = typer.Option(8003),
     max_sessions: int = typer.Option(64, min=1, max=10_000),
     idle_timeout: float = typer.Option(600.0, min=1.0, help="seconds before an idle session's history is dropped"),
+    max_sessions_per_client: Optional[int] = typer.Option(None, min=1, help=PER_CLIENT_HELP),
+    reclaim_idle: float = typer.Option(60.0, min=0.0, help=RECLAIM_HELP),
     threads: int = typer.Option(1, min=1, max=256, help="torch threads (a chunk is ~150 tiny ops: 1 is usually fastest)"),
     max_batch: int = typer.Option(32, min=1, max=1024, help=MAX_BATCH_HELP),
     batch_window_ms: float = typer.Option(2.0, min=0.0, max=1000.0, help=WINDOW_HELP),
@@ -109,7 +112,8 @@ def serve_policy(
 
     try:
         app = create_app(PolicyServerConfig(checkpoint, max_sessions, idle_timeout, threads,
-                                            BatchSettings(max_batch, batch_window_ms), auth_token=token))
+                                            BatchSettings(max_batch, batch_window_ms), max_sessions_per_client,
+                                            reclaim_idle, auth_token=token))
     except _user_errors() as exc:
         fail(str(exc))
     uvicorn.run(app, host=host, port=port, log_level="warning")

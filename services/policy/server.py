@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
 from PIL import Image
 
 from phoenix import __version__
@@ -23,7 +23,7 @@ from phoenix.instruction_snap import snap_instruction
 from phoenix.schemas.common import ErrorResponse, MatchedInstruction
 from phoenix.schemas.observation import Observation
 from phoenix.schemas.policy import ActRequest, ActResponse, PolicySessionResponse
-from phoenix.serving import ServiceError, install_auth, install_common, install_health_and_info, token_from_env
+from phoenix.serving import ServiceError, client_identity, install_auth, install_common, install_health_and_info, token_from_env
 from phoenix.sessions import SessionStore
 from phoenix.timing import elapsed_ms
 from services.policy.inference import ChunkRequest, History, PolicyRunner
@@ -39,6 +39,8 @@ class PolicyServerConfig:
     idle_timeout_s: float = 600.0
     threads: int = 1
     batch: BatchSettings = BatchSettings()  # concurrent /v1/act requests share a forward pass
+    max_sessions_per_client: int | None = None  # None: max_sessions (see phoenix.sessions)
+    reclaim_idle_s: float = 60.0
 
     auth_token: str | None = None  # bearer token every route but /healthz requires
 
@@ -50,8 +52,14 @@ class PolicyServerConfig:
             idle_timeout_s=float(os.environ.get("PHOENIX_POLICY_IDLE_TIMEOUT_S", cls.idle_timeout_s)),
             threads=int(os.environ.get("PHOENIX_POLICY_THREADS", cls.threads)),
             batch=BatchSettings.from_env("PHOENIX_POLICY"),
+            max_sessions_per_client=_optional_int(os.environ.get("PHOENIX_POLICY_MAX_SESSIONS_PER_CLIENT")),
+            reclaim_idle_s=float(os.environ.get("PHOENIX_POLICY_RECLAIM_IDLE_S", cls.reclaim_idle_s)),
             auth_token=token_from_env(os.environ.get("PHOENIX_AUTH_TOKEN_ENV")),
         )
+
+
+def _optional_int(text: str | None) -> int | None:
+    return int(text) if text not in (None, "") else None
 
 
 def decode_frame(obs: Observation, field: str, camera: str, size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -86,7 +94,9 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
     runner.act(warm, 0)  # first-call allocations happen now, not in a client's request
     batcher = MicroBatcher(runner.act_many, config.batch, name="policy-batcher")
     camera = cfg.image_key.removesuffix("_image")
-    sessions: SessionStore[History] = SessionStore(config.max_sessions, config.idle_timeout_s, kind="policy session")
+    sessions: SessionStore[History] = SessionStore(config.max_sessions, config.idle_timeout_s, kind="policy session",
+                                                   max_per_client=config.max_sessions_per_client,
+                                                   reclaim_idle_s=config.reclaim_idle_s)
 
     @contextlib.asynccontextmanager
     async def lifespan(_: FastAPI):
@@ -116,14 +126,16 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
             "tasks": meta.tasks,
             "sessions": len(sessions),
             "max_sessions": config.max_sessions,
+            "max_sessions_per_client": sessions.max_per_client,
+            "reclaims": sessions.reclaims,
             "batching": batcher.info(),
         },
     )
 
     @app.post("/v1/sessions", response_model=PolicySessionResponse, responses=_ERRORS)
-    def create_session() -> PolicySessionResponse:
+    def create_session(request: Request) -> PolicySessionResponse:
         start = time.perf_counter()
-        key, _ = sessions.create(runner.new_history)
+        key, _ = sessions.create(runner.new_history, client_identity(request))
         return PolicySessionResponse(session_id=key, history=cfg.history, server_ms=elapsed_ms(start))
 
     @app.post("/v1/sessions/{session_id}/reset", response_model=PolicySessionResponse, responses=_ERRORS)

@@ -15,6 +15,7 @@ import typer
 from rich.table import Table
 
 from phoenix.console import exposure_token, console, fail
+from phoenix.sessions import PER_CLIENT_HELP, RECLAIM_HELP
 
 
 def serve_simulator(
@@ -22,6 +23,8 @@ def serve_simulator(
     port: int = typer.Option(8004),
     max_sessions: int = typer.Option(8, min=1, help="concurrent sessions, each its own environment"),
     idle_timeout: float = typer.Option(600.0, min=1.0, help="seconds before an idle session expires"),
+    max_sessions_per_client: Optional[int] = typer.Option(None, min=1, help=PER_CLIENT_HELP),
+    reclaim_idle: float = typer.Option(60.0, min=0.0, help=RECLAIM_HELP),
     privileged: bool = typer.Option(False, help="expose simulator state and task phase (scripted corrector)"),
     auth_token_env: Optional[str] = typer.Option(None, help="environment variable holding a bearer token every route but /healthz requires"),
     insecure: bool = typer.Option(False, help="allow a non-loopback --host without a token"),
@@ -32,7 +35,8 @@ def serve_simulator(
     from services.simulator.server import SimulatorConfig, create_app
 
     token = exposure_token(host, auth_token_env, insecure)
-    config = SimulatorConfig(max_sessions=max_sessions, idle_timeout_s=idle_timeout, privileged=privileged, auth_token=token)
+    config = SimulatorConfig(max_sessions=max_sessions, idle_timeout_s=idle_timeout, privileged=privileged,
+                             max_sessions_per_client=max_sessions_per_client, reclaim_idle_s=reclaim_idle, auth_token=token)
     uvicorn.run(create_app(config), host=host, port=port, log_level="warning")
 
 

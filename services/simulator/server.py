@@ -9,7 +9,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from fastapi import FastAPI, Query
+from fastapi import FastAPI, Query, Request
 from fastapi.concurrency import run_in_threadpool
 
 from phoenix import __version__
@@ -27,7 +27,7 @@ from phoenix.schemas.simulator import (
     StepResponse,
     TaskDescription,
 )
-from phoenix.serving import ServiceError, install_auth, install_common, install_health_and_info, token_from_env
+from phoenix.serving import ServiceError, client_identity, install_auth, install_common, install_health_and_info, token_from_env
 from phoenix.sessions import SessionStore
 from phoenix.timing import elapsed_ms
 from phoenix.vocabulary import VOCABULARY, VOCABULARY_SIZE
@@ -45,6 +45,8 @@ class SimulatorConfig:
     max_sessions: int = 8
     idle_timeout_s: float = 600.0
     privileged: bool = False  # expose simulator truth (for the scripted corrector only)
+    max_sessions_per_client: int | None = None  # None: max_sessions (see phoenix.sessions)
+    reclaim_idle_s: float = 60.0
 
     auth_token: str | None = None  # bearer token every route but /healthz requires
 
@@ -54,6 +56,9 @@ class SimulatorConfig:
             max_sessions=int(os.environ.get("PHOENIX_SIM_MAX_SESSIONS", cls.max_sessions)),
             idle_timeout_s=float(os.environ.get("PHOENIX_SIM_IDLE_TIMEOUT_S", cls.idle_timeout_s)),
             privileged=os.environ.get("PHOENIX_SIM_PRIVILEGED", "0").lower() in ("1", "true", "yes"),
+            max_sessions_per_client=int(os.environ["PHOENIX_SIM_MAX_SESSIONS_PER_CLIENT"])
+            if os.environ.get("PHOENIX_SIM_MAX_SESSIONS_PER_CLIENT") else None,
+            reclaim_idle_s=float(os.environ.get("PHOENIX_SIM_RECLAIM_IDLE_S", cls.reclaim_idle_s)),
             auth_token=token_from_env(os.environ.get("PHOENIX_AUTH_TOKEN_ENV")),
         )
 
@@ -115,7 +120,9 @@ def _privileged(env: TaskEnv) -> dict:
 
 def create_app(config: SimulatorConfig | None = None) -> FastAPI:
     config = config or SimulatorConfig.from_env()
-    sessions: SessionStore[Session] = SessionStore(config.max_sessions, config.idle_timeout_s, kind="simulator session")
+    sessions: SessionStore[Session] = SessionStore(config.max_sessions, config.idle_timeout_s, kind="simulator session",
+                                                   max_per_client=config.max_sessions_per_client,
+                                                   reclaim_idle_s=config.reclaim_idle_s)
 
     async def reap_forever() -> None:
         while True:
@@ -141,6 +148,8 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
             "tasks": list(TASKS),
             "sessions": len(sessions),
             "max_sessions": config.max_sessions,
+            "max_sessions_per_client": sessions.max_per_client,
+            "reclaims": sessions.reclaims,
             "idle_timeout_s": config.idle_timeout_s,
             "privileged": config.privileged,
         },
@@ -159,7 +168,7 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
         ]
 
     @app.post("/v1/sessions", response_model=CreateSessionResponse, responses=_ERRORS)
-    def create_session(req: CreateSessionRequest) -> CreateSessionResponse:
+    def create_session(req: CreateSessionRequest, request: Request) -> CreateSessionResponse:
         start = time.perf_counter()
         try:
             get_task(req.task, req.variant)
@@ -169,7 +178,7 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
             key, session = sessions.create(lambda: Session(
                 task=req.task, variant=req.variant, cameras=tuple(req.cameras), image_size=req.image_size,
                 shadows=req.shadows, reflections=req.reflections, seed=req.seed,
-            ))
+            ), client_identity(request))
         except ValueError as exc:  # unknown camera, bad size: said by TaskEnv
             raise ServiceError(400, "cameras/image_size", str(exc)) from None
         obs = session.run(_reset, req.seed)
