@@ -248,8 +248,8 @@ class ServedEpisode:
         r = self.request
         with self.lock:
             return EpisodeSummary(episode_id=self.episode_id, task=r.task, variant=r.variant, method=r.method, seed=r.seed,
-                                  max_steps=r.max_steps, clock=r.clock, state=state_of(self.reason), success=self.success, steps=self.steps,
-                                  reason=self.reason, tick_count=len(self.events), started=self.started, ended=self.ended)
+                                  max_steps=r.max_steps, clock=r.clock, state=state_of(self.reason), success=self.success,
+                                  steps=self.steps, reason=self.reason, tick_count=len(self.events), started=self.started, ended=self.ended)
 
     def detail(self) -> EpisodeDetail:
         summary = self.summary()

@@ -238,10 +238,9 @@ def evaluate(
     "realtime" runs every episode on the wall clock at `rate_hz` (`late`: what runs while a
     chunk is late; orchestrator/realtime.py), and its files are named for it.
     """
-    from tqdm import tqdm
-
     if clock not in ("stepped", "realtime"):
         raise ValueError(f"clock: must be 'stepped' or 'realtime', got {clock!r}")
+    from tqdm import tqdm
 
     from orchestrator.local import (
         DegradedCorrector,
@@ -325,7 +324,8 @@ def evaluate(
                 summary.successes += int(result.success)
                 kind = "success" if result.success else "failure"
                 if kind in need and episode.frames:
-                    summary.videos[kind] = write_video(video_frames(episode), out / f"{name}_{kind}_seed{result.seed}.{video}")
+                    path = out / f"{name}_{kind}_seed{result.seed}.{video}"
+                    summary.videos[kind] = write_video(video_frames(episode), path)
                 bar.update(1)
                 bar.set_postfix(success=f"{summary.successes}/{i + 1}")
     finally:
