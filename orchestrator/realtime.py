@@ -27,10 +27,10 @@ The seeds are the stepped loop's (`policy_seed(seed, tick)`), and so are the ste
 reasons an episode ends and `EpisodeAborted`: raised by the environment or in the planner, it
 ends the episode with its reason (the tick whose chunk was running is kept: some of its steps
 ran); any other exception of the planner is re-raised here. The planner thread is joined
-before this returns, whatever happened. A plan still in flight when the
-episode ends is waited for and dropped (its tick never ran). The planner reads privileged state
-(`env.sim_state()`, for a scripted oracle or corrector) between steps, never during one, so
-it may be a step or two newer than its frame.
+before this returns, whatever happened. A plan still in flight when the episode ends is
+waited for and dropped (its tick never ran). The planner reads privileged state
+(`env.sim_state()`, for a scripted oracle or corrector) between steps, never during one, so it
+may be a step or two newer than its frame.
 """
 
 from __future__ import annotations
