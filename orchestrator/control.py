@@ -34,12 +34,6 @@ from services.mcm.client import MCMClient
 from services.mpm.client import MPMClient
 from services.policy.client import PolicyClient
 
-CHUNKS_TABLE = """
-CREATE TABLE IF NOT EXISTS control_chunks (
-    episode_id INTEGER NOT NULL, tick INTEGER NOT NULL, clipped INTEGER NOT NULL, proposed TEXT NOT NULL,
-    sent TEXT NOT NULL, deadline REAL NOT NULL, PRIMARY KEY (episode_id, tick)
-);
-"""
 EPS = 1e-9
 
 
@@ -79,7 +73,6 @@ class ControlSession:
         except ServiceClientError as exc:
             raise ServiceError(503, None, f"the policy server gave no session: {exc}") from None
         with log_lock:
-            log.db.executescript(CHUNKS_TABLE)
             self.episode_id = log.start_episode(run_id, spec.task, spec.seed, "control")
         self.logger = TickLogger(log, self.episode_id, spec.camera, frames=True, decided_by="mcm")
         self.ticks = self.frames_seen = self.last_step = 0

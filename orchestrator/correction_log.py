@@ -1,6 +1,7 @@
 """The correction log: every tick the loop runs, in one SQLite database per run directory.
 
-    RUN/log.sqlite              runs, episodes, ticks (schema_version says which layout)
+    RUN/log.sqlite              runs, episodes, ticks, human_actions, control_chunks
+                                (schema_version says which layout)
     RUN/frames/<episode>/<tick>.png
 
 SQLite in WAL mode with `synchronous=NORMAL`: each tick is its own committed transaction, so a
@@ -17,7 +18,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: human_actions and control_chunks joined the schema, ticks.late (realtime clock)
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS runs (
@@ -33,9 +34,23 @@ CREATE TABLE IF NOT EXISTS ticks (
     step INTEGER NOT NULL, proposal INTEGER NOT NULL, decided INTEGER NOT NULL, decided_by TEXT NOT NULL,
     failure INTEGER NOT NULL, failure_type TEXT, reflection TEXT, goal TEXT, disagreement TEXT, phase TEXT,
     corrector_error TEXT, latency TEXT NOT NULL, frame TEXT, success_so_far INTEGER NOT NULL, time REAL NOT NULL,
-    UNIQUE (episode_id, tick)
+    late INTEGER, UNIQUE (episode_id, tick)
+);
+-- The operator console's actions (orchestrator/human_console.py), with who took them.
+CREATE TABLE IF NOT EXISTS human_actions (
+    id INTEGER PRIMARY KEY, episode_id INTEGER NOT NULL, tick INTEGER NOT NULL, operator TEXT NOT NULL,
+    action TEXT NOT NULL, instruction INTEGER, failure_type TEXT, reflection TEXT, goal TEXT, advice TEXT,
+    time REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS human_actions_episode ON human_actions (episode_id, tick);
+-- Chunks sent to external robot controllers (orchestrator/control.py): as proposed, as sent.
+CREATE TABLE IF NOT EXISTS control_chunks (
+    episode_id INTEGER NOT NULL, tick INTEGER NOT NULL, clipped INTEGER NOT NULL, proposed TEXT NOT NULL,
+    sent TEXT NOT NULL, deadline REAL NOT NULL, PRIMARY KEY (episode_id, tick)
 );
 """
+# From version -> the statements that bring it to SCHEMA_VERSION (new tables come from SCHEMA itself).
+MIGRATIONS = {1: ["ALTER TABLE ticks ADD COLUMN late INTEGER"]}
 
 
 class LogError(ValueError):
@@ -59,6 +74,7 @@ class TickRow:
     latency: dict  # server -> ms
     frame: str | None
     success_so_far: bool
+    late: bool | None = None  # realtime clock only
 
 
 class CorrectionLog:
@@ -78,8 +94,25 @@ class CorrectionLog:
             raise LogError(f"{self.path}: not a correction log ({exc})") from None
         if found is None:
             self.db.execute("INSERT INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+        elif int(found[0]) in MIGRATIONS:
+            self._migrate(int(found[0]))
         elif int(found[0]) != SCHEMA_VERSION:
             raise LogError(f"{self.path}: schema version {found[0]}, this reader knows {SCHEMA_VERSION}")
+
+    def _migrate(self, version: int) -> None:
+        """An older log, upgraded in one transaction (a crash leaves it at its old version)."""
+        self.db.execute("BEGIN IMMEDIATE")
+        try:
+            columns = {row[1] for row in self.db.execute("PRAGMA table_info(ticks)")}
+            for statement in MIGRATIONS[version]:
+                if "ADD COLUMN late" in statement and "late" in columns:
+                    continue
+                self.db.execute(statement)
+            self.db.execute("UPDATE meta SET value=? WHERE key='schema_version'", (str(SCHEMA_VERSION),))
+            self.db.execute("COMMIT")
+        except sqlite3.DatabaseError as exc:
+            self.db.execute("ROLLBACK")
+            raise LogError(f"{self.path}: could not upgrade schema version {version} ({exc})") from None
 
     def close(self) -> None:
         self.db.close()
@@ -106,11 +139,11 @@ class CorrectionLog:
     def log_tick(self, episode_id: int, row: TickRow) -> None:
         self.db.execute(
             "INSERT INTO ticks (episode_id, tick, step, proposal, decided, decided_by, failure, failure_type, reflection, "
-            "goal, disagreement, phase, corrector_error, latency, frame, success_so_far, time) "
-            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            "goal, disagreement, phase, corrector_error, latency, frame, success_so_far, time, late) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
             (episode_id, row.tick, row.step, row.proposal, row.decided, row.decided_by, int(row.failure), row.failure_type,
              row.reflection, row.goal, row.disagreement, row.phase, row.corrector_error, json.dumps(row.latency),
-             row.frame, int(row.success_so_far), time.time()),
+             row.frame, int(row.success_so_far), time.time(), None if row.late is None else int(row.late)),
         )
 
     def end_episode(self, episode_id: int, success: bool, steps: int, reason: str, end_phase: str | None = None) -> None:
@@ -146,8 +179,10 @@ def open_log(run_dir: Path) -> CorrectionLog:
 class TickLogger:
     """The loop's `on_tick` callback: each tick a committed row (and its frame)."""
 
-    def __init__(self, log: CorrectionLog, episode_id: int, camera: str, frames: bool = True, decided_by: str = "corrector"):
+    def __init__(self, log: CorrectionLog, episode_id: int, camera: str, frames: bool = True, decided_by: str = "corrector",
+                 realtime: bool = False):
         self.log, self.episode_id, self.camera, self.frames, self.decided_by = log, episode_id, camera, frames, decided_by
+        self.realtime = realtime  # the realtime clock marks late ticks; stepped ticks are never late
 
     def __call__(self, tick) -> None:
         c = tick.correction
@@ -161,4 +196,5 @@ class TickLogger:
             reflection=c.reflection if c else None, goal=c.goal if c else None, disagreement=c.disagreement if c else None,
             phase=c.phase if c else None, corrector_error=c.error if c else None,
             latency={k: round(v, 2) for k, v in tick.latency.items()}, frame=frame, success_so_far=tick.success,
+            late=tick.late if self.realtime else None,
         ))

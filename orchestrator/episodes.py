@@ -158,7 +158,8 @@ def run_logged_episode(clients: ServerClients, log: CorrectionLog, lock: threadi
         if episode_id is None:
             with lock:
                 episode_id = log.start_episode(run_id, task, seed, method, variant)
-        logger = TickLogger(log, episode_id, CAMERA, frames=True, decided_by="mcm" if method == "phoenix" else "corrector")
+        logger = TickLogger(log, episode_id, CAMERA, frames=True, decided_by="mcm" if method == "phoenix" else "corrector",
+                            realtime=clock == "realtime")
 
         def logged(tick: Tick) -> None:
             decision = None

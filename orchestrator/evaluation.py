@@ -316,7 +316,7 @@ def evaluate(
                 episode_id = log.start_episode(run_id, task, seed + i, method, variant)
                 episode = run(env, instructor, actor, seed + i, max_steps=max_steps, corrector=checker,
                               record_camera=camera if need else None,
-                              on_tick=TickLogger(log, episode_id, camera, log_frames))
+                              on_tick=TickLogger(log, episode_id, camera, log_frames, realtime=clock == "realtime"))
                 result = trial_result(i, episode, "" if episode.success else expert_phase(env, task))
                 log.end_episode(episode_id, episode.success, episode.steps, episode.reason, result.end_phase or None)
                 ticks.extend(tick_rows(i, episode))

@@ -36,14 +36,6 @@ from phoenix.schemas.orchestrator import (
 )
 from phoenix.serving import ServiceError
 
-HUMAN_ACTIONS_TABLE = """
-CREATE TABLE IF NOT EXISTS human_actions (
-    id INTEGER PRIMARY KEY, episode_id INTEGER NOT NULL, tick INTEGER NOT NULL, operator TEXT NOT NULL,
-    action TEXT NOT NULL, instruction INTEGER, failure_type TEXT, reflection TEXT, goal TEXT, advice TEXT,
-    time REAL NOT NULL
-);
-CREATE INDEX IF NOT EXISTS human_actions_episode ON human_actions (episode_id, tick);
-"""
 DECISIONS = ("override", "accept", "reject")  # the actions that decide a tick (the export's human records)
 STOPPED = "stopped"
 POLL_S = 0.1  # a waiting tick looks at the stop flag this often
@@ -56,14 +48,8 @@ def verdict_of(c: Correction | None) -> Verdict | None:
                    reflection=c.reflection, goal=c.goal, error=c.error)
 
 
-def ensure_table(log: CorrectionLog) -> None:
-    log.db.executescript(HUMAN_ACTIONS_TABLE)
-
-
 def human_actions(log: CorrectionLog, episode_id: int | None = None) -> list[dict]:
-    """The log's human actions (oldest first), of one episode or all; an older log has none."""
-    if log.db.execute("SELECT 1 FROM sqlite_master WHERE name='human_actions'").fetchone() is None:
-        return []
+    """The log's human actions (oldest first), of one episode or all."""
     query, args = "SELECT * FROM human_actions", ()
     if episode_id is not None:
         query, args = query + " WHERE episode_id=?", (episode_id,)
@@ -127,8 +113,6 @@ class EpisodeConsole:
         self._waited_ms: dict[int, float] = {}
         self.next_tick = 0
         self.version = 0
-        with log_lock:
-            ensure_table(log)
 
     # -- the episode thread ---------------------------------------------------------------------
     def _default(self, proposal: int, advice: Correction | None) -> Correction | None:

@@ -104,3 +104,42 @@ def test_a_missing_or_foreign_log_is_refused(tmp_path):
     (tmp_path / "log.sqlite").write_bytes(b"not a database at all" * 100)
     result = cli.invoke(app, ["log", "show", str(tmp_path)])
     assert result.exit_code == 2 and "not a correction log" in " ".join(result.output.split())
+
+
+def test_a_version_1_log_gains_the_console_and_control_tables_and_a_newer_one_is_refused(tmp_path):
+    old = tmp_path / "v1"
+    old.mkdir()
+    db = sqlite3.connect(old / "log.sqlite")
+    from orchestrator.correction_log import SCHEMA
+
+    v1_ticks = SCHEMA[SCHEMA.index("CREATE TABLE IF NOT EXISTS ticks"):SCHEMA.index("-- The operator")].replace(
+        "    late INTEGER, UNIQUE", "    UNIQUE")
+    db.executescript("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);"
+                     "INSERT INTO meta VALUES ('schema_version', '1');" + v1_ticks)
+    db.execute("INSERT INTO ticks (episode_id, tick, step, proposal, decided, decided_by, failure, latency, "
+               "success_so_far, time) VALUES (1, 0, 0, 3, 3, 'instructor', 0, '{}', 0, 0.0)")
+    db.commit()
+    db.close()
+    log = open_log(old)
+    tables = {r[0] for r in log.db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    assert {"runs", "episodes", "ticks", "human_actions", "control_chunks"} <= tables
+    assert log.ticks()[0]["late"] is None and log.ticks()[0]["proposal"] == 3  # the old row kept, the column added
+    assert log.db.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()[0] == "2"
+    log.close()
+    future = tmp_path / "v9"
+    CorrectionLog(future).close()
+    db = sqlite3.connect(future / "log.sqlite")
+    db.execute("UPDATE meta SET value='9' WHERE key='schema_version'")
+    db.commit()
+    db.close()
+    with pytest.raises(LogError, match="schema version 9, this reader knows 2"):
+        open_log(future)
+
+
+def test_a_realtime_tick_records_whether_it_was_late(tmp_path):
+    log = CorrectionLog(tmp_path)
+    episode = log.start_episode(log.start_run({}, {}), "Lift", 0, "motion")
+    for tick, late in enumerate((True, False, None)):
+        log.log_tick(episode, TickRow(tick, 4 * tick, 1, 1, "instructor", False, None, None, None, None, None, None, {},
+                                      None, False, late=late))
+    assert [t["late"] for t in log.ticks(episode)] == [1, 0, None]

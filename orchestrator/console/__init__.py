@@ -26,7 +26,7 @@ from fastapi.staticfiles import StaticFiles
 from orchestrator.console.subgoals import task_subgoals
 from orchestrator.correction_log import CorrectionLog
 from orchestrator.episodes import EpisodeBoard
-from orchestrator.human_console import DECISIONS, advice_of, ensure_table, human_actions
+from orchestrator.human_console import DECISIONS, advice_of, human_actions
 from phoenix.failures import FAILURE_TYPES, REFLECTIONS, reflection
 from phoenix.schemas.common import ErrorResponse, MatchedInstruction
 from phoenix.schemas.orchestrator import (ConsoleOptions, ConsoleState, ControlsRequest, ControlsResponse,
@@ -51,8 +51,6 @@ def install_console(app: FastAPI, board: EpisodeBoard, log: CorrectionLog, log_l
                     methods: list[str]) -> None:
     """The page, the person-in-the-loop routes and the review routes. `methods`: what the
     orchestrator's servers can run (the page offers only those)."""
-    with log_lock:
-        ensure_table(log)
 
     @app.get("/console", response_class=FileResponse, include_in_schema=False)
     def page() -> FileResponse:
