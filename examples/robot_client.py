@@ -34,7 +34,10 @@ def drive(orchestrator_url: str, simulator_url: str, task: str = "Lift", *, step
     with OrchestratorClient(orchestrator_url, api_key=api_key) as orch, SimulatorClient(simulator_url, api_key=api_key) as sim:
         expects = orch.info()["details"].get("policy_expects", {})
         camera = expects.get("camera", "agentview")
-        robot = sim.create_session(task, seed=seed, cameras=(camera,), image_size=expects.get("image_size", 84))
+        cameras = (camera,)  # a wrist MCM needs the wrist frames too
+        if method == "phoenix" and expects.get("mcm_camera", camera) != camera:
+            cameras += (expects["mcm_camera"],)
+        robot = sim.create_session(task, seed=seed, cameras=cameras, image_size=expects.get("image_size", 84))
         session = orch.create_control_session(robot.description, method, camera=camera, workspace=workspace,
                                               max_delta=max_delta, seed=seed)
         summary = {"session_id": session.session_id, "episode_id": session.episode_id, "chunks": 0, "actions_run": 0,

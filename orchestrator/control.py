@@ -63,11 +63,16 @@ class ControlSession:
 
     def __init__(self, spec: ControlSessionRequest, policy: PolicyClient, mpm: MPMClient, mcm: MCMClient | None,
                  log: CorrectionLog, log_lock: threading.Lock, run_id: int, *, chunk_budget_s: float,
-                 max_held: int = 5) -> None:
+                 max_held: int = 5, mcm_camera: str | None = None) -> None:
+        """`mcm_camera`: the camera the served MCM learned from (the server's /v1/info), which
+        every step must then carry beside the session's own; None: the session's camera."""
         self.spec, self.policy, self.log, self.log_lock = spec, policy, log, log_lock
         self.chunk_budget_s = chunk_budget_s
         self.instructor = HoldLast(RemoteMPMInstructor(mpm, spec.task, spec.camera), max_held)
-        self.corrector = RemoteMCMCorrector(mcm, spec.task, spec.camera) if spec.method == "phoenix" and mcm else None
+        self.corrector = None
+        if spec.method == "phoenix" and mcm:
+            self.corrector = RemoteMCMCorrector(mcm, spec.task, mcm_camera or spec.camera)
+        self.cameras = [spec.camera] + ([self.corrector.camera] if self.corrector and self.corrector.camera != spec.camera else [])
         try:
             self.policy_session = policy.create_session()
         except ServiceClientError as exc:
@@ -82,17 +87,18 @@ class ControlSession:
     def describe(self, session_id: str) -> ControlSessionResponse:
         s = self.spec
         return ControlSessionResponse(session_id=session_id, episode_id=self.episode_id, task=s.task, method=s.method,
-                                      chunk_budget_s=self.chunk_budget_s, workspace=s.workspace, max_delta=s.max_delta)
+                                      chunk_budget_s=self.chunk_budget_s, workspace=s.workspace, max_delta=s.max_delta,
+                                      cameras=self.cameras)
 
     def _frame(self, observations: list[Observation]) -> Frame:
         """The newest observation as the loop's frame (its camera decoded for the log); a
         missing or broken image is the caller's fault (422 naming it)."""
         n = len(observations) - 1
         last = observations[n]
-        data = last.images.get(self.spec.camera)
-        if data is None:
-            raise ServiceError(422, f"observations.{n}.images", f"no {self.spec.camera!r} image (the session's camera); "
-                                                                 f"got {sorted(last.images)}")
+        for camera, why in zip(self.cameras, ("the session's camera", "the camera the MCM learned from")):
+            if camera not in last.images:
+                raise ServiceError(422, f"observations.{n}.images", f"no {camera!r} image ({why}); got {sorted(last.images)}")
+        data = last.images[self.spec.camera]
         try:
             image = decode_image(data)
         except ImageDecodeError as exc:

@@ -42,7 +42,7 @@ from phoenix.schemas.common import ErrorResponse
 from phoenix.schemas.orchestrator import (ControlSessionRequest, ControlSessionResponse, ControlStepRequest,
                                           ControlStepResponse, EpisodeDetail, EpisodeList, ResultList,
                                           ResultPicture, StartEpisodeRequest, StopResponse)
-from phoenix.serving import (BrowserSessions, ServiceError, install_auth, install_common, install_health_and_info,
+from phoenix.serving import (BrowserSessions, ServiceError, client_identity, install_auth, install_common, install_health_and_info,
                              token_from_env)
 from phoenix.sessions import SessionStore
 from orchestrator.console import PAGE_PATHS, PAGE_PREFIXES, install_console
@@ -215,9 +215,13 @@ def create_app(config: OrchestratorServerConfig | None = None) -> FastAPI:
     run_id = log.start_run({"server": "orchestrator", "max_episodes": config.max_episodes,
                             "chunk_budget_s": config.chunk_budget_s, "max_held": config.max_held},
                            {"servers": servers.urls(), **infos})
-    # What a robot must send: the camera and frame size the policy was trained on.
+    # What a robot must send: the camera and frame size the policy was trained on, and for
+    # `phoenix` the camera the MCM learned from (a wrist MCM needs the wrist frames too).
     policy_details = infos.get("policy", {}).get("info", {}).get("details", {})
     expects = {k: policy_details[k] for k in ("camera", "image_size", "chunk") if k in policy_details}
+    mcm_details = infos.get("mcm", {}).get("info", {}).get("details", {})
+    if servers.mcm:
+        expects["mcm_camera"] = mcm_details.get("camera", "agentview")
     board = EpisodeBoard(servers, log, log_lock, run_id, max_running=config.max_episodes, keep=config.keep_episodes,
                          max_held=config.max_held)
     controls: SessionStore[ControlSession] = SessionStore(config.max_control_sessions, config.idle_timeout_s,
@@ -351,13 +355,14 @@ def create_app(config: OrchestratorServerConfig | None = None) -> FastAPI:
 
     # -- control sessions for external robot controllers ---------------------------------------
     @app.post("/v1/control/sessions", response_model=ControlSessionResponse, status_code=201, responses=_ERRORS)
-    def create_control_session(req: ControlSessionRequest) -> ControlSessionResponse:
+    def create_control_session(req: ControlSessionRequest, request: Request) -> ControlSessionResponse:
         if mpm is None:
             raise ServiceError(422, "method", "control needs an MPM server; this orchestrator has none configured")
         if req.method == "phoenix" and mcm is None:
             raise ServiceError(422, "method", "phoenix needs an MCM server; this orchestrator has none configured")
         session_id, session = controls.create(lambda: ControlSession(
-            req, policy, mpm, mcm, log, log_lock, run_id, chunk_budget_s=config.chunk_budget_s, max_held=config.max_held))
+            req, policy, mpm, mcm, log, log_lock, run_id, chunk_budget_s=config.chunk_budget_s, max_held=config.max_held,
+            mcm_camera=expects.get("mcm_camera")), client_identity(request))
         return session.describe(session_id)
 
     @app.post("/v1/control/sessions/{session_id}/step", response_model=ControlStepResponse, responses=_ERRORS)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import threading
 import time
 
 import numpy as np
@@ -18,6 +19,7 @@ from orchestrator.client import OrchestratorClient
 from orchestrator.control import limit_chunk
 from orchestrator.correction_log import open_log
 from phoenix.client import ServiceClientError
+from phoenix.imaging import encode_png
 from phoenix.launcher import ROOT, free_port
 from phoenix.schemas.orchestrator import Workspace
 from services.simulator.client import SimulatorClient
@@ -266,3 +268,32 @@ def test_phoenix_up_starts_the_orchestrator_last_pointed_at_the_others(tmp_path)
     assert args["--run-dir"] == str(tmp_path / "runs")
     assert [n for n, _ in up_plan(None, "127.0.0.1", True, {"policy": policy, "mpm": None, "mcm": None}, tmp_path)] == [
         "simulator", "policy"]  # no MPM: nothing for an orchestrator to run
+
+
+def test_a_wrist_mcm_makes_a_control_session_ask_for_the_wrist_frames_too(tmp_path):
+    """The MCM looks through the camera it learned from: a phoenix session names it in
+    `cameras`, and a step whose newest frame lacks it is a 422 naming the images."""
+    from orchestrator.control import ControlSession
+    from orchestrator.correction_log import CorrectionLog
+    from phoenix.schemas.observation import Observation
+    from phoenix.schemas.orchestrator import ControlSessionRequest
+    from phoenix.serving import ServiceError
+
+    class NoPolicy:
+        def create_session(self):
+            return "policy-session"
+
+    log = CorrectionLog(tmp_path)
+    spec = ControlSessionRequest(task="stack the red cube on the green cube", method="phoenix")
+    session = ControlSession(spec, NoPolicy(), object(), object(), log, threading.Lock(), log.start_run({}, {}),
+                             chunk_budget_s=0.5, mcm_camera="robot0_eye_in_hand")
+    assert session.describe("s").cameras == ["agentview", "robot0_eye_in_hand"]
+    png = encode_png(np.zeros((84, 84, 3), np.uint8))
+    proprio = {"eef_pos": [0, 0, 1], "eef_quat": [0, 0, 0, 1], "gripper_qpos": [0, 0]}
+    with pytest.raises(ServiceError) as missing:
+        session.step([Observation(images={"agentview": png}, proprio=proprio)])
+    assert missing.value.status == 422 and missing.value.field == "observations.0.images"
+    assert "'robot0_eye_in_hand' image (the camera the MCM learned from)" in missing.value.message
+    motion = ControlSession(spec.model_copy(update={"method": "motion"}), NoPolicy(), object(), object(), log,
+                            threading.Lock(), 1, chunk_budget_s=0.5, mcm_camera="robot0_eye_in_hand")
+    assert motion.describe("s").cameras == ["agentview"]

@@ -124,7 +124,8 @@ class Workspace(StrictModel):
 class ControlSessionRequest(StrictModel):
     task: TaskText
     method: ControlMethod = Field(default="motion", description="motion: the MPM's instruction; phoenix: checked by the MCM")
-    camera: CameraName = Field(default="agentview", description="the camera the MPM and MCM look at")
+    camera: CameraName = Field(default="agentview", description="the camera the MPM looks at (the MCM looks through "
+                               "the camera it learned from: the response's `cameras`)")
     workspace: Workspace | None = Field(default=None, description="clip every chunk so the end effector stays inside")
     max_delta: float | None = Field(default=None, gt=0.0, le=1.0, description="per-step limit on each arm component "
                                     "(xyz, rotation) of an action, in the action's normalised units")
@@ -141,6 +142,8 @@ class ControlSessionResponse(BaseModel):
     chunk_budget_s: float = Field(description="each chunk's deadline is its answer's time plus this")
     workspace: Workspace | None
     max_delta: float | None
+    cameras: list[str] = Field(default_factory=list, description="the images every step's newest frame must carry: the "
+                               "session's camera, and for phoenix the camera the MCM learned from")
 
 
 class ControlStepRequest(StrictModel):
