@@ -32,7 +32,9 @@ def test_the_table_runs_every_method_through_the_servers_and_resumes(servers, tm
     assert sorted((e["method"], e["seed"]) for e in episodes) == sorted(
         (m, s) for m in ("motion", "phoenix", "oracle") for s in (100_000, 100_001))
     ticks = log.ticks()
-    assert len(ticks) == 6 * 2 and all(t["frame"] for t in ticks)
+    # A short episode means one ended early: say how (it flaked once as 11 ticks under load).
+    assert len(ticks) == 6 * 2, [(e["method"], e["seed"], e["steps"], e["reason"]) for e in episodes]
+    assert all(t["frame"] for t in ticks)
     phoenix = [t for t in ticks if "corrector" in t["latency"]]
     assert len(phoenix) == 4  # only the phoenix episodes ask the MCM
     log.close()
