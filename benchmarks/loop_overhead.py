@@ -499,10 +499,9 @@ def report_control(result: dict) -> None:
         values = [a.latency_ms[name] for _, a in pairs if name in a.latency_ms]
         if values:
             line(f"  {name} (as called)", values)
-    if result["method"] == "phoenix" and result["mcm_camera"] != AGENTVIEW:
-        print(f"  NOTE: a control session shows the MCM its one camera ({AGENTVIEW}, as robot_client opens it), "
-              f"not {result['mcm_camera']!r}, the one this MCM learned from: its verdicts here are off-view "
-              "(the timing is unaffected)")
+    if result["method"] == "phoenix":  # the session names what every step carries (the MCM's own camera too)
+        print(f"  the MCM saw {result['mcm_camera']!r}: robot_client sends the cameras the orchestrator's "
+              "policy_expects names")
     p50 = pct([o for o, _ in pairs], 50)
     print(f"  p50 {p50:.1f} ms per control step: {'meets' if p50 < 150 else 'misses'} the < 150 ms target")
 
