@@ -88,6 +88,9 @@ def eval_policy(
     rate_hz: float = typer.Option(20.0, help="realtime: actions per second"),
     late: str = typer.Option("hold", help="realtime: while a chunk is late, 'hold' still (gripper kept) or repeat the "
                              "previous chunk's 'tail' (its last action)"),
+    plan_lead: Optional[int] = typer.Option(None, min=1, help="realtime: control periods the next tick is planned "
+                                            "before the running chunk runs out (default: the whole chunk; fewer: a "
+                                            "fresher frame)"),
 ) -> None:
     """Roll the policy out in the simulator, instructed by the oracle or by an MPM checkpoint
     (optionally checked by the scripted corrector, Algorithm 1 with the MCM's ceiling)."""
@@ -151,7 +154,7 @@ def eval_policy(
             threshold=threshold, max_steps=max_steps, mpm=mpm, mpm_decoding=mpm_decoding, variant=variant,
             corrector=spec, mcm=mcm, mcm_decoding=mcm_decoding, log_frames=log_frames,
             judge=None if judge == "none" else judge, mcm_threshold=mcm_threshold,
-            clock=clock, rate_hz=rate_hz, late=late,
+            clock=clock, rate_hz=rate_hz, late=late, plan_lead=plan_lead,
         )
     except _mpm_errors() as exc:  # the MPM checkpoint is read when the evaluation starts
         fail(f"--mpm: {exc}")

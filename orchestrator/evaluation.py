@@ -224,6 +224,7 @@ def evaluate(
     clock: str = "stepped",
     rate_hz: float = 20.0,
     late: str = "hold",
+    plan_lead: int | None = None,
 ) -> EvalSummary:
     """`trials` episodes from seeds seed, seed+1, ...; CSV and one success/failure video in `out`.
 
@@ -307,7 +308,7 @@ def evaluate(
     if clock == "realtime":
         from orchestrator.realtime import run_episode_realtime
 
-        run = functools.partial(run_episode_realtime, rate_hz=rate_hz, late=late)
+        run = functools.partial(run_episode_realtime, rate_hz=rate_hz, late=late, lead=plan_lead)
     start = time.perf_counter()
     try:
         with tqdm(total=trials, desc=f"eval {task}", unit="trial", disable=not progress) as bar:

@@ -11,9 +11,11 @@ observation:
     chunk k runs out: take chunk k+1 if ready     decided  = corrector(frame, proposal)
       and start planning k+2 on the newest frame  chunk    = actor.act(decided, policy_seed(seed, k))
 
-A plan starts as soon as its predecessor's chunk starts (the first one after the first step), so
-it has about a whole chunk's time (4 periods, 200 ms at 20 Hz) and its instruction comes from a
-frame one chunk old: the price of not stopping the robot. Tick 0 is planned before the clock
+By default a plan starts as soon as its predecessor's chunk starts (the first one after the
+first step), so it has a whole chunk's time (4 periods, 200 ms at 20 Hz) and its instruction
+comes from a frame one chunk old: the price of not stopping the robot. `lead=k` starts it k
+periods before the running chunk runs out instead: a fresher frame, if the models answer in k
+periods. Tick 0 is planned before the clock
 starts (the robot is at rest at reset). A chunk not ready when the one before has run out makes
 its tick late; until it arrives every period runs a substitute, counted: `late="hold"` a hold
 action (zero deltas, the gripper command of the last executed action: the arm stops where it is),
@@ -97,14 +99,20 @@ def run_episode_realtime(
     max_steps: int | None = None,
     on_tick: Callable[[Tick], None] | None = None,
     record_camera: str | None = None,
+    lead: int | None = None,
 ) -> Episode:
     """One episode from `seed` on the wall clock at `rate_hz` actions per second; `late` is what
-    runs while a chunk is late ('hold' or 'tail'). The episode counts its late ticks and its
-    substituted and behind steps; otherwise as `run_episode` (same arguments, same Episode)."""
+    runs while a chunk is late ('hold' or 'tail'). `lead`: the control periods the planner gets
+    before the running chunk runs out (None: the whole chunk, planning on the frame one chunk
+    old; fewer plans on a fresher frame, if the models answer within `lead` periods). The
+    episode counts its late ticks and its substituted and behind steps; otherwise as
+    `run_episode` (same arguments, same Episode)."""
     if not (math.isfinite(rate_hz) and rate_hz > 0):
         raise ValueError(f"rate_hz: must be a positive number of actions per second, got {rate_hz!r}")
     if late not in LATE:
         raise ValueError(f"late: must be one of {', '.join(LATE)}, got {late!r}")
+    if lead is not None and lead < 1:
+        raise ValueError(f"lead: at least 1 control period, got {lead!r}")
     start = time.perf_counter()
     limit, frame, episode = begin_episode(env, actor, seed, max_steps)
     lock = threading.Lock()
@@ -120,7 +128,7 @@ def run_episode_realtime(
 
     try:
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner") as planner:  # joined on leaving
-            _clock(env, lock, plan, planner, 1.0 / rate_hz, late, limit, frame, episode, record_camera, on_tick)
+            _clock(env, lock, plan, planner, 1.0 / rate_hz, late, limit, frame, episode, record_camera, on_tick, lead)
     except EpisodeAborted as exc:
         episode.reason = f"aborted: {exc}"
     return finish_episode(episode, env, start)
@@ -128,8 +136,9 @@ def run_episode_realtime(
 
 def _clock(env: Environment, lock: threading.Lock, plan: Callable[..., _Running], planner: ThreadPoolExecutor,
            period: float, late: str, limit: int, frame: Frame, episode: Episode, record_camera: str | None,
-           on_tick: Callable[[Tick], None] | None) -> None:
+           on_tick: Callable[[Tick], None] | None, lead: int | None = None) -> None:
     running = plan(0, frame, [])  # before the clock starts: the robot is at rest at reset
+    lead = len(running.chunk) if lead is None else lead
     pending: Future | None = None  # the next tick, being planned
     ready: _Running | None = None  # the next tick, planned, waiting for the running chunk to run out
     unseen: list[Frame] = []  # frames since the last plan, oldest first
@@ -174,7 +183,8 @@ def _clock(env: Environment, lock: threading.Lock, plan: Callable[..., _Running]
                 else:
                     action = hold_action(last)
                     episode.held_steps += 1
-            if pending is None and ready is None and unseen and episode.steps + running.left < limit:
+            # The next plan starts `lead` periods before this chunk runs out (this step is one).
+            if pending is None and ready is None and unseen and running.left < lead and episode.steps + running.left < limit:
                 pending = planner.submit(plan, running.tick.tick + 1, unseen[-1], unseen)
                 unseen = []
             if record_camera is not None:

@@ -227,6 +227,23 @@ def test_the_seeds_and_frames_flow_as_in_the_stepped_loop():
     assert realtime.instructions == stepped.instructions
 
 
+def test_a_shorter_lead_plans_each_tick_on_a_fresher_frame():
+    """lead=k: a tick is planned k periods before the running chunk runs out, so it sees the frame
+    4 - k steps into that chunk (the default plans on the chunk's first frame)."""
+    planned: dict[str, list[int]] = {}
+    for lead in (None, 1):
+        actor = FakeActor()
+        episode = run_episode_realtime(FakeEnv(horizon=40), FakeInstructor(), actor, SEED, rate_hz=50.0, lead=lead)
+        planned[str(lead)] = [t.step for t in episode.ticks]
+        assert episode.late_ticks == 0 or lead == 1  # an instant actor is never late with the whole chunk
+    # Tick k >= 1 runs from step 4k. By default it is planned as tick k-1's chunk starts (on the
+    # frame of step 4(k-1); for tick 1, step 1: the reset frame planned tick 0); with lead 1 one
+    # period before that chunk runs out, on the frame of step 4k-1.
+    assert planned["None"][1:4] == [1, 4, 8] and planned["1"][1:4] == [3, 7, 11]
+    with pytest.raises(ValueError, match="lead"):
+        run_episode_realtime(FakeEnv(), FakeInstructor(), FakeActor(), SEED, lead=0)
+
+
 def test_max_steps_cuts_the_episode_and_bad_arguments_are_refused():
     episode = run_episode_realtime(FakeEnv(horizon=40), FakeInstructor(), FakeActor(), SEED, rate_hz=100.0, max_steps=10)
     assert episode.steps == 10 and episode.reason == "max_steps"
