@@ -107,6 +107,50 @@ def load(service: str, url: str, sessions: int, seconds: float) -> dict:
     return row
 
 
+def compute_per_item(service: str, checkpoint: Path, sizes: list[int], repeats: int = 5) -> dict[int, float]:
+    """In process, no HTTP: ms per request of one batched forward pass at each batch size (what
+    batching can buy at best: the models are small, so past a few requests they are compute-bound)."""
+    import torch
+
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    if service == "policy":
+        from services.policy.inference import ChunkRequest, PolicyRunner
+
+        runner = PolicyRunner.from_checkpoint(checkpoint)
+        cfg = runner.config
+
+        def batch(b: int):
+            return [ChunkRequest(rng.integers(0, 256, (cfg.history, cfg.image_size, cfg.image_size, 3), dtype=np.uint8),
+                                 rng.normal(size=(cfg.history, cfg.proprio_dim)).astype(np.float32), i % 37, None, None, i)
+                    for i in range(b)]
+        run = runner.act_many
+    else:
+        from phoenix.mllm.checkpoint import load_mllm
+        from phoenix.mllm.decoding import ScoreRequest, score_candidates_many
+        from phoenix.mllm.motion import mpm_human_turn
+        from phoenix.vocabulary import VOCABULARY
+
+        mllm = load_mllm(checkpoint)
+        size = mllm.transform.size
+        turn = mpm_human_turn("stack the red cube on the green cube")
+
+        def batch(b: int):
+            return [ScoreRequest(rng.integers(0, 256, (size, size, 3), dtype=np.uint8), turn, tuple(VOCABULARY)) for _ in range(b)]
+
+        def run(items):
+            return score_candidates_many(mllm, items)
+    out = {}
+    for b in sizes:
+        items = batch(b)
+        run(items)  # warm
+        start = time.perf_counter()
+        for _ in range(repeats):
+            run(items)
+        out[b] = (time.perf_counter() - start) / repeats / b * 1e3
+    return out
+
+
 def serve_args(service: str, checkpoint: Path, max_batch: int | None) -> list[str]:
     args = ["serve", service, "--checkpoint", str(checkpoint), "--threads", "1"]
     return args + (["--max-batch", str(max_batch)] if max_batch is not None else [])
@@ -120,12 +164,21 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=15.0)
     parser.add_argument("--policy-sessions", default="1,8,32")
     parser.add_argument("--mllm-sessions", default="1,8")
+    parser.add_argument("--compute-only", action="store_true", help="only the in-process cost per batch size")
     args = parser.parse_args()
     plan = [(name, path, args.policy_sessions if name == "policy" else args.mllm_sessions)
             for name, path in (("policy", args.policy), ("mpm", args.mpm), ("mcm", args.mcm)) if path is not None]
     if not plan:
         parser.error("name at least one of --policy, --mpm, --mcm")
     print(f"load average {os.getloadavg()[0]:.2f}; {args.seconds:g} s per row; {os.cpu_count()} cores")
+    sizes = [1, 4, 8, 16, 32]
+    print("in process, one forward pass per batch, ms per request (1 torch thread; MCM: its first turn's cost is the MPM's kind):")
+    for service, checkpoint, _ in plan:
+        if service != "mcm":
+            per = compute_per_item(service, checkpoint, sizes)
+            print(f"  {service}: " + ", ".join(f"batch {b} {ms:.1f}" for b, ms in per.items()))
+    if args.compute_only:
+        return
     print("| server | mode | sessions | calls/s | p50 ms | p99 ms | mean batch | load generator cores |")
     print("|---|---|---|---|---|---|---|---|")
     for service, checkpoint, sessions in plan:
