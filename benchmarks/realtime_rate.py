@@ -61,8 +61,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=100_000, help="first seed")
     parser.add_argument("--rates", default="5,10,15,20", help="control rates (Hz), comma-separated")
     parser.add_argument("--late", choices=("hold", "tail"), default="hold")
-    parser.add_argument("--plan-lead", type=int, default=None,
-                        help="periods the next tick is planned before the running chunk runs out (default: the whole chunk)")
+    parser.add_argument("--plan-lead", type=int, default=2,
+                        help="periods the next tick is planned before the running chunk runs out (4: the whole chunk)")
     parser.add_argument("--max-steps", type=int, default=None, help="cut episodes here (smoke tests)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads for the models")
     args = parser.parse_args()
@@ -112,7 +112,7 @@ def main() -> None:
         instructor.close()
     n = len(seeds)
     stepped_success = sum(e.success for e in stepped)
-    print(f"{args.task}, {instructions} instructions, seeds {seeds[0]}..{seeds[-1]}, late={args.late}, plan lead={args.plan_lead or 'chunk'}, "
+    print(f"{args.task}, {instructions} instructions, seeds {seeds[0]}..{seeds[-1]}, late={args.late}, plan lead={args.plan_lead}, "
           f"max_steps={args.max_steps or 'horizon'}, torch threads {args.threads}")
     models = f"; models per tick (instructor + policy, stepped) median {statistics.median(plan_ms):.1f} ms" if plan_ms else ""
     print(f"stand-in: in-process simulator, {camera} {runner.config.image_size}x{runner.config.image_size} rendered every "

@@ -88,9 +88,9 @@ def eval_policy(
     rate_hz: float = typer.Option(20.0, help="realtime: actions per second"),
     late: str = typer.Option("hold", help="realtime: while a chunk is late, 'hold' still (gripper kept) or repeat the "
                              "previous chunk's 'tail' (its last action)"),
-    plan_lead: Optional[int] = typer.Option(None, min=1, help="realtime: control periods the next tick is planned "
-                                            "before the running chunk runs out (default: the whole chunk; fewer: a "
-                                            "fresher frame)"),
+    plan_lead: int = typer.Option(2, min=1, help="realtime: control periods the next tick is planned before the "
+                                  "running chunk runs out (the chunk's length: on the frame one chunk old; fewer: a "
+                                  "fresher frame, if the models answer in time)"),
 ) -> None:
     """Roll the policy out in the simulator, instructed by the oracle or by an MPM checkpoint
     (optionally checked by the scripted corrector, Algorithm 1 with the MCM's ceiling)."""

@@ -224,7 +224,7 @@ def evaluate(
     clock: str = "stepped",
     rate_hz: float = 20.0,
     late: str = "hold",
-    plan_lead: int | None = None,
+    plan_lead: int = 2,
 ) -> EvalSummary:
     """`trials` episodes from seeds seed, seed+1, ...; CSV and one success/failure video in `out`.
 

@@ -8,14 +8,16 @@ observation:
     main thread (the clock)                       planner thread (one tick ahead)
     every period: sleep to the deadline,          actor.observe(frames since the last plan)
       run the next action, env.step(1 action)     proposal = instructor(frame)
-    chunk k runs out: take chunk k+1 if ready     decided  = corrector(frame, proposal)
-      and start planning k+2 on the newest frame  chunk    = actor.act(decided, policy_seed(seed, k))
+    `lead` periods before chunk k runs out:       decided  = corrector(frame, proposal)
+      plan k+1 on the newest frame                chunk    = actor.act(decided, policy_seed(seed, k))
+    chunk k runs out: take chunk k+1 if ready
 
-By default a plan starts as soon as its predecessor's chunk starts (the first one after the
-first step), so it has a whole chunk's time (4 periods, 200 ms at 20 Hz) and its instruction
-comes from a frame one chunk old: the price of not stopping the robot. `lead=k` starts it k
-periods before the running chunk runs out instead: a fresher frame, if the models answer in k
-periods. Tick 0 is planned before the clock
+A plan starts `lead` control periods before the running chunk runs out (2 by default), on the
+newest frame: the models get 2 periods (200 ms at 10 Hz) and the instruction comes from a frame
+2-3 steps old. A lead of the chunk's length starts it as the running chunk starts: a whole
+chunk's time, but a frame one chunk old; on Stack_D0 at 10 Hz (docs/benchmarks.md) that lost 3
+of the 4 episodes the stepped clock won, where a lead of 2 kept them with 96% of ticks on time.
+Tick 0 is planned before the clock
 starts (the robot is at rest at reset). A chunk not ready when the one before has run out makes
 its tick late; until it arrives every period runs a substitute, counted: `late="hold"` a hold
 action (zero deltas, the gripper command of the last executed action: the arm stops where it is),
@@ -50,6 +52,7 @@ from orchestrator.rollout import (Actor, Corrector, Environment, Episode, Episod
                                   begin_episode, decide, finish_episode, policy_seed)
 
 LATE = ("hold", "tail")
+DEFAULT_LEAD = 2  # control periods the next tick is planned before the running chunk runs out
 
 
 def hold_action(last: np.ndarray) -> np.ndarray:
@@ -99,19 +102,19 @@ def run_episode_realtime(
     max_steps: int | None = None,
     on_tick: Callable[[Tick], None] | None = None,
     record_camera: str | None = None,
-    lead: int | None = None,
+    lead: int = DEFAULT_LEAD,
 ) -> Episode:
     """One episode from `seed` on the wall clock at `rate_hz` actions per second; `late` is what
     runs while a chunk is late ('hold' or 'tail'). `lead`: the control periods the planner gets
-    before the running chunk runs out (None: the whole chunk, planning on the frame one chunk
-    old; fewer plans on a fresher frame, if the models answer within `lead` periods). The
+    before the running chunk runs out (at most the chunk's length: planning on the frame one
+    chunk old; fewer plans on a fresher frame, if the models answer within `lead` periods). The
     episode counts its late ticks and its substituted and behind steps; otherwise as
     `run_episode` (same arguments, same Episode)."""
     if not (math.isfinite(rate_hz) and rate_hz > 0):
         raise ValueError(f"rate_hz: must be a positive number of actions per second, got {rate_hz!r}")
     if late not in LATE:
         raise ValueError(f"late: must be one of {', '.join(LATE)}, got {late!r}")
-    if lead is not None and lead < 1:
+    if lead < 1:
         raise ValueError(f"lead: at least 1 control period, got {lead!r}")
     start = time.perf_counter()
     limit, frame, episode = begin_episode(env, actor, seed, max_steps)
@@ -136,9 +139,8 @@ def run_episode_realtime(
 
 def _clock(env: Environment, lock: threading.Lock, plan: Callable[..., _Running], planner: ThreadPoolExecutor,
            period: float, late: str, limit: int, frame: Frame, episode: Episode, record_camera: str | None,
-           on_tick: Callable[[Tick], None] | None, lead: int | None = None) -> None:
+           on_tick: Callable[[Tick], None] | None, lead: int = DEFAULT_LEAD) -> None:
     running = plan(0, frame, [])  # before the clock starts: the robot is at rest at reset
-    lead = len(running.chunk) if lead is None else lead
     pending: Future | None = None  # the next tick, being planned
     ready: _Running | None = None  # the next tick, planned, waiting for the running chunk to run out
     unseen: list[Frame] = []  # frames since the last plan, oldest first

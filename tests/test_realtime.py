@@ -142,9 +142,9 @@ def test_actions_run_one_per_period_in_chunk_order_while_the_next_tick_is_planne
     elapsed = env.times[-1] - env.times[0]
     assert elapsed >= 23 / rate - 1e-3
     assert elapsed < 3 * 24 / rate + 1.0
-    # the pipeline: tick 0 from the reset frame, tick 1 after the first step, tick k+1 from the
-    # frame at which chunk k started; all planning off the clock's thread
-    assert [t.step for t in episode.ticks] == [0, 1, 4, 8, 12, 16]
+    # the pipeline: tick 0 from the reset frame, tick k+1 from the frame two steps before chunk k
+    # runs out (the default lead of 2 periods); all planning off the clock's thread
+    assert [t.step for t in episode.ticks] == [0, 2, 6, 10, 14, 18]
     assert actor.threads - {threading.current_thread().name} and not planner_threads()
     assert all(t.latency.keys() >= {"instructor", "actor", "env"} for t in episode.ticks)
     assert len(episode.frames) == 25 and episode.frames[-1][1] is None
@@ -229,17 +229,17 @@ def test_the_seeds_and_frames_flow_as_in_the_stepped_loop():
 
 def test_a_shorter_lead_plans_each_tick_on_a_fresher_frame():
     """lead=k: a tick is planned k periods before the running chunk runs out, so it sees the frame
-    4 - k steps into that chunk (the default plans on the chunk's first frame)."""
+    4 - k steps into that chunk (lead 4, the chunk's length: its first frame)."""
     planned: dict[str, list[int]] = {}
-    for lead in (None, 1):
+    for lead in (4, 1):
         actor = FakeActor()
         episode = run_episode_realtime(FakeEnv(horizon=40), FakeInstructor(), actor, SEED, rate_hz=50.0, lead=lead)
         planned[str(lead)] = [t.step for t in episode.ticks]
-        assert episode.late_ticks == 0 or lead == 1  # an instant actor is never late with the whole chunk
-    # Tick k >= 1 runs from step 4k. By default it is planned as tick k-1's chunk starts (on the
+        assert episode.late_ticks == 0 or lead == 1  # an instant actor is never late with time to think
+    # Tick k >= 1 runs from step 4k. With lead 4 it is planned as tick k-1's chunk starts (on the
     # frame of step 4(k-1); for tick 1, step 1: the reset frame planned tick 0); with lead 1 one
     # period before that chunk runs out, on the frame of step 4k-1.
-    assert planned["None"][1:4] == [1, 4, 8] and planned["1"][1:4] == [3, 7, 11]
+    assert planned["4"][1:4] == [1, 4, 8] and planned["1"][1:4] == [3, 7, 11]
     with pytest.raises(ValueError, match="lead"):
         run_episode_realtime(FakeEnv(), FakeInstructor(), FakeActor(), SEED, lead=0)
 
