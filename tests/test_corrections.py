@@ -227,6 +227,7 @@ def test_export_rejudges_scripted_records_under_another_rule(tmp_path):
     assert [(r.tick, r.failure, r.corrected == r.proposal) for r in kept] == [(0, False, True), (1, True, False)]
 
 
+@pytest.mark.slow  # ~20 s of rendering; the expert source is not in the default recipe yet
 def test_expert_views_are_rendered_from_the_demos_states(tmp_path):
     from services.simulator.demos import CollectConfig as DemoConfig
     from services.simulator.demos import collect as collect_demos
