@@ -33,9 +33,9 @@ class TimedEnv:
     def __init__(self, env) -> None:
         self._inner, self.per_step = env, []
 
-    def step(self, actions: np.ndarray):
+    def step(self, actions: np.ndarray, render: bool = True):
         t = time.perf_counter()
-        outcome = self._inner.step(actions)
+        outcome = self._inner.step(actions, render=render)
         n = max(1, len(outcome.frames))
         self.per_step.extend([(time.perf_counter() - t) / n] * n)
         return outcome
@@ -61,6 +61,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=100_000, help="first seed")
     parser.add_argument("--rates", default="5,10,15,20", help="control rates (Hz), comma-separated")
     parser.add_argument("--late", choices=("hold", "tail"), default="hold")
+    parser.add_argument("--render", choices=("all", "needed"), default="all",
+                        help="the stand-in renders every step, or only the frames the next plan reads")
     parser.add_argument("--plan-lead", type=int, default=2,
                         help="periods the next tick is planned before the running chunk runs out (4: the whole chunk)")
     parser.add_argument("--max-steps", type=int, default=None, help="cut episodes here (smoke tests)")
@@ -99,7 +101,8 @@ def main() -> None:
             env.per_step = []
             started = time.perf_counter()
             episodes = [run_episode_realtime(env, instructor, actor, s, rate_hz=rate, late=args.late,
-                                             max_steps=args.max_steps, lead=args.plan_lead) for s in seeds]
+                                             max_steps=args.max_steps, lead=args.plan_lead, render=args.render)
+                        for s in seeds]
             ticks = sum(len(e.ticks) for e in episodes)
             late = sum(e.late_ticks for e in episodes)
             rows.append(dict(rate=rate, on_time=1 - late / ticks if ticks else 1.0, late=late, ticks=ticks,
@@ -112,7 +115,7 @@ def main() -> None:
         instructor.close()
     n = len(seeds)
     stepped_success = sum(e.success for e in stepped)
-    print(f"{args.task}, {instructions} instructions, seeds {seeds[0]}..{seeds[-1]}, late={args.late}, plan lead={args.plan_lead}, "
+    print(f"{args.task}, {instructions} instructions, seeds {seeds[0]}..{seeds[-1]}, late={args.late}, plan lead={args.plan_lead}, render={args.render}, "
           f"max_steps={args.max_steps or 'horizon'}, torch threads {args.threads}")
     models = f"; models per tick (instructor + policy, stepped) median {statistics.median(plan_ms):.1f} ms" if plan_ms else ""
     print(f"stand-in: in-process simulator, {camera} {runner.config.image_size}x{runner.config.image_size} rendered every "

@@ -32,10 +32,12 @@ class LocalEnvironment:
     def reset(self, seed: int) -> Frame:
         return _frame(self.env.reset(seed))
 
-    def step(self, actions: np.ndarray) -> StepOutcome:
+    def step(self, actions: np.ndarray, render: bool = True) -> StepOutcome:
+        """`render=False`: the cameras are skipped and the frames carry the last rendered images
+        (for a robot stand-in that renders only the frames the models read)."""
         frames, done, success = [], False, False
         for action in actions:
-            obs, _, done, success = self.env.step(action)
+            obs, _, done, success = self.env.step(action, render=render)
             frames.append(_frame(obs))
             if done:
                 break
@@ -58,6 +60,11 @@ class LocalPolicyActor:
         self.runner, self.sampler, self.steps = runner, sampler, steps
         self.camera = runner.config.image_key.removesuffix("_image")
         self.history = runner.new_history()
+
+    @property
+    def history_length(self) -> int:
+        """Frames the policy reads per chunk (the realtime clock renders only those)."""
+        return self.runner.config.history
 
     def reset(self) -> None:
         self.history.reset()

@@ -39,6 +39,7 @@ may be a step or two newer than its frame.
 
 from __future__ import annotations
 
+import inspect
 import math
 import threading
 import time
@@ -53,6 +54,19 @@ from orchestrator.rollout import (Actor, Corrector, Environment, Episode, Episod
 
 LATE = ("hold", "tail")
 DEFAULT_LEAD = 2  # control periods the next tick is planned before the running chunk runs out
+
+
+def _history_to_render(env: Environment, actor: Actor, render: str) -> int | None:
+    """None: render every step; else the actor's history length (render="needed")."""
+    if render == "all":
+        return None
+    if render != "needed":
+        raise ValueError(f"render: must be 'all' or 'needed', got {render!r}")
+    history = getattr(actor, "history_length", None)
+    if "render" not in inspect.signature(env.step).parameters or not history:
+        raise ValueError("render='needed': the environment's step must take render= and the actor must say its "
+                         "history_length")
+    return int(history)
 
 
 def hold_action(last: np.ndarray) -> np.ndarray:
@@ -103,19 +117,24 @@ def run_episode_realtime(
     on_tick: Callable[[Tick], None] | None = None,
     record_camera: str | None = None,
     lead: int = DEFAULT_LEAD,
+    render: str = "all",
 ) -> Episode:
     """One episode from `seed` on the wall clock at `rate_hz` actions per second; `late` is what
     runs while a chunk is late ('hold' or 'tail'). `lead`: the control periods the planner gets
     before the running chunk runs out (at most the chunk's length: planning on the frame one
     chunk old; fewer plans on a fresher frame, if the models answer within `lead` periods). The
     episode counts its late ticks and its substituted and behind steps; otherwise as
-    `run_episode` (same arguments, same Episode)."""
+    `run_episode` (same arguments, same Episode). `render="needed"`: the environment renders only
+    the steps whose frames the next plan reads (the actor's last `history_length` frames, the
+    newest for the MPM and MCM), a robot stand-in that costs what a camera costs; the environment's
+    `step` must take `render=` and the actor must say its `history_length`."""
     if not (math.isfinite(rate_hz) and rate_hz > 0):
         raise ValueError(f"rate_hz: must be a positive number of actions per second, got {rate_hz!r}")
     if late not in LATE:
         raise ValueError(f"late: must be one of {', '.join(LATE)}, got {late!r}")
     if lead < 1:
         raise ValueError(f"lead: at least 1 control period, got {lead!r}")
+    history = _history_to_render(env, actor, render)
     start = time.perf_counter()
     limit, frame, episode = begin_episode(env, actor, seed, max_steps)
     lock = threading.Lock()
@@ -131,7 +150,8 @@ def run_episode_realtime(
 
     try:
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner") as planner:  # joined on leaving
-            _clock(env, lock, plan, planner, 1.0 / rate_hz, late, limit, frame, episode, record_camera, on_tick, lead)
+            _clock(env, lock, plan, planner, 1.0 / rate_hz, late, limit, frame, episode, record_camera, on_tick, lead,
+                   history)
     except EpisodeAborted as exc:
         episode.reason = f"aborted: {exc}"
     return finish_episode(episode, env, start)
@@ -139,7 +159,7 @@ def run_episode_realtime(
 
 def _clock(env: Environment, lock: threading.Lock, plan: Callable[..., _Running], planner: ThreadPoolExecutor,
            period: float, late: str, limit: int, frame: Frame, episode: Episode, record_camera: str | None,
-           on_tick: Callable[[Tick], None] | None, lead: int = DEFAULT_LEAD) -> None:
+           on_tick: Callable[[Tick], None] | None, lead: int = DEFAULT_LEAD, history: int | None = None) -> None:
     running = plan(0, frame, [])  # before the clock starts: the robot is at rest at reset
     pending: Future | None = None  # the next tick, being planned
     ready: _Running | None = None  # the next tick, planned, waiting for the running chunk to run out
@@ -192,9 +212,13 @@ def _clock(env: Environment, lock: threading.Lock, plan: Callable[..., _Running]
             if record_camera is not None:
                 decided = running.tick.decided
                 episode.frames.append((frame.images[record_camera], decided, decided != running.tick.proposal))
+            # With `history`, only the steps whose frames the next plan reads are rendered: the
+            # last `history` before it starts (its newest is the MPM's and the MCM's frame).
+            needed = history is None or record_camera is not None or lead + history > len(running.chunk) or (
+                running.left > 0 and lead <= running.left < lead + history)
             t = time.perf_counter()
             with lock:
-                outcome = env.step(action[None, :])
+                outcome = env.step(action[None, :]) if history is None else env.step(action[None, :], render=needed)
             running.env_s += time.perf_counter() - t
             deadline += period
             last = action

@@ -244,6 +244,35 @@ def test_a_shorter_lead_plans_each_tick_on_a_fresher_frame():
         run_episode_realtime(FakeEnv(), FakeInstructor(), FakeActor(), SEED, lead=0)
 
 
+def test_render_needed_renders_only_the_frames_the_next_plan_reads():
+    """The robot stand-in that costs what a camera costs: with the default lead (2) and a policy
+    history of 2, a 4-step chunk renders its first two steps, whose frames are the last two the
+    next plan reads (its newest, the MPM's), and skips the other two."""
+
+    class RenderingEnv(FakeEnv):
+        def step(self, actions: np.ndarray, render: bool = True) -> StepOutcome:
+            self.renders = getattr(self, "renders", []) + [render]
+            return super().step(actions)
+
+    class HistoryActor(FakeActor):
+        history_length = 2
+
+        def observe(self, frames: list[Frame]) -> None:
+            super().observe(frames)
+            self.last_two = [f.step for f in frames[-2:]]
+
+    env, actor = RenderingEnv(horizon=24), HistoryActor()
+    episode = run_episode_realtime(env, FakeInstructor(), actor, SEED, rate_hz=50.0, render="needed")
+    assert episode.steps == 24 and episode.late_ticks == 0
+    assert env.renders[:12] == [True, True, False, False] * 3
+    rendered = {i + 1 for i, r in enumerate(env.renders) if r}  # the frame after step i is step i + 1
+    assert all(t.step in rendered for t in episode.ticks[1:])  # every plan's newest frame was rendered
+    with pytest.raises(ValueError, match="history_length"):
+        run_episode_realtime(FakeEnv(), FakeInstructor(), FakeActor(), SEED, render="needed")
+    with pytest.raises(ValueError, match="render"):
+        run_episode_realtime(FakeEnv(), FakeInstructor(), FakeActor(), SEED, render="some")
+
+
 def test_max_steps_cuts_the_episode_and_bad_arguments_are_refused():
     episode = run_episode_realtime(FakeEnv(horizon=40), FakeInstructor(), FakeActor(), SEED, rate_hz=100.0, max_steps=10)
     assert episode.steps == 10 and episode.reason == "max_steps"

@@ -94,6 +94,22 @@ def test_images_are_upright_flips_of_robosuites_bottom_up_render():
         env.close()
 
 
+def test_a_step_without_render_keeps_the_last_frame_and_the_next_renders_again():
+    env = TaskEnv("Lift", cameras=("agentview",), image_size=64)
+    try:
+        env.reset(seed=0)
+        move = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0])  # up: the wrist moves in the frame
+        rendered, *_ = env.step(move)
+        for _ in range(5):
+            skipped, *_ = env.step(move, render=False)
+        np.testing.assert_array_equal(skipped.images["agentview"], rendered.images["agentview"])
+        assert skipped.step == rendered.step + 5 and not np.allclose(skipped.eef_pos, rendered.eef_pos)
+        fresh, *_ = env.step(move)
+        assert not np.array_equal(fresh.images["agentview"], rendered.images["agentview"])
+    finally:
+        env.close()
+
+
 def test_bad_cameras_and_sizes_are_refused():
     with pytest.raises(ValueError, match="unknown camera"):
         TaskEnv("Lift", cameras=("birdview",))

@@ -209,17 +209,32 @@ class TaskEnv:
         self._step = 0
         return self.observation()
 
-    def step(self, action: np.ndarray) -> tuple[Observation, float, bool, bool]:
-        """One 20 Hz control step; returns (observation, reward, done, success)."""
+    def step(self, action: np.ndarray, render: bool = True) -> tuple[Observation, float, bool, bool]:
+        """One 20 Hz control step; returns (observation, reward, done, success). `render=False`
+        skips the cameras (a step whose frame no model reads): its images are the last ones
+        rendered, stale by the steps skipped."""
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (ACTION_DIM,):
             raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
         self._make_context_current()
+        self._set_cameras_enabled(render)
+        previous = self._last_obs
         self._last_obs, reward, _, _ = self.env.step(action)
+        if not render and previous is not None:
+            for cam in self.cameras:
+                self._last_obs[f"{cam}_image"] = previous[f"{cam}_image"]
+        self._set_cameras_enabled(True)
         self._step += 1
         success = self.success()
         done = success or self._step >= self.horizon
         return self.observation(), float(reward), done, success
+
+    def _set_cameras_enabled(self, enabled: bool) -> None:
+        # A disabled robosuite observable is not sampled: its camera is not rendered.
+        for cam in self.cameras:
+            observable = self.env._observables.get(f"{cam}_image")
+            if observable is not None and observable.is_enabled() != enabled:
+                observable.set_enabled(enabled)
 
     def success(self) -> bool:
         return bool(self.env._check_success())
