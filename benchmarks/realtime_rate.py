@@ -61,6 +61,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=100_000, help="first seed")
     parser.add_argument("--rates", default="5,10,15,20", help="control rates (Hz), comma-separated")
     parser.add_argument("--late", choices=("hold", "tail"), default="hold")
+    parser.add_argument("--mcm", type=Path, default=None, help="MCM model directory: Phoenix (the MCM checks every tick)")
     parser.add_argument("--render", choices=("all", "needed"), default="all",
                         help="the stand-in renders every step, or only the frames the next plan reads")
     parser.add_argument("--plan-lead", type=int, default=2,
@@ -75,7 +76,7 @@ def main() -> None:
 
     import torch
 
-    from orchestrator.local import LocalEnvironment, LocalPolicyActor, MPMInstructor, oracle_instructor
+    from orchestrator.local import LocalEnvironment, LocalPolicyActor, MCMCorrector, MPMInstructor, mcm_camera, oracle_instructor
     from orchestrator.realtime import run_episode_realtime
     from orchestrator.rollout import run_episode
     from services.policy.inference import PolicyRunner
@@ -83,25 +84,28 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     runner = PolicyRunner.from_checkpoint(args.policy)
     camera = runner.config.image_key.removesuffix("_image")
-    local = LocalEnvironment(args.task, cameras=(camera,), image_size=runner.config.image_size, seed=args.seed)
+    cameras = (camera,) + ((mcm_camera(args.mcm),) if args.mcm and mcm_camera(args.mcm) != camera else ())
+    local = LocalEnvironment(args.task, cameras=cameras, image_size=runner.config.image_size, seed=args.seed)
     env = TimedEnv(local)
     if instructions == "mpm":
         instructor = MPMInstructor(args.mpm, local.task_text, camera)
     else:
         instructor = oracle_instructor(local, args.task, float(runner.meta.extra.get("motion_threshold", 0.3)))
     actor = LocalPolicyActor(runner)
+    corrector = MCMCorrector(args.mcm, local.task_text) if args.mcm else None
     seeds = [args.seed + i for i in range(args.seeds)]
     rows = []
     try:
         env.per_step = []
-        stepped = [run_episode(env, instructor, actor, s, max_steps=args.max_steps) for s in seeds]
+        stepped = [run_episode(env, instructor, actor, s, max_steps=args.max_steps, corrector=corrector) for s in seeds]
         stepped_step = list(env.per_step)
-        plan_ms = [t.latency["instructor"] + t.latency["actor"] for e in stepped for t in e.ticks]
+        plan_ms = [t.latency["instructor"] + t.latency["actor"] + t.latency.get("corrector", 0.0) for e in stepped for t in e.ticks]
         for rate in rates:
             env.per_step = []
             started = time.perf_counter()
             episodes = [run_episode_realtime(env, instructor, actor, s, rate_hz=rate, late=args.late,
-                                             max_steps=args.max_steps, lead=args.plan_lead, render=args.render)
+                                             max_steps=args.max_steps, lead=args.plan_lead, render=args.render,
+                                             corrector=corrector)
                         for s in seeds]
             ticks = sum(len(e.ticks) for e in episodes)
             late = sum(e.late_ticks for e in episodes)
@@ -115,7 +119,7 @@ def main() -> None:
         instructor.close()
     n = len(seeds)
     stepped_success = sum(e.success for e in stepped)
-    print(f"{args.task}, {instructions} instructions, seeds {seeds[0]}..{seeds[-1]}, late={args.late}, plan lead={args.plan_lead}, render={args.render}, "
+    print(f"{args.task}, {instructions} instructions{' + MCM (Phoenix)' if args.mcm else ''}, seeds {seeds[0]}..{seeds[-1]}, late={args.late}, plan lead={args.plan_lead}, render={args.render}, "
           f"max_steps={args.max_steps or 'horizon'}, torch threads {args.threads}")
     models = f"; models per tick (instructor + policy, stepped) median {statistics.median(plan_ms):.1f} ms" if plan_ms else ""
     print(f"stand-in: in-process simulator, {camera} {runner.config.image_size}x{runner.config.image_size} rendered every "
