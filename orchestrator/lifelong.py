@@ -156,11 +156,11 @@ class StepRecorder:
         self.states, self.proprio, self.actions = [], [], []
         return self.inner.reset(seed)
 
-    def step(self, action: np.ndarray):
+    def step(self, action: np.ndarray, render: bool = True):
         self.states.append(self.inner.sim_state())
         self.proprio.append(np.asarray(self.inner.observation().proprio, np.float64))
         self.actions.append(np.asarray(action, np.float64))
-        return self.inner.step(action)
+        return self.inner.step(action, render=render)
 
     def __getattr__(self, name: str):
         return getattr(self.inner, name)

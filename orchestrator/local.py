@@ -37,7 +37,8 @@ class LocalEnvironment:
         (for a robot stand-in that renders only the frames the models read)."""
         frames, done, success = [], False, False
         for action in actions:
-            obs, _, done, success = self.env.step(action, render=render)
+            # `render` is passed only when off, so wrappers of the TaskEnv that predate it still work.
+            obs, _, done, success = self.env.step(action) if render else self.env.step(action, render=False)
             frames.append(_frame(obs))
             if done:
                 break
