@@ -113,6 +113,18 @@ class Calls:
         return taken
 
 
+def timed_client(base: type, method: str, part: str, calls: Calls) -> type:
+    """A subclass of a service client whose `method` records each call's round trip and `server_ms` as `part`."""
+
+    def timed(self, *a, **k):
+        t = time.perf_counter()
+        r = getattr(base, method)(self, *a, **k)
+        calls.add(part, t, r.server_ms)
+        return r
+
+    return type(f"Timed{base.__name__}", (base,), {method: timed})
+
+
 def timed_clients(calls: Calls):
     """Subclasses of the four service clients that record every call's round trip and `server_ms`."""
     from services.mcm.client import MCMClient
@@ -120,35 +132,8 @@ def timed_clients(calls: Calls):
     from services.policy.client import PolicyClient
     from services.simulator.client import SimulatorClient
 
-    class TimedMPM(MPMClient):
-        def motion(self, *a, **k):
-            t = time.perf_counter()
-            r = super().motion(*a, **k)
-            calls.add("instructor", t, r.server_ms)
-            return r
-
-    class TimedMCM(MCMClient):
-        def correct(self, *a, **k):
-            t = time.perf_counter()
-            r = super().correct(*a, **k)
-            calls.add("corrector", t, r.server_ms)
-            return r
-
-    class TimedPolicy(PolicyClient):
-        def act(self, *a, **k):
-            t = time.perf_counter()
-            r = super().act(*a, **k)
-            calls.add("actor", t, r.server_ms)
-            return r
-
-    class TimedSimulator(SimulatorClient):
-        def step(self, *a, **k):
-            t = time.perf_counter()
-            r = super().step(*a, **k)
-            calls.add("env", t, r.server_ms)
-            return r
-
-    return TimedSimulator, TimedPolicy, TimedMPM, TimedMCM
+    return (timed_client(SimulatorClient, "step", "env", calls), timed_client(PolicyClient, "act", "actor", calls),
+            timed_client(MPMClient, "motion", "instructor", calls), timed_client(MCMClient, "correct", "corrector", calls))
 
 
 class TimedLog:
