@@ -126,21 +126,25 @@ def score_candidates_many(mllm: MLLM, requests: Sequence[ScoreRequest]) -> list[
     for r in requests:
         if not r.candidates:
             raise ValueError("no candidates to score")
+    # Each request tokenised once: (request, its prompt ids, its candidates' ids and mask).
+    prepared = [(r, mllm.codec.prompt_ids(r.human_turn), *_candidate_batch(mllm.codec, r.human_turn, r.candidates))
+                for r in requests]
 
-    def key(r: ScoreRequest):
-        ids, _ = _candidate_batch(mllm.codec, r.human_turn, r.candidates)
-        return len(mllm.codec.prompt_ids(r.human_turn)), ids.shape, ids.numpy().tobytes()
+    def key(item) -> tuple:
+        _, prompt, ids, _ = item
+        return len(prompt), ids.shape, ids.numpy().tobytes()
 
-    return grouped(requests, key, lambda group: _score_group(mllm, group))
+    return grouped(prepared, key, lambda group: _score_group(mllm, group))
 
 
 @torch.inference_mode()
-def _score_group(mllm: MLLM, group: list[ScoreRequest]) -> list[CandidateScores]:
-    ids, mask = _candidate_batch(mllm.codec, group[0].human_turn, group[0].candidates)
+def _score_group(mllm: MLLM, group: list[tuple]) -> list[CandidateScores]:
+    """One prefill and one continuation pass for requests of the same prompt length and candidates."""
+    _, _, ids, mask = group[0]
     ids, mask = ids.to(mllm.device), mask.to(mllm.device)
-    prompts = torch.tensor([mllm.codec.prompt_ids(r.human_turn) for r in group], device=mllm.device)
-    out = mllm.model(input_ids=prompts, pixel_values=mllm.pixel_values([r.image for r in group]), use_cache=True,
-                     logits_to_keep=1)
+    prompts = torch.tensor([prompt for _, prompt, _, _ in group], device=mllm.device)
+    out = mllm.model(input_ids=prompts, pixel_values=mllm.pixel_values([r.image for r, _, _, _ in group]),
+                     use_cache=True, logits_to_keep=1)
     b, n = len(group), ids.shape[0]
     total = torch.log_softmax(out.logits[:, -1].float(), dim=-1)[:, ids[:, 0]]  # (b, n): log P(token 1 | prompt)
     if ids.shape[1] > 1:
