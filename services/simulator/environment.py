@@ -217,13 +217,18 @@ class TaskEnv:
         if action.shape != (ACTION_DIM,):
             raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
         self._make_context_current()
-        self._set_cameras_enabled(render)
-        previous = self._last_obs
-        self._last_obs, reward, _, _ = self.env.step(action)
-        if not render and previous is not None:
-            for cam in self.cameras:
-                self._last_obs[f"{cam}_image"] = previous[f"{cam}_image"]
-        self._set_cameras_enabled(True)
+        if render:
+            self._last_obs, reward, _, _ = self.env.step(action)
+        else:
+            previous = self._last_obs
+            self._set_cameras_enabled(False)
+            try:
+                self._last_obs, reward, _, _ = self.env.step(action)
+            finally:
+                self._set_cameras_enabled(True)
+            if previous is not None:  # the frames keep the last rendered images
+                for cam in self.cameras:
+                    self._last_obs[f"{cam}_image"] = previous[f"{cam}_image"]
         self._step += 1
         success = self.success()
         done = success or self._step >= self.horizon
@@ -232,9 +237,7 @@ class TaskEnv:
     def _set_cameras_enabled(self, enabled: bool) -> None:
         # A disabled robosuite observable is not sampled: its camera is not rendered.
         for cam in self.cameras:
-            observable = self.env._observables.get(f"{cam}_image")
-            if observable is not None and observable.is_enabled() != enabled:
-                observable.set_enabled(enabled)
+            self.env._observables[f"{cam}_image"].set_enabled(enabled)
 
     def success(self) -> bool:
         return bool(self.env._check_success())
