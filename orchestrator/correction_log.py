@@ -49,8 +49,8 @@ CREATE TABLE IF NOT EXISTS control_chunks (
     sent TEXT NOT NULL, deadline REAL NOT NULL, PRIMARY KEY (episode_id, tick)
 );
 """
-# From version -> the statements that bring it to SCHEMA_VERSION (new tables come from SCHEMA itself).
-MIGRATIONS = {1: ["ALTER TABLE ticks ADD COLUMN late INTEGER"]}
+# From version -> the columns (table, column, type) it lacks; new tables come from SCHEMA itself.
+MIGRATIONS = {1: [("ticks", "late", "INTEGER")]}
 
 
 class LogError(ValueError):
@@ -103,11 +103,10 @@ class CorrectionLog:
         """An older log, upgraded in one transaction (a crash leaves it at its old version)."""
         self.db.execute("BEGIN IMMEDIATE")
         try:
-            columns = {row[1] for row in self.db.execute("PRAGMA table_info(ticks)")}
-            for statement in MIGRATIONS[version]:
-                if "ADD COLUMN late" in statement and "late" in columns:
-                    continue
-                self.db.execute(statement)
+            for table, column, kind in MIGRATIONS[version]:
+                # A table SCHEMA has just created already has the column.
+                if column not in {row[1] for row in self.db.execute(f"PRAGMA table_info({table})")}:
+                    self.db.execute(f"ALTER TABLE {table} ADD COLUMN {column} {kind}")
             self.db.execute("UPDATE meta SET value=? WHERE key='schema_version'", (str(SCHEMA_VERSION),))
             self.db.execute("COMMIT")
         except sqlite3.DatabaseError as exc:
