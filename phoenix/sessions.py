@@ -18,6 +18,7 @@ lock the others out until the idle timeout, while sessions in active use are nev
 from __future__ import annotations
 
 import contextlib
+import os
 import threading
 import time
 import uuid
@@ -27,6 +28,14 @@ from typing import Generic, TypeVar
 from phoenix.serving import ServiceError
 
 T = TypeVar("T")
+
+def bounds_from_env(prefix: str, reclaim_idle_s: float) -> dict:
+    """A server config's per-client bounds from `{prefix}_MAX_SESSIONS_PER_CLIENT` (unset: the
+    table's own bound) and `{prefix}_RECLAIM_IDLE_S` (unset: `reclaim_idle_s`)."""
+    per_client = os.environ.get(f"{prefix}_MAX_SESSIONS_PER_CLIENT")
+    return {"max_sessions_per_client": int(per_client) if per_client else None,
+            "reclaim_idle_s": float(os.environ.get(f"{prefix}_RECLAIM_IDLE_S", reclaim_idle_s))}
+
 
 PER_CLIENT_HELP = "sessions one client (token, browser session or address) may hold (default: --max-sessions)"
 RECLAIM_HELP = "seconds idle after which a session may be taken back for a new one when the table is full"

@@ -24,7 +24,7 @@ from phoenix.schemas.common import ErrorResponse, MatchedInstruction
 from phoenix.schemas.observation import Observation
 from phoenix.schemas.policy import ActRequest, ActResponse, PolicySessionResponse
 from phoenix.serving import ServiceError, client_identity, install_auth, install_common, install_health_and_info, token_from_env
-from phoenix.sessions import SessionStore
+from phoenix.sessions import SessionStore, bounds_from_env
 from phoenix.timing import elapsed_ms
 from services.policy.inference import ChunkRequest, History, PolicyRunner
 
@@ -52,14 +52,9 @@ class PolicyServerConfig:
             idle_timeout_s=float(os.environ.get("PHOENIX_POLICY_IDLE_TIMEOUT_S", cls.idle_timeout_s)),
             threads=int(os.environ.get("PHOENIX_POLICY_THREADS", cls.threads)),
             batch=BatchSettings.from_env("PHOENIX_POLICY"),
-            max_sessions_per_client=_optional_int(os.environ.get("PHOENIX_POLICY_MAX_SESSIONS_PER_CLIENT")),
-            reclaim_idle_s=float(os.environ.get("PHOENIX_POLICY_RECLAIM_IDLE_S", cls.reclaim_idle_s)),
+            **bounds_from_env("PHOENIX_POLICY", cls.reclaim_idle_s),
             auth_token=token_from_env(os.environ.get("PHOENIX_AUTH_TOKEN_ENV")),
         )
-
-
-def _optional_int(text: str | None) -> int | None:
-    return int(text) if text not in (None, "") else None
 
 
 def decode_frame(obs: Observation, field: str, camera: str, size: int) -> tuple[np.ndarray, np.ndarray]:

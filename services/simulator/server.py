@@ -28,7 +28,7 @@ from phoenix.schemas.simulator import (
     TaskDescription,
 )
 from phoenix.serving import ServiceError, client_identity, install_auth, install_common, install_health_and_info, token_from_env
-from phoenix.sessions import SessionStore
+from phoenix.sessions import SessionStore, bounds_from_env
 from phoenix.timing import elapsed_ms
 from phoenix.vocabulary import VOCABULARY, VOCABULARY_SIZE
 from services.simulator import environment
@@ -56,9 +56,7 @@ class SimulatorConfig:
             max_sessions=int(os.environ.get("PHOENIX_SIM_MAX_SESSIONS", cls.max_sessions)),
             idle_timeout_s=float(os.environ.get("PHOENIX_SIM_IDLE_TIMEOUT_S", cls.idle_timeout_s)),
             privileged=os.environ.get("PHOENIX_SIM_PRIVILEGED", "0").lower() in ("1", "true", "yes"),
-            max_sessions_per_client=int(os.environ["PHOENIX_SIM_MAX_SESSIONS_PER_CLIENT"])
-            if os.environ.get("PHOENIX_SIM_MAX_SESSIONS_PER_CLIENT") else None,
-            reclaim_idle_s=float(os.environ.get("PHOENIX_SIM_RECLAIM_IDLE_S", cls.reclaim_idle_s)),
+            **bounds_from_env("PHOENIX_SIM", cls.reclaim_idle_s),
             auth_token=token_from_env(os.environ.get("PHOENIX_AUTH_TOKEN_ENV")),
         )
 
