@@ -212,12 +212,15 @@ corrections_app = typer.Typer(help="The MCM's correction dataset: collect, inspe
 
 @corrections_app.command("collect")
 def corrections_collect(
-    source: str = typer.Option(..., help="online (the corrector's fix runs), offline (judged afterwards) or expert (demos)"),
+    source: str = typer.Option(..., help="online (the corrector's fix runs), offline (judged afterwards), expert "
+                               "(demos) or phoenix (an MCM decides, the corrector only labels: --mcm)"),
     task: str = typer.Option(..., help="task name (phoenix tasks list)"),
     out: Path = typer.Option(..., help="dataset directory (created, or appended to: a rerun resumes)"),
     episodes: int = typer.Option(10, min=1, max=100_000, help="rollouts (online/offline) or demos (expert)"),
     policy: Optional[Path] = typer.Option(None, help="online/offline: policy checkpoint directory"),
-    mpm: Optional[Path] = typer.Option(None, help="online/offline: MPM model directory"),
+    mpm: Optional[Path] = typer.Option(None, help="online/offline/phoenix: MPM model directory"),
+    mcm: Optional[Path] = typer.Option(None, help="phoenix: the MCM model directory whose decisions run"),
+    mcm_threshold: float = typer.Option(0.5, min=0.0, max=1.0, help="phoenix: the MCM's failure threshold on P(Yes)"),
     demos: Optional[Path] = typer.Option(None, help="expert: a relabelled demo file (phoenix demos relabel)"),
     seed: int = typer.Option(200_000, min=0, help="first episode's seed"),
     every: int = typer.Option(30, min=1, help="offline: judge the tick at every N-th step"),
@@ -231,13 +234,15 @@ def corrections_collect(
                                    "robot0_eye_in_hand for an MCM that looks through the wrist; expert: "
                                    "rendered from the demos' stored states"),
 ) -> None:
-    """Collect correction records from one of the paper's three sources."""
+    """Collect correction records from one of the paper's three sources, or from Phoenix's own runs."""
     from orchestrator.corrections import CollectConfig, collect, collect_parallel
-    from phoenix.correction_data import CorrectionDataError
+    from phoenix.correction_data import SOURCES, CorrectionDataError
     from services.simulator.correction import FailureRule
 
-    if source not in ("online", "offline", "expert"):
-        fail(f"--source: must be online, offline or expert, got {source!r}")
+    if source not in SOURCES:
+        fail(f"--source: must be one of {', '.join(SOURCES)}, got {source!r}")
+    if (source == "phoenix") != (mcm is not None):
+        fail("--mcm DIR goes with --source phoenix, and only with it (the MCM whose decisions run)")
     if corrector not in ("script", "human"):
         fail(f"--corrector: must be 'script' or 'human', got {corrector!r}")
     if corrector == "human" and not operator:
@@ -247,7 +252,7 @@ def corrections_collect(
     except ValueError as exc:
         fail(f"--correct-kinds: {exc}")
     _check_task(task)
-    for name, path in (("--policy", policy), ("--mpm", mpm)):
+    for name, path in (("--policy", policy), ("--mpm", mpm), ("--mcm", mcm)):
         if path is not None and not path.is_dir():
             fail(f"{name}: {path} is not a directory")
     if demos is not None and not demos.is_file():
@@ -261,7 +266,7 @@ def corrections_collect(
         fail("--workers: only for the scripted online and offline sources (a person answers one prompt at a time)")
     config = CollectConfig(source=source, task=task, out=out, episodes=episodes, policy=policy, mpm=mpm, demos=demos,
                            seed=seed, every=every, rule=correct_kinds, corrector=corrector, operator=operator,
-                           max_steps=max_steps, views=tuple(view))
+                           max_steps=max_steps, views=tuple(view), mcm=mcm, mcm_threshold=mcm_threshold)
     try:
         summary = collect(config) if workers == 1 else collect_parallel(config, workers)
     except CorrectionDataError as exc:

@@ -7,6 +7,11 @@
            step is judged from its stored simulator state (or shown to a person).
 - expert:  demonstration ticks from a robomimic file, recorded as "no failure" with the oracle
            look-ahead label (`motion_index_oracle`), the one that labels the other sources.
+- phoenix: Phoenix's own rollouts: an MCM checkpoint decides every tick (what runs is its
+           decision, as deployed) while the corrector judges the same proposal at the same state
+           without acting. The records are the states the MCM's own decisions lead to, labelled
+           as online ones are: the DAgger round that closes the gap between an MCM's held-out and
+           closed-loop recall.
 
 Episodes are seeded from `seed` on (200000 by default: apart from the demos' 0, 1, ... and the
 evaluations' 100000, ...). A finished episode is marked in the dataset, so an interrupted run
@@ -22,19 +27,21 @@ import numpy as np
 from tqdm import tqdm
 
 from orchestrator.rollout import Correction, Frame, run_episode
-from phoenix.correction_data import CorrectionDataError, CorrectionDataset, CorrectionRecord
+from phoenix.correction_data import ROLLOUT_SOURCES, SOURCES, CorrectionDataError, CorrectionDataset, CorrectionRecord
 
 DEFAULT_SEED = 200_000
 
 
 @dataclass(frozen=True)
 class CollectConfig:
-    source: str  # online | offline | expert
+    source: str  # online | offline | expert | phoenix
     task: str
     out: Path
     episodes: int = 10
     policy: Path | None = None
     mpm: Path | None = None
+    mcm: Path | None = None  # phoenix: the MCM checkpoint that decides
+    mcm_threshold: float = 0.5  # phoenix: the MCM's failure threshold on P(Yes)
     demos: Path | None = None  # expert: the robomimic file
     seed: int = DEFAULT_SEED
     every: int = 30  # offline: judge the tick at every `every`-th step
@@ -68,20 +75,30 @@ class _StoredState:
 
 
 class _Recorder:
-    """Wraps a corrector: each verdict becomes a record of the current episode."""
+    """Wraps a corrector: each verdict becomes a record of the current episode. With a `decider`
+    (the phoenix source's MCM) the decider's verdict is what runs and the corrector only labels;
+    the decider's verdict is kept in the record's extra (`decided`, `decider_failure`)."""
 
-    def __init__(self, inner, dataset: CorrectionDataset, base: dict) -> None:
-        self.inner, self.dataset, self.base = inner, dataset, base
+    def __init__(self, inner, dataset: CorrectionDataset, base: dict, source: str = "online", decider=None) -> None:
+        self.inner, self.dataset, self.base, self.source, self.decider = inner, dataset, base, source, decider
         self.episode = ""
         self.records: list[CorrectionRecord] = []
 
     def check(self, env, frame: Frame, proposal: int) -> Correction:
         correction = self.inner.check(env, frame, proposal)
-        self.records.append(_record(self.dataset, self.base, self.episode, len(self.records), frame, proposal, correction, "online"))
-        return correction
+        record = _record(self.dataset, self.base, self.episode, len(self.records), frame, proposal, correction, self.source)
+        self.records.append(record)
+        if self.decider is None:
+            return correction
+        decision = self.decider.check(env, frame, proposal)
+        record.extra.update(decided=decision.instruction if decision.failure else proposal,
+                            decider_failure=decision.failure)
+        return decision
 
     def close(self) -> None:
         self.inner.close()
+        if self.decider is not None:
+            self.decider.close()
 
 
 class _Sampler:
@@ -117,8 +134,15 @@ def _record(dataset: CorrectionDataset, base: dict, episode: str, tick: int, fra
         goal=correction.goal or "", corrector=base["corrector"], failure_type=correction.failure_type,
         reflection=correction.reflection, disagreement=correction.disagreement, phase=correction.phase,
         operator=base.get("operator"), mpm=base.get("mpm"), policy=base.get("policy"), seed=base.get("seed"),
-        oracle=correction.oracle, extra={"views": views} if views else {},
+        oracle=correction.oracle, extra=_extra(views, base),
     )
+
+
+def _extra(views: dict[str, str], base: dict) -> dict:
+    extra: dict = {"views": views} if views else {}
+    if base.get("mcm"):
+        extra["decider"] = base["mcm"]  # the phoenix source: the MCM whose decisions ran
+    return extra
 
 
 def _corrector(config: CollectConfig, env):
@@ -132,28 +156,43 @@ def _corrector(config: CollectConfig, env):
     return ScriptedCorrectorAdapter(env, config.task, config.threshold, rule=FailureRule.parse(config.rule))
 
 
-def collect_rollouts(config: CollectConfig) -> CollectSummary:
-    """The online or offline source: MPM + policy rollouts, judged during or after."""
-    import torch
-
-    from orchestrator.local import LocalEnvironment, LocalPolicyActor, MPMInstructor
-    from services.policy.inference import PolicyRunner
-
+def _check_rollout_config(config: CollectConfig) -> None:
     if config.policy is None or config.mpm is None:
         raise CorrectionDataError(f"--source {config.source} needs --policy DIR and --mpm DIR")
+    if config.source == "phoenix" and config.mcm is None:
+        raise CorrectionDataError("--source phoenix needs --mcm DIR (the MCM that decides)")
+    if config.source != "phoenix" and config.mcm is not None:
+        raise CorrectionDataError(f"--mcm: only for --source phoenix (the {config.source} source's corrector decides)")
+
+
+def collect_rollouts(config: CollectConfig) -> CollectSummary:
+    """The online, offline or phoenix source: MPM + policy rollouts, judged during or after."""
+    import torch
+
+    from orchestrator.local import LocalEnvironment, LocalPolicyActor, MCMCorrector, MPMInstructor, mcm_camera
+    from services.policy.inference import PolicyRunner
+
+    _check_rollout_config(config)
     torch.set_num_threads(1)
     runner = PolicyRunner.from_checkpoint(config.policy)
     camera = runner.config.image_key.removesuffix("_image")
     dataset = CorrectionDataset.create(config.out, config.task, config.source)
     done = dataset.finished_episodes()
     views = tuple(v for v in dict.fromkeys(config.views) if v != camera)
-    env = LocalEnvironment(config.task, cameras=(camera, *views), image_size=runner.config.image_size, seed=config.seed)
+    # The deciding MCM may look through a camera the records do not keep.
+    decider_camera = mcm_camera(config.mcm) if config.mcm is not None else camera
+    cameras = tuple(dict.fromkeys((camera, *views, decider_camera)))
+    env = LocalEnvironment(config.task, cameras=cameras, image_size=runner.config.image_size, seed=config.seed)
     mpm = MPMInstructor(config.mpm, env.task_text, camera)
     base = dict(task=config.task, task_text=env.task_text, camera=camera, views=views, corrector=config.corrector,
                 operator=config.operator, mpm=mpm.mllm.meta.checkpoint_id if mpm.mllm.meta else str(config.mpm),
                 policy=runner.meta.checkpoint_id)
     actor = LocalPolicyActor(runner)
     corrector = _corrector(config, env)
+    decider = None
+    if config.mcm is not None:
+        decider = MCMCorrector(config.mcm, env.task_text, threshold=config.mcm_threshold)
+        base["mcm"] = decider.mllm.meta.checkpoint_id if decider.mllm.meta else str(config.mcm)
     summary = CollectSummary(0, 0, 0, 0, 0)
     writer = dataset.writer(f"{config.source}-{config.seed}")
     try:
@@ -167,8 +206,8 @@ def collect_rollouts(config: CollectConfig) -> CollectSummary:
                     bar.update(1)
                     continue
                 base["seed"] = seed
-                if config.source == "online":
-                    recorder = _Recorder(corrector, dataset, base)
+                if config.source in ("online", "phoenix"):
+                    recorder = _Recorder(corrector, dataset, base, config.source, decider)
                     recorder.episode = episode_id
                     episode = run_episode(env, mpm, actor, seed, corrector=recorder, max_steps=config.max_steps)
                     records = recorder.records
@@ -193,6 +232,8 @@ def collect_rollouts(config: CollectConfig) -> CollectSummary:
         writer.close()
         env.close()
         corrector.close()
+        if decider is not None:
+            decider.close()
     return summary
 
 
@@ -275,9 +316,9 @@ class ViewRenderer:
 def collect(config: CollectConfig) -> CollectSummary:
     if config.source == "expert":
         return collect_expert(config)
-    if config.source in ("online", "offline"):
+    if config.source in ROLLOUT_SOURCES:
         return collect_rollouts(config)
-    raise CorrectionDataError(f"--source: must be online, offline or expert, got {config.source!r}")
+    raise CorrectionDataError(f"--source: must be one of {', '.join(SOURCES)}, got {config.source!r}")
 
 
 def _worker_command(config: CollectConfig, seed: int, episodes: int) -> list[str]:
@@ -289,6 +330,8 @@ def _worker_command(config: CollectConfig, seed: int, episodes: int) -> list[str
                "--correct-kinds", config.rule]
     for view in config.views:
         command += ["--view", view]
+    if config.mcm is not None:
+        command += ["--mcm", str(config.mcm), "--mcm-threshold", str(config.mcm_threshold)]
     if config.max_steps is not None:
         command += ["--max-steps", str(config.max_steps)]
     return command
@@ -300,8 +343,7 @@ def collect_parallel(config: CollectConfig, workers: int) -> CollectSummary:
     resumes every share). The summary is read back from the dataset."""
     import subprocess
 
-    if config.policy is None or config.mpm is None:
-        raise CorrectionDataError(f"--source {config.source} needs --policy DIR and --mpm DIR")
+    _check_rollout_config(config)
     before = set(CorrectionDataset.create(config.out, config.task, config.source).finished_episodes())
     shares = [len(range(i, config.episodes, workers)) for i in range(workers)]
     starts = [config.seed + sum(shares[:i]) for i in range(workers)]

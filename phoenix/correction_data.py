@@ -1,4 +1,4 @@
-"""The correction dataset: what the MCM learns from, from the paper's three sources.
+"""The correction dataset: what the MCM learns from, from the paper's three sources and Phoenix's own runs.
 
 A dataset is a directory:
 
@@ -10,8 +10,10 @@ A dataset is a directory:
 
 Sources: `online` (MPM + policy rollouts, the corrector checks every tick and its fix is what
 runs), `offline` (rollouts without intervention, annotated afterwards every N steps from the
-stored state) and `expert` (demonstration ticks, no failure, labelled with the same oracle
-look-ahead that labels the others). `corrector` says who judged: `script` or `human`.
+stored state), `expert` (demonstration ticks, no failure, labelled with the same oracle
+look-ahead that labels the others) and `phoenix` (rollouts where an MCM decides, as deployed, and
+the corrector judges every tick without acting: the states the MCM's own decisions lead to, the
+DAgger round an MCM needs after its first training). `corrector` says who judged: `script` or `human`.
 
 The export is LLaVA conversation JSON with the chain of thought (turn 1: is anything wrong with
 the proposal? -> "No." or "Yes. {reflection} I need to {goal}."; turn 2, failures only: the
@@ -34,7 +36,8 @@ from phoenix.mllm.prompting import user_prompt
 from phoenix.vocabulary import VOCABULARY, VOCABULARY_SIZE, vocabulary_hash
 
 FORMAT = 1
-SOURCES = ("online", "offline", "expert")
+SOURCES = ("online", "offline", "expert", "phoenix")
+ROLLOUT_SOURCES = ("online", "offline", "phoenix")  # the sources whose records are MPM proposals in rollouts
 CORRECTORS = ("script", "human")
 
 
@@ -49,7 +52,7 @@ class CorrectionRecord:
     episode: str  # unique within the dataset, e.g. "online-100003" or "expert-demo_7"
     tick: int
     step: int
-    source: str  # online | offline | expert
+    source: str  # online | offline | expert | phoenix
     image: str  # path of the frame, relative to the dataset directory
     proposal: int  # the instruction under judgement (the MPM's, or the demo's own for expert ticks)
     failure: bool

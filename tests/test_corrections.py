@@ -59,6 +59,25 @@ def test_online_collection_records_every_tick_and_resumes(tmp_path, policy):
     assert len(CorrectionDataset(out).records()) == 9
 
 
+def test_phoenix_source_runs_the_mcms_decisions_and_records_the_correctors_labels(tmp_path, policy):
+    from support.mcm import train_tiny_mcm, write_mcm_export
+
+    mcm = train_tiny_mcm(tmp_path / "mcm", write_mcm_export(tmp_path / "data"), steps=5)
+    out = tmp_path / "dagger"
+    result = _collect(out, "phoenix", policy, ["--episodes", "1", "--max-steps", "12", "--mcm", str(mcm)])
+    assert result.exit_code == 0, result.output
+    records = CorrectionDataset(out).records()
+    assert len(records) == 3 and all(r.source == "phoenix" and r.corrector == "script" for r in records)
+    for r in records:  # the corrector's label, the MCM's decision beside it
+        assert r.failure == (r.corrected != r.proposal) and r.oracle is not None
+        assert isinstance(r.extra["decider_failure"], bool) and 0 <= r.extra["decided"] < len(VOCABULARY)
+        assert r.extra["decided"] == r.proposal or r.extra["decider_failure"]
+        assert r.extra["decider"]
+    # Phoenix's records train the co-trained MPM like the online ones, and split on their own.
+    train, held = split_by_episode(records, heldout=0.5)
+    assert len(train) == 3 and not held  # one episode of a source stays in training
+
+
 def test_an_unfinished_episode_is_ignored_when_read(tmp_path, policy):
     out = tmp_path / "corr"
     assert _collect(out, "online", policy, ["--episodes", "1", "--max-steps", "8"]).exit_code == 0
@@ -173,6 +192,8 @@ def test_inspect_and_export_commands(tmp_path, policy):
         (["--source", "online", "--correct-kinds", "upside"], "--correct-kinds"),
         (["--source", "expert"], "--demos"),
         (["--source", "online", "--view", "ceiling"], "--view: unknown camera"),
+        (["--source", "phoenix"], "--mcm DIR goes with --source phoenix"),
+        (["--source", "online", "--mcm", "."], "--mcm DIR goes with --source phoenix"),
     ],
 )
 def test_collect_errors_exit_2(tmp_path, args, words):

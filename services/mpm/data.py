@@ -143,11 +143,11 @@ def _prepare_out(cfg: BuildConfig) -> None:
 
 def _correction_samples(root: Path, cfg: BuildConfig, train: list[Conversation]) -> int:
     """Append the rollout records of a correction dataset (frame -> corrected instruction)."""
-    from phoenix.correction_data import CorrectionDataError, CorrectionDataset
+    from phoenix.correction_data import ROLLOUT_SOURCES, CorrectionDataError, CorrectionDataset
 
     dataset = CorrectionDataset(root)
     try:
-        records = dataset.records(sources=("online", "offline"))
+        records = dataset.records(sources=ROLLOUT_SOURCES)
     except CorrectionDataError as exc:
         raise DatasetError(str(exc)) from None
     folder = cfg.out / "images" / f"corrections-{root.name}"
