@@ -91,6 +91,8 @@ def eval_policy(
     plan_lead: int = typer.Option(2, min=1, help="realtime: control periods the next tick is planned before the "
                                   "running chunk runs out (the chunk's length: on the frame one chunk old; fewer: a "
                                   "fresher frame, if the models answer in time)"),
+    render: str = typer.Option("all", help="realtime: 'all' renders every step's frames, 'needed' only those the "
+                               "next plan reads (a camera that keeps up at 20 Hz)"),
 ) -> None:
     """Roll the policy out in the simulator, instructed by the oracle or by an MPM checkpoint
     (optionally checked by the scripted corrector, Algorithm 1 with the MCM's ceiling)."""
@@ -98,6 +100,8 @@ def eval_policy(
         fail(f"--clock: must be 'stepped' or 'realtime', got {clock!r}")
     if not 0 < rate_hz <= 1000:
         fail(f"--rate-hz: must be above 0 and at most 1000 actions per second, got {rate_hz:g}")
+    if render not in ("all", "needed"):
+        fail(f"--render: must be 'all' or 'needed', got {render!r}")
     if late not in ("hold", "tail"):
         fail(f"--late: must be 'hold' or 'tail', got {late!r}")
     if instructions not in ("oracle", "mpm", "phoenix"):
@@ -154,7 +158,7 @@ def eval_policy(
             threshold=threshold, max_steps=max_steps, mpm=mpm, mpm_decoding=mpm_decoding, variant=variant,
             corrector=spec, mcm=mcm, mcm_decoding=mcm_decoding, log_frames=log_frames,
             judge=None if judge == "none" else judge, mcm_threshold=mcm_threshold,
-            clock=clock, rate_hz=rate_hz, late=late, plan_lead=plan_lead,
+            clock=clock, rate_hz=rate_hz, late=late, plan_lead=plan_lead, render=render,
         )
     except _mpm_errors() as exc:  # the MPM checkpoint is read when the evaluation starts
         fail(f"--mpm: {exc}")

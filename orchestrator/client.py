@@ -27,8 +27,12 @@ class OrchestratorClient(ServiceClient):
     service = "orchestrator"
 
     def start_episode(self, task: str, method: str, seed: int, *, variant: str | None = None,
-                      max_steps: int | None = None) -> EpisodeDetail:
-        body = {"task": task, "method": method, "seed": seed, "variant": variant, "max_steps": max_steps}
+                      max_steps: int | None = None, clock: str = "stepped", rate_hz: float | None = None,
+                      render: str | None = None) -> EpisodeDetail:
+        """`clock` "realtime" runs on the wall clock at `rate_hz`, rendering `render` ("all" or
+        "needed") frames; the server's defaults where None."""
+        body = {"task": task, "method": method, "seed": seed, "variant": variant, "max_steps": max_steps, "clock": clock}
+        body.update({k: v for k, v in (("rate_hz", rate_hz), ("render", render)) if v is not None})
         return EpisodeDetail(**self.call("POST", "/v1/episodes", json=body))
 
     def episodes(self) -> list[EpisodeSummary]:

@@ -130,13 +130,13 @@ def run_logged_episode(clients: ServerClients, log: CorrectionLog, lock: threadi
                        method: str, seed: int, *, variant: str | None = None, max_steps: int | None = None,
                        max_held: int = 5, episode_id: int | None = None, on_tick=None,
                        stop: threading.Event | None = None, console: EpisodeConsole | None = None,
-                       clock: str = "stepped", rate_hz: float = 20.0) -> Episode:
+                       clock: str = "stepped", rate_hz: float = 20.0, render: str = "all") -> Episode:
     """One episode of `method` through the servers, each tick committed to `log` (calls to it
     hold `lock`, shared by every thread writing that log). `episode_id`: a row already started;
     `stop`: once set, the episode ends before its next tick with reason "stopped"; `console`: a
     person may pause, step and decide ticks (`on_tick` then also gets the tick's `TickDecision`:
     who decided it); `clock` "realtime": on the wall clock at `rate_hz`, a late chunk replaced by
-    holding still (orchestrator/realtime.py)."""
+    holding still (orchestrator/realtime.py), rendering `render` ("all" or "needed") frames."""
     use_mcm = method == "phoenix" or (method == "human" and clients.mcm is not None)
     mcm_camera = served_mcm_camera(clients.mcm) if use_mcm else CAMERA
     # The MCM may look through another camera than the policy and the MPM: the session renders both.
@@ -172,7 +172,7 @@ def run_logged_episode(clients: ServerClients, log: CorrectionLog, lock: threadi
             if on_tick is not None:
                 on_tick(tick, decision) if gate is not None else on_tick(tick)
 
-        run = run_episode if clock == "stepped" else functools.partial(run_episode_realtime, rate_hz=rate_hz)
+        run = run_episode if clock == "stepped" else functools.partial(run_episode_realtime, rate_hz=rate_hz, render=render)
         episode = run(env, instructor, clients.actor, seed, corrector=corrector, max_steps=max_steps, on_tick=logged)
         if stop is not None and episode.reason == f"aborted: {STOPPED}":
             episode.reason = STOPPED
@@ -324,7 +324,7 @@ class EpisodeBoard:
             result = run_logged_episode(clients, self.log, self.lock, self.run_id, req.task, req.method, req.seed,
                                         variant=req.variant, max_steps=req.max_steps, max_held=self.max_held,
                                         episode_id=episode.episode_id, on_tick=on_tick, stop=episode.stop,
-                                        console=episode.console, clock=req.clock, rate_hz=req.rate_hz)
+                                        console=episode.console, clock=req.clock, rate_hz=req.rate_hz, render=req.render)
             episode.finish(result.success, result.steps, result.reason)
         except Exception as exc:  # a server refused or vanished before the loop could: end with the reason, stay up
             if isinstance(exc, ServiceClientError):

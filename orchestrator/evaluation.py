@@ -225,6 +225,7 @@ def evaluate(
     rate_hz: float = 20.0,
     late: str = "hold",
     plan_lead: int = 2,
+    render: str = "all",
 ) -> EvalSummary:
     """`trials` episodes from seeds seed, seed+1, ...; CSV and one success/failure video in `out`.
 
@@ -294,7 +295,8 @@ def evaluate(
     run_id = log.start_run(
         {"task": task, "task_text": env.task_text, "variant": variant, "method": method, "trials": trials, "seed": seed, "sampler": sampler,
          "steps": steps, "max_steps": max_steps, "threshold": threshold, "corrector": corrector.label if corrector else None,
-         "clock": clock, **({"rate_hz": rate_hz, "late": late} if clock == "realtime" else {})},
+         "clock": clock, **({"rate_hz": rate_hz, "late": late, "plan_lead": plan_lead, "render": render}
+                            if clock == "realtime" else {})},
         {"policy": {"checkpoint_id": runner.meta.checkpoint_id, "tasks": runner.meta.tasks},
          "mpm": _mllm_ids(instructor), "mcm": _mllm_ids(checker)},
     )
@@ -308,7 +310,7 @@ def evaluate(
     if clock == "realtime":
         from orchestrator.realtime import run_episode_realtime
 
-        run = functools.partial(run_episode_realtime, rate_hz=rate_hz, late=late, lead=plan_lead)
+        run = functools.partial(run_episode_realtime, rate_hz=rate_hz, late=late, lead=plan_lead, render=render)
     start = time.perf_counter()
     try:
         with tqdm(total=trials, desc=f"eval {task}", unit="trial", disable=not progress) as bar:

@@ -11,6 +11,8 @@ oldest first, so its H-frame history holds consecutive 20 Hz frames as in traini
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from orchestrator.rollout import Correction, EpisodeAborted, Frame, StepOutcome, Unavailable
@@ -46,9 +48,10 @@ class RemoteEnvironment:
     def reset(self, seed: int) -> Frame:
         return _frame(self.client.reset(self.session_id, seed).observation)
 
-    def step(self, actions: np.ndarray) -> StepOutcome:
+    def step(self, actions: np.ndarray, render: bool = True) -> StepOutcome:
+        """`render=False`: the simulator skips the cameras; the frames keep the last rendered images."""
         try:
-            answer = self.client.step(self.session_id, actions, return_observations="all")
+            answer = self.client.step(self.session_id, actions, return_observations="all", render=render)
         except ServiceClientError as exc:  # never retried: the chunk may have run
             raise EpisodeAborted(f"simulator step failed: {exc}") from None
         return StepOutcome([_frame(o) for o in answer.observations], answer.done, answer.success)
@@ -68,6 +71,11 @@ class RemotePolicyActor:
         self.options = {k: v for k, v in (("sampler", sampler), ("steps", steps)) if v is not None}
         self.session_id = client.create_session()
         self.pending: list[Observation] = []
+
+    @functools.cached_property
+    def history_length(self) -> int:
+        """The frames each chunk reads (the realtime clock's render="needed" renders only those)."""
+        return int(self.client.info()["details"]["history"])
 
     def reset(self) -> None:
         self.client.reset_session(self.session_id)

@@ -72,6 +72,17 @@ def test_an_episode_streams_its_ticks_then_end_and_a_reconnect_gets_only_later_o
         log.close()
 
 
+def test_a_realtime_episode_rendering_only_the_needed_frames_runs_through_the_servers(orchestrator):
+    orch, run_dir = orchestrator
+    started = orch.start_episode("Lift", "motion", seed=100_001, max_steps=SHORT, clock="realtime", rate_hz=10,
+                                 render="needed")
+    events = list(orch.events(started.episode_id, timeout_s=120))
+    assert [kind for kind, _ in events][-1] == "end" and events[-1][1].steps == SHORT, events[-1]
+    ticks = [e for kind, e in events if kind == "tick"]
+    assert ticks and ticks[0].step == 0 and all(t.step < SHORT for t in ticks)
+    assert all(t.tick == i for i, t in enumerate(ticks))
+
+
 def test_a_stalled_event_reader_does_not_hold_the_episode_back(orchestrator):
     """A watcher that opens the stream and never reads (a frozen browser tab) is no part of the
     loop: the episode runs to its end while that connection sits unread."""

@@ -110,6 +110,29 @@ def test_a_step_without_render_keeps_the_last_frame_and_the_next_renders_again()
         env.close()
 
 
+def test_the_frames_rendered_between_skipped_steps_are_the_ones_rendering_every_step_gives():
+    # Re-enabling a robosuite camera resets its sampling clock: unrestored, the next frame came
+    # from the first substep of its control step (a step stale) or was float zeros (black).
+    every, some = (TaskEnv("Lift", cameras=("agentview",), image_size=64) for _ in range(2))
+    try:
+        every.reset(seed=3)
+        some.reset(seed=3)
+        rng = np.random.default_rng(0)
+        for i in range(16):
+            action = np.concatenate([rng.uniform(-1, 1, 6), [rng.choice([-1.0, 1.0])]])
+            full, *_ = every.step(action)
+            partial, *_ = some.step(action, render=i % 4 < 2)  # render, render, skip, skip, ...
+            if i % 4 < 2:
+                a, b = full.images["agentview"], partial.images["agentview"]
+                assert b.dtype == np.uint8
+                # Two instances render a hair apart (under 0.1 grey levels on average); a frame a
+                # step stale differs by more than 1.
+                assert np.abs(a.astype(int) - b.astype(int)).mean() < 0.3, i
+    finally:
+        every.close()
+        some.close()
+
+
 def test_bad_cameras_and_sizes_are_refused():
     with pytest.raises(ValueError, match="unknown camera"):
         TaskEnv("Lift", cameras=("birdview",))

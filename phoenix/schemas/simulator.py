@@ -39,6 +39,11 @@ class StepRequest(StrictModel):
         description="observations to return, oldest first: the last N executed steps' (default 1, the newest), "
         "or 'all' (one per executed step: what a 20 Hz policy's history needs)",
     )
+    render: bool = Field(
+        default=True,
+        description="false: skip the cameras for these steps (a step whose frame no model reads, about 46 ms "
+        "saved per 84x84 frame on 2 cores); their observations carry the last rendered images",
+    )
 
 
 class StepResponse(BaseModel):

@@ -47,11 +47,15 @@ class SimulatorClient(ServiceClient):
         """Reset to `seed`'s initial state; retried (a repeat lands on the same state)."""
         return StepResponse(**self.call("POST", f"/v1/sessions/{session_id}/reset", json={"seed": seed}, idempotent=seed is not None))
 
-    def step(self, session_id: str, actions: np.ndarray, return_observations: int | str = 1) -> StepResponse:
+    def step(self, session_id: str, actions: np.ndarray, return_observations: int | str = 1,
+             render: bool = True) -> StepResponse:
         """Run a chunk (never retried: a repeat would run it twice). `return_observations`:
-        the last N steps' observations, or 'all' (one per executed step)."""
+        the last N steps' observations, or 'all' (one per executed step). `render=False` skips
+        the cameras: the observations keep the last rendered images."""
         chunk = np.atleast_2d(np.asarray(actions, dtype=np.float64))
         body = {"actions": chunk.tolist(), "return_observations": return_observations}
+        if not render:
+            body["render"] = False
         return StepResponse(**self.call("POST", f"/v1/sessions/{session_id}/step", json=body))
 
     def observation(self, session_id: str) -> Observation:

@@ -13,7 +13,9 @@ rebuilds the environment a file was collected in.
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -221,11 +223,8 @@ class TaskEnv:
             self._last_obs, reward, _, _ = self.env.step(action)
         else:
             previous = self._last_obs
-            self._set_cameras_enabled(False)
-            try:
+            with self._cameras_off():
                 self._last_obs, reward, _, _ = self.env.step(action)
-            finally:
-                self._set_cameras_enabled(True)
             if previous is not None:  # the frames keep the last rendered images
                 for cam in self.cameras:
                     self._last_obs[f"{cam}_image"] = previous[f"{cam}_image"]
@@ -234,10 +233,23 @@ class TaskEnv:
         done = success or self._step >= self.horizon
         return self.observation(), float(reward), done, success
 
-    def _set_cameras_enabled(self, enabled: bool) -> None:
-        # A disabled robosuite observable is not sampled: its camera is not rendered.
-        for cam in self.cameras:
-            self.env._observables[f"{cam}_image"].set_enabled(enabled)
+    @contextlib.contextmanager
+    def _cameras_off(self) -> Iterator[None]:
+        """The cameras skipped for the steps inside (a disabled robosuite observable is not
+        sampled: its camera is not rendered). `set_enabled` also resets an observable's sampling
+        clock, which would move its next sample from the last substep of a control step to the
+        first (a frame one step stale); the clock is put back as it was, since the skipped steps
+        are whole sampling periods."""
+        observables = [self.env._observables[f"{cam}_image"] for cam in self.cameras]
+        clocks = [(o._time_since_last_sample, o._sampled, o._current_delay) for o in observables]
+        for o in observables:
+            o.set_enabled(False)
+        try:
+            yield
+        finally:
+            for o, (elapsed, sampled, delay) in zip(observables, clocks):
+                o.set_enabled(True)
+                o._time_since_last_sample, o._sampled, o._current_delay = elapsed, sampled, delay
 
     def success(self) -> bool:
         return bool(self.env._check_success())

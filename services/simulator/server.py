@@ -71,14 +71,16 @@ def observation_message(obs: environment.Observation) -> Observation:
     )
 
 
-def _run_chunk(env: TaskEnv, actions: list[list[float]], keep: int | str) -> tuple[list[Observation], float, bool, bool, int]:
-    """Run the chunk; encode only the observations the caller asked for (PNG costs ~1 ms each)."""
+def _run_chunk(env: TaskEnv, actions: list[list[float]], keep: int | str, render: bool = True
+               ) -> tuple[list[Observation], float, bool, bool, int]:
+    """Run the chunk; encode only the observations the caller asked for (PNG costs ~1 ms each).
+    `render=False` skips the cameras (the frames keep the last rendered images)."""
     if env.step_count >= env.horizon:
         raise ServiceError(409, None, f"episode reached its horizon ({env.horizon} steps); reset the session")
     reward, done, success = 0.0, False, False
     observed: list[environment.Observation] = []
     for action in actions:
-        obs, reward, done, success = env.step(np.asarray(action))
+        obs, reward, done, success = env.step(np.asarray(action), render=render)
         observed.append(obs)
         if done:
             break
@@ -201,7 +203,7 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
     def step(session_id: str, req: StepRequest) -> StepResponse:
         start = time.perf_counter()
         with sessions.use(session_id) as session:
-            observations, reward, done, success, executed = session.run(_run_chunk, req.actions, req.return_observations)
+            observations, reward, done, success, executed = session.run(_run_chunk, req.actions, req.return_observations, req.render)
         return StepResponse(
             session_id=session_id, observations=observations, reward=reward, done=done, success=success,
             steps_executed=executed, server_ms=elapsed_ms(start),
