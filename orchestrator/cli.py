@@ -91,8 +91,9 @@ def eval_policy(
     plan_lead: int = typer.Option(2, min=1, help="realtime: control periods the next tick is planned before the "
                                   "running chunk runs out (the chunk's length: on the frame one chunk old; fewer: a "
                                   "fresher frame, if the models answer in time)"),
-    render: str = typer.Option("all", help="realtime: 'all' renders every step's frames, 'needed' only those the "
-                               "next plan reads (a camera that keeps up at 20 Hz)"),
+    render: str = typer.Option("all", help="'all' renders every step's frames, 'needed' only those the next plan "
+                               "reads (realtime: a camera that keeps up at 20 Hz; stepped: half the rendering; a "
+                               "recorded video still renders every step)"),
 ) -> None:
     """Roll the policy out in the simulator, instructed by the oracle or by an MPM checkpoint
     (optionally checked by the scripted corrector, Algorithm 1 with the MCM's ceiling)."""

@@ -172,7 +172,8 @@ def run_logged_episode(clients: ServerClients, log: CorrectionLog, lock: threadi
             if on_tick is not None:
                 on_tick(tick, decision) if gate is not None else on_tick(tick)
 
-        run = run_episode if clock == "stepped" else functools.partial(run_episode_realtime, rate_hz=rate_hz, render=render)
+        run = (functools.partial(run_episode, render=render) if clock == "stepped"
+               else functools.partial(run_episode_realtime, rate_hz=rate_hz, render=render))
         episode = run(env, instructor, clients.actor, seed, corrector=corrector, max_steps=max_steps, on_tick=logged)
         if stop is not None and episode.reason == f"aborted: {STOPPED}":
             episode.reason = STOPPED

@@ -295,8 +295,8 @@ def evaluate(
     run_id = log.start_run(
         {"task": task, "task_text": env.task_text, "variant": variant, "method": method, "trials": trials, "seed": seed, "sampler": sampler,
          "steps": steps, "max_steps": max_steps, "threshold": threshold, "corrector": corrector.label if corrector else None,
-         "clock": clock, **({"rate_hz": rate_hz, "late": late, "plan_lead": plan_lead, "render": render}
-                            if clock == "realtime" else {})},
+         "clock": clock, "render": render,
+         **({"rate_hz": rate_hz, "late": late, "plan_lead": plan_lead} if clock == "realtime" else {})},
         {"policy": {"checkpoint_id": runner.meta.checkpoint_id, "tasks": runner.meta.tasks},
          "mpm": _mllm_ids(instructor), "mcm": _mllm_ids(checker)},
     )
@@ -306,7 +306,7 @@ def evaluate(
         clock=clock, rate_hz=rate_hz if clock == "realtime" else None,
     )
     name = f"{label}_{method}" if clock == "stepped" else f"{label}_{method}_realtime{rate_hz:g}hz"  # of the files
-    run = run_episode
+    run = functools.partial(run_episode, render=render)
     if clock == "realtime":
         from orchestrator.realtime import run_episode_realtime
 

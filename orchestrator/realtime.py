@@ -39,7 +39,6 @@ may be a step or two newer than its frame.
 
 from __future__ import annotations
 
-import inspect
 import math
 import threading
 import time
@@ -50,23 +49,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from orchestrator.rollout import (Actor, Corrector, Environment, Episode, EpisodeAborted, Frame, Instructor, Tick,
-                                  begin_episode, decide, finish_episode, policy_seed)
+                                  begin_episode, decide, finish_episode, history_to_render, policy_seed)
 
 LATE = ("hold", "tail")
 DEFAULT_LEAD = 2  # control periods the next tick is planned before the running chunk runs out
-
-
-def _history_to_render(env: Environment, actor: Actor, render: str) -> int | None:
-    """None: render every step; else the actor's history length (render="needed")."""
-    if render == "all":
-        return None
-    if render != "needed":
-        raise ValueError(f"render: must be 'all' or 'needed', got {render!r}")
-    history = getattr(actor, "history_length", None)
-    if "render" not in inspect.signature(env.step).parameters or not history:
-        raise ValueError("render='needed': the environment's step must take render= and the actor must say its "
-                         "history_length")
-    return int(history)
 
 
 def hold_action(last: np.ndarray) -> np.ndarray:
@@ -134,7 +120,7 @@ def run_episode_realtime(
         raise ValueError(f"late: must be one of {', '.join(LATE)}, got {late!r}")
     if lead < 1:
         raise ValueError(f"lead: at least 1 control period, got {lead!r}")
-    history = _history_to_render(env, actor, render)
+    history = history_to_render(env, actor, render)
     start = time.perf_counter()
     limit, frame, episode = begin_episode(env, actor, seed, max_steps)
     lock = threading.Lock()

@@ -24,6 +24,7 @@ next tick in a thread while the current chunk runs).
 
 from __future__ import annotations
 
+import inspect
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -170,15 +171,20 @@ def run_episode(
     max_steps: int | None = None,
     record_camera: str | None = None,
     on_tick: Callable[[Tick], None] | None = None,
+    render: str = "all",
 ) -> Episode:
     """One episode from `seed`, cut at `max_steps` (default: the horizon; a cut episode that has
     not succeeded is a failure). With `record_camera`, every step's frame of that camera is kept
     with the instruction it was executed under (for videos). The simulator waits for the models:
-    the `stepped` clock (`orchestrator.realtime.run_episode_realtime` is the wall-clock one)."""
+    the `stepped` clock (`orchestrator.realtime.run_episode_realtime` is the wall-clock one).
+    `render="needed"`: each chunk's steps before the actor's last `history_length` are run
+    without rendering (no model reads their frames; a video, when recorded, still gets every
+    frame), as in the realtime clock; the environment's `step` must take `render=`."""
+    history = None if record_camera is not None else history_to_render(env, actor, render)
     start = time.perf_counter()
     limit, frame, episode = begin_episode(env, actor, seed, max_steps)
     try:
-        _loop(env, instructor, actor, corrector, seed, limit, frame, episode, record_camera, on_tick)
+        _loop(env, instructor, actor, corrector, seed, limit, frame, episode, record_camera, on_tick, history)
     except EpisodeAborted as exc:
         episode.reason = f"aborted: {exc}"
     return finish_episode(episode, env, start)
@@ -217,8 +223,35 @@ def decide(env: Environment, instructor: Instructor, corrector: Corrector | None
     return proposal, correction, decided, latency
 
 
+def history_to_render(env: Environment, actor: Actor, render: str) -> int | None:
+    """None: render every step; else the actor's history length (render="needed": only the
+    frames a model reads are rendered)."""
+    if render == "all":
+        return None
+    if render != "needed":
+        raise ValueError(f"render: must be 'all' or 'needed', got {render!r}")
+    history = getattr(actor, "history_length", None)
+    if "render" not in inspect.signature(env.step).parameters or not history:
+        raise ValueError("render='needed': the environment's step must take render= and the actor must say its "
+                         "history_length")
+    return int(history)
+
+
+def step_chunk(env: Environment, chunk: np.ndarray, history: int | None) -> StepOutcome:
+    """Run a chunk; with `history`, the steps before its last `history` skip the cameras."""
+    blind = 0 if history is None else max(0, len(chunk) - history)
+    if not blind:
+        return env.step(chunk)
+    first = env.step(chunk[:blind], render=False)
+    if first.done:
+        return first
+    rest = env.step(chunk[blind:])
+    return StepOutcome(first.frames + rest.frames, rest.done, rest.success)
+
+
 def _loop(env: Environment, instructor: Instructor, actor: Actor, corrector: Corrector | None, seed: int, limit: int,
-          frame: Frame, episode: Episode, record_camera: str | None, on_tick: Callable[[Tick], None] | None) -> None:
+          frame: Frame, episode: Episode, record_camera: str | None, on_tick: Callable[[Tick], None] | None,
+          history: int | None = None) -> None:
     done = False
     while not done and episode.steps < limit:
         index = len(episode.ticks)
@@ -226,7 +259,7 @@ def _loop(env: Environment, instructor: Instructor, actor: Actor, corrector: Cor
         t2 = time.perf_counter()
         chunk = actor.act(decided, policy_seed(seed, index))[: limit - episode.steps]
         t3 = time.perf_counter()
-        outcome = env.step(np.clip(chunk, -1.0, 1.0))
+        outcome = step_chunk(env, np.clip(chunk, -1.0, 1.0), history)
         t4 = time.perf_counter()
         latency.update(actor=(t3 - t2) * 1e3, env=(t4 - t3) * 1e3)
         if record_camera is not None:

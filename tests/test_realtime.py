@@ -269,6 +269,15 @@ def test_render_needed_renders_only_the_frames_the_next_plan_reads():
     assert all(t.step in rendered for t in episode.ticks[1:])  # every plan's newest frame was rendered
     with pytest.raises(ValueError, match="history_length"):
         run_episode_realtime(FakeEnv(), FakeInstructor(), FakeActor(), SEED, render="needed")
+
+    # The stepped clock likewise: each chunk's steps before the last two run without the camera,
+    # in one call, then the two the next plan reads; a recorded video renders everything.
+    env = RenderingEnv(horizon=10)
+    episode = run_episode(env, FakeInstructor(), HistoryActor(), SEED, render="needed")
+    assert episode.steps == 10 and env.chunks == [2, 2, 2, 2, 2] and env.renders == [False, True, False, True, True]
+    env = RenderingEnv(horizon=8)
+    run_episode(env, FakeInstructor(), HistoryActor(), SEED, render="needed", record_camera="agentview")
+    assert env.renders == [True, True]
     with pytest.raises(ValueError, match="render"):
         run_episode_realtime(FakeEnv(), FakeInstructor(), FakeActor(), SEED, render="some")
 

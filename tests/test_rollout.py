@@ -58,7 +58,7 @@ class FlipGripperEveryThirdTick:
         pass
 
 
-def _in_process(policy_checkpoint):
+def _in_process(policy_checkpoint, render="all"):
     from orchestrator.local import LocalEnvironment, LocalPolicyActor, MPMInstructor
     from services.policy.inference import PolicyRunner
 
@@ -67,13 +67,13 @@ def _in_process(policy_checkpoint):
     try:
         instructor = MPMInstructor(shared_tiny_checkpoint(), env.task_text)
         episode = run_episode(env, instructor, LocalPolicyActor(runner), SEED, max_steps=STEPS,
-                              corrector=FlipGripperEveryThirdTick())
+                              corrector=FlipGripperEveryThirdTick(), render=render)
         return episode, env.env.observation().proprio
     finally:
         env.close()
 
 
-def _over_http(urls, simulator_url):
+def _over_http(urls, simulator_url, render="all"):
     from orchestrator.remote import (
         RemoteEnvironment,
         RemoteMPMInstructor,
@@ -89,16 +89,18 @@ def _over_http(urls, simulator_url):
         actor = RemotePolicyActor(policy)
         try:
             episode = run_episode(env, RemoteMPMInstructor(mpm, env.task_text), actor, SEED, max_steps=STEPS,
-                                  corrector=FlipGripperEveryThirdTick())
+                                  corrector=FlipGripperEveryThirdTick(), render=render)
             return episode, sim.observation(env.session_id).proprio.flat()
         finally:
             env.close()
             actor.close()
 
 
-def test_the_same_episode_in_process_and_through_the_servers(servers, simulator_server, policy_checkpoint, one_thread):
-    local, local_proprio = _in_process(policy_checkpoint)
-    remote, remote_proprio = _over_http(servers, simulator_server.url)
+@pytest.mark.parametrize("render", ["all", "needed"])  # needed: each chunk's first two steps skip the camera
+def test_the_same_episode_in_process_and_through_the_servers(servers, simulator_server, policy_checkpoint, one_thread,
+                                                             render):
+    local, local_proprio = _in_process(policy_checkpoint, render)
+    remote, remote_proprio = _over_http(servers, simulator_server.url, render)
     assert local.steps == remote.steps == STEPS and len(local.ticks) == 4
     assert [t.proposal for t in local.ticks] == [t.proposal for t in remote.ticks]
     assert local.instructions == remote.instructions

@@ -42,9 +42,10 @@ class StartEpisodeRequest(StrictModel):
                          "wall-clock loop at rate_hz, the next tick planned while the current chunk runs, a late chunk "
                          "replaced by holding still")
     rate_hz: float = Field(default=20.0, gt=0.0, le=1000.0, description="realtime: actions per second")
-    render: Literal["all", "needed"] = Field(default="all", description="realtime: 'all' renders every step's "
-                                             "frames; 'needed' only those the next plan reads (a camera that keeps "
-                                             "up at 20 Hz where rendering every step does not)")
+    render: Literal["all", "needed"] = Field(default="all", description="'all' renders every step's frames; "
+                                             "'needed' only those the next plan reads (realtime: a camera that keeps "
+                                             "up at 20 Hz where rendering every step does not; stepped: half the "
+                                             "rendering of a 4-step chunk)")
 
 
 class Verdict(BaseModel):
