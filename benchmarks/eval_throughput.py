@@ -1,6 +1,6 @@
 """Evaluation throughput through the servers: episodes per minute with 1 and with 2 workers.
 
-    .venv/bin/python benchmarks/eval_throughput.py --policy DIR --mpm DIR [--mcm DIR] --task Stack_D0 --trials 6
+    .venv/bin/python benchmarks/eval_throughput.py --policy DIR --mpm DIR [--mcm DIR] --task Stack_D0 --trials 6 [--render all,needed]
 
 Starts the simulator (privileged), policy, MPM and (with --mcm) MCM servers once, then runs
 `phoenix eval table` over them for the same seeds with `--workers 1` and `--workers 2`, each in
@@ -35,6 +35,7 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=6)
     parser.add_argument("--max-steps", type=int, default=200)
     parser.add_argument("--workers", default="1,2")
+    parser.add_argument("--render", default="all", help="comma-separated: all, needed (each with every worker count)")
     args = parser.parse_args()
     if args.method == "phoenix" and args.mcm is None:
         parser.error("--method phoenix needs --mcm")
@@ -48,24 +49,26 @@ def main() -> None:
     rates = {}
     try:
         with tempfile.TemporaryDirectory(prefix="phoenix-throughput-") as tmp:
-            for workers in (int(w) for w in args.workers.split(",")):
+            for render, workers in ((r, int(w)) for r in args.render.split(",") for w in args.workers.split(",")):
                 command = [sys.executable, "-m", "phoenix.cli", "eval", "table", "--tasks", args.task, "--methods", args.method,
                            "--trials", str(args.trials), "--max-steps", str(args.max_steps), "--workers", str(workers),
-                           "--out", str(Path(tmp) / f"workers{workers}")]
+                           "--render", render, "--out", str(Path(tmp) / f"{render}_workers{workers}")]
                 for name, server in servers.items():
                     command += [f"--{name}", server.url]
                 start = time.perf_counter()
                 subprocess.run(command, check=True, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
                 minutes = (time.perf_counter() - start) / 60
-                rates[workers] = args.trials / minutes
-                print(f"| {workers} worker(s) | {minutes * 60:.0f} s | {rates[workers]:.2f} episodes/min |", flush=True)
+                rates[render, workers] = args.trials / minutes
+                print(f"| render {render} | {workers} worker(s) | {minutes * 60:.0f} s | {rates[render, workers]:.2f} episodes/min |",
+                      flush=True)
     finally:
         for server in servers.values():
             server.stop()
     if len(rates) >= 2:
         first, *rest = rates
-        for w in rest:
-            print(f"{w} workers: {rates[w] / rates[first]:.2f}x the episodes per minute of {first}")
+        for key in rest:
+            print(f"render {key[0]}, {key[1]} workers: {rates[key] / rates[first]:.2f}x the episodes per minute of "
+                  f"render {first[0]}, {first[1]} worker(s)")
     print(f"load average at the end {os.getloadavg()[0]:.2f}")
 
 

@@ -370,6 +370,8 @@ def eval_table(
     policy: Optional[str] = typer.Option(None, help="policy server URL"),
     mpm: Optional[str] = typer.Option(None, help="MPM server URL"),
     mcm: Optional[str] = typer.Option(None, help="MCM server URL"),
+    render: str = typer.Option("all", help="'all' renders every step's frames, 'needed' only those a model reads "
+                               "(half the simulator's rendering)"),
 ) -> None:
     """The paper's Table 1 through the servers: tasks x methods on fixed seeds; resumes from the log."""
     from orchestrator.table_eval import METHODS, Servers, evaluate_table
@@ -381,6 +383,8 @@ def eval_table(
         fail(f"--methods: unknown {bad}; known: {', '.join(METHODS)}")
     for t in task_list:
         _check_task(t)
+    if render not in ("all", "needed"):
+        fail(f"--render: must be 'all' or 'needed', got {render!r}")
     try:
         servers = Servers.resolve(config, simulator=simulator, policy=policy, mpm=mpm, mcm=mcm)
     except ValueError as exc:
@@ -388,7 +392,8 @@ def eval_table(
     from phoenix.client import ServiceClientError
 
     try:
-        evaluate_table(servers, task_list, method_list, trials, out, seed=seed, workers=workers, max_steps=max_steps)
+        evaluate_table(servers, task_list, method_list, trials, out, seed=seed, workers=workers, max_steps=max_steps,
+                       render=render)
     except ServiceClientError as exc:
         fail(str(exc))
     console.print((out / "table.md").read_text())

@@ -34,24 +34,27 @@ class Cell:
 
 
 def _episode(servers: Servers, log: CorrectionLog, lock: threading.Lock, run_id: int, task: str, method: str,
-             seed: int, max_steps: int | None, local, opened: list) -> tuple[bool, int]:
+             seed: int, max_steps: int | None, local, opened: list, render: str = "all") -> tuple[bool, int]:
     if not hasattr(local, "clients"):  # one client (and policy session) of each server per worker thread
         local.clients = ServerClients.open(servers)
         with lock:
             opened.append(local.clients)
-    episode = run_logged_episode(local.clients, log, lock, run_id, task, method, seed, max_steps=max_steps)
+    episode = run_logged_episode(local.clients, log, lock, run_id, task, method, seed, max_steps=max_steps, render=render)
     return episode.success, episode.steps
 
 
 def evaluate_table(servers: Servers, tasks: list[str], methods: list[str], trials: int, out: Path, *,
-                   seed: int = 100_000, workers: int = 1, max_steps: int | None = None, progress: bool = True) -> dict:
+                   seed: int = 100_000, workers: int = 1, max_steps: int | None = None, progress: bool = True,
+                   render: str = "all") -> dict:
+    """`render` "needed": each chunk's steps whose frames no model reads skip the simulator's cameras."""
     from tqdm import tqdm
 
     out = Path(out)
     log = CorrectionLog(out)
     lock = threading.Lock()
     with lock:
-        run_id = log.start_run({"tasks": tasks, "methods": methods, "trials": trials, "seed": seed, "max_steps": max_steps},
+        run_id = log.start_run({"tasks": tasks, "methods": methods, "trials": trials, "seed": seed, "max_steps": max_steps,
+                                "render": render},
                                {"servers": servers.urls()})
     done = {(e["task"], e["method"], e["seed"]): e for e in log.episodes() if e["success"] is not None}
     jobs = [(t, m, seed + i) for t in tasks for m in methods for i in range(trials) if (t, m, seed + i) not in done]
@@ -59,7 +62,7 @@ def evaluate_table(servers: Servers, tasks: list[str], methods: list[str], trial
     results = {k: (bool(e["success"]), int(e["steps"])) for k, e in done.items()}
     try:
         with tqdm(total=len(jobs), desc="table", unit="episode", disable=not progress) as bar, ThreadPoolExecutor(workers) as pool:
-            futures = {pool.submit(_episode, servers, log, lock, run_id, *job, max_steps, local, opened): job for job in jobs}
+            futures = {pool.submit(_episode, servers, log, lock, run_id, *job, max_steps, local, opened, render): job for job in jobs}
             for future, job in futures.items():
                 results[job] = future.result()
                 bar.update(1)
