@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The main job (`make demo`): demonstrations -> motion-conditioned policy -> MPM -> correction
-# data -> MCM -> rollouts with oracle, MPM and Phoenix (MPM + MCM) instructions on the same seeds.
+# data -> MCM -> a DAgger round for the MCM -> rollouts with oracle, MPM and Phoenix (MPM + MCM)
+# instructions on the same seeds.
 #
 # Every expensive product is cached under cache/demo/ and reused on the next run; an
 # interrupted training resumes from its last checkpoint. Times are for this repository's
@@ -14,6 +15,8 @@ DEMOS=${DEMO_DEMOS:-200}
 POLICY_STEPS=${DEMO_POLICY_STEPS:-6000}
 TRIALS=${DEMO_TRIALS:-10}
 CORRECTION_EPISODES=${DEMO_CORRECTION_EPISODES:-80}
+DAGGER_EPISODES=${DEMO_DAGGER_EPISODES:-40}  # 0: no DAgger round (the MCM of stage 5 is used)
+DAGGER_SEED=${DEMO_DAGGER_SEED:-200100}
 MCM_VIEW=robot0_eye_in_hand  # the MCM looks through the wrist (held-out F1 82.6% against 63.9% through agentview)
 CACHE=${DEMO_CACHE:-cache/demo}
 RUNS=${DEMO_RUNS:-runs/demo}
@@ -25,31 +28,32 @@ mpm_data="$CACHE/mpm_data_${TASK}_${DEMOS}demos_every_step"
 mpm="$CACHE/mpm_cpu_${TASK}_${DEMOS}demos_every_step"
 corrections="$CACHE/corrections_${TASK}_${DEMOS}demos_${CORRECTION_EPISODES}online_wrist"
 mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${CORRECTION_EPISODES}online_wrist"
+dagger_mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${CORRECTION_EPISODES}online_${DAGGER_EPISODES}phoenix_wrist"
 
 step() { printf '\n== %s\n' "$*"; }
 
 if [[ ! -f "$data.done" ]]; then
-  step "1/7 collecting $DEMOS perturbed expert demos of $TASK with probes (about 10 min on 2 cores)"
+  step "1/8 collecting $DEMOS perturbed expert demos of $TASK with probes (about 10 min on 2 cores)"
   $PHOENIX demos collect --task "$TASK" --n "$DEMOS" --workers 2 --cameras agentview \
     --noise 0.2 --perturb 0.05 --probe 0.3 --out "$data" --overwrite
   touch "$data.done"
 else
-  step "1/7 demos: cached in $data"
+  step "1/8 demos: cached in $data"
 fi
 $PHOENIX demos inspect "$data" --contact-sheet "$RUNS/${TASK}_demo0.png"
 
 if [[ ! -f "$policy/.done" ]]; then
   resume=()
   [[ -f "$policy/config.json" ]] && resume=(--resume)
-  step "2/7 training the cpu policy, $POLICY_STEPS steps (about 35 min on 2 cores; Ctrl-C keeps a resumable checkpoint)"
+  step "2/8 training the cpu policy, $POLICY_STEPS steps (about 35 min on 2 cores; Ctrl-C keeps a resumable checkpoint)"
   $PHOENIX train policy --data "$data" --out "$policy" --preset cpu --steps "$POLICY_STEPS" "${resume[@]}"
   touch "$policy/.done"
 else
-  step "2/7 policy: cached in $policy"
+  step "2/8 policy: cached in $policy"
 fi
 
 if [[ ! -f "$mpm/.done" ]]; then
-  step "3/7 building and training the cpu MPM (15-20 min on 2 cores)"
+  step "3/8 building and training the cpu MPM (15-20 min on 2 cores)"
   # Every step a training frame (held-out stays the 5 Hz ticks): 4x the frames, measured worth it.
   $PHOENIX data mpm --demos "$data" --out "$mpm_data" --train-stride 1 --overwrite
   resume=(--overwrite)
@@ -57,11 +61,11 @@ if [[ ! -f "$mpm/.done" ]]; then
   $PHOENIX train mpm --data "$mpm_data" --out "$mpm" --preset cpu "${resume[@]}"
   touch "$mpm/.done"
 else
-  step "3/7 MPM: cached in $mpm"
+  step "3/8 MPM: cached in $mpm"
 fi
 
 if [[ ! -f "$corrections/.done" ]]; then
-  step "4/7 correction data: $CORRECTION_EPISODES online MPM + policy rollouts, the scripted corrector fixing the MPM's gripper mistakes (the frozen rule), wrist frames kept for the MCM (about $((CORRECTION_EPISODES / 4)) min on 2 cores)"
+  step "4/8 correction data: $CORRECTION_EPISODES online MPM + policy rollouts, the scripted corrector fixing the MPM's gripper mistakes (the frozen rule), wrist frames kept for the MCM (about $((CORRECTION_EPISODES / 4)) min on 2 cores)"
   # Online only: the expert source (`phoenix demos relabel` + `--source expert --view ...`) is not
   # in the measured recipe yet. No --balance: it would cap the mistake that costs episodes
   # (closing too early) at a few dozen records (docs/benchmarks.md).
@@ -70,12 +74,12 @@ if [[ ! -f "$corrections/.done" ]]; then
   $PHOENIX corrections export "$corrections" --out "$corrections/export" --camera "$MCM_VIEW"
   touch "$corrections/.done"
 else
-  step "4/7 correction data: cached in $corrections"
+  step "4/8 correction data: cached in $corrections"
 fi
 $PHOENIX corrections inspect "$corrections" --contact-sheet "$RUNS/${TASK}_failures.png" || true
 
 if [[ ! -f "$mcm/.done" ]]; then
-  step "5/7 training the cpu MCM on the correction data, turn 2 on every tick (10-30 min on 2 cores)"
+  step "5/8 training the cpu MCM on the correction data, turn 2 on every tick (10-30 min on 2 cores)"
   resume=(--overwrite)
   [[ -d "$mcm/checkpoints" ]] && resume=(--resume)
   # --turn2 all: turn 2 learns the oracle's answer at every tick, not only at the failures
@@ -84,17 +88,38 @@ if [[ ! -f "$mcm/.done" ]]; then
   $PHOENIX eval mcm --checkpoint "$mcm/model" --data "$corrections/export" | tee "$RUNS/mcm_eval.txt"
   touch "$mcm/.done"
 else
-  step "5/7 MCM: cached in $mcm"
+  step "5/8 MCM: cached in $mcm"
+fi
+
+final_mcm="$mcm"
+if (( DAGGER_EPISODES > 0 )); then
+  final_mcm="$dagger_mcm"
+  if [[ ! -f "$dagger_mcm/.done" ]]; then
+    step "6/8 a DAgger round: $DAGGER_EPISODES Phoenix rollouts (the MCM decides, the scripted corrector only labels), then the MCM fine-tuned one epoch on every record (about 20 + 25 min on 2 cores)"
+    # The online records never hold the states the MCM's own misses lead to; these do (closed-loop
+    # recall 0.79 -> 0.89 on Stack_D0, docs/benchmarks.md "A DAgger round for the MCM").
+    $PHOENIX corrections collect --source phoenix --task "$TASK" --policy "$policy" --mpm "$mpm/model" --mcm "$mcm/model" \
+      --episodes "$DAGGER_EPISODES" --seed "$DAGGER_SEED" --workers 2 --view "$MCM_VIEW" --out "$corrections"
+    $PHOENIX corrections export "$corrections" --out "$corrections/export_dagger" --camera "$MCM_VIEW"
+    resume=(--overwrite)
+    [[ -d "$dagger_mcm/checkpoints" ]] && resume=(--resume)
+    $PHOENIX train mcm --data "$corrections/export_dagger" --out "$dagger_mcm" --preset cpu --init-from "$mcm/model" \
+      --epochs 1 --tower-pretrain-epochs 0 --lr 1e-3 --turn2 all --threads 2 "${resume[@]}"
+    $PHOENIX eval mcm --checkpoint "$dagger_mcm/model" --data "$corrections/export" | tee "$RUNS/mcm_dagger_eval.txt"
+    touch "$dagger_mcm/.done"
+  else
+    step "6/8 MCM after the DAgger round: cached in $dagger_mcm"
+  fi
 fi
 
 mkdir -p "$RUNS/eval"
-step "6/7 $TRIALS rollouts each with oracle, MPM and Phoenix (MPM + MCM) instructions, same seeds"
+step "7/8 $TRIALS rollouts each with oracle, MPM and Phoenix (MPM + MCM) instructions, same seeds"
 $PHOENIX eval policy --checkpoint "$policy" --task "$TASK" --trials "$TRIALS" --out "$RUNS/eval" | tee "$RUNS/eval/oracle.txt"
 $PHOENIX eval policy --checkpoint "$policy" --task "$TASK" --trials "$TRIALS" --out "$RUNS/eval" \
   --instructions mpm --mpm "$mpm/model" | tee "$RUNS/eval/mpm.txt"
 $PHOENIX eval policy --checkpoint "$policy" --task "$TASK" --trials "$TRIALS" --out "$RUNS/eval" \
-  --instructions phoenix --mpm "$mpm/model" --mcm "$mcm/model" | tee "$RUNS/eval/phoenix.txt"
+  --instructions phoenix --mpm "$mpm/model" --mcm "$final_mcm/model" | tee "$RUNS/eval/phoenix.txt"
 
-step "7/7 summary ($TASK, $TRIALS trials, same seeds)"
+step "8/8 summary ($TASK, $TRIALS trials, same seeds)"
 grep -h "instruction success" "$RUNS/eval/oracle.txt" "$RUNS/eval/mpm.txt" "$RUNS/eval/phoenix.txt"
 echo "videos, per-trial and per-tick CSVs: $RUNS/eval/"
