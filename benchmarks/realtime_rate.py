@@ -122,8 +122,10 @@ def main() -> None:
     print(f"{args.task}, {instructions} instructions{' + MCM (Phoenix)' if args.mcm else ''}, seeds {seeds[0]}..{seeds[-1]}, late={args.late}, plan lead={args.plan_lead}, render={args.render}, "
           f"max_steps={args.max_steps or 'horizon'}, torch threads {args.threads}")
     models = f"; models per tick (instructor + policy, stepped) median {statistics.median(plan_ms):.1f} ms" if plan_ms else ""
-    print(f"stand-in: in-process simulator, {camera} {runner.config.image_size}x{runner.config.image_size} rendered every "
-          f"step; env.step per step (mean / p95 ms) stepped {_ms(stepped_step)}{models}")
+    size = f"{runner.config.image_size}x{runner.config.image_size}"
+    rendered = "every step" if args.render == "all" else "only the frames the next plan reads (realtime rows)"
+    print(f"stand-in: in-process simulator, {', '.join(cameras)} {size} rendered {rendered}; the stepped clock renders "
+          f"every step: env.step per step (mean / p95 ms) stepped {_ms(stepped_step)}{models}")
     print("| rate (Hz) | period (ms) | ticks on time | late ticks | substituted steps | behind steps | "
           "env.step ms/step (mean / p95) | realtime success | stepped success | wall (s) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
