@@ -94,6 +94,16 @@ def test_train_stride_adds_frames_to_training_only(demo_file, tmp_path):
     assert ticks.counts["train"] == 4 * 5
 
 
+def test_label_lead_labels_each_frame_with_a_later_steps_instruction(demo_file, tmp_path):
+    _build([demo_file], tmp_path / "lead", heldout_fraction=0.2, train_stride=1, label_lead=2)
+    rows = json.loads((tmp_path / "lead" / "train.json").read_text()) + json.loads((tmp_path / "lead" / "heldout.json").read_text())
+    with h5py.File(demo_file) as f:
+        for row in rows:
+            labels = f["data"][row["demo"].split("/")[1]]["motion_index"][()]
+            assert row["motion_index"] == int(labels[min(row["step"] + 2, len(labels) - 1)])
+    assert json.loads((tmp_path / "lead" / "dataset.json").read_text())["label_lead"] == 2
+
+
 def test_two_files_two_tasks(demo_file, tmp_path):
     other = write_demo_file(tmp_path / "stack_demos.hdf5", n_demos=3, steps=8, description="stack the red cube on the green cube")
     _build([demo_file, other], tmp_path / "ds")

@@ -70,6 +70,8 @@ def build_mpm_data(
         "motion_index", help="per-step instruction dataset of each demo: motion_index (trajectory annotation) "
         "or motion_index_oracle (`phoenix demos relabel`)",
     ),
+    label_lead: int = typer.Option(0, min=0, max=16, help="label each frame with the instruction of the step this "
+                                   "many later (an MPM for the realtime clock's plan lead); 0: its own"),
 ) -> None:
     """Build the MPM's LLaVA conversation data from annotated demonstrations."""
     from phoenix.robomimic_io import DatasetError
@@ -77,7 +79,7 @@ def build_mpm_data(
 
     demos = with_trailing_files(ctx, demos)
     cfg = BuildConfig(tuple(demos), out, image_size, heldout_fraction, seed, camera, train_stride, task_text, overwrite, labels,
-                      tuple(corrections or ()))
+                      tuple(corrections or ()), label_lead=label_lead)
     try:
         summary = build_mpm_dataset(cfg)
     except DatasetError as exc:

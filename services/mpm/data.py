@@ -61,6 +61,10 @@ class BuildConfig:
     # Per-file exceptions, keyed by the path as given in `demos` (lifelong learning: its rollouts
     # all train under their own labels; the expert demos' training frames are subsampled to a mix).
     files: Mapping[str, FileOptions] = field(default_factory=dict)
+    # Each demo frame labelled with the instruction of the step `label_lead` later (the last step's
+    # past the end): an MPM for the realtime clock, whose chunk starts `plan lead` steps after the
+    # frame it was planned on (benchmarks/planning_lag.py). 0: the frame's own instruction.
+    label_lead: int = 0
 
     def options(self, path: Path) -> FileOptions:
         return self.files.get(str(path), FileOptions())
@@ -239,7 +243,7 @@ def build_mpm_dataset(cfg: BuildConfig, progress: bool = True) -> BuildSummary:
                     Image.fromarray(square_resize(np.asarray(images[step], np.uint8), cfg.image_size)).save(
                         cfg.out / rel, compress_level=1
                     )
-                    index = int(labels[step])
+                    index = int(labels[min(step + cfg.label_lead, len(labels) - 1)])
                     samples[split].append(
                         Conversation(
                             id=f"{path.stem}/{key}/{step}",
@@ -272,6 +276,7 @@ def build_mpm_dataset(cfg: BuildConfig, progress: bool = True) -> BuildSummary:
         "seed": cfg.seed,
         "train_stride": cfg.train_stride,
         "labels": cfg.labels,
+        "label_lead": cfg.label_lead,
         "files": {name: asdict(options) for name, options in cfg.files.items()},
         "counts": summary.counts,
         "histogram": summary.histogram,
