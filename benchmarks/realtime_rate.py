@@ -84,7 +84,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     runner = PolicyRunner.from_checkpoint(args.policy)
     camera = runner.config.image_key.removesuffix("_image")
-    cameras = (camera,) + ((mcm_camera(args.mcm),) if args.mcm and mcm_camera(args.mcm) != camera else ())
+    cameras = tuple(dict.fromkeys((camera, *((mcm_camera(args.mcm),) if args.mcm else ()))))
     local = LocalEnvironment(args.task, cameras=cameras, image_size=runner.config.image_size, seed=args.seed)
     env = TimedEnv(local)
     if instructions == "mpm":

@@ -33,6 +33,13 @@ def _mpm_errors() -> tuple[type[Exception], ...]:
     return (MLLMCheckpointError,)
 
 
+def _check_render(render: str) -> None:
+    from orchestrator.rollout import RENDER
+
+    if render not in RENDER:
+        fail(f"--render: must be {' or '.join(map(repr, RENDER))}, got {render!r}")
+
+
 def _check_task(task: str, variant: str | None = None) -> None:
     from services.simulator.experts import EXPERT_TASKS
     from services.simulator.tasks import UnknownTaskError, get_task
@@ -101,8 +108,7 @@ def eval_policy(
         fail(f"--clock: must be 'stepped' or 'realtime', got {clock!r}")
     if not 0 < rate_hz <= 1000:
         fail(f"--rate-hz: must be above 0 and at most 1000 actions per second, got {rate_hz:g}")
-    if render not in ("all", "needed"):
-        fail(f"--render: must be 'all' or 'needed', got {render!r}")
+    _check_render(render)
     if late not in ("hold", "tail"):
         fail(f"--late: must be 'hold' or 'tail', got {late!r}")
     if instructions not in ("oracle", "mpm", "phoenix"):
@@ -246,8 +252,6 @@ def corrections_collect(
 
     if source not in SOURCES:
         fail(f"--source: must be one of {', '.join(SOURCES)}, got {source!r}")
-    if (source == "phoenix") != (mcm is not None):
-        fail("--mcm DIR goes with --source phoenix, and only with it (the MCM whose decisions run)")
     if corrector not in ("script", "human"):
         fail(f"--corrector: must be 'script' or 'human', got {corrector!r}")
     if corrector == "human" and not operator:
@@ -268,7 +272,8 @@ def corrections_collect(
     if unknown_views:
         fail(f"--view: unknown camera(s) {unknown_views}; known: {list(CAMERAS)}")
     if workers > 1 and (source == "expert" or corrector == "human"):
-        fail("--workers: only for the scripted online and offline sources (a person answers one prompt at a time)")
+        fail("--workers: only for the scripted rollout sources, online, offline and phoenix (a person answers one "
+             "prompt at a time)")
     config = CollectConfig(source=source, task=task, out=out, episodes=episodes, policy=policy, mpm=mpm, demos=demos,
                            seed=seed, every=every, rule=correct_kinds, corrector=corrector, operator=operator,
                            max_steps=max_steps, views=tuple(view), mcm=mcm, mcm_threshold=mcm_threshold)
@@ -383,8 +388,7 @@ def eval_table(
         fail(f"--methods: unknown {bad}; known: {', '.join(METHODS)}")
     for t in task_list:
         _check_task(t)
-    if render not in ("all", "needed"):
-        fail(f"--render: must be 'all' or 'needed', got {render!r}")
+    _check_render(render)
     try:
         servers = Servers.resolve(config, simulator=simulator, policy=policy, mpm=mpm, mcm=mcm)
     except ValueError as exc:

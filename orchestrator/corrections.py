@@ -156,23 +156,22 @@ def _corrector(config: CollectConfig, env):
     return ScriptedCorrectorAdapter(env, config.task, config.threshold, rule=FailureRule.parse(config.rule))
 
 
-def _check_rollout_config(config: CollectConfig) -> None:
-    if config.policy is None or config.mpm is None:
+def check_config(config: CollectConfig) -> None:
+    """The checkpoints a source needs, and only those, before anything is loaded."""
+    if (config.source == "phoenix") != (config.mcm is not None):
+        raise CorrectionDataError("--mcm DIR goes with --source phoenix, and only with it (the MCM whose decisions run)")
+    if config.source in ROLLOUT_SOURCES and (config.policy is None or config.mpm is None):
         raise CorrectionDataError(f"--source {config.source} needs --policy DIR and --mpm DIR")
-    if config.source == "phoenix" and config.mcm is None:
-        raise CorrectionDataError("--source phoenix needs --mcm DIR (the MCM that decides)")
-    if config.source != "phoenix" and config.mcm is not None:
-        raise CorrectionDataError(f"--mcm: only for --source phoenix (the {config.source} source's corrector decides)")
 
 
 def collect_rollouts(config: CollectConfig) -> CollectSummary:
-    """The online, offline or phoenix source: MPM + policy rollouts, judged during or after."""
+    """The online, offline or phoenix source: MPM + policy rollouts, judged during or after
+    (`collect` checks the config first)."""
     import torch
 
     from orchestrator.local import LocalEnvironment, LocalPolicyActor, MCMCorrector, MPMInstructor, mcm_camera
     from services.policy.inference import PolicyRunner
 
-    _check_rollout_config(config)
     torch.set_num_threads(1)
     runner = PolicyRunner.from_checkpoint(config.policy)
     camera = runner.config.image_key.removesuffix("_image")
@@ -314,6 +313,7 @@ class ViewRenderer:
 
 
 def collect(config: CollectConfig) -> CollectSummary:
+    check_config(config)
     if config.source == "expert":
         return collect_expert(config)
     if config.source in ROLLOUT_SOURCES:
@@ -343,7 +343,7 @@ def collect_parallel(config: CollectConfig, workers: int) -> CollectSummary:
     resumes every share). The summary is read back from the dataset."""
     import subprocess
 
-    _check_rollout_config(config)
+    check_config(config)
     before = set(CorrectionDataset.create(config.out, config.task, config.source).finished_episodes())
     shares = [len(range(i, config.episodes, workers)) for i in range(workers)]
     starts = [config.seed + sum(shares[:i]) for i in range(workers)]

@@ -223,13 +223,16 @@ def decide(env: Environment, instructor: Instructor, corrector: Corrector | None
     return proposal, correction, decided, latency
 
 
+RENDER = ("all", "needed")  # every step's frames, or only those a model reads
+
+
 def history_to_render(env: Environment, actor: Actor, render: str) -> int | None:
     """None: render every step; else the actor's history length (render="needed": only the
     frames a model reads are rendered)."""
     if render == "all":
         return None
-    if render != "needed":
-        raise ValueError(f"render: must be 'all' or 'needed', got {render!r}")
+    if render not in RENDER:
+        raise ValueError(f"render: must be {' or '.join(map(repr, RENDER))}, got {render!r}")
     history = getattr(actor, "history_length", None)
     if "render" not in inspect.signature(env.step).parameters or not history:
         raise ValueError("render='needed': the environment's step must take render= and the actor must say its "

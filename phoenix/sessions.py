@@ -29,6 +29,7 @@ from phoenix.serving import ServiceError
 
 T = TypeVar("T")
 
+
 def bounds_from_env(prefix: str, reclaim_idle_s: float) -> dict:
     """A server config's per-client bounds from `{prefix}_MAX_SESSIONS_PER_CLIENT` (unset: the
     table's own bound) and `{prefix}_RECLAIM_IDLE_S` (unset: `reclaim_idle_s`)."""
