@@ -299,7 +299,8 @@ class OverHTTP:
         from orchestrator.remote import RemoteEnvironment
 
         RemoteMPMInstructor, RemoteMCMCorrector, HoldLast = self._parts
-        env = RemoteEnvironment(self.sim, self.args.task, cameras=self.cameras, image_size=self.image_size, seed=seed)
+        env = RemoteEnvironment(self.sim, self.args.task, cameras=self.cameras, image_size=self.image_size, seed=seed,
+                                image_history=self.actor.history_length)
         try:  # as orchestrator/episodes.py's run_logged_episode builds them
             instructor = HoldLast(RemoteMPMInstructor(self.mpm, env.task_text))
             corrector = RemoteMCMCorrector(self.mcm, env.task_text, self.mcm_camera) if self.mcm is not None else None
@@ -342,13 +343,13 @@ def start_servers(args, logs: Path) -> dict[str, object]:
 
 # -- PNG cost, for the breakdown -----------------------------------------------------------------
 def png_costs(image: np.ndarray, reps: int = 40) -> tuple[float, float]:
-    """ms to encode and to decode one frame as the wire does (base64 PNG, compress level 1)."""
+    """ms to encode and to decode one frame as the simulator's wire does (base64 PNG, level 0)."""
     from phoenix.imaging import decode_image, encode_png
 
-    data = encode_png(image)
+    data = encode_png(image, compress_level=0)
     t = time.perf_counter()
     for _ in range(reps):
-        encode_png(image)
+        encode_png(image, compress_level=0)
     enc = (time.perf_counter() - t) * 1e3 / reps
     t = time.perf_counter()
     for _ in range(reps):
@@ -407,7 +408,8 @@ def row(label: str, values: list[str], width: int = 10) -> str:
     return f"  {label:<22}" + "".join(f"{v:>{width}}" for v in values)
 
 
-def report_loop(local: list[Run], remote: list[Run], enc: float, dec: float, n_cameras: int, mcm: bool) -> float:
+def report_loop(local: list[Run], remote: list[Run], enc: float, dec: float, n_cameras: int, mcm: bool,
+                history: int) -> float:
     lt = [t for r in local for t in r.ticks]
     ht = [t for r in remote for t in r.ticks]
     lw, hw = [t.wall for t in lt], [t.wall for t in ht]
@@ -437,14 +439,14 @@ def report_loop(local: list[Run], remote: list[Run], enc: float, dec: float, n_c
     ho = mean(hw) - total_h - hl
     print(row("rest of the loop", [f"{lo:.1f}", f"{ho:.1f}", "", "", "", f"{ho - lo:+.1f}"]))
     print(row("tick", [f"{mean(lw):.1f}", f"{mean(hw):.1f}", "", "", "", f"{mean(hw) - mean(lw):+.1f}"]))
-    # PNG work per tick over HTTP: the simulator encodes every step's frame of every camera, this
-    # process decodes them all; the policy server decodes the chunk's agentview frames, the MPM one
-    # frame, the MCM one (of its camera) per call.
-    frames = mean([t.frames for t in ht])
+    # PNG work per tick over HTTP: the simulator encodes the chunk's newest H frames of every
+    # camera (the images asked for), this process decodes them; the policy server decodes their
+    # agentview, the MPM one frame, the MCM one (of its camera) per call.
+    frames = min(history, mean([t.frames for t in ht]))
     mcm_calls = mean([len(t.calls.get("corrector", [])) for t in ht]) if mcm else 0.0
     png = frames * n_cameras * (enc + dec) + frames * dec + dec + mcm_calls * dec
     print(f"  PNG (estimate): {enc:.2f} ms to encode, {dec:.2f} ms to decode an 84x84 frame here; {frames:.1f} frames x "
-          f"{n_cameras} camera(s) per tick -> ~{png:.1f} ms per tick, inside server_ms and adapter")
+          f"{n_cameras} camera(s) per tick with images -> ~{png:.1f} ms per tick, inside server_ms and adapter")
     print("  server = the servers' own server_ms (their PNG work included); wire = round trip minus server_ms "
           "(HTTP, JSON, pydantic); adapter = the part minus its call (decoding the returned frames)")
     return ratio
@@ -530,7 +532,7 @@ def main(argv: list[str] | None = None) -> None:
         llog.close()
         hlog.close()
         enc, dec = png_costs(_first_frame(args, local))
-        report_loop(lruns, hruns, enc, dec, len(local.cameras), args.mcm is not None)
+        report_loop(lruns, hruns, enc, dec, len(local.cameras), args.mcm is not None, http.actor.history_length)
         report_agreement(lruns, hruns)
         http.close()
         http = None

@@ -141,7 +141,9 @@ def run_logged_episode(clients: ServerClients, log: CorrectionLog, lock: threadi
     mcm_camera = served_mcm_camera(clients.mcm) if use_mcm else CAMERA
     # The MCM may look through another camera than the policy and the MPM: the session renders both.
     cameras = tuple(dict.fromkeys((CAMERA, mcm_camera)))
-    env = RemoteEnvironment(clients.sim, task, variant=variant, cameras=cameras, image_size=clients.image_size, seed=seed)
+    # No video here: the models read the newest H frames of a chunk, the log its last one.
+    env = RemoteEnvironment(clients.sim, task, variant=variant, cameras=cameras, image_size=clients.image_size, seed=seed,
+                            image_history=clients.actor.history_length)
     try:
         corrector = None
         if method == "oracle":

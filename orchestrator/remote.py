@@ -5,8 +5,10 @@ as lossless PNG, actions and proprio as JSON floats, and the policy's sampling n
 per tick by the loop.
 
 Which frames cross the wire: the simulator answers every executed step's observation
-(`return_observations="all"`), and the policy's session receives them all with the next act,
-oldest first, so its H-frame history holds consecutive 20 Hz frames as in training.
+(`return_observations="all"`), with images for the newest H of them when the environment is
+built with `image_history=H` (no step's frame older than the policy's history is read by any
+model), and the policy's session receives the newest H with the next act, oldest first, so its
+H-frame history holds consecutive 20 Hz frames as in training.
 """
 
 from __future__ import annotations
@@ -24,7 +26,13 @@ from services.policy.client import PolicyClient, observation_from_arrays
 from services.simulator.client import SimulatorClient, decode_observation
 
 
-def _frame(obs: Observation) -> Frame:
+def _frame(obs: Observation, previous: Frame | None = None) -> Frame:
+    """An observation sent without images (a step not rendered, or older than the images asked
+    for) carries `previous`'s, as an in-process environment's unrendered steps keep the last
+    rendered images; nothing is decoded twice."""
+    if not obs.images and previous is not None and previous.wire is not None and previous.wire.images:
+        obs = obs.model_copy(update={"images": previous.wire.images})
+        return Frame(images=previous.images, proprio=obs.proprio.flat(), step=obs.step or 0, wire=obs)
     decoded = decode_observation(obs)
     return Frame(images=decoded.images, proprio=decoded.proprio, step=obs.step or 0, wire=obs)
 
@@ -35,26 +43,37 @@ def _wire(frame: Frame) -> Observation:
 
 class RemoteEnvironment:
     """One simulator session; `sim_state` needs a server started with --privileged. `seed`
-    seeds the session's construction, as in `LocalEnvironment`."""
+    seeds the session's construction, as in `LocalEnvironment`. `image_history` N: each step
+    call brings images for its newest N frames only (the policy's history H is what the models
+    read; the older frames carry the previous images, so a video needs None, every frame)."""
 
     def __init__(self, client: SimulatorClient, task: str, *, variant: str | None = None,
-                 cameras: tuple[str, ...] = ("agentview",), image_size: int = 84, seed: int | None = None) -> None:
+                 cameras: tuple[str, ...] = ("agentview",), image_size: int = 84, seed: int | None = None,
+                 image_history: int | None = None) -> None:
         self.client = client
         created = client.create_session(task, seed=seed, cameras=cameras, image_size=image_size, variant=variant)
         self.session_id = created.session_id
         self.horizon = created.horizon
         self.task_text = created.description
+        self.return_images = "all" if image_history is None else int(image_history)
+        self.last: Frame | None = None
 
     def reset(self, seed: int) -> Frame:
-        return _frame(self.client.reset(self.session_id, seed).observation)
+        self.last = _frame(self.client.reset(self.session_id, seed).observation)
+        return self.last
 
     def step(self, actions: np.ndarray, render: bool = True) -> StepOutcome:
         """`render=False`: the simulator skips the cameras; the frames keep the last rendered images."""
         try:
-            answer = self.client.step(self.session_id, actions, return_observations="all", render=render)
+            answer = self.client.step(self.session_id, actions, return_observations="all", render=render,
+                                      return_images=self.return_images)
         except ServiceClientError as exc:  # never retried: the chunk may have run
             raise EpisodeAborted(f"simulator step failed: {exc}") from None
-        return StepOutcome([_frame(o) for o in answer.observations], answer.done, answer.success)
+        frames = []
+        for obs in answer.observations:
+            self.last = _frame(obs, self.last)
+            frames.append(self.last)
+        return StepOutcome(frames, answer.done, answer.success)
 
     def sim_state(self) -> np.ndarray:
         return np.asarray(self.client.privileged(self.session_id).sim_state)
@@ -85,8 +104,8 @@ class RemotePolicyActor:
         self.pending.extend(_wire(f) for f in frames)
 
     def act(self, instruction: int, seed: int) -> np.ndarray:
-        # A frame sent is a frame in the server's history: send at most what it keeps (16).
-        sent, self.pending = self.pending[-16:], []
+        # The server's session keeps the newest H frames: older ones would only be decoded and dropped.
+        sent, self.pending = self.pending[-self.history_length:], []
         try:
             answer = self.client.act(sent, instruction=instruction, session_id=self.session_id, seed=seed, **self.options)
         except ServiceClientError as exc:

@@ -73,7 +73,7 @@ def _in_process(policy_checkpoint, render="all"):
         env.close()
 
 
-def _over_http(urls, simulator_url, render="all"):
+def _over_http(urls, simulator_url, render="all", images_for_history=False):
     from orchestrator.remote import (
         RemoteEnvironment,
         RemoteMPMInstructor,
@@ -85,8 +85,9 @@ def _over_http(urls, simulator_url, render="all"):
 
     with SimulatorClient(simulator_url) as sim, PolicyClient(urls["policy"]) as policy, MPMClient(urls["mpm"]) as mpm:
         size = policy.info()["details"]["image_size"]
-        env = RemoteEnvironment(sim, TASK, image_size=size, seed=SEED)
         actor = RemotePolicyActor(policy)
+        env = RemoteEnvironment(sim, TASK, image_size=size, seed=SEED,
+                                image_history=actor.history_length if images_for_history else None)
         try:
             episode = run_episode(env, RemoteMPMInstructor(mpm, env.task_text), actor, SEED, max_steps=STEPS,
                                   corrector=FlipGripperEveryThirdTick(), render=render)
@@ -96,11 +97,13 @@ def _over_http(urls, simulator_url, render="all"):
             actor.close()
 
 
-@pytest.mark.parametrize("render", ["all", "needed"])  # needed: each chunk's first two steps skip the camera
+# needed: each chunk's first two steps skip the camera; images for the history: the simulator
+# sends images for a chunk's newest H frames only (as orchestrator/episodes.py asks).
+@pytest.mark.parametrize("render, images_for_history", [("all", False), ("all", True), ("needed", True)])
 def test_the_same_episode_in_process_and_through_the_servers(servers, simulator_server, policy_checkpoint, one_thread,
-                                                             render):
+                                                             render, images_for_history):
     local, local_proprio = _in_process(policy_checkpoint, render)
-    remote, remote_proprio = _over_http(servers, simulator_server.url, render)
+    remote, remote_proprio = _over_http(servers, simulator_server.url, render, images_for_history)
     assert local.steps == remote.steps == STEPS and len(local.ticks) == 4
     assert [t.proposal for t in local.ticks] == [t.proposal for t in remote.ticks]
     assert local.instructions == remote.instructions

@@ -75,16 +75,22 @@ def test_step_one_action_and_a_chunk(client, session):
     assert all(set(o["images"]) == {"agentview"} for o in every["observations"])
     last2 = client.post(f"/v1/sessions/{sid}/step", json={"actions": [ZERO] * 4, "return_observations": 2}).json()
     assert [o["step"] for o in last2["observations"]] == [12, 13]
-    # render=false skips the cameras: the frames keep the last rendered image, the state moves on.
+    # render=false skips the cameras: no images come back (none were made), the state moves on.
     up = [[0, 0, 1, 0, 0, 0, -1]] * 2
     blind = client.post(f"/v1/sessions/{sid}/step", json={"actions": up, "return_observations": "all", "render": False}).json()
     assert [o["step"] for o in blind["observations"]] == [14, 15]
-    assert all(o["images"] == last2["observations"][-1]["images"] for o in blind["observations"])
+    assert all(o["images"] == {} for o in blind["observations"])
     assert blind["observations"][-1]["proprio"]["eef_pos"] != last2["observations"][-1]["proprio"]["eef_pos"]
     seen = client.post(f"/v1/sessions/{sid}/step", json={"actions": [ZERO]}).json()["observations"][-1]
-    assert seen["images"] != blind["observations"][-1]["images"]  # rendered again, after the arm moved
-    bad = client.post(f"/v1/sessions/{sid}/step", json={"actions": [ZERO], "return_observations": 0})
-    assert bad.status_code == 422 and "return_observations" in bad.json()["detail"]
+    assert seen["images"] != last2["observations"][-1]["images"]  # rendered again, after the arm moved
+    # return_images N: only the newest N observations carry images (a policy's history H).
+    some = client.post(f"/v1/sessions/{sid}/step",
+                       json={"actions": [ZERO] * 4, "return_observations": "all", "return_images": 2}).json()
+    assert [bool(o["images"]) for o in some["observations"]] == [False, False, True, True]
+    assert set(some["observations"][-1]["images"]) == {"agentview"}
+    for field, value in (("return_observations", 0), ("return_images", -1), ("return_images", "some")):
+        bad = client.post(f"/v1/sessions/{sid}/step", json={"actions": [ZERO], field: value})
+        assert bad.status_code == 422 and field in bad.json()["detail"]
 
 
 def test_reset_with_a_seed_is_repeatable(client, session):

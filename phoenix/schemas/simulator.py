@@ -42,7 +42,12 @@ class StepRequest(StrictModel):
     render: bool = Field(
         default=True,
         description="false: skip the cameras for these steps (a step whose frame no model reads, about 46 ms "
-        "saved per 84x84 frame on 2 cores); their observations carry the last rendered images",
+        "saved per 84x84 frame on 2 cores); their observations carry no images",
+    )
+    return_images: Literal["all"] | Annotated[int, Field(ge=0, le=MAX_ACTIONS_PER_STEP)] = Field(
+        default="all",
+        description="how many of the returned observations, the newest, carry images (the others carry "
+        "proprio only, sparing their PNG work): 'all', or N, e.g. a policy's history H",
     )
 
 

@@ -48,14 +48,17 @@ class SimulatorClient(ServiceClient):
         return StepResponse(**self.call("POST", f"/v1/sessions/{session_id}/reset", json={"seed": seed}, idempotent=seed is not None))
 
     def step(self, session_id: str, actions: np.ndarray, return_observations: int | str = 1,
-             render: bool = True) -> StepResponse:
+             render: bool = True, return_images: int | str = "all") -> StepResponse:
         """Run a chunk (never retried: a repeat would run it twice). `return_observations`:
-        the last N steps' observations, or 'all' (one per executed step). `render=False` skips
-        the cameras: the observations keep the last rendered images."""
+        the last N steps' observations, or 'all' (one per executed step); `return_images`: how
+        many of those, the newest, carry images. `render=False` skips the cameras: the
+        observations carry no images."""
         chunk = np.atleast_2d(np.asarray(actions, dtype=np.float64))
         body = {"actions": chunk.tolist(), "return_observations": return_observations}
         if not render:
             body["render"] = False
+        if return_images != "all":
+            body["return_images"] = return_images
         return StepResponse(**self.call("POST", f"/v1/sessions/{session_id}/step", json=body))
 
     def observation(self, session_id: str) -> Observation:

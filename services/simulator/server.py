@@ -61,9 +61,11 @@ class SimulatorConfig:
         )
 
 
-def observation_message(obs: environment.Observation) -> Observation:
+def observation_message(obs: environment.Observation, images: bool = True) -> Observation:
+    """`images=False`: proprio only. Level-0 PNG: on the wire encoding time matters, not bytes
+    (0.3 ms against 0.7 ms for an 84x84 frame; 28 kB against 12 kB)."""
     return Observation(
-        images={cam: encode_png(img) for cam, img in obs.images.items()},
+        images={cam: encode_png(img, compress_level=0) for cam, img in obs.images.items()} if images else {},
         proprio=Proprio(
             eef_pos=obs.eef_pos.tolist(), eef_quat=obs.eef_quat.tolist(), gripper_qpos=obs.gripper_qpos.tolist()
         ),
@@ -71,10 +73,11 @@ def observation_message(obs: environment.Observation) -> Observation:
     )
 
 
-def _run_chunk(env: TaskEnv, actions: list[list[float]], keep: int | str, render: bool = True
-               ) -> tuple[list[Observation], float, bool, bool, int]:
-    """Run the chunk; encode only the observations the caller asked for (PNG costs ~1 ms each).
-    `render=False` skips the cameras (the frames keep the last rendered images)."""
+def _run_chunk(env: TaskEnv, actions: list[list[float]], keep: int | str, render: bool = True,
+               with_images: int | str = "all") -> tuple[list[Observation], float, bool, bool, int]:
+    """Run the chunk; encode only the observations the caller asked for, and images only for the
+    newest `with_images` of them (PNG costs ~0.3 ms a frame). `render=False` skips the cameras:
+    those observations carry no images."""
     if env.step_count >= env.horizon:
         raise ServiceError(409, None, f"episode reached its horizon ({env.horizon} steps); reset the session")
     reward, done, success = 0.0, False, False
@@ -85,7 +88,9 @@ def _run_chunk(env: TaskEnv, actions: list[list[float]], keep: int | str, render
         if done:
             break
     wanted = observed if keep == "all" else observed[-int(keep):]
-    return [observation_message(o) for o in wanted], reward, done, success, len(observed)
+    imaged = 0 if not render else len(wanted) if with_images == "all" else min(int(with_images), len(wanted))
+    messages = [observation_message(o, images=i >= len(wanted) - imaged) for i, o in enumerate(wanted)]
+    return messages, reward, done, success, len(observed)
 
 
 def _reset(env: TaskEnv, seed: int | None) -> Observation:
@@ -203,7 +208,8 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
     def step(session_id: str, req: StepRequest) -> StepResponse:
         start = time.perf_counter()
         with sessions.use(session_id) as session:
-            observations, reward, done, success, executed = session.run(_run_chunk, req.actions, req.return_observations, req.render)
+            observations, reward, done, success, executed = session.run(_run_chunk, req.actions, req.return_observations, req.render,
+                                                                       req.return_images)
         return StepResponse(
             session_id=session_id, observations=observations, reward=reward, done=done, success=success,
             steps_executed=executed, server_ms=elapsed_ms(start),
