@@ -156,7 +156,7 @@ def eval_policy(
     runner = _load_runner(checkpoint, threads)
     if steps is not None and steps > runner.config.train_timesteps:
         fail(f"--steps: at most {runner.config.train_timesteps} (the training schedule's length)")
-    from orchestrator.evaluation import evaluate
+    from orchestrator.evaluation import ModelCheckpointError, evaluate
 
     threshold = float(runner.meta.extra.get("motion_threshold", 0.3))
     try:
@@ -167,8 +167,8 @@ def eval_policy(
             judge=None if judge == "none" else judge, mcm_threshold=mcm_threshold,
             clock=clock, rate_hz=rate_hz, late=late, plan_lead=plan_lead, render=render,
         )
-    except _mpm_errors() as exc:  # the MPM checkpoint is read when the evaluation starts
-        fail(f"--mpm: {exc}")
+    except ModelCheckpointError as exc:  # the MPM and MCM checkpoints are read when the evaluation starts
+        fail(f"{exc.flag}: {exc}")
     label = "MPM-instruction" if mpm is not None else "oracle-instruction"
     if mcm is not None:
         label = "Phoenix-instruction"

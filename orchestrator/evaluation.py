@@ -9,6 +9,8 @@ in a shadow environment, `services.simulator.oracle.LookaheadOracle`) or from an
 
 from __future__ import annotations
 
+import contextlib
+
 import csv
 import functools
 import math
@@ -199,6 +201,25 @@ def judged_scores(ticks: list[dict], rule: str | None = None) -> dict[str, float
     return scores
 
 
+
+class ModelCheckpointError(ValueError):
+    """An MPM or MCM checkpoint the evaluation cannot use; `flag` says which one (--mpm, --mcm)."""
+
+    def __init__(self, flag: str, message: str) -> None:
+        super().__init__(message)
+        self.flag = flag
+
+
+@contextlib.contextmanager
+def _checkpoint(flag: str):
+    """Name the checkpoint a load error came from."""
+    from phoenix.mllm.checkpoint import CheckpointError
+
+    try:
+        yield
+    except CheckpointError as exc:
+        raise ModelCheckpointError(flag, str(exc)) from None
+
 def evaluate(
     runner: PolicyRunner,
     task: str,
@@ -265,17 +286,21 @@ def evaluate(
     # Built from the first trial's seed, so the same command gives the same episodes (robosuite
     # draws some object sizes when a model is built).
     # An MCM may look through another camera than the policy's and the MPM's (collect --view).
-    mcm_view = mcm_camera(mcm) if mcm is not None else camera
+    with _checkpoint("--mcm"):
+        mcm_view = mcm_camera(mcm) if mcm is not None else camera
     cameras = tuple(dict.fromkeys((camera, mcm_view)))
     env = LocalEnvironment(task, variant=variant, cameras=cameras, image_size=cfg.image_size, seed=seed)
-    if mpm is not None:
-        instructor = MPMInstructor(mpm, env.task_text, camera, mpm_decoding)
-    else:
-        instructor = oracle_instructor(env, task, threshold, variant)
+    try:
+        with _checkpoint("--mpm"):
+            instructor = (MPMInstructor(mpm, env.task_text, camera, mpm_decoding) if mpm is not None
+                          else oracle_instructor(env, task, threshold, variant))
+        with _checkpoint("--mcm"):
+            checker = MCMCorrector(mcm, env.task_text, mcm_view, mcm_decoding, mcm_threshold) if mcm is not None else None
+    except ModelCheckpointError:
+        env.close()
+        raise
     actor = LocalPolicyActor(runner, sampler=sampler, steps=steps)
-    checker = None
     if mcm is not None:
-        checker = MCMCorrector(mcm, env.task_text, mcm_view, mcm_decoding, mcm_threshold)
         if judge is not None:  # the MCM's verdicts scored against the scripted corrector's, under rule `judge`
             checker = JudgedCorrector(checker, ScriptedCorrectorAdapter(env, task, threshold, variant, FailureRule.parse(judge)))
     elif corrector is not None:

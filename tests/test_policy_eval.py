@@ -183,3 +183,21 @@ def test_eval_bad_options_exit_2(checkpoint, args, message):
 def test_eval_missing_checkpoint_exits_2(tmp_path):
     result = cli.invoke(app, ["eval", "policy", "--checkpoint", str(tmp_path / "none"), "--task", "Lift"])
     assert result.exit_code == 2 and "not a directory" in result.output
+
+
+
+@pytest.mark.parametrize("broken", ["--mpm", "--mcm"])
+def test_eval_names_the_checkpoint_that_cannot_be_loaded(checkpoint, tmp_path, broken):
+    from support.mcm import train_tiny_mcm, write_mcm_export
+    from support.mpm import shared_tiny_checkpoint
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    good = {"--mpm": shared_tiny_checkpoint(), "--mcm": train_tiny_mcm(tmp_path / "mcm", write_mcm_export(tmp_path / "data"), steps=2)}
+    paths = {**good, broken: empty}
+    result = cli.invoke(app, ["eval", "policy", "--checkpoint", str(checkpoint), "--trials", "1", "--task", "Lift",
+                              "--instructions", "phoenix", *[str(x) for kv in paths.items() for x in kv],
+                              "--out", str(tmp_path / "out")])
+    other = "--mcm" if broken == "--mpm" else "--mpm"
+    assert result.exit_code == 2, result.output
+    assert f"{broken}:" in result.output and f"{other}:" not in result.output, result.output
