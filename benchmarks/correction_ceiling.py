@@ -65,7 +65,8 @@ def run(label: str, extra: list[str], args, out: Path) -> Path:
         return done[0]
     folder.mkdir(parents=True, exist_ok=True)
     command = [sys.executable, "-m", "phoenix.cli", "eval", "policy", "--checkpoint", str(args.policy), "--task", args.task,
-               "--trials", str(args.trials), "--seed", str(args.seed), "--out", str(folder), *extra]
+               "--trials", str(args.trials), "--seed", str(args.seed), "--out", str(folder), "--render", args.render,
+               "--no-log-frames", *extra]
     if extra[1] in ("mpm", "phoenix") and "--mpm" not in extra:
         command += ["--mpm", str(args.mpm)]
     with (folder / "log.txt").open("w") as log:
@@ -99,6 +100,8 @@ def main() -> None:
     parser.add_argument("--mcm", type=Path, default=None, help="add the Phoenix row with this MCM")
     parser.add_argument("--cotrained-mpm", type=Path, default=None, help="add the row of an MPM co-trained on the corrections")
     parser.add_argument("--only", default=None, help="comma-separated row numbers to run (default all)")
+    parser.add_argument("--render", default="needed", choices=("all", "needed"),
+                        help="eval policy --render: 'needed' renders only the frames a model reads (same episodes)")
     args = parser.parse_args()
     todo = rows(args.tolerance, args.tolerance_kinds, args.mcm, args.cotrained_mpm)
     if args.only:
