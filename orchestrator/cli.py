@@ -79,9 +79,9 @@ def eval_policy(
     mcm_decoding: str = typer.Option("scored", help="MCM decoding: 'scored' or 'greedy'"),
     mcm_threshold: float = typer.Option(0.5, min=0.01, max=0.99, help="MCM, scored decoding: flag a failure when "
                                         "P(Yes) reaches this (lower: more recall, more false alarms)"),
-    judge: str = typer.Option("gripper", help="with --mcm: judge every MCM verdict by the scripted corrector under this "
-                              "failure rule (privileged, evaluation only; the MCM still decides) and report its r, a, f "
-                              "in closed loop; 'none' to skip"),
+    judge: Optional[str] = typer.Option(None, help="with --mcm: judge every MCM verdict by the scripted corrector under "
+                                        "this failure rule (privileged, evaluation only; the MCM still decides) and "
+                                        "report its r, a, f in closed loop; default: the task's frozen rule; 'none' to skip"),
     corrector: str = typer.Option("none", help="'none' or 'scripted': check every proposal at the privileged state and "
                                   "replace failures by the oracle's instruction (the MCM's ceiling)"),
     correct_kinds: str = typer.Option("all", help="scripted corrector: the disagreement kinds that count as failures, "
@@ -121,6 +121,10 @@ def eval_policy(
         fail(f"--mcm: {mcm} is not a directory")
     if mcm_decoding not in ("scored", "greedy"):
         fail(f"--mcm-decoding: must be 'scored' or 'greedy', got {mcm_decoding!r}")
+    if judge is None:
+        from services.simulator.correction import frozen_rule
+
+        judge = frozen_rule(task)
     if judge != "none":
         from services.simulator.correction import FailureRule
 
@@ -237,8 +241,10 @@ def corrections_collect(
     every: int = typer.Option(30, min=1, help="offline: judge the tick at every N-th step"),
     corrector: str = typer.Option("script", help="'script' (the scripted corrector) or 'human' (a terminal prompt)"),
     operator: Optional[str] = typer.Option(None, help="human: the person's name, kept with each record"),
-    correct_kinds: str = typer.Option("gripper", help="scripted corrector: the failure rule (see eval policy "
-                                      "--correct-kinds); default: the frozen rule measured by the ceiling rows"),
+    correct_kinds: Optional[str] = typer.Option(None, help="scripted corrector: the failure rule (see eval policy "
+                                                "--correct-kinds); default: the task's frozen rule, measured by its "
+                                                "ceiling rows (gripper for Stack_D0 and tasks without rows, "
+                                                "missing_axis for StackThree_D0)"),
     max_steps: Optional[int] = typer.Option(None, min=1, help="cut episodes at this many steps"),
     workers: int = typer.Option(1, min=1, max=32, help="online/offline: processes, each a share of the seeds"),
     view: list[str] = typer.Option([], help="an extra camera kept with each record (repeat for more), e.g. "
@@ -248,8 +254,9 @@ def corrections_collect(
     """Collect correction records from one of the paper's three sources, or from Phoenix's own runs."""
     from orchestrator.corrections import CollectConfig, collect, collect_parallel
     from phoenix.correction_data import SOURCES, CorrectionDataError
-    from services.simulator.correction import FailureRule
+    from services.simulator.correction import FailureRule, frozen_rule
 
+    correct_kinds = correct_kinds if correct_kinds is not None else frozen_rule(task)
     if source not in SOURCES:
         fail(f"--source: must be one of {', '.join(SOURCES)}, got {source!r}")
     if corrector not in ("script", "human"):

@@ -28,11 +28,21 @@ from phoenix.failures import DISAGREEMENTS, reflection
 from phoenix.vocabulary import DIRECTION_AXES, SLIGHT_ADJUSTMENT_INDEX, decompose
 
 
-# The frozen failure rule, from the ceiling rows (docs/benchmarks.md, "MCM ceiling", Stack_D0,
-# seeds 100000-100019, 2026-12-15): correcting only the gripper disagreements took the MPM from
-# 11/20 to 20/20, as correcting everything did; each direction kind alone left success within
-# its interval (11-12/20). A kind whose correction does not change success is not a failure.
-FROZEN_RULE = "gripper"
+# The frozen failure rule of a task, from its ceiling rows (docs/benchmarks.md, "MCM ceiling"):
+# a kind whose correction does not change closed-loop success is not a failure.
+# - Stack_D0 (seeds 100000-100019): correcting only the gripper disagreements took the MPM from
+#   11/20 to 20/20, as correcting everything did; each direction kind alone left success within
+#   its interval (11-12/20).
+# - StackThree_D0 (seeds 100000-100049 / 100000-100019): gripper alone left the MPM where it was
+#   (15/50 against 17/50); a missing axis alone (the MPM leaving out one of the two directions
+#   the expert moves in, so the arm never lines up over a cube) is the kind that costs episodes.
+FROZEN_RULES: dict[str, str] = {"Stack_D0": "gripper", "StackThree_D0": "missing_axis"}
+FROZEN_RULE = "gripper"  # a task without ceiling rows of its own
+
+
+def frozen_rule(task: str) -> str:
+    """The failure rule measured for `task` (its ceiling rows), else `FROZEN_RULE`."""
+    return FROZEN_RULES.get(task, FROZEN_RULE)
 
 
 def _axes(index: int) -> dict[int, int]:
