@@ -18,6 +18,9 @@ CORRECTION_EPISODES=${DEMO_CORRECTION_EPISODES:-80}
 DAGGER_EPISODES=${DEMO_DAGGER_EPISODES:-40}  # 0: no DAgger round (the MCM of stage 5 is used)
 DAGGER_SEED=${DEMO_DAGGER_SEED:-200100}
 MCM_VIEW=robot0_eye_in_hand  # the MCM looks through the wrist (held-out F1 82.6% against 63.9% through agentview)
+# The failure rule: the disagreement kinds whose correction changes closed-loop success on this
+# task, from its ceiling rows (services/simulator/correction.py FROZEN_RULES; gripper for Stack_D0).
+RULE=${DEMO_RULE:-$(.venv/bin/python -c "from services.simulator.correction import frozen_rule; print(frozen_rule('$TASK'))")}
 CACHE=${DEMO_CACHE:-cache/demo}
 RUNS=${DEMO_RUNS:-runs/demo}
 mkdir -p "$CACHE" "$RUNS"
@@ -26,9 +29,9 @@ data="$CACHE/${TASK}_${DEMOS}_perturbed_probes.hdf5"
 policy="$CACHE/policy_cpu_${TASK}_${DEMOS}demos_${POLICY_STEPS}steps"
 mpm_data="$CACHE/mpm_data_${TASK}_${DEMOS}demos_every_step"
 mpm="$CACHE/mpm_cpu_${TASK}_${DEMOS}demos_every_step"
-corrections="$CACHE/corrections_${TASK}_${DEMOS}demos_${CORRECTION_EPISODES}online_wrist"
-mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${CORRECTION_EPISODES}online_wrist"
-dagger_mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${CORRECTION_EPISODES}online_${DAGGER_EPISODES}phoenix_wrist"
+corrections="$CACHE/corrections_${TASK}_${DEMOS}demos_${CORRECTION_EPISODES}online_${RULE//,/+}_wrist"
+mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${CORRECTION_EPISODES}online_${RULE//,/+}_wrist"
+dagger_mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${CORRECTION_EPISODES}online_${DAGGER_EPISODES}phoenix_${RULE//,/+}_wrist"
 
 step() { printf '\n== %s\n' "$*"; }
 
@@ -65,12 +68,12 @@ else
 fi
 
 if [[ ! -f "$corrections/.done" ]]; then
-  step "4/8 correction data: $CORRECTION_EPISODES online MPM + policy rollouts, the scripted corrector fixing the MPM's gripper mistakes (the frozen rule), wrist frames kept for the MCM (about $((CORRECTION_EPISODES / 4)) min on 2 cores)"
+  step "4/8 correction data: $CORRECTION_EPISODES online MPM + policy rollouts, the scripted corrector fixing the MPM's mistakes under the task's failure rule ($RULE), wrist frames kept for the MCM (about $((CORRECTION_EPISODES / 4)) min on 2 cores)"
   # Online only: the expert source (`phoenix demos relabel` + `--source expert --view ...`) is not
   # in the measured recipe yet. No --balance: it would cap the mistake that costs episodes
   # (closing too early) at a few dozen records (docs/benchmarks.md).
   $PHOENIX corrections collect --source online --task "$TASK" --policy "$policy" --mpm "$mpm/model" \
-    --episodes "$CORRECTION_EPISODES" --workers 2 --view "$MCM_VIEW" --out "$corrections"
+    --episodes "$CORRECTION_EPISODES" --workers 2 --view "$MCM_VIEW" --correct-kinds "$RULE" --out "$corrections"
   $PHOENIX corrections export "$corrections" --out "$corrections/export" --camera "$MCM_VIEW"
   touch "$corrections/.done"
 else
@@ -99,7 +102,8 @@ if (( DAGGER_EPISODES > 0 )); then
     # The online records never hold the states the MCM's own misses lead to; these do (closed-loop
     # recall 0.79 -> 0.89 on Stack_D0, docs/benchmarks.md "A DAgger round for the MCM").
     $PHOENIX corrections collect --source phoenix --task "$TASK" --policy "$policy" --mpm "$mpm/model" --mcm "$mcm/model" \
-      --episodes "$DAGGER_EPISODES" --seed "$DAGGER_SEED" --workers 2 --view "$MCM_VIEW" --out "$corrections"
+      --episodes "$DAGGER_EPISODES" --seed "$DAGGER_SEED" --workers 2 --view "$MCM_VIEW" --correct-kinds "$RULE" \
+      --out "$corrections"
     $PHOENIX corrections export "$corrections" --out "$corrections/export_dagger" --camera "$MCM_VIEW"
     resume=(--overwrite)
     [[ -d "$dagger_mcm/checkpoints" ]] && resume=(--resume)
