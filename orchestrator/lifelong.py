@@ -247,8 +247,9 @@ def rollout_share(task: str, policy: Path, mpm: Path, mcm: Path, seeds: Sequence
     try:
         for seed in tqdm(todo, desc=f"phoenix rollouts {task}", unit="episode", disable=not progress):
             episode_id = log.start_episode(run_id, task, seed, "phoenix")
+            # Only the frames the models read are rendered; the stored states re-render any other.
             episode = run_episode(env, instructor, actor, seed, corrector=corrector, max_steps=max_steps,
-                                  on_tick=TickLogger(log, episode_id, camera, frames=False))
+                                  on_tick=TickLogger(log, episode_id, camera, frames=False), render="needed")
             log.end_episode(episode_id, episode.success, episode.steps, episode.reason)
             write_rollout(out / f"seed_{seed}.hdf5", episode, steps_of, threshold,
                           {"seed": seed, "task": task, **{f"{k}_checkpoint_id": v or "" for k, v in ids.items()}})
@@ -407,7 +408,9 @@ def eval_share(policy: Path, task: str, mpm: Path, trials: int, seed: int, out: 
 
     torch.set_num_threads(1)
     runner = runner or PolicyRunner.from_checkpoint(policy)
-    summary = evaluate(runner, task, trials, out, seed=seed, mpm=mpm, max_steps=max_steps, video=video, progress=progress)
+    # render="needed": the same episodes (docs/benchmarks.md), a third less rendering.
+    summary = evaluate(runner, task, trials, out, seed=seed, mpm=mpm, max_steps=max_steps, video=video, progress=progress,
+                       render="needed")
     meta = MLLMMeta.load(resolve_model_dir(mpm))
     part = {"seed": seed, "trials": summary.trials, "successes": summary.successes, "seconds": summary.seconds,
             "mpm_checkpoint_id": meta.checkpoint_id if meta else None, "csv": str(summary.csv),
