@@ -179,14 +179,27 @@ def run_logged_episode(clients: ServerClients, log: CorrectionLog, lock: threadi
         episode = run(env, instructor, clients.actor, seed, corrector=corrector, max_steps=max_steps, on_tick=logged)
         if stop is not None and episode.reason == f"aborted: {STOPPED}":
             episode.reason = STOPPED
+        # Not after an abort: the simulator may be what failed.
+        lost = not episode.success and not episode.reason.startswith("aborted")
+        end_phase = _end_phase(clients.sim, env.session_id) if lost else None
         with lock:
-            log.end_episode(episode_id, episode.success, episode.steps, episode.reason)
+            log.end_episode(episode_id, episode.success, episode.steps, episode.reason, end_phase)
         return episode
     finally:
         try:
             env.close()
         except ServiceClientError:
             pass  # the outcome is written; an unreachable simulator expires the session itself
+
+
+def _end_phase(sim: SimulatorClient, session_id: str) -> str | None:
+    """The scripted expert's phase at a failed episode's last state (where it was lost), from a
+    --privileged simulator; None from any other (a robot has no expert phases)."""
+    try:
+        phase = sim.privileged(session_id).phase
+    except ServiceClientError:
+        return None
+    return phase if phase != "none" else None
 
 
 # -- the server's episodes ----------------------------------------------------------------------

@@ -35,6 +35,8 @@ def test_the_table_runs_every_method_through_the_servers_and_resumes(servers, tm
     # A short episode means one ended early: say how (it flaked once as 11 ticks under load).
     assert len(ticks) == 6 * 2, [(e["method"], e["seed"], e["steps"], e["reason"]) for e in episodes]
     assert all(t["frame"] for t in ticks)
+    # Cut at 8 steps, every episode failed; the privileged simulator says in which expert phase.
+    assert all(e["end_phase"] for e in episodes if not e["success"]), episodes
     phoenix = [t for t in ticks if "corrector" in t["latency"]]
     assert len(phoenix) == 4  # only the phoenix episodes ask the MCM
     log.close()
