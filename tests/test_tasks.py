@@ -332,3 +332,21 @@ def test_tasks_render_refuses_unknown_variants():
 
     result = CliRunner().invoke(app, ["tasks", "render", "--tasks", "Stack_D0:purple", "--out", "/tmp/never.png"])
     assert result.exit_code != 0 and "purple" in result.output
+
+
+def test_each_environment_keeps_its_own_model_xml():
+    # MuJoCo's mj_saveLastXML is the process's last parsed model: a second environment (a
+    # simulator server's other session) must not change what the first reports as its model.
+    from services.simulator.environment import TaskEnv
+
+    a = TaskEnv("Lift", cameras=(), seed=1)
+    mine = a.model_xml()
+    b = TaskEnv("Stack_D0", cameras=(), seed=2)
+    try:
+        assert "cubeA" in b.model_xml() and "cubeA" not in mine
+        assert a.model_xml() == mine  # not Stack's, parsed after it
+        b.use_model(b.model_xml())  # a model loaded later is still b's own, and a's is untouched
+        assert a.model_xml() == mine and "cubeA" in b.model_xml()
+    finally:
+        a.close()
+        b.close()

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
@@ -35,6 +36,11 @@ CONTROLLER = "BASIC"  # robosuite's composite controller: OSC_POSE on the Panda'
 ENV_MODULE = "services.simulator.envs"  # importing it registers our environment classes
 ROBOMIMIC_ROBOSUITE_TYPE = 1  # robomimic's EnvType.ROBOSUITE_TYPE
 
+
+
+# MuJoCo keeps the last parsed model process-wide (mj_saveLastXML); environments parse and read
+# it under this lock, so each keeps its own model's XML even with several in one process.
+_MUJOCO_PARSE = threading.Lock()
 
 def controller_configs() -> dict:
     """robosuite's BASIC composite controller for the Panda, as robosuite's own demo files store
@@ -155,7 +161,9 @@ class TaskEnv:
         self.image_size = image_size
         self.shadows = shadows
         self.reflections = reflections
-        self.env = self._make(seed)
+        with _MUJOCO_PARSE:
+            self.env = self._make(seed)
+            self._xml = self.env.sim.model.get_xml()  # this model's, read while it is the last parsed
         self.horizon = self.spec.horizon
         self._step = 0
         self._objects = {o.name: o for o in self.env.model.mujoco_objects}
@@ -195,7 +203,9 @@ class TaskEnv:
         """Rebuild on this exact MJCF model (an episode's object sizes and placements), to set its
         stored states; nothing to do when it is the model this call loaded last."""
         if model_xml != self._model_xml:
-            self.env.reset_from_xml_string(model_xml)
+            with _MUJOCO_PARSE:
+                self.env.reset_from_xml_string(model_xml)
+                self._xml = self.env.sim.model.get_xml()
             self._model_xml = model_xml
 
     # -- episode --------------------------------------------------------------------------------
@@ -324,7 +334,11 @@ class TaskEnv:
         return self.observation()
 
     def model_xml(self) -> str:
-        return self.env.sim.model.get_xml()
+        """The MJCF of this environment's model. Read when the model was parsed: robosuite's
+        `sim.model.get_xml()` is MuJoCo's `mj_saveLastXML`, the XML the *process* parsed last,
+        which with several environments (a simulator server's sessions) is another's. With
+        `hard_reset=False` a model is parsed only at construction and by `use_model`."""
+        return self._xml
 
     def env_args(self) -> dict:
         return env_args(self.spec.name, self.variant, self.cameras, self.image_size)
