@@ -343,13 +343,14 @@ def start_servers(args, logs: Path) -> dict[str, object]:
 
 # -- PNG cost, for the breakdown -----------------------------------------------------------------
 def png_costs(image: np.ndarray, reps: int = 40) -> tuple[float, float]:
-    """ms to encode and to decode one frame as the simulator's wire does (base64 PNG, level 0)."""
+    """ms to encode and to decode one frame as the simulator's wire does (base64 PNG)."""
     from phoenix.imaging import decode_image, encode_png
+    from services.simulator.server import WIRE_PNG_LEVEL
 
-    data = encode_png(image, compress_level=0)
+    data = encode_png(image, WIRE_PNG_LEVEL)
     t = time.perf_counter()
     for _ in range(reps):
-        encode_png(image, compress_level=0)
+        encode_png(image, WIRE_PNG_LEVEL)
     enc = (time.perf_counter() - t) * 1e3 / reps
     t = time.perf_counter()
     for _ in range(reps):

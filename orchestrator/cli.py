@@ -121,13 +121,11 @@ def eval_policy(
         fail(f"--mcm: {mcm} is not a directory")
     if mcm_decoding not in ("scored", "greedy"):
         fail(f"--mcm-decoding: must be 'scored' or 'greedy', got {mcm_decoding!r}")
-    if judge is None:
-        from services.simulator.correction import frozen_rule
+    from services.simulator.correction import FailureRule, frozen_rule
 
+    if judge is None:
         judge = frozen_rule(task)
     if judge != "none":
-        from services.simulator.correction import FailureRule
-
         try:
             FailureRule.parse(judge)
         except ValueError as exc:
@@ -149,7 +147,6 @@ def eval_policy(
     spec = None
     if corrector == "scripted":
         from orchestrator.evaluation import CorrectorSpec
-        from services.simulator.correction import FailureRule
 
         try:
             FailureRule.parse(correct_kinds)

@@ -10,7 +10,6 @@ in a shadow environment, `services.simulator.oracle.LookaheadOracle`) or from an
 from __future__ import annotations
 
 import contextlib
-
 import csv
 import functools
 import math
@@ -201,7 +200,6 @@ def judged_scores(ticks: list[dict], rule: str | None = None) -> dict[str, float
     return scores
 
 
-
 class ModelCheckpointError(ValueError):
     """An MPM or MCM checkpoint the evaluation cannot use; `flag` says which one (--mpm, --mcm)."""
 
@@ -219,6 +217,7 @@ def _checkpoint(flag: str):
         yield
     except CheckpointError as exc:
         raise ModelCheckpointError(flag, str(exc)) from None
+
 
 def evaluate(
     runner: PolicyRunner,

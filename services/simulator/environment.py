@@ -36,11 +36,10 @@ CONTROLLER = "BASIC"  # robosuite's composite controller: OSC_POSE on the Panda'
 ENV_MODULE = "services.simulator.envs"  # importing it registers our environment classes
 ROBOMIMIC_ROBOSUITE_TYPE = 1  # robomimic's EnvType.ROBOSUITE_TYPE
 
-
-
 # MuJoCo keeps the last parsed model process-wide (mj_saveLastXML); environments parse and read
 # it under this lock, so each keeps its own model's XML even with several in one process.
 _MUJOCO_PARSE = threading.Lock()
+
 
 def controller_configs() -> dict:
     """robosuite's BASIC composite controller for the Panda, as robosuite's own demo files store

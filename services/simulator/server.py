@@ -61,11 +61,15 @@ class SimulatorConfig:
         )
 
 
+# On the wire encoding time matters, not bytes: level 0 costs 0.3 ms an 84x84 frame against 0.7 ms
+# at level 1 (28 kB against 12 kB).
+WIRE_PNG_LEVEL = 0
+
+
 def observation_message(obs: environment.Observation, images: bool = True) -> Observation:
-    """`images=False`: proprio only. Level-0 PNG: on the wire encoding time matters, not bytes
-    (0.3 ms against 0.7 ms for an 84x84 frame; 28 kB against 12 kB)."""
+    """`images=False`: proprio only."""
     return Observation(
-        images={cam: encode_png(img, compress_level=0) for cam, img in obs.images.items()} if images else {},
+        images={cam: encode_png(img, WIRE_PNG_LEVEL) for cam, img in obs.images.items()} if images else {},
         proprio=Proprio(
             eef_pos=obs.eef_pos.tolist(), eef_quat=obs.eef_quat.tolist(), gripper_qpos=obs.gripper_qpos.tolist()
         ),
@@ -88,7 +92,9 @@ def _run_chunk(env: TaskEnv, actions: list[list[float]], keep: int | str, render
         if done:
             break
     wanted = observed if keep == "all" else observed[-int(keep):]
-    imaged = 0 if not render else len(wanted) if with_images == "all" else min(int(with_images), len(wanted))
+    imaged = len(wanted) if with_images == "all" else min(int(with_images), len(wanted))
+    if not render:
+        imaged = 0  # nothing was rendered
     messages = [observation_message(o, images=i >= len(wanted) - imaged) for i, o in enumerate(wanted)]
     return messages, reward, done, success, len(observed)
 
