@@ -6,7 +6,7 @@ cannot let more sessions in than the bound. Expiry is checked on every create an
 `reap_idle`, which a server may also call periodically. A session in use (`with store.use(key)`)
 is never reaped, and its idle clock starts when the call ends: a long call (an environment step,
 a slow model) does not count as idle time. Items with a `close()` are closed when deleted,
-expired or when the table is closed.
+expired or when the table is closed; a close that raises is logged and its slot freed all the same.
 
 Sessions belong to the client that created them (its bearer token, browser session or address:
 `phoenix.serving.client_identity`). One client holds at most `max_per_client`; a client at its
@@ -18,6 +18,7 @@ lock the others out until the idle timeout, while sessions in active use are nev
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import threading
 import time
@@ -28,6 +29,7 @@ from typing import Generic, TypeVar
 from phoenix.serving import ServiceError
 
 T = TypeVar("T")
+_log = logging.getLogger(__name__)
 
 
 def bounds_from_env(prefix: str, reclaim_idle_s: float) -> dict:
@@ -173,6 +175,12 @@ class SessionStore(Generic[T]):
 
 
 def _close(item: object) -> None:
+    """Close an item already out of the table. A close that raises is logged, never passed on:
+    the slot is free either way, and a delete, an expiry or a reclaim must not fail (or stop
+    closing the other items) because one environment would not shut down cleanly."""
     close = getattr(item, "close", None)
     if callable(close):
-        close()
+        try:
+            close()
+        except Exception:
+            _log.exception("closing %s failed; its slot is freed anyway", type(item).__name__)

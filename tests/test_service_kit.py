@@ -135,6 +135,28 @@ def test_a_failed_build_frees_its_slot():
     store.create(Closable)  # the slot was given back
 
 
+class BrokenClose(Closable):
+    def close(self) -> None:
+        self.closed = True
+        raise RuntimeError("the shadow environment would not shut down")
+
+
+def test_a_session_whose_close_raises_is_freed_and_does_not_stop_the_others(caplog):
+    """Session 9's 429: sessions whose close raised stayed counted until the table was full."""
+    store: SessionStore[Closable] = SessionStore(2, idle_timeout_s=0.2)
+    key, broken = store.create(BrokenClose)
+    store.delete(key)  # no error to the client: the session is gone either way
+    assert broken.closed and len(store) == 0 and "its slot is freed anyway" in caplog.text
+    first, _ = store.create(BrokenClose)
+    _, healthy = store.create(Closable)
+    time.sleep(0.3)
+    assert len(store.reap_idle()) == 2 and len(store) == 0 and healthy.closed  # expiry went on past the raise
+    store.create(Closable)
+    store.create(Closable)  # both slots usable again
+    with pytest.raises(ServiceError):
+        store.get(first)
+
+
 class Flaky:
     """A loopback server answering 503 to the first `failures` requests, then 200."""
 

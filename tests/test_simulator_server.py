@@ -280,3 +280,21 @@ def test_the_oracle_route_judges_a_proposal_at_the_sessions_state(client, privil
         bad = c.get(f"/v1/sessions/{sid}/oracle", params={"proposal": 37})
         assert bad.status_code == 422 and "proposal" in bad.json()["detail"]
         c.delete(f"/v1/sessions/{sid}")
+
+
+def test_a_session_closes_its_environment_even_when_a_corrector_shadow_will_not_close():
+    from services.simulator.sessions import Session
+
+    class BrokenShadow:
+        def close(self) -> None:
+            raise RuntimeError('No "geom" with name cubeA_g0_vis')
+
+    session = Session(task="Lift", cameras=())
+    closed = []
+    env_close = session.env.close
+    session.env.close = lambda: (closed.append("env"), env_close())
+    session.correctors[0.3] = BrokenShadow()
+    with pytest.raises(RuntimeError, match="cubeA_g0_vis"):
+        session.close()
+    assert closed == ["env"] and session.executor._shutdown
+    session.close()  # a second close is a no-op

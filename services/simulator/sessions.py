@@ -43,9 +43,18 @@ class Session:
         return self.executor.submit(fn, self.env, *args).result()
 
     def close(self) -> None:
-        if not self.closed:
-            self.closed = True
-            for corrector in self.correctors.values():
-                self.executor.submit(corrector.close).result()
-            self.executor.submit(self.env.close).result()
-            self.executor.shutdown(wait=False)
+        """Close the correctors' shadows and the environment, each even when an earlier one raised
+        (a shadow left broken by a bad model must not keep the environment and its thread alive);
+        the first error is raised once everything is closed."""
+        if self.closed:
+            return
+        self.closed = True
+        errors: list[BaseException] = []
+        for part in [*self.correctors.values(), self.env]:
+            try:
+                self.executor.submit(part.close).result()
+            except Exception as exc:
+                errors.append(exc)
+        self.executor.shutdown(wait=False)
+        if errors:
+            raise errors[0]
