@@ -67,11 +67,14 @@ class CollectSummary:
 class _StoredState:
     """Just enough of an environment for a scripted corrector judging a stored state."""
 
-    def __init__(self, state: np.ndarray) -> None:
-        self.state = state
+    def __init__(self, state: np.ndarray, gripper_command: np.ndarray) -> None:
+        self.state, self.command = state, gripper_command
 
     def sim_state(self) -> np.ndarray:
         return self.state
+
+    def gripper_command(self) -> np.ndarray:
+        return self.command
 
 
 class _Recorder:
@@ -106,7 +109,7 @@ class _Sampler:
 
     def __init__(self, inner, every: int) -> None:
         self.inner, self.every = inner, every
-        self.kept: list[tuple[Frame, np.ndarray, int]] = []
+        self.kept: list[tuple[Frame, tuple[np.ndarray, np.ndarray], int]] = []  # (frame, (state, gripper command), proposal)
         self._next = 0
 
     def reset(self) -> None:
@@ -115,7 +118,7 @@ class _Sampler:
     def next_instruction(self, env, frame: Frame) -> int:
         proposal = self.inner.next_instruction(env, frame)
         if frame.step >= self._next:
-            self.kept.append((frame, env.sim_state(), proposal))
+            self.kept.append((frame, (env.sim_state(), env.gripper_command()), proposal))
             self._next = (frame.step // self.every + 1) * self.every
         return proposal
 
@@ -215,7 +218,7 @@ def collect_rollouts(config: CollectConfig) -> CollectSummary:
                     episode = run_episode(env, sampler, actor, seed, max_steps=config.max_steps)
                     records = [
                         _record(dataset, base, episode_id, tick, frame, proposal,
-                                corrector.check(_StoredState(state), frame, proposal), "offline")
+                                corrector.check(_StoredState(*state), frame, proposal), "offline")
                         for tick, (frame, state, proposal) in enumerate(sampler.kept)
                     ]
                 for record in records:

@@ -47,6 +47,9 @@ class LocalEnvironment:
     def sim_state(self) -> np.ndarray:
         return self.env.sim_state()
 
+    def gripper_command(self) -> np.ndarray:
+        return self.env.gripper_command()
+
     def model_xml(self) -> str:
         return self.env.model_xml()
 
@@ -129,7 +132,7 @@ class ScriptedCorrectorAdapter:
                                            rule=rule or FailureRule())
 
     def check(self, env, frame: Frame, proposal: int) -> Correction:
-        v = self.corrector.verdict(env.sim_state(), proposal)
+        v = self.corrector.verdict(env.sim_state(), proposal, gripper_command=env.gripper_command())
         return Correction(failure=v.failure, instruction=v.decided, failure_type=v.failure_type, reflection=v.reflection,
                           goal=v.goal, disagreement=v.disagreement, phase=v.phase, oracle=v.oracle)
 

@@ -72,6 +72,10 @@ class _BetweenSteps:
         with self._lock:
             return self._env.sim_state()
 
+    def gripper_command(self) -> np.ndarray:
+        with self._lock:
+            return self._env.gripper_command()
+
     def __getattr__(self, name: str):
         return getattr(self._env, name)
 

@@ -26,6 +26,7 @@ def test_relabel_writes_the_oracle_at_every_state_and_keeps_motion_index(clean_d
     with h5py.File(clean_demo) as f:
         before = f["data/demo_0/motion_index"][()]
         states, xml = f["data/demo_0/states"][()], str(f["data/demo_0"].attrs["model_file"])
+        actions = f["data/demo_0/actions"][()]
     summary = relabel_file(clean_demo, progress=False)
     assert (summary.demos, summary.relabelled, summary.steps) == (1, 1, len(states))
     with h5py.File(clean_demo) as f:
@@ -33,8 +34,9 @@ def test_relabel_writes_the_oracle_at_every_state_and_keeps_motion_index(clean_d
         np.testing.assert_array_equal(f["data/demo_0/motion_index"][()], before)  # untouched
     oracle = LookaheadOracle("Lift", xml)
     try:
+        commands = oracle.shadow.gripper_commands(actions)  # a demo stores no gripper command: replayed
         for t in (0, len(states) // 2, len(states) - 1):
-            assert labels[t] == oracle.instruction(states[t])
+            assert labels[t] == oracle.instruction(states[t], commands[t])
     finally:
         oracle.close()
     # On a clean demo the look-ahead is what the expert then did, almost everywhere.
@@ -55,3 +57,37 @@ def test_bad_keys_and_files_are_refused(clean_demo, tmp_path):
         f.create_group("data/demo_0").create_dataset("states", data=np.zeros((2, 3)))
     result = cli.invoke(app, ["demos", "relabel", str(foreign)])
     assert result.exit_code == 2 and "name no Phoenix task" in result.output
+
+
+def test_the_look_ahead_depends_on_the_state_and_gripper_command_only():
+    """Session 10: a shadow's look-ahead used to carry its own past (robosuite's observable
+    sampling clock and the gripper's ramped command), so an oracle that had served one episode
+    answered a later one differently from a fresh oracle, and in-process evaluation (one oracle
+    for every trial) differed from the simulator server (one per session)."""
+    from services.simulator.environment import TaskEnv
+    from services.simulator.experts import make_expert
+
+    env = TaskEnv("Stack_D0", cameras=(), seed=100000)
+    served = LookaheadOracle("Stack_D0", env.model_xml())
+    fresh = None
+    try:
+        for seed, steps in ((100000, 240), (100001, 100)):
+            env.reset(seed)
+            fresh = LookaheadOracle("Stack_D0", env.model_xml())
+            expert = make_expert("Stack_D0", noise=0.3, rng=np.random.default_rng(seed))
+            actions = []
+            for step in range(steps):
+                if step % 4 == 0:
+                    state, command = env.sim_state(), env.gripper_command()
+                    assert served.instruction(state, command) == fresh.instruction(state, command), (seed, step)
+                actions.append(expert.act(env.privileged()))
+                env.step(actions[-1], render=False)
+            # A stored episode's commands, replayed from its actions, end where the env's did.
+            np.testing.assert_allclose(env.gripper_commands(np.asarray(actions + actions[-1:]))[-1], env.gripper_command())
+            fresh.close()
+            fresh = None
+    finally:
+        served.close()
+        env.close()
+        if fresh is not None:
+            fresh.close()

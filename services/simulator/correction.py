@@ -168,14 +168,16 @@ class ScriptedCorrector:
     def set_model(self, model_xml: str) -> None:
         self.oracle.set_model(model_xml)
 
-    def look(self, sim_state: np.ndarray) -> tuple[int, str, str]:
-        """(oracle instruction, expert phase, its subgoal) at a state."""
-        self.oracle.shadow.set_sim_state(sim_state)
+    def look(self, sim_state: np.ndarray, gripper_command: np.ndarray | None = None) -> tuple[int, str, str]:
+        """(oracle instruction, expert phase, its subgoal) at a state and gripper command
+        (`TaskEnv.gripper_command`, which the look-ahead needs: `LookaheadOracle.instruction`)."""
+        self.oracle.shadow.set_sim_state(sim_state, gripper_command)
         phase = self.expert.phase(self.oracle.shadow.privileged())
-        return self.oracle.instruction(sim_state), phase.name, phase.subgoal
+        return self.oracle.instruction(sim_state, gripper_command), phase.name, phase.subgoal
 
-    def verdict(self, sim_state: np.ndarray, proposal: int, rule: FailureRule | None = None) -> Verdict:
-        oracle, phase, goal = self.look(sim_state)
+    def verdict(self, sim_state: np.ndarray, proposal: int, rule: FailureRule | None = None,
+                gripper_command: np.ndarray | None = None) -> Verdict:
+        oracle, phase, goal = self.look(sim_state, gripper_command)
         return judge(proposal, oracle, phase, goal, rule or self.rule)
 
     def close(self) -> None:

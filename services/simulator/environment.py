@@ -325,9 +325,48 @@ class TaskEnv:
     def sim_state(self) -> np.ndarray:
         return np.array(self.env.sim.get_state().flatten())
 
-    def set_sim_state(self, state: np.ndarray) -> Observation:
+    def _gripper(self):
+        robot = self.env.robots[0]
+        return robot.gripper[robot.arms[0]]
+
+    def gripper_command(self) -> np.ndarray:
+        """The gripper's ramped command: robosuite's gripper model moves it toward the action's sign
+        by its `speed` a step (a Panda takes 5 steps to close), so it is controller state that
+        MuJoCo's state does not hold. A look-ahead from a copied state continues as this
+        environment would only when it starts from this command too."""
+        return np.array(self._gripper().current_action, dtype=np.float64)
+
+    def gripper_commands(self, actions: np.ndarray) -> np.ndarray:
+        """The command before each of an episode's `actions` (T, 7), replayed from a reset's zero
+        command with the gripper model's own ramp: what a stored demonstration does not record."""
+        gripper = self._gripper()
+        saved = gripper.current_action
+        try:
+            gripper.current_action = np.zeros(gripper.dof)
+            commands = []
+            for action in np.asarray(actions, dtype=np.float64):
+                commands.append(np.array(gripper.current_action, dtype=np.float64))
+                gripper.format_action(action[-gripper.dof:])
+        finally:
+            gripper.current_action = saved
+        return np.stack([np.broadcast_to(c, commands[-1].shape) for c in commands]) if commands else np.zeros((0, 1))
+
+    def set_sim_state(self, state: np.ndarray, gripper_command: np.ndarray | None = None) -> Observation:
+        """Set MuJoCo's state and the gripper's ramped command (`gripper_command()`; None: zero, as
+        a reset leaves it), so what follows depends on these two and not on this environment's past.
+
+        robosuite's observables keep a sampling clock too: at 20 Hz a step's observation is the
+        one sampled at the first substep of the sampling period, and where the period starts
+        drifts with the steps taken. It is restarted here as a reset restarts it, so that the
+        experts' readings of a state (eef_quat, gripper_qpos) do not depend on what this
+        environment stepped through before: a shadow's look-ahead from another episode's state."""
+        gripper = self._gripper()
+        gripper.current_action = (np.zeros(gripper.dof) if gripper_command is None
+                                  else np.array(gripper_command, dtype=np.float64))
         self.env.sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))
         self.env.sim.forward()
+        for observable in self.env._observables.values():
+            observable.reset()
         self._make_context_current()
         self._last_obs = self.env._get_observations(force_update=True)
         return self.observation()

@@ -55,8 +55,11 @@ class LookaheadOracle:
         """Use this exact MJCF model (an episode's object sizes and placements)."""
         self.shadow.use_model(model_xml)
 
-    def instruction(self, sim_state: np.ndarray) -> int:
-        self.shadow.set_sim_state(sim_state)
+    def instruction(self, sim_state: np.ndarray, gripper_command: np.ndarray | None = None) -> int:
+        """The look-ahead from MuJoCo state `sim_state` with the gripper's ramped command
+        (`TaskEnv.gripper_command`; None: zero). Both set, the answer depends on nothing else:
+        not on the states this shadow looked ahead from before (another episode's, another session's)."""
+        self.shadow.set_sim_state(sim_state, gripper_command)
         actions = []
         for _ in range(self.window):
             action = self.expert.act(self.shadow.privileged())
@@ -66,7 +69,7 @@ class LookaheadOracle:
 
     def next_instruction(self, env, obs) -> int:
         """The instructor interface of the rollouts: the oracle at the env's current state."""
-        return self.instruction(env.sim_state())
+        return self.instruction(env.sim_state(), env.gripper_command())
 
     def close(self) -> None:
         self.shadow.close()
@@ -116,7 +119,8 @@ def relabel_file(path: Path, key: str = ORACLE_KEY, overwrite: bool = False, pro
                 demo = data[k]
                 oracle.set_model(str(demo.attrs["model_file"]))
                 states = demo["states"][()]
-                labels = np.array([oracle.instruction(s) for s in states], dtype=np.int64)
+                commands = oracle.shadow.gripper_commands(demo["actions"][()])
+                labels = np.array([oracle.instruction(s, c) for s, c in zip(states, commands)], dtype=np.int64)
                 if key in demo:
                     del demo[key]
                 written = demo.create_dataset(key, data=labels)

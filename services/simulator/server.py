@@ -265,7 +265,7 @@ def create_app(config: SimulatorConfig | None = None) -> FastAPI:
                 raise ServiceError(409, None, f"task {session.env.spec.name!r} has no scripted expert, so no oracle")
 
             def look(env: TaskEnv) -> tuple[int, int, str, str]:
-                oracle, phase, goal = session.corrector(threshold).look(env.sim_state())
+                oracle, phase, goal = session.corrector(threshold).look(env.sim_state(), env.gripper_command())
                 return env.step_count, oracle, phase, goal
 
             step, oracle_index, phase, goal = session.run(look)
