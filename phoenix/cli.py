@@ -77,9 +77,15 @@ def up(
     run_dir: Path = typer.Option(Path("runs/orchestrator"), help="orchestrator: its correction log and frames"),
 ) -> None:
     """Start the services as local processes (the no-Docker equivalent of `docker compose up`)."""
+    import signal
     import time
 
     from phoenix.launcher import DEFAULT_PORTS, ServiceProcess
+
+    # SIGTERM (a script's `kill`, a process manager) stops the services as Ctrl-C does, and so does
+    # SIGINT when a non-interactive shell started this in the background with SIGINT ignored.
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
     checkpoints = {"policy": policy_checkpoint, "mpm": mpm_checkpoint, "mcm": mcm_checkpoint}
     try:

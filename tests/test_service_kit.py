@@ -277,3 +277,39 @@ def test_phoenix_up_checks_its_options_before_starting_anything(tmp_path):
     assert result.exit_code == 2 and "is not a directory" in " ".join(result.output.split())
     result = runner.invoke(app, ["up", "--services", "simulator,teleporter"])
     assert result.exit_code == 2 and "unknown service" in result.output
+
+
+@pytest.mark.parametrize("signal_name", ["SIGTERM", "SIGINT"])
+def test_phoenix_up_stops_its_services_on_sigterm_and_on_sigint_in_the_background(tmp_path, signal_name):
+    """`make demo` starts `phoenix up` in the background of a script (SIGINT ignored there) and
+    stops it with a signal: the servers must go with it, not be left holding their ports."""
+    import os
+    import signal
+    import socket
+    import subprocess
+    import sys
+
+    from phoenix.launcher import DEFAULT_PORTS
+
+    port = DEFAULT_PORTS["simulator"]
+    with socket.socket() as probe:
+        if probe.connect_ex(("127.0.0.1", port)) == 0:
+            pytest.skip(f"port {port} is in use (a simulator running here?)")
+    log = tmp_path / "up.log"
+    # As a non-interactive shell starts a background job: SIGINT ignored (inherited by Python).
+    proc = subprocess.Popen([sys.executable, "-m", "phoenix.cli", "up", "--services", "simulator",
+                             "--log-dir", str(tmp_path / "logs")], stdout=log.open("w"), stderr=subprocess.STDOUT,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        deadline = time.monotonic() + 180
+        while "all healthy" not in log.read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.5)
+        proc.send_signal(getattr(signal, signal_name))
+        proc.wait(timeout=60)
+        with socket.socket() as probe:
+            assert probe.connect_ex(("127.0.0.1", port)) != 0, "the simulator outlived phoenix up"
+        assert "stopping" in log.read_text()
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
