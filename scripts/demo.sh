@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The main job (`make demo`): demonstrations -> motion-conditioned policy -> MPM -> correction
-# data -> MCM -> a DAgger round for the MCM -> rollouts with oracle, MPM and Phoenix (MPM + MCM)
-# instructions on the same seeds.
+# data -> MCM -> a DAgger round for the MCM -> the four servers, and rollouts through them with
+# MPM-alone, Phoenix (MPM + MCM) and oracle instructions on the same seeds.
 #
 # Every expensive product is cached under cache/demo/ and reused on the next run; an
 # interrupted training resumes from its last checkpoint. Times are for this repository's
@@ -116,14 +116,34 @@ if (( DAGGER_EPISODES > 0 )); then
   fi
 fi
 
-mkdir -p "$RUNS/eval"
-step "7/8 $TRIALS rollouts each with oracle, MPM and Phoenix (MPM + MCM) instructions, same seeds"
-$PHOENIX eval policy --checkpoint "$policy" --task "$TASK" --trials "$TRIALS" --out "$RUNS/eval" | tee "$RUNS/eval/oracle.txt"
-$PHOENIX eval policy --checkpoint "$policy" --task "$TASK" --trials "$TRIALS" --out "$RUNS/eval" \
-  --instructions mpm --mpm "$mpm/model" | tee "$RUNS/eval/mpm.txt"
-$PHOENIX eval policy --checkpoint "$policy" --task "$TASK" --trials "$TRIALS" --out "$RUNS/eval" \
-  --instructions phoenix --mpm "$mpm/model" --mcm "$final_mcm/model" | tee "$RUNS/eval/phoenix.txt"
+# Stage 7 runs through the servers, as a deployment does: `phoenix up` starts the simulator, policy,
+# MPM and MCM servers as local processes and `phoenix eval table` drives them over HTTP (the same
+# per-seed outcomes as in-process `phoenix eval policy`: docs/benchmarks.md).
+table="$RUNS/table"
+up_log="$RUNS/phoenix_up.log"
+step "7/8 phoenix up (simulator, policy, MPM, MCM servers), then $TRIALS episodes each with MPM-alone (motion), Phoenix (MPM + MCM) and oracle instructions through them, same seeds (about $(( (TRIALS * 3 * 11 + 59) / 60 + 1 )) min)"
+$PHOENIX up --services simulator,policy,mpm,mcm --privileged --policy-checkpoint "$policy" --mpm-checkpoint "$mpm/model" \
+  --mcm-checkpoint "$final_mcm/model" --log-dir "$RUNS/server_logs" > "$up_log" 2>&1 &
+up_pid=$!
+stop_servers() { kill -TERM "$up_pid" 2>/dev/null && wait "$up_pid" 2>/dev/null || true; }
+trap stop_servers EXIT
+until grep -q "all healthy" "$up_log"; do
+  if ! kill -0 "$up_pid" 2>/dev/null; then
+    cat "$up_log"
+    echo "phoenix up failed; the servers' logs are in $RUNS/server_logs/" >&2
+    exit 1
+  fi
+  sleep 2
+done
+cat "$up_log"
+# A table run resumes from its log: a finished one only prints its table again, so start afresh.
+rm -rf "$table"
+$PHOENIX eval table --tasks "$TASK" --methods motion,phoenix,oracle --trials "$TRIALS" --workers 2 --render needed \
+  --out "$table"
+stop_servers
+trap - EXIT
 
-step "8/8 summary ($TASK, $TRIALS trials, same seeds)"
-grep -h "instruction success" "$RUNS/eval/oracle.txt" "$RUNS/eval/mpm.txt" "$RUNS/eval/phoenix.txt"
-echo "videos, per-trial and per-tick CSVs: $RUNS/eval/"
+step "8/8 summary ($TASK, $TRIALS trials, same seeds, through the servers)"
+cat "$table/table.md"
+echo "per-tick correction log: $table/log.sqlite (phoenix log show $table); frames: $table/frames/; plot: $table/table.png"
+echo "servers' logs: $RUNS/server_logs/"
