@@ -14,6 +14,7 @@ TASK=${DEMO_TASK:-Stack_D0}
 DEMOS=${DEMO_DEMOS:-200}
 POLICY_STEPS=${DEMO_POLICY_STEPS:-6000}
 TRIALS=${DEMO_TRIALS:-10}
+MAX_STEPS=${DEMO_MAX_STEPS:-}  # cut the final evaluation's episodes here (a smoke run); unset: the task's horizon
 CORRECTION_EPISODES=${DEMO_CORRECTION_EPISODES:-80}
 DAGGER_EPISODES=${DEMO_DAGGER_EPISODES:-40}  # 0: no DAgger round (the MCM of stage 5 is used)
 DAGGER_SEED=${DEMO_DAGGER_SEED:-200100}
@@ -139,11 +140,10 @@ cat "$up_log"
 # A table run resumes from its log: a finished one only prints its table again, so start afresh.
 rm -rf "$table"
 $PHOENIX eval table --tasks "$TASK" --methods motion,phoenix,oracle --trials "$TRIALS" --workers 2 --render needed \
-  --out "$table"
+  --out "$table" ${MAX_STEPS:+--max-steps "$MAX_STEPS"}
 stop_servers
 trap - EXIT
 
-step "8/8 summary ($TASK, $TRIALS trials, same seeds, through the servers)"
-cat "$table/table.md"
+step "8/8 summary ($TASK, $TRIALS trials, same seeds, through the servers: the table above, in $table/table.md)"
 echo "per-tick correction log: $table/log.sqlite (phoenix log show $table); frames: $table/frames/; plot: $table/table.png"
 echo "servers' logs: $RUNS/server_logs/"

@@ -183,6 +183,16 @@ def test_bad_commands_exit_2(tmp_path, trained):
     assert result.exit_code == 2 and "--mcm" in result.output
 
 
+def test_training_data_without_a_failure_is_refused_before_training(tmp_path):
+    """A toy `make demo` collected two episodes without one failure: the MCM trained, then its
+    server refused to start (no turn-1 answers to score). Now training says why, first."""
+    export = write_mcm_export(tmp_path, failure_rate=0.0)
+    result = cli.invoke(app, ["train", "mcm", "--data", str(export), "--out", str(tmp_path / "run")])
+    output = " ".join(result.output.split())
+    assert result.exit_code == 2 and "none of its" in output and "is a failure" in output
+    assert not (tmp_path / "run" / "model").exists()
+
+
 def test_turn2_all_learns_the_oracle_at_every_tick_that_recorded_it():
     from services.mcm.data import MCMItem
 

@@ -78,6 +78,10 @@ def train_mcm(config: MCMTrainConfig) -> TrainResult:
     train = [s for it in train_items for s in it.samples(config.turn2)]
     heldout = [s for it in held_items for s in it.samples()]  # held-out loss stays the paper's two turns
     answers = turn1_answers(train_items)
+    if len(answers) == 1:  # only "No.": scored decoding would have nothing to choose but it
+        raise MCMDataError(f"{data}: none of its {len(train_items)} training records is a failure, so an MCM trained "
+                           "on it could never flag one; collect more episodes, or check the failure rule they were "
+                           "judged by (corrections collect --correct-kinds)")
     if config.init_from is not None:
         _check_tokenizer_covers(config.init_from, [s.human for s in train[:200]] + answers)
     cfg = RunConfig(

@@ -22,7 +22,8 @@ WRONG = (  # the one wrong proposal of each class, and why it is wrong
 )
 
 
-def write_correction_dataset(root: Path, episodes: int = 8, ticks: int = 8, seed: int = 0) -> CorrectionDataset:
+def write_correction_dataset(root: Path, episodes: int = 8, ticks: int = 8, seed: int = 0,
+                             failure_rate: float = 0.5) -> CorrectionDataset:
     rng = np.random.default_rng(seed)
     dataset = CorrectionDataset.create(root, "Lift", "online")
     with dataset.writer("synthetic") as writer:
@@ -32,7 +33,7 @@ def write_correction_dataset(root: Path, episodes: int = 8, ticks: int = 8, seed
                 k = int(rng.integers(4))
                 image = dataset.save_frame(episode, t, class_image(k, rng=rng))
                 right = index_of(CLASS_ANSWERS[k])
-                failure = bool(rng.random() < 0.5)
+                failure = bool(rng.random() < failure_rate)
                 wrong, kind, goal = WRONG[k]
                 proposal = index_of(wrong) if failure else right
                 writer.add(CorrectionRecord(

@@ -1,0 +1,47 @@
+"""`make demo`'s script end to end at a toy scale: every stage runs, the last one through the
+four servers that `phoenix up` starts, and the servers are gone afterwards. Slow (minutes: it
+trains a policy, an MPM and an MCM, tiny as they are), so not in the default suite."""
+
+from __future__ import annotations
+
+import os
+import socket
+import sqlite3
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from phoenix.launcher import DEFAULT_PORTS
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _listening(port: int) -> bool:
+    with socket.socket() as probe:
+        return probe.connect_ex(("127.0.0.1", port)) == 0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(3600)
+def test_make_demo_runs_every_stage_and_ends_with_a_table_through_the_servers(tmp_path):
+    ports = [DEFAULT_PORTS[name] for name in ("simulator", "policy", "mpm", "mcm")]
+    if any(_listening(port) for port in ports):
+        pytest.skip(f"one of the servers' ports {ports} is in use")
+    runs = tmp_path / "runs"
+    env = {**os.environ, "DEMO_DEMOS": "4", "DEMO_POLICY_STEPS": "30", "DEMO_CORRECTION_EPISODES": "2",
+           "DEMO_DAGGER_EPISODES": "0", "DEMO_TRIALS": "1", "DEMO_MAX_STEPS": "40",
+           "DEMO_CACHE": str(tmp_path / "cache"), "DEMO_RUNS": str(runs), "MUJOCO_GL": "egl"}
+    done = subprocess.run(["bash", "scripts/demo.sh"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=3500)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    for stage in range(1, 9):
+        if stage != 6:  # 6 is the DAgger round, off here
+            assert f"== {stage}/8" in done.stdout
+    table = (runs / "table" / "table.md").read_text()
+    for row in ("MPM alone", "Phoenix (MPM + MCM)", "oracle"):
+        assert row in table
+    with sqlite3.connect(runs / "table" / "log.sqlite") as log:
+        methods = sorted(m for (m,) in log.execute("SELECT method FROM episodes WHERE ended IS NOT NULL"))
+        ticks = log.execute("SELECT count(*) FROM ticks").fetchone()[0]
+    assert methods == ["motion", "oracle", "phoenix"] and ticks >= 3  # every episode logged its ticks
+    assert not any(_listening(port) for port in ports), "a server outlived the script"
