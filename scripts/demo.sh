@@ -37,7 +37,7 @@ dagger_mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${CORRECTION_EPISODES}online_${
 step() { printf '\n== %s\n' "$*"; }
 
 if [[ ! -f "$data.done" ]]; then
-  step "1/8 collecting $DEMOS perturbed expert demos of $TASK with probes (about 10 min on 2 cores)"
+  step "1/8 collecting $DEMOS perturbed expert demos of $TASK with probes (about 30 min on 2 cores)"
   $PHOENIX demos collect --task "$TASK" --n "$DEMOS" --workers 2 --cameras agentview \
     --noise 0.2 --perturb 0.05 --probe 0.3 --out "$data" --overwrite
   touch "$data.done"
@@ -49,7 +49,7 @@ $PHOENIX demos inspect "$data" --contact-sheet "$RUNS/${TASK}_demo0.png"
 if [[ ! -f "$policy/.done" ]]; then
   resume=()
   [[ -f "$policy/config.json" ]] && resume=(--resume)
-  step "2/8 training the cpu policy, $POLICY_STEPS steps (about 35 min on 2 cores; Ctrl-C keeps a resumable checkpoint)"
+  step "2/8 training the cpu policy, $POLICY_STEPS steps (about 40 min on 2 cores; Ctrl-C keeps a resumable checkpoint)"
   $PHOENIX train policy --data "$data" --out "$policy" --preset cpu --steps "$POLICY_STEPS" "${resume[@]}"
   touch "$policy/.done"
 else
@@ -57,7 +57,7 @@ else
 fi
 
 if [[ ! -f "$mpm/.done" ]]; then
-  step "3/8 building and training the cpu MPM (15-20 min on 2 cores)"
+  step "3/8 building and training the cpu MPM (about 1.5 h on 2 cores: tower pretraining, then the LLaVA)"
   # Every step a training frame (held-out stays the 5 Hz ticks): 4x the frames, measured worth it.
   $PHOENIX data mpm --demos "$data" --out "$mpm_data" --train-stride 1 --overwrite
   resume=(--overwrite)
