@@ -30,7 +30,8 @@ def checkpoint(tmp_path_factory):
 
 def test_oracle_look_ahead_matches_the_experts_real_next_four_actions():
     """Along a real expert episode, the oracle's instruction at each tick (computed in the
-    shadow env from the state alone) agrees with the annotation of what the expert then did."""
+    shadow env from the state and the gripper's command alone) agrees with the annotation of what
+    the expert then did."""
     from services.simulator.environment import TaskEnv
     from services.simulator.experts import make_expert
 
@@ -39,15 +40,16 @@ def test_oracle_look_ahead_matches_the_experts_real_next_four_actions():
     expert = make_expert("Lift")
     try:
         env.reset(3)
-        states, actions, done = [], [], False
+        states, commands, actions, done = [], [], [], False
         while not done:
             states.append(env.sim_state())
+            commands.append(env.gripper_command())
             action = expert.act(env.privileged())
             actions.append(action)
             _, _, done, success = env.step(action)
         assert success
         truth = annotate_actions(np.asarray(actions))[::4]
-        predicted = [oracle.instruction(states[t]) for t in range(0, len(states), 4)]
+        predicted = [oracle.instruction(states[t], commands[t]) for t in range(0, len(states), 4)]
         agree = np.mean(np.asarray(predicted) == truth)
         assert agree >= 0.85, (predicted, truth.tolist())
         assert len(set(truth.tolist())) >= 3  # the episode has several different instructions
