@@ -171,9 +171,9 @@ class ScriptedCorrector:
     def look(self, sim_state: np.ndarray, gripper_command: np.ndarray | None = None) -> tuple[int, str, str]:
         """(oracle instruction, expert phase, its subgoal) at a state and gripper command
         (`TaskEnv.gripper_command`, which the look-ahead needs: `LookaheadOracle.instruction`)."""
-        self.oracle.shadow.set_sim_state(sim_state, gripper_command)
-        phase = self.expert.phase(self.oracle.shadow.privileged())
-        return self.oracle.instruction(sim_state, gripper_command), phase.name, phase.subgoal
+        oracle, start = self.oracle.look(sim_state, gripper_command)
+        phase = self.expert.phase(start)
+        return oracle, phase.name, phase.subgoal
 
     def verdict(self, sim_state: np.ndarray, proposal: int, rule: FailureRule | None = None,
                 gripper_command: np.ndarray | None = None) -> Verdict:

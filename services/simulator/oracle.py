@@ -59,13 +59,17 @@ class LookaheadOracle:
         """The look-ahead from MuJoCo state `sim_state` with the gripper's ramped command
         (`TaskEnv.gripper_command`; None: zero). Both set, the answer depends on nothing else:
         not on the states this shadow looked ahead from before (another episode's, another session's)."""
+        return self.look(sim_state, gripper_command)[0]
+
+    def look(self, sim_state: np.ndarray, gripper_command: np.ndarray | None = None) -> tuple[int, object]:
+        """(`instruction`, the privileged state it started from): one state set serves both."""
         self.shadow.set_sim_state(sim_state, gripper_command)
-        actions = []
+        seen, actions = [], []
         for _ in range(self.window):
-            action = self.expert.act(self.shadow.privileged())
-            actions.append(action)
-            self.shadow.step(action)
-        return int(annotate_actions(np.asarray(actions), self.threshold, self.window)[0])
+            seen.append(self.shadow.privileged())
+            actions.append(self.expert.act(seen[-1]))
+            self.shadow.step(actions[-1])
+        return int(annotate_actions(np.asarray(actions), self.threshold, self.window)[0]), seen[0]
 
     def next_instruction(self, env, obs) -> int:
         """The instructor interface of the rollouts: the oracle at the env's current state."""
