@@ -76,6 +76,9 @@ class _StoredState:
     def gripper_command(self) -> np.ndarray:
         return self.command
 
+    def oracle_state(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.state, self.command
+
 
 class _Recorder:
     """Wraps a corrector: each verdict becomes a record of the current episode. With a `decider`
@@ -118,7 +121,7 @@ class _Sampler:
     def next_instruction(self, env, frame: Frame) -> int:
         proposal = self.inner.next_instruction(env, frame)
         if frame.step >= self._next:
-            self.kept.append((frame, (env.sim_state(), env.gripper_command()), proposal))
+            self.kept.append((frame, env.oracle_state(), proposal))
             self._next = (frame.step // self.every + 1) * self.every
         return proposal
 

@@ -50,6 +50,10 @@ class LocalEnvironment:
     def gripper_command(self) -> np.ndarray:
         return self.env.gripper_command()
 
+    def oracle_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(sim_state, gripper_command), read together: what a look-ahead starts from."""
+        return self.env.sim_state(), self.env.gripper_command()
+
     def model_xml(self) -> str:
         return self.env.model_xml()
 
@@ -132,7 +136,8 @@ class ScriptedCorrectorAdapter:
                                            rule=rule or FailureRule())
 
     def check(self, env, frame: Frame, proposal: int) -> Correction:
-        v = self.corrector.verdict(env.sim_state(), proposal, gripper_command=env.gripper_command())
+        state, command = env.oracle_state()
+        v = self.corrector.verdict(state, proposal, gripper_command=command)
         return Correction(failure=v.failure, instruction=v.decided, failure_type=v.failure_type, reflection=v.reflection,
                           goal=v.goal, disagreement=v.disagreement, phase=v.phase, oracle=v.oracle)
 

@@ -63,7 +63,9 @@ def hold_action(last: np.ndarray) -> np.ndarray:
 
 
 class _BetweenSteps:
-    """The environment as the planner sees it: `sim_state` waits for the step in progress."""
+    """The environment as the planner sees it: the privileged reads wait for the step in progress.
+    `oracle_state` reads the state and the gripper's command under one hold of the lock, so a
+    look-ahead never starts from one step's state with the next step's command."""
 
     def __init__(self, env: Environment, lock: threading.Lock) -> None:
         self._env, self._lock = env, lock
@@ -75,6 +77,10 @@ class _BetweenSteps:
     def gripper_command(self) -> np.ndarray:
         with self._lock:
             return self._env.gripper_command()
+
+    def oracle_state(self) -> tuple[np.ndarray, np.ndarray]:
+        with self._lock:
+            return self._env.oracle_state()
 
     def __getattr__(self, name: str):
         return getattr(self._env, name)

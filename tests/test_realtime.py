@@ -60,6 +60,12 @@ class FakeEnv:
         assert not self.stepping.is_set()
         return np.array([self.step_count], float)
 
+    def oracle_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Two reads a few ms apart, as a robot's state and its gripper's command would be."""
+        state = np.array([self.step_count], float)
+        time.sleep(0.004)
+        return state, np.array([self.step_count], float)
+
     def close(self) -> None:
         pass
 
@@ -148,6 +154,28 @@ def test_actions_run_one_per_period_in_chunk_order_while_the_next_tick_is_planne
     assert actor.threads - {threading.current_thread().name} and not planner_threads()
     assert all(t.latency.keys() >= {"instructor", "actor", "env"} for t in episode.ticks)
     assert len(episode.frames) == 25 and episode.frames[-1][1] is None
+
+
+class PairInstructor(FakeInstructor):
+    """Reads (state, gripper command) as the look-ahead oracle does, and keeps every pair."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.pairs: list[tuple[float, float]] = []
+
+    def next_instruction(self, env, frame: Frame) -> int:
+        state, command = env.oracle_state()
+        self.pairs.append((float(state[0]), float(command[0])))
+        return 3
+
+
+def test_the_planner_reads_state_and_gripper_command_from_one_step():
+    # At 200 Hz a step falls inside the fake's 4 ms between the two reads unless the planner's
+    # view holds the step lock across both (a forwarded, unlocked read gives mismatched pairs).
+    env, instructor = FakeEnv(horizon=80), PairInstructor()
+    run_episode_realtime(env, instructor, FakeActor(), SEED, rate_hz=200.0)
+    assert len(instructor.pairs) >= 10
+    assert all(state == command for state, command in instructor.pairs), instructor.pairs
 
 
 def test_a_slow_actor_makes_late_ticks_whose_steps_hold_still_with_the_gripper_kept():

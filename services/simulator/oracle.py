@@ -73,7 +73,7 @@ class LookaheadOracle:
 
     def next_instruction(self, env, obs) -> int:
         """The instructor interface of the rollouts: the oracle at the env's current state."""
-        return self.instruction(env.sim_state(), env.gripper_command())
+        return self.instruction(*env.oracle_state())
 
     def close(self) -> None:
         self.shadow.close()
