@@ -117,13 +117,31 @@ def test_batched_scoring_equals_teacher_forcing_each_candidate(random_mllm):
     assert scores.probabilities.sum() == pytest.approx(1.0)
     prompt = mllm.codec.prompt_ids(TURN)
     pixels = mllm.pixel_values([image])
-    for k in (0, 5, 17, 36):  # different lengths: the slight adjustment, singles, pairs
+    for k in range(len(VOCABULARY)):  # every branch of the candidates' prefix tree
         answer = mllm.codec.answer_ids(TURN, VOCABULARY[k])
         with torch.no_grad():
             logits = mllm.model(input_ids=torch.tensor([prompt + answer]), pixel_values=pixels).logits[0]
         logp = torch.log_softmax(logits.float(), -1)
         expected = sum(float(logp[len(prompt) - 1 + j, t]) for j, t in enumerate(answer))
         assert scores.logprobs[k] == pytest.approx(expected, abs=1e-3)
+
+
+def test_the_candidate_tree_feeds_each_shared_prefix_once(random_mllm):
+    from phoenix.mllm.decoding import _candidate_tree
+
+    mllm, _ = random_mllm
+    tree = _candidate_tree(mllm.codec, TURN, tuple(VOCABULARY))
+    answers = [mllm.codec.answer_ids(TURN, v) for v in VOCABULARY]
+    prefixes = {tuple(a[:j]) for a in answers for j in range(1, len(a))}
+    assert len(tree.tokens) == len(prefixes) < sum(len(a) - 1 for a in answers)
+    for c, answer in enumerate(answers):  # candidate c's j-th scored node is its (j+1)-token prefix
+        for j in range(len(answer) - 1):
+            k = int(tree.node[c, j])
+            assert int(tree.depth[k]) == j and int(tree.tokens[k]) == answer[j] and int(tree.token[c, j]) == answer[j + 1]
+            # it sees exactly the nodes of its own shorter prefixes
+            assert int(tree.ancestors[k].sum()) == j + 1
+            assert all(tree.ancestors[k, int(tree.node[c, i])] for i in range(j + 1))
+        assert int(tree.mask[c].sum()) == len(answer) - 1 and tree.counts[c] == len(answer)
 
 
 def test_scoring_many_frames_at_once_equals_scoring_each_alone(random_mllm):

@@ -3,9 +3,9 @@
 - `generate`: greedy (or sampled) decoding with a KV cache, stopping at EOS; the caller snaps
   the text to the vocabulary.
 - `score_candidates`: vocabulary-constrained scoring. The prompt (image + question) is run
-  once; its cache is repeated for every candidate and all continuations are scored in one
-  batched forward pass. Returns each candidate's total log-probability and the distribution
-  renormalised over the candidates.
+  once; the candidates, as a prefix tree of their tokens, follow it in one forward pass with a
+  tree attention mask (each token sees the prompt and its own branch). Returns each candidate's
+  total log-probability and the distribution renormalised over the candidates.
 """
 
 from __future__ import annotations
@@ -90,17 +90,57 @@ def generate(
     return Generation(mllm.codec.decode(tokens), tokens, total, finished, n_prompt)
 
 
+@dataclass(frozen=True)
+class CandidateTree:
+    """The candidates' tokens as a prefix tree, to score every candidate in one short pass.
+
+    Node k is a distinct proper prefix of some candidate; it is fed its last token at position
+    `depth[k]` after the prompt and may see only the prompt and its own ancestors (itself
+    included). Candidate c's token j+1 is scored at the node of its first j+1 tokens:
+    `node[c, j]`, `token[c, j]`, where `mask[c, j]`. The 37 instructions share most of their
+    words ("move the arm ..."), so the tree holds about a third of the padded batch's tokens."""
+
+    first: torch.Tensor  # (n,) each candidate's first token, scored from the prompt's last logits
+    tokens: torch.Tensor  # (N,)
+    depth: torch.Tensor  # (N,)
+    ancestors: torch.Tensor  # (N, N) bool: node i may attend to node j
+    node: torch.Tensor  # (n, L)
+    token: torch.Tensor  # (n, L)
+    mask: torch.Tensor  # (n, L) bool
+    counts: np.ndarray  # (n,) answer tokens of each candidate, EOS included
+    key: tuple  # the candidates' token sequences: requests with equal keys share a pass
+
+
 @lru_cache(maxsize=64)
-def _candidate_batch(codec, human_turn: str, candidates: tuple[str, ...]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Right-padded candidate ids (n, L) and their mask; cached because the 37 rarely change."""
+def _candidate_tree(codec, human_turn: str, candidates: tuple[str, ...]) -> CandidateTree:
+    """Cached because the 37 rarely change."""
     encoded = [codec.answer_ids(human_turn, c) for c in candidates]
-    length = max(len(e) for e in encoded)
-    ids = torch.full((len(encoded), length), codec.tokenizer.pad_token_id or 0, dtype=torch.long)
-    mask = torch.zeros((len(encoded), length), dtype=torch.bool)
-    for i, e in enumerate(encoded):
-        ids[i, : len(e)] = torch.tensor(e)
-        mask[i, : len(e)] = True
-    return ids, mask
+    index: dict[tuple[int, ...], int] = {}
+    tokens, depth, parent = [], [], []
+    for e in encoded:
+        for j in range(1, len(e)):
+            prefix = tuple(e[:j])
+            if prefix not in index:
+                index[prefix] = len(tokens)
+                tokens.append(e[j - 1])
+                depth.append(j - 1)
+                parent.append(index.get(prefix[:-1], -1))
+    ancestors = torch.zeros((len(tokens), len(tokens)), dtype=torch.bool)
+    for i in range(len(tokens)):
+        k = i
+        while k >= 0:
+            ancestors[i, k], k = True, parent[k]
+    width = max(len(e) for e in encoded) - 1
+    node = torch.zeros((len(encoded), width), dtype=torch.long)
+    token, mask = torch.zeros_like(node), torch.zeros((len(encoded), width), dtype=torch.bool)
+    for c, e in enumerate(encoded):
+        for j in range(1, len(e)):
+            node[c, j - 1], token[c, j - 1], mask[c, j - 1] = index[tuple(e[:j])], e[j], True
+    return CandidateTree(
+        first=torch.tensor([e[0] for e in encoded]), tokens=torch.tensor(tokens, dtype=torch.long),
+        depth=torch.tensor(depth, dtype=torch.long), ancestors=ancestors, node=node, token=token, mask=mask,
+        counts=np.array([len(e) for e in encoded]), key=tuple(tuple(e) for e in encoded),
+    )
 
 
 @dataclass(frozen=True)
@@ -119,45 +159,51 @@ def score_candidates(mllm: MLLM, image: np.ndarray, human_turn: str, candidates:
 
 def score_candidates_many(mllm: MLLM, requests: Sequence[ScoreRequest]) -> list[CandidateScores]:
     """`score_candidates` for several frames at once: requests whose prompts have the same token
-    length and whose candidates tokenise the same share one prefill and one continuation pass
+    length and whose candidates tokenise the same share one prefill and one tree pass
     (same-length prompts need no padding, so each request's scores are the ones it gets alone)."""
     from phoenix.batching import grouped
 
     for r in requests:
         if not r.candidates:
             raise ValueError("no candidates to score")
-    # Each request tokenised once: (request, its prompt ids, its candidates' ids and mask).
-    prepared = [(r, mllm.codec.prompt_ids(r.human_turn), *_candidate_batch(mllm.codec, r.human_turn, r.candidates))
+    # Each request tokenised once: (request, its prompt ids, its candidates' tree).
+    prepared = [(r, mllm.codec.prompt_ids(r.human_turn), _candidate_tree(mllm.codec, r.human_turn, r.candidates))
                 for r in requests]
+    return grouped(prepared, lambda item: (len(item[1]), item[2].key), lambda group: _score_group(mllm, group))
 
-    def key(item) -> tuple:
-        _, prompt, ids, _ = item
-        return len(prompt), ids.shape, ids.numpy().tobytes()
 
-    return grouped(prepared, key, lambda group: _score_group(mllm, group))
+# Attention implementations that take a custom 4D mask (the tree's); flash attention does not.
+TREE_ATTENTION = ("sdpa", "eager")
 
 
 @torch.inference_mode()
 def _score_group(mllm: MLLM, group: list[tuple]) -> list[CandidateScores]:
-    """One prefill and one continuation pass for requests of the same prompt length and candidates."""
-    _, _, ids, mask = group[0]
-    ids, mask = ids.to(mllm.device), mask.to(mllm.device)
-    prompts = torch.tensor([prompt for _, prompt, _, _ in group], device=mllm.device)
-    out = mllm.model(input_ids=prompts, pixel_values=mllm.pixel_values([r.image for r, _, _, _ in group]),
+    """One prefill and one tree pass for requests of the same prompt length and candidates."""
+    attention = mllm.model.config._attn_implementation
+    if attention not in TREE_ATTENTION:
+        raise ValueError(f"scored decoding needs {' or '.join(TREE_ATTENTION)} attention; the model uses {attention!r}")
+    tree: CandidateTree = group[0][2]
+    prompts = torch.tensor([prompt for _, prompt, _ in group], device=mllm.device)
+    out = mllm.model(input_ids=prompts, pixel_values=mllm.pixel_values([r.image for r, _, _ in group]),
                      use_cache=True, logits_to_keep=1)
-    b, n = len(group), ids.shape[0]
-    total = torch.log_softmax(out.logits[:, -1].float(), dim=-1)[:, ids[:, 0]]  # (b, n): log P(token 1 | prompt)
-    if ids.shape[1] > 1:
-        cache = out.cache
-        cache.batch_repeat_interleave(n)  # (b * n): every prompt's cache once per candidate, prompt-major
-        # Right padding needs no attention mask: real tokens never attend to later positions.
-        follow = mllm.model(input_ids=ids[:, :-1].repeat(b, 1), cache=cache, use_cache=True)
-        logp = torch.log_softmax(follow.logits.float(), dim=-1)
-        following = logp.gather(-1, ids[:, 1:].repeat(b, 1)[..., None])[..., 0]  # log P(token j+1 | prompt, <=j)
-        total = total + (following * mask[:, 1:].repeat(b, 1)).sum(dim=1).view(b, n)
-    counts = mask.sum(dim=1).cpu().numpy()
+    b, length, n_nodes = len(group), prompts.shape[1], len(tree.tokens)
+    total = torch.log_softmax(out.logits[:, -1].float(), dim=-1)[:, tree.first.to(mllm.device)]  # log P(token 1 | prompt)
+    if n_nodes:
+        dtype = mllm.model.dtype
+        visible = torch.full((n_nodes, length + n_nodes), torch.finfo(dtype).min, dtype=dtype, device=mllm.device)
+        visible[:, :length] = 0  # the prompt
+        visible[:, length:].masked_fill_(tree.ancestors.to(mllm.device), 0)  # the node's own branch
+        follow = mllm.model(
+            input_ids=tree.tokens.to(mllm.device).repeat(b, 1),
+            position_ids=(length + tree.depth.to(mllm.device)).repeat(b, 1),
+            attention_mask=visible[None, None].expand(b, 1, -1, -1),
+            cache=out.cache, use_cache=True,
+        )
+        logp = torch.log_softmax(follow.logits.float(), dim=-1)  # (b, N, vocab)
+        node, token, mask = (t.to(mllm.device) for t in (tree.node, tree.token, tree.mask))
+        total = total + (logp[:, node, token] * mask).sum(dim=-1)  # (b, n): log P(token j+1 | prompt, <=j)
     results = []
     for row in total.cpu().numpy().astype(np.float64):
         probabilities = np.exp(row - row.max())
-        results.append(CandidateScores(row, probabilities / probabilities.sum(), prompts.shape[1], counts))
+        results.append(CandidateScores(row, probabilities / probabilities.sum(), length, tree.counts))
     return results
