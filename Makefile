@@ -10,11 +10,14 @@ setup:
 demo: setup
 	@bash scripts/demo.sh
 
+# Whole test files to each worker (--dist loadfile): their module fixtures are built once.
+XDIST := -n auto --maxprocesses 4 --dist loadfile
+
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q $(XDIST)
 
 test-all: setup
-	$(PY) -m pytest -q -m ""
+	$(PY) -m pytest -q $(XDIST) -m ""
 
 bench: setup
 	$(PY) benchmarks/annotator_speed.py

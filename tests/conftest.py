@@ -10,6 +10,9 @@ import pytest
 from phoenix.launcher import ServiceProcess
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# pytest-xdist's workers start with COLUMNS=80, and rich fixes a console's width from COLUMNS when
+# it is made (at import): the CLI tests' own COLUMNS would not reach it. Serial runs have none.
+os.environ.pop("COLUMNS", None)
 
 
 class RunningServer(ServiceProcess):
