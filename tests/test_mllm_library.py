@@ -144,15 +144,22 @@ def test_the_candidate_tree_feeds_each_shared_prefix_once(random_mllm):
         assert int(tree.mask[c].sum()) == len(answer) - 1 and tree.counts[c] == len(answer)
 
 
-def test_scoring_many_frames_at_once_equals_scoring_each_alone(random_mllm):
-    """Same-length prompts share one pass; a different prompt length is its own group."""
+def test_scoring_many_frames_at_once_equals_scoring_each_alone(random_mllm, monkeypatch):
+    """Prompts of two lengths share one pass, the shorter left-padded."""
     mllm, _ = random_mllm
     rng = np.random.default_rng(4)
     other = mpm_human_turn("lift the red cube off the table and hold it up high")
     assert len(mllm.codec.prompt_ids(other)) != len(mllm.codec.prompt_ids(TURN))
     requests = [ScoreRequest(class_image(k % 3, rng=rng), turn, tuple(VOCABULARY))
                 for k, turn in enumerate([TURN, TURN, other, TURN, other])]
+    import phoenix.mllm.decoding as decoding
+
+    passes = []
+    real_group = decoding._score_group
+    monkeypatch.setattr(decoding, "_score_group", lambda m, group: passes.append(len(group)) or real_group(m, group))
     together = score_candidates_many(mllm, requests)
+    assert passes == [5]  # one prefill for all five, the shorter prompts padded
+    monkeypatch.undo()
     for request, scores in zip(requests, together):
         alone = score_candidates(mllm, request.image, request.human_turn, VOCABULARY)
         np.testing.assert_allclose(scores.logprobs, alone.logprobs, atol=1e-4)

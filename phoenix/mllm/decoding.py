@@ -158,9 +158,10 @@ def score_candidates(mllm: MLLM, image: np.ndarray, human_turn: str, candidates:
 
 
 def score_candidates_many(mllm: MLLM, requests: Sequence[ScoreRequest]) -> list[CandidateScores]:
-    """`score_candidates` for several frames at once: requests whose prompts have the same token
-    length and whose candidates tokenise the same share one prefill and one tree pass
-    (same-length prompts need no padding, so each request's scores are the ones it gets alone)."""
+    """`score_candidates` for several frames at once: requests whose candidates tokenise the same
+    share one prefill and one tree pass. Prompts of different lengths are left-padded, and the
+    padding is masked out and left out of the positions, so each request gets the scores it gets
+    alone (to float rounding)."""
     from phoenix.batching import grouped
 
     for r in requests:
@@ -169,41 +170,60 @@ def score_candidates_many(mllm: MLLM, requests: Sequence[ScoreRequest]) -> list[
     # Each request tokenised once: (request, its prompt ids, its candidates' tree).
     prepared = [(r, mllm.codec.prompt_ids(r.human_turn), _candidate_tree(mllm.codec, r.human_turn, r.candidates))
                 for r in requests]
-    return grouped(prepared, lambda item: (len(item[1]), item[2].key), lambda group: _score_group(mllm, group))
+    return grouped(prepared, lambda item: item[2].key, lambda group: _score_group(mllm, group))
 
 
 # Attention implementations that take a custom 4D mask (the tree's); flash attention does not.
 TREE_ATTENTION = ("sdpa", "eager")
 
 
+def _left_padded(prompts: list[list[int]], pad_id: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(b, L) ids, each prompt right-aligned, and the (b, L) mask of its real tokens."""
+    length = max(len(p) for p in prompts)
+    ids = torch.full((len(prompts), length), pad_id, dtype=torch.long)
+    real = torch.zeros((len(prompts), length), dtype=torch.bool)
+    for i, prompt in enumerate(prompts):
+        ids[i, length - len(prompt):] = torch.tensor(prompt)
+        real[i, length - len(prompt):] = True
+    return ids, real
+
+
 @torch.inference_mode()
 def _score_group(mllm: MLLM, group: list[tuple]) -> list[CandidateScores]:
-    """One prefill and one tree pass for requests of the same prompt length and candidates."""
+    """One prefill and one tree pass for requests whose candidates are the same."""
     attention = mllm.model.config._attn_implementation
     if attention not in TREE_ATTENTION:
         raise ValueError(f"scored decoding needs {' or '.join(TREE_ATTENTION)} attention; the model uses {attention!r}")
-    tree: CandidateTree = group[0][2]
-    prompts = torch.tensor([prompt for _, prompt, _ in group], device=mllm.device)
-    out = mllm.model(input_ids=prompts, pixel_values=mllm.pixel_values([r.image for r, _, _ in group]),
-                     use_cache=True, logits_to_keep=1)
-    b, length, n_nodes = len(group), prompts.shape[1], len(tree.tokens)
-    total = torch.log_softmax(out.logits[:, -1].float(), dim=-1)[:, tree.first.to(mllm.device)]  # log P(token 1 | prompt)
+    device, dtype, tree = mllm.device, mllm.model.dtype, group[0][2]
+    lengths = torch.tensor([len(prompt) for _, prompt, _ in group], device=device)
+    ids, real = (t.to(device) for t in _left_padded([prompt for _, prompt, _ in group], mllm.tokenizer.pad_token_id or 0))
+    b, width, n_nodes = ids.shape[0], ids.shape[1], len(tree.tokens)
+    blocked = torch.finfo(dtype).min
+    padded = bool((lengths != width).any())
+    prefill = {}
+    if padded:  # causal over the real tokens; a pad sees itself only, so no row is fully masked
+        causal = torch.ones((width, width), dtype=torch.bool, device=device).tril()
+        allowed = (causal[None] & real[:, None, :]) | torch.eye(width, dtype=torch.bool, device=device)[None]
+        prefill = {"attention_mask": torch.zeros(allowed.shape, dtype=dtype, device=device).masked_fill_(~allowed, blocked)[:, None],
+                   "position_ids": (real.long().cumsum(dim=1) - 1).clamp(min=0)}
+    out = mllm.model(input_ids=ids, pixel_values=mllm.pixel_values([r.image for r, _, _ in group]),
+                     use_cache=True, logits_to_keep=1, **prefill)
+    total = torch.log_softmax(out.logits[:, -1].float(), dim=-1)[:, tree.first.to(device)]  # log P(token 1 | prompt)
     if n_nodes:
-        dtype = mllm.model.dtype
-        visible = torch.full((n_nodes, length + n_nodes), torch.finfo(dtype).min, dtype=dtype, device=mllm.device)
-        visible[:, :length] = 0  # the prompt
-        visible[:, length:].masked_fill_(tree.ancestors.to(mllm.device), 0)  # the node's own branch
+        visible = torch.full((b, n_nodes, width + n_nodes), blocked, dtype=dtype, device=device)
+        visible[:, :, :width].masked_fill_(real[:, None, :], 0)  # the prompt's real tokens
+        visible[:, :, width:].masked_fill_(tree.ancestors.to(device)[None], 0)  # the node's own branch
         follow = mllm.model(
-            input_ids=tree.tokens.to(mllm.device).repeat(b, 1),
-            position_ids=(length + tree.depth.to(mllm.device)).repeat(b, 1),
-            attention_mask=visible[None, None].expand(b, 1, -1, -1),
+            input_ids=tree.tokens.to(device).repeat(b, 1),
+            position_ids=lengths[:, None] + tree.depth.to(device)[None],
+            attention_mask=visible[:, None],
             cache=out.cache, use_cache=True,
         )
         logp = torch.log_softmax(follow.logits.float(), dim=-1)  # (b, N, vocab)
-        node, token, mask = (t.to(mllm.device) for t in (tree.node, tree.token, tree.mask))
+        node, token, mask = (t.to(device) for t in (tree.node, tree.token, tree.mask))
         total = total + (logp[:, node, token] * mask).sum(dim=-1)  # (b, n): log P(token j+1 | prompt, <=j)
     results = []
-    for row in total.cpu().numpy().astype(np.float64):
+    for row, length in zip(total.cpu().numpy().astype(np.float64), lengths.tolist()):
         probabilities = np.exp(row - row.max())
         results.append(CandidateScores(row, probabilities / probabilities.sum(), length, tree.counts))
     return results
