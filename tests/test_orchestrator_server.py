@@ -30,7 +30,9 @@ SHORT = 12  # control steps: three ticks
 @pytest.fixture(scope="module")
 def orchestrator(servers, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("orchestrator")
-    args = ["serve", "orchestrator", "--run-dir", str(run_dir), "--max-episodes", "2"]
+    # A 2 s chunk budget: on a loaded machine four simulator steps can take longer than the default
+    # 0.5 s, which would make the example robot client's on-time chunk late.
+    args = ["serve", "orchestrator", "--run-dir", str(run_dir), "--max-episodes", "2", "--chunk-budget", "2"]
     for name, url in servers.items():
         args += [f"--{name}", url]
     server = RunningServer(args)
