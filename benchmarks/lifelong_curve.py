@@ -5,7 +5,7 @@ Not run yet (hours on 2 cores). With the `make demo` models of Stack_D0:
     .venv/bin/python benchmarks/lifelong_curve.py --task Stack_D0 \\
         --policy cache/demo/policy_cpu_Stack_D0_200demos_6000steps \\
         --mpm cache/demo/mpm_cpu_Stack_D0_200demos_every_step/model \\
-        --mcm cache/views/mcm_agentview/model \\
+        --mcm cache/demo/mcm_cpu_Stack_D0_200demos_80online_40phoenix_gripper_wrist/model \\
         --demos cache/demo/Stack_D0_200_perturbed_probes.hdf5 \\
         --rollouts 10,30,50 --trials 50 --workers 2 --out runs/lifelong_curve
 
