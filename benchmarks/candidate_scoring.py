@@ -71,7 +71,7 @@ def ms_per_request(fn, calls: int, batch: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", type=Path, required=True, help="an MPM or MCM model directory")
-    parser.add_argument("--mcm", action="store_true", help="ask the MCM's turn-2 question instead of the MPM's")
+    parser.add_argument("--mcm", action="store_true", help="an MCM checkpoint: score its turn-1 answers instead of the MPM's instructions")
     parser.add_argument("--batches", default="1,8", help="requests per pass, comma-separated")
     parser.add_argument("--calls", type=int, default=30, help="timed passes per row")
     args = parser.parse_args()

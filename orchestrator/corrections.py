@@ -73,9 +73,6 @@ class _StoredState:
     def sim_state(self) -> np.ndarray:
         return self.state
 
-    def gripper_command(self) -> np.ndarray:
-        return self.command
-
     def oracle_state(self) -> tuple[np.ndarray, np.ndarray]:
         return self.state, self.command
 

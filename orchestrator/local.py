@@ -47,9 +47,6 @@ class LocalEnvironment:
     def sim_state(self) -> np.ndarray:
         return self.env.sim_state()
 
-    def gripper_command(self) -> np.ndarray:
-        return self.env.gripper_command()
-
     def oracle_state(self) -> tuple[np.ndarray, np.ndarray]:
         """(sim_state, gripper_command), read together: what a look-ahead starts from."""
         return self.env.sim_state(), self.env.gripper_command()

@@ -33,7 +33,7 @@ ends the episode with its reason (the tick whose chunk was running is kept: some
 ran); any other exception of the planner is re-raised here. The planner thread is joined
 before this returns, whatever happened. A plan still in flight when the episode ends is
 waited for and dropped (its tick never ran). The planner reads privileged state
-(`env.sim_state()`, for a scripted oracle or corrector) between steps, never during one, so it
+(`env.sim_state()`, `env.oracle_state()`: a scripted oracle or corrector) between steps, never during one, so it
 may be a step or two newer than its frame.
 """
 
@@ -73,10 +73,6 @@ class _BetweenSteps:
     def sim_state(self) -> np.ndarray:
         with self._lock:
             return self._env.sim_state()
-
-    def gripper_command(self) -> np.ndarray:
-        with self._lock:
-            return self._env.gripper_command()
 
     def oracle_state(self) -> tuple[np.ndarray, np.ndarray]:
         with self._lock:
