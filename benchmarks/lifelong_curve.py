@@ -11,7 +11,8 @@ Not run yet (hours on 2 cores). With the `make demo` models of Stack_D0:
 
 runs `phoenix lifelong` once per labeling (`--labels tick` into OUT/tick, `--labels hindsight`
 into OUT/hindsight; the same starting MPM, seeds, mix and rollouts), one after the other so
-each has the machine's cores, then writes OUT/curve.md (MPM-alone success after 0, 10, 30, 50
+each has the machine's cores (hindsight copies tick's stage-0 evaluation and stage-1 rollouts,
+which do not depend on the labels, with `--reuse-from`), then writes OUT/curve.md (MPM-alone success after 0, 10, 30, 50
 rollouts for both, with 95% Wilson intervals and the gain over stage 0) and OUT/curve.png (both
 curves). Each run resumes where it stopped, so an interrupted benchmark is rerun as it was
 started; `--report` only redraws the table and the plot from what OUT holds. Options after `--`
@@ -36,10 +37,13 @@ LABELINGS = ("tick", "hindsight")
 
 
 def run(args: argparse.Namespace, labels: str, extra: list[str]) -> None:
+    # The labelings share the starting MPM, so the later ones take the first one's stage-0
+    # evaluation and stage-1 rollouts instead of running them again (`--reuse-from`).
+    reuse = [] if labels == LABELINGS[0] else ["--reuse-from", str(args.out / LABELINGS[0])]
     command = [sys.executable, "-m", "phoenix.cli", "lifelong", "--task", args.task, "--policy", str(args.policy),
                "--mpm", str(args.mpm), "--mcm", str(args.mcm), "--demos", str(args.demos), "--rollouts", args.rollouts,
                "--trials", str(args.trials), "--workers", str(args.workers), "--labels", labels,
-               "--out", str(args.out / labels), *extra]
+               "--out", str(args.out / labels), *reuse, *extra]
     print("+", " ".join(command), flush=True)
     subprocess.run(command, cwd=ROOT, check=True)
 

@@ -46,6 +46,9 @@ episodes and 50 rollouts, about 30 s each, plus 3 fine-tunings):
         --rollouts 10,30,50 --trials 50 --labels tick --workers 2 --out runs/lifelong/Stack_D0_tick
 
 `benchmarks/lifelong_curve.py` runs it for both labelings and puts the curves side by side.
+`--reuse-from` another run that differs only in fine-tuning settings (labels, mix, epochs, ...)
+copies its stage-0 evaluation and stage-1 rollouts, which those settings cannot change, instead
+of running them again (an hour of a Stack_D0 curve on 2 cores).
 """
 
 from __future__ import annotations
@@ -110,10 +113,11 @@ class LifelongConfig:
     mpm_url: str | None = None  # a running MPM server to reload after each stage
     mpm_token: str | None = field(default=None, repr=False)
     progress: bool = True
+    reuse_from: Path | None = None  # another run whose stage-0 evaluation and stage-1 rollouts are this run's too
 
     def recorded(self) -> dict:
         """What a rerun into the same OUT must repeat (all but the stage list, the server, speed)."""
-        skip = {"rollouts", "out", "mpm_url", "mpm_token", "progress", "threads", "video"}
+        skip = {"rollouts", "out", "mpm_url", "mpm_token", "progress", "threads", "video", "reuse_from"}
         return {k: str(v) if isinstance(v, Path) else v for k, v in asdict(self).items() if k not in skip}
 
 
@@ -510,6 +514,66 @@ def _open_record(cfg: LifelongConfig) -> dict:
     return record
 
 
+# Settings that only change how the MPM is fine-tuned: two runs that differ in nothing else evaluate
+# the same stage-0 MPM on the same seeds and roll out the same stage-1 episodes from it.
+FINE_TUNING_ONLY = frozenset({"labels", "mix", "keep", "replay", "train_stride", "heldout_fraction", "epochs",
+                              "train_steps", "lr", "batch_size"})
+
+
+def check_reusable(cfg: LifelongConfig) -> Path:
+    """`cfg.reuse_from`, checked: a lifelong run whose settings differ from this one's only in
+    fine-tuning ones, so its stage-0 evaluation and stage-1 rollouts are this run's too."""
+    source = Path(cfg.reuse_from)
+    path = source / RECORD_FILE
+    if not path.is_file():
+        raise LifelongError(f"--reuse-from {source}: not a lifelong run (no {RECORD_FILE})")
+    if source.resolve() == Path(cfg.out).resolve():
+        raise LifelongError(f"--reuse-from {source}: that is --out itself")
+    theirs = json.loads(path.read_text())
+    if theirs.get("format") != FORMAT:
+        raise LifelongError(f"--reuse-from {path}: format {theirs.get('format')!r}, this version writes {FORMAT}")
+    differ = [f"{k}: {theirs['config'].get(k)!r} there, {v!r} here" for k, v in cfg.recorded().items()
+              if k not in FINE_TUNING_ONLY and theirs["config"].get(k) != v]
+    if differ:
+        raise LifelongError(f"--reuse-from {source}: its stages 0 and 1 are not this run's ({'; '.join(differ)}); "
+                            f"only fine-tuning settings may differ ({', '.join(sorted(FINE_TUNING_ONLY))})")
+    return source
+
+
+def reuse_first_stage(cfg: LifelongConfig, source: Path, say: Callable[[str], None]) -> dict:
+    """Copy from `source` (`check_reusable`'s) what does not depend on the fine-tuning, so
+    comparing labelings (or mixes, epochs, ...) does not evaluate and roll out the same thing
+    twice: its finished stage-0 evaluation and its finished stage-1 rollouts, with their
+    correction log. Only into a stage this run has not finished; returns what it took."""
+    import shutil
+    import sqlite3
+    from contextlib import closing
+
+    out, taken = Path(cfg.out), {"from": str(source), "stage_0": False, "rollouts": []}
+    stage_0 = out / "stage_0"
+    if not (stage_0 / STAGE_FILE).is_file() and (source / "stage_0" / STAGE_FILE).is_file():
+        _clear(stage_0)  # an unfinished evaluation of ours: theirs is the same one, finished
+        shutil.copytree(source / "stage_0", stage_0)
+        entry = json.loads((stage_0 / STAGE_FILE).read_text())
+        _write_json(stage_0 / STAGE_FILE, {**entry, "reused_from": str(source / "stage_0")})
+        taken["stage_0"] = True
+    mine, theirs = out / "stage_1" / "rollouts", source / "stage_1" / "rollouts"
+    first = range(cfg.rollout_seed, cfg.rollout_seed + cfg.rollouts[0])
+    wanted = [s for s in first if (theirs / f"seed_{s}.hdf5").is_file() and not (mine / f"seed_{s}.hdf5").is_file()]
+    if wanted and not (out / "stage_1" / STAGE_FILE).is_file():
+        mine.mkdir(parents=True, exist_ok=True)
+        if not (mine / "log.sqlite").exists() and (theirs / "log.sqlite").is_file():
+            with closing(sqlite3.connect(theirs / "log.sqlite")) as src, closing(sqlite3.connect(mine / "log.sqlite")) as dst:
+                src.backup(dst)  # a consistent copy, the WAL's pages included
+        for s in wanted:
+            shutil.copy2(theirs / f"seed_{s}.hdf5", mine / f"seed_{s}.hdf5")
+        taken["rollouts"] = wanted
+    if taken["stage_0"] or taken["rollouts"]:
+        say(f"reused from {source}: {'the stage-0 evaluation and ' if taken['stage_0'] else ''}"
+            f"{len(taken['rollouts'])} stage-1 rollouts")
+    return taken
+
+
 def _write_json(path: Path, value) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(value, indent=1, default=str))
@@ -718,7 +782,13 @@ def run_lifelong(cfg: LifelongConfig, say: Callable[[str], None] = print) -> Lif
     check_config(cfg)
     run = _Run(cfg, say)
     facts = demo_facts(Path(cfg.demos), cfg.task, run.camera, cfg.demo_labels)
+    source = check_reusable(cfg) if cfg.reuse_from is not None else None
     record = _open_record(cfg)
+    if source is not None:
+        taken = reuse_first_stage(cfg, source, say)
+        if taken["stage_0"] or taken["rollouts"]:
+            record.setdefault("reused", []).append(taken)
+            _write_json(run.out / RECORD_FILE, record)
     stages = {s["stage"]: s for s in record["stages"]}
     ran: list[int] = []
     for k in range(len(cfg.rollouts) + 1):

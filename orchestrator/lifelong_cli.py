@@ -49,6 +49,9 @@ def lifelong_command(
     mpm_url: Optional[str] = typer.Option(None, help="a running MPM server on this machine to serve each new MPM "
                                           "(POST /v1/admin/reload; it needs a token or --allow-reload)"),
     mpm_token_env: Optional[str] = typer.Option(None, help="environment variable holding that server's bearer token"),
+    reuse_from: Optional[Path] = typer.Option(None, help="another lifelong run that differs only in fine-tuning "
+                                              "settings (--labels, --mix, --epochs, ...): its stage-0 evaluation and "
+                                              "stage-1 rollouts are copied, not run again"),
 ) -> None:
     """Lifelong learning: Phoenix rollouts -> co-fine-tune the MPM -> evaluate it alone, stage by stage."""
     from phoenix.serving import token_from_env
@@ -64,7 +67,7 @@ def lifelong_command(
         trials=trials, seed=seed, rollout_seed=rollout_seed, labels=labels, keep=keep, replay=replay,
         demo_labels=demo_labels, train_stride=train_stride, epochs=epochs, train_steps=train_steps, lr=lr,
         batch_size=batch_size, max_steps=max_steps, workers=workers, threads=threads, video=video, mpm_url=mpm_url,
-        mpm_token=token,
+        mpm_token=token, reuse_from=reuse_from,
     )
     try:
         result = run_lifelong(cfg, say=lambda line: console.print(line, soft_wrap=True))

@@ -164,6 +164,43 @@ def test_hindsight_labels_are_the_annotation_of_what_was_executed_and_the_server
     assert record["reloads"] == [stage["reload"]] and info["reloads"] == 1
 
 
+def test_another_labeling_reuses_the_first_runs_stage_0_and_stage_1_rollouts(models, first_stage, tmp_path):
+    out = tmp_path / "reusing"
+    result = cli.invoke(app, _args(models, out, "2", "--labels", "hindsight", "--reuse-from", str(first_stage)))
+    assert result.exit_code == 0, result.output
+    text = " ".join(result.output.split())
+    assert "the stage-0 evaluation and 2 stage-1 rollouts" in text and "(seeds 300000..300001, 2 done before)" in text
+    record, theirs = (json.loads((d / "lifelong.json").read_text()) for d in (out, first_stage))
+    assert record["reused"] == [{"from": str(first_stage), "stage_0": True, "rollouts": [300000, 300001]}]
+    assert record["stages"][0]["eval"] == theirs["stages"][0]["eval"]
+    assert record["stages"][0]["reused_from"] == str(first_stage / "stage_0")
+    for s in (300000, 300001):
+        name = f"stage_1/rollouts/seed_{s}.hdf5"
+        assert (out / name).read_bytes() == (first_stage / name).read_bytes()
+    from orchestrator.correction_log import open_log
+
+    log = open_log(out / "stage_1" / "rollouts")
+    try:
+        assert [e["seed"] for e in log.episodes()] == [300000, 300001]
+    finally:
+        log.close()
+    # the labels, and so the fine-tuning and its MPM, are this run's own
+    assert record["stages"][1]["trained"] and record["config"]["labels"] == "hindsight"
+    assert _samples(out, 1, "lifelong_rollouts_stage1") != _samples(first_stage, 1, "lifelong_rollouts_stage1")
+
+    def refused(args, *needles):
+        result = cli.invoke(app, args)
+        text = " ".join(result.output.split())
+        assert result.exit_code == 2 and all(n in text for n in needles), result.output
+
+    other = tmp_path / "other"
+    refused(_args(models, other, "2", "--trials", "3", "--reuse-from", str(first_stage)),
+            "--reuse-from", "trials: 2 there, 3 here", "only fine-tuning settings may differ")
+    refused(_args(models, other, "2", "--reuse-from", str(tmp_path)), "--reuse-from", "not a lifelong run")
+    refused(_args(models, first_stage, "2", "--reuse-from", str(first_stage)), "that is --out itself")
+    assert not other.exists()  # refused before anything was written
+
+
 def test_bad_input_exits_2_with_the_reason(models, first_stage, tmp_path, monkeypatch):
     def refused(args, *needles):
         result = cli.invoke(app, args)
