@@ -17,6 +17,9 @@ the orchestrator's control endpoint per control step, in one run.
    then in process) so a drift in the machine's load hits both ways alike. Both ways write a
    correction log with frames (as `phoenix eval policy` and `phoenix eval table` do), timed on
    its own. A warm-up episode of `--warmup-steps` runs first each way, not counted.
+   `--speculate both` (the default, with an MCM) runs every seed both ways twice: serial, and
+   speculative (`orchestrator.rollout.Speculation`: the policy is asked for the proposal's chunk
+   while the MCM checks it), and prints both ratios and speculative over serial in process.
 
    Tick time: from the end of one tick (its log row written) to the end of the next; the first
    tick from its MPM call. Per part, the loop's own `Tick.latency`; over HTTP also the client
@@ -75,6 +78,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--warmup-steps", type=int, default=8, help="a warm-up episode each way, not counted (0: none)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads in process (the servers run 1)")
     parser.add_argument("--start-timeout", type=float, default=600.0, help="seconds for a server to become healthy")
+    parser.add_argument("--speculate", choices=("off", "on", "both"), default="both",
+                        help="ask the policy for the proposal's chunk while the MCM checks it (both: each seed runs "
+                             "serial and speculative, both ways)")
     parser.add_argument("--out", type=Path, default=None, help="keep the logs and server logs here (default: a temp dir)")
     args = parser.parse_args(argv)
     for name in ("seeds", "max_steps", "threads"):
@@ -202,7 +208,7 @@ class Run:
 
 
 def run_measured(env, instructor, actor, corrector, task: str, seed: int, max_steps: int, log, run_id: int,
-                 method: str, calls: Calls | None) -> Run:
+                 method: str, calls: Calls | None, speculate: bool = False) -> Run:
     """One episode through `run_episode`, each tick logged (with its frame) and timed."""
     from orchestrator.correction_log import TickLogger
     from orchestrator.rollout import run_episode
@@ -224,7 +230,8 @@ def run_measured(env, instructor, actor, corrector, task: str, seed: int, max_st
 
     if calls is not None:
         calls.take()  # the reset's records, if any
-    episode = run_episode(env, marked, actor, seed, corrector=corrector, max_steps=max_steps, on_tick=on_tick)
+    episode = run_episode(env, marked, actor, seed, corrector=corrector, max_steps=max_steps, on_tick=on_tick,
+                          speculate=speculate)
     log.end_episode(episode_id, episode.success, episode.steps, episode.reason)
     for i, t in enumerate(episode.ticks):
         nxt = episode.ticks[i + 1].step if i + 1 < len(episode.ticks) else episode.steps
@@ -258,7 +265,7 @@ class InProcess:
         self._MPM, self._MCM = MPMInstructor, MCMCorrector
         self.mpm = self.mcm = None
 
-    def episode(self, seed: int, max_steps: int, log, run_id: int) -> Run:
+    def episode(self, seed: int, max_steps: int, log, run_id: int, speculate: bool = False) -> Run:
         from orchestrator.local import LocalEnvironment
 
         # Built from the episode's seed, as the simulator builds a session (robosuite draws some
@@ -270,7 +277,7 @@ class InProcess:
                 if self.args.mcm is not None:
                     self.mcm = self._MCM(self.args.mcm, env.task_text, self.mcm_camera, "scored", 0.5)
             return run_measured(env, self.mpm, self.actor, self.mcm, self.args.task, seed, max_steps, log, run_id,
-                                "inproc", None)
+                                "inproc", None, speculate)
         finally:
             env.close()
 
@@ -295,7 +302,7 @@ class OverHTTP:
         self.cameras = tuple(dict.fromkeys((AGENTVIEW, self.mcm_camera)))
         self._parts = (RemoteMPMInstructor, RemoteMCMCorrector, HoldLast)
 
-    def episode(self, seed: int, max_steps: int, log, run_id: int) -> Run:
+    def episode(self, seed: int, max_steps: int, log, run_id: int, speculate: bool = False) -> Run:
         from orchestrator.remote import RemoteEnvironment
 
         RemoteMPMInstructor, RemoteMCMCorrector, HoldLast = self._parts
@@ -305,7 +312,7 @@ class OverHTTP:
             instructor = HoldLast(RemoteMPMInstructor(self.mpm, env.task_text))
             corrector = RemoteMCMCorrector(self.mcm, env.task_text, self.mcm_camera) if self.mcm is not None else None
             return run_measured(env, instructor, self.actor, corrector, self.args.task, seed, max_steps, log, run_id,
-                                "http", self.calls)
+                                "http", self.calls, speculate)
         finally:
             env.close()
 
@@ -380,6 +387,7 @@ def control_benchmark(args, urls: dict[str, str], logs: Path, mcm_camera: str) -
 
     robot_client.OrchestratorClient = TimedOrchestrator  # drive() exactly as the example runs it, timed
     cmd = ["serve", "orchestrator", "--run-dir", str(logs / "orchestrator_run"),
+           "--speculate" if args.speculate != "off" else "--no-speculate",
            *(a for n in ("simulator", "policy", "mpm", "mcm") if n in urls for a in (f"--{n}", urls[n]))]
     orch = ServiceProcess(cmd, timeout_s=args.start_timeout, log_path=logs / "orchestrator.log")
     answers = []
@@ -502,7 +510,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"loop_overhead: {datetime.now().astimezone().isoformat(timespec='seconds')}, "
           f"commit {_commit()}, {os.cpu_count()} cores, load average {_load()}")
     print(f"  task {args.task}, seeds {args.seed}..{args.seed + args.seeds - 1}, max steps {args.max_steps}, "
-          f"MCM {'yes' if args.mcm else 'no'}, torch threads in process {args.threads}, control calls {args.control_steps}")
+          f"MCM {'yes' if args.mcm else 'no'}, torch threads in process {args.threads}, control calls {args.control_steps}, "
+          f"speculate {args.speculate}")
     out = args.out or Path(tempfile.mkdtemp(prefix="phoenix-loop-overhead-"))
     out.mkdir(parents=True, exist_ok=True)
     servers = start_servers(args, out)
@@ -521,20 +530,33 @@ def main(argv: list[str] | None = None) -> None:
         if args.warmup_steps:
             local.episode(args.seed, args.warmup_steps, llog, lrun)
             http.episode(args.seed, args.warmup_steps, hlog, hrun)
-        lruns, hruns = [], []
+        schedules = {"off": [False], "on": [True], "both": [False, True]}[args.speculate] if args.mcm else [False]
+        runs: dict[bool, tuple[list[Run], list[Run]]] = {spec: ([], []) for spec in schedules}
         for i, seed in enumerate(range(args.seed, args.seed + args.seeds)):
-            if i % 2 == 0:
-                lruns.append(local.episode(seed, args.max_steps, llog, lrun))
-            hruns.append(http.episode(seed, args.max_steps, hlog, hrun))
-            if i % 2 == 1:  # every other seed HTTP first: a drift in the load hits both ways alike
-                lruns.append(local.episode(seed, args.max_steps, llog, lrun))
-            print(f"  seed {seed}: in process {mean([t.wall for t in lruns[-1].ticks]):.0f} ms/tick, "
-                  f"HTTP {mean([t.wall for t in hruns[-1].ticks]):.0f} ms/tick ({len(hruns[-1].ticks)} ticks)", flush=True)
+            for spec in schedules:
+                lruns, hruns = runs[spec]
+                if i % 2 == 0:
+                    lruns.append(local.episode(seed, args.max_steps, llog, lrun, spec))
+                hruns.append(http.episode(seed, args.max_steps, hlog, hrun, spec))
+                if i % 2 == 1:  # every other seed HTTP first: a drift in the load hits both ways alike
+                    lruns.append(local.episode(seed, args.max_steps, llog, lrun, spec))
+                print(f"  seed {seed}{' speculative' if spec else ''}: in process "
+                      f"{mean([t.wall for t in lruns[-1].ticks]):.0f} ms/tick, HTTP {mean([t.wall for t in hruns[-1].ticks]):.0f} "
+                      f"ms/tick ({len(hruns[-1].ticks)} ticks)", flush=True)
         llog.close()
         hlog.close()
         enc, dec = png_costs(_first_frame(args, local))
-        report_loop(lruns, hruns, enc, dec, len(local.cameras), args.mcm is not None, http.actor.history_length)
-        report_agreement(lruns, hruns)
+        for spec, (lruns, hruns) in runs.items():
+            print(f"\n=== {'speculative: the policy asked for the proposal while the MCM checks it' if spec else 'serial'} ===")
+            report_loop(lruns, hruns, enc, dec, len(local.cameras), args.mcm is not None, http.actor.history_length)
+            report_agreement(lruns, hruns)
+        if len(runs) == 2:
+            serial_in = [t.wall for r in runs[False][0] for t in r.ticks]
+            for label, way in (("in process", 0), ("HTTP", 1)):
+                spec = [t.wall for r in runs[True][way] for t in r.ticks]
+                print(f"  speculative {label} / serial in process: mean {mean(spec) / mean(serial_in):.3f}x")
+            same = all(a.decided == b.decided and a.steps == b.steps for a, b in zip(runs[False][1], runs[True][1]))
+            print(f"  serial and speculative HTTP episodes: decisions and steps {'agree' if same else 'DIFFER'}")
         http.close()
         http = None
         if args.control_steps:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 
@@ -63,9 +64,11 @@ class ControlSession:
 
     def __init__(self, spec: ControlSessionRequest, policy: PolicyClient, mpm: MPMClient, mcm: MCMClient | None,
                  log: CorrectionLog, log_lock: threading.Lock, run_id: int, *, chunk_budget_s: float,
-                 max_held: int = 5, mcm_camera: str | None = None) -> None:
+                 max_held: int = 5, mcm_camera: str | None = None, speculate: bool = True) -> None:
         """`mcm_camera`: the camera the served MCM learned from (the server's /v1/info), which
-        every step must then carry beside the session's own; None: the session's camera."""
+        every step must then carry beside the session's own; None: the session's camera.
+        `speculate`: the policy is asked for the proposal's chunk while the MCM checks it (as
+        `orchestrator.rollout.Speculation` does in the episode loop)."""
         self.spec, self.policy, self.log, self.log_lock = spec, policy, log, log_lock
         self.chunk_budget_s = chunk_budget_s
         self.instructor = HoldLast(RemoteMPMInstructor(mpm, spec.task, spec.camera), max_held)
@@ -83,6 +86,7 @@ class ControlSession:
         self.ticks = self.frames_seen = self.last_step = 0
         self.stopped = False
         self.lock = threading.Lock()
+        self.pool = ThreadPoolExecutor(1, thread_name_prefix="control-chunk") if speculate and self.corrector else None
 
     def describe(self, session_id: str) -> ControlSessionResponse:
         s = self.spec
@@ -118,21 +122,26 @@ class ControlSession:
             except EpisodeAborted as exc:  # the MPM stayed away too long: nothing safe to run
                 return ControlStepResponse(hold=True, reason=str(exc), server_ms=elapsed_ms(start))
             t1 = time.perf_counter()
-            correction = self.corrector.check(None, frame, proposal) if self.corrector is not None else None
+            seed = policy_seed(self.spec.seed, self.ticks)
+            speculative = self.pool.submit(self._act, observations, proposal, seed) if self.pool is not None else None
+            try:
+                correction = self.corrector.check(None, frame, proposal) if self.corrector is not None else None
+            except BaseException:
+                if speculative is not None:  # the next step must not overlap this one's chunk on the session
+                    speculative.exception()
+                raise
             decided = correction.instruction if correction is not None and correction.failure else proposal
             t2 = time.perf_counter()
             try:
-                answer = self.policy.act(observations, instruction=decided, session_id=self.policy_session,
-                                         seed=policy_seed(self.spec.seed, self.ticks))
+                answer, spent = self._chunk(speculative, observations, proposal, decided, seed)
             except ServiceClientError as exc:
                 if exc.status in (400, 413, 422):  # the robot's frames: say which field
                     raise ServiceError(422, exc.field or "observations", exc.detail) from None
                 return ControlStepResponse(hold=True, reason=f"policy failed: {exc}", server_ms=elapsed_ms(start))
-            t3 = time.perf_counter()
             proposed = np.asarray(answer.actions, dtype=np.float64)
             sent, clipped = limit_chunk(proposed, frame.wire.proprio.eef_pos, self.spec.workspace, self.spec.max_delta,
                                         self.spec.position_scale_m)
-            latency = {"instructor": (t1 - start) * 1e3, "actor": (t3 - t2) * 1e3}
+            latency = {"instructor": (t1 - start) * 1e3, **spent}
             if self.corrector is not None:
                 latency["corrector"] = (t2 - t1) * 1e3
             tick = Tick(self.ticks, frame.step, proposal, decided, correction, frame, latency, success=False)
@@ -144,7 +153,7 @@ class ControlSession:
                                      json.dumps(sent.tolist()), deadline))
             self.ticks += 1
             self.last_step = frame.step
-            names = {"instructor": "mpm", "corrector": "mcm", "actor": "policy"}
+            names = {"instructor": "mpm", "corrector": "mcm", "actor": "policy", "actor_discarded": "policy_discarded"}
             return ControlStepResponse(
                 hold=False, tick=tick.tick, actions=sent.tolist(), clipped=clipped,
                 proposal=MatchedInstruction.of_index(proposal), instruction=MatchedInstruction.of_index(decided),
@@ -155,12 +164,42 @@ class ControlSession:
                 deadline=deadline, budget_s=self.chunk_budget_s,
             )
 
+    def _act(self, observations: list[Observation], instruction: int, seed: int):
+        t = time.perf_counter()
+        answer = self.policy.act(observations, instruction=instruction, session_id=self.policy_session, seed=seed)
+        return answer, (time.perf_counter() - t) * 1e3
+
+    def _chunk(self, speculative: Future | None, observations: list[Observation], proposal: int, decided: int,
+               seed: int):
+        """The policy's answer for `decided` and its ms ({"actor": ..., "actor_discarded": ...}).
+        A speculative chunk for the proposal is used when the proposal stood; else the policy
+        acts again on the frames the speculative call already put in the session's history
+        (none sent). A speculative call refused for its frames (4xx: nothing entered the
+        history) is the serial order's failure when the proposal stood, and is sent again with
+        the frames when it did not; any other failure of it is this step's."""
+        if speculative is None:
+            answer, ms = self._act(observations, decided, seed)
+            return answer, {"actor": ms}
+        try:
+            answer, ms = speculative.result()
+        except ServiceClientError as exc:
+            if decided == proposal or exc.status not in (400, 413, 422):
+                raise
+            answer, ms = self._act(observations, decided, seed)
+            return answer, {"actor": ms}
+        if decided == proposal:
+            return answer, {"actor": ms}
+        fresh, fresh_ms = self._act([], decided, seed)
+        return fresh, {"actor": fresh_ms, "actor_discarded": ms}
+
     def stop(self, reason: str = "stopped") -> None:
         """Every later step answers hold; the log's episode ends and the policy session goes."""
         with self.lock:
             if self.stopped:
                 return
             self.stopped = True
+            if self.pool is not None:
+                self.pool.shutdown(wait=True)
             with self.log_lock:
                 self.log.end_episode(self.episode_id, False, self.last_step, reason)
             try:

@@ -130,13 +130,17 @@ def run_logged_episode(clients: ServerClients, log: CorrectionLog, lock: threadi
                        method: str, seed: int, *, variant: str | None = None, max_steps: int | None = None,
                        max_held: int = 5, episode_id: int | None = None, on_tick=None,
                        stop: threading.Event | None = None, console: EpisodeConsole | None = None,
-                       clock: str = "stepped", rate_hz: float = 20.0, render: str = "all") -> Episode:
+                       clock: str = "stepped", rate_hz: float = 20.0, render: str = "all",
+                       speculate: bool = True) -> Episode:
     """One episode of `method` through the servers, each tick committed to `log` (calls to it
     hold `lock`, shared by every thread writing that log). `episode_id`: a row already started;
     `stop`: once set, the episode ends before its next tick with reason "stopped"; `console`: a
     person may pause, step and decide ticks (`on_tick` then also gets the tick's `TickDecision`:
     who decided it); `clock` "realtime": on the wall clock at `rate_hz`, a late chunk replaced by
-    holding still (orchestrator/realtime.py), rendering `render` ("all" or "needed") frames."""
+    holding still (orchestrator/realtime.py), rendering `render` ("all" or "needed") frames.
+    `speculate` (stepped clock, with a corrector): the policy is asked for the proposal's chunk
+    while the MCM checks it, and asked again only for a corrected instruction
+    (`orchestrator.rollout.Speculation`: the same episode, a tick shorter by about the policy's call)."""
     use_mcm = method == "phoenix" or (method == "human" and clients.mcm is not None)
     mcm_camera = served_mcm_camera(clients.mcm) if use_mcm else CAMERA
     # The MCM may look through another camera than the policy and the MPM: the session renders both.
@@ -174,7 +178,7 @@ def run_logged_episode(clients: ServerClients, log: CorrectionLog, lock: threadi
             if on_tick is not None:
                 on_tick(tick, decision) if gate is not None else on_tick(tick)
 
-        run = (functools.partial(run_episode, render=render) if clock == "stepped"
+        run = (functools.partial(run_episode, render=render, speculate=speculate) if clock == "stepped"
                else functools.partial(run_episode_realtime, rate_hz=rate_hz, render=render))
         episode = run(env, instructor, clients.actor, seed, corrector=corrector, max_steps=max_steps, on_tick=logged)
         if stop is not None and episode.reason == f"aborted: {STOPPED}":
@@ -280,9 +284,9 @@ class EpisodeBoard:
     their rows stay in the log."""
 
     def __init__(self, servers: Servers, log: CorrectionLog, lock: threading.Lock, run_id: int, *,
-                 max_running: int = 2, keep: int = 256, max_held: int = 5) -> None:
+                 max_running: int = 2, keep: int = 256, max_held: int = 5, speculate: bool = True) -> None:
         self.servers, self.log, self.lock, self.run_id = servers, log, lock, run_id
-        self.max_running, self.keep, self.max_held = max_running, keep, max_held
+        self.max_running, self.keep, self.max_held, self.speculate = max_running, keep, max_held, speculate
         self._episodes: dict[int, ServedEpisode] = {}
         self._table_lock = threading.Lock()
         self._tasks: list[dict] | None = None  # the simulator's GET /v1/tasks, asked once
@@ -340,7 +344,8 @@ class EpisodeBoard:
             result = run_logged_episode(clients, self.log, self.lock, self.run_id, req.task, req.method, req.seed,
                                         variant=req.variant, max_steps=req.max_steps, max_held=self.max_held,
                                         episode_id=episode.episode_id, on_tick=on_tick, stop=episode.stop,
-                                        console=episode.console, clock=req.clock, rate_hz=req.rate_hz, render=req.render)
+                                        console=episode.console, clock=req.clock, rate_hz=req.rate_hz, render=req.render,
+                                        speculate=self.speculate)
             episode.finish(result.success, result.steps, result.reason)
         except Exception as exc:  # a server refused or vanished before the loop could: end with the reason, stay up
             if isinstance(exc, ServiceClientError):

@@ -14,6 +14,10 @@ Per instruction tick (4 control steps at 20 Hz, i.e. 5 Hz):
     chunk    = actor(decided)              # the actor has seen every frame since its last chunk
     frames   = env.step(chunk)             # one frame per executed control step
 
+With `speculate`, the actor is asked for the proposal's chunk while the corrector checks the
+proposal (`Speculation`): most proposals stand, and then the chunk is ready with the verdict;
+a corrected one is asked for again. The episode is the serial order's, call for call.
+
 A 20 Hz policy was trained on consecutive 20 Hz frames, so the actor gets every executed
 step's frame (a real robot sends the frames of the chunk it just ran, oldest first).
 Evaluation, correction-data collection and the orchestrator server are callers of `run_episode`
@@ -27,6 +31,7 @@ from __future__ import annotations
 import inspect
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -172,6 +177,7 @@ def run_episode(
     record_camera: str | None = None,
     on_tick: Callable[[Tick], None] | None = None,
     render: str = "all",
+    speculate: bool = False,
 ) -> Episode:
     """One episode from `seed`, cut at `max_steps` (default: the horizon; a cut episode that has
     not succeeded is a failure). With `record_camera`, every step's frame of that camera is kept
@@ -179,14 +185,21 @@ def run_episode(
     the `stepped` clock (`orchestrator.realtime.run_episode_realtime` is the wall-clock one).
     `render="needed"`: each chunk's steps before the actor's last `history_length` are run
     without rendering (no model reads their frames; a video, when recorded, still gets every
-    frame), as in the realtime clock; the environment's `step` must take `render=`."""
+    frame), as in the realtime clock; the environment's `step` must take `render=`.
+    `speculate`: the proposal's chunk is asked for while the corrector checks it (`Speculation`;
+    only with a corrector, whose check must not use the actor)."""
     history = None if record_camera is not None else history_to_render(env, actor, render)
     start = time.perf_counter()
     limit, frame, episode = begin_episode(env, actor, seed, max_steps)
+    speculation = Speculation(actor) if speculate and corrector is not None else None
     try:
-        _loop(env, instructor, actor, corrector, seed, limit, frame, episode, record_camera, on_tick, history)
+        _loop(env, instructor, actor, corrector, seed, limit, frame, episode, record_camera, on_tick, history,
+              speculation)
     except EpisodeAborted as exc:
         episode.reason = f"aborted: {exc}"
+    finally:
+        if speculation is not None:
+            speculation.close()
     return finish_episode(episode, env, start)
 
 
@@ -208,13 +221,16 @@ def finish_episode(episode: Episode, env: Environment, start: float) -> Episode:
     return episode
 
 
-def decide(env: Environment, instructor: Instructor, corrector: Corrector | None,
-           frame: Frame) -> tuple[int, Correction | None, int, dict[str, float]]:
+def decide(env: Environment, instructor: Instructor, corrector: Corrector | None, frame: Frame,
+           on_proposal: Callable[[int], None] | None = None) -> tuple[int, Correction | None, int, dict[str, float]]:
     """One tick's instruction: the instructor's proposal, the corrector's verdict on it (None
-    without a corrector), the decided instruction, and the ms each took."""
+    without a corrector), the decided instruction, and the ms each took. `on_proposal` hears the
+    proposal before the corrector is asked (a speculative chunk starts there)."""
     t0 = time.perf_counter()
     proposal = instructor.next_instruction(env, frame)
     t1 = time.perf_counter()
+    if on_proposal is not None:
+        on_proposal(proposal)
     correction = corrector.check(env, frame, proposal) if corrector is not None else None
     decided = correction.instruction if correction is not None and correction.failure else proposal
     latency = {"instructor": (t1 - t0) * 1e3}
@@ -252,19 +268,70 @@ def step_chunk(env: Environment, chunk: np.ndarray, history: int | None) -> Step
     return StepOutcome(first.frames + rest.frames, rest.done, rest.success)
 
 
+class Speculation:
+    """The actor's chunk for a tick's proposal, asked for on a thread while the corrector checks
+    the proposal. Most proposals stand, and then the chunk is ready when the verdict is (the
+    tick costs the longer of the two calls, not their sum: the MCM and the policy are separate
+    servers); a corrected proposal's chunk is dropped and the decided instruction asked for.
+    A chunk depends only on the frames observed, the instruction and the seed, so the episode
+    is the serial order's. The actor is never called twice at once: the second call waits for
+    the first. Latency: `actor` is the used call's ms, `actor_discarded` a dropped call's."""
+
+    def __init__(self, actor: Actor) -> None:
+        self.actor = actor
+        self.pool = ThreadPoolExecutor(1, thread_name_prefix="speculative-chunk")
+        self.pending: tuple[int, int, Future] | None = None
+
+    def _timed(self, instruction: int, seed: int) -> tuple[np.ndarray, float]:
+        t = time.perf_counter()
+        return self.actor.act(instruction, seed), (time.perf_counter() - t) * 1e3
+
+    def start(self, instruction: int, seed: int) -> None:
+        self.pending = (instruction, seed, self.pool.submit(self._timed, instruction, seed))
+
+    def chunk(self, decided: int, seed: int) -> tuple[np.ndarray, dict[str, float]]:
+        """The chunk for `decided` and its latency entries."""
+        if self.pending is None:
+            chunk, ms = self._timed(decided, seed)
+            return chunk, {"actor": ms}
+        (instruction, started_seed, future), self.pending = self.pending, None
+        if (instruction, started_seed) == (decided, seed):
+            chunk, ms = future.result()  # its failure is the serial order's failure
+            return chunk, {"actor": ms}
+        t = time.perf_counter()
+        try:
+            _, dropped = future.result()
+        except EpisodeAborted:  # the serial order would never have asked for it
+            dropped = (time.perf_counter() - t) * 1e3
+        chunk, ms = self._timed(decided, seed)
+        return chunk, {"actor": ms, "actor_discarded": dropped}
+
+    def close(self) -> None:
+        """Wait for a chunk still running (the actor may be closed next)."""
+        self.pending = None
+        self.pool.shutdown(wait=True)
+
+
 def _loop(env: Environment, instructor: Instructor, actor: Actor, corrector: Corrector | None, seed: int, limit: int,
           frame: Frame, episode: Episode, record_camera: str | None, on_tick: Callable[[Tick], None] | None,
-          history: int | None = None) -> None:
+          history: int | None = None, speculation: Speculation | None = None) -> None:
     done = False
     while not done and episode.steps < limit:
         index = len(episode.ticks)
-        proposal, correction, decided, latency = decide(env, instructor, corrector, frame)
-        t2 = time.perf_counter()
-        chunk = actor.act(decided, policy_seed(seed, index))[: limit - episode.steps]
+        tick_seed = policy_seed(seed, index)
+        start = (lambda p: speculation.start(p, tick_seed)) if speculation is not None else None
+        proposal, correction, decided, latency = decide(env, instructor, corrector, frame, start)
+        if speculation is not None:
+            chunk, spent = speculation.chunk(decided, tick_seed)
+        else:
+            t2 = time.perf_counter()
+            chunk = actor.act(decided, tick_seed)
+            spent = {"actor": (time.perf_counter() - t2) * 1e3}
+        chunk = chunk[: limit - episode.steps]
         t3 = time.perf_counter()
         outcome = step_chunk(env, np.clip(chunk, -1.0, 1.0), history)
         t4 = time.perf_counter()
-        latency.update(actor=(t3 - t2) * 1e3, env=(t4 - t3) * 1e3)
+        latency.update(spent, env=(t4 - t3) * 1e3)
         if record_camera is not None:
             before = [frame, *outcome.frames[:-1]]  # the frame each action was chosen from
             episode.frames.extend((f.images[record_camera], decided, decided != proposal) for f in before)

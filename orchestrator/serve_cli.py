@@ -30,6 +30,9 @@ def serve_orchestrator(
                                                  help="seconds from a chunk's answer to its deadline (default 0.5)"),
     auth_token_env: Optional[str] = typer.Option(None, help="environment variable holding a bearer token every route but /healthz requires"),
     insecure: bool = typer.Option(False, help="allow a non-loopback --host without a token"),
+    speculate: Optional[bool] = typer.Option(None, "--speculate/--no-speculate",
+                                             help="ask the policy for the proposal's chunk while the MCM checks it, "
+                                                  "again only for a corrected instruction (default on)"),
 ) -> None:
     """The orchestrator: episodes against the simulator, control sessions for robots, the correction log."""
     token = exposure_token(host, auth_token_env, insecure)
@@ -43,7 +46,8 @@ def serve_orchestrator(
         settings = OrchestratorServerConfig.from_env(
             servers=servers, host=host, port=port, run_dir=run_dir, results=tuple(results) if results else None,
             max_episodes=max_episodes,
-            max_control_sessions=max_control_sessions, chunk_budget_s=chunk_budget, insecure=insecure or None)
+            max_control_sessions=max_control_sessions, chunk_budget_s=chunk_budget, insecure=insecure or None,
+            speculate=speculate)
         app = create_app(replace(settings, auth_token=token))  # the token comes from the flag, as for every server
     except ValueError as exc:
         fail(str(exc))

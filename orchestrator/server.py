@@ -78,11 +78,12 @@ class OrchestratorServerConfig:
     insecure: bool = False
     browser_session_s: float = 12 * 3600.0  # how long a console sign-in lasts
     results: tuple[Path, ...] = ()  # folders whose pictures (eval tables, lifelong curves) the review shows
+    speculate: bool = True  # ask the policy for the proposal's chunk while the MCM checks it
 
     @classmethod
     def from_env(cls, **overrides) -> "OrchestratorServerConfig":
         """PHOENIX_ORCHESTRATOR_{HOST, PORT, RUN_DIR, MAX_EPISODES, MAX_CONTROL_SESSIONS, IDLE_TIMEOUT_S,
-        CHUNK_BUDGET_S, MAX_HELD, KEEP_EPISODES, TIMEOUT_S, INSECURE, SERVERS_CONFIG (a JSON file of
+        CHUNK_BUDGET_S, MAX_HELD, KEEP_EPISODES, TIMEOUT_S, INSECURE, SPECULATE, SERVERS_CONFIG (a JSON file of
         URLs)}; the servers' URLs as `Servers.resolve` reads them (unless `servers` is given); the
         token from the variable that PHOENIX_AUTH_TOKEN_ENV names. `overrides` (flags) win."""
         def env(name: str, default, kind=str):
@@ -99,6 +100,7 @@ class OrchestratorServerConfig:
             chunk_budget_s=env("CHUNK_BUDGET_S", cls.chunk_budget_s, float), max_held=env("MAX_HELD", cls.max_held, int),
             keep_episodes=env("KEEP_EPISODES", cls.keep_episodes, int), timeout_s=env("TIMEOUT_S", cls.timeout_s, float),
             insecure=env("INSECURE", "0") in ("1", "true", "yes"),
+            speculate=env("SPECULATE", "1") in ("1", "true", "yes"),
             auth_token=token_from_env(os.environ.get("PHOENIX_AUTH_TOKEN_ENV")),
         )
         values.update({k: v for k, v in overrides.items() if v is not None})
@@ -213,7 +215,8 @@ def create_app(config: OrchestratorServerConfig | None = None) -> FastAPI:
     log_lock = threading.Lock()  # one SQLite connection, written by every episode thread and control step
     infos = _server_infos(servers)
     run_id = log.start_run({"server": "orchestrator", "max_episodes": config.max_episodes,
-                            "chunk_budget_s": config.chunk_budget_s, "max_held": config.max_held},
+                            "chunk_budget_s": config.chunk_budget_s, "max_held": config.max_held,
+                            "speculate": config.speculate},
                            {"servers": servers.urls(), **infos})
     # What a robot must send: the camera and frame size the policy was trained on, and for
     # `phoenix` the camera the MCM learned from (a wrist MCM needs the wrist frames too).
@@ -223,7 +226,7 @@ def create_app(config: OrchestratorServerConfig | None = None) -> FastAPI:
     if servers.mcm:
         expects["mcm_camera"] = mcm_details.get("camera", "agentview")
     board = EpisodeBoard(servers, log, log_lock, run_id, max_running=config.max_episodes, keep=config.keep_episodes,
-                         max_held=config.max_held)
+                         max_held=config.max_held, speculate=config.speculate)
     controls: SessionStore[ControlSession] = SessionStore(config.max_control_sessions, config.idle_timeout_s,
                                                           kind="control session")
     key, timeout = servers.api_key, config.timeout_s
@@ -362,7 +365,7 @@ def create_app(config: OrchestratorServerConfig | None = None) -> FastAPI:
             raise ServiceError(422, "method", "phoenix needs an MCM server; this orchestrator has none configured")
         session_id, session = controls.create(lambda: ControlSession(
             req, policy, mpm, mcm, log, log_lock, run_id, chunk_budget_s=config.chunk_budget_s, max_held=config.max_held,
-            mcm_camera=expects.get("mcm_camera")), client_identity(request))
+            mcm_camera=expects.get("mcm_camera"), speculate=config.speculate), client_identity(request))
         return session.describe(session_id)
 
     @app.post("/v1/control/sessions/{session_id}/step", response_model=ControlStepResponse, responses=_ERRORS)

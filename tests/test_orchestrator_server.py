@@ -191,7 +191,10 @@ def test_a_control_session_clips_every_chunk_gives_a_deadline_and_holds_once_sto
             path = eef + np.cumsum(actions[:, :3] * 0.05, axis=0)  # the session's default metres per unit
             assert np.all(path >= np.asarray(box["min"]) - 1e-9) and np.all(path <= np.asarray(box["max"]) + 1e-9)
             assert before < answer.deadline <= time.time() + answer.budget_s
-            assert set(answer.latency_ms) == {"mpm", "mcm", "policy"} and answer.instruction is not None
+            # policy_discarded: the chunk asked for the proposal while the MCM checked it, when it was corrected
+            assert {"mpm", "mcm", "policy"} <= set(answer.latency_ms) <= {"mpm", "mcm", "policy", "policy_discarded"}
+            assert ("policy_discarded" in answer.latency_ms) == (answer.instruction != answer.proposal)
+            assert answer.instruction is not None
 
             moved = sim.step(robot.session_id, answer.actions, return_observations="all")
             second = orch.control_step(session.session_id, moved.observations)
@@ -310,3 +313,68 @@ def test_a_wrist_mcm_makes_a_control_session_ask_for_the_wrist_frames_too(tmp_pa
     motion = ControlSession(spec.model_copy(update={"method": "motion"}), NoPolicy(), object(), object(), log,
                             threading.Lock(), 1, chunk_budget_s=0.5, mcm_camera="robot0_eye_in_hand")
     assert motion.describe("s").cameras == ["agentview"]
+
+
+def test_a_control_step_asks_for_the_proposals_chunk_while_the_mcm_checks_and_again_when_corrected(tmp_path):
+    """Speculation in a control session: one policy call with the robot's frames when the
+    proposal stands; when corrected, a second call with no frames (they are in the session's
+    history already); a speculative call refused for its frames is sent again with them."""
+    from types import SimpleNamespace
+
+    from orchestrator.control import ControlSession
+    from orchestrator.correction_log import CorrectionLog
+    from orchestrator.rollout import Correction
+    from phoenix.schemas.observation import Observation
+    from phoenix.schemas.orchestrator import ControlSessionRequest
+
+    class Policy:
+        def __init__(self) -> None:
+            self.calls, self.refuse = [], False
+
+        def create_session(self):
+            return "policy-session"
+
+        def delete_session(self, session_id):
+            pass
+
+        def act(self, observations, *, instruction, session_id, seed):
+            time.sleep(0.02)
+            self.calls.append((len(observations), instruction))
+            if self.refuse and observations and instruction == 5:
+                raise ServiceClientError("policy", 422, "bad frame", "observations.0.images")
+            return SimpleNamespace(actions=[[instruction / 100.0] * 7] * 4)
+
+    class Checker:
+        def __init__(self) -> None:
+            self.camera, self.flag, self.policy_busy = "agentview", False, []
+
+        def check(self, env, frame, proposal):
+            time.sleep(0.05)
+            self.policy_busy.append(len(policy.calls))
+            return Correction(failure=self.flag, instruction=9 if self.flag else proposal, failure_type="test")
+
+    policy, checker, log = Policy(), Checker(), CorrectionLog(tmp_path)
+    spec = ControlSessionRequest(task="lift the red cube", method="phoenix")
+    session = ControlSession(spec, policy, object(), object(), log, threading.Lock(), log.start_run({}, {}),
+                             chunk_budget_s=0.5)
+    session.instructor = SimpleNamespace(next_instruction=lambda env, frame: 5)
+    session.corrector = checker
+    png = encode_png(np.zeros((84, 84, 3), np.uint8))
+    obs = [Observation(images={"agentview": png}, proprio={"eef_pos": [0, 0, 1], "eef_quat": [0, 0, 0, 1],
+                                                         "gripper_qpos": [0, 0]})]
+    stood = session.step(obs)
+    assert policy.calls == [(1, 5)] and stood.instruction.index == 5 and "policy_discarded" not in stood.latency_ms
+    assert checker.policy_busy == [1]  # the chunk was ready while the check still ran
+    checker.flag = True
+    corrected = session.step(obs)
+    assert policy.calls[1:] == [(1, 5), (0, 9)] and corrected.actions[0][0] == 0.09
+    assert set(corrected.latency_ms) == {"mpm", "mcm", "policy", "policy_discarded"}
+    policy.refuse = True
+    again = session.step(obs)
+    assert policy.calls[3:] == [(1, 5), (1, 9)] and again.actions[0][0] == 0.09
+    checker.flag = False
+    with pytest.raises(Exception) as refused:  # the proposal stood: its refusal is the robot's 422
+        session.step(obs)
+    assert getattr(refused.value, "status", None) == 422
+    session.stop()
+    log.close()

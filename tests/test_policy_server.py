@@ -149,6 +149,24 @@ def test_session_keeps_history_resets_and_matches_stateless(http):
     assert gone.status_code == 404 and "session_id" in gone.json()["detail"]
 
 
+def test_a_session_acts_again_on_its_frames_when_sent_none(http):
+    """A corrected instruction's chunk for the frames already sent (the loop's speculative chunk
+    was asked for the proposal): no new frames, the same history."""
+    sid = http.post("/v1/sessions").json()["session_id"]
+    try:
+        empty = act(http, session_id=sid, observations=[], instruction_index=5, seed=1)
+        assert empty.status_code == 422 and "no frames yet" in empty.json()["detail"]
+        act(http, session_id=sid, observations=[frame(0)], instruction_index=5, seed=1)
+        proposal = act(http, session_id=sid, observations=[frame(1)], instruction_index=5, seed=1).json()
+        corrected = act(http, session_id=sid, observations=[], instruction_index=9, seed=1).json()
+        expected = act(http, observations=[frame(0), frame(1)], instruction_index=9, seed=1).json()
+        assert corrected["frames"] == 2 and corrected["actions"] == expected["actions"] != proposal["actions"]
+    finally:
+        http.delete(f"/v1/sessions/{sid}")
+    stateless = act(http, observations=[], instruction_index=5)
+    assert stateless.status_code == 422 and "without a session_id" in stateless.json()["detail"]
+
+
 def test_client_round_trip_and_errors(server):
     with PolicyClient(server.url) as client:
         assert client.health() and client.info()["details"]["history"] == 2

@@ -58,7 +58,7 @@ class FlipGripperEveryThirdTick:
         pass
 
 
-def _in_process(policy_checkpoint, render="all"):
+def _in_process(policy_checkpoint, render="all", speculate=False):
     from orchestrator.local import LocalEnvironment, LocalPolicyActor, MPMInstructor
     from services.policy.inference import PolicyRunner
 
@@ -67,13 +67,13 @@ def _in_process(policy_checkpoint, render="all"):
     try:
         instructor = MPMInstructor(shared_tiny_checkpoint(), env.task_text)
         episode = run_episode(env, instructor, LocalPolicyActor(runner), SEED, max_steps=STEPS,
-                              corrector=FlipGripperEveryThirdTick(), render=render)
+                              corrector=FlipGripperEveryThirdTick(), render=render, speculate=speculate)
         return episode, env.env.observation().proprio
     finally:
         env.close()
 
 
-def _over_http(urls, simulator_url, render="all", images_for_history=False):
+def _over_http(urls, simulator_url, render="all", images_for_history=False, speculate=False):
     from orchestrator.remote import (
         RemoteEnvironment,
         RemoteMPMInstructor,
@@ -90,7 +90,7 @@ def _over_http(urls, simulator_url, render="all", images_for_history=False):
                                 image_history=actor.history_length if images_for_history else None)
         try:
             episode = run_episode(env, RemoteMPMInstructor(mpm, env.task_text), actor, SEED, max_steps=STEPS,
-                                  corrector=FlipGripperEveryThirdTick(), render=render)
+                                  corrector=FlipGripperEveryThirdTick(), render=render, speculate=speculate)
             return episode, sim.observation(env.session_id).proprio.flat()
         finally:
             env.close()
@@ -99,11 +99,18 @@ def _over_http(urls, simulator_url, render="all", images_for_history=False):
 
 # needed: each chunk's first two steps skip the camera; images for the history: the simulator
 # sends images for a chunk's newest H frames only (as orchestrator/episodes.py asks).
-@pytest.mark.parametrize("render, images_for_history", [("all", False), ("all", True), ("needed", True)])
+# speculate: the chunk for each proposal is asked for while the corrector checks it, and asked
+# again for a corrected one (every third tick here): still the same episode.
+@pytest.mark.parametrize("render, images_for_history, speculate",
+                         [("all", False, False), ("all", True, False), ("needed", True, False), ("needed", True, True)])
 def test_the_same_episode_in_process_and_through_the_servers(servers, simulator_server, policy_checkpoint, one_thread,
-                                                             render, images_for_history):
+                                                             render, images_for_history, speculate):
     local, local_proprio = _in_process(policy_checkpoint, render)
-    remote, remote_proprio = _over_http(servers, simulator_server.url, render, images_for_history)
+    remote, remote_proprio = _over_http(servers, simulator_server.url, render, images_for_history, speculate)
+    if speculate:
+        assert "actor_discarded" in remote.ticks[2].latency and "actor_discarded" not in remote.ticks[1].latency
+        guessed, _ = _in_process(policy_checkpoint, render, speculate=True)
+        assert guessed.instructions == local.instructions and guessed.steps == local.steps
     assert local.steps == remote.steps == STEPS and len(local.ticks) == 4
     assert [t.proposal for t in local.ticks] == [t.proposal for t in remote.ticks]
     assert local.instructions == remote.instructions
@@ -217,3 +224,110 @@ def test_an_instructor_that_goes_quiet_is_held_then_the_episode_ends_with_the_re
     assert episode.instructions == [6] * 5 and held.held_total == 4  # 2 answered, 3 held, the 4th aborts
     assert episode.reason.startswith("aborted: instructor unavailable for 4 tick(s)") and not episode.success
     assert episode.steps == 20
+
+
+class _Chunks:
+    """An actor whose chunk is its instruction, that notes when each act ran."""
+
+    history_length = 2
+
+    def __init__(self, fail_on: int | None = None) -> None:
+        self.calls: list[tuple[int, int]] = []
+        self.fail_on = fail_on
+        self.busy = False
+
+    def reset(self) -> None:
+        pass
+
+    def observe(self, frames) -> None:
+        pass
+
+    def act(self, instruction: int, seed: int) -> np.ndarray:
+        import time
+
+        from orchestrator.rollout import EpisodeAborted
+
+        assert not self.busy, "the actor was called twice at once"
+        self.busy = True
+        time.sleep(0.02)
+        self.calls.append((instruction, seed))
+        self.busy = False
+        if instruction == self.fail_on:
+            raise EpisodeAborted(f"policy failed on {instruction}")
+        return np.full((4, 7), instruction / 100.0)
+
+
+class _SlowFlipper(FlipGripperEveryThirdTick):
+    """Checks take 50 ms, long enough for the speculative chunk to be asked for meanwhile."""
+
+    def __init__(self, actor: _Chunks) -> None:
+        self.actor, self.seen_busy = actor, 0
+
+    def check(self, env, frame, proposal: int) -> Correction:
+        import time
+
+        time.sleep(0.05)
+        self.seen_busy += len(self.actor.calls) > 0
+        return super().check(env, frame, proposal)
+
+
+class _AlwaysCorrects(_SlowFlipper):
+    def check(self, env, frame, proposal: int) -> Correction:
+        super().check(env, frame, proposal)
+        return Correction(failure=True, instruction=(proposal + 18) % 37, failure_type="test")
+
+
+def _fake_episode(actor, speculate: bool, corrector_type=_SlowFlipper):
+    from types import SimpleNamespace
+
+    from orchestrator.rollout import Frame, StepOutcome
+
+    class Env:
+        horizon = 40
+
+        def __init__(self) -> None:
+            self.step_count, self.executed = 0, []
+
+        def _frame(self) -> Frame:
+            return Frame(images={}, proprio=np.zeros(9), step=self.step_count)
+
+        def reset(self, seed: int) -> Frame:
+            return self._frame()
+
+        def step(self, actions):
+            frames = []
+            for a in actions:
+                self.step_count += 1
+                self.executed.append(float(a[0]))
+                frames.append(self._frame())
+            return StepOutcome(frames, False, False)
+
+    env = Env()
+    instructor = SimpleNamespace(next_instruction=lambda env, frame: 7, close=lambda: None)
+    corrector = corrector_type(actor)
+    episode = run_episode(env, instructor, actor, 3, corrector=corrector, max_steps=16, speculate=speculate)
+    return episode, env.executed, corrector
+
+
+def test_a_speculative_chunk_is_used_when_the_proposal_stands_and_asked_again_when_corrected():
+    serial, serial_steps, _ = _fake_episode(_Chunks(), speculate=False)
+    actor = _Chunks()
+    guessed, guessed_steps, corrector = _fake_episode(actor, speculate=True)
+    assert guessed_steps == serial_steps and guessed.instructions == serial.instructions == [7, 7, 25, 7]
+    # one chunk per standing proposal, two for the corrected tick (the proposal's, then the decided one's)
+    assert [i for i, _ in actor.calls] == [7, 7, 7, 25, 7]
+    assert corrector.seen_busy >= 3  # the chunk was asked for while the check ran
+    assert "actor_discarded" in guessed.ticks[2].latency and all("actor" in t.latency for t in guessed.ticks)
+
+
+def test_a_failed_speculative_chunk_aborts_only_when_it_would_have_been_used():
+    # the proposal 7 fails at the policy: serial and speculative both end there, on the first tick
+    stopped, _, _ = _fake_episode(_Chunks(fail_on=7), speculate=True)
+    assert stopped.reason == "aborted: policy failed on 7" and not stopped.ticks
+    # a chunk for the corrected instruction 25 fails: the episode ends at the third tick either way
+    for speculate in (False, True):
+        ended, steps, _ = _fake_episode(_Chunks(fail_on=25), speculate=speculate)
+        assert ended.reason == "aborted: policy failed on 25" and len(ended.ticks) == 2 and len(steps) == 8
+    # every proposal corrected: the failing chunks for 7 were never the serial order's, so none ends it
+    kept, steps, _ = _fake_episode(_Chunks(fail_on=7), speculate=True, corrector_type=_AlwaysCorrects)
+    assert kept.reason == "max_steps" and kept.instructions == [25] * 4 and steps == [0.25] * 16

@@ -31,8 +31,9 @@ class ActRequest(StrictModel):
     instruction_index: int | None = Field(default=None, ge=0, le=VOCABULARY_SIZE - 1)
     session_id: str | None = Field(default=None, min_length=1, max_length=64)
     observations: list[Observation] = Field(
-        ..., min_length=1, max_length=MAX_FRAMES,
-        description="oldest first; stateless: the last H frames; session: every frame since the last call",
+        ..., max_length=MAX_FRAMES,
+        description="oldest first; stateless: the last H frames (at least one); session: every frame since the "
+                    "last call (none: act again on the frames already sent, e.g. for a corrected instruction)",
     )
     sampler: Literal["ddpm", "ddim"] | None = Field(default=None, description="default: the checkpoint's")
     steps: int | None = Field(default=None, ge=1, le=1000, description="denoising steps; default: the checkpoint's")
@@ -49,6 +50,9 @@ class ActRequest(StrictModel):
     def _one_instruction(self) -> "ActRequest":
         if (self.instruction is None) == (self.instruction_index is None):
             raise ValueError("instruction / instruction_index: give exactly one of them")
+        if not self.observations and self.session_id is None:
+            raise ValueError("observations: at least one frame without a session_id (a session may send none to act "
+                             "again on its frames)")
         return self
 
 

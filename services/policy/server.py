@@ -162,6 +162,8 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
         with sessions.use(req.session_id) if req.session_id is not None else nullcontext(History(cfg.history)) as history:
             for frame in frames:
                 history.push(*frame)
+            if not len(history):
+                raise ServiceError(422, "observations", "the session has no frames yet: send at least one")
             images, proprio = history.stacked()
             actions = batcher.run(ChunkRequest(images, proprio, instruction.index, req.sampler, req.steps, req.seed))
         return ActResponse(
