@@ -367,7 +367,9 @@ def png_costs(image: np.ndarray, reps: int = 40) -> tuple[float, float]:
 
 
 # -- the control endpoint --------------------------------------------------------------------------
-def control_benchmark(args, urls: dict[str, str], logs: Path, mcm_camera: str) -> dict:
+def control_benchmark(args, urls: dict[str, str], logs: Path, mcm_camera: str, speculate: bool = False,
+                      steps: int | None = None) -> dict:
+    """`steps` control calls (default `--control-steps`) to a fresh orchestrator."""
     import importlib.util
 
     from orchestrator.client import OrchestratorClient
@@ -387,7 +389,7 @@ def control_benchmark(args, urls: dict[str, str], logs: Path, mcm_camera: str) -
 
     robot_client.OrchestratorClient = TimedOrchestrator  # drive() exactly as the example runs it, timed
     cmd = ["serve", "orchestrator", "--run-dir", str(logs / "orchestrator_run"),
-           "--speculate" if args.speculate != "off" else "--no-speculate",
+           "--speculate" if speculate else "--no-speculate",
            *(a for n in ("simulator", "policy", "mpm", "mcm") if n in urls for a in (f"--{n}", urls[n]))]
     orch = ServiceProcess(cmd, timeout_s=args.start_timeout, log_path=logs / "orchestrator.log")
     answers = []
@@ -397,19 +399,19 @@ def control_benchmark(args, urls: dict[str, str], logs: Path, mcm_camera: str) -
 
     def on_chunk(answer, session_id) -> None:
         answers.append(answer)
-        if len(answers) >= args.control_steps:
+        if len(answers) >= (steps or args.control_steps):
             raise Enough
 
     method = "phoenix" if "mcm" in urls else "motion"
     try:
         try:
-            robot_client.drive(orch.url, urls["simulator"], args.task, steps=10 * args.control_steps, method=method,
+            robot_client.drive(orch.url, urls["simulator"], args.task, steps=10 * (steps or args.control_steps), method=method,
                                seed=args.seed, on_chunk=on_chunk)
         except Enough:
             pass
     finally:
         orch.stop()
-    return {"method": method, "observed": observed, "answers": answers, "mcm_camera": mcm_camera}
+    return {"method": method, "observed": observed, "answers": answers, "mcm_camera": mcm_camera, "speculate": speculate}
 
 
 # -- printing ----------------------------------------------------------------------------------------
@@ -479,7 +481,8 @@ def report_control(result: dict) -> None:
     answers, observed = result["answers"], result["observed"]
     served = [a for a in answers if not a.hold]
     flagged = sum(1 for a in served if a.correction is not None and a.correction.failure)
-    print(f"\n2. control endpoint, method {result['method']}: {len(observed)} control calls, {len(served)} chunks, "
+    print(f"\n2. control endpoint, method {result['method']}{', speculative' if result['speculate'] else ''}: "
+          f"{len(observed)} control calls, {len(served)} chunks, "
           f"{len(answers) - len(served)} hold(s), {flagged} MCM failure(s) flagged")
     print(row("", ["p50 ms", "p90 ms", "p99 ms", "mean ms"]))
 
@@ -491,7 +494,7 @@ def report_control(result: dict) -> None:
     line("client-observed", [o for o, _ in pairs])
     line("orchestrator server_ms", [a.server_ms for _, a in pairs if a.server_ms is not None])
     line("wire (client - server)", [o - a.server_ms for o, a in pairs if a.server_ms is not None])
-    for name in ("mpm", "mcm", "policy"):
+    for name in ("mpm", "mcm", "policy", "policy_discarded"):
         values = [a.latency_ms[name] for _, a in pairs if name in a.latency_ms]
         if values:
             line(f"  {name} (as called)", values)
@@ -560,7 +563,19 @@ def main(argv: list[str] | None = None) -> None:
         http.close()
         http = None
         if args.control_steps:
-            report_control(control_benchmark(args, urls, out, local.mcm_camera))
+            # Each schedule twice, alternating, half the calls each time: a drift in the load hits both alike.
+            controls: dict[bool, dict] = {}
+            for _ in range(2 if len(schedules) == 2 else 1):
+                for spec in schedules:
+                    part = control_benchmark(args, urls, out, local.mcm_camera, spec,
+                                             max(1, args.control_steps // len(schedules)))
+                    if spec in controls:
+                        for key in ("observed", "answers"):
+                            controls[spec][key] += part[key]
+                    else:
+                        controls[spec] = part
+            for result in controls.values():
+                report_control(result)
     finally:
         if http is not None:
             http.close()
