@@ -10,9 +10,33 @@ from __future__ import annotations
 
 import re
 
-# How a proposal can differ from the oracle's instruction, in priority order (the scripted
-# corrector, services/simulator/correction.py, says which applies; its failure rule says which count).
+from phoenix.vocabulary import DIRECTION_AXES, SLIGHT_ADJUSTMENT_INDEX, decompose
+
+# How a proposal can differ from the oracle's instruction, in priority order (`disagreement`;
+# the scripted corrector's failure rule, services/simulator/correction.py, says which count).
 DISAGREEMENTS = ("slight_vs_move", "gripper", "opposite", "missing_axis", "extra_axis")
+
+
+def _axes(index: int) -> dict[int, int]:
+    """axis -> sign of an instruction's directions."""
+    return dict(DIRECTION_AXES[d] for d in decompose(index)[0])
+
+
+def disagreement(proposal: int, oracle: int) -> str | None:
+    """The first kind (in `DISAGREEMENTS` order) by which an instruction differs from the
+    oracle's; None when they are the same. Mechanical and task-free."""
+    if proposal == oracle:
+        return None
+    if SLIGHT_ADJUSTMENT_INDEX in (proposal, oracle):
+        return "slight_vs_move"
+    if decompose(proposal)[1] != decompose(oracle)[1]:
+        return "gripper"
+    mine, wanted = _axes(proposal), _axes(oracle)
+    if any(axis in mine and mine[axis] != sign for axis, sign in wanted.items()):
+        return "opposite"
+    if set(wanted) - set(mine):
+        return "missing_axis"
+    return "extra_axis"
 
 # failure type -> reflection template ({object}, {target}, {subgoal} from the expert's subgoal)
 REFLECTIONS: dict[str, str] = {

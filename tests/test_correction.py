@@ -7,7 +7,8 @@ import pytest
 
 from phoenix.failures import FAILURE_TYPES, read_failure_type, reflection, subgoal_objects
 from phoenix.vocabulary import SLIGHT_ADJUSTMENT_INDEX, instruction_index
-from services.simulator.correction import DISAGREEMENTS, FailureRule, disagreement, judge
+from phoenix.failures import DISAGREEMENTS, disagreement
+from services.simulator.correction import FailureRule, judge
 
 
 def ix(*directions: str, gripper: str = "open") -> int:

@@ -59,6 +59,10 @@ def test_training_records_what_scoring_needs_and_eval_reports_it(trained, tmp_pa
     report = json.loads((tmp_path / "mcm_eval_heldout_scored.json").read_text())
     assert report["records"] == 16 and report["f1"] >= 0.8 and report["corrected_top1"] >= 0.7
     assert (tmp_path / "mcm_confusion_heldout_scored.png").is_file() and "detection precision" in result.output
+    # the misses by kind add up with the exact ones to every true failure, exact being top-1
+    misses = report["correction_misses"]
+    assert abs(sum(misses.values()) - 1.0) < 1e-9 and abs(misses.get("exact", 0.0) - report["corrected_top1"]) < 1e-9
+    assert "by how they differ" in result.output
 
 
 def test_the_server_names_the_camera_its_mcm_learned_from(server):

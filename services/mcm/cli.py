@@ -102,6 +102,9 @@ def eval_mcm_command(
     console.print(f"  detection precision {pct(r.precision)}, recall {pct(r.recall)}, F1 {pct(r.f1)}")
     console.print(f"  failure type {pct(r.type_accuracy)}; corrected top-1 {pct(r.corrected_top1)} "
                   f"(on flagged {pct(r.corrected_top1_flagged)}); repeats the proposal {pct(r.repeats_proposal)}")
+    if r.correction_misses:
+        console.print("  corrections against the corrector's, by how they differ: "
+                      + ", ".join(f"{k} {pct(v)}" for k, v in r.correction_misses.items()))
     console.print(f"  p50 {r.ms_p50:.1f} ms per record; confusion {r.confusion_png}")
 
 

@@ -3,7 +3,11 @@
 Failure detection precision, recall and F1 against the corrector's verdicts; failure-type
 accuracy on the true failures it caught (the type its reflection reads back to); the corrected
 instruction's top-1 against the corrector on true failures, overall and per failure type; how
-often a correction repeats the MPM's own (wrong) proposal; and a failure-type confusion PNG.
+often a correction repeats the MPM's own (wrong) proposal; how the corrections that miss differ
+from the corrector's (`correction_misses`: the `phoenix.failures.disagreement` kind of the MCM's
+instruction against the corrector's, so a miss in the fine direction reads apart from a wrong
+gripper state, which is what Stack_D0's frozen rule calls a failure); and a failure-type
+confusion PNG.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from phoenix.failures import FAILURE_TYPES, read_failure_type
+from phoenix.failures import DISAGREEMENTS, FAILURE_TYPES, disagreement, read_failure_type
 from phoenix.timing import elapsed_ms
 from services.mcm.data import load_items
 
@@ -38,6 +42,8 @@ class MCMEvalResult:
     corrected_top1_flagged: float | None  # on true failures it flagged
     repeats_proposal: float | None  # on true failures it flagged: its "correction" is the MPM's proposal
     per_type_top1: dict[str, float] = field(default_factory=dict)
+    # on true failures: how the MCM's instruction differs from the corrector's ("exact": it does not)
+    correction_misses: dict[str, float] = field(default_factory=dict)
     ms_p50: float = 0.0
     confusion_png: str | None = None
     threshold: float = 0.5  # scored decoding's failure threshold on P(Yes)
@@ -65,6 +71,7 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
     typed = typed_right = 0
     fixed = fixed_flagged = repeats = flagged_true = 0
     per_type: dict[str, list[bool]] = defaultdict(list)
+    misses: Counter = Counter()
     labels = [NONE, *FAILURE_TYPES, "unreadable"]
     confusion = np.zeros((len(labels), len(labels)), dtype=np.int64)
     times = []
@@ -77,6 +84,7 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
         confusion[labels.index(truth_type), labels.index(predicted_type)] += 1
         if item.failure:
             right = result.instruction == item.corrected
+            misses[disagreement(result.instruction, item.corrected) or "exact"] += 1
             fixed += right
             per_type[item.failure_type or "unknown"].append(right)
             if result.failure:
@@ -104,6 +112,7 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
         type_accuracy=_ratio(typed_right, typed), corrected_top1=_ratio(fixed, failures),
         corrected_top1_flagged=_ratio(fixed_flagged, flagged_true), repeats_proposal=_ratio(repeats, flagged_true),
         per_type_top1={k: float(np.mean(v)) for k, v in sorted(per_type.items())},
+        correction_misses={k: misses[k] / failures for k in ("exact", *DISAGREEMENTS) if misses[k]},
         ms_p50=float(np.median(times)) if times else 0.0, confusion_png=png, threshold=threshold,
     )
     if out is not None:

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from phoenix.failures import DISAGREEMENTS, reflection
+from phoenix.failures import DISAGREEMENTS, disagreement, reflection
 from phoenix.vocabulary import DIRECTION_AXES, SLIGHT_ADJUSTMENT_INDEX, decompose
 
 
@@ -43,27 +43,6 @@ FROZEN_RULE = "gripper"  # a task without ceiling rows of its own
 def frozen_rule(task: str) -> str:
     """The failure rule measured for `task` (its ceiling rows), else `FROZEN_RULE`."""
     return FROZEN_RULES.get(task, FROZEN_RULE)
-
-
-def _axes(index: int) -> dict[int, int]:
-    """axis -> sign of an instruction's directions."""
-    return dict(DIRECTION_AXES[d] for d in decompose(index)[0])
-
-
-def disagreement(proposal: int, oracle: int) -> str | None:
-    """The first kind (in `DISAGREEMENTS` order) by which the proposal differs from the oracle."""
-    if proposal == oracle:
-        return None
-    if SLIGHT_ADJUSTMENT_INDEX in (proposal, oracle):
-        return "slight_vs_move"
-    if decompose(proposal)[1] != decompose(oracle)[1]:
-        return "gripper"
-    mine, wanted = _axes(proposal), _axes(oracle)
-    if any(axis in mine and mine[axis] != sign for axis, sign in wanted.items()):
-        return "opposite"
-    if set(wanted) - set(mine):
-        return "missing_axis"
-    return "extra_axis"
 
 
 @dataclass(frozen=True)
