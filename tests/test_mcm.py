@@ -62,7 +62,19 @@ def test_training_records_what_scoring_needs_and_eval_reports_it(trained, tmp_pa
     # the misses by kind add up with the exact ones to every true failure, exact being top-1
     misses = report["correction_misses"]
     assert abs(sum(misses.values()) - 1.0) < 1e-9 and abs(misses.get("exact", 0.0) - report["corrected_top1"]) < 1e-9
-    assert "by how they differ" in result.output
+    assert "by how they differ" in result.output and 0.0 <= report["gripper_only_top1"] <= 1.0
+
+
+def test_the_model_free_reference_keeps_the_directions_and_takes_the_grippers_state():
+    from phoenix.vocabulary import SLIGHT_ADJUSTMENT_INDEX, instruction_index
+    from services.mcm.evaluation import with_gripper_of
+
+    right_open, right_closed = instruction_index(("right",), "open"), instruction_index(("right",), "closed")
+    down_closed = instruction_index(("downward",), "closed")
+    assert with_gripper_of(right_open, down_closed) == right_closed
+    assert with_gripper_of(right_closed, down_closed) == right_closed
+    assert with_gripper_of(SLIGHT_ADJUSTMENT_INDEX, down_closed) == SLIGHT_ADJUSTMENT_INDEX
+    assert with_gripper_of(right_open, SLIGHT_ADJUSTMENT_INDEX) == right_open
 
 
 def test_the_server_names_the_camera_its_mcm_learned_from(server):

@@ -105,6 +105,8 @@ def eval_mcm_command(
     if r.correction_misses:
         console.print("  corrections against the corrector's, by how they differ: "
                       + ", ".join(f"{k} {pct(v)}" for k, v in r.correction_misses.items()))
+        console.print(f"  reference without a model: the proposal with the corrector's gripper state, top-1 "
+                      f"{pct(r.gripper_only_top1)}")
     console.print(f"  p50 {r.ms_p50:.1f} ms per record; confusion {r.confusion_png}")
 
 

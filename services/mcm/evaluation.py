@@ -6,8 +6,9 @@ instruction's top-1 against the corrector on true failures, overall and per fail
 often a correction repeats the MPM's own (wrong) proposal; how the corrections that miss differ
 from the corrector's (`correction_misses`: the `phoenix.failures.disagreement` kind of the MCM's
 instruction against the corrector's, so a miss in the fine direction reads apart from a wrong
-gripper state, which is what Stack_D0's frozen rule calls a failure); and a failure-type
-confusion PNG.
+gripper state, which is what Stack_D0's frozen rule calls a failure); the top-1 of a model-free
+reference, the proposal with only its gripper state set to the corrector's (`gripper_only_top1`);
+and a failure-type confusion PNG.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from tqdm import tqdm
 
 from phoenix.failures import DISAGREEMENTS, FAILURE_TYPES, disagreement, read_failure_type
 from phoenix.timing import elapsed_ms
+from phoenix.vocabulary import decompose, instruction_index
 from services.mcm.data import load_items
 
 NONE = "no failure"
@@ -44,6 +46,8 @@ class MCMEvalResult:
     per_type_top1: dict[str, float] = field(default_factory=dict)
     # on true failures: how the MCM's instruction differs from the corrector's ("exact": it does not)
     correction_misses: dict[str, float] = field(default_factory=dict)
+    # on true failures: the proposal's directions with the corrector's gripper state, no model
+    gripper_only_top1: float | None = None
     ms_p50: float = 0.0
     confusion_png: str | None = None
     threshold: float = 0.5  # scored decoding's failure threshold on P(Yes)
@@ -54,6 +58,15 @@ class MCMEvalResult:
 
 def _ratio(num: int, den: int) -> float | None:
     return num / den if den else None
+
+
+def with_gripper_of(proposal: int, other: int) -> int:
+    """`proposal`'s directions with `other`'s gripper state (the slight adjustment has none: kept)."""
+    directions, _ = decompose(proposal)
+    _, gripper = decompose(other)
+    if gripper is None or not directions:
+        return proposal
+    return instruction_index(directions, gripper)
 
 
 def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding: str = "scored",
@@ -72,6 +85,7 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
     fixed = fixed_flagged = repeats = flagged_true = 0
     per_type: dict[str, list[bool]] = defaultdict(list)
     misses: Counter = Counter()
+    gripper_only = 0
     labels = [NONE, *FAILURE_TYPES, "unreadable"]
     confusion = np.zeros((len(labels), len(labels)), dtype=np.int64)
     times = []
@@ -85,6 +99,7 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
         if item.failure:
             right = result.instruction == item.corrected
             misses[disagreement(result.instruction, item.corrected) or "exact"] += 1
+            gripper_only += with_gripper_of(item.proposal, item.corrected) == item.corrected
             fixed += right
             per_type[item.failure_type or "unknown"].append(right)
             if result.failure:
@@ -113,6 +128,7 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
         corrected_top1_flagged=_ratio(fixed_flagged, flagged_true), repeats_proposal=_ratio(repeats, flagged_true),
         per_type_top1={k: float(np.mean(v)) for k, v in sorted(per_type.items())},
         correction_misses={k: misses[k] / failures for k in ("exact", *DISAGREEMENTS) if misses[k]},
+        gripper_only_top1=_ratio(gripper_only, failures),
         ms_p50=float(np.median(times)) if times else 0.0, confusion_png=png, threshold=threshold,
     )
     if out is not None:
