@@ -283,12 +283,13 @@ def split_by_episode(records: list[CorrectionRecord], heldout: float = 0.2, seed
                      ) -> tuple[list[CorrectionRecord], list[CorrectionRecord]]:
     """(train, held-out): whole episodes go to one side, so no held-out frame has a training twin.
     Stratified by source, so online, offline and expert episodes are all held out in proportion
-    (a source with two or more episodes keeps at least one out)."""
-    rng = random.Random(seed)
+    (a source with two or more episodes keeps at least one out). Each source's split is drawn on
+    its own, so adding a source (expert ticks beside online rollouts) leaves the others' as they
+    were, and a model trained on one export can be evaluated on another's held-out side."""
     held: set[str] = set()
     for source in sorted({r.source for r in records}):
         episodes = sorted({r.episode for r in records if r.source == source})
-        rng.shuffle(episodes)
+        random.Random(seed).shuffle(episodes)
         n = max(1, round(len(episodes) * heldout)) if len(episodes) > 1 and heldout > 0 else 0
         held.update(episodes[:n])
     return [r for r in records if r.episode not in held], [r for r in records if r.episode in held]

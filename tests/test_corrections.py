@@ -168,6 +168,18 @@ def test_balance_caps_types_and_split_keeps_episodes_whole():
     assert not {r.episode for r in train} & {r.episode for r in held} and held
 
 
+
+def test_adding_a_source_leaves_the_other_sources_split_as_it_was():
+    from dataclasses import replace
+
+    online = [_rec(f"online-{i}", t, t % 3 == 0) for i in range(10) for t in range(3)]
+    expert = [replace(_rec(f"demo-{i}", t, False), source="expert") for i in range(6) for t in range(3)]
+    _, held_alone = split_by_episode(online, heldout=0.2)
+    _, held_both = split_by_episode(online + expert, heldout=0.2)
+    assert {r.episode for r in held_alone} == {r.episode for r in held_both if r.source != "expert"}
+    assert {r.source for r in held_both} == {"online", "expert"}
+
+
 def test_inspect_and_export_commands(tmp_path, policy):
     out = tmp_path / "corr"
     assert _collect(out, "online", policy, ["--episodes", "2", "--max-steps", "12"]).exit_code == 0
