@@ -39,7 +39,8 @@ LABELINGS = ("tick", "hindsight")
 def run(args: argparse.Namespace, labels: str, extra: list[str]) -> None:
     # The labelings share the starting MPM, so the later ones take the first one's stage-0
     # evaluation and stage-1 rollouts instead of running them again (`--reuse-from`).
-    reuse = [] if labels == LABELINGS[0] else ["--reuse-from", str(args.out / LABELINGS[0])]
+    source = args.reuse_from if labels == LABELINGS[0] else args.out / LABELINGS[0]
+    reuse = ["--reuse-from", str(source)] if source is not None else []
     command = [sys.executable, "-m", "phoenix.cli", "lifelong", "--task", args.task, "--policy", str(args.policy),
                "--mpm", str(args.mpm), "--mcm", str(args.mcm), "--demos", str(args.demos), "--rollouts", args.rollouts,
                "--trials", str(args.trials), "--workers", str(args.workers), "--labels", labels,
@@ -99,6 +100,9 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=50)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("runs/lifelong_curve"))
+    parser.add_argument("--reuse-from", type=Path, default=None,
+                        help="a lifelong run (e.g. another curve's OUT/tick) whose stage-0 evaluation and stage-1 "
+                             "rollouts the first labeling copies: a rerun with other fine-tuning options (-- --lr ...)")
     parser.add_argument("--report", action="store_true", help="only redraw curve.md and curve.png from OUT")
     args, extra = parser.parse_known_args()
     extra = [a for a in extra if a != "--"]
