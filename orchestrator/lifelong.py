@@ -17,7 +17,9 @@ Stage by stage (the paper's section 3.4; issue 13, section 4):
                 executed actions from that step on, over the demos' threshold (`phoenix annotate`).
 3. The MPM is co-fine-tuned from its previous stage's checkpoint on those frames mixed with the
    expert demonstrations (`mix` demo frames per rollout frame, a seeded choice of the demos'
-   training frames: the paper's recipe against forgetting). The dataset is `phoenix data mpm`'s
+   training frames: the paper's recipe against forgetting), at a tenth of the MPM preset's
+   learning rate by default (`lr_scale`; the preset's own rate, made for training from scratch,
+   cost the Stack_D0 MPM 16 points). The dataset is `phoenix data mpm`'s
    (`stage_k/data`, held-out: the demos' usual held-out ticks); the run `phoenix train mpm
    --init-from`'s (`stage_k/mpm`).
 4. The new MPM is evaluated alone (the `motion` method: `phoenix eval policy --instructions mpm`)
@@ -104,7 +106,10 @@ class LifelongConfig:
     heldout_fraction: float = 0.2
     epochs: int = 2
     train_steps: int | None = None  # cap on optimizer steps per stage (quick checks)
-    lr: float | None = None
+    lr: float | None = None  # the fine-tuning's peak rate; None: `lr_scale` x the MPM preset's
+    # The preset's rate trains an MPM from scratch; fine-tuning at it on a few thousand frames cost
+    # the Stack_D0 MPM 16 points after 10 rollouts, a tenth of it gained 6 (docs/benchmarks.md).
+    lr_scale: float = 0.1
     batch_size: int | None = None
     max_steps: int | None = None  # cut episodes short (quick checks: a cut episode fails)
     workers: int = 1
@@ -118,7 +123,18 @@ class LifelongConfig:
     def recorded(self) -> dict:
         """What a rerun into the same OUT must repeat (all but the stage list, the server, speed)."""
         skip = {"rollouts", "out", "mpm_url", "mpm_token", "progress", "threads", "video", "reuse_from"}
-        return {k: str(v) if isinstance(v, Path) else v for k, v in asdict(self).items() if k not in skip}
+        recorded = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(self).items() if k not in skip}
+        if self.lr is not None:
+            recorded["lr_scale"] = None  # an explicit rate: the scale plays no part
+        return recorded
+
+
+def recorded_value(config: dict, key: str):
+    """A recorded setting; a record written before `lr_scale` existed fine-tuned at the preset's
+    own rate (scale 1.0) unless it named a rate."""
+    if key == "lr_scale" and key not in config:
+        return None if config.get("lr") is not None else 1.0
+    return config.get(key)
 
 
 @dataclass
@@ -502,7 +518,8 @@ def _open_record(cfg: LifelongConfig) -> dict:
     if record.get("format") != FORMAT:
         raise LifelongError(f"{path}: format {record.get('format')!r}, this version writes {FORMAT}")
     before = record["config"]
-    changed = [f"{k}: {before.get(k)!r} -> {v!r}" for k, v in cfg.recorded().items() if before.get(k) != v]
+    changed = [f"{k}: {recorded_value(before, k)!r} -> {v!r}" for k, v in cfg.recorded().items()
+               if recorded_value(before, k) != v]
     if changed:
         raise LifelongError(f"--out {out} was started with other settings ({'; '.join(changed)}); rerun with the "
                             "recorded ones to resume, or choose another --out")
@@ -517,7 +534,7 @@ def _open_record(cfg: LifelongConfig) -> dict:
 # Settings that only change how the MPM is fine-tuned: two runs that differ in nothing else evaluate
 # the same stage-0 MPM on the same seeds and roll out the same stage-1 episodes from it.
 FINE_TUNING_ONLY = frozenset({"labels", "mix", "keep", "replay", "train_stride", "heldout_fraction", "epochs",
-                              "train_steps", "lr", "batch_size"})
+                              "train_steps", "lr", "lr_scale", "batch_size"})
 
 
 def check_reusable(cfg: LifelongConfig) -> Path:
@@ -532,8 +549,8 @@ def check_reusable(cfg: LifelongConfig) -> Path:
     theirs = json.loads(path.read_text())
     if theirs.get("format") != FORMAT:
         raise LifelongError(f"--reuse-from {path}: format {theirs.get('format')!r}, this version writes {FORMAT}")
-    differ = [f"{k}: {theirs['config'].get(k)!r} there, {v!r} here" for k, v in cfg.recorded().items()
-              if k not in FINE_TUNING_ONLY and theirs["config"].get(k) != v]
+    differ = [f"{k}: {recorded_value(theirs['config'], k)!r} there, {v!r} here" for k, v in cfg.recorded().items()
+              if k not in FINE_TUNING_ONLY and recorded_value(theirs["config"], k) != v]
     if differ:
         raise LifelongError(f"--reuse-from {source}: its stages 0 and 1 are not this run's ({'; '.join(differ)}); "
                             f"only fine-tuning settings may differ ({', '.join(sorted(FINE_TUNING_ONLY))})")
@@ -707,6 +724,7 @@ class _Run:
     def train(self, k: int, init_from: Path) -> dict:
         from phoenix.mllm.checkpoint import CheckpointError, MLLMMeta, resolve_model_dir
         from phoenix.mllm.run_checkpoints import list_checkpoints
+        from phoenix.mllm.presets import get_preset
         from phoenix.mllm.training import TrainingError
         from services.mpm.training import MPMTrainConfig, train_mpm
 
@@ -717,12 +735,13 @@ class _Run:
         run = stage / "mpm"
         resume = bool(list_checkpoints(run)) if run.is_dir() else False
         preset = MLLMMeta.load(resolve_model_dir(init_from)).preset
+        lr = cfg.lr if cfg.lr is not None else get_preset(preset).lr * cfg.lr_scale
         self.say(f"stage {k}: co-fine-tuning the MPM from {init_from}{' (resumed)' if resume else ''}")
         try:
             result = train_mpm(MPMTrainConfig(
                 data=stage / "data", out=run, preset=preset, init_from=None if resume else resolve_model_dir(init_from),
                 resume=resume, overwrite=not resume, epochs=cfg.epochs, max_steps=cfg.train_steps,
-                batch_size=cfg.batch_size, lr=cfg.lr, seed=k, threads=cfg.threads, progress=cfg.progress))
+                batch_size=cfg.batch_size, lr=lr, seed=k, threads=cfg.threads, progress=cfg.progress))
         except (TrainingError, CheckpointError) as exc:
             raise LifelongError(f"stage {k}: fine-tuning the MPM: {exc}") from None
         trained = {"model": os.path.relpath(result.model_dir, self.out), "steps": result.steps,

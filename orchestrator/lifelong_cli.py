@@ -40,7 +40,10 @@ def lifelong_command(
     train_stride: int = typer.Option(1, help="steps between training frames (1: a frame at every control step)"),
     epochs: int = typer.Option(2, help="fine-tuning epochs per stage"),
     train_steps: Optional[int] = typer.Option(None, min=1, help="cap on optimizer steps per stage (quick checks)"),
-    lr: Optional[float] = typer.Option(None, min=0.0, help="fine-tuning learning rate (default: the preset's)"),
+    lr: Optional[float] = typer.Option(None, min=0.0, help="fine-tuning peak learning rate (default: --lr-scale x the "
+                                       "MPM preset's)"),
+    lr_scale: float = typer.Option(0.1, min=0.0, help="without --lr: the fine-tuning's peak rate as a fraction of the "
+                                   "MPM preset's (1.0: the rate it was trained from scratch with)"),
     batch_size: Optional[int] = typer.Option(None, min=1, help="fine-tuning global batch (default: the preset's)"),
     max_steps: Optional[int] = typer.Option(None, min=1, help="cut every episode after this many steps (quick checks)"),
     workers: int = typer.Option(1, help="processes for the rollouts and the evaluation"),
@@ -65,7 +68,7 @@ def lifelong_command(
     cfg = LifelongConfig(
         task=task, policy=policy, mpm=mpm, mcm=mcm, demos=demos, rollouts=_counts(rollouts), out=out, mix=mix,
         trials=trials, seed=seed, rollout_seed=rollout_seed, labels=labels, keep=keep, replay=replay,
-        demo_labels=demo_labels, train_stride=train_stride, epochs=epochs, train_steps=train_steps, lr=lr,
+        demo_labels=demo_labels, train_stride=train_stride, epochs=epochs, train_steps=train_steps, lr=lr, lr_scale=lr_scale,
         batch_size=batch_size, max_steps=max_steps, workers=workers, threads=threads, video=video, mpm_url=mpm_url,
         mpm_token=token, reuse_from=reuse_from,
     )

@@ -201,6 +201,26 @@ def test_another_labeling_reuses_the_first_runs_stage_0_and_stage_1_rollouts(mod
     assert not other.exists()  # refused before anything was written
 
 
+def test_fine_tuning_runs_at_a_tenth_of_the_presets_rate_and_older_runs_resume_at_theirs(first_stage, models, tmp_path):
+    from phoenix.mllm.checkpoint import resolve_model_dir
+    from phoenix.mllm.presets import get_preset
+
+    record = json.loads((first_stage / "lifelong.json").read_text())
+    assert record["config"]["lr_scale"] == 0.1 and record["config"]["lr"] is None
+    preset = get_preset(MLLMMeta.load(resolve_model_dir(models["mpm"])).preset)
+    trained = json.loads((first_stage / "stage_1" / "mpm" / "train_log.json").read_text())["preset"]
+    assert trained["lr"] == pytest.approx(preset.lr * 0.1)
+    # A run recorded before the scale existed fine-tuned at the preset's rate: it resumes only at it.
+    old = tmp_path / "old"
+    old.mkdir()
+    del record["config"]["lr_scale"]
+    (old / "lifelong.json").write_text(json.dumps(record))
+    refused = cli.invoke(app, _args(models, old, "2"))
+    assert refused.exit_code == 2 and "lr_scale: 1.0 -> 0.1" in " ".join(refused.output.split())
+    resumed = cli.invoke(app, _args(models, old, "2", "--lr-scale", "1.0"))
+    assert resumed.exit_code == 0 and "none (all finished before)" in resumed.output, resumed.output
+
+
 def test_bad_input_exits_2_with_the_reason(models, first_stage, tmp_path, monkeypatch):
     def refused(args, *needles):
         result = cli.invoke(app, args)
