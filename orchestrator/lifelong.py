@@ -108,7 +108,8 @@ class LifelongConfig:
     train_steps: int | None = None  # cap on optimizer steps per stage (quick checks)
     lr: float | None = None  # the fine-tuning's peak rate; None: `lr_scale` x the MPM preset's
     # The preset's rate trains an MPM from scratch; fine-tuning at it on a few thousand frames cost
-    # the Stack_D0 MPM 16 points after 10 rollouts, a tenth of it gained 6 (docs/benchmarks.md).
+    # the Stack_D0 MPM 16 points after 10 rollouts; at a tenth of it, it gained 6, within the interval
+    # (docs/benchmarks.md, session 12).
     lr_scale: float = 0.1
     batch_size: int | None = None
     max_steps: int | None = None  # cut episodes short (quick checks: a cut episode fails)
