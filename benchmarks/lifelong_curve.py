@@ -1,6 +1,7 @@
 """The lifelong-learning curve (issue 13, section 4), for both labelings of the steps between ticks.
 
-Not run yet (hours on 2 cores). With the `make demo` models of Stack_D0:
+First measured in session 12 (docs/benchmarks.md: tick labels, the MPM alone 62% -> 68% -> 62%
+after 0, 10, 30 rollouts at a peak rate of 2e-4). With the `make demo` models of Stack_D0:
 
     .venv/bin/python benchmarks/lifelong_curve.py --task Stack_D0 \\
         --policy cache/demo/policy_cpu_Stack_D0_200demos_6000steps \\
