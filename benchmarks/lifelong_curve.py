@@ -1,7 +1,7 @@
 """The lifelong-learning curve (issue 13, section 4), for both labelings of the steps between ticks.
 
-First measured in session 12 (docs/benchmarks.md: tick labels, the MPM alone 62% -> 68% -> 62%
-after 0, 10, 30 rollouts at a peak rate of 2e-4). With the `make demo` models of Stack_D0:
+First measured in session 12 (docs/benchmarks.md: tick labels, the MPM alone 62% -> 68% -> 62% -> 64%
+after 0, 10, 30, 50 rollouts at a peak rate of 2e-4). With the `make demo` models of Stack_D0:
 
     .venv/bin/python benchmarks/lifelong_curve.py --task Stack_D0 \\
         --policy cache/demo/policy_cpu_Stack_D0_200demos_6000steps \\
@@ -58,6 +58,7 @@ def report(out: Path) -> tuple[Path, Path]:
 
     records = {labels: json.loads((out / labels / "lifelong.json").read_text())
                for labels in LABELINGS if (out / labels / "lifelong.json").is_file()}
+    records = {labels: r for labels, r in records.items() if r["stages"]}  # a run just started has none yet
     if not records:
         raise SystemExit(f"{out}: no lifelong run yet (run without --report first)")
     columns = sorted({s["rollouts"] for r in records.values() for s in r["stages"]})
