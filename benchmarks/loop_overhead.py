@@ -370,6 +370,7 @@ def png_costs(image: np.ndarray, reps: int = 40) -> tuple[float, float]:
 def control_benchmark(args, urls: dict[str, str], logs: Path, mcm_camera: str, speculate: bool = False,
                       steps: int | None = None) -> dict:
     """`steps` control calls (default `--control-steps`) to a fresh orchestrator."""
+    steps = steps or args.control_steps
     import importlib.util
 
     from orchestrator.client import OrchestratorClient
@@ -399,13 +400,13 @@ def control_benchmark(args, urls: dict[str, str], logs: Path, mcm_camera: str, s
 
     def on_chunk(answer, session_id) -> None:
         answers.append(answer)
-        if len(answers) >= (steps or args.control_steps):
+        if len(answers) >= steps:
             raise Enough
 
     method = "phoenix" if "mcm" in urls else "motion"
     try:
         try:
-            robot_client.drive(orch.url, urls["simulator"], args.task, steps=10 * (steps or args.control_steps), method=method,
+            robot_client.drive(orch.url, urls["simulator"], args.task, steps=10 * steps, method=method,
                                seed=args.seed, on_chunk=on_chunk)
         except Enough:
             pass

@@ -130,6 +130,13 @@ class LifelongConfig:
         return recorded
 
 
+def differences(config: dict, cfg: "LifelongConfig", ignore: frozenset[str] = frozenset()) -> list[tuple[str, object, object]]:
+    """(setting, recorded, this call's) for every setting of `cfg.recorded()` but `ignore` that a
+    recorded configuration holds otherwise."""
+    return [(k, recorded_value(config, k), v) for k, v in cfg.recorded().items()
+            if k not in ignore and recorded_value(config, k) != v]
+
+
 def recorded_value(config: dict, key: str):
     """A recorded setting; a record written before `lr_scale` existed fine-tuned at the preset's
     own rate (scale 1.0) unless it named a rate."""
@@ -519,8 +526,7 @@ def _open_record(cfg: LifelongConfig) -> dict:
     if record.get("format") != FORMAT:
         raise LifelongError(f"{path}: format {record.get('format')!r}, this version writes {FORMAT}")
     before = record["config"]
-    changed = [f"{k}: {recorded_value(before, k)!r} -> {v!r}" for k, v in cfg.recorded().items()
-               if recorded_value(before, k) != v]
+    changed = [f"{k}: {theirs!r} -> {ours!r}" for k, theirs, ours in differences(before, cfg)]
     if changed:
         raise LifelongError(f"--out {out} was started with other settings ({'; '.join(changed)}); rerun with the "
                             "recorded ones to resume, or choose another --out")
@@ -550,8 +556,7 @@ def check_reusable(cfg: LifelongConfig) -> Path:
     theirs = json.loads(path.read_text())
     if theirs.get("format") != FORMAT:
         raise LifelongError(f"--reuse-from {path}: format {theirs.get('format')!r}, this version writes {FORMAT}")
-    differ = [f"{k}: {recorded_value(theirs['config'], k)!r} there, {v!r} here" for k, v in cfg.recorded().items()
-              if k not in FINE_TUNING_ONLY and recorded_value(theirs["config"], k) != v]
+    differ = [f"{k}: {there!r} there, {here!r} here" for k, there, here in differences(theirs["config"], cfg, FINE_TUNING_ONLY)]
     if differ:
         raise LifelongError(f"--reuse-from {source}: its stages 0 and 1 are not this run's ({'; '.join(differ)}); "
                             f"only fine-tuning settings may differ ({', '.join(sorted(FINE_TUNING_ONLY))})")
