@@ -16,13 +16,12 @@ from __future__ import annotations
 import json
 import threading
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 
 from orchestrator.correction_log import CorrectionLog, TickLogger
-from orchestrator.remote import RemoteMCMCorrector, RemoteMPMInstructor
-from orchestrator.rollout import EpisodeAborted, Frame, HoldLast, Tick, policy_seed
+from orchestrator.remote import PolicyRefused, RemoteMCMCorrector, RemoteMPMInstructor, RemotePolicyActor
+from orchestrator.rollout import EpisodeAborted, Frame, HoldLast, Speculation, Tick, decide, policy_seed
 from phoenix.client import ServiceClientError
 from phoenix.imaging import ImageDecodeError, decode_image
 from phoenix.schemas.common import MatchedInstruction
@@ -69,7 +68,7 @@ class ControlSession:
         every step must then carry beside the session's own; None: the session's camera.
         `speculate`: the policy is asked for the proposal's chunk while the MCM checks it (as
         `orchestrator.rollout.Speculation` does in the episode loop)."""
-        self.spec, self.policy, self.log, self.log_lock = spec, policy, log, log_lock
+        self.spec, self.log, self.log_lock = spec, log, log_lock
         self.chunk_budget_s = chunk_budget_s
         self.instructor = HoldLast(RemoteMPMInstructor(mpm, spec.task, spec.camera), max_held)
         self.corrector = None
@@ -77,7 +76,7 @@ class ControlSession:
             self.corrector = RemoteMCMCorrector(mcm, spec.task, mcm_camera or spec.camera)
         self.cameras = [spec.camera] + ([self.corrector.camera] if self.corrector and self.corrector.camera != spec.camera else [])
         try:
-            self.policy_session = policy.create_session()
+            self.actor = RemotePolicyActor(policy)
         except ServiceClientError as exc:
             raise ServiceError(503, None, f"the policy server gave no session: {exc}") from None
         with log_lock:
@@ -86,7 +85,8 @@ class ControlSession:
         self.ticks = self.frames_seen = self.last_step = 0
         self.stopped = False
         self.lock = threading.Lock()
-        self.pool = ThreadPoolExecutor(1, thread_name_prefix="control-chunk") if speculate and self.corrector else None
+        self.speculation = Speculation(self.actor)  # serial unless started
+        self.speculate = speculate and self.corrector is not None
 
     def describe(self, session_id: str) -> ControlSessionResponse:
         s = self.spec
@@ -117,33 +117,30 @@ class ControlSession:
             start = time.perf_counter()
             frame = self._frame(observations)
             self.frames_seen += len(observations)
-            try:
-                proposal = self.instructor.next_instruction(None, frame)
-            except EpisodeAborted as exc:  # the MPM stayed away too long: nothing safe to run
-                return ControlStepResponse(hold=True, reason=str(exc), server_ms=elapsed_ms(start))
-            t1 = time.perf_counter()
+            if self.actor.lost is not None and not self._restart_history():
+                return ControlStepResponse(hold=True, reason=f"policy failed: {self.actor.lost}", server_ms=elapsed_ms(start))
+            self.actor.observe_wire(observations)
             seed = policy_seed(self.spec.seed, self.ticks)
-            speculative = self.pool.submit(self._act, observations, proposal, seed) if self.pool is not None else None
+            start_chunk = (lambda p: self.speculation.start(p, seed)) if self.speculate else None
             try:
-                correction = self.corrector.check(None, frame, proposal) if self.corrector is not None else None
+                proposal, correction, decided, latency = decide(None, self.instructor, self.corrector, frame, start_chunk)
+            except EpisodeAborted as exc:  # the MPM stayed away too long: nothing safe to run
+                self._abandon()
+                return ControlStepResponse(hold=True, reason=str(exc), server_ms=elapsed_ms(start))
             except BaseException:
-                if speculative is not None:  # the next step must not overlap this one's chunk on the session
-                    speculative.exception()
+                self._abandon()  # the next step must not overlap this one's chunk on the session
                 raise
-            decided = correction.instruction if correction is not None and correction.failure else proposal
-            t2 = time.perf_counter()
             try:
-                answer, spent = self._chunk(speculative, observations, proposal, decided, seed)
-            except ServiceClientError as exc:
-                if exc.status in (400, 413, 422):  # the robot's frames: say which field
-                    raise ServiceError(422, exc.field or "observations", exc.detail) from None
-                return ControlStepResponse(hold=True, reason=f"policy failed: {exc}", server_ms=elapsed_ms(start))
-            proposed = np.asarray(answer.actions, dtype=np.float64)
+                proposed, spent = self.speculation.chunk(decided, seed)
+            except PolicyRefused as exc:  # the robot's frames: say which field
+                self.actor.drop_pending()
+                raise ServiceError(422, exc.field or "observations", exc.detail) from None
+            except EpisodeAborted as exc:  # a new history starts with the next step's frames
+                self.actor.drop_pending()
+                return ControlStepResponse(hold=True, reason=str(exc), server_ms=elapsed_ms(start))
             sent, clipped = limit_chunk(proposed, frame.wire.proprio.eef_pos, self.spec.workspace, self.spec.max_delta,
                                         self.spec.position_scale_m)
-            latency = {"instructor": (t1 - start) * 1e3, **spent}
-            if self.corrector is not None:
-                latency["corrector"] = (t2 - t1) * 1e3
+            latency.update(spent)
             tick = Tick(self.ticks, frame.step, proposal, decided, correction, frame, latency, success=False)
             deadline = time.time() + self.chunk_budget_s
             with self.log_lock:
@@ -164,33 +161,18 @@ class ControlSession:
                 deadline=deadline, budget_s=self.chunk_budget_s,
             )
 
-    def _act(self, observations: list[Observation], instruction: int, seed: int):
-        t = time.perf_counter()
-        answer = self.policy.act(observations, instruction=instruction, session_id=self.policy_session, seed=seed)
-        return answer, (time.perf_counter() - t) * 1e3
+    def _abandon(self) -> None:
+        """A step that sends no chunk: its frames are not kept for the next."""
+        self.speculation.drop()
+        self.actor.drop_pending()
 
-    def _chunk(self, speculative: Future | None, observations: list[Observation], proposal: int, decided: int,
-               seed: int):
-        """The policy's answer for `decided` and its ms ({"actor": ..., "actor_discarded": ...}).
-        A speculative chunk for the proposal is used when the proposal stood; else the policy
-        acts again on the frames the speculative call already put in the session's history
-        (none sent). A speculative call refused for its frames (4xx: nothing entered the
-        history) is the serial order's failure when the proposal stood, and is sent again with
-        the frames when it did not; any other failure of it is this step's."""
-        if speculative is None:
-            answer, ms = self._act(observations, decided, seed)
-            return answer, {"actor": ms}
+    def _restart_history(self) -> bool:
+        """After a policy failure that left the session's history unknown, start it again empty."""
         try:
-            answer, ms = speculative.result()
-        except ServiceClientError as exc:
-            if decided == proposal or exc.status not in (400, 413, 422):
-                raise
-            answer, ms = self._act(observations, decided, seed)
-            return answer, {"actor": ms}
-        if decided == proposal:
-            return answer, {"actor": ms}
-        fresh, fresh_ms = self._act([], decided, seed)
-        return fresh, {"actor": fresh_ms, "actor_discarded": ms}
+            self.actor.reset()
+        except ServiceClientError:
+            return False
+        return True
 
     def stop(self, reason: str = "stopped") -> None:
         """Every later step answers hold; the log's episode ends and the policy session goes."""
@@ -198,12 +180,11 @@ class ControlSession:
             if self.stopped:
                 return
             self.stopped = True
-            if self.pool is not None:
-                self.pool.shutdown(wait=True)
+            self.speculation.close()
             with self.log_lock:
                 self.log.end_episode(self.episode_id, False, self.last_step, reason)
             try:
-                self.policy.delete_session(self.policy_session)
+                self.actor.close()
             except ServiceClientError:
                 pass  # the policy server expires it itself
 

@@ -14,6 +14,7 @@ H-frame history holds consecutive 20 Hz frames as in training.
 from __future__ import annotations
 
 import functools
+import re
 
 import numpy as np
 
@@ -82,14 +83,39 @@ class RemoteEnvironment:
         self.client.close_session(self.session_id)
 
 
+REFUSED = (400, 413, 422)  # statuses a server answers before touching a session
+
+
+class PolicyRefused(EpisodeAborted):
+    """The policy server refused an act for what it was sent (a 4xx): the session's history is
+    as it was. `field` names the frame by its index among those observed since the last chunk."""
+
+    def __init__(self, message: str, status: int, field: str | None, detail: str) -> None:
+        super().__init__(message)
+        self.status, self.field, self.detail = status, field, detail
+
+
+def _shift_field(field: str | None, offset: int) -> str | None:
+    """'observations.2.images' of the frames sent -> the index among the frames observed."""
+    match = re.match(r"observations\.(\d+)", field or "")
+    if not match or not offset:
+        return field
+    return f"observations.{int(match.group(1)) + offset}{field[match.end():]}"
+
+
 class RemotePolicyActor:
-    """A policy-server session: the frames observed since the last chunk go with the next act."""
+    """A policy-server session: the frames observed since the last chunk go with the next act.
+
+    A refused act (4xx) leaves the frames waiting for the next one, since none entered the
+    session's history; after any other failure (a timeout, a 5xx) whether they did is unknown,
+    so every later act aborts until `reset` (the speculative chunk's retry relies on both)."""
 
     def __init__(self, client: PolicyClient, *, sampler: str | None = None, steps: int | None = None) -> None:
         self.client = client
         self.options = {k: v for k, v in (("sampler", sampler), ("steps", steps)) if v is not None}
         self.session_id = client.create_session()
         self.pending: list[Observation] = []
+        self.lost: str | None = None  # why the session's history is no longer known
 
     @functools.cached_property
     def history_length(self) -> int:
@@ -98,17 +124,37 @@ class RemotePolicyActor:
 
     def reset(self) -> None:
         self.client.reset_session(self.session_id)
-        self.pending = []
+        self.pending, self.lost = [], None
 
     def observe(self, frames: list[Frame]) -> None:
         self.pending.extend(_wire(f) for f in frames)
 
+    def observe_wire(self, observations: list[Observation]) -> None:
+        """Frames that are already wire observations (a robot's, through the control endpoint)."""
+        self.pending.extend(observations)
+
+    def drop_pending(self) -> None:
+        """Forget frames that were refused (their sender sends new ones)."""
+        self.pending = []
+
     def act(self, instruction: int, seed: int) -> np.ndarray:
+        if self.lost is not None:
+            raise EpisodeAborted(f"policy failed: the session's history is unknown since: {self.lost}")
+        try:
+            history = self.history_length
+        except ServiceClientError as exc:
+            raise EpisodeAborted(f"policy failed: no /v1/info: {exc}") from None
         # The server's session keeps the newest H frames: older ones would only be decoded and dropped.
-        sent, self.pending = self.pending[-self.history_length:], []
+        observed, self.pending = self.pending, []
+        sent = observed[-history:]
         try:
             answer = self.client.act(sent, instruction=instruction, session_id=self.session_id, seed=seed, **self.options)
         except ServiceClientError as exc:
+            if exc.status in REFUSED:  # nothing entered the session's history
+                self.pending = observed
+                raise PolicyRefused(f"policy failed: {exc}", exc.status,
+                                    _shift_field(exc.field, len(observed) - len(sent)), exc.detail) from None
+            self.lost = str(exc)
             raise EpisodeAborted(f"policy failed: {exc}") from None
         return np.asarray(answer.actions, dtype=np.float64)
 

@@ -306,6 +306,12 @@ class Speculation:
         chunk, ms = self._timed(decided, seed)
         return chunk, {"actor": ms, "actor_discarded": dropped}
 
+    def drop(self) -> None:
+        """Forget a started chunk once it has finished (its tick ended before needing it)."""
+        if self.pending is not None:
+            (_, _, future), self.pending = self.pending, None
+            future.exception()
+
     def close(self) -> None:
         """Wait for a chunk still running (the actor may be closed next)."""
         self.pending = None

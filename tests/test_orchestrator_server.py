@@ -18,7 +18,7 @@ from support.waiting import wait_until
 from orchestrator.client import OrchestratorClient
 from orchestrator.control import limit_chunk
 from orchestrator.correction_log import open_log
-from phoenix.client import ServiceClientError
+from phoenix.client import ServiceClientError, ServiceUnavailable
 from phoenix.imaging import encode_png
 from phoenix.launcher import ROOT, free_port
 from phoenix.schemas.orchestrator import Workspace
@@ -329,10 +329,16 @@ def test_a_control_step_asks_for_the_proposals_chunk_while_the_mcm_checks_and_ag
 
     class Policy:
         def __init__(self) -> None:
-            self.calls, self.refuse = [], False
+            self.calls, self.refuse, self.lose, self.resets = [], False, False, 0
+
+        def reset_session(self, session_id):
+            self.resets += 1
 
         def create_session(self):
             return "policy-session"
+
+        def info(self):
+            return {"details": {"history": 2}}
 
         def delete_session(self, session_id):
             pass
@@ -342,6 +348,8 @@ def test_a_control_step_asks_for_the_proposals_chunk_while_the_mcm_checks_and_ag
             self.calls.append((len(observations), instruction))
             if self.refuse and observations and instruction == 5:
                 raise ServiceClientError("policy", 422, "bad frame", "observations.0.images")
+            if self.lose:
+                raise ServiceUnavailable("policy", 0, "timed out")
             return SimpleNamespace(actions=[[instruction / 100.0] * 7] * 4)
 
     class Checker:
@@ -376,5 +384,12 @@ def test_a_control_step_asks_for_the_proposals_chunk_while_the_mcm_checks_and_ag
     with pytest.raises(Exception) as refused:  # the proposal stood: its refusal is the robot's 422
         session.step(obs)
     assert getattr(refused.value, "status", None) == 422
+    # a timed-out call leaves the session's history unknown: hold, then start it again empty
+    policy.refuse, policy.lose = False, True
+    held = session.step(obs)
+    assert held.hold and "timed out" in held.reason and policy.resets == 0
+    policy.lose = False
+    resumed = session.step(obs)
+    assert not resumed.hold and policy.resets == 1 and policy.calls[-1] == (1, 5)
     session.stop()
     log.close()

@@ -331,3 +331,78 @@ def test_a_failed_speculative_chunk_aborts_only_when_it_would_have_been_used():
     # every proposal corrected: the failing chunks for 7 were never the serial order's, so none ends it
     kept, steps, _ = _fake_episode(_Chunks(fail_on=7), speculate=True, corrector_type=_AlwaysCorrects)
     assert kept.reason == "max_steps" and kept.instructions == [25] * 4 and steps == [0.25] * 16
+
+
+class _PolicyServer:
+    """A policy client stand-in: `refuse` / `lose` name instructions answered 422 / timed out."""
+
+    def __init__(self, refuse=(), lose=()) -> None:
+        self.refuse, self.lose, self.calls, self.resets = set(refuse), set(lose), [], 0
+
+    def create_session(self):
+        return "s"
+
+    def info(self):
+        return {"details": {"history": 2}}
+
+    def reset_session(self, session_id):
+        self.resets += 1
+
+    def act(self, observations, *, instruction, session_id, seed):
+        from types import SimpleNamespace
+
+        from phoenix.client import ServiceClientError, ServiceUnavailable
+
+        self.calls.append((list(observations), instruction))
+        if instruction in self.refuse:
+            raise ServiceClientError("policy", 422, "bad frame", "observations.1.images")
+        if instruction in self.lose:
+            raise ServiceUnavailable("policy", 0, "timed out")
+        return SimpleNamespace(actions=[[instruction / 100.0] * 7] * 4)
+
+
+def test_a_refused_act_keeps_its_frames_and_an_unknown_failure_stops_the_session_until_reset():
+    from orchestrator.remote import PolicyRefused, RemotePolicyActor
+    from orchestrator.rollout import EpisodeAborted
+
+    server = _PolicyServer(refuse={3}, lose={4})
+    actor = RemotePolicyActor(server)
+    actor.observe_wire(["f0", "f1", "f2"])
+    with pytest.raises(PolicyRefused) as refused:
+        actor.act(3, seed=0)
+    # the newest two were sent; the field names the frame among the three observed
+    assert server.calls[-1] == (["f1", "f2"], 3) and refused.value.field == "observations.2.images"
+    assert actor.act(5, seed=0)[0, 0] == 0.05 and server.calls[-1] == (["f1", "f2"], 5)  # sent again
+    actor.observe_wire(["f3"])
+    with pytest.raises(EpisodeAborted, match="timed out"):
+        actor.act(4, seed=0)
+    with pytest.raises(EpisodeAborted, match="history is unknown"):
+        actor.act(5, seed=0)
+    assert len(server.calls) == 3  # nothing was sent on an unknown history
+    actor.reset()
+    actor.observe_wire(["f4"])
+    assert actor.act(5, seed=0)[0, 0] == 0.05 and server.calls[-1] == (["f4"], 5) and server.resets == 1
+
+
+def test_a_corrected_ticks_chunk_over_http_resends_the_frames_a_refused_speculation_did_not_deliver():
+    """The speculative chunk for proposal 7 is refused; the corrected instruction 25 is asked
+    with the same frames (before, it went with none and read a stale history)."""
+    from orchestrator.remote import RemotePolicyActor
+    from orchestrator.rollout import EpisodeAborted, Speculation
+
+    server = _PolicyServer(refuse={7})
+    speculation = Speculation(RemotePolicyActor(server))
+    speculation.actor.observe_wire(["f0", "f1"])
+    speculation.start(7, seed=1)
+    chunk, latency = speculation.chunk(25, seed=1)
+    assert [c for c in server.calls] == [(["f0", "f1"], 7), (["f0", "f1"], 25)] and chunk[0, 0] == 0.25
+    assert set(latency) == {"actor", "actor_discarded"}
+    # a speculation lost in flight (timed out): the corrected chunk is not asked on an unknown history
+    server = _PolicyServer(lose={7})
+    speculation = Speculation(RemotePolicyActor(server))
+    speculation.actor.observe_wire(["f0"])
+    speculation.start(7, seed=1)
+    with pytest.raises(EpisodeAborted, match="history is unknown"):
+        speculation.chunk(25, seed=1)
+    assert len(server.calls) == 1
+    speculation.close()
