@@ -11,6 +11,10 @@ calls/s, p50/p99 latency, the server's mean batch, and the load generator's own 
 its process CPU time over the wall time), which shares the machine's two cores with the server.
 Targets: policy at 32 sessions >= 3x the one-session throughput with p99 < 200 ms; MPM and MCM at
 8 sessions >= 2x.
+
+`--http auto,h11` repeats every row with the servers on uvicorn's pure-Python h11 parser
+(PHOENIX_HTTP=h11) beside the default (httptools and uvloop); `--modes batched` skips the
+one-at-a-time servers.
 """
 
 from __future__ import annotations
@@ -165,6 +169,8 @@ def main() -> None:
     parser.add_argument("--policy-sessions", default="1,8,32")
     parser.add_argument("--mllm-sessions", default="1,8")
     parser.add_argument("--compute-only", action="store_true", help="only the in-process cost per batch size")
+    parser.add_argument("--http", default="auto", help="uvicorn HTTP parsers to compare, e.g. auto,h11 (PHOENIX_HTTP)")
+    parser.add_argument("--modes", default="one,batched", help="one (--max-batch 1) and/or batched")
     args = parser.parse_args()
     plan = [(name, path, args.policy_sessions if name == "policy" else args.mllm_sessions)
             for name, path in (("policy", args.policy), ("mpm", args.mpm), ("mcm", args.mcm)) if path is not None]
@@ -179,19 +185,22 @@ def main() -> None:
             print(f"  {service}: " + ", ".join(f"batch {b} {ms:.1f}" for b, ms in per.items()))
     if args.compute_only:
         return
-    print("| server | mode | sessions | calls/s | p50 ms | p99 ms | mean batch | load generator cores |")
-    print("|---|---|---|---|---|---|---|---|")
+    modes = [m for m in (("one at a time", 1, "one"), ("batched", None, "batched")) if m[2] in args.modes.split(",")]
+    print("| server | HTTP | mode | sessions | calls/s | p50 ms | p99 ms | mean batch | load generator cores |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for service, checkpoint, sessions in plan:
-        for mode, max_batch in (("one at a time", 1), ("batched", None)):
-            server = ServiceProcess(serve_args(service, checkpoint, max_batch), timeout_s=300)
-            try:
-                for n in (int(s) for s in sessions.split(",")):
-                    row = load(service, server.url, n, args.seconds)
-                    extra = f" (two-turn {row['two_turn_share']:.0%})" if "two_turn_share" in row else ""
-                    print(f"| {service}{extra} | {mode} | {n} | {row['calls_per_s']:.1f} | {row['p50']:.1f} | {row['p99']:.1f} | "
-                          f"{row['mean_batch']:.2f} | {row['client_cores']:.2f} |", flush=True)
-            finally:
-                server.stop()
+        for http in args.http.split(","):
+            os.environ["PHOENIX_HTTP"] = http  # the servers started below inherit it
+            for mode, max_batch, _ in modes:
+                server = ServiceProcess(serve_args(service, checkpoint, max_batch), timeout_s=300)
+                try:
+                    for n in (int(s) for s in sessions.split(",")):
+                        row = load(service, server.url, n, args.seconds)
+                        extra = f" (two-turn {row['two_turn_share']:.0%})" if "two_turn_share" in row else ""
+                        print(f"| {service}{extra} | {http} | {mode} | {n} | {row['calls_per_s']:.1f} | {row['p50']:.1f} | "
+                              f"{row['p99']:.1f} | {row['mean_batch']:.2f} | {row['client_cores']:.2f} |", flush=True)
+                finally:
+                    server.stop()
 
 
 if __name__ == "__main__":

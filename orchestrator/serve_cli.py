@@ -36,10 +36,9 @@ def serve_orchestrator(
 ) -> None:
     """The orchestrator: episodes against the simulator, control sessions for robots, the correction log."""
     token = exposure_token(host, auth_token_env, insecure)
-    import uvicorn
-
     from orchestrator.episodes import Servers
     from orchestrator.server import OrchestratorServerConfig, create_app
+    from phoenix.serving import run_server
 
     try:
         servers = Servers.resolve(config, simulator=simulator, policy=policy, mpm=mpm, mcm=mcm)
@@ -51,7 +50,7 @@ def serve_orchestrator(
         app = create_app(replace(settings, auth_token=token))  # the token comes from the flag, as for every server
     except ValueError as exc:
         fail(str(exc))
-    uvicorn.run(app, host=host, port=port, log_level="warning")
+    run_server(app, host, port)
 
 
 def register(groups: dict[str, typer.Typer]) -> None:

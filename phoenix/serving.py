@@ -309,3 +309,24 @@ def token_from_env(variable: str | None) -> str | None:
     if not value:
         raise ValueError(f"--auth-token-env {variable}: that environment variable is not set")
     return value
+
+
+HTTP_PARSERS = ("auto", "httptools", "h11")
+
+
+def run_server(app: FastAPI, host: str, port: int) -> None:
+    """Serve `app` until Ctrl-C. uvicorn's `auto` takes httptools' C parser and uvloop when
+    installed (both are dependencies: with the pure-Python h11 parser, HTTP parsing holds the
+    interpreter lock the batched model also needs); `PHOENIX_HTTP=h11` picks the old parser,
+    for comparing the two (benchmarks/server_batching.py --http)."""
+    import os
+
+    import uvicorn
+
+    from phoenix.console import fail
+
+    http = os.environ.get("PHOENIX_HTTP", "auto")
+    if http not in HTTP_PARSERS:
+        fail(f"PHOENIX_HTTP must be one of {', '.join(HTTP_PARSERS)}, got {http!r}")
+    loop = "asyncio" if http == "h11" else "auto"
+    uvicorn.run(app, host=host, port=port, log_level="warning", http=http, loop=loop)

@@ -313,3 +313,23 @@ def test_phoenix_up_stops_its_services_on_sigterm_and_on_sigint_in_the_backgroun
     finally:
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)
+
+
+def test_servers_parse_http_in_c_and_refuse_an_unknown_parser(monkeypatch):
+    """run_server's default takes httptools and uvloop (dependencies: the pure-Python h11 parser
+    holds the interpreter lock a batched model needs); PHOENIX_HTTP names another, or is refused."""
+    import typer
+    import uvicorn
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+    from phoenix.serving import run_server
+
+    config = uvicorn.Config(FastAPI(), http="auto", loop="auto")
+    config.load()
+    assert config.http_protocol_class is HttpToolsProtocol
+    import uvloop  # noqa: F401  (uvicorn's loop="auto" takes it when importable)
+
+    monkeypatch.setenv("PHOENIX_HTTP", "h2")
+    with pytest.raises(typer.Exit) as refused:
+        run_server(FastAPI(), "127.0.0.1", 0)
+    assert refused.value.exit_code == 2

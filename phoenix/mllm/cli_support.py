@@ -50,7 +50,7 @@ def backend_api_key(backend: str, checkpoint: Path | None, base_url: str | None,
 
 def serve(create_app, config, host: str, port: int) -> None:
     """Build the app (a bad checkpoint or backend exits 2 with the reason) and run it."""
-    import uvicorn
+    from phoenix.serving import run_server
 
     from phoenix.mllm.checkpoint import CheckpointError
 
@@ -58,4 +58,4 @@ def serve(create_app, config, host: str, port: int) -> None:
         app = create_app(config)
     except (CheckpointError, ValueError) as exc:
         fail(str(exc))
-    uvicorn.run(app, host=host, port=port, log_level="warning")
+    run_server(app, host, port)

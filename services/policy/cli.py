@@ -106,7 +106,7 @@ def serve_policy(
 ) -> None:
     """The policy server: POST /v1/act -> a chunk of actions."""
     token = exposure_token(host, auth_token_env, insecure)
-    import uvicorn
+    from phoenix.serving import run_server
 
     from services.policy.server import PolicyServerConfig, create_app
 
@@ -116,7 +116,7 @@ def serve_policy(
                                             reclaim_idle, auth_token=token))
     except _user_errors() as exc:
         fail(str(exc))
-    uvicorn.run(app, host=host, port=port, log_level="warning")
+    run_server(app, host, port)
 
 
 def register(groups: dict[str, typer.Typer]) -> None:

@@ -30,14 +30,14 @@ def serve_simulator(
     insecure: bool = typer.Option(False, help="allow a non-loopback --host without a token"),
 ) -> None:
     """The robosuite simulator server."""
-    import uvicorn
+    from phoenix.serving import run_server
 
     from services.simulator.server import SimulatorConfig, create_app
 
     token = exposure_token(host, auth_token_env, insecure)
     config = SimulatorConfig(max_sessions=max_sessions, idle_timeout_s=idle_timeout, privileged=privileged,
                              max_sessions_per_client=max_sessions_per_client, reclaim_idle_s=reclaim_idle, auth_token=token)
-    uvicorn.run(create_app(config), host=host, port=port, log_level="warning")
+    run_server(create_app(config), host, port)
 
 
 def tasks_list() -> None:
