@@ -11,9 +11,10 @@ after 0, 10, 30, 50 rollouts at a peak rate of 2e-4). With the `make demo` model
         --rollouts 10,30,50 --trials 50 --workers 2 --out runs/lifelong_curve
 
 runs `phoenix lifelong` once per labeling (`--labels tick` into OUT/tick, `--labels hindsight`
-into OUT/hindsight; the same starting MPM, seeds, mix and rollouts), one after the other so
-each has the machine's cores (hindsight copies tick's stage-0 evaluation and stage-1 rollouts,
-which do not depend on the labels, with `--reuse-from`), then writes OUT/curve.md (MPM-alone success after 0, 10, 30, 50
+into OUT/hindsight, and with `--labelings tick,hindsight,oracle` `--labels oracle` into
+OUT/oracle; the same starting MPM, seeds, mix and rollouts), one after the other so each has
+the machine's cores (the later ones copy the first one's stage-0 evaluation and stage-1
+rollouts, which do not depend on the labels, with `--reuse-from`), then writes OUT/curve.md (MPM-alone success after 0, 10, 30, 50
 rollouts for both, with 95% Wilson intervals and the gain over stage 0) and OUT/curve.png (both
 curves). Each run resumes where it stopped, so an interrupted benchmark is rerun as it was
 started; `--report` only redraws the table and the plot from what OUT holds. Options after `--`
@@ -34,13 +35,14 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-LABELINGS = ("tick", "hindsight")
+LABELINGS = ("tick", "hindsight", "oracle")  # orchestrator/lifelong.py LABELS
 
 
 def run(args: argparse.Namespace, labels: str, extra: list[str]) -> None:
     # The labelings share the starting MPM, so the later ones take the first one's stage-0
     # evaluation and stage-1 rollouts instead of running them again (`--reuse-from`).
-    source = args.reuse_from if labels == LABELINGS[0] else args.out / LABELINGS[0]
+    first = args.labelings[0]
+    source = args.reuse_from if labels == first else args.out / first
     reuse = ["--reuse-from", str(source)] if source is not None else []
     command = [sys.executable, "-m", "phoenix.cli", "lifelong", "--task", args.task, "--policy", str(args.policy),
                "--mpm", str(args.mpm), "--mcm", str(args.mcm), "--demos", str(args.demos), "--rollouts", args.rollouts,
@@ -105,14 +107,21 @@ def main() -> None:
     parser.add_argument("--reuse-from", type=Path, default=None,
                         help="a lifelong run (e.g. another curve's OUT/tick) whose stage-0 evaluation and stage-1 "
                              "rollouts the first labeling copies: a rerun with other fine-tuning options (-- --lr ...)")
+    parser.add_argument("--labelings", default="tick,hindsight",
+                        help="comma-separated, run in this order: tick, hindsight, oracle (the expert's look-ahead "
+                             "labels, the ceiling of what perfect corrections teach)")
     parser.add_argument("--report", action="store_true", help="only redraw curve.md and curve.png from OUT")
     args, extra = parser.parse_known_args()
+    args.labelings = [x for x in args.labelings.split(",") if x]
+    unknown = [x for x in args.labelings if x not in LABELINGS]
+    if unknown or not args.labelings:
+        parser.error(f"--labelings: each one of {', '.join(LABELINGS)}, got {args.labelings}")
     extra = [a for a in extra if a != "--"]
     if not args.report:
         missing = [name for name in ("policy", "mpm", "mcm", "demos") if getattr(args, name) is None]
         if missing:
             parser.error(f"--{missing[0]} is required (or --report)")
-        for labels in LABELINGS:
+        for labels in args.labelings:
             run(args, labels, extra)
     table, plot = report(args.out)
     print(table.read_text())

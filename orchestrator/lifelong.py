@@ -14,7 +14,9 @@ Stage by stage (the paper's section 3.4; issue 13, section 4):
      tick       the instruction decided at the tick the step was executed under (what the MCM
                 made of the MPM's proposal), the same for the 4 steps of a chunk;
      hindsight  the annotator's instruction of what was executed: the 4-step xyz sum of the
-                executed actions from that step on, over the demos' threshold (`phoenix annotate`).
+                executed actions from that step on, over the demos' threshold (`phoenix annotate`);
+     oracle     the expert's look-ahead from the stored state (`phoenix demos relabel`'s label):
+                not Phoenix's own signal, but the ceiling of what perfect corrections teach.
 3. The MPM is co-fine-tuned from its previous stage's checkpoint on those frames mixed with the
    expert demonstrations (`mix` demo frames per rollout frame, a seeded choice of the demos'
    training frames: the paper's recipe against forgetting), at a tenth of the MPM preset's
@@ -69,7 +71,8 @@ import numpy as np
 from orchestrator.rollout import Episode
 
 DEFAULT_ROLLOUT_SEED = 300_000
-LABELS = {"tick": "motion_index_tick", "hindsight": "motion_index"}  # label mode -> rollout file dataset
+# label mode -> rollout file dataset; "oracle" is written before a stage trains (oracle_label_rollouts)
+LABELS = {"tick": "motion_index_tick", "hindsight": "motion_index", "oracle": "motion_index_oracle"}
 KEEP = ("success", "all")
 RECORD_FILE = "lifelong.json"
 STAGE_FILE = "stage.json"
@@ -98,7 +101,7 @@ class LifelongConfig:
     trials: int = 50
     seed: int = 100_000  # the evaluation's first seed
     rollout_seed: int = DEFAULT_ROLLOUT_SEED
-    labels: str = "tick"  # tick | hindsight: the label of the steps between ticks
+    labels: str = "tick"  # tick | hindsight | oracle: the label of the steps between ticks
     keep: str = "success"  # success | all: which rollouts the MPM learns from
     replay: bool = True  # each stage learns from every kept rollout so far (False: its own only)
     demo_labels: str = "motion_index"  # the demos' label dataset (motion_index_oracle after relabel)
@@ -305,6 +308,39 @@ def rollout_lengths(path: Path) -> list[int]:
 
     with h5py.File(path, "r") as f:
         return [len(f["data"][key]["actions"]) for key in demo_keys(f["data"])]
+
+
+def oracle_label_rollouts(rollouts: Sequence[Path], task: str, threshold: float, window: int,
+                          progress: bool = True) -> int:
+    """Give every rollout lacking them the oracle's labels (`motion_index_oracle`: the expert's
+    look-ahead from each stored state, as `phoenix demos relabel` labels demos): the ceiling of
+    what a corrector could teach from the same states. Each file is rewritten through a copy,
+    so a file that exists stays whole. Returns the rollouts labelled now."""
+    import shutil
+
+    import h5py
+    from tqdm import tqdm
+
+    from services.simulator.oracle import ORACLE_KEY, LookaheadOracle, write_oracle_labels
+
+    todo = []
+    for path in rollouts:
+        with h5py.File(path, "r") as f:
+            if ORACLE_KEY not in f["demo"]:
+                todo.append(path)
+    if not todo:
+        return 0
+    oracle = LookaheadOracle(task, threshold=threshold, window=window)
+    try:
+        for path in tqdm(todo, desc="oracle labels", unit="rollout", disable=not progress):
+            tmp = path.with_name(path.name + ".tmp")
+            shutil.copyfile(path, tmp)
+            with h5py.File(tmp, "r+") as f:
+                write_oracle_labels(oracle, f["demo"])
+            os.replace(tmp, path)
+    finally:
+        oracle.close()
+    return len(todo)
 
 
 def write_training_rollouts(path: Path, rollouts: Sequence[Path], env_args: dict, threshold: float, camera: str,
@@ -692,6 +728,9 @@ class _Run:
         path = self.stage_dir(k) / f"lifelong_rollouts_stage{k}.hdf5"
         if not path.is_file():
             kept = self.kept(k)
+            if self.cfg.labels == "oracle":
+                self.say(f"stage {k}: the oracle's labels for the {len(kept)} kept rollouts' every step")
+                oracle_label_rollouts(kept, self.cfg.task, facts.threshold, facts.window, progress=self.cfg.progress)
             env_args = {**facts.env_args, "phoenix": {**facts.env_args["phoenix"], "task": self.cfg.task,
                                                       "description": self.task_text,
                                                       "source": "phoenix lifelong rollouts (frames re-rendered from states)"}}

@@ -32,7 +32,8 @@ def lifelong_command(
     seed: int = typer.Option(100_000, help="first evaluation seed (the same seeds every stage)"),
     rollout_seed: int = typer.Option(300_000, help="first rollout seed (kept apart from the evaluation's)"),
     labels: str = typer.Option("tick", help="label of the steps between ticks: tick (the tick's decided instruction) "
-                               "or hindsight (the annotation of the executed actions)"),
+                               "hindsight (the annotation of the executed actions) or oracle (the expert's look-ahead from each "
+                               "stored state: the ceiling of what perfect corrections teach)"),
     keep: str = typer.Option("success", help="rollouts to learn from: success (the paper's) or all"),
     replay: bool = typer.Option(True, help="each stage learns from the kept rollouts of every stage so far"),
     demo_labels: str = typer.Option("motion_index", help="the demos' label dataset (motion_index_oracle after "

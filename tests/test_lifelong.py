@@ -201,6 +201,29 @@ def test_another_labeling_reuses_the_first_runs_stage_0_and_stage_1_rollouts(mod
     assert not other.exists()  # refused before anything was written
 
 
+def test_oracle_labels_are_the_experts_look_ahead_from_each_stored_state(models, first_stage, tmp_path):
+    """--labels oracle: the kept rollouts (copied here from the first run) gain the oracle's label
+    of every step before the stage trains on them; the run they came from is not touched."""
+    from services.simulator.oracle import ORACLE_KEY, LookaheadOracle
+
+    out = tmp_path / "oracle"
+    result = cli.invoke(app, _args(models, out, "2", "--labels", "oracle", "--reuse-from", str(first_stage)))
+    assert result.exit_code == 0, result.output
+    assert "the oracle's labels for the 2 kept rollouts" in " ".join(result.output.split())
+    name = "stage_1/rollouts/seed_300001.hdf5"
+    with h5py.File(out / name) as f, h5py.File(first_stage / name) as g:
+        assert ORACLE_KEY not in g["demo"] and np.array_equal(f["demo/states"][()], g["demo/states"][()])
+        labels, first_state = f[f"demo/{ORACLE_KEY}"][()], f["demo/states"][0]
+        model = str(f["demo"].attrs["model_file"])
+    oracle = LookaheadOracle("Lift", model_xml=model)
+    try:
+        assert labels[0] == oracle.instruction(first_state)  # the reset state: no gripper command yet
+    finally:
+        oracle.close()
+    trained = _samples(out, 1, "lifelong_rollouts_stage1")
+    assert [trained[("demo_1", t)] for t in range(8)] == labels.tolist()
+
+
 def test_fine_tuning_runs_at_a_tenth_of_the_presets_rate_and_older_runs_resume_at_theirs(first_stage, models, tmp_path):
     from phoenix.mllm.checkpoint import resolve_model_dir
     from phoenix.mllm.presets import get_preset

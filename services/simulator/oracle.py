@@ -79,6 +79,20 @@ class LookaheadOracle:
         self.shadow.close()
 
 
+def write_oracle_labels(oracle: LookaheadOracle, demo: h5py.Group, key: str = ORACLE_KEY) -> np.ndarray:
+    """The oracle's instruction for every stored state of one demo group (its `states`,
+    `actions` and `model_file`), written into `key` (replacing it); returned."""
+    oracle.set_model(str(demo.attrs["model_file"]))
+    commands = oracle.shadow.gripper_commands(demo["actions"][()])
+    labels = np.array([oracle.instruction(s, c) for s, c in zip(demo["states"][()], commands)], dtype=np.int64)
+    if key in demo:
+        del demo[key]
+    written = demo.create_dataset(key, data=labels)
+    written.attrs["source"] = "oracle look-ahead (services/simulator/oracle.py)"
+    written.attrs["threshold"], written.attrs["window"] = oracle.threshold, oracle.window
+    return labels
+
+
 @dataclass
 class RelabelSummary:
     demos: int
@@ -121,15 +135,7 @@ def relabel_file(path: Path, key: str = ORACLE_KEY, overwrite: bool = False, pro
         try:
             for k in tqdm(todo, desc=f"relabel {path.name}", unit="demo", disable=not progress):
                 demo = data[k]
-                oracle.set_model(str(demo.attrs["model_file"]))
-                states = demo["states"][()]
-                commands = oracle.shadow.gripper_commands(demo["actions"][()])
-                labels = np.array([oracle.instruction(s, c) for s, c in zip(states, commands)], dtype=np.int64)
-                if key in demo:
-                    del demo[key]
-                written = demo.create_dataset(key, data=labels)
-                written.attrs["source"] = "oracle look-ahead (services/simulator/oracle.py)"
-                written.attrs["threshold"], written.attrs["window"] = threshold, window
+                labels = write_oracle_labels(oracle, demo, key)
                 f.flush()
                 steps += len(labels)
                 if "motion_index" in demo:
