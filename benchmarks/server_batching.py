@@ -14,7 +14,8 @@ Targets: policy at 32 sessions >= 3x the one-session throughput with p99 < 200 m
 
 `--http auto,h11` repeats every row with the servers on uvicorn's pure-Python h11 parser
 (PHOENIX_HTTP=h11) beside the default (httptools and uvloop); `--modes batched` skips the
-one-at-a-time servers.
+one-at-a-time servers; `--windows 2,40` and `--threads 1,2` repeat the batched rows with other
+`--batch-window-ms` and torch thread counts.
 """
 
 from __future__ import annotations
@@ -155,9 +156,11 @@ def compute_per_item(service: str, checkpoint: Path, sizes: list[int], repeats: 
     return out
 
 
-def serve_args(service: str, checkpoint: Path, max_batch: int | None) -> list[str]:
-    args = ["serve", service, "--checkpoint", str(checkpoint), "--threads", "1"]
-    return args + (["--max-batch", str(max_batch)] if max_batch is not None else [])
+def serve_args(service: str, checkpoint: Path, max_batch: int | None, window_ms: str | None = None,
+               threads: int = 1) -> list[str]:
+    args = ["serve", service, "--checkpoint", str(checkpoint), "--threads", str(threads)]
+    args += ["--max-batch", str(max_batch)] if max_batch is not None else []
+    return args + (["--batch-window-ms", window_ms] if window_ms else [])
 
 
 def main() -> None:
@@ -171,6 +174,9 @@ def main() -> None:
     parser.add_argument("--compute-only", action="store_true", help="only the in-process cost per batch size")
     parser.add_argument("--http", default="auto", help="uvicorn HTTP parsers to compare, e.g. auto,h11 (PHOENIX_HTTP)")
     parser.add_argument("--modes", default="one,batched", help="one (--max-batch 1) and/or batched")
+    parser.add_argument("--threads", default="1", help="the servers' torch threads to compare, e.g. 1,2")
+    parser.add_argument("--windows", default="", help="batched servers' --batch-window-ms values to compare, e.g. 2,20 "
+                                                      "(default: the server's own)")
     args = parser.parse_args()
     plan = [(name, path, args.policy_sessions if name == "policy" else args.mllm_sessions)
             for name, path in (("policy", args.policy), ("mpm", args.mpm), ("mcm", args.mcm)) if path is not None]
@@ -185,14 +191,18 @@ def main() -> None:
             print(f"  {service}: " + ", ".join(f"batch {b} {ms:.1f}" for b, ms in per.items()))
     if args.compute_only:
         return
-    modes = [m for m in (("one at a time", 1, "one"), ("batched", None, "batched")) if m[2] in args.modes.split(",")]
+    windows = [w for w in args.windows.split(",") if w] or [None]
+    modes = [(name, max_batch, window, int(threads)) for threads in args.threads.split(",")
+             for name, max_batch, key in (("one at a time", 1, "one"), ("batched", None, "batched"))
+             if key in args.modes.split(",") for window in ([None] if max_batch == 1 else windows)]
     print("| server | HTTP | mode | sessions | calls/s | p50 ms | p99 ms | mean batch | load generator cores |")
     print("|---|---|---|---|---|---|---|---|---|")
     for service, checkpoint, sessions in plan:
         for http in args.http.split(","):
             os.environ["PHOENIX_HTTP"] = http  # the servers started below inherit it
-            for mode, max_batch, _ in modes:
-                server = ServiceProcess(serve_args(service, checkpoint, max_batch), timeout_s=300)
+            for name, max_batch, window, threads in modes:
+                mode = name + (f", window {window} ms" if window else "") + (f", {threads} torch threads" if threads != 1 else "")
+                server = ServiceProcess(serve_args(service, checkpoint, max_batch, window, threads), timeout_s=300)
                 try:
                     for n in (int(s) for s in sessions.split(",")):
                         row = load(service, server.url, n, args.seconds)
