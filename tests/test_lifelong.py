@@ -254,7 +254,7 @@ def test_bad_input_exits_2_with_the_reason(models, first_stage, tmp_path, monkey
     refused(_args(models, fresh, "3,2"), "--rollouts 3,2", "increasing")
     refused(_args(models, fresh, "ten"), "comma-separated whole numbers")
     refused(_args(models, fresh, "2", "--mix", "-1"), "--mix")
-    refused(_args(models, fresh, "2", "--labels", "oracle"), "--labels", "tick, hindsight")
+    refused(_args(models, fresh, "2", "--labels", "bogus"), "--labels", "tick, hindsight, oracle")
     refused(_args(models, fresh, "2", "--rollout-seed", "100001"), "overlap the evaluation")
     refused([a if a != "Lift" else "Lifting" for a in _args(models, fresh, "2")], "--task 'Lifting'")
     refused(_args(models, fresh, "2", "--mcm", str(models["mpm"])), "--mcm", "not an MCM")
