@@ -35,7 +35,11 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-LABELINGS = ("tick", "hindsight", "oracle")  # orchestrator/lifelong.py LABELS
+sys.path.insert(0, str(ROOT))
+
+from orchestrator.lifelong import LABELS  # noqa: E402
+
+LABELINGS = tuple(LABELS)  # the report's order: tick, hindsight, oracle
 
 
 def run(args: argparse.Namespace, labels: str, extra: list[str]) -> None:
