@@ -16,6 +16,7 @@ POLICY_STEPS=${DEMO_POLICY_STEPS:-6000}
 TRIALS=${DEMO_TRIALS:-10}
 MAX_STEPS=${DEMO_MAX_STEPS:-}  # cut the final evaluation's episodes here (a smoke run); unset: the task's horizon
 CORRECTION_EPISODES=${DEMO_CORRECTION_EPISODES:-80}
+EXPERT_DEMOS=${DEMO_EXPERT_DEMOS:-40}  # demos whose ticks join the correction data as "no failure" (0: online only)
 DAGGER_EPISODES=${DEMO_DAGGER_EPISODES:-40}  # 0: no DAgger round (the MCM of stage 5 is used)
 DAGGER_SEED=${DEMO_DAGGER_SEED:-200100}
 MCM_VIEW=robot0_eye_in_hand  # the MCM looks through the wrist (held-out F1 82.6% against 63.9% through agentview)
@@ -30,16 +31,20 @@ data="$CACHE/${TASK}_${DEMOS}_perturbed_probes.hdf5"
 policy="$CACHE/policy_cpu_${TASK}_${DEMOS}demos_${POLICY_STEPS}steps"
 mpm_data="$CACHE/mpm_data_${TASK}_${DEMOS}demos_every_step"
 mpm="$CACHE/mpm_cpu_${TASK}_${DEMOS}demos_every_step"
-corrections="$CACHE/corrections_${TASK}_${DEMOS}demos_${CORRECTION_EPISODES}online_${RULE//,/+}_wrist"
-mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${CORRECTION_EPISODES}online_${RULE//,/+}_wrist"
-dagger_mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${CORRECTION_EPISODES}online_${DAGGER_EPISODES}phoenix_${RULE//,/+}_wrist"
+sources="${CORRECTION_EPISODES}online"
+if (( EXPERT_DEMOS > 0 )); then sources+="_${EXPERT_DEMOS}expert"; fi
+corrections="$CACHE/corrections_${TASK}_${DEMOS}demos_${sources}_${RULE//,/+}_wrist"
+mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${sources}_${RULE//,/+}_wrist"
+dagger_mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${sources}_${DAGGER_EPISODES}phoenix_${RULE//,/+}_wrist"
 
 step() { printf '\n== %s\n' "$*"; }
 
 if [[ ! -f "$data.done" ]]; then
-  step "1/8 collecting $DEMOS perturbed expert demos of $TASK with probes (about 30 min on 2 cores)"
+  step "1/8 collecting $DEMOS perturbed expert demos of $TASK with probes (about 30 min on 2 cores for Stack_D0, 85 for StackThree_D0; an interrupted run goes on where it stopped)"
+  resume=(--overwrite)
+  [[ -f "$data" ]] && resume=(--resume)
   $PHOENIX demos collect --task "$TASK" --n "$DEMOS" --workers 2 --cameras agentview \
-    --noise 0.2 --perturb 0.05 --probe 0.3 --out "$data" --overwrite
+    --noise 0.2 --perturb 0.05 --probe 0.3 --out "$data" "${resume[@]}"
   touch "$data.done"
 else
   step "1/8 demos: cached in $data"
@@ -69,12 +74,19 @@ else
 fi
 
 if [[ ! -f "$corrections/.done" ]]; then
-  step "4/8 correction data: $CORRECTION_EPISODES online MPM + policy rollouts, the scripted corrector fixing the MPM's mistakes under the task's failure rule ($RULE), wrist frames kept for the MCM (about $((CORRECTION_EPISODES / 4)) min on 2 cores)"
-  # Online only: the expert source (`phoenix demos relabel` + `--source expert --view ...`) is not
-  # in the measured recipe yet. No --balance: it would cap the mistake that costs episodes
-  # (closing too early) at a few dozen records (docs/benchmarks.md).
+  step "4/8 correction data: $CORRECTION_EPISODES online MPM + policy rollouts, the scripted corrector fixing the MPM's mistakes under the task's failure rule ($RULE), wrist frames kept for the MCM (about $((CORRECTION_EPISODES / 4)) min on 2 cores), then the ticks of $EXPERT_DEMOS demos as \"no failure\" (the expert source)"
+  # No --balance: it would cap the mistake that costs episodes (closing too early) at a few
+  # dozen records (docs/benchmarks.md).
   $PHOENIX corrections collect --source online --task "$TASK" --policy "$policy" --mpm "$mpm/model" \
     --episodes "$CORRECTION_EPISODES" --workers 2 --view "$MCM_VIEW" --correct-kinds "$RULE" --out "$corrections"
+  if (( EXPERT_DEMOS > 0 )); then
+    # The expert source teaches what normal states look like: held-out precision 83.6% -> 90.7%,
+    # F1 82.9% -> 85.9% on Stack_D0 (docs/benchmarks.md "The expert source"). Its labels are the
+    # oracle's look-ahead, as the other sources' are (12-40 s a demo; resumable).
+    $PHOENIX demos relabel "$data" --first "$EXPERT_DEMOS"
+    $PHOENIX corrections collect --source expert --task "$TASK" --demos "$data" --episodes "$EXPERT_DEMOS" \
+      --view "$MCM_VIEW" --out "$corrections"
+  fi
   $PHOENIX corrections export "$corrections" --out "$corrections/export" --camera "$MCM_VIEW"
   touch "$corrections/.done"
 else

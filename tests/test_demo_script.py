@@ -29,7 +29,7 @@ def test_make_demo_runs_every_stage_and_ends_with_a_table_through_the_servers(tm
     if any(_listening(port) for port in ports):
         pytest.skip(f"one of the servers' ports {ports} is in use")
     runs = tmp_path / "runs"
-    env = {**os.environ, "DEMO_DEMOS": "4", "DEMO_POLICY_STEPS": "30", "DEMO_CORRECTION_EPISODES": "2",
+    env = {**os.environ, "DEMO_DEMOS": "4", "DEMO_POLICY_STEPS": "30", "DEMO_CORRECTION_EPISODES": "2", "DEMO_EXPERT_DEMOS": "1",
            "DEMO_DAGGER_EPISODES": "0", "DEMO_TRIALS": "1", "DEMO_MAX_STEPS": "40",
            "DEMO_CACHE": str(tmp_path / "cache"), "DEMO_RUNS": str(runs), "MUJOCO_GL": "egl"}
     done = subprocess.run(["bash", "scripts/demo.sh"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=3500)

@@ -127,6 +127,83 @@ def test_an_interrupted_run_leaves_a_valid_file_with_the_finished_demos(tmp_path
         assert f["data"].attrs["total"] == f["data/demo_0/actions"].shape[0]
 
 
+def _seeds(path):
+    with h5py.File(path) as f:
+        data = f["data"]
+        kept = [int(data[k].attrs["seed"]) for k in sorted(data, key=lambda k: int(k.split("_")[1]))]
+        failed = json.loads(data.attrs["phoenix_collection"])["failed_seeds"]
+        total_ok = data.attrs["total"] == sum(data[k]["actions"].shape[0] for k in data)
+    return kept, failed, total_ok
+
+
+def test_a_resumed_run_keeps_the_finished_demos_and_tries_the_seeds_an_uninterrupted_run_would(tmp_path, monkeypatch):
+    from services.simulator.demos import collection
+
+    real = collection.run_episode
+
+    def lost_seed_1_then_interrupted(env, seed, *args):
+        if seed == 2:
+            raise KeyboardInterrupt
+        episode = real(env, seed, *args)
+        if seed == 1:
+            episode.success = False  # the expert "failed" seed 1: a resumed run must not retry it
+        return episode
+
+    monkeypatch.setattr(collection, "run_episode", lost_seed_1_then_interrupted)
+    out = tmp_path / "cut.hdf5"
+    config = CollectConfig(task="Lift", n=3, out=out, image_size=32, cameras=("agentview",))
+    with pytest.raises(KeyboardInterrupt):
+        collect(config)
+    assert _seeds(out) == ([0], [1], True)
+    with h5py.File(out) as f:
+        first_actions = f["data/demo_0/actions"][()]
+
+    monkeypatch.setattr(collection, "run_episode", real)
+    summary = collect(CollectConfig(task="Lift", n=3, out=out, image_size=32, cameras=("agentview",), resume=True))
+    assert (summary.resumed, summary.kept) == (1, 3)
+    kept, failed, total_ok = _seeds(out)
+    assert kept[0] == 0 and failed[0] == 1 and total_ok
+    # No seed twice and none skipped: the seeds an uninterrupted run tries, in order.
+    assert sorted(kept + failed) == list(range(max(kept + failed) + 1))
+    with h5py.File(out) as f:
+        np.testing.assert_array_equal(f["data/demo_0/actions"][()], first_actions)  # the finished demo is untouched
+    again = collect(CollectConfig(task="Lift", n=3, out=out, image_size=32, cameras=("agentview",), resume=True))
+    assert (again.resumed, again.kept, again.attempted) == (3, 3, 0)  # nothing left to do
+
+
+def test_resume_drops_a_demo_cut_mid_write_and_goes_on_in_parallel(tmp_path):
+    out = tmp_path / "cut.hdf5"
+    collect(CollectConfig(task="Lift", n=2, out=out, image_size=32, cameras=("agentview",)))
+    with h5py.File(out, "a") as f:
+        del f["data/demo_1/subgoal"]  # what a SIGKILL between two datasets leaves
+    summary = collect(CollectConfig(task="Lift", n=3, out=out, workers=2, image_size=32, cameras=("agentview",), resume=True))
+    assert (summary.resumed, summary.kept) == (1, 3)
+    kept, failed, total_ok = _seeds(out)
+    assert len(set(kept)) == 3 and kept[0] == 0 and 1 in kept and total_ok  # seed 1 collected again, whole
+
+
+def test_resume_refuses_a_file_collected_otherwise_and_leaves_it_whole(tmp_path):
+    from phoenix.robomimic_io import DatasetError
+
+    out = tmp_path / "one.hdf5"
+    collect(CollectConfig(task="Lift", n=1, out=out, image_size=32, cameras=("agentview",)))
+    before = out.read_bytes()
+    other = demos.Perturbation(noise=0.2)
+    with pytest.raises(DatasetError, match="other settings .*env_args"):
+        collect(CollectConfig(task="Lift", n=2, out=out, image_size=32, cameras=("agentview",), perturbation=other, resume=True))
+    with pytest.raises(DatasetError, match="--seed: 0 there, 5 now"):
+        collect(CollectConfig(task="Lift", n=2, out=out, seed=5, image_size=32, cameras=("agentview",), resume=True))
+    assert out.read_bytes() == before
+    result = runner.invoke(app, ["demos", "collect", "--task", "Lift", "--n", "2", "--out", str(out), "--resume", "--overwrite"])
+    assert result.exit_code == 2 and "pass one" in result.output
+    result = runner.invoke(app, ["demos", "collect", "--task", "Lift", "--n", "2", "--out", str(out), "--resume", "--image-size", "48"])
+    assert result.exit_code == 2 and "other settings" in result.output
+    junk = tmp_path / "junk.hdf5"
+    junk.write_bytes(b"not hdf5")
+    result = runner.invoke(app, ["demos", "collect", "--task", "Lift", "--n", "1", "--out", str(junk), "--resume"])
+    assert result.exit_code == 2 and "cannot reopen" in result.output and junk.read_bytes() == b"not hdf5"
+
+
 def test_perturbed_demos_record_the_expert_action_and_replay_the_executed_one(tmp_path):
     out = tmp_path / "noisy.hdf5"
     perturbation = demos.Perturbation(noise=0.3, burst_prob=0.1)
@@ -168,7 +245,7 @@ def test_collect_cli_refuses_unknown_tasks_and_existing_files(tmp_path):
     existing = tmp_path / "exists.hdf5"
     existing.write_bytes(b"keep me")
     result = runner.invoke(app, ["demos", "collect", "--task", "Lift", "--n", "1", "--out", str(existing)])
-    assert result.exit_code == 2 and "--overwrite" in result.output
+    assert result.exit_code == 2 and "--overwrite" in result.output and "--resume" in result.output
     assert existing.read_bytes() == b"keep me"
 
 

@@ -47,6 +47,18 @@ def test_relabel_writes_the_oracle_at_every_state_and_keeps_motion_index(clean_d
     assert result.exit_code == 0 and "1/1 demos relabelled" in result.output
 
 
+def test_first_relabels_only_the_demos_the_expert_source_reads(clean_demo, tmp_path):
+    two = tmp_path / "two.hdf5"
+    with h5py.File(clean_demo) as src, h5py.File(two, "w") as dst:
+        src.copy(src["data"], dst, name="data")
+        dst["data"].copy(dst["data/demo_0"], dst["data"], name="demo_1")
+    result = cli.invoke(app, ["demos", "relabel", str(two), "--key", "motion_index_first", "--first", "1"])
+    assert result.exit_code == 0 and "1/1 demos relabelled" in result.output
+    with h5py.File(two) as f:
+        assert "motion_index_first" in f["data/demo_0"] and "motion_index_first" not in f["data/demo_1"]
+    assert cli.invoke(app, ["demos", "relabel", str(two), "--first", "0"]).exit_code == 2
+
+
 def test_bad_keys_and_files_are_refused(clean_demo, tmp_path):
     with pytest.raises(DatasetError, match="must start with 'motion_index_'"):
         relabel_file(clean_demo, key="motion_index")

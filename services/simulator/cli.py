@@ -90,6 +90,9 @@ def demos_collect(
     variant: Optional[str] = typer.Option(None, help="task variant"),
     threshold: float = typer.Option(0.3, help="annotation threshold for motion_index"),
     overwrite: bool = typer.Option(False, help="replace OUT if it exists"),
+    resume: bool = typer.Option(
+        False, help="go on with an interrupted OUT: keep its demos, skip the seeds it tried, collect the rest (same settings)"
+    ),
     noise: float = typer.Option(
         0.0, min=0.0, max=1.0, help="std of Gaussian noise on the executed xyz action (recorded actions stay the expert's)"
     ),
@@ -107,6 +110,7 @@ def demos_collect(
     which a policy trained on the demos will meet; the executed actions go to actions_executed.
     --probe adds one-tick moves in every direction that train the policy to follow each instruction.
     """
+    from phoenix.robomimic_io import DatasetError
     from services.simulator.demos import CollectConfig, Perturbation, collect
     from services.simulator.tasks import UnknownTaskError, get_task
 
@@ -114,17 +118,27 @@ def demos_collect(
         get_task(task, variant)
     except UnknownTaskError as exc:
         fail(str(exc))
-    if out.exists() and not overwrite:
-        fail(f"{out} exists; pass --overwrite to replace it")
+    if resume and overwrite:
+        fail("--resume keeps OUT's demos and --overwrite replaces them: pass one")
+    if out.exists() and not (overwrite or resume):
+        fail(f"{out} exists; pass --resume to go on collecting into it or --overwrite to replace it")
     config = CollectConfig(
         task=task, n=n, out=out, workers=workers, seed=seed, image_size=image_size,
         cameras=tuple(c for c in cameras.split(",") if c), variant=variant, threshold=threshold,
-        perturbation=Perturbation(noise=noise, burst_prob=perturb, probe_prob=probe),
+        perturbation=Perturbation(noise=noise, burst_prob=perturb, probe_prob=probe), resume=resume,
     )
-    summary = collect(config)
+    try:
+        summary = collect(config)
+    except DatasetError as exc:
+        fail(str(exc))
+    new = summary.kept - summary.resumed
+    if summary.attempted == 0:
+        console.print(f"{out} holds {summary.kept} demos already: nothing to collect")
+        return
+    resumed = f", after the {summary.resumed} the file held" if summary.resumed else ""
     console.print(
-        f"kept {summary.kept}/{summary.attempted} episodes ({summary.kept / max(summary.attempted, 1):.0%} expert success), "
-        f"{summary.steps} steps, {summary.seconds:.0f} s -> {out}"
+        f"kept {new}/{summary.attempted} episodes ({new / summary.attempted:.0%} expert success{resumed}), "
+        f"{summary.steps} steps, {summary.seconds:.0f} s -> {out}: {summary.kept} demos"
     )
 
 
@@ -153,6 +167,9 @@ def demos_relabel(
     file: Path = typer.Argument(..., help="demo file collected by `phoenix demos collect` (states + model_file)"),
     key: str = typer.Option("motion_index_oracle", help="dataset written in each demo (must start with motion_index_)"),
     overwrite: bool = typer.Option(False, help="recompute demos that hold KEY already"),
+    first: Optional[int] = typer.Option(
+        None, min=1, help="relabel only the first N demos (all that `corrections collect --source expert --episodes N` reads)"
+    ),
 ) -> None:
     """Write the oracle's instruction (the expert's look-ahead from each stored state) into KEY.
 
@@ -163,7 +180,7 @@ def demos_relabel(
     from services.simulator.oracle import relabel_file
 
     try:
-        summary = relabel_file(file, key, overwrite)
+        summary = relabel_file(file, key, overwrite, first=first)
     except DatasetError as exc:
         fail(str(exc))
     console.print(

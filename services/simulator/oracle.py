@@ -109,8 +109,11 @@ def _file_task(data: h5py.Group, path: Path) -> tuple[str, str | None]:
     return str(phoenix["task"]), phoenix.get("variant")
 
 
-def relabel_file(path: Path, key: str = ORACLE_KEY, overwrite: bool = False, progress: bool = True) -> RelabelSummary:
-    """Write the oracle's instruction for every stored state of every demo into `key`.
+def relabel_file(
+    path: Path, key: str = ORACLE_KEY, overwrite: bool = False, progress: bool = True, first: int | None = None
+) -> RelabelSummary:
+    """Write the oracle's instruction for every stored state of every demo (of the `first` demos,
+    in the file's order: what `corrections collect --source expert --episodes N` reads) into `key`.
 
     Each demo is written and flushed as soon as it is done, so an interrupted run keeps what it
     finished and a second run continues with the demos that lack `key` (unless `overwrite`).
@@ -123,7 +126,7 @@ def relabel_file(path: Path, key: str = ORACLE_KEY, overwrite: bool = False, pro
     with open_dataset(path, "r+") as f:
         data = open_data_group(f, path)
         task, variant = _file_task(data, path)
-        keys = demo_keys(data)
+        keys = demo_keys(data)[:first] if first is not None else demo_keys(data)
         for k in keys:
             if "states" not in data[k] or "model_file" not in data[k].attrs:
                 raise DatasetError(f"{path}: {k} lacks 'states' or the 'model_file' attribute")

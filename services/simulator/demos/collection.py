@@ -2,7 +2,9 @@
 parallel worker subprocesses, and keeps the successful episodes.
 
 Each finished demo is written and flushed at once, with the file's `total` and metadata updated,
-so an interrupted run leaves a valid file with the demos finished so far. Parallel workers are
+so an interrupted run leaves a valid file with the demos finished so far; `resume=True` goes on
+from there, skipping the seeds that file has tried (kept or failed), so a resumed run keeps the
+same seeds an uninterrupted one would have tried. Parallel workers are
 subprocesses (`python -m services.simulator.demos SPEC_JSON`, `worker_main` here) that write each
 successful episode to a small HDF5 file of their own and report it as a JSON line; the parent
 copies it into the output. Nothing crosses a process boundary by pickle. Workers inherit the
@@ -44,6 +46,7 @@ class CollectConfig:
     threshold: float = DEFAULT_THRESHOLD
     max_attempts: int | None = None  # default: 2 * n + 20
     perturbation: Perturbation = Perturbation()
+    resume: bool = False  # go on collecting into an existing `out` (same settings), else replace it
 
     @property
     def attempts(self) -> int:
@@ -52,7 +55,8 @@ class CollectConfig:
 
 @dataclass
 class CollectSummary:
-    kept: int = 0
+    kept: int = 0  # demos in the file, those of a resumed run included
+    resumed: int = 0  # demos the file held when a resumed run started
     attempted: int = 0
     steps: int = 0
     seconds: float = 0.0
@@ -63,11 +67,11 @@ def _make_env(config: CollectConfig) -> TaskEnv:
     return TaskEnv(config.task, variant=config.variant, cameras=config.cameras, image_size=config.image_size)
 
 
-def _serial(config: CollectConfig, writer: DemoWriter, bar: tqdm, summary: CollectSummary) -> None:
+def _serial(config: CollectConfig, seeds: list[int], writer: DemoWriter, bar: tqdm, summary: CollectSummary) -> None:
     env = _make_env(config)
     xml = env.model_xml()
     try:
-        for seed in range(config.seed, config.seed + config.attempts):
+        for seed in seeds:
             if summary.kept >= config.n:
                 break
             episode = run_episode(env, seed, config.perturbation)
@@ -79,16 +83,17 @@ def _serial(config: CollectConfig, writer: DemoWriter, bar: tqdm, summary: Colle
                 bar.update(1)
             else:
                 summary.failed_seeds.append(seed)
+                writer.note_failure(seed)
             bar.set_postfix(tried=summary.attempted, kept=summary.kept)
     finally:
         env.close()
 
 
-def _worker_command(config: CollectConfig, index: int, tmpdir: Path) -> list[str]:
-    seeds = list(range(config.seed + index, config.seed + config.attempts, config.workers))
+def _worker_command(config: CollectConfig, seeds: list[int], index: int, tmpdir: Path) -> list[str]:
     spec = {
         "task": config.task, "variant": config.variant, "cameras": list(config.cameras),
-        "image_size": config.image_size, "threshold": config.threshold, "seeds": seeds, "tmpdir": str(tmpdir),
+        "image_size": config.image_size, "threshold": config.threshold, "seeds": seeds[index :: config.workers],
+        "tmpdir": str(tmpdir),
         "perturbation": asdict(config.perturbation),
     }
     return [sys.executable, "-m", "services.simulator.demos", json.dumps(spec)]
@@ -112,11 +117,11 @@ def _worker_lines(procs: list[subprocess.Popen]) -> Iterator[dict]:
             yield json.loads(line)
 
 
-def _parallel(config: CollectConfig, writer: DemoWriter, bar: tqdm, summary: CollectSummary) -> None:
+def _parallel(config: CollectConfig, seeds: list[int], writer: DemoWriter, bar: tqdm, summary: CollectSummary) -> None:
     env_vars = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     with tempfile.TemporaryDirectory(prefix="phoenix-demos-", dir=config.out.parent) as tmp:
         procs = [
-            subprocess.Popen(_worker_command(config, i, Path(tmp)), stdout=subprocess.PIPE, text=True, env=env_vars)
+            subprocess.Popen(_worker_command(config, seeds, i, Path(tmp)), stdout=subprocess.PIPE, text=True, env=env_vars)
             for i in range(config.workers)
         ]
         try:
@@ -130,6 +135,7 @@ def _parallel(config: CollectConfig, writer: DemoWriter, bar: tqdm, summary: Col
                     bar.update(1)
                 else:
                     summary.failed_seeds.append(msg["seed"])
+                    writer.note_failure(msg["seed"])
                 if msg.get("path"):
                     Path(msg["path"]).unlink(missing_ok=True)
                 bar.set_postfix(tried=summary.attempted, kept=summary.kept)
@@ -148,12 +154,18 @@ def collect(config: CollectConfig) -> CollectSummary:
     metadata = env_args(config.task, config.variant, config.cameras, config.image_size)
     if config.perturbation.active:
         metadata["phoenix"]["perturbation"] = asdict(config.perturbation)
-    writer = DemoWriter(config.out, metadata, config.threshold)
-    summary = CollectSummary()
+    if config.resume and config.out.exists():
+        writer = DemoWriter.resume(config.out, metadata, config.threshold, config.seed)
+    else:
+        writer = DemoWriter(config.out, metadata, config.threshold, config.seed)
+    tried = writer.tried_seeds
+    seeds = [s for s in range(config.seed, config.seed + config.attempts) if s not in tried]
+    summary = CollectSummary(kept=writer.count, resumed=writer.count)
     try:
-        with tqdm(total=config.n, desc=f"{config.task} demos", unit="demo") as bar:
-            run = _serial if config.workers == 1 else _parallel
-            run(config, writer, bar, summary)
+        with tqdm(total=config.n, initial=min(writer.count, config.n), desc=f"{config.task} demos", unit="demo") as bar:
+            if summary.kept < config.n:
+                run = _serial if config.workers == 1 else _parallel
+                run(config, seeds, writer, bar, summary)
     finally:
         writer.close()
         summary.seconds = time.perf_counter() - start

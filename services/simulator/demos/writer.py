@@ -1,5 +1,6 @@
 """The robomimic-format HDF5 output: one episode into a demo group (`write_episode`), and the
-file kept valid after every demo (`DemoWriter`)."""
+file kept valid after every demo (`DemoWriter`), which can also reopen an interrupted file to go on
+collecting into it (`DemoWriter.resume`)."""
 
 from __future__ import annotations
 
@@ -10,8 +11,13 @@ import h5py
 import numpy as np
 
 from phoenix.annotation import DEFAULT_WINDOW, annotate_actions
-from phoenix.robomimic_io import write_motion_index, write_motion_metadata
+from phoenix.robomimic_io import DatasetError, write_motion_index, write_motion_metadata
 from services.simulator.demos.episode import Episode
+
+# What a resumed run must share with the run that wrote the file, beyond `env_args`.
+COLLECTION_ATTR = "phoenix_collection"  # JSON: first_seed, failed_seeds (the seeds tried and lost)
+# Written last by write_episode: a demo without it was cut mid-write (a SIGKILL) and is dropped.
+LAST_DATASET = "subgoal"
 
 
 def write_episode(group: h5py.Group, episode: Episode, threshold: float, model_xml: str) -> None:
@@ -35,13 +41,14 @@ def write_episode(group: h5py.Group, episode: Episode, threshold: float, model_x
     for key, values in episode.proprio.items():
         obs.create_dataset(key, data=values)
     write_motion_index(group, annotate_actions(episode.actions, threshold, DEFAULT_WINDOW))
-    group.create_dataset("subgoal", data=np.array(episode.subgoals, dtype=h5py.string_dtype()))
+    group.create_dataset(LAST_DATASET, data=np.array(episode.subgoals, dtype=h5py.string_dtype()))
 
 
 class DemoWriter:
-    """The output file, kept valid after every demo."""
+    """The output file, kept valid after every demo. `seeds` are the seeds already tried (kept or
+    failed): empty for a new file, the interrupted run's for a resumed one."""
 
-    def __init__(self, path: Path, metadata: dict, threshold: float) -> None:
+    def __init__(self, path: Path, metadata: dict, threshold: float, first_seed: int = 0) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
         self.file = h5py.File(path, "w")
@@ -49,26 +56,70 @@ class DemoWriter:
         self.data.attrs["env_args"] = json.dumps(metadata)
         self.data.attrs["total"] = 0
         write_motion_metadata(self.data, threshold, DEFAULT_WINDOW)
+        self.collection = {"first_seed": int(first_seed), "failed_seeds": []}
+        self.data.attrs[COLLECTION_ATTR] = json.dumps(self.collection)
         self.count = 0
+        self.kept_seeds: set[int] = set()
         self.file.flush()
 
-    def _commit(self, length: int) -> None:
+    @classmethod
+    def resume(cls, path: Path, metadata: dict, threshold: float, first_seed: int = 0) -> "DemoWriter":
+        """Reopen a file an interrupted collection wrote, after checking it was collected with the
+        same settings; a demo cut mid-write is dropped, the finished ones are kept."""
+        try:
+            file = h5py.File(path, "a")
+        except OSError as exc:
+            raise DatasetError(f"{path}: cannot reopen to resume ({exc}); collect afresh with --overwrite") from exc
+        try:
+            data = file.get("data")
+            if data is None or COLLECTION_ATTR not in data.attrs:
+                raise DatasetError(f"{path}: not a file `phoenix demos collect` can resume (no data/{COLLECTION_ATTR})")
+            collection = json.loads(data.attrs[COLLECTION_ATTR])
+            _check_same(path, "env_args (task, variant, cameras, image size, perturbation)",
+                        json.loads(data.attrs["env_args"]), json.loads(json.dumps(metadata)))
+            _check_same(path, "--threshold", float(data.attrs["motion_threshold"]), float(threshold))
+            _check_same(path, "--seed", int(collection["first_seed"]), int(first_seed))
+        except BaseException:
+            file.close()
+            raise
+        self = cls.__new__(cls)
+        self.path, self.file, self.data, self.collection = path, file, data, collection
+        for name in [k for k in data if LAST_DATASET not in data[k]]:
+            del data[name]
+        self.count = len(data)
+        self.kept_seeds = {int(data[k].attrs["seed"]) for k in data}
+        data.attrs["total"] = sum(int(data[k].attrs["num_samples"]) for k in data)
+        file.flush()
+        return self
+
+    @property
+    def tried_seeds(self) -> set[int]:
+        return self.kept_seeds | set(self.collection["failed_seeds"])
+
+    def _next_name(self) -> str:
+        i = self.count
+        while f"demo_{i}" in self.data:
+            i += 1
+        return f"demo_{i}"
+
+    def _commit(self, length: int, seed: int) -> None:
         self.count += 1
+        self.kept_seeds.add(seed)
         self.data.attrs["total"] = int(self.data.attrs["total"]) + length
         self.file.flush()
 
     def add(self, episode: Episode, threshold: float, model_xml: str) -> None:
-        name = f"demo_{self.count}"
+        name = self._next_name()
         try:
             write_episode(self.data.create_group(name), episode, threshold, model_xml)
         except BaseException:
             del self.data[name]  # never leave a half-written demo behind
             raise
-        self._commit(episode.length)
+        self._commit(episode.length, episode.seed)
 
     def add_from(self, source: Path) -> int:
         """Copy the single demo of a worker's episode file; returns its length."""
-        name = f"demo_{self.count}"
+        name = self._next_name()
         with h5py.File(source, "r") as src:
             try:
                 src.copy(src["demo"], self.data, name=name)
@@ -76,9 +127,24 @@ class DemoWriter:
                 if name in self.data:
                     del self.data[name]
                 raise
-        length = int(self.data[name].attrs["num_samples"])
-        self._commit(length)
+        demo = self.data[name]
+        length = int(demo.attrs["num_samples"])
+        self._commit(length, int(demo.attrs["seed"]))
         return length
+
+    def note_failure(self, seed: int) -> None:
+        """Record a seed the expert failed, so a resumed run does not try it again."""
+        self.collection["failed_seeds"].append(int(seed))
+        self.data.attrs[COLLECTION_ATTR] = json.dumps(self.collection)
+        self.file.flush()
 
     def close(self) -> None:
         self.file.close()
+
+
+def _check_same(path: Path, what: str, stored: object, requested: object) -> None:
+    if stored != requested:
+        raise DatasetError(
+            f"{path} was collected with other settings ({what}: {stored!r} there, {requested!r} now); "
+            "resume with the same settings, or collect afresh with --overwrite"
+        )
