@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from phoenix.correction_data import CorrectionDataset
 from phoenix.launcher import DEFAULT_PORTS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,4 +45,9 @@ def test_make_demo_runs_every_stage_and_ends_with_a_table_through_the_servers(tm
         methods = sorted(m for (m,) in log.execute("SELECT method FROM episodes WHERE ended IS NOT NULL"))
         ticks = log.execute("SELECT count(*) FROM ticks").fetchone()[0]
     assert methods == ["motion", "oracle", "phoenix"] and ticks >= 3  # every episode logged its ticks
+    # The MCM's data holds both sources: online corrections and one relabelled demo's ticks.
+    (corrections,) = (tmp_path / "cache").glob("corrections_*_2online_1expert_*")
+    records = CorrectionDataset(corrections).records()
+    assert {r.source for r in records} == {"online", "expert"}
+    assert all(not r.failure and r.proposal == r.corrected for r in records if r.source == "expert")
     assert not any(_listening(port) for port in ports), "a server outlived the script"

@@ -182,6 +182,34 @@ def test_resume_drops_a_demo_cut_mid_write_and_goes_on_in_parallel(tmp_path):
     assert len(set(kept)) == 3 and kept[0] == 0 and 1 in kept and total_ok  # seed 1 collected again, whole
 
 
+def test_a_collection_killed_with_sigkill_resumes_from_its_file(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / "killed.hdf5"
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+
+    def command(n: int, *extra: str) -> list[str]:
+        return [sys.executable, "-m", "phoenix.cli", "demos", "collect", "--task", "Lift", "--n", str(n), "--out", str(out),
+                "--image-size", "32", "--cameras", "agentview", *extra]
+
+    proc = subprocess.Popen(command(6), stderr=subprocess.PIPE, text=True, env=env)
+    progress = ""
+    while "2/6" not in progress and proc.poll() is None:  # tqdm's bar: two demos written
+        progress += proc.stderr.read(1)
+    proc.send_signal(signal.SIGKILL)  # no handler runs: whatever is on disk is all there is
+    proc.wait()
+    kept, failed, total_ok = _seeds(out)
+    assert len(kept) >= 2 and total_ok
+    done = subprocess.run(command(len(kept) + 1, "--resume"), capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    kept_after, failed_after, total_ok = _seeds(out)
+    assert kept_after[: len(kept)] == kept and len(kept_after) == len(kept) + 1 and total_ok
+    assert sorted(kept_after + failed_after) == list(range(max(kept_after + failed_after) + 1))
+
+
 def test_resume_refuses_a_file_collected_otherwise_and_leaves_it_whole(tmp_path):
     from phoenix.robomimic_io import DatasetError
 
