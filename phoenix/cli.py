@@ -9,6 +9,7 @@ only loads what it runs. A listed module that does not exist yet is skipped."""
 from __future__ import annotations
 
 import os
+import signal
 from pathlib import Path
 from typing import Optional
 
@@ -77,15 +78,9 @@ def up(
     run_dir: Path = typer.Option(Path("runs/orchestrator"), help="orchestrator: its correction log and frames"),
 ) -> None:
     """Start the services as local processes (the no-Docker equivalent of `docker compose up`)."""
-    import signal
     import time
 
     from phoenix.launcher import DEFAULT_PORTS, ServiceProcess
-
-    # SIGTERM (a script's `kill`, a process manager) stops the services as Ctrl-C does, and so does
-    # SIGINT when a non-interactive shell started this in the background with SIGINT ignored.
-    signal.signal(signal.SIGTERM, signal.default_int_handler)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
 
     checkpoints = {"policy": policy_checkpoint, "mpm": mpm_checkpoint, "mcm": mcm_checkpoint}
     try:
@@ -158,5 +153,16 @@ def _register_service_commands() -> None:
 
 _register_service_commands()
 
-if __name__ == "__main__":
+
+def run() -> None:
+    """The `phoenix` command. SIGTERM (a script's `kill`, `docker stop`, a process manager) stops
+    any command as Ctrl-C does: a training saves its resumable checkpoint, `phoenix up` stops its
+    services, a collection keeps what it finished. So does SIGINT when a non-interactive shell
+    started the command in the background with SIGINT ignored (`make demo`'s parallel stages)."""
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     app()
+
+
+if __name__ == "__main__":
+    run()

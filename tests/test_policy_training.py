@@ -255,3 +255,31 @@ def test_cli_bad_data_files_exit_2(tmp_path):
         del f["data/demo_0/motion_index"]
     result = cli.invoke(app, ["train", "policy", "--data", str(unannotated), "--out", str(tmp_path / "o"), "--steps", "1"])
     assert result.exit_code == 2 and "phoenix annotate" in result.output and "Traceback" not in result.output
+
+
+def test_sigterm_stops_a_training_as_ctrl_c_does_with_a_resumable_checkpoint(tmp_path):
+    """`kill`, `docker stop` and make demo's parallel stages stop a training with SIGTERM."""
+    import os
+    import re
+    import signal
+    import subprocess
+    import sys
+
+    data = write_synthetic_dataset(tmp_path / "A.hdf5", demos=1, steps=10, task="A")
+    out = tmp_path / "termed"
+    args = [sys.executable, "-m", "phoenix.cli", "train", "policy", "--data", str(data), "--out", str(out),
+            "--batch-size", "4", "--threads", "1"]
+    proc = subprocess.Popen([*args, "--steps", "100000"], stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    seen = ""
+    while not re.search(r"\| *[2-9]\d*/100000", seen) and proc.poll() is None:  # the bar past step 2
+        seen += proc.stderr.read(1)
+    proc.send_signal(signal.SIGTERM)
+    rest = proc.communicate(timeout=60)[1]
+    assert proc.returncode == 130, seen[-1000:] + rest[-1000:]
+    assert "continue with --resume" in rest
+    step = json.loads((out / "config.json").read_text())["step"]
+    assert step >= 2
+    resumed = subprocess.run([*args, "--steps", str(step + 1), "--resume", "--quiet"], capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert f"resuming at step {step}" in resumed.stdout
