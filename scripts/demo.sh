@@ -51,18 +51,31 @@ else
 fi
 $PHOENIX demos inspect "$data" --contact-sheet "$RUNS/${TASK}_demo0.png"
 
-if [[ ! -f "$policy/.done" ]]; then
-  resume=()
+# Stages 2 and 3 need only the demos, and the MPM trains on one core (its fastest setting here),
+# so when both are to do the policy trains beside it on the other core, its log in a file.
+train_policy() {
+  local resume=()
   [[ -f "$policy/config.json" ]] && resume=(--resume)
-  step "2/8 training the cpu policy, $POLICY_STEPS steps (about 40 min on 2 cores; Ctrl-C keeps a resumable checkpoint)"
-  $PHOENIX train policy --data "$data" --out "$policy" --preset cpu --steps "$POLICY_STEPS" "${resume[@]}"
+  $PHOENIX train policy --data "$data" --out "$policy" --preset cpu --steps "$POLICY_STEPS" "${resume[@]}" "$@"
   touch "$policy/.done"
-else
+}
+policy_job=""
+policy_log="$RUNS/train_policy.log"
+if [[ -f "$policy/.done" ]]; then
   step "2/8 policy: cached in $policy"
+elif [[ ! -f "$mpm/.done" ]]; then
+  step "2/8 training the cpu policy, $POLICY_STEPS steps, on one core beside the MPM's training (about 55 min; progress in $policy_log)"
+  train_policy --threads 1 > "$policy_log" 2>&1 &
+  policy_job=$!
+  # Ctrl-C reaches it too; on any other exit it is stopped the same way (a resumable checkpoint).
+  trap 'kill -TERM "$policy_job" 2>/dev/null; wait "$policy_job" 2>/dev/null || true' EXIT
+else
+  step "2/8 training the cpu policy, $POLICY_STEPS steps (about 40 min on 2 cores; Ctrl-C keeps a resumable checkpoint)"
+  train_policy
 fi
 
 if [[ ! -f "$mpm/.done" ]]; then
-  step "3/8 building and training the cpu MPM (about 1.5 h on 2 cores: tower pretraining, then the LLaVA)"
+  step "3/8 building and training the cpu MPM (about 1.5 h on one core: tower pretraining, then the LLaVA)"
   # Every step a training frame (held-out stays the 5 Hz ticks): 4x the frames, measured worth it.
   $PHOENIX data mpm --demos "$data" --out "$mpm_data" --train-stride 1 --overwrite
   resume=(--overwrite)
@@ -71,6 +84,17 @@ if [[ ! -f "$mpm/.done" ]]; then
   touch "$mpm/.done"
 else
   step "3/8 MPM: cached in $mpm"
+fi
+
+if [[ -n "$policy_job" ]]; then
+  step "2/8 waiting for the policy's training to finish ($policy_log)"
+  if ! wait "$policy_job"; then
+    tail -n 20 "$policy_log"
+    echo "the policy's training failed; its log: $policy_log" >&2
+    exit 1
+  fi
+  trap - EXIT
+  tail -n 1 "$policy_log"
 fi
 
 if [[ ! -f "$corrections/.done" ]]; then
