@@ -345,6 +345,20 @@ def _start(page, method: str, task: str = "Lift", **fields: str) -> None:
     page.click("#start-button")
 
 
+def _wait_for_ticks(page, expression: str, timeout_s: float = 120) -> None:
+    """Wait for the episode to get on (a tick count), saying where the page stood if it did not:
+    under the parallel suite the tiny servers share 2 cores with trainings, so ticks come slowly."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    try:
+        page.wait_for_function(expression, timeout=timeout_s * 1000)
+    except PlaywrightTimeout as exc:
+        raise AssertionError(
+            f"not true after {timeout_s:.0f} s: {expression}; the page shows tick {_tick_shown(page)}, "
+            f"status {page.text_content('#status')!r}, outcome {page.text_content('#outcome')!r}, "
+            f"waiting {page.text_content('#waiting')!r}") from exc
+
+
 def _tick_shown(page) -> int:
     text = page.text_content("#tick-number")
     return int(text) if text and text.strip().isdigit() else -1
@@ -356,7 +370,7 @@ def test_an_operator_watches_pauses_and_overrides_by_keyboard_and_the_log_says_w
     cookies = page.context.cookies()
     assert any(c["name"] == SESSION_COOKIE and c["httpOnly"] and c["sameSite"] == "Strict" for c in cookies)
     _start(page, "phoenix", seed="4242")
-    page.wait_for_function("Number(document.getElementById('tick-number').textContent) >= 2", timeout=60_000)
+    _wait_for_ticks(page, "Number(document.getElementById('tick-number').textContent) >= 2")
     first_src = page.get_attribute("#frame", "src")
     page.wait_for_function(f"(img => img.src.includes('/frames/') && !img.src.endsWith('{first_src}') && img.complete "
                            "&& img.naturalWidth > 0)(document.getElementById('frame'))", timeout=30_000)  # frames update
@@ -393,7 +407,7 @@ def test_an_operator_watches_pauses_and_overrides_by_keyboard_and_the_log_says_w
     page.wait_for_selector("#holder:has-text('Grace holds the controls')")
     assert page.locator("#ticks tr.human").count() == 1
     page.keyboard.press("Space")  # resume
-    page.wait_for_function(f"Number(document.getElementById('tick-number').textContent) > {paused_at + 2}", timeout=60_000)
+    _wait_for_ticks(page, f"Number(document.getElementById('tick-number').textContent) > {paused_at + 2}")
     page.click("#stop")
     page.wait_for_selector("#outcome:has-text('stopped')", timeout=30_000)
 
@@ -475,7 +489,7 @@ def test_the_page_catches_up_with_every_tick_once_after_a_dropped_connection(ope
     server, _ = live
     page = open_page()
     _start(page, "motion", seed="77", max_steps="240")
-    page.wait_for_function("Number(document.getElementById('tick-number').textContent) >= 2", timeout=60_000)
+    _wait_for_ticks(page, "Number(document.getElementById('tick-number').textContent) >= 2")
     episode = int(page.evaluate("location.hash").split("=")[1])
     auth = {"Authorization": f"Bearer {TOKEN}"}
 
@@ -488,7 +502,7 @@ def test_the_page_catches_up_with_every_tick_once_after_a_dropped_connection(ope
     seen_offline = page.evaluate("ui.ticks.length")
     wait_until(lambda: server_ticks() >= seen_offline + 3, 60, "ticks while the page is offline")
     page.context.set_offline(False)  # the browser's own retry resumes after the last tick seen (Last-Event-ID)
-    page.wait_for_function(f"ui.ticks.length > {seen_offline + 2}", timeout=60_000)
+    _wait_for_ticks(page, f"ui.ticks.length > {seen_offline + 2}")
     # A stream the browser gave up on: the page opens a new one, which starts from tick 0.
     page.evaluate("ui.source.close(); ui.source.dispatchEvent(new Event('error'))")
     page.wait_for_function("ui.streams === 2", timeout=15_000)
