@@ -51,24 +51,37 @@ else
 fi
 $PHOENIX demos inspect "$data" --contact-sheet "$RUNS/${TASK}_demo0.png"
 
-# Stages 2 and 3 need only the demos, and the MPM trains on one core (its fastest setting here),
-# so when both are to do the policy trains beside it on the other core, its log in a file.
+# The MPM trains on one core (its fastest setting here). Meanwhile the other core does what needs
+# only the demos: the policy's training, then the relabelling of the expert source's demos
+# (stage 4), with its log in a file.
 train_policy() {
   local resume=()
   [[ -f "$policy/config.json" ]] && resume=(--resume)
   $PHOENIX train policy --data "$data" --out "$policy" --preset cpu --steps "$POLICY_STEPS" "${resume[@]}" "$@"
   touch "$policy/.done"
 }
-policy_job=""
-policy_log="$RUNS/train_policy.log"
-if [[ -f "$policy/.done" ]]; then
+relabel_expert_demos() {
+  if (( EXPERT_DEMOS > 0 )); then
+    $PHOENIX demos relabel "$data" --first "$EXPERT_DEMOS"  # resumable: finished demos are skipped
+  fi
+}
+side_job=""
+side_log="$RUNS/second_core.log"
+if [[ ! -f "$mpm/.done" ]]; then
+  if [[ -f "$policy/.done" ]]; then
+    step "2/8 policy: cached in $policy"
+  else
+    step "2/8 training the cpu policy, $POLICY_STEPS steps, on one core beside the MPM's training (about 30 min; progress in $side_log)"
+  fi
+  (
+    if [[ ! -f "$policy/.done" ]]; then train_policy --threads 1; fi
+    relabel_expert_demos
+  ) > "$side_log" 2>&1 &
+  side_job=$!
+  # Ctrl-C reaches it too; on any other exit it is stopped the same way (resumable checkpoints).
+  trap 'pkill -TERM -P "$side_job" 2>/dev/null; wait "$side_job" 2>/dev/null || true' EXIT
+elif [[ -f "$policy/.done" ]]; then
   step "2/8 policy: cached in $policy"
-elif [[ ! -f "$mpm/.done" ]]; then
-  step "2/8 training the cpu policy, $POLICY_STEPS steps, on one core beside the MPM's training (about 55 min; progress in $policy_log)"
-  train_policy --threads 1 > "$policy_log" 2>&1 &
-  policy_job=$!
-  # Ctrl-C reaches it too; on any other exit it is stopped the same way (a resumable checkpoint).
-  trap 'kill -TERM "$policy_job" 2>/dev/null; wait "$policy_job" 2>/dev/null || true' EXIT
 else
   step "2/8 training the cpu policy, $POLICY_STEPS steps (about 40 min on 2 cores; Ctrl-C keeps a resumable checkpoint)"
   train_policy
@@ -86,15 +99,15 @@ else
   step "3/8 MPM: cached in $mpm"
 fi
 
-if [[ -n "$policy_job" ]]; then
-  step "2/8 waiting for the policy's training to finish ($policy_log)"
-  if ! wait "$policy_job"; then
-    tail -n 20 "$policy_log"
-    echo "the policy's training failed; its log: $policy_log" >&2
+if [[ -n "$side_job" ]]; then
+  step "2/8 waiting for the second core's work to finish: the policy's training, the expert demos' relabelling ($side_log)"
+  if ! wait "$side_job"; then
+    tail -n 20 "$side_log"
+    echo "the second core's work failed; its log: $side_log" >&2
     exit 1
   fi
   trap - EXIT
-  tail -n 1 "$policy_log"
+  grep -E "^trained to step|demos relabelled" "$side_log" || true
 fi
 
 if [[ ! -f "$corrections/.done" ]]; then
@@ -106,8 +119,9 @@ if [[ ! -f "$corrections/.done" ]]; then
   if (( EXPERT_DEMOS > 0 )); then
     # The expert source teaches what normal states look like: held-out precision 83.6% -> 90.7%,
     # F1 82.9% -> 85.9% on Stack_D0 (docs/benchmarks.md "The expert source"). Its labels are the
-    # oracle's look-ahead, as the other sources' are (12-40 s a demo; resumable).
-    $PHOENIX demos relabel "$data" --first "$EXPERT_DEMOS"
+    # oracle's look-ahead, as the other sources' are: relabelled beside stage 3 (12-40 s a demo),
+    # so this finds them done unless the MPM was cached.
+    relabel_expert_demos
     $PHOENIX corrections collect --source expert --task "$TASK" --demos "$data" --episodes "$EXPERT_DEMOS" \
       --view "$MCM_VIEW" --out "$corrections"
   fi

@@ -36,7 +36,8 @@ def test_make_demo_runs_every_stage_and_ends_with_a_table_through_the_servers(tm
     done = subprocess.run(["bash", "scripts/demo.sh"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=3500)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert "beside the MPM's training" in done.stdout  # stages 2 and 3 ran at once
-    assert "trained to step 30" in (runs / "train_policy.log").read_text()
+    side = (runs / "second_core.log").read_text()
+    assert "trained to step 30" in side and "1/1 demos relabelled" in side  # the policy, then the expert demo
     for stage in range(1, 9):
         if stage != 6:  # 6 is the DAgger round, off here
             assert f"== {stage}/8" in done.stdout
