@@ -73,7 +73,8 @@ class DemoWriter:
         try:
             data = file.get("data")
             if data is None or COLLECTION_ATTR not in data.attrs:
-                raise DatasetError(f"{path}: not a file `phoenix demos collect` can resume (no data/{COLLECTION_ATTR})")
+                raise DatasetError(f"{path}: not a file `phoenix demos collect` can resume (no data/{COLLECTION_ATTR}); "
+                                   "collect afresh with --overwrite")
             collection = json.loads(data.attrs[COLLECTION_ATTR])
             _check_same(path, "env_args (task, variant, cameras, image size, perturbation)",
                         json.loads(data.attrs["env_args"]), json.loads(json.dumps(metadata)))
