@@ -71,7 +71,7 @@ if [[ ! -f "$mpm/.done" ]]; then
   if [[ -f "$policy/.done" ]]; then
     step "2/8 policy: cached in $policy"
   else
-    step "2/8 training the cpu policy, $POLICY_STEPS steps, on one core beside the MPM's training (about 30 min; progress in $side_log)"
+    step "2/8 training the cpu policy, $POLICY_STEPS steps, on one core beside the MPM's training (about 30-40 min; progress in $side_log)"
   fi
   (
     if [[ ! -f "$policy/.done" ]]; then train_policy --threads 1; fi
@@ -88,7 +88,7 @@ else
 fi
 
 if [[ ! -f "$mpm/.done" ]]; then
-  step "3/8 building and training the cpu MPM (about 1.5 h on one core: tower pretraining, then the LLaVA)"
+  step "3/8 building and training the cpu MPM (about 55 min on one core: tower pretraining, then the LLaVA)"
   # Every step a training frame (held-out stays the 5 Hz ticks): 4x the frames, measured worth it.
   $PHOENIX data mpm --demos "$data" --out "$mpm_data" --train-stride 1 --overwrite
   resume=(--overwrite)
