@@ -406,6 +406,9 @@ def test_an_operator_watches_pauses_and_overrides_by_keyboard_and_the_log_says_w
     page.wait_for_function(f"document.querySelectorAll('#ticks tbody tr').length >= {shown}", timeout=30_000)
     page.wait_for_selector("#holder:has-text('Grace holds the controls')")
     assert page.locator("#ticks tr.human").count() == 1
+    # A state older than the page's (an action's answer overtaken by the stream) changes nothing.
+    assert page.evaluate("(() => { const s = ui.console; onState({...s, version: s.version - 1, paused: !s.paused});"
+                         " return ui.console === s; })()")
     page.keyboard.press("Space")  # resume
     _wait_for_ticks(page, f"Number(document.getElementById('tick-number').textContent) > {paused_at + 2}")
     page.click("#stop")

@@ -266,6 +266,10 @@ function holding() {
 }
 
 function onState(s) {
+  // States come both on the stream and in the answers to this page's actions, so an older one
+  // can arrive after a newer one (an action's answer after the stream's next change): keep the
+  // newest. A stale "waiting" state would freeze the tick display for the rest of the episode.
+  if (ui.console && s.version < ui.console.version) return;
   ui.console = s;
   $("holder").textContent = s.operator ? `${s.operator} holds the controls.` : "Nobody holds the controls.";
   const name = $("operator-name").value.trim();
