@@ -154,10 +154,7 @@ def collect(config: CollectConfig) -> CollectSummary:
     metadata = env_args(config.task, config.variant, config.cameras, config.image_size)
     if config.perturbation.active:
         metadata["phoenix"]["perturbation"] = asdict(config.perturbation)
-    if config.resume and config.out.exists():
-        writer = DemoWriter.resume(config.out, metadata, config.threshold, config.seed)
-    else:
-        writer = DemoWriter(config.out, metadata, config.threshold, config.seed)
+    writer = DemoWriter(config.out, metadata, config.threshold, config.seed, resume=config.resume and config.out.exists())
     tried = writer.tried_seeds
     seeds = [s for s in range(config.seed, config.seed + config.attempts) if s not in tried]
     summary = CollectSummary(kept=writer.count, resumed=writer.count)

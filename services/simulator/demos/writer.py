@@ -1,6 +1,6 @@
 """The robomimic-format HDF5 output: one episode into a demo group (`write_episode`), and the
 file kept valid after every demo (`DemoWriter`), which can also reopen an interrupted file to go on
-collecting into it (`DemoWriter.resume`)."""
+collecting into it (`resume=True`)."""
 
 from __future__ import annotations
 
@@ -45,53 +45,19 @@ def write_episode(group: h5py.Group, episode: Episode, threshold: float, model_x
 
 
 class DemoWriter:
-    """The output file, kept valid after every demo. `seeds` are the seeds already tried (kept or
-    failed): empty for a new file, the interrupted run's for a resumed one."""
+    """The output file, kept valid after every demo. `resume=True` reopens a file an interrupted
+    collection wrote instead of replacing it (`_reopen`); either way the writer's state (the demo
+    count, the seeds tried) is read from the file."""
 
-    def __init__(self, path: Path, metadata: dict, threshold: float, first_seed: int = 0) -> None:
+    def __init__(self, path: Path, metadata: dict, threshold: float, first_seed: int = 0, resume: bool = False) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
-        self.file = h5py.File(path, "w")
-        self.data = self.file.create_group("data")
-        self.data.attrs["env_args"] = json.dumps(metadata)
-        self.data.attrs["total"] = 0
-        write_motion_metadata(self.data, threshold, DEFAULT_WINDOW)
-        self.collection = {"first_seed": int(first_seed), "failed_seeds": []}
-        self.data.attrs[COLLECTION_ATTR] = json.dumps(self.collection)
-        self.count = 0
-        self.kept_seeds: set[int] = set()
-        self.file.flush()
-
-    @classmethod
-    def resume(cls, path: Path, metadata: dict, threshold: float, first_seed: int = 0) -> "DemoWriter":
-        """Reopen a file an interrupted collection wrote, after checking it was collected with the
-        same settings; a demo cut mid-write is dropped, the finished ones are kept."""
-        try:
-            file = h5py.File(path, "a")
-        except OSError as exc:
-            raise DatasetError(f"{path}: cannot reopen to resume ({exc}); collect afresh with --overwrite") from exc
-        try:
-            data = file.get("data")
-            if data is None or COLLECTION_ATTR not in data.attrs:
-                raise DatasetError(f"{path}: not a file `phoenix demos collect` can resume (no data/{COLLECTION_ATTR}); "
-                                   "collect afresh with --overwrite")
-            collection = json.loads(data.attrs[COLLECTION_ATTR])
-            _check_same(path, "env_args (task, variant, cameras, image size, perturbation)",
-                        json.loads(data.attrs["env_args"]), json.loads(json.dumps(metadata)))
-            _check_same(path, "--threshold", float(data.attrs["motion_threshold"]), float(threshold))
-            _check_same(path, "--seed", int(collection["first_seed"]), int(first_seed))
-        except BaseException:
-            file.close()
-            raise
-        self = cls.__new__(cls)
-        self.path, self.file, self.data, self.collection = path, file, data, collection
-        for name in [k for k in data if LAST_DATASET not in data[k]]:
-            del data[name]
-        self.count = len(data)
-        self.kept_seeds = {int(data[k].attrs["seed"]) for k in data}
-        data.attrs["total"] = sum(int(data[k].attrs["num_samples"]) for k in data)
-        file.flush()
-        return self
+        opener = _reopen if resume else _create
+        self.file = opener(path, metadata, threshold, first_seed)
+        self.data = self.file["data"]
+        self.collection = json.loads(self.data.attrs[COLLECTION_ATTR])
+        self.count = len(self.data)
+        self.kept_seeds = {int(self.data[k].attrs["seed"]) for k in self.data}
 
     @property
     def tried_seeds(self) -> set[int]:
@@ -141,6 +107,44 @@ class DemoWriter:
 
     def close(self) -> None:
         self.file.close()
+
+
+def _create(path: Path, metadata: dict, threshold: float, first_seed: int) -> h5py.File:
+    file = h5py.File(path, "w")
+    data = file.create_group("data")
+    data.attrs["env_args"] = json.dumps(metadata)
+    data.attrs["total"] = 0
+    write_motion_metadata(data, threshold, DEFAULT_WINDOW)
+    data.attrs[COLLECTION_ATTR] = json.dumps({"first_seed": int(first_seed), "failed_seeds": []})
+    file.flush()
+    return file
+
+
+def _reopen(path: Path, metadata: dict, threshold: float, first_seed: int) -> h5py.File:
+    """The file an interrupted collection wrote, after checking it was collected with the same
+    settings; a demo cut mid-write is dropped, the finished ones are kept."""
+    try:
+        file = h5py.File(path, "a")
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot reopen to resume ({exc}); collect afresh with --overwrite") from exc
+    try:
+        data = file.get("data")
+        if data is None or COLLECTION_ATTR not in data.attrs:
+            raise DatasetError(f"{path}: not a file `phoenix demos collect` can resume (no data/{COLLECTION_ATTR}); "
+                               "collect afresh with --overwrite")
+        collection = json.loads(data.attrs[COLLECTION_ATTR])
+        _check_same(path, "env_args (task, variant, cameras, image size, perturbation)",
+                    json.loads(data.attrs["env_args"]), json.loads(json.dumps(metadata)))
+        _check_same(path, "--threshold", float(data.attrs["motion_threshold"]), float(threshold))
+        _check_same(path, "--seed", int(collection["first_seed"]), int(first_seed))
+    except BaseException:
+        file.close()
+        raise
+    for name in [k for k in data if LAST_DATASET not in data[k]]:
+        del data[name]
+    data.attrs["total"] = sum(int(data[k].attrs["num_samples"]) for k in data)
+    file.flush()
+    return file
 
 
 def _check_same(path: Path, what: str, stored: object, requested: object) -> None:
