@@ -67,12 +67,15 @@ relabel_expert_demos() {
 }
 side_job=""
 side_log="$RUNS/second_core.log"
+if [[ -f "$policy/.done" ]]; then
+  step "2/8 policy: cached in $policy"
+elif [[ ! -f "$mpm/.done" ]]; then
+  step "2/8 training the cpu policy, $POLICY_STEPS steps, on one core beside the MPM's training (about 30-40 min; progress in $side_log)"
+else
+  step "2/8 training the cpu policy, $POLICY_STEPS steps (about 40 min on 2 cores; Ctrl-C keeps a resumable checkpoint)"
+  train_policy
+fi
 if [[ ! -f "$mpm/.done" ]]; then
-  if [[ -f "$policy/.done" ]]; then
-    step "2/8 policy: cached in $policy"
-  else
-    step "2/8 training the cpu policy, $POLICY_STEPS steps, on one core beside the MPM's training (about 30-40 min; progress in $side_log)"
-  fi
   (
     if [[ ! -f "$policy/.done" ]]; then train_policy --threads 1; fi
     relabel_expert_demos
@@ -80,11 +83,6 @@ if [[ ! -f "$mpm/.done" ]]; then
   side_job=$!
   # Ctrl-C reaches it too; on any other exit it is stopped the same way (resumable checkpoints).
   trap 'pkill -TERM -P "$side_job" 2>/dev/null; wait "$side_job" 2>/dev/null || true' EXIT
-elif [[ -f "$policy/.done" ]]; then
-  step "2/8 policy: cached in $policy"
-else
-  step "2/8 training the cpu policy, $POLICY_STEPS steps (about 40 min on 2 cores; Ctrl-C keeps a resumable checkpoint)"
-  train_policy
 fi
 
 if [[ ! -f "$mpm/.done" ]]; then
