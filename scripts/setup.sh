@@ -6,7 +6,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-APT_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libglib2.0-0 chromium)
+APT_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libglib2.0-0 chromium procps)  # procps: pkill, which make demo uses
 missing=()
 for pkg in "${APT_PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")
