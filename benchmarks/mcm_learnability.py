@@ -1,6 +1,6 @@
 """Can a cheap model see what the scripted corrector flags? (issue: "measure first", item 3)
 
-    .venv/bin/python benchmarks/mcm_learnability.py DATASET [--epochs 20] [--heldout 0.25] [--sources online]
+    .venv/bin/python benchmarks/mcm_learnability.py DATASET [--epochs 20] [--heldout 0.25] [--sources online] [--camera frame+robot0_eye_in_hand]
 
 A three-layer CNN (the `cnn` reference of benchmarks/mpm_baselines.py) on the frame, with the
 proposal as a learned embedding added to its features, trained with two heads: failure yes/no
@@ -40,10 +40,10 @@ from phoenix.vocabulary import VOCABULARY_SIZE  # noqa: E402
 
 
 class StandIn(nn.Module):
-    def __init__(self, size: int) -> None:
+    def __init__(self, size: int, views: int = 1) -> None:
         super().__init__()
         side = -(-size // 8)
-        self.conv = nn.Sequential(nn.Conv2d(3, 32, 3, 2, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(),
+        self.conv = nn.Sequential(nn.Conv2d(3 * views, 32, 3, 2, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(),
                                   nn.Conv2d(64, 64, 3, 2, 1), nn.ReLU(), nn.Flatten(), nn.Linear(64 * side * side, 256))
         self.proposal = nn.Embedding(VOCABULARY_SIZE, 256)
         self.failure = nn.Sequential(nn.ReLU(), nn.Linear(256, 1))
@@ -54,11 +54,22 @@ class StandIn(nn.Module):
         return self.failure(h)[:, 0], self.corrected(h)
 
 
-def tensors(dataset: CorrectionDataset, records, size: int, camera: str | None = None):
+def _frame_path(dataset: CorrectionDataset, record, camera: str | None) -> Path:
+    """`None` or "frame": the record's own frame (the policy's camera); else that extra view."""
+    if camera in (None, "frame"):
+        return dataset.root / record.image
+    return dataset.root / record.extra["views"][camera]
+
+
+def tensors(dataset: CorrectionDataset, records, size: int, cameras: tuple[str | None, ...] = (None,)):
+    """Images as (N, 3 * views, size, size): several cameras are stacked along the channels."""
     images = []
     for r in records:
-        with Image.open(dataset.root / (r.extra["views"][camera] if camera else r.image)) as im:
-            images.append(square_resize(np.asarray(im.convert("RGB")), size))
+        views = []
+        for camera in cameras:
+            with Image.open(_frame_path(dataset, r, camera)) as im:
+                views.append(square_resize(np.asarray(im.convert("RGB")), size))
+        images.append(np.concatenate(views, axis=-1))
     x = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255.0
     proposal = torch.tensor([r.proposal for r in records])
     failure = torch.tensor([float(r.failure) for r in records])
@@ -76,7 +87,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--by-disagreement", action="store_true")
     parser.add_argument("--extra-mpm-data", type=Path, default=None)
-    parser.add_argument("--camera", default=None, help="an extra view of the records (collect --view) instead of their frame")
+    parser.add_argument("--camera", default=None,
+                        help="an extra view of the records (collect --view) instead of their frame; several joined by '+' "
+                             "are stacked along the channels, 'frame' naming the record's own (frame+robot0_eye_in_hand)")
     parser.add_argument("--rule", default=None, help="re-judge the records under this failure rule first, e.g. gripper")
     args = parser.parse_args()
     torch.manual_seed(args.seed)
@@ -91,8 +104,9 @@ def main() -> None:
     print(f"{len(records)} records ({sum(r.failure for r in records)} failures) from "
           f"{len({r.episode for r in records})} episodes; train {len(train)}, held-out {len(held)} "
           f"({len({r.episode for r in held})} episodes)")
-    xtr, ptr, ftr, ctr = tensors(dataset, train, args.size, args.camera)
-    xte, pte, fte, cte = tensors(dataset, held, args.size, args.camera)
+    cameras = tuple(args.camera.split("+")) if args.camera else (None,)
+    xtr, ptr, ftr, ctr = tensors(dataset, train, args.size, cameras)
+    xte, pte, fte, cte = tensors(dataset, held, args.size, cameras)
     if args.extra_mpm_data is not None:
         from services.mpm.data import load_split
 
@@ -102,7 +116,7 @@ def main() -> None:
         print(f"+ {len(extra)} MPM training frames for the corrector head")
     else:
         ex = ey = None
-    net = StandIn(args.size)
+    net = StandIn(args.size, len(cameras))
     opt = torch.optim.AdamW(net.parameters(), 1e-3, weight_decay=1e-4)
     pos_weight = ((len(ftr) - ftr.sum()) / ftr.sum().clamp(min=1.0)).detach()  # failures are the rarer class
     start = time.perf_counter()
