@@ -63,6 +63,25 @@ def test_training_records_what_scoring_needs_and_eval_reports_it(trained, tmp_pa
     misses = report["correction_misses"]
     assert abs(sum(misses.values()) - 1.0) < 1e-9 and abs(misses.get("exact", 0.0) - report["corrected_top1"]) < 1e-9
     assert "by how they differ" in result.output and 0.0 <= report["gripper_only_top1"] <= 1.0
+    # one source here: its detection is the whole split's
+    (source, d), = report["per_source"].items()
+    assert source == "online" and d["records"] == 16 and d["f1"] == report["f1"]
+
+
+def test_detection_is_scored_per_source_as_well_as_overall():
+    from services.mcm.evaluation import _Detection
+
+    online, expert, both = _Detection(), _Detection(), _Detection()
+    for truth, flagged in [(True, True), (True, False), (False, False), (True, True)]:
+        online.add(truth, flagged)
+        both.add(truth, flagged)
+    for flagged in (True, False, False, False):  # expert ticks are never failures: only false alarms
+        expert.add(False, flagged)
+        both.add(False, flagged)
+    assert online.scores() == (1.0, 2 / 3, 0.8)
+    assert expert.to_json() == {"records": 4, "failures": 0, "precision": 0.0, "recall": None, "f1": 0.0}
+    precision, recall, f1 = both.scores()
+    assert (precision, recall) == (2 / 3, 2 / 3) and abs(f1 - 2 / 3) < 1e-12
 
 
 def test_the_model_free_reference_keeps_the_directions_and_takes_the_grippers_state():

@@ -107,6 +107,10 @@ def eval_mcm_command(
                       + ", ".join(f"{k} {pct(v)}" for k, v in r.correction_misses.items()))
         console.print(f"  reference without a model: the proposal with the corrector's gripper state, top-1 "
                       f"{pct(r.gripper_only_top1)}")
+    if len(r.per_source) > 1:
+        for source, d in r.per_source.items():
+            console.print(f"  {source}: {d['records']} records, {d['failures']} failures, precision {pct(d['precision'])}, "
+                          f"recall {pct(d['recall'])}, F1 {pct(d['f1'])}")
     console.print(f"  p50 {r.ms_p50:.1f} ms per record; confusion {r.confusion_png}")
 
 

@@ -8,6 +8,8 @@ from the corrector's (`correction_misses`: the `phoenix.failures.disagreement` k
 instruction against the corrector's, so a miss in the fine direction reads apart from a wrong
 gripper state, which is what Stack_D0's frozen rule calls a failure); the top-1 of a model-free
 reference, the proposal with only its gripper state set to the corrector's (`gripper_only_top1`);
+detection per source (`per_source`: an export's held-out side mixes online, expert and phoenix
+episodes, and expert ticks can only be false alarms, so runs with other mixes compare by source);
 and a failure-type confusion PNG.
 """
 
@@ -51,6 +53,7 @@ class MCMEvalResult:
     ms_p50: float = 0.0
     confusion_png: str | None = None
     threshold: float = 0.5  # scored decoding's failure threshold on P(Yes)
+    per_source: dict[str, dict] = field(default_factory=dict)  # source -> records, failures, precision, recall, f1
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -58,6 +61,32 @@ class MCMEvalResult:
 
 def _ratio(num: int, den: int) -> float | None:
     return num / den if den else None
+
+
+@dataclass
+class _Detection:
+    """Counts of flagged and missed failures, for precision, recall and F1."""
+
+    tp: int = 0
+    fp: int = 0
+    fn: int = 0
+    records: int = 0
+
+    def add(self, truth: bool, flagged: bool) -> None:
+        self.records += 1
+        self.tp += truth and flagged
+        self.fp += flagged and not truth
+        self.fn += truth and not flagged
+
+    def scores(self) -> tuple[float | None, float | None, float | None]:
+        precision, recall = _ratio(self.tp, self.tp + self.fp), _ratio(self.tp, self.tp + self.fn)
+        if precision and recall:
+            return precision, recall, 2 * precision * recall / (precision + recall)
+        return precision, recall, (0.0 if self.tp + self.fp + self.fn else None)
+
+    def to_json(self) -> dict:
+        precision, recall, f1 = self.scores()
+        return {"records": self.records, "failures": self.tp + self.fn, "precision": precision, "recall": recall, "f1": f1}
 
 
 def with_gripper_of(proposal: int, other: int) -> int:
@@ -80,7 +109,7 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
     mllm = load_mllm(checkpoint, expected_vocabulary_hash=vocabulary_hash())
     mllm.model.eval()
     items = load_items(data, split)[:limit] if limit else load_items(data, split)
-    tp = fp = fn = 0
+    overall, by_source = _Detection(), defaultdict(_Detection)
     typed = typed_right = 0
     fixed = fixed_flagged = repeats = flagged_true = 0
     per_type: dict[str, list[bool]] = defaultdict(list)
@@ -96,6 +125,8 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
         predicted_type = (read_failure_type(result.reflection or "") or "unreadable") if result.failure else NONE
         truth_type = item.failure_type if item.failure and item.failure_type in FAILURE_TYPES else (NONE if not item.failure else "unreadable")
         confusion[labels.index(truth_type), labels.index(predicted_type)] += 1
+        overall.add(item.failure, result.failure)
+        by_source[item.source or "unknown"].add(item.failure, result.failure)
         if item.failure:
             right = result.instruction == item.corrected
             misses[disagreement(result.instruction, item.corrected) or "exact"] += 1
@@ -103,18 +134,12 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
             fixed += right
             per_type[item.failure_type or "unknown"].append(right)
             if result.failure:
-                tp += 1
                 flagged_true += 1
                 fixed_flagged += right
                 repeats += result.instruction == item.proposal
                 typed += 1
                 typed_right += predicted_type == item.failure_type
-            else:
-                fn += 1
-        elif result.failure:
-            fp += 1
-    precision, recall = _ratio(tp, tp + fp), _ratio(tp, tp + fn)
-    f1 = 2 * precision * recall / (precision + recall) if precision and recall else (0.0 if tp + fp + fn else None)
+    precision, recall, f1 = overall.scores()
     failures = sum(it.failure for it in items)
     png = None
     if out is not None:
@@ -130,6 +155,7 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
         correction_misses={k: misses[k] / failures for k in ("exact", *DISAGREEMENTS) if misses[k]},
         gripper_only_top1=_ratio(gripper_only, failures),
         ms_p50=float(np.median(times)) if times else 0.0, confusion_png=png, threshold=threshold,
+        per_source={k: v.to_json() for k, v in sorted(by_source.items())},
     )
     if out is not None:
         (Path(out) / f"mcm_eval_{split}_{decoding}.json").write_text(json.dumps(result.to_json(), indent=1))
