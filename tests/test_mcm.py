@@ -79,7 +79,7 @@ def test_detection_is_scored_per_source_as_well_as_overall():
         expert.add(False, flagged)
         both.add(False, flagged)
     assert online.scores() == (1.0, 2 / 3, 0.8)
-    assert expert.to_json() == {"records": 4, "failures": 0, "precision": 0.0, "recall": None, "f1": 0.0}
+    assert expert.to_json() == {"records": 4, "failures": 0, "false_alarms": 1, "precision": 0.0, "recall": None, "f1": 0.0}
     precision, recall, f1 = both.scores()
     assert (precision, recall) == (2 / 3, 2 / 3) and abs(f1 - 2 / 3) < 1e-12
 

@@ -109,8 +109,12 @@ def eval_mcm_command(
                       f"{pct(r.gripper_only_top1)}")
     if len(r.per_source) > 1:
         for source, d in r.per_source.items():
-            console.print(f"  {source}: {d['records']} records, {d['failures']} failures, precision {pct(d['precision'])}, "
-                          f"recall {pct(d['recall'])}, F1 {pct(d['f1'])}")
+            if d["failures"]:
+                console.print(f"  {source}: {d['records']} records, {d['failures']} failures, precision "
+                              f"{pct(d['precision'])}, recall {pct(d['recall'])}, F1 {pct(d['f1'])}")
+            else:  # expert ticks: nothing to recall, only false alarms
+                console.print(f"  {source}: {d['records']} records, no failures, false alarms {d['false_alarms']} "
+                              f"({pct(d['false_alarms'] / d['records'])})")
     console.print(f"  p50 {r.ms_p50:.1f} ms per record; confusion {r.confusion_png}")
 
 

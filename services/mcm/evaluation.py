@@ -86,7 +86,8 @@ class _Detection:
 
     def to_json(self) -> dict:
         precision, recall, f1 = self.scores()
-        return {"records": self.records, "failures": self.tp + self.fn, "precision": precision, "recall": recall, "f1": f1}
+        return {"records": self.records, "failures": self.tp + self.fn, "false_alarms": self.fp,
+                "precision": precision, "recall": recall, "f1": f1}
 
 
 def with_gripper_of(proposal: int, other: int) -> int:
