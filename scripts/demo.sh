@@ -147,7 +147,7 @@ final_mcm="$mcm"
 if (( DAGGER_EPISODES > 0 )); then
   final_mcm="$dagger_mcm"
   if [[ ! -f "$dagger_mcm/.done" ]]; then
-    step "6/8 a DAgger round: $DAGGER_EPISODES Phoenix rollouts (the MCM decides, the scripted corrector only labels), then the MCM fine-tuned one epoch on every record (about 20 + 25 min on 2 cores)"
+    step "6/8 a DAgger round: $DAGGER_EPISODES Phoenix rollouts (the MCM decides, the scripted corrector only labels), then the MCM fine-tuned one epoch on every record (about 20 + 4 min on 2 cores)"
     # The online records never hold the states the MCM's own misses lead to; these do (closed-loop
     # recall 0.79 -> 0.89 on Stack_D0, docs/benchmarks.md "A DAgger round for the MCM").
     $PHOENIX corrections collect --source phoenix --task "$TASK" --policy "$policy" --mpm "$mpm/model" --mcm "$mcm/model" \
