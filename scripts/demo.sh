@@ -136,7 +136,9 @@ if [[ ! -f "$mcm/.done" ]]; then
   [[ -d "$mcm/checkpoints" ]] && resume=(--resume)
   # --turn2 all: turn 2 learns the oracle's answer at every tick, not only at the failures
   # (held-out F1 88.6% against 80.2%; docs/benchmarks.md).
-  $PHOENIX train mcm --data "$corrections/export" --out "$mcm" --preset cpu --turn2 all --threads 2 "${resume[@]}"
+  # --threads 0: both cores on an idle machine, one if another job is busy (two threads beside it
+  # ran 16x slower: benchmarks/thread_contention.py).
+  $PHOENIX train mcm --data "$corrections/export" --out "$mcm" --preset cpu --turn2 all --threads 0 "${resume[@]}"
   $PHOENIX eval mcm --checkpoint "$mcm/model" --data "$corrections/export" | tee "$RUNS/mcm_eval.txt"
   touch "$mcm/.done"
 else
@@ -157,7 +159,7 @@ if (( DAGGER_EPISODES > 0 )); then
     resume=(--overwrite)
     [[ -d "$dagger_mcm/checkpoints" ]] && resume=(--resume)
     $PHOENIX train mcm --data "$corrections/export_dagger" --out "$dagger_mcm" --preset cpu --init-from "$mcm/model" \
-      --epochs 1 --tower-pretrain-epochs 0 --lr 1e-3 --turn2 all --threads 2 "${resume[@]}"
+      --epochs 1 --tower-pretrain-epochs 0 --lr 1e-3 --turn2 all --threads 0 "${resume[@]}"
     $PHOENIX eval mcm --checkpoint "$dagger_mcm/model" --data "$corrections/export" | tee "$RUNS/mcm_dagger_eval.txt"
     touch "$dagger_mcm/.done"
   else

@@ -52,6 +52,7 @@ from phoenix.mllm.run_checkpoints import (
 from phoenix.mllm.run_config import RunConfig, TrainingError, TrainResult
 from phoenix.mllm.state_io import load_optimizer, load_rng
 from phoenix.mllm.tower_pretraining import pretrain_tower
+from phoenix.threads import auto_threads
 
 __all__ = [
     "IGNORE", "KEEP_CHECKPOINTS", "STATE_FILE", "EncodedData", "RunConfig", "Sample", "TrainPreset", "TrainResult",
@@ -102,7 +103,7 @@ def train_mllm(
 
     if not train:
         raise TrainingError("no training samples")
-    torch.set_num_threads(cfg.threads)
+    torch.set_num_threads(cfg.threads or auto_threads())
     checkpoints = prepare_out(cfg)
     cfg.out.mkdir(parents=True, exist_ok=True)
     mllm, state, preset = _starting_model(cfg, checkpoints, train, val)

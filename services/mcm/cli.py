@@ -35,7 +35,7 @@ def train_mcm_command(
     tower_pretrain_epochs: Optional[int] = typer.Option(None, min=0, help="cpu preset: classifier pretraining of the tower"),
     tower_lr_scale: Optional[float] = typer.Option(None, min=0.0, max=1.0, help="cpu preset: the tower's rate in the LLaVA stage"),
     seed: int = typer.Option(0),
-    threads: int = typer.Option(1, min=1, max=64),
+    threads: int = typer.Option(1, min=0, max=64, help="torch CPU threads; 0: the cores idle at the start"),
     image_size: int = typer.Option(64, min=8, max=1024, help="frames are resized to this (as `phoenix data mpm` does)"),
     turn2: str = typer.Option("failures", help="turn-2 samples from the failures (the paper's), or from every tick "
                               "whose oracle instruction was recorded ('all')"),

@@ -29,7 +29,7 @@ class MCMTrainConfig:
     tower_pretrain_epochs: int | None = None
     tower_lr_scale: float | None = None
     seed: int = 0
-    threads: int = 1
+    threads: int = 1  # 0: the cores idle at the start
     progress: bool = True
     train_preset: TrainPreset | None = None  # a preset built in Python, in place of the named one
     image_size: int = 64  # frames are resized to this (centre crop, bicubic), as the MPM's data is

@@ -110,7 +110,7 @@ def train_mpm_command(
     batch_size: Optional[int] = typer.Option(None, min=1, help="override the preset's global batch size"),
     lr: Optional[float] = typer.Option(None, min=0.0, help="override the preset's learning rate"),
     seed: int = typer.Option(0),
-    threads: int = typer.Option(1, min=1, max=64, help="torch CPU threads (1 is fastest on 2 shared cores)"),
+    threads: int = typer.Option(1, min=0, max=64, help="torch CPU threads (1 is fastest on 2 shared cores); 0: the cores idle at the start"),
     tower_pretrain_epochs: Optional[int] = typer.Option(
         None, min=0, help="cpu preset: epochs of classifier pretraining of the new vision tower before the LLaVA"
     ),

@@ -31,7 +31,7 @@ class MPMTrainConfig:
     tower_pretrain_epochs: int | None = None  # cpu preset: classifier epochs of the new vision tower
     tower_lr_scale: float | None = None  # cpu preset: the tower's rate in the LLaVA stage, a fraction of lr
     seed: int = 0
-    threads: int = 1  # torch CPU threads
+    threads: int = 1  # torch CPU threads; 0: the cores idle at the start
     progress: bool = True  # progress bars
 
 

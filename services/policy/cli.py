@@ -32,7 +32,7 @@ def train_policy(
     lr: Optional[float] = typer.Option(None, min=1e-7, max=1.0),
     seed: int = typer.Option(0, min=0, help="fixes initial weights, batch order and noise: same seed, same run"),
     checkpoint_every: Optional[int] = typer.Option(None, min=1),
-    threads: Optional[int] = typer.Option(None, min=1, max=256, help="torch threads (default: the cores the load average leaves free)"),
+    threads: Optional[int] = typer.Option(None, min=1, max=256, help="torch threads (default: the cores idle at the start)"),
     max_demos: Optional[int] = typer.Option(None, min=1, help="use at most this many demos of each file"),
     condition: Optional[str] = typer.Option(None, help="'separate' (the paper's) or 'concat' (ablation: one global condition)"),
     history: Optional[int] = typer.Option(None, min=1, max=16, help="observation frames H (default: the preset's)"),

@@ -109,7 +109,7 @@ class TrainConfig:
     seed: int = 0
     checkpoint_every: int = 1000
     log_every: int = 10
-    threads: int = 0  # 0: auto (free cores by the load average; see `auto_threads`)
+    threads: int = 0  # 0: auto (the cores idle at the start; `phoenix.threads.auto_threads`)
     max_demos_per_file: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -119,23 +119,6 @@ class TrainConfig:
     def from_dict(cls, raw: dict[str, Any]) -> "TrainConfig":
         known = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in raw.items() if k in known})
-
-
-def auto_threads() -> int:
-    """Torch threads for a run: the cores the load average leaves free, at least 1.
-
-    On an oversubscribed machine a second OpenMP thread mostly spins waiting for a core: measured
-    here (2 cores, load 11) the cpu preset trained 157 samples per CPU-second on 1 thread and 17 on
-    2 (benchmarks/policy_train_throughput.py). On an idle machine every core is used.
-    """
-    import os
-
-    cores = os.cpu_count() or 1
-    try:
-        busy = os.getloadavg()[0]
-    except OSError:
-        busy = 0.0
-    return max(1, min(cores, round(cores - busy)))
 
 
 def _paper() -> tuple[PolicyConfig, TrainConfig]:

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from phoenix.threads import auto_threads
 from services.policy.checkpoint import (
     CheckpointMeta,
     load_training_state,
@@ -25,7 +26,7 @@ from services.policy.checkpoint import (
     read_meta,
     save_checkpoint,
 )
-from services.policy.configuration import PolicyConfig, TrainConfig, auto_threads
+from services.policy.configuration import PolicyConfig, TrainConfig
 from services.policy.dataset import DemoData, load_demos
 from services.policy.policy import MotionDiffusionPolicy, Normalizer
 
