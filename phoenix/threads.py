@@ -2,9 +2,10 @@
 
 On a shared machine a second OpenMP thread mostly waits for a core, and every parallel region
 waits for it: measured here, the cpu policy trained 157 samples per CPU-second on 1 thread and
-17 on 2 at load 11 (benchmarks/policy_train_throughput.py), and an MCM fine-tune on 2 threads ran
-16x slower beside one single-threaded job than alone (benchmarks/thread_contention.py). So
-`--threads 0` means: look at what is busy now, and leave it its cores.
+17 on 2 at load 11 (benchmarks/policy_train_throughput.py); an MCM fine-tune on 2 threads beside
+one busy core ran at half the speed of 1 thread beside it (benchmarks/thread_contention.py), and
+once, beside an MPM training, at a sixteenth of its speed alone. So `--threads 0` means: look at
+what is busy now, and leave it its cores.
 """
 
 from __future__ import annotations

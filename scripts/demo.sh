@@ -136,8 +136,8 @@ if [[ ! -f "$mcm/.done" ]]; then
   [[ -d "$mcm/checkpoints" ]] && resume=(--resume)
   # --turn2 all: turn 2 learns the oracle's answer at every tick, not only at the failures
   # (held-out F1 88.6% against 80.2%; docs/benchmarks.md).
-  # --threads 0: both cores on an idle machine, one if another job is busy (two threads beside it
-  # ran 16x slower: benchmarks/thread_contention.py).
+  # --threads 0: both cores on an idle machine, one if another job is busy (two threads beside a
+  # busy core ran at half the speed of one: benchmarks/thread_contention.py).
   $PHOENIX train mcm --data "$corrections/export" --out "$mcm" --preset cpu --turn2 all --threads 0 "${resume[@]}"
   $PHOENIX eval mcm --checkpoint "$mcm/model" --data "$corrections/export" | tee "$RUNS/mcm_eval.txt"
   touch "$mcm/.done"
