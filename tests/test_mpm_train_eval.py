@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -34,12 +35,13 @@ def dataset(tmp_path_factory) -> Path:
 def test_train_resume_init_from_and_eval_commands(dataset, tmp_path):
     run = tmp_path / "run"
     first = _cli("train", "mpm", "--data", str(dataset), "--out", str(run), "--preset", "cpu",
-                 "--batch-size", "4", "--epochs", "2", "--max-steps", "2", "--tower-lr-scale", "0.5")
+                 "--batch-size", "4", "--epochs", "2", "--max-steps", "2", "--tower-lr-scale", "0.5", "--threads", "0")
     assert first.returncode == 0, first.stderr[-2000:]
     # 3 training demos x 3 ticks = 9 samples, batch 4: 3 steps per epoch, 6 in all.
     assert "2/6 steps" in first.stdout
     assert (run / "loss_curve.png").is_file() and (run / "model" / "model.safetensors").is_file()
-    assert "train mpm (cpu)" in first.stderr  # the progress bar
+    # the progress bar, with the threads `--threads 0` took: the cores idle at the start
+    assert re.search(r"train mpm \(cpu, [1-9]\d* threads?\)", first.stderr), first.stderr[-500:]
 
     again = _cli("train", "mpm", "--data", str(dataset), "--out", str(run))
     assert again.returncode == 2 and "--resume" in again.stderr

@@ -103,7 +103,8 @@ def train_mllm(
 
     if not train:
         raise TrainingError("no training samples")
-    torch.set_num_threads(cfg.threads or auto_threads())
+    threads = cfg.threads or auto_threads()
+    torch.set_num_threads(threads)
     checkpoints = prepare_out(cfg)
     cfg.out.mkdir(parents=True, exist_ok=True)
     mllm, state, preset = _starting_model(cfg, checkpoints, train, val)
@@ -135,7 +136,7 @@ def train_mllm(
     start_step = step
     started = time.perf_counter()
     seconds_before = float(state["seconds"])
-    bar = tqdm(total=last_step, initial=step, desc=f"train {cfg.purpose} ({preset.name})", unit="step",
+    bar = tqdm(total=last_step, initial=step, desc=f"train {cfg.purpose} ({preset.name}, {threads} thread{'s' * (threads > 1)})", unit="step",
                disable=not (cfg.progress and accelerator.is_main_process), dynamic_ncols=True)
 
     def snapshot() -> dict:

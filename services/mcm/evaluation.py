@@ -53,7 +53,7 @@ class MCMEvalResult:
     ms_p50: float = 0.0
     confusion_png: str | None = None
     threshold: float = 0.5  # scored decoding's failure threshold on P(Yes)
-    per_source: dict[str, dict] = field(default_factory=dict)  # source -> records, failures, precision, recall, f1
+    per_source: dict[str, dict] = field(default_factory=dict)  # source -> records, failures, false_alarms, precision, recall, f1
 
     def to_json(self) -> dict:
         return asdict(self)
