@@ -48,7 +48,7 @@ def lifelong_command(
     batch_size: Optional[int] = typer.Option(None, min=1, help="fine-tuning global batch (default: the preset's)"),
     max_steps: Optional[int] = typer.Option(None, min=1, help="cut every episode after this many steps (quick checks)"),
     workers: int = typer.Option(1, help="processes for the rollouts and the evaluation"),
-    threads: int = typer.Option(1, min=1, max=64, help="torch CPU threads of the fine-tuning"),
+    threads: int = typer.Option(1, min=0, max=64, help="torch CPU threads of the fine-tuning; 0: the cores idle when it starts"),
     video: str = typer.Option("mp4", help="evaluation videos: mp4 or gif"),
     mpm_url: Optional[str] = typer.Option(None, help="a running MPM server on this machine to serve each new MPM "
                                           "(POST /v1/admin/reload; it needs a token or --allow-reload)"),
