@@ -72,6 +72,10 @@ class _Detection:
     fn: int = 0
     records: int = 0
 
+    @property
+    def failures(self) -> int:
+        return self.tp + self.fn
+
     def add(self, truth: bool, flagged: bool) -> None:
         self.records += 1
         self.tp += truth and flagged
@@ -86,7 +90,7 @@ class _Detection:
 
     def to_json(self) -> dict:
         precision, recall, f1 = self.scores()
-        return {"records": self.records, "failures": self.tp + self.fn, "false_alarms": self.fp,
+        return {"records": self.records, "failures": self.failures, "false_alarms": self.fp,
                 "precision": precision, "recall": recall, "f1": f1}
 
 
@@ -111,8 +115,8 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
     mllm.model.eval()
     items = load_items(data, split)[:limit] if limit else load_items(data, split)
     overall, by_source = _Detection(), defaultdict(_Detection)
-    typed = typed_right = 0
-    fixed = fixed_flagged = repeats = flagged_true = 0
+    typed_right = 0
+    fixed = fixed_flagged = repeats = 0  # the flagged true failures are overall.tp
     per_type: dict[str, list[bool]] = defaultdict(list)
     misses: Counter = Counter()
     gripper_only = 0
@@ -135,13 +139,11 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
             fixed += right
             per_type[item.failure_type or "unknown"].append(right)
             if result.failure:
-                flagged_true += 1
                 fixed_flagged += right
                 repeats += result.instruction == item.proposal
-                typed += 1
                 typed_right += predicted_type == item.failure_type
     precision, recall, f1 = overall.scores()
-    failures = sum(it.failure for it in items)
+    failures, flagged_true = overall.failures, overall.tp
     png = None
     if out is not None:
         out = Path(out)
@@ -150,7 +152,7 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
                                  f"MCM failure types, {split} ({decoding})", ylabel="corrector's type (count)"))
     result = MCMEvalResult(
         split=split, decoding=decoding, records=len(items), failures=failures, precision=precision, recall=recall, f1=f1,
-        type_accuracy=_ratio(typed_right, typed), corrected_top1=_ratio(fixed, failures),
+        type_accuracy=_ratio(typed_right, flagged_true), corrected_top1=_ratio(fixed, failures),
         corrected_top1_flagged=_ratio(fixed_flagged, flagged_true), repeats_proposal=_ratio(repeats, flagged_true),
         per_type_top1={k: float(np.mean(v)) for k, v in sorted(per_type.items())},
         correction_misses={k: misses[k] / failures for k in ("exact", *DISAGREEMENTS) if misses[k]},
