@@ -46,3 +46,8 @@ def auto_threads(busy: float | None = None, cores: int | None = None) -> int:
     cores = cores or os.cpu_count() or 1
     busy = busy_cores() if busy is None else busy
     return max(1, min(cores, round(cores - busy)))
+
+
+def resolve_threads(requested: int) -> int:
+    """A run's `--threads`: the number asked for, or with 0 (or less) the cores idle now."""
+    return requested if requested > 0 else auto_threads()

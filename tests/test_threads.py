@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from phoenix.threads import auto_threads, busy_cores
+from phoenix.threads import auto_threads, busy_cores, resolve_threads
 
 
 def _stat(path: Path, user: int, idle: int, iowait: int = 0) -> None:
@@ -39,3 +39,10 @@ def test_an_unreadable_proc_stat_falls_back_to_the_load_average(tmp_path, monkey
 
 def test_the_real_machine_gives_a_usable_count():
     assert 1 <= auto_threads() <= (os.cpu_count() or 1)
+
+
+def test_a_run_takes_the_threads_it_asks_for_and_zero_means_the_idle_cores(monkeypatch):
+    assert resolve_threads(3) == 3
+    monkeypatch.setattr("phoenix.threads.busy_cores", lambda: 0.9)
+    monkeypatch.setattr("phoenix.threads.os.cpu_count", lambda: 2)
+    assert resolve_threads(0) == 1

@@ -26,7 +26,7 @@ class RunConfig:
     overwrite: bool = False
     seed: int = 0
     max_steps: int | None = None  # stop early (tests, smoke runs); the schedule still uses epochs
-    threads: int = 1  # 0: the cores idle at the start (`phoenix.threads.auto_threads`)
+    threads: int = 1  # 0: the cores idle at the start (`phoenix.threads.resolve_threads`)
     progress: bool = True
     tokenizer_corpus: Sequence[str] = ()  # extra text for the `cpu` tokenizer (e.g. the vocabulary)
     extra_meta: dict = field(default_factory=dict)

@@ -52,7 +52,7 @@ from phoenix.mllm.run_checkpoints import (
 from phoenix.mllm.run_config import RunConfig, TrainingError, TrainResult
 from phoenix.mllm.state_io import load_optimizer, load_rng
 from phoenix.mllm.tower_pretraining import pretrain_tower
-from phoenix.threads import auto_threads
+from phoenix.threads import resolve_threads
 
 __all__ = [
     "IGNORE", "KEEP_CHECKPOINTS", "STATE_FILE", "EncodedData", "RunConfig", "Sample", "TrainPreset", "TrainResult",
@@ -103,7 +103,7 @@ def train_mllm(
 
     if not train:
         raise TrainingError("no training samples")
-    threads = cfg.threads or auto_threads()
+    threads = resolve_threads(cfg.threads)
     torch.set_num_threads(threads)
     checkpoints = prepare_out(cfg)
     cfg.out.mkdir(parents=True, exist_ok=True)

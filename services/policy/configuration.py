@@ -109,7 +109,7 @@ class TrainConfig:
     seed: int = 0
     checkpoint_every: int = 1000
     log_every: int = 10
-    threads: int = 0  # 0: auto (the cores idle at the start; `phoenix.threads.auto_threads`)
+    threads: int = 0  # 0: auto (the cores idle at the start; `phoenix.threads.resolve_threads`)
     max_demos_per_file: int | None = None
 
     def to_dict(self) -> dict[str, Any]:

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from phoenix.threads import auto_threads
+from phoenix.threads import resolve_threads
 from services.policy.checkpoint import (
     CheckpointMeta,
     load_training_state,
@@ -115,8 +115,7 @@ class TrainingWorkspace:
                 {**resumed.train.to_dict(), "steps": train_config.steps, "threads": train_config.threads}
             )
         self.cfg, self.tcfg = policy_config.validate(), train_config
-        if self.tcfg.threads <= 0:
-            self.tcfg.threads = auto_threads()
+        self.tcfg.threads = resolve_threads(self.tcfg.threads)
         torch.set_num_threads(self.tcfg.threads)
         self.demos: DemoData = load_demos(
             data, self.cfg.image_key, self.cfg.image_size, self.tcfg.max_demos_per_file
