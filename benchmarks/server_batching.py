@@ -6,16 +6,24 @@ For each server (policy `/v1/act`, MPM `/v1/motion`, MCM `/v1/correct`, scored d
 `phoenix serve` subprocess is started twice: `--max-batch 1` (one request at a time, as before
 batching) and the default batching (32, 2 ms window). A load generator in this process runs N
 threads, each with its own keep-alive connection (and its own policy session), calling the
-route back to back for `--seconds`; frames are encoded once beforehand. Printed per row:
-calls/s, p50/p99 latency, the server's mean batch, and the load generator's own CPU use (cores:
-its process CPU time over the wall time), which shares the machine's two cores with the server.
+route back to back for `--seconds`; frames are encoded once beforehand. Every policy call
+carries a frame the server has not seen for longer than its frame cache holds (the server
+encodes each frame once and reuses it while it stays in the session's history, so repeating
+frames would flatter it): the sessions share a pool of more distinct frames than the cache
+holds, each cycling through its own slice. Printed per row:
+calls/s, p50/p99 latency, the server's mean batch, the server's CPU (cores, and CPU ms per call),
+the model's share of it (wall ms per call inside the batched forward passes, the rest being
+HTTP, decoding and scheduling), and the load generator's own CPU use (cores: its process CPU
+time over the wall time), which shares the machine's two cores with the server.
 Targets: policy at 32 sessions >= 3x the one-session throughput with p99 < 200 ms; MPM and MCM at
 8 sessions >= 2x.
 
 `--http auto,h11` repeats every row with the servers on uvicorn's pure-Python h11 parser
 (PHOENIX_HTTP=h11) beside the default (httptools and uvloop); `--modes batched` skips the
-one-at-a-time servers; `--windows 2,40` and `--threads 1,2` repeat the batched rows with other
-`--batch-window-ms` and torch thread counts.
+one-at-a-time servers; `--windows 2,40`, `--threads 1,2`, `--workers 1,2` and (policy)
+`--frame-cache 0,4096` and `--inference traced,eager` repeat the rows with other
+`--batch-window-ms`, torch thread counts, `--batch-workers`, frame-cache sizes and the policy
+server's `--eager` (no TorchScript).
 """
 
 from __future__ import annotations
@@ -44,16 +52,37 @@ def frames(n: int, size: int) -> list[str]:
     return [encode_png(rng.integers(0, 256, (size, size, 3), dtype=np.uint8)) for _ in range(n)]
 
 
-def request_maker(service: str, url: str, client: httpx.Client, worker: int, info: dict):
+FRESH_POOL = 4200  # more than the policy server's default frame cache (4096)
+_pools: dict[int, list[str]] = {}
+
+
+def fresh_pool(size: int) -> list[str]:
+    """Distinct frames, encoded once per run: a new base image per 64 frames, each frame marked
+    by its index in the first pixels (encoding 4,200 random frames takes about 5 s)."""
+    if size not in _pools:
+        rng = np.random.default_rng(1)
+        pool = []
+        for i in range(FRESH_POOL):
+            if i % 64 == 0:
+                base = rng.integers(0, 256, (size, size, 3), dtype=np.uint8)
+            frame = base.copy()
+            frame[0, :4] = np.frombuffer(i.to_bytes(12, "little"), dtype=np.uint8).reshape(4, 3)
+            pool.append(encode_png(frame))
+        _pools[size] = pool
+    return _pools[size]
+
+
+def request_maker(service: str, url: str, client: httpx.Client, worker: int, workers: int, info: dict):
     """A function that sends one request of this worker and returns the response body."""
     details = info["details"]
     if service == "policy":
         session = client.post(f"{url}/v1/sessions").json()["session_id"]
-        pngs = frames(4, details["image_size"])
+        pool = fresh_pool(details["image_size"])
+        mine = pool[worker * len(pool) // workers:(worker + 1) * len(pool) // workers]
         camera = details["camera"]
 
         def call(i: int) -> dict:
-            obs = {"images": {camera: pngs[(worker + i) % len(pngs)]}, "proprio": PROPRIO}
+            obs = {"images": {camera: mine[i % len(mine)]}, "proprio": PROPRIO}
             return client.post(f"{url}/v1/act", json={"session_id": session, "observations": [obs],
                                                       "instruction_index": (worker + i) % 37}).raise_for_status().json()
         return call
@@ -67,10 +96,16 @@ def request_maker(service: str, url: str, client: httpx.Client, worker: int, inf
                                                             "decoding": "scored"}).raise_for_status().json()
 
 
-def load(service: str, url: str, sessions: int, seconds: float) -> dict:
+def process_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def load(service: str, url: str, sessions: int, seconds: float, server_pid: int | None = None) -> dict:
     info = httpx.get(f"{url}/v1/info").json()
     clients = [httpx.Client(timeout=60) for _ in range(sessions)]
-    calls = [request_maker(service, url, c, w, info) for w, c in enumerate(clients)]
+    calls = [request_maker(service, url, c, w, sessions, info) for w, c in enumerate(clients)]
     for call in calls:  # one warm call each: sessions exist and connections are open
         call(0)
     before = httpx.get(f"{url}/v1/info").json()["details"]["batching"]
@@ -93,12 +128,14 @@ def load(service: str, url: str, sessions: int, seconds: float) -> dict:
     threads = [threading.Thread(target=worker, args=(w,)) for w in range(sessions)]
     for t in threads:
         t.start()
+    server0 = process_cpu_s(server_pid) if server_pid else 0.0
     cpu0, wall0 = time.process_time(), time.perf_counter()
     deadline[0] = wall0 + seconds
     start_gate.wait()
     for t in threads:
         t.join()
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    server_cpu = process_cpu_s(server_pid) - server0 if server_pid else float("nan")
     after = httpx.get(f"{url}/v1/info").json()["details"]["batching"]
     for c in clients:
         c.close()
@@ -106,7 +143,9 @@ def load(service: str, url: str, sessions: int, seconds: float) -> dict:
     batches = after["batches"] - before["batches"]
     items = after["items"] - before["items"]
     row = {"calls_per_s": len(ms) / wall, "p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99)),
-           "mean_batch": items / batches if batches else float("nan"), "client_cores": cpu / wall, "calls": len(ms)}
+           "mean_batch": items / batches if batches else float("nan"), "client_cores": cpu / wall, "calls": len(ms),
+           "server_cores": server_cpu / wall, "server_cpu_ms": server_cpu / len(ms) * 1e3 if len(ms) else float("nan"),
+           "model_ms": (after["busy_s"] - before["busy_s"]) / len(ms) * 1e3 if len(ms) and "busy_s" in after else float("nan")}
     if turns:
         row["two_turn_share"] = turns.count(2) / len(turns)
     return row
@@ -124,11 +163,19 @@ def compute_per_item(service: str, checkpoint: Path, sizes: list[int], repeats: 
 
         runner = PolicyRunner.from_checkpoint(checkpoint)
         cfg = runner.config
+        shape = (cfg.image_size, cfg.image_size, 3)
 
         def batch(b: int):
-            return [ChunkRequest(rng.integers(0, 256, (cfg.history, cfg.image_size, cfg.image_size, 3), dtype=np.uint8),
-                                 rng.normal(size=(cfg.history, cfg.proprio_dim)).astype(np.float32), i % 37, None, None, i)
-                    for i in range(b)]
+            # Each call moves every history on by one new frame, as a robot's session does.
+            histories = [[rng.integers(0, 256, shape, dtype=np.uint8) for _ in range(cfg.history)] for _ in range(b)]
+
+            def items():
+                for h in histories:
+                    h.pop(0)
+                    h.append(rng.integers(0, 256, shape, dtype=np.uint8))
+                return [ChunkRequest(np.stack(h), rng.normal(size=(cfg.history, cfg.proprio_dim)).astype(np.float32),
+                                     i % 37, None, None, i) for i, h in enumerate(histories)]
+            return items
         run = runner.act_many
     else:
         from phoenix.mllm.checkpoint import load_mllm
@@ -141,24 +188,32 @@ def compute_per_item(service: str, checkpoint: Path, sizes: list[int], repeats: 
         turn = mpm_human_turn("stack the red cube on the green cube")
 
         def batch(b: int):
-            return [ScoreRequest(rng.integers(0, 256, (size, size, 3), dtype=np.uint8), turn, tuple(VOCABULARY)) for _ in range(b)]
+            fixed = [ScoreRequest(rng.integers(0, 256, (size, size, 3), dtype=np.uint8), turn, tuple(VOCABULARY)) for _ in range(b)]
+            return lambda: fixed
 
         def run(items):
             return score_candidates_many(mllm, items)
     out = {}
     for b in sizes:
         items = batch(b)
-        run(items)  # warm
-        start = time.perf_counter()
+        run(items())  # warm
+        elapsed = 0.0
         for _ in range(repeats):
-            run(items)
-        out[b] = (time.perf_counter() - start) / repeats / b * 1e3
+            ready = items()
+            start = time.perf_counter()
+            run(ready)
+            elapsed += time.perf_counter() - start
+        out[b] = elapsed / repeats / b * 1e3
     return out
 
 
 def serve_args(service: str, checkpoint: Path, max_batch: int | None, window_ms: str | None = None,
-               threads: int = 1) -> list[str]:
+               threads: int = 1, frame_cache: str | None = None, workers: str | None = None,
+               inference: str | None = None) -> list[str]:
     args = ["serve", service, "--checkpoint", str(checkpoint), "--threads", str(threads)]
+    args += ["--eager"] if inference == "eager" and service == "policy" else []
+    args += ["--batch-workers", workers] if workers is not None else []
+    args += ["--frame-cache", frame_cache] if frame_cache is not None and service == "policy" else []
     args += ["--max-batch", str(max_batch)] if max_batch is not None else []
     return args + (["--batch-window-ms", window_ms] if window_ms else [])
 
@@ -177,6 +232,12 @@ def main() -> None:
     parser.add_argument("--threads", default="1", help="the servers' torch threads to compare, e.g. 1,2")
     parser.add_argument("--windows", default="", help="batched servers' --batch-window-ms values to compare, e.g. 2,20 "
                                                       "(default: the server's own)")
+    parser.add_argument("--workers", default="", help="batched servers' --batch-workers values to compare, e.g. 1,2 "
+                                                      "(default: the server's own)")
+    parser.add_argument("--inference", default="", help="policy servers' inference to compare: traced,eager "
+                                                        "(default: the server's own, traced)")
+    parser.add_argument("--frame-cache", default="", help="policy servers' --frame-cache values to compare, e.g. 0,4096 "
+                                                          "(default: the server's own)")
     args = parser.parse_args()
     plan = [(name, path, args.policy_sessions if name == "policy" else args.mllm_sessions)
             for name, path in (("policy", args.policy), ("mpm", args.mpm), ("mcm", args.mcm)) if path is not None]
@@ -192,23 +253,36 @@ def main() -> None:
     if args.compute_only:
         return
     windows = [w for w in args.windows.split(",") if w] or [None]
-    modes = [(name, max_batch, window, int(threads)) for threads in args.threads.split(",")
+    caches = [c for c in args.frame_cache.split(",") if c] or [None]
+    workers = [w for w in args.workers.split(",") if w] or [None]
+    inferences = [i for i in args.inference.split(",") if i] or [None]
+    modes = [(name, max_batch, window, int(threads), cache, worker, inference) for threads in args.threads.split(",")
+             for inference in inferences
              for name, max_batch, key in (("one at a time", 1, "one"), ("batched", None, "batched"))
-             if key in args.modes.split(",") for window in ([None] if max_batch == 1 else windows)]
-    print("| server | HTTP | mode | sessions | calls/s | p50 ms | p99 ms | mean batch | load generator cores |")
-    print("|---|---|---|---|---|---|---|---|---|")
+             if key in args.modes.split(",") for window in ([None] if max_batch == 1 else windows) for cache in caches
+             for worker in ([None] if max_batch == 1 else workers)]
+    print("| server | HTTP | mode | sessions | calls/s | p50 ms | p99 ms | mean batch | server cores | server CPU ms / call "
+          "| model ms / call | load generator cores |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for service, checkpoint, sessions in plan:
         for http in args.http.split(","):
             os.environ["PHOENIX_HTTP"] = http  # the servers started below inherit it
-            for name, max_batch, window, threads in modes:
+            for name, max_batch, window, threads, cache, worker, inference in modes:
+                if service != "policy" and ((cache is not None and cache != caches[0]) or inference not in (None, inferences[0])):
+                    continue  # only the policy server has a frame cache and an eager mode
                 mode = name + (f", window {window} ms" if window else "") + (f", {threads} torch threads" if threads != 1 else "")
-                server = ServiceProcess(serve_args(service, checkpoint, max_batch, window, threads), timeout_s=300)
+                mode += f", frame cache {cache}" if cache is not None and service == "policy" else ""
+                mode += f", {worker} workers" if worker is not None else ""
+                mode += f", {inference}" if inference is not None and service == "policy" else ""
+                server = ServiceProcess(serve_args(service, checkpoint, max_batch, window, threads, cache, worker, inference),
+                                        timeout_s=300)
                 try:
                     for n in (int(s) for s in sessions.split(",")):
-                        row = load(service, server.url, n, args.seconds)
+                        row = load(service, server.url, n, args.seconds, server.proc.pid)
                         extra = f" (two-turn {row['two_turn_share']:.0%})" if "two_turn_share" in row else ""
                         print(f"| {service}{extra} | {http} | {mode} | {n} | {row['calls_per_s']:.1f} | {row['p50']:.1f} | "
-                              f"{row['p99']:.1f} | {row['mean_batch']:.2f} | {row['client_cores']:.2f} |", flush=True)
+                              f"{row['p99']:.1f} | {row['mean_batch']:.2f} | {row['server_cores']:.2f} | "
+                              f"{row['server_cpu_ms']:.1f} | {row['model_ms']:.1f} | {row['client_cores']:.2f} |", flush=True)
                 finally:
                     server.stop()
 

@@ -30,29 +30,39 @@ MAX_BATCH_HELP = "concurrent requests answered in one forward pass at most (1: n
 WINDOW_HELP = "milliseconds the first waiting request waits for others to join its batch"
 
 
+WORKERS_HELP = ("batches computed at once, each on its own thread (torch releases the GIL inside ops, so a "
+                "second batch uses a second core while the first runs)")
+
+
 @dataclass(frozen=True)
 class BatchSettings:
     max_batch: int = 32
     window_ms: float = 2.0
+    workers: int = 1
 
     def __post_init__(self) -> None:
         if self.max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {self.max_batch}")
         if self.window_ms < 0:
             raise ValueError(f"window_ms must be >= 0, got {self.window_ms}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
 
     @classmethod
-    def from_env(cls, prefix: str) -> "BatchSettings":
-        """`{prefix}_MAX_BATCH` and `{prefix}_BATCH_WINDOW_MS`, else the defaults."""
+    def from_env(cls, prefix: str, workers: int | None = None) -> "BatchSettings":
+        """`{prefix}_MAX_BATCH`, `{prefix}_BATCH_WINDOW_MS` and `{prefix}_BATCH_WORKERS`, else the
+        defaults (`workers`: this server's own default)."""
         import os
 
         return cls(int(os.environ.get(f"{prefix}_MAX_BATCH", cls.max_batch)),
-                   float(os.environ.get(f"{prefix}_BATCH_WINDOW_MS", cls.window_ms)))
+                   float(os.environ.get(f"{prefix}_BATCH_WINDOW_MS", cls.window_ms)),
+                   int(os.environ.get(f"{prefix}_BATCH_WORKERS", workers or cls.workers)))
 
 
 class MicroBatcher(Generic[In, Out]):
-    """`run(item)` from any thread; `fn(items) -> results` (same length, same order) runs on the
-    worker thread, one batch at a time. An exception from `fn` goes to every caller of that batch."""
+    """`run(item)` from any thread; `fn(items) -> results` (same length, same order) runs on a
+    worker thread, one batch per worker at a time (`settings.workers`; `fn` must then be safe to
+    call from several threads at once). An exception from `fn` goes to every caller of that batch."""
 
     def __init__(self, fn: Callable[[Sequence[In]], Sequence[Out]], settings: BatchSettings = BatchSettings(),
                  name: str = "batcher") -> None:
@@ -61,18 +71,27 @@ class MicroBatcher(Generic[In, Out]):
         self._closed = False
         self._closing = threading.Lock()
         self._last_size = 0
+        self._counting = threading.Lock()
         self.batches = 0  # counters for /v1/info and benchmarks
         self.items = 0
-        self._worker = threading.Thread(target=self._serve, name=name, daemon=True)
-        self._worker.start()
+        self.busy_s = 0.0  # wall time inside the batch function, summed over workers
+        self._workers = [threading.Thread(target=self._serve, name=f"{name}-{i}", daemon=True)
+                         for i in range(settings.workers)]
+        for worker in self._workers:
+            worker.start()
 
     def run(self, item: In) -> Out:
+        return self.submit(item).result()
+
+    def submit(self, item: In) -> Future:
+        """Queue `item`; the future holds its result. An async route awaits it
+        (`asyncio.wrap_future`) instead of parking a thread-pool thread on `run`."""
         future: Future = Future()
         with self._closing:  # nothing is queued behind the worker's stop mark
             if self._closed:
                 raise RuntimeError("batcher is closed")
             self._queue.put((item, future))
-        return future.result()
+        return future
 
     @property
     def closed(self) -> bool:
@@ -84,16 +103,19 @@ class MicroBatcher(Generic[In, Out]):
 
     def info(self) -> dict:
         return {"max_batch": self.settings.max_batch, "window_ms": self.settings.window_ms,
-                "batches": self.batches, "items": self.items, "mean_batch": round(self.mean_batch, 2)}
+                "batches": self.batches, "items": self.items, "mean_batch": round(self.mean_batch, 2),
+                "busy_s": round(self.busy_s, 3), "workers": self.settings.workers}
 
     def close(self) -> None:
-        """Answer what is queued, then stop the worker; later `run` calls raise RuntimeError."""
+        """Answer what is queued, then stop the workers; later `run` calls raise RuntimeError."""
         with self._closing:
             if self._closed:
                 return
             self._closed = True
-            self._queue.put(None)
-        self._worker.join(timeout=30)
+            for _ in self._workers:  # one stop mark each, behind everything queued
+                self._queue.put(None)
+        for worker in self._workers:
+            worker.join(timeout=30)
 
     def _gather(self, first: tuple[In, Future]) -> tuple[list[tuple[In, Future]], bool]:
         """The first item, everything already queued, and for at most the window the callers the
@@ -126,6 +148,7 @@ class MicroBatcher(Generic[In, Out]):
                 return
 
     def _run(self, batch: list[tuple[In, Future]]) -> None:
+        start = time.perf_counter()
         try:
             results = self.fn([item for item, _ in batch])
             if len(results) != len(batch):
@@ -134,9 +157,13 @@ class MicroBatcher(Generic[In, Out]):
             for _, future in batch:
                 future.set_exception(exc)
             return
+        finally:
+            with self._counting:
+                self.busy_s += time.perf_counter() - start
         self._last_size = len(batch)
-        self.batches += 1
-        self.items += len(batch)
+        with self._counting:
+            self.batches += 1
+            self.items += len(batch)
         for (_, future), result in zip(batch, results):
             future.set_result(result)
 

@@ -329,4 +329,16 @@ def run_server(app: FastAPI, host: str, port: int) -> None:
     if http not in HTTP_PARSERS:
         fail(f"PHOENIX_HTTP must be one of {', '.join(HTTP_PARSERS)}, got {http!r}")
     loop = "asyncio" if http == "h11" else "auto"
+    freeze_startup_objects()
     uvicorn.run(app, host=host, port=port, log_level="warning", http=http, loop=loop)
+
+
+def freeze_startup_objects() -> None:
+    """Keep the garbage collector off everything loaded so far (torch, transformers, the model):
+    a full collection walks every tracked object, and with a model server's million of them it
+    stopped every request for 20-150 ms a few times a minute, which was a policy server's p99
+    under load (benchmarks/server_batching.py). Objects made later are collected as usual."""
+    import gc
+
+    gc.collect()
+    gc.freeze()

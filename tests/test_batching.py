@@ -100,3 +100,61 @@ def test_a_batched_chunk_is_the_chunk_the_request_gets_alone(runner, sampler):
     for a, b in zip(alone, together):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
     assert not np.allclose(together[0], together[1])  # different noise and instruction: different chunks
+
+
+def test_several_workers_compute_batches_at_once_and_close_answers_everything_queued():
+    running, peak, lock = [0], [0], threading.Lock()
+
+    def slow(items):
+        with lock:
+            running[0] += 1
+            peak[0] = max(peak[0], running[0])
+        time.sleep(0.05)
+        with lock:
+            running[0] -= 1
+        return [x + 1 for x in items]
+
+    batcher = MicroBatcher(slow, BatchSettings(max_batch=1, window_ms=0, workers=2))
+    futures = [batcher.submit(i) for i in range(6)]  # queued at once; two run at a time
+    batcher.close()  # answers all six before the workers stop
+    assert [f.result(timeout=5) for f in futures] == [1, 2, 3, 4, 5, 6]
+    assert peak[0] == 2 and batcher.info()["workers"] == 2 and batcher.info()["busy_s"] >= 0.25
+    with pytest.raises(ValueError, match="workers"):
+        BatchSettings(workers=0)
+
+
+def test_the_frame_cache_encodes_each_frame_once_and_forgets_the_oldest():
+    import torch
+
+    from services.policy.inference import FrameFeatureCache
+
+    encoded: list[int] = []
+
+    def encode(frames):
+        encoded.append(len(frames))
+        return frames.float().mean(dim=(1, 2, 3), keepdim=False)[:, None].repeat(1, 4)
+
+    cache = FrameFeatureCache(capacity=3)
+    a, b, c, d = (np.full((8, 8, 3), v, np.uint8) for v in (1, 2, 3, 4))
+    first = cache.features([a, a, b], encode)  # a history padded with its oldest frame: a is encoded once
+    assert encoded == [2] and torch.equal(first[0], first[1])
+    cache.features([b, c], encode)  # the history moves on by one frame: only c is new
+    assert encoded == [2, 1] and cache.info()["hits"] == 2 and cache.info()["misses"] == 3
+    cache.features([d], encode)  # over capacity: a, the least recently used, goes
+    cache.features([a], encode)
+    assert encoded == [2, 1, 1, 1] and cache.info()["entries"] == 3
+
+
+def test_chunks_from_cached_frames_are_the_chunks_from_the_images(tmp_path):
+    from services.policy.inference import ChunkRequest, PolicyRunner
+
+    checkpoint = write_untrained_checkpoint(tmp_path / "ckpt", tasks=["Lift"])
+    cached, plain = PolicyRunner.from_checkpoint(checkpoint), PolicyRunner.from_checkpoint(checkpoint, frame_cache=0)
+    rng = np.random.default_rng(1)
+    cfg = cached.config
+    frames = [rng.integers(0, 256, (cfg.image_size, cfg.image_size, 3), dtype=np.uint8) for _ in range(cfg.history + 2)]
+    for step in range(3):  # a history moving on one frame a call: the cache hits from the second call
+        request = ChunkRequest(np.stack(frames[step:step + cfg.history]), np.zeros((cfg.history, cfg.proprio_dim), np.float32),
+                               step, None, None, step)
+        np.testing.assert_allclose(cached.act_many([request])[0], plain.act_many([request])[0], rtol=1e-4, atol=1e-5)
+    assert cached.frames.info()["hits"] == 2 * (cfg.history - 1) and plain.frames is None

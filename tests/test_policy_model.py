@@ -240,13 +240,34 @@ def test_precomputed_film_schedule_equals_step_by_step_denoising(mode):
             torch.testing.assert_close(net.unet(x, films=film), net.denoise(x, t.expand(3), obs, motion))
 
 
-def test_traced_unet_gives_the_same_chunks_as_eager():
+def test_traced_inference_gives_the_same_chunks_as_eager_at_every_batch_size():
     cfg = tiny_config()
     policy = MotionDiffusionPolicy(cfg, *norms()).eval()
-    images, proprio, motion = (t[:1] for t in inputs(cfg))
-    g = lambda: torch.Generator().manual_seed(5)
-    eager = policy.predict_chunk(images, proprio, motion, generator=g())
+    g = lambda n: [torch.Generator().manual_seed(5 + i) for i in range(n)]
+    batches = {b: inputs(cfg, batch=b, seed=b) for b in (1, 3)}
+    eager = {(b, s): policy.predict_chunk(*batches[b], sampler=s, generator=g(b)) for b in batches for s in ("ddim", "ddpm")}
     assert policy.enable_fast_inference()
-    torch.testing.assert_close(policy.predict_chunk(images, proprio, motion, generator=g()), eager, rtol=1e-4, atol=1e-5)
-    batch = inputs(cfg, batch=2)  # batches other than 1 keep the eager path
-    assert policy.predict_chunk(*batch).shape == (2, 4, 7)
+    info = policy.fast_inference_info()
+    assert info["unet"] and info["frame_encoder"] and info["observation_head"] and info["samplers"] == ["ddim/5"]
+    for (b, s), chunk in eager.items():  # DDIM runs the traced whole sampler, DDPM its eager loop on the traced U-Net
+        torch.testing.assert_close(policy.predict_chunk(*batches[b], sampler=s, generator=g(b)), chunk, rtol=1e-4, atol=1e-5)
+    images, proprio, motion = batches[3]
+    features = policy.encode_frames(images.reshape(-1, *images.shape[2:])).reshape(3, cfg.history, -1)
+    torch.testing.assert_close(policy.predict_chunk(None, proprio, motion, generator=g(3), frame_features=features),
+                               eager[(3, "ddim")], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("length", [1, 2, 4])
+def test_tap_trimmed_convolutions_match_the_full_kernel(length):
+    from services.policy.tracing import TapTrimmedConv1d, tap_trimmed
+
+    conv = torch.nn.Conv1d(8, 6, 5, padding=2)
+    x = torch.randn(3, 8, length)
+    torch.testing.assert_close(TapTrimmedConv1d(conv)(x), conv(x), rtol=1e-5, atol=1e-6)
+    assert not TapTrimmedConv1d.applies(torch.nn.Conv1d(8, 8, 3, 2, 1))  # strided: left alone
+    net = MotionDiffusionNet(tiny_config())
+    trimmed = tap_trimmed(net.unet)
+    assert any(isinstance(m, TapTrimmedConv1d) for m in trimmed.modules())
+    assert not any(isinstance(m, TapTrimmedConv1d) for m in net.unet.modules())  # the original is untouched
+
+

@@ -34,7 +34,9 @@ def checkpoint(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def server(checkpoint):
-    s = RunningServer(["serve", "policy", "--checkpoint", str(checkpoint), "--threads", "1", "--max-sessions", "3"])
+    # Two batch workers: the concurrency test below runs batches on two threads at once.
+    s = RunningServer(["serve", "policy", "--checkpoint", str(checkpoint), "--threads", "1", "--max-sessions", "3",
+                       "--batch-workers", "2"])
     yield s
     s.stop()
 
@@ -121,6 +123,9 @@ def test_concurrent_requests_each_get_the_chunk_they_get_alone(http, server):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
     batching = http.get("/v1/info").json()["details"]["batching"]
     assert batching["max_batch"] == 32 and batching["batches"] >= 1 and batching["mean_batch"] >= 1
+    assert batching["workers"] == 2
+    cache = http.get("/v1/info").json()["details"]["frame_cache"]
+    assert cache["capacity"] == 4096 and cache["hits"] >= 8  # the same frames again: encoded once
 
 
 # -- session mode --------------------------------------------------------------------------------

@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from phoenix.batching import MAX_BATCH_HELP, WINDOW_HELP, BatchSettings
+from phoenix.batching import MAX_BATCH_HELP, WINDOW_HELP, WORKERS_HELP, BatchSettings
 from phoenix.console import exposure_token, SEVERAL_FILES, console, err_console, fail, with_trailing_files
 from phoenix.sessions import PER_CLIENT_HELP, RECLAIM_HELP
 
@@ -101,6 +101,10 @@ def serve_policy(
     threads: int = typer.Option(1, min=1, max=256, help="torch threads (a chunk is ~150 tiny ops: 1 is usually fastest)"),
     max_batch: int = typer.Option(32, min=1, max=1024, help=MAX_BATCH_HELP),
     batch_window_ms: float = typer.Option(2.0, min=0.0, max=1000.0, help=WINDOW_HELP),
+    batch_workers: int = typer.Option(1, min=1, max=64, help=WORKERS_HELP),
+    frame_cache: int = typer.Option(4096, min=0, max=1_000_000,
+                                    help="encoded frames kept for reuse while they stay in a session's history (0: off)"),
+    eager: bool = typer.Option(False, help="run without TorchScript (slower; for debugging and comparison)"),
     auth_token_env: Optional[str] = typer.Option(None, help="environment variable holding a bearer token every route but /healthz requires"),
     insecure: bool = typer.Option(False, help="allow a non-loopback --host without a token"),
 ) -> None:
@@ -112,8 +116,8 @@ def serve_policy(
 
     try:
         app = create_app(PolicyServerConfig(checkpoint, max_sessions, idle_timeout, threads,
-                                            BatchSettings(max_batch, batch_window_ms), max_sessions_per_client,
-                                            reclaim_idle, auth_token=token))
+                                            BatchSettings(max_batch, batch_window_ms, batch_workers), max_sessions_per_client,
+                                            reclaim_idle, frame_cache=frame_cache, eager=eager, auth_token=token))
     except _user_errors() as exc:
         fail(str(exc))
     run_server(app, host, port)

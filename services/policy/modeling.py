@@ -126,9 +126,18 @@ class ObservationEncoder(nn.Module):
 
     def forward(self, images: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
         b, h = images.shape[:2]
-        x = images.reshape(b * h, *images.shape[2:]) - self.pixel_mean
-        image_feat = self.image_proj(self.keypoints(self.backbone(x))).reshape(b, h, -1)
-        tokens = self.frame_proj(torch.cat([image_feat, self.proprio(proprio)], dim=-1)) + self.positions[:, :h]
+        image_feat = self.frame_features(images.reshape(b * h, *images.shape[2:])).reshape(b, h, -1)
+        return self.from_frame_features(image_feat, proprio)
+
+    def frame_features(self, frames: torch.Tensor) -> torch.Tensor:
+        """(N, 3, S, S) frames in [0, 1] -> (N, image_feature_dim). Each frame on its own (no
+        batch statistics), so inference can compute a frame once and reuse it while it stays in
+        the history."""
+        return self.image_proj(self.keypoints(self.backbone(frames - self.pixel_mean)))
+
+    def from_frame_features(self, image_feat: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """(B, H, image_feature_dim) frame features and (B, H, 9) proprio -> (B, obs_feature_dim)."""
+        tokens = self.frame_proj(torch.cat([image_feat, self.proprio(proprio)], dim=-1)) + self.positions[:, :image_feat.shape[1]]
         return self.out_norm(self.temporal(tokens)[:, -1])
 
 

@@ -7,7 +7,6 @@ or DDIM from diffusers with a configurable number of steps (5 by default, as the
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -127,10 +126,12 @@ class MotionDiffusionPolicy(nn.Module):
         sampler: str | None = None,
         steps: int | None = None,
         generator: torch.Generator | list[torch.Generator] | None = None,
+        frame_features: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """(B, H, S, S, 3) uint8, (B, H, 9), (B,) indices -> (B, chunk, 7) actions, unnormalised.
         A list of B generators gives every sample its own noise, so a request's chunk does not
-        depend on which other requests it was batched with."""
+        depend on which other requests it was batched with. `frame_features` (B, H, F), from
+        `encode_frames`, stands in for `images` (pass None): frames already seen are not encoded again."""
         from diffusers.utils.torch_utils import randn_tensor
 
         sampler = sampler or self.config.sampler
@@ -138,40 +139,52 @@ class MotionDiffusionPolicy(nn.Module):
         if not 1 <= steps <= self.config.train_timesteps:
             raise ValueError(f"steps: must be in 1..{self.config.train_timesteps}, got {steps}")
         scheduler = self._sampler(sampler, steps)
-        x_img, x_prop = self.prepare(images, proprio)
-        obs, motion_feat = self.net.encode(x_img, x_prop, motion.long())
-        b = images.shape[0]
-        x = randn_tensor((b, self.config.chunk, self.config.action_dim), generator=generator)
+        fast = None if self.training else self.__dict__.get("_fast")
+        if frame_features is None and fast is not None:
+            b, h = images.shape[:2]
+            frame_features = self.encode_frames(images.reshape(b * h, *images.shape[2:])).reshape(b, h, -1)
+        if frame_features is None:
+            x_img, x_prop = self.prepare(images, proprio)
+            obs = self.net.encoder(x_img, x_prop)
+        else:
+            head = fast.head if fast is not None and fast.head is not None else self.net.encoder.from_frame_features
+            obs = head(frame_features, self._proprio.normalize(proprio.float()))
+        motion_feat = self.net.codebook(motion.long())
+        x = randn_tensor((obs.shape[0], self.config.chunk, self.config.action_dim), generator=generator)
+        whole = fast.sampler(sampler, steps) if fast is not None else None
+        if whole is not None:
+            return whole(x, obs, motion_feat)
         films = self.net.film_schedule(scheduler.timesteps, obs, motion_feat)
-        traced = self.__dict__.get("_traced_unet") if b == 1 and not self.training else None
+        unet = fast.unet if fast is not None else None
         for t, film in zip(scheduler.timesteps, films):
-            if traced is not None:
-                eps = traced(x, tuple(v for pair in film for v in pair))
-            else:
-                eps = self.net.unet(x, films=film)
+            eps = unet(x, tuple(v for pair in film for v in pair)) if unet is not None else self.net.unet(x, films=film)
             x = scheduler.step(eps, t, x, generator=generator).prev_sample
         return self._action.unnormalize(x.clamp(-1.0, 1.0))
 
     @torch.no_grad()
+    def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
+        """uint8 (N, S, S, 3) frames -> (N, image_feature_dim) features for `predict_chunk`."""
+        fast = None if self.training else self.__dict__.get("_fast")
+        encode = fast.frames if fast is not None and fast.frames is not None else self.net.encoder.frame_features
+        return encode(frames.permute(0, 3, 1, 2).float() / 255.0)
+
+    @torch.no_grad()
     def enable_fast_inference(self) -> bool:
-        """Trace and freeze the U-Net for single-chunk inference (~30% less CPU per step:
-        TorchScript drops the Python overhead of ~150 small ops). Weights are frozen in, so call
-        it only after loading; returns False (eager stays in use) if tracing fails."""
+        """Trace and freeze the inference pieces (services/policy/tracing.py): about 30% less CPU
+        per chunk alone and, in a server, a pass that holds the GIL only at its edges. Weights are
+        frozen in, so call it only after loading; False when nothing traced (eager stays)."""
+        from services.policy.tracing import TracedInference
+
         self.eval()
-        dim = self.config.obs_feature_dim
-        obs, motion = torch.zeros(1, dim), self.net.codebook(torch.zeros(1, dtype=torch.long))
-        film = self.net.film_schedule(torch.tensor([1]), obs, motion)[0]
-        flat = tuple(v for pair in film for v in pair)
-        x = torch.zeros(1, self.config.chunk, self.config.action_dim)
-        try:
-            with warnings.catch_warnings():  # the tracer warns about shape-dependent slicing: fixed chunk
-                warnings.simplefilter("ignore")
-                traced = torch.jit.freeze(torch.jit.trace(_FlatFilmUnet(self.net.unet).eval(), (x, flat), check_trace=False))
-            torch.testing.assert_close(traced(x, flat), self.net.unet(x, films=film), rtol=1e-4, atol=1e-5)
-        except Exception:  # noqa: BLE001  (an optimisation only: eager inference is always correct)
+        fast = TracedInference(self)
+        if fast.sampler(self.config.sampler, self.config.inference_steps) is None and fast.unet is None:
             return False
-        self.__dict__["_traced_unet"] = traced
+        self.__dict__["_fast"] = fast
         return True
+
+    def fast_inference_info(self) -> dict | None:
+        fast = self.__dict__.get("_fast")
+        return fast.info() if fast is not None else None
 
     def _sampler(self, sampler: str, steps: int):
         # Schedulers hold the step list; one per (sampler, steps), built once and reused.
@@ -182,17 +195,6 @@ class MotionDiffusionPolicy(nn.Module):
             scheduler.set_timesteps(steps)
             cache[key] = scheduler
         return cache[key]
-
-
-class _FlatFilmUnet(nn.Module):
-    """The U-Net with its FiLM parameters as one flat tuple (what torch.jit.trace can take)."""
-
-    def __init__(self, unet: nn.Module) -> None:
-        super().__init__()
-        self.unet = unet
-
-    def forward(self, x: torch.Tensor, flat: tuple[torch.Tensor, ...]) -> torch.Tensor:
-        return self.unet(x, films=[(flat[i], flat[i + 1]) for i in range(0, len(flat), 2)])
 
 
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | None) -> torch.Tensor:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import binascii
 import contextlib
@@ -41,6 +42,8 @@ class PolicyServerConfig:
     batch: BatchSettings = BatchSettings()  # concurrent /v1/act requests share a forward pass
     max_sessions_per_client: int | None = None  # None: max_sessions (see phoenix.sessions)
     reclaim_idle_s: float = 60.0
+    frame_cache: int = 4096  # encoded frames kept for reuse while they stay in a history (0: off)
+    eager: bool = False  # no TorchScript (services/policy/tracing.py): for debugging and comparison
 
     auth_token: str | None = None  # bearer token every route but /healthz requires
 
@@ -53,6 +56,8 @@ class PolicyServerConfig:
             threads=int(os.environ.get("PHOENIX_POLICY_THREADS", cls.threads)),
             batch=BatchSettings.from_env("PHOENIX_POLICY"),
             **bounds_from_env("PHOENIX_POLICY", cls.reclaim_idle_s),
+            frame_cache=int(os.environ.get("PHOENIX_POLICY_FRAME_CACHE", cls.frame_cache)),
+            eager=os.environ.get("PHOENIX_POLICY_EAGER", "0") == "1",
             auth_token=token_from_env(os.environ.get("PHOENIX_AUTH_TOKEN_ENV")),
         )
 
@@ -82,7 +87,8 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
 
     config = config or PolicyServerConfig.from_env()
     torch.set_num_threads(max(1, config.threads))
-    runner = PolicyRunner.from_checkpoint(config.checkpoint)
+    runner = PolicyRunner.from_checkpoint(config.checkpoint, fast=not config.eager, frame_cache=config.frame_cache,
+                                          concurrency=config.batch.workers)
     cfg, meta = runner.config, runner.meta
     warm = runner.new_history()
     warm.push(np.zeros((cfg.image_size, cfg.image_size, 3), np.uint8), np.zeros(cfg.proprio_dim, np.float32))
@@ -124,6 +130,8 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
             "max_sessions_per_client": sessions.max_per_client,
             "reclaims": sessions.reclaims,
             "batching": batcher.info(),
+            "frame_cache": runner.frames.info() if runner.frames is not None else None,
+            "traced": runner.policy.fast_inference_info(),
         },
     )
 
@@ -145,8 +153,10 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
         sessions.delete(session_id)
         return {"deleted": session_id}
 
+    # Async: the route awaits the batcher instead of parking one thread-pool thread per waiting
+    # robot; with 32 robots those threads' wake-ups fought the batch for the GIL.
     @app.post("/v1/act", response_model=ActResponse, responses=_ERRORS)
-    def act(req: ActRequest) -> ActResponse:
+    async def act(req: ActRequest) -> ActResponse:
         start = time.perf_counter()
         if req.steps is not None and req.steps > cfg.train_timesteps:
             raise ServiceError(422, "steps", f"at most {cfg.train_timesteps} (the training schedule's length), got {req.steps}")
@@ -165,7 +175,8 @@ def create_app(config: PolicyServerConfig | None = None) -> FastAPI:
             if not len(history):
                 raise ServiceError(422, "observations", "the session has no frames yet: send at least one")
             images, proprio = history.stacked()
-            actions = batcher.run(ChunkRequest(images, proprio, instruction.index, req.sampler, req.steps, req.seed))
+            actions = await asyncio.wrap_future(batcher.submit(
+                ChunkRequest(images, proprio, instruction.index, req.sampler, req.steps, req.seed)))
         return ActResponse(
             actions=actions.tolist(),
             instruction=instruction,
