@@ -168,16 +168,16 @@ def test_scoring_many_frames_at_once_equals_scoring_each_alone(random_mllm, monk
     assert not np.allclose(together[0].logprobs, together[1].logprobs)  # different frames, different scores
 
 
-def test_the_scoring_batcher_answers_concurrent_callers_and_stragglers_after_close(random_mllm):
-    import threading
+@pytest.mark.parametrize("workers", [1, 2])
+def test_the_scoring_batcher_answers_concurrent_callers_and_stragglers_after_close(random_mllm, workers):
     from concurrent.futures import ThreadPoolExecutor
 
     from phoenix.batching import BatchSettings
-    from phoenix.mllm.scoring_batcher import ScoringBatcher
+    from phoenix.mllm.scoring_batcher import ModelLock, ScoringBatcher
 
     mllm, _ = random_mllm
     images = [class_image(k % 3, rng=np.random.default_rng(k)) for k in range(6)]
-    scorer = ScoringBatcher(mllm, BatchSettings(max_batch=4, window_ms=30), threading.Lock())
+    scorer = ScoringBatcher(mllm, BatchSettings(max_batch=4, window_ms=30, workers=workers), ModelLock())
     with ThreadPoolExecutor(6) as pool:
         batched = list(pool.map(lambda im: scorer(mllm, im, TURN, VOCABULARY), images))
     for image, scores in zip(images, batched):
@@ -186,6 +186,35 @@ def test_the_scoring_batcher_answers_concurrent_callers_and_stragglers_after_clo
     scorer.close()  # a reloaded server closes the old model's batcher; late calls are answered alone
     late = scorer(mllm, images[0], TURN, VOCABULARY)
     np.testing.assert_allclose(late.logprobs, batched[0].logprobs, atol=1e-4)
+
+
+def test_the_model_lock_shares_between_batches_and_excludes_a_generation():
+    import threading
+    import time
+
+    from phoenix.mllm.scoring_batcher import ModelLock
+
+    lock, events, inside = ModelLock(), [], threading.Barrier(2, timeout=5)
+
+    def batch(name):
+        with lock.shared():
+            inside.wait()  # both batches are inside at once, or this times out
+            events.append(name)
+            time.sleep(0.05)
+
+    def generation():
+        with lock.exclusive():
+            events.append("generation")
+
+    batches = [threading.Thread(target=batch, args=(f"batch {i}",)) for i in range(2)]
+    for t in batches:
+        t.start()
+    time.sleep(0.02)
+    writer = threading.Thread(target=generation)
+    writer.start()
+    for t in [*batches, writer]:
+        t.join(timeout=5)
+    assert events[-1] == "generation" and sorted(events[:2]) == ["batch 0", "batch 1"]
 
 
 def test_greedy_decoding_equals_uncached_argmax(random_mllm):

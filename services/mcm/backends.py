@@ -3,7 +3,6 @@ server (`openai`), asked the same two turns. Both return a `CorrectionResult`.""
 
 from __future__ import annotations
 
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +13,7 @@ from phoenix.mllm.correction import CorrectionResult, correct, mcm_question, par
 from phoenix.mllm.motion import mpm_question
 from phoenix.mllm.openai_client import ChoiceField
 from phoenix.mllm.relay import OpenAIRelay, UnusableReply
-from phoenix.mllm.scoring_batcher import ScoringBatcher
+from phoenix.mllm.scoring_batcher import ModelLock, ScoringBatcher
 from phoenix.mllm.chat import chat_answer
 from phoenix.openai_routes import ChatResult
 from phoenix.vocabulary import VOCABULARY, vocabulary_hash
@@ -43,7 +42,7 @@ class LocalBackend:
         self.model = f"phoenix-mcm-{meta.preset}" if meta else "phoenix-mcm"
         self.checkpoint_id = meta.checkpoint_id if meta else None
         self.embedder = EmbedderPreload()
-        self._lock = threading.Lock()
+        self._lock = ModelLock()
         # A server batches concurrent scored requests (both turns); in-process callers score directly.
         self.scorer = ScoringBatcher(self.mllm, batch, self._lock) if batch is not None else None
 
@@ -59,14 +58,14 @@ class LocalBackend:
         if decoding == "scored" and self.scorer is not None:  # the batcher takes the lock for its batch
             return correct(self.mllm, image, task, proposal, decoding, snap=self.embedder.snap, threshold=threshold,
                            scorer=self.scorer)
-        with self._lock:
+        with self._lock.exclusive():
             return correct(self.mllm, image, task, proposal, decoding, snap=self.embedder.snap, threshold=threshold)
 
     def chat(self, image: np.ndarray, text: str, max_tokens: int, temperature: float, seed: int | None,
              choices: list[str] | None, history: tuple[tuple[str, str], ...] = ()) -> ChatResult:
         """Either turn, by its question: the second turn's question carries the goal, so earlier
         turns are not part of the prompt (as the paper's protocol asks it)."""
-        with self._lock:
+        with self._lock.exclusive():
             return chat_answer(self.mllm, image, text, max_tokens, temperature, seed, choices)
 
     def info(self) -> dict:

@@ -3,7 +3,6 @@ MLLM server (`openai`). Both return a `MotionResult`; the server does the wire w
 
 from __future__ import annotations
 
-import threading
 from pathlib import Path
 from typing import Protocol
 
@@ -14,7 +13,7 @@ from phoenix.instruction_snap import EmbedderPreload
 from phoenix.mllm.motion import MotionResult, mpm_question, predict_motion
 from phoenix.mllm.openai_client import ChoiceField
 from phoenix.mllm.relay import OpenAIRelay
-from phoenix.mllm.scoring_batcher import ScoringBatcher
+from phoenix.mllm.scoring_batcher import ModelLock, ScoringBatcher
 from phoenix.mllm.chat import chat_answer
 from phoenix.openai_routes import ChatBackend, ChatResult
 from phoenix.vocabulary import vocabulary_hash
@@ -53,7 +52,7 @@ class LocalBackend:
         self.default_decoding = default_decoding
         self.max_new_tokens = max_new_tokens
         self.threads = threads
-        self._lock = threading.Lock()
+        self._lock = ModelLock()
         meta = self.mllm.meta
         self.model = f"phoenix-mpm-{meta.preset}" if meta else "phoenix-mpm"
         self.preset = meta.preset if meta else "unknown"
@@ -72,13 +71,13 @@ class LocalBackend:
         if decoding == "scored" and self.scorer is not None:  # the batcher takes the lock for its batch
             return predict_motion(self.mllm, image, task, decoding, self.max_new_tokens, snap=self.embedder.snap,
                                   scorer=self.scorer)
-        with self._lock:
+        with self._lock.exclusive():
             return predict_motion(self.mllm, image, task, decoding, self.max_new_tokens, snap=self.embedder.snap)
 
     def chat(self, image: np.ndarray, text: str, max_tokens: int, temperature: float, seed: int | None,
              choices: list[str] | None, history: tuple[tuple[str, str], ...] = ()) -> ChatResult:
         """The MPM answers one question about one frame: earlier turns are not part of its prompt."""
-        with self._lock:
+        with self._lock.exclusive():
             return chat_answer(self.mllm, image, text, max_tokens, temperature, seed, choices)
 
     def info(self) -> dict:

@@ -11,7 +11,7 @@ from typing import Optional
 
 import typer
 
-from phoenix.batching import MAX_BATCH_HELP, WINDOW_HELP, BatchSettings
+from phoenix.batching import MAX_BATCH_HELP, WINDOW_HELP, WORKERS_HELP, BatchSettings
 from phoenix.console import exposure_token, SEVERAL_FILES, console, fail, with_trailing_files
 from phoenix.mllm.cli_support import backend_api_key, run_training, serve
 from rich.table import Table
@@ -184,6 +184,7 @@ def serve_mpm(
     threads: int = typer.Option(1, min=1, max=64, help="torch CPU threads (1 is fastest for the cpu preset on shared cores)"),
     max_batch: int = typer.Option(32, min=1, max=1024, help=MAX_BATCH_HELP + " (scored decoding, local backend)"),
     batch_window_ms: float = typer.Option(2.0, min=0.0, max=1000.0, help=WINDOW_HELP),
+    batch_workers: int = typer.Option(1, min=1, max=64, help=WORKERS_HELP + " (scored decoding, local backend)"),
     served_model_name: Optional[str] = typer.Option(None, help="model name on /v1/models and /v1/chat/completions"),
     base_url: Optional[str] = typer.Option(None, help="openai backend: e.g. http://host:8000/v1"),
     model: Optional[str] = typer.Option(None, help="openai backend: the upstream model name"),
@@ -208,7 +209,7 @@ def serve_mpm(
         auth_token=token, allow_reload=allow_reload, backend=backend.value, checkpoint=checkpoint, decoding=decoding.value, threads=threads,
         served_model_name=served_model_name, base_url=base_url, remote_model=model, api_key=api_key,
         timeout_s=timeout, choice_field=choice_field.value, min_similarity=min_similarity,
-        batch=BatchSettings(max_batch, batch_window_ms),
+        batch=BatchSettings(max_batch, batch_window_ms, batch_workers),
     )
     serve(create_app, config, host, port)
 
