@@ -149,10 +149,12 @@ class PolicyRunner:
         seeds = [r.seed if r.seed is not None else int(torch.randint(2**62, ())) for r in requests]
         generators = [torch.Generator().manual_seed(s) for s in seeds]
         with self._slots, torch.inference_mode():
-            images, features = torch.from_numpy(np.stack([r.images for r in requests])), None
+            images = features = None
             if self.frames is not None:
                 flat = self.frames.features([f for r in requests for f in r.images], self.policy.encode_frames)
-                features, images = torch.stack(flat).reshape(len(requests), -1, flat[0].shape[-1]), None
+                features = torch.stack(flat).reshape(len(requests), -1, flat[0].shape[-1])
+            else:
+                images = torch.from_numpy(np.stack([r.images for r in requests]))
             actions = self.policy.predict_chunk(
                 images,
                 torch.from_numpy(np.stack([r.proprio for r in requests])),
