@@ -17,7 +17,9 @@ Stage by stage (the paper's section 3.4; issue 13, section 4):
                 executed actions from that step on, over the demos' threshold (`phoenix annotate`);
      oracle     the expert's look-ahead from the stored state (`phoenix demos relabel`'s label):
                 not Phoenix's own signal, but the ceiling of what perfect corrections teach.
-3. The MPM is co-fine-tuned from its previous stage's checkpoint on those frames mixed with the
+3. The MPM is co-fine-tuned from its previous stage's checkpoint (`init="base"`: from the
+   starting MPM every stage, so with `replay` a stage's MPM depends only on the data so far and
+   errors do not compound from stage to stage) on those frames mixed with the
    expert demonstrations (`mix` demo frames per rollout frame, a seeded choice of the demos'
    training frames: the paper's recipe against forgetting), at a tenth of the MPM preset's
    learning rate by default (`lr_scale`; the preset's own rate, made for training from scratch,
@@ -74,6 +76,7 @@ DEFAULT_ROLLOUT_SEED = 300_000
 # label mode -> rollout file dataset; "oracle" is written before a stage trains (oracle_label_rollouts)
 LABELS = {"tick": "motion_index_tick", "hindsight": "motion_index", "oracle": "motion_index_oracle"}
 KEEP = ("success", "all")
+INIT = ("previous", "base")  # what each stage fine-tunes from
 RECORD_FILE = "lifelong.json"
 STAGE_FILE = "stage.json"
 PART_FILE = "summary.json"
@@ -104,6 +107,7 @@ class LifelongConfig:
     labels: str = "tick"  # tick | hindsight | oracle: the label of the steps between ticks
     keep: str = "success"  # success | all: which rollouts the MPM learns from
     replay: bool = True  # each stage learns from every kept rollout so far (False: its own only)
+    init: str = "previous"  # previous | base: the checkpoint each stage fine-tunes from
     demo_labels: str = "motion_index"  # the demos' label dataset (motion_index_oracle after relabel)
     train_stride: int = 1  # 1: a frame at every control step; 4: ticks only
     heldout_fraction: float = 0.2
@@ -145,6 +149,8 @@ def recorded_value(config: dict, key: str):
     own rate (scale 1.0) unless it named a rate."""
     if key == "lr_scale" and key not in config:
         return None if config.get("lr") is not None else 1.0
+    if key == "init" and key not in config:
+        return "previous"  # recorded before `init` existed: every stage chained on the one before
     return config.get(key)
 
 
@@ -532,6 +538,8 @@ def check_config(cfg: LifelongConfig) -> None:
         raise LifelongError(f"--labels {cfg.labels!r}: one of {', '.join(LABELS)}")
     if cfg.keep not in KEEP:
         raise LifelongError(f"--keep {cfg.keep!r}: one of {', '.join(KEEP)}")
+    if cfg.init not in INIT:
+        raise LifelongError(f"--init {cfg.init!r}: one of {', '.join(INIT)}")
     if cfg.video not in ("mp4", "gif"):
         raise LifelongError(f"--video {cfg.video!r}: mp4 or gif")
     evaluated = range(cfg.seed, cfg.seed + cfg.trials)
@@ -576,7 +584,7 @@ def _open_record(cfg: LifelongConfig) -> dict:
 
 # Settings that only change how the MPM is fine-tuned: two runs that differ in nothing else evaluate
 # the same stage-0 MPM on the same seeds and roll out the same stage-1 episodes from it.
-FINE_TUNING_ONLY = frozenset({"labels", "mix", "keep", "replay", "train_stride", "heldout_fraction", "epochs",
+FINE_TUNING_ONLY = frozenset({"labels", "mix", "keep", "replay", "init", "train_stride", "heldout_fraction", "epochs",
                               "train_steps", "lr", "lr_scale", "batch_size"})
 
 
@@ -882,7 +890,7 @@ def run_lifelong(cfg: LifelongConfig, say: Callable[[str], None] = print) -> Lif
                 learned = [*(j for j in range(1, k) if cfg.replay and stages[j].get("kept")), k]
                 files = [run.training_file(j, facts) for j in learned]
                 samples = run.build_data(k, files, previous)
-                training = run.train(k, previous)
+                training = run.train(k, Path(stages[0]["mpm"]) if cfg.init == "base" else previous)
                 mpm = run.out / training["model"]
                 entry.update(mpm=str(mpm), trained=True, training=training, samples=samples, learned_from_stages=learned,
                              eval=run.evaluate(k, mpm))

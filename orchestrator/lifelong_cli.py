@@ -36,6 +36,8 @@ def lifelong_command(
                                "stored state: the ceiling of what perfect corrections teach)"),
     keep: str = typer.Option("success", help="rollouts to learn from: success (the paper's) or all"),
     replay: bool = typer.Option(True, help="each stage learns from the kept rollouts of every stage so far"),
+    init: str = typer.Option("previous", help="what each stage fine-tunes from: previous (the last stage's MPM, the "
+                             "paper's) or base (the starting MPM every stage: errors do not compound)"),
     demo_labels: str = typer.Option("motion_index", help="the demos' label dataset (motion_index_oracle after "
                                     "`phoenix demos relabel`)"),
     train_stride: int = typer.Option(1, help="steps between training frames (1: a frame at every control step)"),
@@ -68,7 +70,7 @@ def lifelong_command(
         fail(str(exc).replace("--auth-token-env", "--mpm-token-env"))
     cfg = LifelongConfig(
         task=task, policy=policy, mpm=mpm, mcm=mcm, demos=demos, rollouts=_counts(rollouts), out=out, mix=mix,
-        trials=trials, seed=seed, rollout_seed=rollout_seed, labels=labels, keep=keep, replay=replay,
+        trials=trials, seed=seed, rollout_seed=rollout_seed, labels=labels, keep=keep, replay=replay, init=init,
         demo_labels=demo_labels, train_stride=train_stride, epochs=epochs, train_steps=train_steps, lr=lr, lr_scale=lr_scale,
         batch_size=batch_size, max_steps=max_steps, workers=workers, threads=threads, video=video, mpm_url=mpm_url,
         mpm_token=token, reuse_from=reuse_from,

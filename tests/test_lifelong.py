@@ -201,6 +201,21 @@ def test_another_labeling_reuses_the_first_runs_stage_0_and_stage_1_rollouts(mod
     assert not other.exists()  # refused before anything was written
 
 
+def test_init_base_fine_tunes_every_stage_from_the_starting_mpm(models, first_stage, tmp_path):
+    from phoenix.mllm.checkpoint import resolve_model_dir
+
+    out = tmp_path / "from_base"
+    result = cli.invoke(app, _args(models, out, "2,4", "--init", "base", "--reuse-from", str(first_stage)))
+    assert result.exit_code == 0, result.output
+    record = json.loads((out / "lifelong.json").read_text())
+    assert record["config"]["init"] == "base" and record["stages"][2]["learned_from_stages"] == [1, 2]
+    start = str(resolve_model_dir(models["mpm"]))
+    for k in (1, 2):  # stage 2 too: not stage 1's MPM
+        assert MLLMMeta.load(out / f"stage_{k}" / "mpm" / "model").extra["init_from"] == start
+    bad = cli.invoke(app, _args(models, tmp_path / "bad", "2", "--init", "last"))
+    assert bad.exit_code == 2 and "--init 'last'" in " ".join(bad.output.split())
+
+
 def test_oracle_labels_are_the_experts_look_ahead_from_each_stored_state(models, first_stage, tmp_path):
     """--labels oracle: the kept rollouts (copied here from the first run) gain the oracle's label
     of every step before the stage trains on them; the run they came from is not touched."""
