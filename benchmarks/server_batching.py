@@ -21,8 +21,8 @@ Targets: policy at 32 sessions >= 3x the one-session throughput with p99 < 200 m
 `--http auto,h11` repeats every row with the servers on uvicorn's pure-Python h11 parser
 (PHOENIX_HTTP=h11) beside the default (httptools and uvloop); `--modes batched` skips the
 one-at-a-time servers; `--windows 2,40`, `--threads 1,2`, `--workers 1,2` and (policy)
-`--frame-cache 0,4096` and `--inference traced,eager` repeat the rows with other
-`--batch-window-ms`, torch thread counts, `--batch-workers`, frame-cache sizes and the policy
+`--frame-cache 0,4096`, `--inference traced,eager` and `--max-batches 16,32` repeat the rows
+with other `--batch-window-ms`, torch thread counts, `--batch-workers`, frame-cache sizes and the policy
 server's `--eager` (no TorchScript).
 """
 
@@ -232,6 +232,8 @@ def main() -> None:
     parser.add_argument("--threads", default="1", help="the servers' torch threads to compare, e.g. 1,2")
     parser.add_argument("--windows", default="", help="batched servers' --batch-window-ms values to compare, e.g. 2,20 "
                                                       "(default: the server's own)")
+    parser.add_argument("--max-batches", default="", help="batched servers' --max-batch values to compare, e.g. 16,32 "
+                                                          "(default: the server's own)")
     parser.add_argument("--workers", default="", help="batched servers' --batch-workers values to compare, e.g. 1,2 "
                                                       "(default: the server's own)")
     parser.add_argument("--inference", default="", help="policy servers' inference to compare: traced,eager "
@@ -256,10 +258,12 @@ def main() -> None:
     caches = [c for c in args.frame_cache.split(",") if c] or [None]
     workers = [w for w in args.workers.split(",") if w] or [None]
     inferences = [i for i in args.inference.split(",") if i] or [None]
+    batched = [int(b) for b in args.max_batches.split(",") if b] or [None]
     modes = [(name, max_batch, window, int(threads), cache, worker, inference) for threads in args.threads.split(",")
              for inference in inferences
-             for name, max_batch, key in (("one at a time", 1, "one"), ("batched", None, "batched"))
-             if key in args.modes.split(",") for window in ([None] if max_batch == 1 else windows) for cache in caches
+             for name, max_batches, key in (("one at a time", [1], "one"), ("batched", batched, "batched"))
+             if key in args.modes.split(",") for max_batch in max_batches
+             for window in ([None] if max_batch == 1 else windows) for cache in caches
              for worker in ([None] if max_batch == 1 else workers)]
     print("| server | HTTP | mode | sessions | calls/s | p50 ms | p99 ms | mean batch | server cores | server CPU ms / call "
           "| model ms / call | load generator cores |")
@@ -270,7 +274,8 @@ def main() -> None:
             for name, max_batch, window, threads, cache, worker, inference in modes:
                 if service != "policy" and ((cache is not None and cache != caches[0]) or inference not in (None, inferences[0])):
                     continue  # only the policy server has a frame cache and an eager mode
-                mode = name + (f", window {window} ms" if window else "") + (f", {threads} torch threads" if threads != 1 else "")
+                mode = name + (f" (max {max_batch})" if max_batch not in (None, 1) else "")
+                mode += (f", window {window} ms" if window else "") + (f", {threads} torch threads" if threads != 1 else "")
                 mode += f", frame cache {cache}" if cache is not None and service == "policy" else ""
                 mode += f", {worker} workers" if worker is not None else ""
                 mode += f", {inference}" if inference is not None and service == "policy" else ""
