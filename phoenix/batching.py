@@ -49,14 +49,13 @@ class BatchSettings:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
 
     @classmethod
-    def from_env(cls, prefix: str, workers: int | None = None) -> "BatchSettings":
-        """`{prefix}_MAX_BATCH`, `{prefix}_BATCH_WINDOW_MS` and `{prefix}_BATCH_WORKERS`, else the
-        defaults (`workers`: this server's own default)."""
+    def from_env(cls, prefix: str) -> "BatchSettings":
+        """`{prefix}_MAX_BATCH`, `{prefix}_BATCH_WINDOW_MS` and `{prefix}_BATCH_WORKERS`, else the defaults."""
         import os
 
         return cls(int(os.environ.get(f"{prefix}_MAX_BATCH", cls.max_batch)),
                    float(os.environ.get(f"{prefix}_BATCH_WINDOW_MS", cls.window_ms)),
-                   int(os.environ.get(f"{prefix}_BATCH_WORKERS", workers or cls.workers)))
+                   int(os.environ.get(f"{prefix}_BATCH_WORKERS", cls.workers)))
 
 
 class MicroBatcher(Generic[In, Out]):

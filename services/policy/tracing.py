@@ -92,22 +92,16 @@ class FlatFilmUnet(nn.Module):
         return self.unet(x, films=[(flat[i], flat[i + 1]) for i in range(0, len(flat), 2)])
 
 
-class FrameEncoder(nn.Module):
-    def __init__(self, encoder: nn.Module) -> None:
+class EncoderMethod(nn.Module):
+    """One method of the observation encoder as a module's forward (what `torch.jit.trace`
+    traces): `frame_features` or `from_frame_features`."""
+
+    def __init__(self, encoder: nn.Module, method: str) -> None:
         super().__init__()
-        self.encoder = encoder
+        self.encoder, self.method = encoder, method
 
-    def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        return self.encoder.frame_features(frames)
-
-
-class ObservationHead(nn.Module):
-    def __init__(self, encoder: nn.Module) -> None:
-        super().__init__()
-        self.encoder = encoder
-
-    def forward(self, frame_features: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
-        return self.encoder.from_frame_features(frame_features, proprio)
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return getattr(self.encoder, self.method)(*inputs)
 
 
 class DeterministicSampler(nn.Module):
@@ -115,14 +109,13 @@ class DeterministicSampler(nn.Module):
 
     def __init__(self, policy, scheduler, unet: nn.Module) -> None:
         super().__init__()
-        self.net, self.unet, self.scheduler = policy.net, unet, scheduler
-        self.policy = [policy]  # a list: not registered as a submodule (it holds `net` too)
+        self.net, self.unet, self.action, self.scheduler = policy.net, unet, policy._action, scheduler
 
     def forward(self, x: torch.Tensor, obs: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
         films = self.net.film_schedule(self.scheduler.timesteps, obs, motion)
         for t, film in zip(self.scheduler.timesteps, films):
             x = self.scheduler.step(self.unet(x, films=film), t, x).prev_sample
-        return self.policy[0]._action.unnormalize(x.clamp(-1.0, 1.0))
+        return self.action.unnormalize(x.clamp(-1.0, 1.0))
 
 
 class TracedInference:
@@ -142,9 +135,9 @@ class TracedInference:
 
         self._trimmed = tap_trimmed(policy.net.unet).eval()
         self.unet = trace_checked(FlatFilmUnet(self._trimmed), unet_inputs)
-        self.frames = trace_checked(FrameEncoder(policy.net.encoder),
+        self.frames = trace_checked(EncoderMethod(policy.net.encoder, "frame_features"),
                                     lambda b: (torch.rand(b, 3, cfg.image_size, cfg.image_size, generator=_seeded(b)),))
-        self.head = trace_checked(ObservationHead(policy.net.encoder),
+        self.head = trace_checked(EncoderMethod(policy.net.encoder, "from_frame_features"),
                                   lambda b: (torch.randn(b, cfg.history, cfg.image_feature_dim, generator=_seeded(b)),
                                              torch.randn(b, cfg.history, cfg.proprio_dim, generator=_seeded(b + 1))))
         self._samplers: dict[tuple[str, int], torch.jit.ScriptModule | None] = {}
