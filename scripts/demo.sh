@@ -19,6 +19,16 @@ CORRECTION_EPISODES=${DEMO_CORRECTION_EPISODES:-80}
 EXPERT_DEMOS=${DEMO_EXPERT_DEMOS:-40}  # demos whose ticks join the correction data as "no failure" (0: online only)
 DAGGER_EPISODES=${DEMO_DAGGER_EPISODES:-40}  # 0: no DAgger round (the MCM of stage 5 is used)
 DAGGER_SEED=${DEMO_DAGGER_SEED:-200100}
+# The demos' perturbation (DART-style noise, bursts, one-tick probes). Coffee's pod insertion
+# does not survive the default's noise: its perturbed expert kept 2 of 9 demos at 0.2/0.05 and
+# 4 of 4 at 0.1/0.02 (docs/benchmarks.md, session 17).
+case "$TASK" in
+  Coffee_*) default_noise=0.1 default_perturb=0.02 ;;
+  *) default_noise=0.2 default_perturb=0.05 ;;
+esac
+NOISE=${DEMO_NOISE:-$default_noise}
+PERTURB=${DEMO_PERTURB:-$default_perturb}
+PROBE=${DEMO_PROBE:-0.3}
 MCM_VIEW=robot0_eye_in_hand  # the MCM looks through the wrist (held-out F1 82.6% against 63.9% through agentview)
 # The failure rule: the disagreement kinds whose correction changes closed-loop success on this
 # task, from its ceiling rows (services/simulator/correction.py FROZEN_RULES; gripper for Stack_D0).
@@ -44,7 +54,7 @@ if [[ ! -f "$data.done" ]]; then
   resume=(--overwrite)
   [[ -f "$data" ]] && resume=(--resume)
   $PHOENIX demos collect --task "$TASK" --n "$DEMOS" --workers 2 --cameras agentview \
-    --noise 0.2 --perturb 0.05 --probe 0.3 --out "$data" "${resume[@]}"
+    --noise "$NOISE" --perturb "$PERTURB" --probe "$PROBE" --out "$data" "${resume[@]}"
   touch "$data.done"
 else
   step "1/8 demos: cached in $data"
