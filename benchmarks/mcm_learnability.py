@@ -11,6 +11,13 @@ right), f (false alarms: a right proposal is flagged), and how often the "fix" r
 own wrong proposal. Not part of Phoenix: a stand-in for the MCM, to see early whether the
 approach can hold.
 
+`--corrector-on all` trains the corrector head on every record's right instruction, as the MCM's
+`--turn2 all` trains its second turn; `--train-episodes N` keeps N of the training episodes (a
+learning curve on a fixed held-out side); `--extra-train-sources phoenix` adds every episode of
+other sources to the training side only. `--shift N` trains on randomly shifted frames (the `cpu`
+preset's MLLMs use 3 pixels); `--arch keypoints` swaps the flattened features for a
+spatial-softmax head.
+
 `--by-disagreement`: the corrector head learns the right instruction on every record (not only
 on failures) and a failure is predicted when its answer differs from the proposal (the
 detector head is not used); `--extra-mpm-data DIR` adds an MPM dataset's training frames
@@ -21,6 +28,7 @@ kind the MPM learned from make the stand-in a better judge than the MPM?
 from __future__ import annotations
 
 import argparse
+import random
 import sys
 import time
 from pathlib import Path
@@ -34,8 +42,8 @@ from torch import nn
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from phoenix.correction_data import CorrectionDataset, split_by_episode  # noqa: E402
-from phoenix.mllm.images import square_resize  # noqa: E402
+from phoenix.correction_data import CorrectionDataset, rejudge, split_by_episode  # noqa: E402
+from phoenix.mllm.images import random_shift, square_resize  # noqa: E402
 from phoenix.vocabulary import VOCABULARY_SIZE  # noqa: E402
 
 
@@ -52,6 +60,29 @@ class StandIn(nn.Module):
     def forward(self, x: torch.Tensor, proposal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.conv(x) + self.proposal(proposal)
         return self.failure(h)[:, 0], self.corrected(h)
+
+
+class SpatialSoftmax(nn.Module):
+    """Each channel's expected (x, y) under its softmax over the map: features that say where, at
+    sub-pixel precision (the keypoints of robomimic's and diffusion_policy's image encoders)."""
+
+    def forward(self, maps: torch.Tensor) -> torch.Tensor:
+        n, c, h, w = maps.shape
+        weights = torch.softmax(maps.flatten(2), dim=-1).view(n, c, h, w)
+        ys = torch.linspace(-1, 1, h, device=maps.device)
+        xs = torch.linspace(-1, 1, w, device=maps.device)
+        return torch.cat([(weights.sum(2) * xs).sum(-1), (weights.sum(3) * ys).sum(-1)], dim=1)
+
+
+class KeypointStandIn(StandIn):
+    """The stand-in with a spatial-softmax head in place of the flattened features: does a
+    model built to say where things are fix the direction the corrector asks for?"""
+
+    def __init__(self, size: int, views: int = 1, keypoints: int = 32) -> None:
+        super().__init__(size, views)
+        self.conv = nn.Sequential(nn.Conv2d(3 * views, 32, 3, 1, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(),
+                                  nn.Conv2d(64, 64, 3, 1, 1), nn.ReLU(), nn.Conv2d(64, keypoints, 1), SpatialSoftmax(),
+                                  nn.Linear(2 * keypoints, 256), nn.ReLU(), nn.Linear(256, 256))
 
 
 def _frame_path(dataset: CorrectionDataset, record, camera: str | None) -> Path:
@@ -91,18 +122,39 @@ def main() -> None:
                         help="an extra view of the records (collect --view) instead of their frame; several joined by '+' "
                              "are stacked along the channels, 'frame' naming the record's own (frame+robot0_eye_in_hand)")
     parser.add_argument("--rule", default=None, help="re-judge the records under this failure rule first, e.g. gripper")
+    parser.add_argument("--corrector-on", choices=("failures", "all"), default="failures",
+                        help="the records the corrector head learns from: the failures, or every record (the MCM's --turn2 all)")
+    parser.add_argument("--train-episodes", type=int, default=None,
+                        help="keep only this many of the training episodes (a learning curve; the held-out side stays)")
+    parser.add_argument("--extra-train-sources", default="",
+                        help="sources whose episodes join the training side whole, e.g. phoenix,expert")
+    parser.add_argument("--arch", choices=("cnn", "keypoints"), default="cnn",
+                        help="cnn: flattened conv features; keypoints: a spatial-softmax head")
+    parser.add_argument("--shift", type=int, default=0,
+                        help="random image shift in pixels during training (the cpu preset's MLLMs train with 3)")
     args = parser.parse_args()
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)
     dataset = CorrectionDataset(args.dataset)
     records = dataset.records(sources=args.sources.split(","))
     if args.rule:
-        from phoenix.correction_data import rejudge
-
         records = rejudge(records, set(args.rule.split(",")))
     train, held = split_by_episode(records, args.heldout, args.seed)
+    if args.train_episodes is not None:
+        episodes = sorted({r.episode for r in train})
+        random.Random(args.seed).shuffle(episodes)
+        keep = set(episodes[:args.train_episodes])
+        train = [r for r in train if r.episode in keep]
+    if args.extra_train_sources:
+        extra_records = dataset.records(sources=args.extra_train_sources.split(","))
+        if args.rule:
+            extra_records = rejudge(extra_records, set(args.rule.split(",")))
+        print(f"+ {len(extra_records)} training records of {len({r.episode for r in extra_records})} episodes "
+              f"({args.extra_train_sources})")
+        train = train + extra_records
     print(f"{len(records)} records ({sum(r.failure for r in records)} failures) from "
-          f"{len({r.episode for r in records})} episodes; train {len(train)}, held-out {len(held)} "
+          f"{len({r.episode for r in records})} episodes; train {len(train)} ({sum(r.failure for r in train)} failures, "
+          f"{len({r.episode for r in train})} episodes), held-out {len(held)} "
           f"({len({r.episode for r in held})} episodes)")
     cameras = tuple(args.camera.split("+")) if args.camera else (None,)
     xtr, ptr, ftr, ctr = tensors(dataset, train, args.size, cameras)
@@ -116,16 +168,19 @@ def main() -> None:
         print(f"+ {len(extra)} MPM training frames for the corrector head")
     else:
         ex = ey = None
-    net = StandIn(args.size, len(cameras))
+    net = (KeypointStandIn if args.arch == "keypoints" else StandIn)(args.size, len(cameras))
+    shift_generator = torch.Generator().manual_seed(args.seed)
     opt = torch.optim.AdamW(net.parameters(), 1e-3, weight_decay=1e-4)
     pos_weight = ((len(ftr) - ftr.sum()) / ftr.sum().clamp(min=1.0)).detach()  # failures are the rarer class
     start = time.perf_counter()
+    top1s: list[float] = []
     for epoch in range(args.epochs):
         net.train()
         for b in torch.randperm(len(xtr)).split(64):
-            flog, clog = net(xtr[b], ptr[b])
+            flog, clog = net(random_shift(xtr[b], args.shift, shift_generator), ptr[b])
             loss = F.binary_cross_entropy_with_logits(flog, ftr[b], pos_weight=pos_weight)
-            mask = torch.ones_like(ftr[b], dtype=torch.bool) if args.by_disagreement else ftr[b] > 0
+            every = args.by_disagreement or args.corrector_on == "all"
+            mask = torch.ones_like(ftr[b], dtype=torch.bool) if every else ftr[b] > 0
             if mask.any():
                 loss = loss + F.cross_entropy(clog[mask], ctr[b][mask])
             if ex is not None:
@@ -148,6 +203,10 @@ def main() -> None:
         top1 = (fixed[truth] == cte[truth]).float().mean().item() if truth.any() else float("nan")
         print(f"epoch {epoch + 1}: r {r:.3f} a {a:.3f} f {f:.3f} | corrected top-1 on failures {top1:.3f}, "
               f"repeats the proposal {repeats:.3f} ({time.perf_counter() - start:.0f} s)", flush=True)
+        top1s.append(top1)
+    late = top1s[len(top1s) // 2:]  # the first epochs are still learning; one epoch's figure is noisy
+    print(f"corrected top-1 on held-out failures, mean of epochs {len(top1s) - len(late) + 1}-{len(top1s)}: "
+          f"{np.mean(late):.1%} ({min(late):.1%}-{max(late):.1%})")
 
 
 if __name__ == "__main__":

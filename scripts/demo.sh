@@ -117,6 +117,12 @@ if [[ -n "$side_job" ]]; then
   trap - EXIT
   grep -E "^trained to step|demos relabelled" "$side_log" || true
 fi
+if [[ "${DEMO_UNTIL:-}" == models ]]; then
+  # A new task's failure rule comes from its ceiling rows (benchmarks/correction_ceiling.py),
+  # which need the policy and the MPM first: stop here, measure, then run again with DEMO_RULE.
+  step "stopping after the policy and the MPM (DEMO_UNTIL=models): $policy, $mpm/model"
+  exit 0
+fi
 
 if [[ ! -f "$corrections/.done" ]]; then
   step "4/8 correction data: $CORRECTION_EPISODES online MPM + policy rollouts, the scripted corrector fixing the MPM's mistakes under the task's failure rule ($RULE), wrist frames kept for the MCM (about $((CORRECTION_EPISODES / 4)) min on 2 cores), then the ticks of $EXPERT_DEMOS demos as \"no failure\" (the expert source)"

@@ -33,12 +33,19 @@ def test_make_demo_runs_every_stage_and_ends_with_a_table_through_the_servers(tm
     env = {**os.environ, "DEMO_DEMOS": "4", "DEMO_POLICY_STEPS": "30", "DEMO_CORRECTION_EPISODES": "2", "DEMO_EXPERT_DEMOS": "1",
            "DEMO_DAGGER_EPISODES": "0", "DEMO_TRIALS": "1", "DEMO_MAX_STEPS": "40",
            "DEMO_CACHE": str(tmp_path / "cache"), "DEMO_RUNS": str(runs), "MUJOCO_GL": "egl"}
-    done = subprocess.run(["bash", "scripts/demo.sh"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=3500)
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    assert "beside the MPM's training" in done.stdout  # stages 2 and 3 ran at once
+    # First only the models (a new task's failure rule is measured on them), then the rest from the caches.
+    models = subprocess.run(["bash", "scripts/demo.sh"], cwd=ROOT, env={**env, "DEMO_UNTIL": "models"},
+                            capture_output=True, text=True, timeout=3500)
+    assert models.returncode == 0, models.stdout[-3000:] + models.stderr[-3000:]
+    assert "beside the MPM's training" in models.stdout  # stages 2 and 3 ran at once
+    assert "stopping after the policy and the MPM" in models.stdout and "== 4/8" not in models.stdout
     side = (runs / "second_core.log").read_text()
     assert "trained to step 30" in side and "1/1 demos relabelled" in side  # the policy, then the expert demo
-    for stage in range(1, 9):
+    done = subprocess.run(["bash", "scripts/demo.sh"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=3500)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    for cached in ("1/8 demos: cached", "2/8 policy: cached", "3/8 MPM: cached"):
+        assert cached in done.stdout
+    for stage in range(4, 9):
         if stage != 6:  # 6 is the DAgger round, off here
             assert f"== {stage}/8" in done.stdout
     table = (runs / "table" / "table.md").read_text()
