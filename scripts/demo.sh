@@ -100,7 +100,7 @@ if [[ ! -f "$mpm/.done" ]]; then
   # Every step a training frame (held-out stays the 5 Hz ticks): 4x the frames, measured worth it.
   $PHOENIX data mpm --demos "$data" --out "$mpm_data" --train-stride 1 --overwrite
   resume=(--overwrite)
-  [[ -d "$mpm/checkpoints" ]] && resume=(--resume)
+  [[ -d "$mpm/checkpoints" || -d "$mpm/tower_pretraining" ]] && resume=(--resume)
   $PHOENIX train mpm --data "$mpm_data" --out "$mpm" --preset cpu "${resume[@]}"
   touch "$mpm/.done"
 else
@@ -149,7 +149,7 @@ $PHOENIX corrections inspect "$corrections" --contact-sheet "$RUNS/${TASK}_failu
 if [[ ! -f "$mcm/.done" ]]; then
   step "5/8 training the cpu MCM on the correction data, turn 2 on every tick (10-30 min on 2 cores)"
   resume=(--overwrite)
-  [[ -d "$mcm/checkpoints" ]] && resume=(--resume)
+  [[ -d "$mcm/checkpoints" || -d "$mcm/tower_pretraining" ]] && resume=(--resume)
   # --turn2 all: turn 2 learns the oracle's answer at every tick, not only at the failures
   # (held-out F1 88.6% against 80.2%; docs/benchmarks.md).
   # --threads 0: both cores on an idle machine, one if another job is busy (two threads beside a

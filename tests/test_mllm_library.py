@@ -422,6 +422,40 @@ def test_tower_pretraining_teaches_the_tower_before_the_llava(tmp_path):
     assert state["tower_pretraining"]["epochs"] == 12 and result.steps == 2
 
 
+def test_tower_pretraining_resumes_after_its_last_finished_epoch(tmp_path):
+    """The `cpu` recipe's tower pretraining runs for half an hour or more: a run stopped in it
+    resumes after its last finished epoch, to the weights an uninterrupted run ends with."""
+    from phoenix.mllm.tower_pretraining import STATE_DIR, TowerStateError, pretrain_tower, vision_tower
+    from phoenix.mllm.training import RunConfig, TrainingError, new_model, train_mllm
+
+    samples = class_samples(4)
+    run = tmp_path / "run"
+    cfg = RunConfig(preset=tiny_preset(tower_pretrain_epochs=3, augment_shift=1), out=run, purpose="mpm",
+                    vocabulary_hash=vocabulary_hash(), progress=False, max_steps=1, tokenizer_corpus=list(VOCABULARY))
+
+    def tower_after(epochs: int, state_dir=None):
+        mllm = new_model(cfg, samples)
+        summary = pretrain_tower(mllm, samples, epochs, seed=0, shift=1, progress=False, state_dir=state_dir)
+        return vision_tower(mllm.model).state_dict(), summary
+
+    whole, whole_summary = tower_after(3)
+    tower_after(2, run / STATE_DIR)  # stopped after two of three epochs
+    assert json.loads((run / STATE_DIR / "state.json").read_text())["epochs_done"] == 2
+    resumed, resumed_summary = tower_after(3, run / STATE_DIR)
+    assert all(torch.equal(whole[k], resumed[k]) for k in whole) and resumed_summary == whole_summary
+    # Data with other answers is refused, naming what to do.
+    other = [replace(s, answer=CLASS_ANSWERS[0]) if s.answer == CLASS_ANSWERS[1] else s for s in samples]
+    with pytest.raises(TowerStateError, match="--overwrite"):
+        pretrain_tower(new_model(cfg, other), other, 3, progress=False, state_dir=run / STATE_DIR)
+    # A run stopped in or after its pretraining, before a checkpoint, resumes with --resume (here
+    # all three epochs are done: it goes on to the LLaVA); a run with neither refuses.
+    result = train_mllm(replace(cfg, resume=True), samples)
+    log = json.loads((run / "train_log.json").read_text())
+    assert result.steps == 1 and log["tower_pretraining"] == whole_summary
+    with pytest.raises(TrainingError, match="no checkpoints to resume"):
+        train_mllm(replace(cfg, out=tmp_path / "empty", resume=True), samples)
+
+
 def test_tower_lr_scale_gives_the_tower_its_own_rate():
     from phoenix.mllm.training import RunConfig, new_model, param_groups
 

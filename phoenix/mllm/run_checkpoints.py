@@ -14,6 +14,7 @@ from phoenix.mllm.lora import is_adapter
 from phoenix.mllm.presets import TrainPreset
 from phoenix.mllm.run_config import RunConfig, TrainingError
 from phoenix.mllm.state_io import save_optimizer, save_rng
+from phoenix.mllm.tower_pretraining import saved_state_meta
 
 STATE_FILE = "trainer_state.json"
 KEEP_CHECKPOINTS = 2
@@ -34,11 +35,13 @@ def read_state(checkpoint: Path) -> dict:
 
 
 def saved_preset(out: Path) -> TrainPreset | None:
-    """The preset the run in `out` was started with, from its latest checkpoint (None: none)."""
+    """The preset the run in `out` was started with, from its latest checkpoint, or from its
+    tower pretraining's state if it stopped before one (None: neither)."""
     checkpoints = list_checkpoints(Path(out))
-    if not checkpoints:
-        return None
-    raw = read_state(checkpoints[-1]).get("preset")
+    if checkpoints:
+        raw = read_state(checkpoints[-1]).get("preset")
+    else:
+        raw = (saved_state_meta(out) or {}).get("preset")
     return TrainPreset.from_json(raw) if raw else None
 
 
@@ -47,7 +50,7 @@ def prepare_out(cfg: RunConfig) -> list[Path]:
     written (empty, or emptied with `cfg.overwrite`)."""
     existing = list_checkpoints(cfg.out)
     if cfg.resume:
-        if not existing:
+        if not existing and saved_state_meta(cfg.out) is None:  # a run stopped in its tower pretraining resumes there
             raise TrainingError(f"{cfg.out}: no checkpoints to resume from")
         return existing
     if cfg.out.exists() and any(cfg.out.iterdir()):

@@ -51,7 +51,8 @@ from phoenix.mllm.run_checkpoints import (
 )
 from phoenix.mllm.run_config import RunConfig, TrainingError, TrainResult
 from phoenix.mllm.state_io import load_optimizer, load_rng
-from phoenix.mllm.tower_pretraining import pretrain_tower
+from phoenix.mllm.tower_pretraining import STATE_DIR as TOWER_STATE_DIR
+from phoenix.mllm.tower_pretraining import TowerStateError, pretrain_tower
 from phoenix.threads import resolve_threads
 
 __all__ = [
@@ -83,9 +84,13 @@ def _starting_model(
     else:
         mllm = new_model(cfg, train)
         if preset.tower_pretrain_epochs > 0 and preset.small_model is not None:
-            state["tower_pretraining"] = pretrain_tower(
-                mllm, train, preset.tower_pretrain_epochs, cfg.seed, preset.augment_shift, cfg.progress, heldout=val
-            )
+            try:
+                state["tower_pretraining"] = pretrain_tower(
+                    mllm, train, preset.tower_pretrain_epochs, cfg.seed, preset.augment_shift, cfg.progress, heldout=val,
+                    state_dir=cfg.out / TOWER_STATE_DIR, run_meta={"preset": preset.to_json()},
+                )
+            except TowerStateError as exc:
+                raise TrainingError(str(exc)) from None
         else:
             # A fresh, unpretrained tower has everything to learn: no reduced rate for it.
             preset = replace(preset, tower_lr_scale=1.0)
