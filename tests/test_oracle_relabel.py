@@ -103,3 +103,40 @@ def test_the_look_ahead_depends_on_the_state_and_gripper_command_only():
         env.close()
         if fresh is not None:
             fresh.close()
+
+
+def test_label_sensitivity_moves_only_the_objects_in_no_hand(clean_demo):
+    """benchmarks/oracle_label_sensitivity.py's perturbation: each object not grasped moves the
+    asked distance horizontally; a grasped one stays; 0 mm is the state itself."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "oracle_label_sensitivity.py"
+    spec = importlib.util.spec_from_file_location("oracle_label_sensitivity", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    with h5py.File(clean_demo) as f:
+        states, xml = f["data/demo_0/states"][()], str(f["data/demo_0"].attrs["model_file"])
+        actions = f["data/demo_0/actions"][()]
+    oracle = LookaheadOracle("Lift", xml)
+    try:
+        commands = oracle.shadow.gripper_commands(actions)
+        rng = np.random.default_rng(0)
+
+        def cube(state, command):
+            oracle.shadow.set_sim_state(state, command)
+            pose = oracle.shadow.privileged().objects["cube"]
+            return pose.pos.copy(), pose.grasped
+
+        start, grasped = cube(states[0], commands[0])
+        assert not grasped
+        moved, _ = cube(module.moved_state(oracle, states[0], commands[0], 0.005, rng), commands[0])
+        assert np.linalg.norm((moved - start)[:2]) == pytest.approx(0.005, abs=1e-6) and moved[2] == pytest.approx(start[2])
+        same = module.moved_state(oracle, states[0], commands[0], 0.0, rng)
+        assert oracle.instruction(same, commands[0]) == oracle.instruction(states[0], commands[0])
+        held = next(t for t in range(len(states)) if cube(states[t], commands[t])[1])  # the expert lifts it
+        before, _ = cube(states[held], commands[held])
+        after, _ = cube(module.moved_state(oracle, states[held], commands[held], 0.01, rng), commands[held])
+        np.testing.assert_allclose(after, before, atol=1e-9)
+    finally:
+        oracle.close()
