@@ -16,7 +16,9 @@ approach can hold.
 learning curve on a fixed held-out side); `--extra-train-sources phoenix` adds every episode of
 other sources to the training side only. `--shift N` trains on randomly shifted frames (the `cpu`
 preset's MLLMs use 3 pixels); `--arch keypoints` swaps the flattened features for a
-spatial-softmax head.
+spatial-softmax head. `--blind-corrector` keeps the proposal from the corrector head, as the
+MCM's second turn never sees it (only the goal); with `--corrector-on all` and a proposal in view,
+the head can learn to copy the proposal, which the MCM cannot.
 
 `--by-disagreement`: the corrector head learns the right instruction on every record (not only
 on failures) and a failure is predicted when its answer differs from the proposal (the
@@ -48,8 +50,9 @@ from phoenix.vocabulary import VOCABULARY_SIZE  # noqa: E402
 
 
 class StandIn(nn.Module):
-    def __init__(self, size: int, views: int = 1) -> None:
+    def __init__(self, size: int, views: int = 1, blind_corrector: bool = False) -> None:
         super().__init__()
+        self.blind_corrector = blind_corrector
         side = -(-size // 8)
         self.conv = nn.Sequential(nn.Conv2d(3 * views, 32, 3, 2, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(),
                                   nn.Conv2d(64, 64, 3, 2, 1), nn.ReLU(), nn.Flatten(), nn.Linear(64 * side * side, 256))
@@ -58,8 +61,9 @@ class StandIn(nn.Module):
         self.corrected = nn.Sequential(nn.ReLU(), nn.Linear(256, VOCABULARY_SIZE))
 
     def forward(self, x: torch.Tensor, proposal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.conv(x) + self.proposal(proposal)
-        return self.failure(h)[:, 0], self.corrected(h)
+        seen = self.conv(x)
+        h = seen + self.proposal(proposal)
+        return self.failure(h)[:, 0], self.corrected(seen if self.blind_corrector else h)
 
 
 class SpatialSoftmax(nn.Module):
@@ -78,8 +82,8 @@ class KeypointStandIn(StandIn):
     """The stand-in with a spatial-softmax head in place of the flattened features: does a
     model built to say where things are fix the direction the corrector asks for?"""
 
-    def __init__(self, size: int, views: int = 1, keypoints: int = 32) -> None:
-        super().__init__(size, views)
+    def __init__(self, size: int, views: int = 1, blind_corrector: bool = False, keypoints: int = 32) -> None:
+        super().__init__(size, views, blind_corrector)
         self.conv = nn.Sequential(nn.Conv2d(3 * views, 32, 3, 1, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(),
                                   nn.Conv2d(64, 64, 3, 1, 1), nn.ReLU(), nn.Conv2d(64, keypoints, 1), SpatialSoftmax(),
                                   nn.Linear(2 * keypoints, 256), nn.ReLU(), nn.Linear(256, 256))
@@ -130,6 +134,8 @@ def main() -> None:
                         help="sources whose episodes join the training side whole, e.g. phoenix,expert")
     parser.add_argument("--arch", choices=("cnn", "keypoints"), default="cnn",
                         help="cnn: flattened conv features; keypoints: a spatial-softmax head")
+    parser.add_argument("--blind-corrector", action="store_true",
+                        help="the corrector head sees the frame only, not the proposal (as the MCM's turn 2)")
     parser.add_argument("--shift", type=int, default=0,
                         help="random image shift in pixels during training (the cpu preset's MLLMs train with 3)")
     args = parser.parse_args()
@@ -168,7 +174,7 @@ def main() -> None:
         print(f"+ {len(extra)} MPM training frames for the corrector head")
     else:
         ex = ey = None
-    net = (KeypointStandIn if args.arch == "keypoints" else StandIn)(args.size, len(cameras))
+    net = (KeypointStandIn if args.arch == "keypoints" else StandIn)(args.size, len(cameras), args.blind_corrector)
     shift_generator = torch.Generator().manual_seed(args.seed)
     opt = torch.optim.AdamW(net.parameters(), 1e-3, weight_decay=1e-4)
     pos_weight = ((len(ftr) - ftr.sum()) / ftr.sum().clamp(min=1.0)).detach()  # failures are the rarer class

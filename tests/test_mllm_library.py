@@ -168,6 +168,33 @@ def test_scoring_many_frames_at_once_equals_scoring_each_alone(random_mllm, monk
     assert not np.allclose(together[0].logprobs, together[1].logprobs)  # different frames, different scores
 
 
+def test_requests_with_other_candidates_share_the_pass_and_score_as_alone(random_mllm, monkeypatch):
+    """An MCM batch mixes first-turn answers and second-turn instructions: one prefill and one
+    tree pass for all (the smaller trees padded), each request scored as it would be alone."""
+    mllm, _ = random_mllm
+    rng = np.random.default_rng(5)
+    answers = ("No.", "Yes. The gripper is open. I need to grasp the red cube.", "Yes. I need to lift the red cube.")
+    one_token = ("No.",)  # a single candidate: the smallest tree
+    other = mpm_human_turn("lift the red cube off the table and hold it up high")
+    requests = [ScoreRequest(class_image(0, rng=rng), TURN, tuple(VOCABULARY)),
+                ScoreRequest(class_image(1, rng=rng), other, answers),
+                ScoreRequest(class_image(2, rng=rng), TURN, one_token),
+                ScoreRequest(class_image(1, rng=rng), TURN, answers)]
+    import phoenix.mllm.decoding as decoding
+
+    passes = []
+    real_group = decoding._score_group
+    monkeypatch.setattr(decoding, "_score_group", lambda m, group: passes.append(len(group)) or real_group(m, group))
+    together = score_candidates_many(mllm, requests)
+    assert passes == [4]
+    monkeypatch.undo()
+    for request, scores in zip(requests, together):
+        alone = score_candidates(mllm, request.image, request.human_turn, request.candidates)
+        assert len(scores.logprobs) == len(request.candidates)
+        np.testing.assert_allclose(scores.logprobs, alone.logprobs, atol=1e-4)
+        assert list(scores.token_counts) == list(alone.token_counts)
+
+
 @pytest.mark.parametrize("workers", [1, 2])
 def test_the_scoring_batcher_answers_concurrent_callers_and_stragglers_after_close(random_mllm, workers):
     from concurrent.futures import ThreadPoolExecutor

@@ -108,7 +108,6 @@ class CandidateTree:
     token: torch.Tensor  # (n, L)
     mask: torch.Tensor  # (n, L) bool
     counts: np.ndarray  # (n,) answer tokens of each candidate, EOS included
-    key: tuple  # the candidates' token sequences: requests with equal keys share a pass
 
 
 @lru_cache(maxsize=64)
@@ -139,7 +138,7 @@ def _candidate_tree(codec, human_turn: str, candidates: tuple[str, ...]) -> Cand
     return CandidateTree(
         first=torch.tensor([e[0] for e in encoded]), tokens=torch.tensor(tokens, dtype=torch.long),
         depth=torch.tensor(depth, dtype=torch.long), ancestors=ancestors, node=node, token=token, mask=mask,
-        counts=np.array([len(e) for e in encoded]), key=tuple(tuple(e) for e in encoded),
+        counts=np.array([len(e) for e in encoded]),
     )
 
 
@@ -158,19 +157,18 @@ def score_candidates(mllm: MLLM, image: np.ndarray, human_turn: str, candidates:
 
 
 def score_candidates_many(mllm: MLLM, requests: Sequence[ScoreRequest]) -> list[CandidateScores]:
-    """`score_candidates` for several frames at once: requests whose candidates tokenise the same
-    share one prefill and one tree pass. Prompts of different lengths are left-padded, and the
+    """`score_candidates` for several frames at once, in one prefill and one tree pass, whatever
+    their candidates (an MCM batch mixes first-turn answers and second-turn instructions).
+    Prompts of different lengths are left-padded, trees of different sizes right-padded, and the
     padding is masked out and left out of the positions, so each request gets the scores it gets
     alone (to float rounding)."""
-    from phoenix.batching import grouped
-
     for r in requests:
         if not r.candidates:
             raise ValueError("no candidates to score")
     # Each request tokenised once: (request, its prompt ids, its candidates' tree).
     prepared = [(r, mllm.codec.prompt_ids(r.human_turn), _candidate_tree(mllm.codec, r.human_turn, r.candidates))
                 for r in requests]
-    return grouped(prepared, lambda item: item[2].key, lambda group: _score_group(mllm, group))
+    return _score_group(mllm, prepared)
 
 
 # Attention implementations that take a custom 4D mask (the tree's); flash attention does not.
@@ -188,16 +186,31 @@ def _left_padded(prompts: list[list[int]], pad_id: int) -> tuple[torch.Tensor, t
     return ids, real
 
 
+def _tree_inputs(trees: list[CandidateTree], pad_id: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Each row's tree nodes right-padded to the largest: (b, N) tokens and depths, and the
+    (b, N, N) node-to-node visibility (a pad node sees only itself, so no row is fully masked)."""
+    n = max(len(t.tokens) for t in trees)
+    tokens = torch.full((len(trees), n), pad_id, dtype=torch.long)
+    depth = torch.zeros((len(trees), n), dtype=torch.long)
+    sees = torch.eye(n, dtype=torch.bool).repeat(len(trees), 1, 1)
+    for i, tree in enumerate(trees):
+        k = len(tree.tokens)
+        tokens[i, :k], depth[i, :k], sees[i, :k, :k] = tree.tokens, tree.depth, tree.ancestors
+    return tokens, depth, sees
+
+
 @torch.inference_mode()
 def _score_group(mllm: MLLM, group: list[tuple]) -> list[CandidateScores]:
-    """One prefill and one tree pass for requests whose candidates are the same."""
+    """One prefill and one tree pass for the requests of `group` (request, prompt ids, tree)."""
     attention = mllm.model.config._attn_implementation
     if attention not in TREE_ATTENTION:
         raise ValueError(f"scored decoding needs {' or '.join(TREE_ATTENTION)} attention; the model uses {attention!r}")
-    device, dtype, tree = mllm.device, mllm.model.dtype, group[0][2]
+    device, dtype = mllm.device, mllm.model.dtype
+    pad_id = mllm.tokenizer.pad_token_id or 0
+    trees = [tree for _, _, tree in group]
     lengths = torch.tensor([len(prompt) for _, prompt, _ in group], device=device)
-    ids, real = (t.to(device) for t in _left_padded([prompt for _, prompt, _ in group], mllm.tokenizer.pad_token_id or 0))
-    b, width, n_nodes = ids.shape[0], ids.shape[1], len(tree.tokens)
+    ids, real = (t.to(device) for t in _left_padded([prompt for _, prompt, _ in group], pad_id))
+    b, width = ids.shape
     blocked = torch.finfo(dtype).min
     padded = bool((lengths != width).any())
     prefill = {}
@@ -208,22 +221,24 @@ def _score_group(mllm: MLLM, group: list[tuple]) -> list[CandidateScores]:
                    "position_ids": (real.long().cumsum(dim=1) - 1).clamp(min=0)}
     out = mllm.model(input_ids=ids, pixel_values=mllm.pixel_values([r.image for r, _, _ in group]),
                      use_cache=True, logits_to_keep=1, **prefill)
-    total = torch.log_softmax(out.logits[:, -1].float(), dim=-1)[:, tree.first.to(device)]  # log P(token 1 | prompt)
-    if n_nodes:
+    first = torch.log_softmax(out.logits[:, -1].float(), dim=-1)  # (b, vocab): log P(token 1 | prompt)
+    totals = [first[i, tree.first.to(device)] for i, tree in enumerate(trees)]
+    if any(len(tree.tokens) for tree in trees):
+        tokens, depth, sees = (t.to(device) for t in _tree_inputs(trees, pad_id))
+        n_nodes = tokens.shape[1]
         visible = torch.full((b, n_nodes, width + n_nodes), blocked, dtype=dtype, device=device)
         visible[:, :, :width].masked_fill_(real[:, None, :], 0)  # the prompt's real tokens
-        visible[:, :, width:].masked_fill_(tree.ancestors.to(device)[None], 0)  # the node's own branch
-        follow = mllm.model(
-            input_ids=tree.tokens.to(device).repeat(b, 1),
-            position_ids=lengths[:, None] + tree.depth.to(device)[None],
-            attention_mask=visible[:, None],
-            cache=out.cache, use_cache=True,
-        )
+        visible[:, :, width:].masked_fill_(sees, 0)  # the node's own branch
+        follow = mllm.model(input_ids=tokens, position_ids=lengths[:, None] + depth, attention_mask=visible[:, None],
+                            cache=out.cache, use_cache=True)
         logp = torch.log_softmax(follow.logits.float(), dim=-1)  # (b, N, vocab)
-        node, token, mask = (t.to(device) for t in (tree.node, tree.token, tree.mask))
-        total = total + (logp[:, node, token] * mask).sum(dim=-1)  # (b, n): log P(token j+1 | prompt, <=j)
+        for i, tree in enumerate(trees):
+            if len(tree.tokens):
+                node, token, mask = (t.to(device) for t in (tree.node, tree.token, tree.mask))
+                totals[i] = totals[i] + (logp[i, node, token] * mask).sum(dim=-1)  # log P(token j+1 | prompt, <=j)
     results = []
-    for row, length in zip(total.cpu().numpy().astype(np.float64), lengths.tolist()):
+    for total, tree, length in zip(totals, trees, lengths.tolist()):
+        row = total.cpu().numpy().astype(np.float64)
         probabilities = np.exp(row - row.max())
         results.append(CandidateScores(row, probabilities / probabilities.sum(), length, tree.counts))
     return results
