@@ -34,7 +34,7 @@ MCM_VIEW=robot0_eye_in_hand  # the MCM looks through the wrist (held-out F1 82.6
 # task, from its ceiling rows (services/simulator/correction.py FROZEN_RULES; gripper for Stack_D0).
 RULE=${DEMO_RULE:-$(.venv/bin/python -c "from services.simulator.correction import frozen_rule; print(frozen_rule('$TASK'))")}
 CACHE=${DEMO_CACHE:-cache/demo}
-RUNS=${DEMO_RUNS:-runs/demo}
+RUNS=${DEMO_RUNS:-runs/demo/$TASK}  # per task, as the caches are named per task
 mkdir -p "$CACHE" "$RUNS"
 
 data="$CACHE/${TASK}_${DEMOS}_perturbed_probes.hdf5"
