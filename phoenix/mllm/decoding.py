@@ -108,6 +108,7 @@ class CandidateTree:
     token: torch.Tensor  # (n, L)
     mask: torch.Tensor  # (n, L) bool
     counts: np.ndarray  # (n,) answer tokens of each candidate, EOS included
+    key: tuple  # the candidates' token sequences: rows with equal keys are gathered at once
 
 
 @lru_cache(maxsize=64)
@@ -138,7 +139,7 @@ def _candidate_tree(codec, human_turn: str, candidates: tuple[str, ...]) -> Cand
     return CandidateTree(
         first=torch.tensor([e[0] for e in encoded]), tokens=torch.tensor(tokens, dtype=torch.long),
         depth=torch.tensor(depth, dtype=torch.long), ancestors=ancestors, node=node, token=token, mask=mask,
-        counts=np.array([len(e) for e in encoded]),
+        counts=np.array([len(e) for e in encoded]), key=tuple(tuple(e) for e in encoded),
     )
 
 
@@ -222,9 +223,23 @@ def _score_group(mllm: MLLM, group: list[tuple]) -> list[CandidateScores]:
     out = mllm.model(input_ids=ids, pixel_values=mllm.pixel_values([r.image for r, _, _ in group]),
                      use_cache=True, logits_to_keep=1, **prefill)
     first = torch.log_softmax(out.logits[:, -1].float(), dim=-1)  # (b, vocab): log P(token 1 | prompt)
-    totals = [first[i, tree.first.to(device)] for i, tree in enumerate(trees)]
+    # Rows whose candidates tokenise the same share a tree: their scores are gathered at once.
+    by_tree: dict[tuple, list[int]] = {}
+    for i, tree in enumerate(trees):
+        by_tree.setdefault(tree.key, []).append(i)
+    totals: list[np.ndarray | None] = [None] * b
+    every = len(by_tree) == 1  # one candidate set (an MPM batch): no padding, no row selection
+
+    def rows_of(values: torch.Tensor, rows: list[int]) -> torch.Tensor:
+        return values if every else values[rows]
+
+    scored = {key: rows_of(first, rows)[:, trees[rows[0]].first.to(device)] for key, rows in by_tree.items()}  # (rows, n)
     if any(len(tree.tokens) for tree in trees):
-        tokens, depth, sees = (t.to(device) for t in _tree_inputs(trees, pad_id))
+        if every:
+            tokens, depth, sees = trees[0].tokens.repeat(b, 1), trees[0].depth[None], trees[0].ancestors[None]
+        else:
+            tokens, depth, sees = _tree_inputs(trees, pad_id)
+        tokens, depth, sees = tokens.to(device), depth.to(device), sees.to(device)
         n_nodes = tokens.shape[1]
         visible = torch.full((b, n_nodes, width + n_nodes), blocked, dtype=dtype, device=device)
         visible[:, :, :width].masked_fill_(real[:, None, :], 0)  # the prompt's real tokens
@@ -232,13 +247,17 @@ def _score_group(mllm: MLLM, group: list[tuple]) -> list[CandidateScores]:
         follow = mllm.model(input_ids=tokens, position_ids=lengths[:, None] + depth, attention_mask=visible[:, None],
                             cache=out.cache, use_cache=True)
         logp = torch.log_softmax(follow.logits.float(), dim=-1)  # (b, N, vocab)
-        for i, tree in enumerate(trees):
+        for key, rows in by_tree.items():
+            tree = trees[rows[0]]
             if len(tree.tokens):
                 node, token, mask = (t.to(device) for t in (tree.node, tree.token, tree.mask))
-                totals[i] = totals[i] + (logp[i, node, token] * mask).sum(dim=-1)  # log P(token j+1 | prompt, <=j)
+                # log P(token j+1 | prompt, tokens <= j), summed over each candidate's tokens
+                scored[key] = scored[key] + (rows_of(logp, rows)[:, node, token] * mask).sum(dim=-1)
+    for key, rows in by_tree.items():
+        for i, row in zip(rows, scored[key].cpu().numpy().astype(np.float64)):
+            totals[i] = row
     results = []
-    for total, tree, length in zip(totals, trees, lengths.tolist()):
-        row = total.cpu().numpy().astype(np.float64)
+    for row, tree, length in zip(totals, trees, lengths.tolist()):
         probabilities = np.exp(row - row.max())
         results.append(CandidateScores(row, probabilities / probabilities.sum(), length, tree.counts))
     return results
