@@ -200,6 +200,25 @@ def _tree_inputs(trees: list[CandidateTree], pad_id: int) -> tuple[torch.Tensor,
     return tokens, depth, sees
 
 
+def _prefill_batch(mllm: MLLM, group: list[tuple]):
+    """The prompts of `group`, left-padded, through the model once: (output with its cache, the
+    (b, L) mask of real prompt tokens, each prompt's length)."""
+    device, dtype = mllm.device, mllm.model.dtype
+    lengths = torch.tensor([len(prompt) for _, prompt, _ in group], device=device)
+    ids, real = (t.to(device) for t in _left_padded([prompt for _, prompt, _ in group], mllm.tokenizer.pad_token_id or 0))
+    width = ids.shape[1]
+    prefill = {}
+    if bool((lengths != width).any()):  # causal over the real tokens; a pad sees itself only, so no row is fully masked
+        causal = torch.ones((width, width), dtype=torch.bool, device=device).tril()
+        allowed = (causal[None] & real[:, None, :]) | torch.eye(width, dtype=torch.bool, device=device)[None]
+        prefill = {"attention_mask": torch.zeros(allowed.shape, dtype=dtype, device=device)
+                   .masked_fill_(~allowed, torch.finfo(dtype).min)[:, None],
+                   "position_ids": (real.long().cumsum(dim=1) - 1).clamp(min=0)}
+    out = mllm.model(input_ids=ids, pixel_values=mllm.pixel_values([r.image for r, _, _ in group]),
+                     use_cache=True, logits_to_keep=1, **prefill)
+    return out, real, lengths
+
+
 @torch.inference_mode()
 def _score_group(mllm: MLLM, group: list[tuple]) -> list[CandidateScores]:
     """One prefill and one tree pass for the requests of `group` (request, prompt ids, tree)."""
@@ -207,21 +226,10 @@ def _score_group(mllm: MLLM, group: list[tuple]) -> list[CandidateScores]:
     if attention not in TREE_ATTENTION:
         raise ValueError(f"scored decoding needs {' or '.join(TREE_ATTENTION)} attention; the model uses {attention!r}")
     device, dtype = mllm.device, mllm.model.dtype
-    pad_id = mllm.tokenizer.pad_token_id or 0
     trees = [tree for _, _, tree in group]
-    lengths = torch.tensor([len(prompt) for _, prompt, _ in group], device=device)
-    ids, real = (t.to(device) for t in _left_padded([prompt for _, prompt, _ in group], pad_id))
-    b, width = ids.shape
+    out, real, lengths = _prefill_batch(mllm, group)
+    b, width = real.shape
     blocked = torch.finfo(dtype).min
-    padded = bool((lengths != width).any())
-    prefill = {}
-    if padded:  # causal over the real tokens; a pad sees itself only, so no row is fully masked
-        causal = torch.ones((width, width), dtype=torch.bool, device=device).tril()
-        allowed = (causal[None] & real[:, None, :]) | torch.eye(width, dtype=torch.bool, device=device)[None]
-        prefill = {"attention_mask": torch.zeros(allowed.shape, dtype=dtype, device=device).masked_fill_(~allowed, blocked)[:, None],
-                   "position_ids": (real.long().cumsum(dim=1) - 1).clamp(min=0)}
-    out = mllm.model(input_ids=ids, pixel_values=mllm.pixel_values([r.image for r, _, _ in group]),
-                     use_cache=True, logits_to_keep=1, **prefill)
     first = torch.log_softmax(out.logits[:, -1].float(), dim=-1)  # (b, vocab): log P(token 1 | prompt)
     # Rows whose candidates tokenise the same share a tree: their scores are gathered at once.
     by_tree: dict[tuple, list[int]] = {}
@@ -238,7 +246,7 @@ def _score_group(mllm: MLLM, group: list[tuple]) -> list[CandidateScores]:
         if every:
             tokens, depth, sees = trees[0].tokens.repeat(b, 1), trees[0].depth[None], trees[0].ancestors[None]
         else:
-            tokens, depth, sees = _tree_inputs(trees, pad_id)
+            tokens, depth, sees = _tree_inputs(trees, mllm.tokenizer.pad_token_id or 0)
         tokens, depth, sees = tokens.to(device), depth.to(device), sees.to(device)
         n_nodes = tokens.shape[1]
         visible = torch.full((b, n_nodes, width + n_nodes), blocked, dtype=dtype, device=device)
