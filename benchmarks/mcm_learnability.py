@@ -142,9 +142,13 @@ def main() -> None:
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)
     dataset = CorrectionDataset(args.dataset)
-    records = dataset.records(sources=args.sources.split(","))
-    if args.rule:
-        records = rejudge(records, set(args.rule.split(",")))
+
+    def load(sources: str) -> list:
+        """The records of these sources, re-judged under `--rule` if given."""
+        loaded = dataset.records(sources=sources.split(","))
+        return rejudge(loaded, set(args.rule.split(","))) if args.rule else loaded
+
+    records = load(args.sources)
     train, held = split_by_episode(records, args.heldout, args.seed)
     if args.train_episodes is not None:
         episodes = sorted({r.episode for r in train})
@@ -152,9 +156,7 @@ def main() -> None:
         keep = set(episodes[:args.train_episodes])
         train = [r for r in train if r.episode in keep]
     if args.extra_train_sources:
-        extra_records = dataset.records(sources=args.extra_train_sources.split(","))
-        if args.rule:
-            extra_records = rejudge(extra_records, set(args.rule.split(",")))
+        extra_records = load(args.extra_train_sources)
         print(f"+ {len(extra_records)} training records of {len({r.episode for r in extra_records})} episodes "
               f"({args.extra_train_sources})")
         train = train + extra_records
@@ -180,13 +182,13 @@ def main() -> None:
     pos_weight = ((len(ftr) - ftr.sum()) / ftr.sum().clamp(min=1.0)).detach()  # failures are the rarer class
     start = time.perf_counter()
     top1s: list[float] = []
+    corrector_on_every = args.by_disagreement or args.corrector_on == "all"
     for epoch in range(args.epochs):
         net.train()
         for b in torch.randperm(len(xtr)).split(64):
             flog, clog = net(random_shift(xtr[b], args.shift, shift_generator), ptr[b])
             loss = F.binary_cross_entropy_with_logits(flog, ftr[b], pos_weight=pos_weight)
-            every = args.by_disagreement or args.corrector_on == "all"
-            mask = torch.ones_like(ftr[b], dtype=torch.bool) if every else ftr[b] > 0
+            mask = torch.ones_like(ftr[b], dtype=torch.bool) if corrector_on_every else ftr[b] > 0
             if mask.any():
                 loss = loss + F.cross_entropy(clog[mask], ctr[b][mask])
             if ex is not None:

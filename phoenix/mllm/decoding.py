@@ -51,10 +51,8 @@ class CandidateScores:
 
 
 def _prefill(mllm: MLLM, image: np.ndarray, human_turn: str):
-    ids = mllm.codec.prompt_ids(human_turn)
-    input_ids = torch.tensor([ids], device=mllm.device)
-    out = mllm.model(input_ids=input_ids, pixel_values=mllm.pixel_values([image]), use_cache=True, logits_to_keep=1)
-    return out.logits[0, -1].float(), out.cache, len(ids)
+    out, _, lengths = _prefill_batch(mllm, [image], [mllm.codec.prompt_ids(human_turn)])
+    return out.logits[0, -1].float(), out.cache, int(lengths[0])
 
 
 @torch.inference_mode()
@@ -200,12 +198,12 @@ def _tree_inputs(trees: list[CandidateTree], pad_id: int) -> tuple[torch.Tensor,
     return tokens, depth, sees
 
 
-def _prefill_batch(mllm: MLLM, group: list[tuple]):
-    """The prompts of `group`, left-padded, through the model once: (output with its cache, the
-    (b, L) mask of real prompt tokens, each prompt's length)."""
+def _prefill_batch(mllm: MLLM, images: Sequence[np.ndarray], prompts: list[list[int]]):
+    """The prompts (token ids) with their images, left-padded, through the model once: (output
+    with its cache, the (b, L) mask of real prompt tokens, each prompt's length)."""
     device, dtype = mllm.device, mllm.model.dtype
-    lengths = torch.tensor([len(prompt) for _, prompt, _ in group], device=device)
-    ids, real = (t.to(device) for t in _left_padded([prompt for _, prompt, _ in group], mllm.tokenizer.pad_token_id or 0))
+    lengths = torch.tensor([len(prompt) for prompt in prompts], device=device)
+    ids, real = (t.to(device) for t in _left_padded(prompts, mllm.tokenizer.pad_token_id or 0))
     width = ids.shape[1]
     prefill = {}
     if bool((lengths != width).any()):  # causal over the real tokens; a pad sees itself only, so no row is fully masked
@@ -214,8 +212,8 @@ def _prefill_batch(mllm: MLLM, group: list[tuple]):
         prefill = {"attention_mask": torch.zeros(allowed.shape, dtype=dtype, device=device)
                    .masked_fill_(~allowed, torch.finfo(dtype).min)[:, None],
                    "position_ids": (real.long().cumsum(dim=1) - 1).clamp(min=0)}
-    out = mllm.model(input_ids=ids, pixel_values=mllm.pixel_values([r.image for r, _, _ in group]),
-                     use_cache=True, logits_to_keep=1, **prefill)
+    out = mllm.model(input_ids=ids, pixel_values=mllm.pixel_values(list(images)), use_cache=True, logits_to_keep=1,
+                     **prefill)
     return out, real, lengths
 
 
@@ -227,7 +225,7 @@ def _score_group(mllm: MLLM, group: list[tuple]) -> list[CandidateScores]:
         raise ValueError(f"scored decoding needs {' or '.join(TREE_ATTENTION)} attention; the model uses {attention!r}")
     device, dtype = mllm.device, mllm.model.dtype
     trees = [tree for _, _, tree in group]
-    out, real, lengths = _prefill_batch(mllm, group)
+    out, real, lengths = _prefill_batch(mllm, [r.image for r, _, _ in group], [prompt for _, prompt, _ in group])
     b, width = real.shape
     blocked = torch.finfo(dtype).min
     first = torch.log_softmax(out.logits[:, -1].float(), dim=-1)  # (b, vocab): log P(token 1 | prompt)
@@ -235,15 +233,13 @@ def _score_group(mllm: MLLM, group: list[tuple]) -> list[CandidateScores]:
     by_tree: dict[tuple, list[int]] = {}
     for i, tree in enumerate(trees):
         by_tree.setdefault(tree.key, []).append(i)
-    totals: list[np.ndarray | None] = [None] * b
-    every = len(by_tree) == 1  # one candidate set (an MPM batch): no padding, no row selection
 
     def rows_of(values: torch.Tensor, rows: list[int]) -> torch.Tensor:
-        return values if every else values[rows]
+        return values if len(rows) == b else values[rows]  # one candidate set (an MPM batch): no copy
 
     scored = {key: rows_of(first, rows)[:, trees[rows[0]].first.to(device)] for key, rows in by_tree.items()}  # (rows, n)
     if any(len(tree.tokens) for tree in trees):
-        if every:
+        if len(by_tree) == 1:  # no padding: one tree, broadcast
             tokens, depth, sees = trees[0].tokens.repeat(b, 1), trees[0].depth[None], trees[0].ancestors[None]
         else:
             tokens, depth, sees = _tree_inputs(trees, mllm.tokenizer.pad_token_id or 0)
@@ -261,11 +257,10 @@ def _score_group(mllm: MLLM, group: list[tuple]) -> list[CandidateScores]:
                 node, token, mask = (t.to(device) for t in (tree.node, tree.token, tree.mask))
                 # log P(token j+1 | prompt, tokens <= j), summed over each candidate's tokens
                 scored[key] = scored[key] + (rows_of(logp, rows)[:, node, token] * mask).sum(dim=-1)
+    results: list[CandidateScores | None] = [None] * b
+    prompt_lengths = lengths.tolist()
     for key, rows in by_tree.items():
         for i, row in zip(rows, scored[key].cpu().numpy().astype(np.float64)):
-            totals[i] = row
-    results = []
-    for row, tree, length in zip(totals, trees, lengths.tolist()):
-        probabilities = np.exp(row - row.max())
-        results.append(CandidateScores(row, probabilities / probabilities.sum(), length, tree.counts))
-    return results
+            probabilities = np.exp(row - row.max())
+            results[i] = CandidateScores(row, probabilities / probabilities.sum(), prompt_lengths[i], trees[i].counts)
+    return results  # type: ignore[return-value]

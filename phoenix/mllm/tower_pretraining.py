@@ -78,9 +78,9 @@ def _save_state(directory: Path, tower: nn.Module, head: nn.Module, optimizer, g
 def _load_state(directory: Path, tower: nn.Module, head: nn.Module, optimizer, generator: torch.Generator,
                 answers: list[str]) -> dict | None:
     """The saved state's meta after loading it into the tower, head, optimizer and generator; None if none."""
-    if not (directory / "state.json").is_file():
+    meta = _read_meta(directory)
+    if meta is None:
         return None
-    meta = json.loads((directory / "state.json").read_text())
     if meta.get("answers") != answers:
         raise TowerStateError(f"{directory}: the saved tower pretraining classified other answers than this run's "
                               "data; start the run again with --overwrite")
@@ -92,10 +92,14 @@ def _load_state(directory: Path, tower: nn.Module, head: nn.Module, optimizer, g
     return meta
 
 
+def _read_meta(directory: Path) -> dict | None:
+    path = directory / "state.json"
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
 def saved_state_meta(run_dir: Path) -> dict | None:
     """The meta of the pretraining state a run saved (None: none)."""
-    path = Path(run_dir) / STATE_DIR / "state.json"
-    return json.loads(path.read_text()) if path.is_file() else None
+    return _read_meta(Path(run_dir) / STATE_DIR)
 
 
 def pretrain_tower(
