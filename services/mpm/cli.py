@@ -11,37 +11,21 @@ from typing import Optional
 
 import typer
 
-from phoenix.batching import MAX_BATCH_HELP, WINDOW_HELP, WORKERS_HELP, BatchSettings
-from phoenix.console import exposure_token, SEVERAL_FILES, console, fail, with_trailing_files
-from phoenix.mllm.cli_support import backend_api_key, run_training, serve
+from phoenix.console import SEVERAL_FILES, console, fail, with_trailing_files
+from phoenix.mllm.cli_support import (
+    ApiKeyEnvOption, AuthTokenEnvOption, Backend, BackendOption, BaseOption, BaseUrlOption, BatchSizeOption,
+    BatchWindowOption, BatchWorkersOption, ChoiceField, ChoiceFieldOption, Decoding, EpochsOption, HostOption,
+    InsecureOption, LrOption, MaxBatchOption, MaxStepsOption, MinSimilarityOption, ModelOption, OverwriteOption, Preset,
+    PresetOption, ResumeOption, ServedNameOption, ServeThreadsOption, TimeoutOption, TowerEpochsOption,
+    TowerLrScaleOption, TrainThreadsOption, check_training_run, run_training, serve, server_fields,
+)
 from rich.table import Table
-
-
-class Preset(str, Enum):
-    cpu = "cpu"
-    paper = "paper"
-
-
-class Decoding(str, Enum):
-    scored = "scored"
-    greedy = "greedy"
 
 
 class EvalDecoding(str, Enum):
     scored = "scored"
     greedy = "greedy"
     both = "both"
-
-
-class Backend(str, Enum):
-    local = "local"
-    openai = "openai"
-
-
-class ChoiceField(str, Enum):
-    structured_outputs = "structured_outputs"
-    guided_choice = "guided_choice"
-    none = "none"
 
 
 def _require_dataset(data: Path) -> None:
@@ -100,36 +84,23 @@ def build_mpm_data(
 def train_mpm_command(
     data: Path = typer.Option(..., help="dataset directory from `phoenix data mpm`"),
     out: Path = typer.Option(..., help="run directory (checkpoints/, model/, loss_curve.png)"),
-    preset: Preset = typer.Option(Preset.cpu, help="cpu: small LLaVA from configs; paper: LoRA on --base"),
-    base: Optional[Path] = typer.Option(None, help="paper preset: a local LLaVA-1.5 checkpoint directory"),
+    preset: PresetOption = Preset.cpu,
+    base: BaseOption = None,
     init_from: Optional[Path] = typer.Option(None, help="start from an earlier MPM checkpoint (lifelong learning)"),
-    resume: bool = typer.Option(False, help="continue OUT from its latest checkpoint"),
-    overwrite: bool = typer.Option(False, help="replace a non-empty OUT"),
-    epochs: Optional[int] = typer.Option(None, min=1, help="override the preset's epochs"),
-    max_steps: Optional[int] = typer.Option(None, min=1, help="stop after this many optimizer steps"),
-    batch_size: Optional[int] = typer.Option(None, min=1, help="override the preset's global batch size"),
-    lr: Optional[float] = typer.Option(None, min=0.0, help="override the preset's learning rate"),
+    resume: ResumeOption = False,
+    overwrite: OverwriteOption = False,
+    epochs: EpochsOption = None,
+    max_steps: MaxStepsOption = None,
+    batch_size: BatchSizeOption = None,
+    lr: LrOption = None,
     seed: int = typer.Option(0),
-    threads: int = typer.Option(1, min=0, max=64, help="torch CPU threads (1 is fastest on 2 shared cores); 0: the cores idle at the start"),
-    tower_pretrain_epochs: Optional[int] = typer.Option(
-        None, min=0, help="cpu preset: epochs of classifier pretraining of the new vision tower before the LLaVA"
-    ),
-    tower_lr_scale: Optional[float] = typer.Option(
-        None, min=0.0, max=1.0, help="cpu preset: the vision tower's learning rate in the LLaVA stage, as a fraction of --lr"
-    ),
+    threads: TrainThreadsOption = 1,
+    tower_pretrain_epochs: TowerEpochsOption = None,
+    tower_lr_scale: TowerLrScaleOption = None,
 ) -> None:
     """Train the motion prediction module."""
-    # Argument checks first: they need no torch, so a mistake is reported at once.
-    if resume and init_from is not None:
-        fail("--resume continues OUT's own checkpoints; it cannot be combined with --init-from")
-    if preset == Preset.paper and base is None and init_from is None and not resume:
-        fail("the paper preset fine-tunes a LLaVA-1.5 checkpoint: pass --base DIR (a local directory; nothing is downloaded)")
+    check_training_run(out, preset, base, init_from, resume, overwrite)
     _require_dataset(data)
-    if out.is_dir() and any(out.iterdir()) and not (resume or overwrite):
-        fail(f"{out} is not empty; pass --resume to continue it or --overwrite to replace it")
-    for name, path in (("--base", base), ("--init-from", init_from)):
-        if path is not None and not path.is_dir():
-            fail(f"{name} {path}: no such checkpoint directory")
 
     from phoenix.robomimic_io import DatasetError
     from services.mpm.training import MPMTrainConfig, train_mpm
@@ -176,42 +147,38 @@ def eval_mpm_command(
 
 
 def serve_mpm(
-    host: str = typer.Option("127.0.0.1"),
+    host: HostOption = "127.0.0.1",
     port: int = typer.Option(8001),
     checkpoint: Optional[Path] = typer.Option(None, help="local backend: the MPM checkpoint"),
-    backend: Backend = typer.Option(Backend.local, help="local: our checkpoint; openai: an OpenAI-compatible MLLM server"),
+    backend: BackendOption = Backend.local,
     decoding: Decoding = typer.Option(Decoding.scored, help="default decoding of /v1/motion (local backend)"),
-    threads: int = typer.Option(1, min=1, max=64, help="torch CPU threads (1 is fastest for the cpu preset on shared cores)"),
-    max_batch: int = typer.Option(32, min=1, max=1024, help=MAX_BATCH_HELP + " (scored decoding, local backend)"),
-    batch_window_ms: float = typer.Option(2.0, min=0.0, max=1000.0, help=WINDOW_HELP),
-    batch_workers: int = typer.Option(1, min=1, max=64, help=WORKERS_HELP + " (scored decoding, local backend)"),
-    served_model_name: Optional[str] = typer.Option(None, help="model name on /v1/models and /v1/chat/completions"),
-    base_url: Optional[str] = typer.Option(None, help="openai backend: e.g. http://host:8000/v1"),
-    model: Optional[str] = typer.Option(None, help="openai backend: the upstream model name"),
-    api_key_env: Optional[str] = typer.Option(None, help="openai backend: environment variable holding the API key"),
-    timeout: float = typer.Option(5.0, min=0.05, help="openai backend: seconds to wait for the upstream"),
-    choice_field: ChoiceField = typer.Option(
-        ChoiceField.structured_outputs, help="how to ask for the vocabulary as a constrained choice (vLLM >= 0.12: structured_outputs)"
-    ),
-    min_similarity: float = typer.Option(0.5, min=0.0, max=1.0, help="openai backend: replies snapped below this are refused"),
-    auth_token_env: Optional[str] = typer.Option(None, help="environment variable holding a bearer token every route but /healthz requires"),
-    insecure: bool = typer.Option(False, help="allow a non-loopback --host without a token"),
+    threads: ServeThreadsOption = 1,
+    max_batch: MaxBatchOption = 32,
+    batch_window_ms: BatchWindowOption = 2.0,
+    batch_workers: BatchWorkersOption = 1,
+    served_model_name: ServedNameOption = None,
+    base_url: BaseUrlOption = None,
+    model: ModelOption = None,
+    api_key_env: ApiKeyEnvOption = None,
+    timeout: TimeoutOption = 5.0,
+    choice_field: ChoiceFieldOption = ChoiceField.structured_outputs,
+    min_similarity: MinSimilarityOption = 0.5,
+    auth_token_env: AuthTokenEnvOption = None,
+    insecure: InsecureOption = False,
     allow_reload: bool = typer.Option(
         False, help="allow POST /v1/admin/reload (another checkpoint without a restart) without a token; with "
         "--auth-token-env it is allowed to holders of the token"),
 ) -> None:
     """The motion prediction module server."""
-    token = exposure_token(host, auth_token_env, insecure)
-    api_key = backend_api_key(backend.value, checkpoint, base_url, model, api_key_env, "phoenix train mpm")
+    fields = server_fields(
+        host=host, auth_token_env=auth_token_env, insecure=insecure, backend=backend, checkpoint=checkpoint,
+        decoding=decoding, threads=threads, max_batch=max_batch, batch_window_ms=batch_window_ms,
+        batch_workers=batch_workers, served_model_name=served_model_name, base_url=base_url, model=model,
+        api_key_env=api_key_env, timeout=timeout, choice_field=choice_field, min_similarity=min_similarity,
+        trained_by="phoenix train mpm")
     from services.mpm.server import MPMServerConfig, create_app
 
-    config = MPMServerConfig(
-        auth_token=token, allow_reload=allow_reload, backend=backend.value, checkpoint=checkpoint, decoding=decoding.value, threads=threads,
-        served_model_name=served_model_name, base_url=base_url, remote_model=model, api_key=api_key,
-        timeout_s=timeout, choice_field=choice_field.value, min_similarity=min_similarity,
-        batch=BatchSettings(max_batch, batch_window_ms, batch_workers),
-    )
-    serve(create_app, config, host, port)
+    serve(create_app, MPMServerConfig(allow_reload=allow_reload, **fields), host, port)
 
 
 def register(groups: dict[str, typer.Typer]) -> None:
