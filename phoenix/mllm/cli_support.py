@@ -26,6 +26,11 @@ class Decoding(str, Enum):
     greedy = "greedy"
 
 
+class Split(str, Enum):
+    heldout = "heldout"
+    train = "train"
+
+
 class Backend(str, Enum):
     local = "local"
     openai = "openai"

@@ -5,19 +5,18 @@ Heavy imports (torch, transformers) happen inside the commands so `phoenix --hel
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Optional
 
 import typer
-
-from enum import Enum
 
 from phoenix.console import console, fail
 from phoenix.mllm.cli_support import (
     ApiKeyEnvOption, AuthTokenEnvOption, Backend, BackendOption, BaseOption, BaseUrlOption, BatchSizeOption,
     BatchWindowOption, BatchWorkersOption, ChoiceField, ChoiceFieldOption, Decoding, EpochsOption, HostOption,
     InsecureOption, LrOption, MaxBatchOption, MaxStepsOption, MinSimilarityOption, ModelOption, OverwriteOption, Preset,
-    PresetOption, ResumeOption, ServedNameOption, ServeThreadsOption, TimeoutOption, TowerEpochsOption,
+    PresetOption, ResumeOption, ServedNameOption, Split, ServeThreadsOption, TimeoutOption, TowerEpochsOption,
     TowerLrScaleOption, TrainThreadsOption, check_training_run, run_training, serve, server_fields,
 )
 
@@ -25,11 +24,6 @@ from phoenix.mllm.cli_support import (
 class Turn2(str, Enum):
     failures = "failures"
     all = "all"
-
-
-class Split(str, Enum):
-    heldout = "heldout"
-    train = "train"
 
 
 def _require_export(data: Path) -> None:

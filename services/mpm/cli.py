@@ -16,7 +16,7 @@ from phoenix.mllm.cli_support import (
     ApiKeyEnvOption, AuthTokenEnvOption, Backend, BackendOption, BaseOption, BaseUrlOption, BatchSizeOption,
     BatchWindowOption, BatchWorkersOption, ChoiceField, ChoiceFieldOption, Decoding, EpochsOption, HostOption,
     InsecureOption, LrOption, MaxBatchOption, MaxStepsOption, MinSimilarityOption, ModelOption, OverwriteOption, Preset,
-    PresetOption, ResumeOption, ServedNameOption, ServeThreadsOption, TimeoutOption, TowerEpochsOption,
+    PresetOption, ResumeOption, ServedNameOption, Split, ServeThreadsOption, TimeoutOption, TowerEpochsOption,
     TowerLrScaleOption, TrainThreadsOption, check_training_run, run_training, serve, server_fields,
 )
 from rich.table import Table
@@ -116,7 +116,7 @@ def train_mpm_command(
 def eval_mpm_command(
     checkpoint: Path = typer.Option(..., help="MPM checkpoint (a run directory or its model/)"),
     data: Path = typer.Option(..., help="dataset directory from `phoenix data mpm`"),
-    split: str = typer.Option("heldout", help="heldout or train"),
+    split: Split = typer.Option(Split.heldout, help="heldout or train"),
     decoding: EvalDecoding = typer.Option(EvalDecoding.scored, help="scored, greedy, or both"),
     out: Optional[Path] = typer.Option(None, help="where the report and confusion matrix go (default CHECKPOINT/eval)"),
     limit: Optional[int] = typer.Option(None, min=1, help="evaluate only the first N samples"),
@@ -135,7 +135,7 @@ def eval_mpm_command(
     table = Table("decoding", "samples", "top-1", "direction", "gripper", "majority baseline", "in vocabulary", "ms/sample")
     for mode in modes:
         try:
-            r = evaluate_mpm(checkpoint, data, split, mode, out, limit, threads)
+            r = evaluate_mpm(checkpoint, data, split.value, mode, out, limit, threads)
         except (CheckpointError, DatasetError, ValueError) as exc:
             fail(str(exc))
         table.add_row(mode, str(r.samples), f"{r.top1:.1%}", f"{r.direction_accuracy:.1%}", f"{r.gripper_accuracy:.1%}" if r.gripper_accuracy is not None else "-",
