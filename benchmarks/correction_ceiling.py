@@ -12,7 +12,8 @@ MPM with that MCM) and `--cotrained-mpm DIR` the MPM co-trained on the correctio
 (the paper's Table 2 control), so the section-4 table comes from one run.
 Each row is one `phoenix eval policy` process; `--workers` run side by side. Prints a markdown
 table: success with its 95% Wilson interval, median steps of the successes, corrections per
-episode, and the expert phases the failures ended in. Rows already in OUT are reused (resume).
+episode, and the expert phases the failures ended in. Rows already in OUT are reused (resume),
+also by a run on fewer seeds (`--trials 20` summarises a 50-trial row on its first 20).
 """
 
 from __future__ import annotations
@@ -58,11 +59,13 @@ def rows(tolerance: bool, kinds: str = "all", mcm: Path | None = None, cotrained
     return out
 
 
-def run(label: str, extra: list[str], args, out: Path) -> Path:
+def run(label: str, extra: list[str], args, out: Path) -> list[dict]:
+    """The row's trials on the asked seeds, run now unless OUT holds them already."""
     folder = out / label.replace(" ", "_").replace(",", "").replace("=", "").replace("+", "plus").replace("(", "").replace(")", "")
-    done = list(folder.glob("*_trials.csv"))
-    if done:
-        return done[0]
+    seeds = range(args.seed, args.seed + args.trials)
+    stored = stored_trials(folder, seeds)
+    if stored is not None:
+        return stored
     folder.mkdir(parents=True, exist_ok=True)
     command = [sys.executable, "-m", "phoenix.cli", "eval", "policy", "--checkpoint", str(args.policy), "--task", args.task,
                "--trials", str(args.trials), "--seed", str(args.seed), "--out", str(folder), "--render", args.render,
@@ -71,11 +74,25 @@ def run(label: str, extra: list[str], args, out: Path) -> Path:
         command += ["--mpm", str(args.mpm)]
     with (folder / "log.txt").open("w") as log:
         subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, check=True, cwd=ROOT)
-    return next(folder.glob("*_trials.csv"))
+    return stored_trials(folder, seeds)
 
 
-def summarise(label: str, path: Path) -> str:
-    trials = list(csv.DictReader(path.open()))
+def stored_trials(folder: Path, seeds: range) -> list[dict] | None:
+    """A row's stored trials on `seeds` (a row run on more seeds is summarised on these: the
+    episodes are deterministic), None if the folder holds no finished row. A stored row without
+    all of them is refused rather than summarised on fewer trials than asked."""
+    done = sorted(folder.glob("*_trials.csv"))
+    if not done:
+        return None
+    by_seed = {int(t["seed"]): t for t in csv.DictReader(done[0].open())}
+    missing = [s for s in seeds if s not in by_seed]
+    if missing:
+        raise SystemExit(f"{done[0]} holds {len(by_seed)} trials, not seeds {missing[0]}..{missing[-1]}: "
+                         "run with another --out or fewer --trials")
+    return [by_seed[s] for s in seeds]
+
+
+def summarise(label: str, trials: list[dict]) -> str:
     wins = [t for t in trials if t["success"] == "True"]
     low, high = wilson_interval(len(wins), len(trials))
     steps = statistics.median(int(t["steps"]) for t in wins) if wins else float("nan")
@@ -111,12 +128,12 @@ def main() -> None:
                          + "; ".join(f"{i} {label}" for i, (label, _) in enumerate(todo)))
         todo = [r for i, r in enumerate(todo) if i in keep]
     with ThreadPoolExecutor(args.workers) as pool:
-        paths = list(pool.map(lambda r: run(r[0], r[1], args, args.out), todo))
+        results = list(pool.map(lambda r: run(r[0], r[1], args, args.out), todo))
     print(f"{args.task}, policy {args.policy}, MPM {args.mpm}, seeds {args.seed}..{args.seed + args.trials - 1}")
     print("| row | success (95% CI) | median steps of successes | corrections / episode | failures ended in |")
     print("|---|---|---|---|---|")
-    for (label, _), path in zip(todo, paths):
-        print(summarise(label, path))
+    for (label, _), trials in zip(todo, results):
+        print(summarise(label, trials))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,45 @@
+"""benchmarks/correction_ceiling.py reuses a stored row on the seeds asked, never on fewer."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("correction_ceiling", ROOT / "benchmarks" / "correction_ceiling.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _row(folder: Path, seeds: range, wins: set[int]) -> None:
+    folder.mkdir(parents=True)
+    with (folder / "Coffee_D0_trials.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["trial", "seed", "success", "steps", "corrections", "end_phase"])
+        writer.writeheader()
+        for i, seed in enumerate(seeds):
+            writer.writerow({"trial": i, "seed": seed, "success": seed in wins, "steps": 100 + i,
+                             "corrections": i, "end_phase": "-" if seed in wins else "insert"})
+
+
+def test_a_longer_row_is_summarised_on_the_first_seeds(tmp_path):
+    ceiling = _module()
+    _row(tmp_path / "oracle", range(100_000, 100_050), wins={100_000, 100_001, 100_030})
+    trials = ceiling.stored_trials(tmp_path / "oracle", range(100_000, 100_020))
+    assert [int(t["seed"]) for t in trials] == list(range(100_000, 100_020))
+    line = ceiling.summarise("oracle", trials)
+    assert line.startswith("| oracle | 2/20 = 10% (") and "| insert 18 |" in line
+
+
+def test_a_shorter_row_is_refused_and_an_empty_folder_is_run(tmp_path):
+    ceiling = _module()
+    _row(tmp_path / "oracle", range(100_000, 100_020), wins=set())
+    with pytest.raises(SystemExit, match="holds 20 trials, not seeds 100020..100049"):
+        ceiling.stored_trials(tmp_path / "oracle", range(100_000, 100_050))
+    assert ceiling.stored_trials(tmp_path / "nothing_yet", range(100_000, 100_020)) is None
