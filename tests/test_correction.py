@@ -48,6 +48,7 @@ def test_each_task_has_the_frozen_rule_its_ceiling_rows_measured():
     from services.simulator.tasks import TASKS
 
     assert frozen_rule("Stack_D0") == "gripper" and frozen_rule("StackThree_D0") == "missing_axis"
+    assert FailureRule.parse(frozen_rule("Coffee_D0")).kinds == {"opposite", "missing_axis"}
     assert frozen_rule("Lift") == FROZEN_RULE  # no rows of its own
     for task, rule in FROZEN_RULES.items():
         assert task in TASKS and FailureRule.parse(rule).kinds  # a real task, a rule that parses

@@ -36,7 +36,12 @@ from phoenix.vocabulary import DIRECTION_AXES, SLIGHT_ADJUSTMENT_INDEX, decompos
 # - StackThree_D0 (seeds 100000-100049 / 100000-100019): gripper alone left the MPM where it was
 #   (15/50 against 17/50); a missing axis alone (the MPM leaving out one of the two directions
 #   the expert moves in, so the arm never lines up over a cube) is the kind that costs episodes.
-FROZEN_RULES: dict[str, str] = {"Stack_D0": "gripper", "StackThree_D0": "missing_axis"}
+# - Coffee_D0 (seeds 100000-100019, the 100-demo policy and MPM): the MPM alone 10/20, every
+#   kind corrected 20/20; opposite signs alone 15/20, a missing axis alone 11/20, the two together
+#   20/20; gripper, extra axis and slight-vs-move alone 10/20 each. The direction mistakes of the
+#   approach to the pod cost its episodes.
+FROZEN_RULES: dict[str, str] = {"Stack_D0": "gripper", "StackThree_D0": "missing_axis",
+                                "Coffee_D0": "opposite,missing_axis"}
 FROZEN_RULE = "gripper"  # a task without ceiling rows of its own
 
 
