@@ -3,19 +3,14 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
+from support.scripts import load_script
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("correction_ceiling", ROOT / "benchmarks" / "correction_ceiling.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("benchmarks/correction_ceiling.py")
 
 
 def _row(folder: Path, seeds: range, wins: set[int]) -> None:

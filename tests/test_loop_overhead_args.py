@@ -2,21 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
+from support.scripts import load_script
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("loop_overhead", ROOT / "benchmarks" / "loop_overhead.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("loop_overhead", module)  # its dataclasses look themselves up there
-    spec.loader.exec_module(sys.modules["loop_overhead"])
-    return sys.modules["loop_overhead"]
+    return load_script("benchmarks/loop_overhead.py")
 
 
 @pytest.mark.parametrize("extra, message", [

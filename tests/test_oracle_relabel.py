@@ -108,13 +108,9 @@ def test_the_look_ahead_depends_on_the_state_and_gripper_command_only():
 def test_label_sensitivity_moves_only_the_objects_in_no_hand(clean_demo):
     """benchmarks/oracle_label_sensitivity.py's perturbation: each object not grasped moves the
     asked distance horizontally; a grasped one stays; 0 mm is the state itself."""
-    import importlib.util
-    from pathlib import Path
+    from support.scripts import load_script
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "oracle_label_sensitivity.py"
-    spec = importlib.util.spec_from_file_location("oracle_label_sensitivity", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("benchmarks/oracle_label_sensitivity.py")
     with h5py.File(clean_demo) as f:
         states, xml = f["data/demo_0/states"][()], str(f["data/demo_0"].attrs["model_file"])
         actions = f["data/demo_0/actions"][()]

@@ -4,7 +4,6 @@ for a robot (clipping, deadlines, stop -> hold) and the example robot client; er
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import threading
 import time
@@ -13,6 +12,7 @@ import numpy as np
 import pytest
 from conftest import RunningServer
 from fastapi.testclient import TestClient
+from support.scripts import load_script
 from support.waiting import wait_until
 
 from orchestrator.client import OrchestratorClient
@@ -20,7 +20,7 @@ from orchestrator.control import limit_chunk
 from orchestrator.correction_log import open_log
 from phoenix.client import ServiceClientError, ServiceUnavailable
 from phoenix.imaging import encode_png
-from phoenix.launcher import ROOT, free_port
+from phoenix.launcher import free_port
 from phoenix.schemas.orchestrator import Workspace
 from services.simulator.client import SimulatorClient
 
@@ -219,9 +219,7 @@ def test_a_control_session_clips_every_chunk_gives_a_deadline_and_holds_once_sto
 
 def test_the_example_robot_client_holds_when_late_and_ends_when_stopped(orchestrator, servers):
     orch, _ = orchestrator
-    spec = importlib.util.spec_from_file_location("robot_client", ROOT / "examples" / "robot_client.py")
-    example = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(example)
+    example = load_script("examples/robot_client.py")
     chunks = []
 
     def on_chunk(answer, session_id: str) -> None:

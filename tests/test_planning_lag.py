@@ -3,22 +3,14 @@ the policy and the models see the frames the realtime planner would, in the same
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
+from support.scripts import load_script
 from test_realtime import FakeEnv, FakeInstructor
 
 from orchestrator.rollout import run_episode
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
 def _module():
-    spec = importlib.util.spec_from_file_location("planning_lag", ROOT / "benchmarks" / "planning_lag.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("benchmarks/planning_lag.py")
 
 
 class RecordingActor:
