@@ -84,7 +84,8 @@ def stored_trials(folder: Path, seeds: range) -> list[dict] | None:
     done = sorted(folder.glob("*_trials.csv"))
     if not done:
         return None
-    by_seed = {int(t["seed"]): t for t in csv.DictReader(done[0].open())}
+    with done[0].open(newline="") as f:
+        by_seed = {int(t["seed"]): t for t in csv.DictReader(f)}
     missing = [s for s in seeds if s not in by_seed]
     if missing:
         raise SystemExit(f"{done[0]} holds {len(by_seed)} trials, not seeds {missing[0]}..{missing[-1]}: "
