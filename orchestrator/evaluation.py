@@ -105,6 +105,23 @@ def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def paired_outcomes(before: dict[int, bool], after: dict[int, bool]) -> tuple[int, int]:
+    """(won, lost): seeds that `after` succeeds on and `before` fails, and the reverse, over the
+    seeds both ran. Two rows' intervals overlap far more often than their episodes differ."""
+    seeds = before.keys() & after.keys()
+    return (sum(after[s] and not before[s] for s in seeds), sum(before[s] and not after[s] for s in seeds))
+
+
+def sign_test(won: int, lost: int) -> float:
+    """Two-sided exact sign test of paired outcomes: the chance of a split at least this uneven if
+    each discordant seed were a coin flip (seeds both rows won or both lost say nothing)."""
+    n = won + lost
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(min(won, lost) + 1)) / 2**n
+    return min(1.0, 2 * tail)
+
+
 def _label(frame: np.ndarray, text: str, scale: int = 3, corrected: bool = False) -> np.ndarray:
     """Upscale a frame (nearest) and print the instruction under it, for the videos; a tick whose
     proposal the corrector replaced shows its instruction on orange."""

@@ -919,22 +919,33 @@ def run_lifelong(cfg: LifelongConfig, say: Callable[[str], None] = print) -> Lif
 
 # -- the report ---------------------------------------------------------------------------------
 def write_table(record: dict, path: Path) -> Path:
+    from orchestrator.evaluation import paired_outcomes, sign_test
+
     cfg = record["config"]
     lines = [f"# Lifelong learning: {cfg['task']}", "",
              (f"MPM alone (`motion`) on seeds {cfg['seed']}..{cfg['seed'] + cfg['trials'] - 1} after each stage; "
               f"`phoenix` rollouts from seed {cfg['rollout_seed']}, kept: {cfg['keep']}, labels between ticks: "
               f"{cfg['labels']}, {cfg['mix']:g} demo frame(s) per rollout frame, replay: {cfg['replay']}."), "",
-             "| stage | rollouts | Phoenix rollout successes | kept (this stage) | train frames (rollouts + demos) | MPM alone | 95% interval | MPM checkpoint |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| stage | rollouts | Phoenix rollout successes | kept (this stage) | train frames (rollouts + demos) | MPM alone | 95% interval | against stage 0: won / lost (sign test p) | MPM checkpoint |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    first = _outcomes(record["stages"][0]) if record["stages"] else {}
     for s in record["stages"]:
         e = s["eval"]
         rolled = f"{s['phoenix_successes']}/{s['new_rollouts']}" if s["stage"] else "-"
         frames = f"{s['samples']['rollouts']} + {s['samples']['demos']}" if s.get("samples") else "-"
+        paired = "-"
+        if s["stage"]:
+            won, lost = paired_outcomes(first, _outcomes(s))
+            paired = f"{won} / {lost} (p = {sign_test(won, lost):.2f})"
         lines.append(f"| {s['stage']} | {s['rollouts']} | {rolled} | {s.get('kept', '-')} | {frames} | "
-                     f"{e['successes']}/{e['trials']} ({e['rate']:.0%}) | {e['low']:.0%}-{e['high']:.0%} | "
+                     f"{e['successes']}/{e['trials']} ({e['rate']:.0%}) | {e['low']:.0%}-{e['high']:.0%} | {paired} | "
                      f"{s['mpm_checkpoint_id']}{'' if s['trained'] or not s['stage'] else ' (unchanged)'} |")
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _outcomes(stage: dict) -> dict[int, bool]:
+    return {r["seed"]: bool(r["success"]) for r in stage["eval"].get("results", ())}
 
 
 def plot_curve(record: dict, path: Path) -> Path:

@@ -104,6 +104,7 @@ def test_two_stages_keep_everything_and_a_finished_stage_is_not_redone(models, f
     assert (out / "lifelong.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     table = (out / "lifelong.md").read_text()
     assert table.count("| 0/2 (0%) |") == 3 and "| 2 | 4 | 0/2 | 2 | 32 + 32 |" in table
+    assert table.count("| 0 / 0 (p = 1.00) |") == 2  # paired with stage 0, seed by seed
     again = cli.invoke(app, _args(models, out, "2,4"))
     assert again.exit_code == 0 and "none (all finished before)" in again.output
 

@@ -14,7 +14,7 @@ from PIL import Image
 from support.policy_data import write_untrained_checkpoint
 from typer.testing import CliRunner
 
-from orchestrator.evaluation import wilson_interval
+from orchestrator.evaluation import paired_outcomes, sign_test, wilson_interval
 from orchestrator.following import follows
 from phoenix.annotation import annotate_actions
 from phoenix.cli import app
@@ -63,6 +63,17 @@ def test_wilson_interval_known_values():
     assert wilson_interval(10, 10) == pytest.approx((0.7225, 1.0), abs=1e-4)
     low, high = wilson_interval(45, 50)
     assert low == pytest.approx(0.7864, abs=1e-3) and high == pytest.approx(0.9565, abs=1e-3)
+
+
+def test_paired_outcomes_and_the_sign_test():
+    before = {1: True, 2: False, 3: False, 4: True, 9: True}
+    after = {1: False, 2: True, 3: False, 4: True, 5: True}  # seeds 5 and 9 ran in one row only
+    assert paired_outcomes(before, after) == (1, 1)
+    # exact binomial values: 10 won and 4 lost is P(X <= 4 | 14, 1/2) doubled = 2 * 1471 / 16384
+    assert sign_test(10, 4) == pytest.approx(2 * 1471 / 16384)
+    assert sign_test(4, 10) == sign_test(10, 4)
+    assert sign_test(0, 0) == 1.0 and sign_test(3, 3) == 1.0
+    assert sign_test(6, 0) == pytest.approx(2 / 64)
 
 
 def test_follows_checks_direction_and_dominant_axis():
