@@ -30,7 +30,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from orchestrator.evaluation import wilson_interval  # noqa: E402
+from orchestrator.evaluation import paired_outcomes, sign_test, wilson_interval  # noqa: E402
 from services.simulator.correction import DISAGREEMENTS  # noqa: E402
 
 TOLERANCE = [(1.0, 1.0, 0.05), (1.0, 1.0, 0.2), (0.8, 1.0, 0.0), (0.6, 1.0, 0.0), (1.0, 0.8, 0.0), (1.0, 0.6, 0.0),
@@ -93,15 +93,24 @@ def stored_trials(folder: Path, seeds: range) -> list[dict] | None:
     return [by_seed[s] for s in seeds]
 
 
-def summarise(label: str, trials: list[dict]) -> str:
+def _outcomes(trials: list[dict]) -> dict[int, bool]:
+    return {int(t["seed"]): t["success"] == "True" for t in trials}
+
+
+def summarise(label: str, trials: list[dict], reference: list[dict] | None = None) -> str:
+    """One table row; with `reference` (the first row's trials) also the seeds won and lost against it."""
     wins = [t for t in trials if t["success"] == "True"]
     low, high = wilson_interval(len(wins), len(trials))
     steps = statistics.median(int(t["steps"]) for t in wins) if wins else float("nan")
     corrections = statistics.mean(int(t["corrections"]) for t in trials) if trials else 0.0
     phases = Counter(t["end_phase"] for t in trials if t["success"] != "True")
     lost = ", ".join(f"{p} {n}" for p, n in phases.most_common()) or "-"
+    paired = "-"
+    if reference is not None:
+        won_seeds, lost_seeds = paired_outcomes(_outcomes(reference), _outcomes(trials))
+        paired = f"{won_seeds} / {lost_seeds} (p = {sign_test(won_seeds, lost_seeds):.2g})"
     return (f"| {label} | {len(wins)}/{len(trials)} = {len(wins) / len(trials):.0%} ({low:.0%}-{high:.0%}) | "
-            f"{steps:.0f} | {corrections:.1f} | {lost} |")
+            f"{steps:.0f} | {corrections:.1f} | {lost} | {paired} |")
 
 
 def main() -> None:
@@ -131,10 +140,11 @@ def main() -> None:
     with ThreadPoolExecutor(args.workers) as pool:
         results = list(pool.map(lambda r: run(r[0], r[1], args, args.out), todo))
     print(f"{args.task}, policy {args.policy}, MPM {args.mpm}, seeds {args.seed}..{args.seed + args.trials - 1}")
-    print("| row | success (95% CI) | median steps of successes | corrections / episode | failures ended in |")
-    print("|---|---|---|---|---|")
-    for (label, _), trials in zip(todo, results):
-        print(summarise(label, trials))
+    print("| row | success (95% CI) | median steps of successes | corrections / episode | failures ended in | "
+          f"against {todo[0][0]}: won / lost (sign test p) |")
+    print("|---|---|---|---|---|---|")
+    for i, ((label, _), trials) in enumerate(zip(todo, results)):
+        print(summarise(label, trials, results[0] if i else None))
 
 
 if __name__ == "__main__":

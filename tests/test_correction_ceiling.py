@@ -29,7 +29,17 @@ def test_a_longer_row_is_summarised_on_the_first_seeds(tmp_path):
     trials = ceiling.stored_trials(tmp_path / "oracle", range(100_000, 100_020))
     assert [int(t["seed"]) for t in trials] == list(range(100_000, 100_020))
     line = ceiling.summarise("oracle", trials)
-    assert line.startswith("| oracle | 2/20 = 10% (") and "| insert 18 |" in line
+    assert line.startswith("| oracle | 2/20 = 10% (") and line.endswith("| insert 18 | - |")
+
+
+def test_a_row_is_paired_seed_by_seed_with_the_first(tmp_path):
+    ceiling = _module()
+    seeds = range(100_000, 100_010)
+    _row(tmp_path / "mpm", seeds, wins={100_000, 100_001})
+    _row(tmp_path / "phoenix", seeds, wins={100_001, 100_002, 100_003, 100_004, 100_005, 100_006})
+    mpm, phoenix = (ceiling.stored_trials(tmp_path / name, seeds) for name in ("mpm", "phoenix"))
+    # won 5 (100002..100006), lost 1 (100000): p = 2 * (1 + 6) / 64
+    assert ceiling.summarise("phoenix", phoenix, mpm).endswith("| 5 / 1 (p = 0.22) |")
 
 
 def test_a_shorter_row_is_refused_and_an_empty_folder_is_run(tmp_path):
