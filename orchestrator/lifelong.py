@@ -584,8 +584,8 @@ def _open_record(cfg: LifelongConfig) -> dict:
 
 # Settings that only change how the MPM is fine-tuned: two runs that differ in nothing else evaluate
 # the same stage-0 MPM on the same seeds and roll out the same stage-1 episodes from it.
-FINE_TUNING_ONLY = frozenset({"labels", "mix", "keep", "replay", "init", "train_stride", "heldout_fraction", "epochs",
-                              "train_steps", "lr", "lr_scale", "batch_size"})
+FINE_TUNING_ONLY = frozenset({"labels", "demo_labels", "mix", "keep", "replay", "init", "train_stride", "heldout_fraction",
+                              "epochs", "train_steps", "lr", "lr_scale", "batch_size"})
 
 
 def check_reusable(cfg: LifelongConfig) -> Path:

@@ -202,6 +202,19 @@ def test_another_labeling_reuses_the_first_runs_stage_0_and_stage_1_rollouts(mod
     assert not other.exists()  # refused before anything was written
 
 
+def test_the_demos_labels_are_a_fine_tuning_setting_and_the_rest_of_the_run_is_not(tmp_path):
+    from orchestrator.lifelong import FINE_TUNING_ONLY, LifelongConfig, differences
+
+    base = LifelongConfig(task="Lift", policy=tmp_path / "p", mpm=tmp_path / "m", mcm=tmp_path / "c",
+                          demos=tmp_path / "d.hdf5", rollouts=(10,), out=tmp_path / "run")
+    theirs = base.recorded()
+    relabelled = LifelongConfig(**{**vars(base), "demo_labels": "motion_index_oracle", "labels": "oracle"})
+    # the demos' labels change only what the MPM fine-tunes on: stage 0 and the rollouts stay the same
+    assert differences(theirs, relabelled, FINE_TUNING_ONLY) == []
+    other_mcm = LifelongConfig(**{**vars(base), "mcm": tmp_path / "other"})
+    assert [d[0] for d in differences(theirs, other_mcm, FINE_TUNING_ONLY)] == ["mcm"]
+
+
 def test_init_base_fine_tunes_every_stage_from_the_starting_mpm(models, first_stage, tmp_path):
     from phoenix.mllm.checkpoint import resolve_model_dir
 
