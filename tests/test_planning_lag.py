@@ -9,6 +9,7 @@ from test_realtime import FakeEnv, FakeInstructor
 
 from orchestrator.rollout import run_episode
 
+
 def _module():
     return load_script("benchmarks/planning_lag.py")
 
