@@ -230,6 +230,34 @@ def test_init_base_fine_tunes_every_stage_from_the_starting_mpm(models, first_st
     assert bad.exit_code == 2 and "--init 'last'" in " ".join(bad.output.split())
 
 
+def test_a_recorded_rollouts_oracle_labels_are_what_the_live_oracle_said(models, tmp_path):
+    """The stored states and the replayed gripper ramp are enough: relabelling a rollout the oracle
+    instructed gives, at every tick, the instruction the live oracle gave there."""
+    from orchestrator.lifelong import oracle_label_rollouts, recording, write_rollout
+    from orchestrator.local import LocalEnvironment, LocalPolicyActor, oracle_instructor
+    from orchestrator.rollout import run_episode
+    from phoenix.annotation import DEFAULT_THRESHOLD, DEFAULT_WINDOW
+    from services.policy.inference import PolicyRunner
+    from services.simulator.oracle import ORACLE_KEY
+
+    runner = PolicyRunner.from_checkpoint(models["policy"])
+    env = LocalEnvironment("Lift", cameras=(runner.config.image_key.removesuffix("_image"),),
+                           image_size=runner.config.image_size, seed=300000)
+    steps_of, oracle = recording(env), oracle_instructor(env, "Lift", DEFAULT_THRESHOLD)
+    try:
+        episode = run_episode(env, oracle, LocalPolicyActor(runner), 300000, max_steps=24, render="needed")
+        path = tmp_path / "seed_300000.hdf5"
+        write_rollout(path, episode, steps_of, DEFAULT_THRESHOLD, {"seed": 300000})
+    finally:
+        oracle.close()
+        env.close()
+    assert oracle_label_rollouts([path], "Lift", DEFAULT_THRESHOLD, DEFAULT_WINDOW, progress=False) == 1
+    with h5py.File(path) as f:
+        relabelled, ticks = f[f"demo/{ORACLE_KEY}"][()], f["demo/ticks/step"][()]
+        live = f["demo/ticks/decided"][()]
+    assert len(ticks) == 6 and relabelled[ticks].tolist() == live.tolist()
+
+
 def test_oracle_labels_are_the_experts_look_ahead_from_each_stored_state(models, first_stage, tmp_path):
     """--labels oracle: the kept rollouts (copied here from the first run) gain the oracle's label
     of every step before the stage trains on them; the run they came from is not touched."""
