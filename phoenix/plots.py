@@ -36,3 +36,29 @@ def plot_confusion(confusion: np.ndarray, labels: list[str], path: Path, title: 
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return Path(path)
+
+
+def plot_threshold_curve(points: list[dict], used: float, path: Path, title: str) -> Path:
+    """Precision, recall and F1 (`points`: dicts with threshold and the three, None where
+    undefined) against a decision threshold, with the threshold in use drawn as a line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    x = [p["threshold"] for p in points]
+    for key in ("precision", "recall", "f1"):
+        y = [np.nan if p[key] is None else p[key] for p in points]
+        ax.plot(x, y, marker="o", markersize=3, label=key)
+    ax.axvline(used, color="grey", linestyle="--", label=f"threshold used ({used:g})")
+    ax.set_xlabel("threshold")
+    ax.set_ylim(0, 1)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)

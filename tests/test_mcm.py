@@ -63,9 +63,26 @@ def test_training_records_what_scoring_needs_and_eval_reports_it(trained, tmp_pa
     misses = report["correction_misses"]
     assert abs(sum(misses.values()) - 1.0) < 1e-9 and abs(misses.get("exact", 0.0) - report["corrected_top1"]) < 1e-9
     assert "by how they differ" in result.output and 0.0 <= report["gripper_only_top1"] <= 1.0
+    # the threshold curve comes from the same pass: at the threshold used it is the report's detection
+    curve = {p["threshold"]: p for p in report["detection_curve"]}
+    assert len(curve) == 19 and curve[0.5]["f1"] == report["f1"] and curve[0.5]["recall"] == report["recall"]
+    assert (tmp_path / "mcm_detection_heldout.png").is_file() and "best F1 on this split" in result.output
+    # a perfect detector can only add right corrections
+    assert report["corrected_top1"] <= report["corrected_top1_forced"] <= 1.0
     # one source here: its detection is the whole split's
     (source, d), = report["per_source"].items()
     assert source == "online" and d["records"] == 16 and d["f1"] == report["f1"]
+
+
+def test_the_detection_curve_flags_at_or_above_each_threshold():
+    from services.mcm.evaluation import detection_curve
+
+    truths, probabilities = [True, True, False, False], [0.9, 0.4, 0.6, 0.1]
+    curve = {p["threshold"]: p for p in detection_curve(truths, probabilities, (0.05, 0.4, 0.5, 0.95))}
+    assert curve[0.05]["recall"] == 1.0 and curve[0.05]["precision"] == 0.5
+    assert curve[0.4]["recall"] == 1.0 and abs(curve[0.4]["precision"] - 2 / 3) < 1e-12  # 0.4 itself flags
+    assert curve[0.5]["recall"] == 0.5 and curve[0.5]["precision"] == 0.5
+    assert curve[0.95] == {"threshold": 0.95, "precision": None, "recall": 0.0, "f1": 0.0}
 
 
 def test_detection_is_scored_per_source_as_well_as_overall():

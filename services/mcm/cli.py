@@ -97,6 +97,13 @@ def eval_mcm_command(
     console.print(f"  detection precision {pct(r.precision)}, recall {pct(r.recall)}, F1 {pct(r.f1)}")
     console.print(f"  failure type {pct(r.type_accuracy)}; corrected top-1 {pct(r.corrected_top1)} "
                   f"(on flagged {pct(r.corrected_top1_flagged)}); repeats the proposal {pct(r.repeats_proposal)}")
+    if r.corrected_top1_forced is not None:
+        console.print(f"  corrected top-1 with the second turn on every true failure (a perfect detector): "
+                      f"{pct(r.corrected_top1_forced)}")
+    if r.detection_curve:
+        best = max(r.detection_curve, key=lambda p: p["f1"] or 0.0)
+        console.print(f"  detection against the threshold: {r.detection_curve_png} (best F1 on this split "
+                      f"{pct(best['f1'])} at {best['threshold']:g}; chosen on it, so not a held-out figure)")
     if r.correction_misses:
         console.print("  corrections against the corrector's, by how they differ: "
                       + ", ".join(f"{k} {pct(v)}" for k, v in r.correction_misses.items()))

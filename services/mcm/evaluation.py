@@ -11,6 +11,13 @@ reference, the proposal with only its gripper state set to the corrector's (`gri
 detection per source (`per_source`: an export's held-out side mixes online, expert and phoenix
 episodes, and expert ticks can only be false alarms, so runs with other mixes compare by source);
 and a failure-type confusion PNG.
+
+Two figures take detection and correction apart. With scored decoding every record's P(Yes) is
+kept, so precision, recall and F1 are given at every threshold from the same pass
+(`detection_curve`, drawn as a PNG with the threshold used marked): reading a better threshold
+off the held-out side is choosing on the test set, so it is shown, not applied. And the second
+turn is also run on the true failures the first turn missed, from the goal of its most probable
+"Yes." answer (`corrected_top1_forced`): the corrected top-1 a perfect detector would give this MCM.
 """
 
 from __future__ import annotations
@@ -54,6 +61,11 @@ class MCMEvalResult:
     confusion_png: str | None = None
     threshold: float = 0.5  # scored decoding's failure threshold on P(Yes)
     per_source: dict[str, dict] = field(default_factory=dict)  # source -> records, failures, false_alarms, precision, recall, f1
+    # scored: [{threshold, precision, recall, f1}] on the same records, thresholds 0.05 ... 0.95
+    detection_curve: list[dict] = field(default_factory=list)
+    detection_curve_png: str | None = None
+    # on true failures, the unflagged ones given the second turn anyway (scored decoding only)
+    corrected_top1_forced: float | None = None
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -94,6 +106,22 @@ class _Detection:
                 "precision": precision, "recall": recall, "f1": f1}
 
 
+CURVE_THRESHOLDS = tuple(round(0.05 * k, 2) for k in range(1, 20))
+
+
+def detection_curve(truths: list[bool], probabilities: list[float],
+                    thresholds: tuple[float, ...] = CURVE_THRESHOLDS) -> list[dict]:
+    """Precision, recall and F1 when a failure is flagged at P(Yes) >= each threshold."""
+    points = []
+    for threshold in thresholds:
+        counts = _Detection()
+        for truth, p in zip(truths, probabilities):
+            counts.add(truth, p >= threshold)
+        precision, recall, f1 = counts.scores()
+        points.append({"threshold": threshold, "precision": precision, "recall": recall, "f1": f1})
+    return points
+
+
 def with_gripper_of(proposal: int, other: int) -> int:
     """`proposal`'s directions with `other`'s gripper state (the slight adjustment has none: kept)."""
     directions, _ = decompose(proposal)
@@ -108,7 +136,7 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
                  threshold: float = 0.5) -> MCMEvalResult:
     from phoenix.mllm.checkpoint import load_mllm
     from phoenix.mllm.correction import correct
-    from phoenix.plots import plot_confusion
+    from phoenix.plots import plot_confusion, plot_threshold_curve
     from phoenix.vocabulary import vocabulary_hash
 
     mllm = load_mllm(checkpoint, expected_vocabulary_hash=vocabulary_hash())
@@ -123,6 +151,8 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
     labels = [NONE, *FAILURE_TYPES, "unreadable"]
     confusion = np.zeros((len(labels), len(labels)), dtype=np.int64)
     times = []
+    truths, probabilities = [], []
+    forced = 0  # true failures whose second turn is right, flagged or not
     for item in tqdm(items, desc=f"eval mcm {split}", unit="record", disable=not progress):
         start = time.perf_counter()
         result = correct(mllm, item.image, item.task_text, item.proposal, decoding, threshold=threshold)
@@ -131,6 +161,9 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
         truth_type = item.failure_type if item.failure and item.failure_type in FAILURE_TYPES else (NONE if not item.failure else "unreadable")
         confusion[labels.index(truth_type), labels.index(predicted_type)] += 1
         overall.add(item.failure, result.failure)
+        if result.failure_probability is not None:
+            truths.append(item.failure)
+            probabilities.append(result.failure_probability)
         by_source[item.source or "unknown"].add(item.failure, result.failure)
         if item.failure:
             right = result.instruction == item.corrected
@@ -142,14 +175,22 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
                 fixed_flagged += right
                 repeats += result.instruction == item.proposal
                 typed_right += predicted_type == item.failure_type
+            second = result
+            if not result.failure and decoding == "scored":  # threshold 0: from its most probable "Yes." answer
+                second = correct(mllm, item.image, item.task_text, item.proposal, decoding, threshold=0.0)
+            forced += second.instruction == item.corrected
     precision, recall, f1 = overall.scores()
     failures, flagged_true = overall.failures, overall.tp
-    png = None
+    curve = detection_curve(truths, probabilities) if len(truths) == len(items) and items else []
+    png = curve_png = None
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         png = str(plot_confusion(confusion, labels, out / f"mcm_confusion_{split}_{decoding}.png",
                                  f"MCM failure types, {split} ({decoding})", ylabel="corrector's type (count)"))
+        if curve:
+            curve_png = str(plot_threshold_curve(curve, threshold, out / f"mcm_detection_{split}.png",
+                                                 f"MCM failure detection against P(Yes) threshold, {split}"))
     result = MCMEvalResult(
         split=split, decoding=decoding, records=len(items), failures=failures, precision=precision, recall=recall, f1=f1,
         type_accuracy=_ratio(typed_right, flagged_true), corrected_top1=_ratio(fixed, failures),
@@ -159,6 +200,8 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
         gripper_only_top1=_ratio(gripper_only, failures),
         ms_p50=float(np.median(times)) if times else 0.0, confusion_png=png, threshold=threshold,
         per_source={k: v.to_json() for k, v in sorted(by_source.items())},
+        detection_curve=curve, detection_curve_png=curve_png,
+        corrected_top1_forced=_ratio(forced, failures) if decoding == "scored" else None,
     )
     if out is not None:
         (Path(out) / f"mcm_eval_{split}_{decoding}.json").write_text(json.dumps(result.to_json(), indent=1))
