@@ -4,6 +4,7 @@
     python benchmarks/mpm_baselines.py cnn data/mpm/ds_final [--epochs 15] [--all-frames] [--shift 0]
     python benchmarks/mpm_baselines.py vit data/mpm/ds_final [--epochs 15]
     python benchmarks/mpm_baselines.py vit-stem data/mpm/ds_final [--epochs 15]
+    python benchmarks/mpm_baselines.py cnn data/mpm/ds_agentview --with-view data/mpm/ds_wrist
 
 `state`: an MLP on the full simulator state (positions *and* velocities, plus proprio) at each
 5 Hz tick, every 10th demo held out: an upper reference, since an image shows no velocities.
@@ -13,8 +14,11 @@ prior reaches on this data in minutes. `vit`: the `cpu` MPM's own CLIP vision to
 config) with a linear head on its mean token, trained the same way: whether the tower or the
 language-model path is what holds the MPM back; `vit-stem` the same tower with a convolutional
 stem (`phoenix.mllm.conv_stem_clip`). The image modes train on the ticks only unless
-`--all-frames` (every training frame the dataset holds, as the MPM does). None is part of Phoenix; they say how far the
-MPM is from what its inputs allow.
+`--all-frames` (every training frame the dataset holds, as the MPM does). `--with-view` stacks a
+second dataset's images along the channels (`cnn` only): one built from the same demos with the
+same seed, split and stride but another `--camera`, so its rows are the same frames seen through
+another camera (checked row by row). None is part of Phoenix; they say how far the MPM is from
+what its inputs allow.
 """
 
 from __future__ import annotations
@@ -76,12 +80,30 @@ def state_mlp(paths: list[Path], epochs: int, positions_only: bool = False) -> N
         print(f"{path}: state MLP held-out top-1 {acc:.3f} ({len(xtr)} train / {len(xte)} held-out ticks; majority {majority:.3f})")
 
 
-def _image_split(root: Path, name: str, all_frames: bool = False) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+def _rows(root: Path, name: str, all_frames: bool) -> list[dict]:
+    return [r for r in json.loads((root / name).read_text()) if all_frames or r.get("tick", True)]
+
+
+def _images(root: Path, rows: list[dict]) -> torch.Tensor:
     from PIL import Image
 
-    rows = [r for r in json.loads((root / name).read_text()) if all_frames or r.get("tick", True)]
     images = np.stack([np.asarray(Image.open(root / r["image"]).convert("RGB")) for r in rows])
-    x = torch.tensor(images).permute(0, 3, 1, 2).float() / 255.0
+    return torch.tensor(images).permute(0, 3, 1, 2).float() / 255.0
+
+
+def _image_split(roots: list[Path], name: str, all_frames: bool = False) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+    """(images, labels, tasks) of one split; several roots (views of the same frames) are
+    stacked along the channels after checking that their rows are the same frames."""
+    rows = _rows(roots[0], name, all_frames)
+    for other in roots[1:]:
+        theirs = _rows(other, name, all_frames)
+        same = len(theirs) == len(rows) and all(
+            (a["motion_index"], a.get("tick"), a["task"]) == (b["motion_index"], b.get("tick"), b["task"])
+            for a, b in zip(rows, theirs))
+        if not same:
+            raise SystemExit(f"{other}/{name} does not hold the same frames as {roots[0]}/{name}: build both "
+                             "from the same demos with the same --seed, --heldout-fraction and --train-stride")
+    x = torch.cat([_images(root, _rows(root, name, all_frames)) for root in roots], dim=1)
     return x, torch.tensor([r["motion_index"] for r in rows]), np.array([r["task"] for r in rows])
 
 
@@ -106,14 +128,17 @@ class _TowerClassifier(nn.Module):
         return self.head(tokens.mean(1))
 
 
-def image_classifier(root: Path, epochs: int, kind: str, all_frames: bool = False, shift: int = 3) -> None:
+def image_classifier(roots: list[Path], epochs: int, kind: str, all_frames: bool = False, shift: int = 3) -> None:
+    if len(roots) > 1 and kind != "cnn":
+        raise SystemExit("--with-view stacks views along the channels, which only the cnn takes")
     torch.manual_seed(0)
-    xtr, ytr, _ = _image_split(root, "train.json", all_frames)
-    xte, yte, tasks = _image_split(root, "heldout.json")
+    xtr, ytr, _ = _image_split(roots, "train.json", all_frames)
+    xte, yte, tasks = _image_split(roots, "heldout.json")
+    print(f"{len(xtr)} training / {len(xte)} held-out frames, {len(roots)} view(s)", flush=True)
     side = -(-xtr.shape[-1] // 8)  # three stride-2 convs with padding 1: ceil(size / 8)
     if kind == "cnn":
         net = nn.Sequential(
-            nn.Conv2d(3, 32, 3, 2, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(), nn.Conv2d(64, 64, 3, 2, 1), nn.ReLU(),
+            nn.Conv2d(xtr.shape[1], 32, 3, 2, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(), nn.Conv2d(64, 64, 3, 2, 1), nn.ReLU(),
             nn.Flatten(), nn.Linear(64 * side * side, 256), nn.ReLU(), nn.Linear(256, VOCABULARY_SIZE),
         )
     else:
@@ -149,12 +174,14 @@ def main() -> None:
         c.add_argument("--epochs", type=int, default=15)
         c.add_argument("--all-frames", action="store_true", help="train on every training frame, not only the ticks")
         c.add_argument("--shift", type=int, default=3, help="random image shift in pixels (0: none)")
+        c.add_argument("--with-view", type=Path, action="append", default=[],
+                       help="another dataset of the same frames through another camera, stacked on the channels")
     args = parser.parse_args()
     torch.set_num_threads(1)
     if args.mode == "state":
         state_mlp(args.files, args.epochs, args.positions_only)
     else:
-        image_classifier(args.dataset, args.epochs, args.mode, args.all_frames, args.shift)
+        image_classifier([args.dataset, *args.with_view], args.epochs, args.mode, args.all_frames, args.shift)
 
 
 if __name__ == "__main__":
