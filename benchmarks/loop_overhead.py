@@ -251,7 +251,7 @@ class InProcess:
             LocalPolicyActor,
             MCMCorrector,
             MPMInstructor,
-            mcm_camera,
+            checkpoint_camera,
         )
         from services.policy.inference import PolicyRunner
 
@@ -259,7 +259,7 @@ class InProcess:
         self.args = args
         self.runner = PolicyRunner.from_checkpoint(args.policy)
         self.camera = self.runner.config.image_key.removesuffix("_image")
-        self.mcm_camera = mcm_camera(args.mcm) if args.mcm is not None else self.camera
+        self.mcm_camera = checkpoint_camera(args.mcm) if args.mcm is not None else self.camera
         self.cameras = tuple(dict.fromkeys((self.camera, self.mcm_camera)))
         self.actor = LocalPolicyActor(self.runner)
         self._MPM, self._MCM = MPMInstructor, MCMCorrector
@@ -288,7 +288,7 @@ class OverHTTP:
             RemoteMCMCorrector,
             RemoteMPMInstructor,
             RemotePolicyActor,
-            served_mcm_camera,
+            served_camera,
         )
         from orchestrator.rollout import HoldLast
 
@@ -298,7 +298,7 @@ class OverHTTP:
         self.mcm = MCM(urls["mcm"]) if "mcm" in urls else None
         self.image_size = self.policy.info()["details"]["image_size"]
         self.actor = RemotePolicyActor(self.policy)
-        self.mcm_camera = served_mcm_camera(self.mcm) if self.mcm is not None else AGENTVIEW
+        self.mcm_camera = served_camera(self.mcm) if self.mcm is not None else AGENTVIEW
         self.cameras = tuple(dict.fromkeys((AGENTVIEW, self.mcm_camera)))
         self._parts = (RemoteMPMInstructor, RemoteMCMCorrector, HoldLast)
 

@@ -86,17 +86,18 @@ def main() -> None:
 
     import torch
 
-    from orchestrator.local import LocalEnvironment, LocalPolicyActor, MCMCorrector, MPMInstructor, mcm_camera, oracle_instructor
+    from orchestrator.local import LocalEnvironment, LocalPolicyActor, MCMCorrector, MPMInstructor, checkpoint_camera, oracle_instructor
     from orchestrator.rollout import run_episode
     from services.policy.inference import PolicyRunner
 
     torch.set_num_threads(1)
     runner = PolicyRunner.from_checkpoint(args.policy)
     camera = runner.config.image_key.removesuffix("_image")
-    cameras = tuple(dict.fromkeys((camera, *((mcm_camera(args.mcm),) if args.mcm else ()))))
+    cameras = tuple(dict.fromkeys((camera, *((checkpoint_camera(args.mpm),) if args.mpm else ()),
+                                    *((checkpoint_camera(args.mcm),) if args.mcm else ()))))
     env = LocalEnvironment(args.task, cameras=cameras, image_size=runner.config.image_size, seed=args.seed)
     if args.mpm is not None:
-        instructor = MPMInstructor(args.mpm, env.task_text, camera)
+        instructor = MPMInstructor(args.mpm, env.task_text)
     else:
         instructor = oracle_instructor(env, args.task, float(runner.meta.extra.get("motion_threshold", 0.3)))
     corrector = MCMCorrector(args.mcm, env.task_text) if args.mcm else None

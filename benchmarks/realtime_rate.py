@@ -76,7 +76,7 @@ def main() -> None:
 
     import torch
 
-    from orchestrator.local import LocalEnvironment, LocalPolicyActor, MCMCorrector, MPMInstructor, mcm_camera, oracle_instructor
+    from orchestrator.local import LocalEnvironment, LocalPolicyActor, MCMCorrector, MPMInstructor, checkpoint_camera, oracle_instructor
     from orchestrator.realtime import run_episode_realtime
     from orchestrator.rollout import run_episode
     from services.policy.inference import PolicyRunner
@@ -84,11 +84,12 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     runner = PolicyRunner.from_checkpoint(args.policy)
     camera = runner.config.image_key.removesuffix("_image")
-    cameras = tuple(dict.fromkeys((camera, *((mcm_camera(args.mcm),) if args.mcm else ()))))
+    cameras = tuple(dict.fromkeys((camera, *((checkpoint_camera(args.mpm),) if args.mpm else ()),
+                                    *((checkpoint_camera(args.mcm),) if args.mcm else ()))))
     local = LocalEnvironment(args.task, cameras=cameras, image_size=runner.config.image_size, seed=args.seed)
     env = TimedEnv(local)
     if instructions == "mpm":
-        instructor = MPMInstructor(args.mpm, local.task_text, camera)
+        instructor = MPMInstructor(args.mpm, local.task_text)
     else:
         instructor = oracle_instructor(local, args.task, float(runner.meta.extra.get("motion_threshold", 0.3)))
     actor = LocalPolicyActor(runner)

@@ -172,7 +172,7 @@ def collect_rollouts(config: CollectConfig) -> CollectSummary:
     (`collect` checks the config first)."""
     import torch
 
-    from orchestrator.local import LocalEnvironment, LocalPolicyActor, MCMCorrector, MPMInstructor, mcm_camera
+    from orchestrator.local import LocalEnvironment, LocalPolicyActor, MCMCorrector, MPMInstructor, checkpoint_camera
     from services.policy.inference import PolicyRunner
 
     torch.set_num_threads(1)
@@ -182,10 +182,11 @@ def collect_rollouts(config: CollectConfig) -> CollectSummary:
     done = dataset.finished_episodes()
     views = tuple(v for v in dict.fromkeys(config.views) if v != camera)
     # The deciding MCM may look through a camera the records do not keep.
-    decider_camera = mcm_camera(config.mcm) if config.mcm is not None else camera
-    cameras = tuple(dict.fromkeys((camera, *views, decider_camera)))
+    decider_camera = checkpoint_camera(config.mcm) if config.mcm is not None else camera
+    mpm_camera = checkpoint_camera(config.mpm)  # an MPM may look through another camera than the policy
+    cameras = tuple(dict.fromkeys((camera, mpm_camera, *views, decider_camera)))
     env = LocalEnvironment(config.task, cameras=cameras, image_size=runner.config.image_size, seed=config.seed)
-    mpm = MPMInstructor(config.mpm, env.task_text, camera)
+    mpm = MPMInstructor(config.mpm, env.task_text, mpm_camera)
     base = dict(task=config.task, task_text=env.task_text, camera=camera, views=views, corrector=config.corrector,
                 operator=config.operator, mpm=mpm.mllm.meta.checkpoint_id if mpm.mllm.meta else str(config.mpm),
                 policy=runner.meta.checkpoint_id)

@@ -24,7 +24,7 @@ from orchestrator.correction_log import CorrectionLog, TickLogger
 from orchestrator.human_console import STOPPED, ConsoleCorrector, EpisodeConsole, TickDecision
 from orchestrator.realtime import run_episode_realtime
 from orchestrator.remote import (RemoteEnvironment, RemoteMCMCorrector, RemoteMPMInstructor, RemoteOracleInstructor,
-                                 RemotePolicyActor, served_mcm_camera)
+                                 RemotePolicyActor, served_camera)
 from orchestrator.rollout import EpisodeAborted, Episode, HoldLast, Tick, run_episode
 from phoenix.client import ServiceClientError
 from phoenix.schemas.common import MatchedInstruction
@@ -142,9 +142,10 @@ def run_logged_episode(clients: ServerClients, log: CorrectionLog, lock: threadi
     while the MCM checks it, and asked again only for a corrected instruction
     (`orchestrator.rollout.Speculation`: the same episode, a tick shorter by about the policy's call)."""
     use_mcm = method == "phoenix" or (method == "human" and clients.mcm is not None)
-    mcm_camera = served_mcm_camera(clients.mcm) if use_mcm else CAMERA
-    # The MCM may look through another camera than the policy and the MPM: the session renders both.
-    cameras = tuple(dict.fromkeys((CAMERA, mcm_camera)))
+    mcm_camera = served_camera(clients.mcm) if use_mcm else CAMERA
+    mpm_camera = served_camera(clients.mpm) if method != "oracle" and clients.mpm is not None else CAMERA
+    # The MPM and the MCM may each look through another camera than the policy: the session renders them all.
+    cameras = tuple(dict.fromkeys((CAMERA, mpm_camera, mcm_camera)))
     # No video here: the models read the newest H frames of a chunk, the log its last one.
     env = RemoteEnvironment(clients.sim, task, variant=variant, cameras=cameras, image_size=clients.image_size, seed=seed,
                             image_history=clients.actor.history_length)
@@ -153,7 +154,7 @@ def run_logged_episode(clients: ServerClients, log: CorrectionLog, lock: threadi
         if method == "oracle":
             instructor = RemoteOracleInstructor()
         else:
-            instructor = HoldLast(RemoteMPMInstructor(clients.mpm, env.task_text), max_held)
+            instructor = HoldLast(RemoteMPMInstructor(clients.mpm, env.task_text, mpm_camera), max_held)
             if use_mcm:
                 corrector = RemoteMCMCorrector(clients.mcm, env.task_text, mcm_camera)
         gate = None

@@ -290,7 +290,7 @@ def evaluate(
         ScriptedCorrectorAdapter,
         JudgedCorrector,
         expert_phase,
-        mcm_camera,
+        checkpoint_camera,
         oracle_instructor,
     )
     from services.simulator.correction import FailureRule
@@ -301,14 +301,17 @@ def evaluate(
     out.mkdir(parents=True, exist_ok=True)
     # Built from the first trial's seed, so the same command gives the same episodes (robosuite
     # draws some object sizes when a model is built).
-    # An MCM may look through another camera than the policy's and the MPM's (collect --view).
+    # The MPM and the MCM may each look through another camera than the policy's (the one their
+    # training data came from: `data mpm --camera`, `corrections collect --view`).
+    with _checkpoint("--mpm"):
+        mpm_view = checkpoint_camera(mpm) if mpm is not None else camera
     with _checkpoint("--mcm"):
-        mcm_view = mcm_camera(mcm) if mcm is not None else camera
-    cameras = tuple(dict.fromkeys((camera, mcm_view)))
+        mcm_view = checkpoint_camera(mcm) if mcm is not None else camera
+    cameras = tuple(dict.fromkeys((camera, mpm_view, mcm_view)))
     env = LocalEnvironment(task, variant=variant, cameras=cameras, image_size=cfg.image_size, seed=seed)
     try:
         with _checkpoint("--mpm"):
-            instructor = (MPMInstructor(mpm, env.task_text, camera, mpm_decoding) if mpm is not None
+            instructor = (MPMInstructor(mpm, env.task_text, mpm_view, mpm_decoding) if mpm is not None
                           else oracle_instructor(env, task, threshold, variant))
         with _checkpoint("--mcm"):
             checker = MCMCorrector(mcm, env.task_text, mcm_view, mcm_decoding, mcm_threshold) if mcm is not None else None

@@ -255,7 +255,7 @@ def rollout_share(task: str, policy: Path, mpm: Path, mcm: Path, seeds: Sequence
 
     from orchestrator.correction_log import CorrectionLog, TickLogger
     from orchestrator.evaluation import _mllm_ids
-    from orchestrator.local import LocalEnvironment, LocalPolicyActor, MCMCorrector, MPMInstructor, mcm_camera
+    from orchestrator.local import LocalEnvironment, LocalPolicyActor, MCMCorrector, MPMInstructor, checkpoint_camera
     from orchestrator.rollout import run_episode
     from services.policy.inference import PolicyRunner
 
@@ -266,13 +266,13 @@ def rollout_share(task: str, policy: Path, mpm: Path, mcm: Path, seeds: Sequence
     torch.set_num_threads(1)
     runner = runner or PolicyRunner.from_checkpoint(policy)
     camera = runner.config.image_key.removesuffix("_image")
-    view = mcm_camera(mcm)
+    mpm_view, view = checkpoint_camera(mpm), checkpoint_camera(mcm)
     # Built from the lifelong run's rollout seed in every stage and worker, so a rollout does
     # not depend on how the seeds were split (robosuite draws some sizes when a model is built).
-    env = LocalEnvironment(task, cameras=tuple(dict.fromkeys((camera, view))), image_size=runner.config.image_size,
+    env = LocalEnvironment(task, cameras=tuple(dict.fromkeys((camera, mpm_view, view))), image_size=runner.config.image_size,
                            seed=env_seed)
     steps_of = recording(env)
-    instructor = MPMInstructor(mpm, env.task_text, camera)
+    instructor = MPMInstructor(mpm, env.task_text, mpm_view)
     corrector = MCMCorrector(mcm, env.task_text, view)
     actor = LocalPolicyActor(runner)
     ids = {"policy": runner.meta.checkpoint_id, "mpm": (_mllm_ids(instructor) or {}).get("checkpoint_id"),
@@ -411,7 +411,7 @@ def demo_facts(path: Path, task: str, camera: str, labels: str) -> DemoFacts:
                 raise LifelongError(f"--demos {path}: {keys[0]} has no {labels} (annotate it, or pass --demo-labels)")
             image_key = f"obs/{camera}_image"
             if image_key not in first:
-                raise LifelongError(f"--demos {path}: {keys[0]} has no {image_key}, the camera the policy and MPM see")
+                raise LifelongError(f"--demos {path}: {keys[0]} has no {image_key}, the camera the MPM learned from")
             return DemoFacts(task=task, description=str(env_args["phoenix"].get("description") or ""), env_args=env_args,
                              threshold=float(data.attrs.get("motion_threshold", DEFAULT_THRESHOLD)),
                              window=int(data.attrs.get("motion_window", DEFAULT_WINDOW)),
@@ -669,7 +669,14 @@ class _Run:
 
     @property
     def camera(self) -> str:
-        return self.runner.config.image_key.removesuffix("_image")
+        """The camera of the MPM's training frames: the one the starting MPM learned from."""
+        from orchestrator.local import checkpoint_camera
+        from phoenix.mllm.checkpoint import CheckpointError
+
+        try:
+            return checkpoint_camera(self.cfg.mpm)
+        except CheckpointError as exc:
+            raise LifelongError(f"--mpm {exc}") from None
 
     def stage_dir(self, k: int) -> Path:
         return self.out / f"stage_{k}"

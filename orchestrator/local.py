@@ -95,14 +95,21 @@ def _load_mllm(checkpoint: Path):
     return mllm
 
 
-class MPMInstructor:
-    """The instruction an MPM checkpoint gives for the current agentview frame, in this process:
-    the paper's motion-conditioned row (MPM + policy, no correction). The checkpoint's image
-    transform resizes the frame exactly as its training data was resized."""
+def _camera_of(mllm) -> str:
+    return mllm.meta.camera if mllm.meta else "agentview"
 
-    def __init__(self, checkpoint: Path, task_text: str, camera: str = "agentview", decoding: str = "scored") -> None:
+
+class MPMInstructor:
+    """The instruction an MPM checkpoint gives for the current frame of its camera, in this
+    process: the paper's motion-conditioned row (MPM + policy, no correction). The checkpoint's
+    image transform resizes the frame exactly as its training data was resized."""
+
+    def __init__(self, checkpoint: Path, task_text: str, camera: str | None = None, decoding: str = "scored") -> None:
+        """`camera` None: the one the checkpoint learned from (`MLLMMeta.camera`; agentview for
+        checkpoints from before it was recorded); the environment must render it."""
         self.mllm = _load_mllm(checkpoint)
-        self.task_text, self.camera, self.decoding = task_text, camera, decoding
+        self.task_text, self.decoding = task_text, decoding
+        self.camera = camera or _camera_of(self.mllm)
 
     def next_instruction(self, env, frame: Frame) -> int:
         from phoenix.mllm.motion import predict_motion
@@ -209,12 +216,12 @@ def expert_phase(env: LocalEnvironment, task: str) -> str:
     return make_expert(task).phase(env.env.privileged()).name
 
 
-def mcm_camera(checkpoint: Path) -> str:
-    """The camera an MCM checkpoint learned from (its export's view; agentview before views)."""
+def checkpoint_camera(checkpoint: Path) -> str:
+    """The camera an MPM or MCM checkpoint learned from (`MLLMMeta.camera`), without loading it."""
     from phoenix.mllm.checkpoint import MLLMMeta, resolve_model_dir
 
     meta = MLLMMeta.load(resolve_model_dir(checkpoint))
-    return (meta.extra.get("camera") if meta else None) or "agentview"
+    return meta.camera if meta else "agentview"
 
 
 class MCMCorrector:
@@ -224,10 +231,10 @@ class MCMCorrector:
 
     def __init__(self, checkpoint: Path, task_text: str, camera: str | None = None, decoding: str = "scored",
                  threshold: float = 0.5) -> None:
-        """`camera` None: the one the checkpoint learned from (`mcm_camera`)."""
+        """`camera` None: the one the checkpoint learned from (`MLLMMeta.camera`)."""
         self.mllm = _load_mllm(checkpoint)
         self.task_text, self.decoding, self.threshold = task_text, decoding, threshold
-        self.camera = camera or mcm_camera(checkpoint)
+        self.camera = camera or _camera_of(self.mllm)
 
     def check(self, env, frame: Frame, proposal: int) -> Correction:
         from phoenix.failures import read_failure_type

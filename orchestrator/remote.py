@@ -165,8 +165,11 @@ class RemotePolicyActor:
 class RemoteMPMInstructor:
     """The MPM server's instruction for the frame of `camera` (sent as the simulator's PNG)."""
 
-    def __init__(self, client: MPMClient, task_text: str, camera: str = "agentview", decoding: str | None = None) -> None:
-        self.client, self.task_text, self.camera, self.decoding = client, task_text, camera, decoding
+    def __init__(self, client: MPMClient, task_text: str, camera: str | None = None, decoding: str | None = None) -> None:
+        """`camera` None: the one the server's MPM learned from (its `/v1/info`); the environment
+        must render it."""
+        self.client, self.task_text, self.decoding = client, task_text, decoding
+        self.camera = camera or served_camera(client)
 
     def next_instruction(self, env, frame: Frame) -> int:
         image = frame.wire.images[self.camera] if frame.wire is not None else frame.images[self.camera]
@@ -211,9 +214,9 @@ class RemoteScriptedCorrector:
         pass
 
 
-def served_mcm_camera(client: MCMClient | None) -> str:
-    """The camera the served MCM learned from; agentview without an MCM, or when it cannot say
-    now (down: its checks will report that, tick by tick, while the MPM's instruction stands)."""
+def served_camera(client: MPMClient | MCMClient | None) -> str:
+    """The camera the served MPM or MCM learned from; agentview without a server, or when it
+    cannot say now (down: its calls will report that, tick by tick)."""
     try:
         return client.camera() if client is not None else "agentview"
     except ServiceClientError:
@@ -228,7 +231,7 @@ class RemoteMCMCorrector:
         """`camera` None: the one the server's MCM learned from (its `/v1/info`); the environment
         must render it."""
         self.client, self.task_text, self.decoding = client, task_text, decoding
-        self.camera = camera or served_mcm_camera(client)
+        self.camera = camera or served_camera(client)
 
     def check(self, env, frame: Frame, proposal: int) -> Correction:
         image = frame.wire.images[self.camera] if frame.wire is not None else frame.images[self.camera]

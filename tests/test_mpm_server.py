@@ -408,3 +408,16 @@ def test_serve_command_errors_exit_2(tmp_path):
     ):
         r = subprocess.run([sys.executable, "-m", "phoenix.cli", *args], cwd=root, capture_output=True, text=True, timeout=120)
         assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr, (args, r.stderr[-500:])
+
+
+def test_the_server_names_the_camera_its_mpm_learned_from(mpm):
+    from orchestrator.remote import RemoteMPMInstructor, served_camera
+    from services.mpm.client import MPMClient
+
+    # The tiny checkpoint records no camera: agentview, as for every MPM before cameras were recorded.
+    assert httpx.get(f"{mpm.url}/v1/info").json()["details"]["camera"] == "agentview"
+    with MPMClient(mpm.url) as client:
+        assert client.camera() == "agentview" == served_camera(client)
+        assert RemoteMPMInstructor(client, TASK).camera == "agentview"
+        assert RemoteMPMInstructor(client, TASK, camera="robot0_eye_in_hand").camera == "robot0_eye_in_hand"
+    assert served_camera(None) == "agentview"

@@ -134,3 +134,38 @@ def test_every_train_option_is_a_field_of_the_run_config():
     assert config.preset == "cpu" and config.epochs is None
     with pytest.raises(dataclasses.FrozenInstanceError):
         config.epochs = 3
+
+
+def test_an_mpm_records_the_camera_it_learned_from_and_is_shown_it(tmp_path):
+    import h5py
+    import numpy as np
+
+    from orchestrator.local import MPMInstructor, checkpoint_camera
+    from orchestrator.rollout import Frame
+    from phoenix.mllm.checkpoint import MLLMMeta
+    from services.mpm.training import MPMTrainConfig, train_mpm
+
+    demos = write_demo_file(tmp_path / "lift.hdf5", n_demos=4, steps=12, image_size=64)
+    with h5py.File(demos, "a") as f:  # a wrist view beside agentview: the agentview frames, mirrored
+        for key in f["data"]:
+            obs = f["data"][key]["obs"]
+            obs.create_dataset("robot0_eye_in_hand_image", data=obs["agentview_image"][()][:, :, ::-1])
+    data = tmp_path / "ds_wrist"
+    build_mpm_dataset(BuildConfig((demos,), data, image_size=64, heldout_fraction=0.25, camera="robot0_eye_in_hand"),
+                      progress=False)
+    run = train_mpm(MPMTrainConfig(data, tmp_path / "run", batch_size=4, max_steps=1, tower_pretrain_epochs=0,
+                                   progress=False))
+    assert MLLMMeta.load(run.model_dir).camera == "robot0_eye_in_hand" == checkpoint_camera(tmp_path / "run")
+
+    instructor = MPMInstructor(run.model_dir, "lift the red cube")
+    assert instructor.camera == "robot0_eye_in_hand"
+    assert MPMInstructor(run.model_dir, "lift the red cube", camera="agentview").camera == "agentview"  # an explicit camera wins
+    image = np.zeros((64, 64, 3), np.uint8)
+    proprio = np.zeros(9, np.float32)
+    assert 0 <= instructor.next_instruction(None, Frame({"robot0_eye_in_hand": image}, proprio, 0)) < len(VOCABULARY)
+    with pytest.raises(KeyError):  # never silently shown another camera's frame
+        instructor.next_instruction(None, Frame({"agentview": image}, proprio, 0))
+
+    # A checkpoint from before the camera was recorded learned from agentview.
+    meta = MLLMMeta.load(run.model_dir)
+    assert MLLMMeta(meta.purpose, meta.preset, meta.vocabulary_hash).camera == "agentview"

@@ -50,6 +50,12 @@ class MLLMMeta:
     format: str = META_FORMAT
 
     @property
+    def camera(self) -> str:
+        """The camera the checkpoint learned from, the one it must be shown (its training data's;
+        agentview for checkpoints from before the camera was recorded)."""
+        return self.extra.get("camera") or "agentview"
+
+    @property
     def checkpoint_id(self) -> str:
         """Names this checkpoint in logs and correction records: purpose, preset, steps, creation."""
         return f"{self.purpose}-{self.preset}-{self.trained_steps}-{int(self.created)}"

@@ -15,7 +15,8 @@ Decoding = Literal["scored", "greedy"]
 class MotionRequest(StrictModel):
     image: str = Field(
         ..., min_length=1, max_length=MAX_IMAGE_CHARS,
-        description="the upright agentview camera image: base64 PNG or JPEG, or a data: URI",
+        description="the upright image of the camera the MPM learned from (`/v1/info` details.camera; agentview "
+        "by default): base64 PNG or JPEG, or a data: URI",
     )
     task: TaskText
     decoding: Decoding | None = Field(

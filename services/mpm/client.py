@@ -27,11 +27,16 @@ class MPMClient(ServiceClient):
         super().__init__(base_url, timeout_s, **kwargs)
 
     def motion(self, image: np.ndarray | str, task: str, decoding: str | None = None) -> MotionResponse:
-        """`image`: the upright agentview frame (uint8 array, or already base64 PNG/JPEG)."""
+        """`image`: the upright frame of the MPM's camera (`camera()`; uint8 array, or already base64 PNG/JPEG)."""
         body = {"image": image if isinstance(image, str) else encode_png(np.asarray(image)), "task": task}
         if decoding is not None:
             body["decoding"] = decoding
         return MotionResponse(**self.call("POST", "/v1/motion", json=body, idempotent=True))
+
+    def camera(self) -> str:
+        """The camera the served MPM learned from, the one to send it (`/v1/info`; agentview for
+        a server that does not say, such as an older one or the openai backend)."""
+        return self.info().get("details", {}).get("camera") or "agentview"
 
     def reload(self, checkpoint: Path | str, timeout_s: float = 300.0) -> ReloadResponse:
         """Serve `checkpoint` (a directory on the server's disk) from now on; the new checkpoint id.

@@ -1,7 +1,8 @@
 """`phoenix data mpm`: annotated demonstrations -> LLaVA conversation JSON + images.
 
 One sample per 5 Hz tick (steps 0, 4, 8, ... of each demo; the window is the file's
-`motion_window`): the upright agentview image at the MLLM's image size, the question
+`motion_window`): the upright image of `camera` (agentview by default; the checkpoint trained on
+the dataset records it, and the closed loop shows the MPM that camera) at the MLLM's image size, the question
 `<image>\\nSuppose you are the robot to {task}, what would you do next?` and the tick's
 instruction. The held-out split is by demonstration, never by frame: neighbouring frames
 of one demo look alike, and a frame split would leak them.

@@ -65,6 +65,7 @@ def train_mpm(config: MPMTrainConfig) -> TrainResult:
         progress=config.progress,
         tokenizer_corpus=list(VOCABULARY),
         extra_meta={"data": str(data.resolve()), "image_size": meta["image_size"],
+                    "camera": meta.get("camera", "agentview"),  # the view it learned from: the one it must be shown
                     "tasks": sorted({s["description"] for s in meta["sources"]})},
     )
     return train_mllm(cfg, train, heldout)
