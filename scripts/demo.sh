@@ -30,6 +30,16 @@ NOISE=${DEMO_NOISE:-$default_noise}
 PERTURB=${DEMO_PERTURB:-$default_perturb}
 PROBE=${DEMO_PROBE:-0.3}
 MCM_VIEW=robot0_eye_in_hand  # the MCM looks through the wrist (held-out F1 82.6% against 63.9% through agentview)
+# The MPM's camera. robot0_eye_in_hand: the demos keep the wrist frames too and the MPM learns from
+# them (Coffee_D0, 60 demos: the MPM alone 80% through the wrist against 24% through agentview,
+# docs/benchmarks.md session 21); every product from the demos on is cached apart.
+MPM_CAMERA=${DEMO_MPM_CAMERA:-agentview}
+demo_cameras=agentview
+view_tag=""
+if [[ "$MPM_CAMERA" != agentview ]]; then
+  demo_cameras="agentview,$MPM_CAMERA"
+  view_tag="_mpm_$MPM_CAMERA"
+fi
 # The failure rule: the disagreement kinds whose correction changes closed-loop success on this
 # task, from its ceiling rows (services/simulator/correction.py FROZEN_RULES; gripper for Stack_D0).
 RULE=${DEMO_RULE:-$(.venv/bin/python -c "from services.simulator.correction import frozen_rule; print(frozen_rule('$TASK'))")}
@@ -37,15 +47,15 @@ CACHE=${DEMO_CACHE:-cache/demo}
 RUNS=${DEMO_RUNS:-runs/demo/$TASK}  # per task, as the caches are named per task
 mkdir -p "$CACHE" "$RUNS"
 
-data="$CACHE/${TASK}_${DEMOS}_perturbed_probes.hdf5"
-policy="$CACHE/policy_cpu_${TASK}_${DEMOS}demos_${POLICY_STEPS}steps"
-mpm_data="$CACHE/mpm_data_${TASK}_${DEMOS}demos_every_step"
-mpm="$CACHE/mpm_cpu_${TASK}_${DEMOS}demos_every_step"
+data="$CACHE/${TASK}_${DEMOS}_perturbed_probes${view_tag}.hdf5"
+policy="$CACHE/policy_cpu_${TASK}_${DEMOS}demos_${POLICY_STEPS}steps${view_tag}"
+mpm_data="$CACHE/mpm_data_${TASK}_${DEMOS}demos_every_step${view_tag}"
+mpm="$CACHE/mpm_cpu_${TASK}_${DEMOS}demos_every_step${view_tag}"
 sources="${CORRECTION_EPISODES}online"
 if (( EXPERT_DEMOS > 0 )); then sources+="_${EXPERT_DEMOS}expert"; fi
-corrections="$CACHE/corrections_${TASK}_${DEMOS}demos_${sources}_${RULE//,/+}_wrist"
-mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${sources}_${RULE//,/+}_wrist"
-dagger_mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${sources}_${DAGGER_EPISODES}phoenix_${RULE//,/+}_wrist"
+corrections="$CACHE/corrections_${TASK}_${DEMOS}demos_${sources}_${RULE//,/+}_wrist${view_tag}"
+mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${sources}_${RULE//,/+}_wrist${view_tag}"
+dagger_mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${sources}_${DAGGER_EPISODES}phoenix_${RULE//,/+}_wrist${view_tag}"
 
 step() { printf '\n== %s\n' "$*"; }
 
@@ -53,7 +63,7 @@ if [[ ! -f "$data.done" ]]; then
   step "1/8 collecting $DEMOS perturbed expert demos of $TASK with probes (about 30 min on 2 cores for Stack_D0, 85 for StackThree_D0; an interrupted run goes on where it stopped)"
   resume=(--overwrite)
   [[ -f "$data" ]] && resume=(--resume)
-  $PHOENIX demos collect --task "$TASK" --n "$DEMOS" --workers 2 --cameras agentview \
+  $PHOENIX demos collect --task "$TASK" --n "$DEMOS" --workers 2 --cameras "$demo_cameras" \
     --noise "$NOISE" --perturb "$PERTURB" --probe "$PROBE" --out "$data" "${resume[@]}"
   touch "$data.done"
 else
@@ -98,7 +108,7 @@ fi
 if [[ ! -f "$mpm/.done" ]]; then
   step "3/8 building and training the cpu MPM (about 55 min on one core: tower pretraining, then the LLaVA)"
   # Every step a training frame (held-out stays the 5 Hz ticks): 4x the frames, measured worth it.
-  $PHOENIX data mpm --demos "$data" --out "$mpm_data" --train-stride 1 --overwrite
+  $PHOENIX data mpm --demos "$data" --out "$mpm_data" --train-stride 1 --camera "$MPM_CAMERA" --overwrite
   resume=(--overwrite)
   [[ -d "$mpm/checkpoints" || -d "$mpm/tower_pretraining" ]] && resume=(--resume)
   $PHOENIX train mpm --data "$mpm_data" --out "$mpm" --preset cpu "${resume[@]}"

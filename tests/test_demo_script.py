@@ -14,6 +14,7 @@ import pytest
 
 from phoenix.correction_data import CorrectionDataset
 from phoenix.launcher import DEFAULT_PORTS
+from phoenix.mllm.checkpoint import MLLMMeta
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -25,14 +26,15 @@ def _listening(port: int) -> bool:
 
 @pytest.mark.slow
 @pytest.mark.timeout(3600)
-def test_make_demo_runs_every_stage_and_ends_with_a_table_through_the_servers(tmp_path):
+@pytest.mark.parametrize("mpm_camera", ["agentview", "robot0_eye_in_hand"])
+def test_make_demo_runs_every_stage_and_ends_with_a_table_through_the_servers(tmp_path, mpm_camera):
     ports = [DEFAULT_PORTS[name] for name in ("simulator", "policy", "mpm", "mcm")]
     if any(_listening(port) for port in ports):
         pytest.skip(f"one of the servers' ports {ports} is in use")
     runs = tmp_path / "runs"
     env = {**os.environ, "DEMO_DEMOS": "4", "DEMO_POLICY_STEPS": "30", "DEMO_CORRECTION_EPISODES": "2", "DEMO_EXPERT_DEMOS": "1",
            "DEMO_DAGGER_EPISODES": "0", "DEMO_TRIALS": "1", "DEMO_MAX_STEPS": "40",
-           "DEMO_CACHE": str(tmp_path / "cache"), "DEMO_RUNS": str(runs), "MUJOCO_GL": "egl"}
+           "DEMO_CACHE": str(tmp_path / "cache"), "DEMO_RUNS": str(runs), "MUJOCO_GL": "egl", "DEMO_MPM_CAMERA": mpm_camera}
     # First only the models (a new task's failure rule is measured on them), then the rest from the caches.
     models = subprocess.run(["bash", "scripts/demo.sh"], cwd=ROOT, env={**env, "DEMO_UNTIL": "models"},
                             capture_output=True, text=True, timeout=3500)
@@ -61,3 +63,5 @@ def test_make_demo_runs_every_stage_and_ends_with_a_table_through_the_servers(tm
     assert {r.source for r in records} == {"online", "expert"}
     assert all(not r.failure and r.proposal == r.corrected for r in records if r.source == "expert")
     assert not any(_listening(port) for port in ports), "a server outlived the script"
+    (mpm,) = (tmp_path / "cache").glob("mpm_cpu_*/model")
+    assert MLLMMeta.load(mpm).camera == mpm_camera  # the MPM learned from, and was shown, that camera
