@@ -34,12 +34,12 @@ def drive(orchestrator_url: str, simulator_url: str, task: str = "Lift", *, step
     with OrchestratorClient(orchestrator_url, api_key=api_key) as orch, SimulatorClient(simulator_url, api_key=api_key) as sim:
         expects = orch.info()["details"].get("policy_expects", {})
         camera = expects.get("camera", "agentview")
-        cameras = (camera,)  # a wrist MCM needs the wrist frames too
-        if method == "phoenix" and expects.get("mcm_camera", camera) != camera:
-            cameras += (expects["mcm_camera"],)
-        robot = sim.create_session(task, seed=seed, cameras=cameras, image_size=expects.get("image_size", 84))
-        session = orch.create_control_session(robot.description, method, camera=camera, workspace=workspace,
-                                              max_delta=max_delta, seed=seed)
+        # The policy's camera, the MPM's and, for phoenix, the MCM's (a wrist model needs the wrist frames too).
+        wanted = [camera, expects.get("mpm_camera", camera)] + ([expects.get("mcm_camera", camera)] if method == "phoenix" else [])
+        robot = sim.create_session(task, seed=seed, cameras=tuple(dict.fromkeys(wanted)),
+                                   image_size=expects.get("image_size", 84))
+        session = orch.create_control_session(robot.description, method, workspace=workspace, max_delta=max_delta,
+                                              seed=seed)
         summary = {"session_id": session.session_id, "episode_id": session.episode_id, "chunks": 0, "actions_run": 0,
                    "late_actions": 0, "clipped_chunks": 0, "holds": 0, "stopped": False, "success": False}
         pending = list(robot.observations)  # every frame the orchestrator has not seen yet, oldest first

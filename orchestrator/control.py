@@ -63,25 +63,34 @@ class ControlSession:
 
     def __init__(self, spec: ControlSessionRequest, policy: PolicyClient, mpm: MPMClient, mcm: MCMClient | None,
                  log: CorrectionLog, log_lock: threading.Lock, run_id: int, *, chunk_budget_s: float,
-                 max_held: int = 5, mcm_camera: str | None = None, speculate: bool = True) -> None:
-        """`mcm_camera`: the camera the served MCM learned from (the server's /v1/info), which
-        every step must then carry beside the session's own; None: the session's camera.
+                 max_held: int = 5, mcm_camera: str | None = None, mpm_camera: str | None = None,
+                 policy_camera: str | None = None, speculate: bool = True) -> None:
+        """`mpm_camera` / `mcm_camera`: the cameras the served MPM and MCM learned from (their
+        servers' /v1/info; the request's `camera` overrides the MPM's; None: agentview, and the
+        MPM's for the MCM); `policy_camera`: the policy's, which its server reads from the same
+        observations. Every step's newest frame must carry them all.
         `speculate`: the policy is asked for the proposal's chunk while the MCM checks it (as
         `orchestrator.rollout.Speculation` does in the episode loop)."""
         self.spec, self.log, self.log_lock = spec, log, log_lock
         self.chunk_budget_s = chunk_budget_s
-        self.instructor = HoldLast(RemoteMPMInstructor(mpm, spec.task, spec.camera), max_held)
+        self.camera = spec.camera or mpm_camera or "agentview"  # the MPM's, and the one the log keeps
+        self.instructor = HoldLast(RemoteMPMInstructor(mpm, spec.task, self.camera), max_held)
         self.corrector = None
         if spec.method == "phoenix" and mcm:
-            self.corrector = RemoteMCMCorrector(mcm, spec.task, mcm_camera or spec.camera)
-        self.cameras = [spec.camera] + ([self.corrector.camera] if self.corrector and self.corrector.camera != spec.camera else [])
+            self.corrector = RemoteMCMCorrector(mcm, spec.task, mcm_camera or self.camera)
+        self.needs = {self.camera: "the camera the MPM looks at"}  # camera -> why, in the order to report them
+        if policy_camera:
+            self.needs.setdefault(policy_camera, "the policy's camera")
+        if self.corrector:
+            self.needs.setdefault(self.corrector.camera, "the camera the MCM learned from")
+        self.cameras = list(self.needs)
         try:
             self.actor = RemotePolicyActor(policy)
         except ServiceClientError as exc:
             raise ServiceError(503, None, f"the policy server gave no session: {exc}") from None
         with log_lock:
             self.episode_id = log.start_episode(run_id, spec.task, spec.seed, "control")
-        self.logger = TickLogger(log, self.episode_id, spec.camera, frames=True, decided_by="mcm")
+        self.logger = TickLogger(log, self.episode_id, self.camera, frames=True, decided_by="mcm")
         self.ticks = self.frames_seen = self.last_step = 0
         self.stopped = False
         self.lock = threading.Lock()
@@ -99,16 +108,16 @@ class ControlSession:
         missing or broken image is the caller's fault (422 naming it)."""
         n = len(observations) - 1
         last = observations[n]
-        for camera, why in zip(self.cameras, ("the session's camera", "the camera the MCM learned from")):
+        for camera, why in self.needs.items():
             if camera not in last.images:
                 raise ServiceError(422, f"observations.{n}.images", f"no {camera!r} image ({why}); got {sorted(last.images)}")
-        data = last.images[self.spec.camera]
+        data = last.images[self.camera]
         try:
             image = decode_image(data)
         except ImageDecodeError as exc:
-            raise ServiceError(422, f"observations.{n}.images.{self.spec.camera}", str(exc)) from None
+            raise ServiceError(422, f"observations.{n}.images.{self.camera}", str(exc)) from None
         step = last.step if last.step is not None else self.frames_seen + n
-        return Frame(images={self.spec.camera: image}, proprio=last.proprio.flat(), step=step, wire=last)
+        return Frame(images={self.camera: image}, proprio=last.proprio.flat(), step=step, wire=last)
 
     def step(self, observations: list[Observation]) -> ControlStepResponse:
         with self.lock:

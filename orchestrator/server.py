@@ -225,6 +225,8 @@ def create_app(config: OrchestratorServerConfig | None = None) -> FastAPI:
     mcm_details = infos.get("mcm", {}).get("info", {}).get("details", {})
     if servers.mcm:
         expects["mcm_camera"] = mcm_details.get("camera", "agentview")
+    if servers.mpm:  # an MPM may look through another camera than the policy (data mpm --camera)
+        expects["mpm_camera"] = infos.get("mpm", {}).get("info", {}).get("details", {}).get("camera", "agentview")
     board = EpisodeBoard(servers, log, log_lock, run_id, max_running=config.max_episodes, keep=config.keep_episodes,
                          max_held=config.max_held, speculate=config.speculate)
     controls: SessionStore[ControlSession] = SessionStore(config.max_control_sessions, config.idle_timeout_s,
@@ -365,7 +367,8 @@ def create_app(config: OrchestratorServerConfig | None = None) -> FastAPI:
             raise ServiceError(422, "method", "phoenix needs an MCM server; this orchestrator has none configured")
         session_id, session = controls.create(lambda: ControlSession(
             req, policy, mpm, mcm, log, log_lock, run_id, chunk_budget_s=config.chunk_budget_s, max_held=config.max_held,
-            mcm_camera=expects.get("mcm_camera"), speculate=config.speculate), client_identity(request))
+            mcm_camera=expects.get("mcm_camera"), mpm_camera=expects.get("mpm_camera"),
+            policy_camera=expects.get("camera"), speculate=config.speculate), client_identity(request))
         return session.describe(session_id)
 
     @app.post("/v1/control/sessions/{session_id}/step", response_model=ControlStepResponse, responses=_ERRORS)

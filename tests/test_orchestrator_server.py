@@ -311,6 +311,16 @@ def test_a_wrist_mcm_makes_a_control_session_ask_for_the_wrist_frames_too(tmp_pa
     motion = ControlSession(spec.model_copy(update={"method": "motion"}), NoPolicy(), object(), object(), log,
                             threading.Lock(), 1, chunk_budget_s=0.5, mcm_camera="robot0_eye_in_hand")
     assert motion.describe("s").cameras == ["agentview"]
+    # A wrist MPM: the MPM's camera first, then the policy's, which its server reads from the same frames.
+    wrist = ControlSession(spec.model_copy(update={"method": "motion"}), NoPolicy(), object(), object(), log,
+                           threading.Lock(), 1, chunk_budget_s=0.5, mpm_camera="robot0_eye_in_hand", policy_camera="agentview")
+    assert wrist.describe("s").cameras == ["robot0_eye_in_hand", "agentview"]
+    with pytest.raises(ServiceError) as missing:
+        wrist.step([Observation(images={"robot0_eye_in_hand": png}, proprio=proprio)])
+    assert "'agentview' image (the policy's camera)" in missing.value.message
+    told = ControlSession(spec.model_copy(update={"method": "motion", "camera": "agentview"}), NoPolicy(), object(),
+                          object(), log, threading.Lock(), 1, chunk_budget_s=0.5, mpm_camera="robot0_eye_in_hand")
+    assert told.describe("s").cameras == ["agentview"]  # the request's camera overrides the served MPM's
 
 
 def test_a_control_step_asks_for_the_proposals_chunk_while_the_mcm_checks_and_again_when_corrected(tmp_path):

@@ -128,8 +128,9 @@ class Workspace(StrictModel):
 class ControlSessionRequest(StrictModel):
     task: TaskText
     method: ControlMethod = Field(default="motion", description="motion: the MPM's instruction; phoenix: checked by the MCM")
-    camera: CameraName = Field(default="agentview", description="the camera the MPM looks at (the MCM looks through "
-                               "the camera it learned from: the response's `cameras`)")
+    camera: CameraName | None = Field(default=None, description="the camera the MPM looks at; default: the one the "
+                                      "served MPM learned from (the MCM looks through the camera it learned from; "
+                                      "the response's `cameras` lists every image a step must carry)")
     workspace: Workspace | None = Field(default=None, description="clip every chunk so the end effector stays inside")
     max_delta: float | None = Field(default=None, gt=0.0, le=1.0, description="per-step limit on each arm component "
                                     "(xyz, rotation) of an action, in the action's normalised units")
@@ -147,7 +148,7 @@ class ControlSessionResponse(BaseModel):
     workspace: Workspace | None
     max_delta: float | None
     cameras: list[str] = Field(default_factory=list, description="the images every step's newest frame must carry: the "
-                               "session's camera, and for phoenix the camera the MCM learned from")
+                               "MPM's camera, the policy's, and for phoenix the camera the MCM learned from")
 
 
 class ControlStepRequest(StrictModel):
