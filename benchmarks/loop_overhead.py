@@ -259,8 +259,9 @@ class InProcess:
         self.args = args
         self.runner = PolicyRunner.from_checkpoint(args.policy)
         self.camera = self.runner.config.image_key.removesuffix("_image")
+        self.mpm_camera = checkpoint_camera(args.mpm)
         self.mcm_camera = checkpoint_camera(args.mcm) if args.mcm is not None else self.camera
-        self.cameras = tuple(dict.fromkeys((self.camera, self.mcm_camera)))
+        self.cameras = tuple(dict.fromkeys((self.camera, self.mpm_camera, self.mcm_camera)))
         self.actor = LocalPolicyActor(self.runner)
         self._MPM, self._MCM = MPMInstructor, MCMCorrector
         self.mpm = self.mcm = None
@@ -273,7 +274,7 @@ class InProcess:
         env = LocalEnvironment(self.args.task, cameras=self.cameras, image_size=self.runner.config.image_size, seed=seed)
         try:
             if self.mpm is None:  # the task text comes from the environment
-                self.mpm = self._MPM(self.args.mpm, env.task_text, self.camera, "scored")
+                self.mpm = self._MPM(self.args.mpm, env.task_text, self.mpm_camera, "scored")
                 if self.args.mcm is not None:
                     self.mcm = self._MCM(self.args.mcm, env.task_text, self.mcm_camera, "scored", 0.5)
             return run_measured(env, self.mpm, self.actor, self.mcm, self.args.task, seed, max_steps, log, run_id,
@@ -298,8 +299,9 @@ class OverHTTP:
         self.mcm = MCM(urls["mcm"]) if "mcm" in urls else None
         self.image_size = self.policy.info()["details"]["image_size"]
         self.actor = RemotePolicyActor(self.policy)
+        self.mpm_camera = served_camera(self.mpm)
         self.mcm_camera = served_camera(self.mcm) if self.mcm is not None else AGENTVIEW
-        self.cameras = tuple(dict.fromkeys((AGENTVIEW, self.mcm_camera)))
+        self.cameras = tuple(dict.fromkeys((AGENTVIEW, self.mpm_camera, self.mcm_camera)))
         self._parts = (RemoteMPMInstructor, RemoteMCMCorrector, HoldLast)
 
     def episode(self, seed: int, max_steps: int, log, run_id: int, speculate: bool = False) -> Run:
@@ -309,7 +311,7 @@ class OverHTTP:
         env = RemoteEnvironment(self.sim, self.args.task, cameras=self.cameras, image_size=self.image_size, seed=seed,
                                 image_history=self.actor.history_length)
         try:  # as orchestrator/episodes.py's run_logged_episode builds them
-            instructor = HoldLast(RemoteMPMInstructor(self.mpm, env.task_text))
+            instructor = HoldLast(RemoteMPMInstructor(self.mpm, env.task_text, self.mpm_camera))
             corrector = RemoteMCMCorrector(self.mcm, env.task_text, self.mcm_camera) if self.mcm is not None else None
             return run_measured(env, instructor, self.actor, corrector, self.args.task, seed, max_steps, log, run_id,
                                 "http", self.calls, speculate)
@@ -527,7 +529,7 @@ def main(argv: list[str] | None = None) -> None:
         http = OverHTTP(args, urls)
         if local.mcm_camera != http.mcm_camera:
             print(f"  NOTE: MCM camera in process {local.mcm_camera!r}, served {http.mcm_camera!r}")
-        print(f"  cameras rendered: {', '.join(local.cameras)} (MPM and policy: {local.camera}; MCM: {local.mcm_camera})")
+        print(f"  cameras rendered: {', '.join(local.cameras)} (policy: {local.camera}; MPM: {local.mpm_camera}; MCM: {local.mcm_camera})")
         llog, hlog = CorrectionLog(out / "inproc_log"), CorrectionLog(out / "http_log")
         config = {"benchmark": "loop_overhead", "task": args.task, "seed": args.seed, "max_steps": args.max_steps}
         lrun, hrun = llog.start_run({**config, "way": "in process"}, {}), hlog.start_run({**config, "way": "HTTP"}, urls)
