@@ -860,6 +860,7 @@ def run_lifelong(cfg: LifelongConfig, say: Callable[[str], None] = print) -> Lif
     """Every stage of `cfg` not finished yet in `cfg.out`; see the module docstring."""
     check_config(cfg)
     run = _Run(cfg, say)
+    _ = run.runner  # loads --policy: a bad one is refused before anything is written
     facts = demo_facts(Path(cfg.demos), cfg.task, run.camera, cfg.demo_labels)
     source = check_reusable(cfg) if cfg.reuse_from is not None else None
     record = _open_record(cfg)
