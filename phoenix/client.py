@@ -77,6 +77,12 @@ class ServiceClient:
     def info(self) -> dict:
         return self.call("GET", "/v1/info", idempotent=True)
 
+    def camera(self) -> str:
+        """The camera a model server's model learned from, the one to send it (`/v1/info`
+        details.camera, which the policy, MPM and MCM servers give; agentview for a server that
+        does not say, such as an older one or an openai backend)."""
+        return self.info().get("details", {}).get("camera") or "agentview"
+
 
 def _refused(service: str, response: httpx.Response) -> ServiceClientError:
     try:

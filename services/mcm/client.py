@@ -33,8 +33,3 @@ class MCMClient(ServiceClient):
         if failure_threshold is not None:
             body["failure_threshold"] = failure_threshold
         return CorrectResponse(**self.call("POST", "/v1/correct", json=body, idempotent=True))
-
-    def camera(self) -> str:
-        """The camera the served MCM learned from, the one to send it (`/v1/info`; agentview for
-        a server that does not say, such as an older one or the openai backend)."""
-        return self.info().get("details", {}).get("camera") or "agentview"

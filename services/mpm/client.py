@@ -33,11 +33,6 @@ class MPMClient(ServiceClient):
             body["decoding"] = decoding
         return MotionResponse(**self.call("POST", "/v1/motion", json=body, idempotent=True))
 
-    def camera(self) -> str:
-        """The camera the served MPM learned from, the one to send it (`/v1/info`; agentview for
-        a server that does not say, such as an older one or the openai backend)."""
-        return self.info().get("details", {}).get("camera") or "agentview"
-
     def reload(self, checkpoint: Path | str, timeout_s: float = 300.0) -> ReloadResponse:
         """Serve `checkpoint` (a directory on the server's disk) from now on; the new checkpoint id.
         Not retried: a reload that timed out may still finish, and a second would load it again."""
