@@ -95,10 +95,6 @@ def _load_mllm(checkpoint: Path):
     return mllm
 
 
-def _camera_of(mllm) -> str:
-    return mllm.meta.camera if mllm.meta else "agentview"
-
-
 class MPMInstructor:
     """The instruction an MPM checkpoint gives for the current frame of its camera, in this
     process: the paper's motion-conditioned row (MPM + policy, no correction). The checkpoint's
@@ -109,7 +105,7 @@ class MPMInstructor:
         checkpoints from before it was recorded); the environment must render it."""
         self.mllm = _load_mllm(checkpoint)
         self.task_text, self.decoding = task_text, decoding
-        self.camera = camera or _camera_of(self.mllm)
+        self.camera = camera or self.mllm.camera
 
     def next_instruction(self, env, frame: Frame) -> int:
         from phoenix.mllm.motion import predict_motion
@@ -218,10 +214,9 @@ def expert_phase(env: LocalEnvironment, task: str) -> str:
 
 def checkpoint_camera(checkpoint: Path) -> str:
     """The camera an MPM or MCM checkpoint learned from (`MLLMMeta.camera`), without loading it."""
-    from phoenix.mllm.checkpoint import MLLMMeta, resolve_model_dir
+    from phoenix.mllm.checkpoint import MLLMMeta, learned_camera, resolve_model_dir
 
-    meta = MLLMMeta.load(resolve_model_dir(checkpoint))
-    return meta.camera if meta else "agentview"
+    return learned_camera(MLLMMeta.load(resolve_model_dir(checkpoint)))
 
 
 class MCMCorrector:
@@ -234,7 +229,7 @@ class MCMCorrector:
         """`camera` None: the one the checkpoint learned from (`MLLMMeta.camera`)."""
         self.mllm = _load_mllm(checkpoint)
         self.task_text, self.decoding, self.threshold = task_text, decoding, threshold
-        self.camera = camera or _camera_of(self.mllm)
+        self.camera = camera or self.mllm.camera
 
     def check(self, env, frame: Frame, proposal: int) -> Correction:
         from phoenix.failures import read_failure_type

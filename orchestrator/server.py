@@ -220,13 +220,15 @@ def create_app(config: OrchestratorServerConfig | None = None) -> FastAPI:
                            {"servers": servers.urls(), **infos})
     # What a robot must send: the camera and frame size the policy was trained on, and for
     # `phoenix` the camera the MCM learned from (a wrist MCM needs the wrist frames too).
-    policy_details = infos.get("policy", {}).get("info", {}).get("details", {})
+    def details(name: str) -> dict:
+        return infos.get(name, {}).get("info", {}).get("details", {})
+
+    policy_details = details("policy")
     expects = {k: policy_details[k] for k in ("camera", "image_size", "chunk") if k in policy_details}
-    mcm_details = infos.get("mcm", {}).get("info", {}).get("details", {})
     if servers.mcm:
-        expects["mcm_camera"] = mcm_details.get("camera", "agentview")
+        expects["mcm_camera"] = details("mcm").get("camera", "agentview")
     if servers.mpm:  # an MPM may look through another camera than the policy (data mpm --camera)
-        expects["mpm_camera"] = infos.get("mpm", {}).get("info", {}).get("details", {}).get("camera", "agentview")
+        expects["mpm_camera"] = details("mpm").get("camera", "agentview")
     board = EpisodeBoard(servers, log, log_lock, run_id, max_running=config.max_episodes, keep=config.keep_episodes,
                          max_held=config.max_held, speculate=config.speculate)
     controls: SessionStore[ControlSession] = SessionStore(config.max_control_sessions, config.idle_timeout_s,

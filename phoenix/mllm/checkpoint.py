@@ -90,6 +90,11 @@ def resolve_model_dir(path: Path | str) -> Path:
     return path
 
 
+def learned_camera(meta: MLLMMeta | None) -> str:
+    """The camera a checkpoint learned from (`MLLMMeta.camera`); agentview without a meta file."""
+    return meta.camera if meta else "agentview"
+
+
 class MLLM:
     """A loaded LLaVA with its tokenizer, image transform, prompt codec and metadata."""
 
@@ -106,6 +111,11 @@ class MLLM:
             image_tokens=image_token_count(config),
             prompt_format=meta.prompt_format if meta else DEFAULT_PROMPT_FORMAT,
         )
+
+    @property
+    def camera(self) -> str:
+        """The camera it learned from, the one to show it (`learned_camera`)."""
+        return learned_camera(self.meta)
 
     @property
     def llava_config(self):

@@ -77,7 +77,7 @@ class LocalBackend:
             "trained_steps": meta.trained_steps if meta else None, "default_decoding": self.default_decoding,
             "trained_against_mpm": extra.get("mpm", []), "tasks": extra.get("tasks", []),
             "turn1_answers": len(extra.get("turn1_answers", [])), "image_size": self.mllm.transform.size,
-            "camera": meta.camera if meta else "agentview", "threads": self.threads, "embedder_ready": self.embedder.ready,
+            "camera": self.mllm.camera, "threads": self.threads, "embedder_ready": self.embedder.ready,
             "batching": self.scorer.info() if self.scorer is not None else None,
         }
 

@@ -90,7 +90,7 @@ class LocalBackend:
             "trained_steps": meta.trained_steps if meta else None,
             "checkpoint_vocabulary_hash": meta.vocabulary_hash if meta else None,
             "image_size": self.mllm.transform.size,
-            "camera": meta.camera if meta else "agentview",  # the view it learned from: the one to send it
+            "camera": self.mllm.camera,  # the view it learned from: the one to send it
             "default_decoding": self.default_decoding,
             "threads": self.threads,
             "embedder_ready": self.embedder.ready,
