@@ -27,6 +27,22 @@ def _load_runner(checkpoint: Path, threads: int):
         fail(str(exc))
 
 
+def _frozen_rule(task: str, mpm: Optional[Path]) -> str:
+    """The task's frozen failure rule for this MPM's camera (agentview without an MPM, or for one
+    whose directory does not say: the caller's own checks name what is wrong with it)."""
+    from services.simulator.correction import frozen_rule
+
+    camera = "agentview"
+    if mpm is not None and mpm.is_dir():
+        from orchestrator.local import checkpoint_camera
+
+        try:
+            camera = checkpoint_camera(mpm)
+        except (OSError, ValueError):
+            pass
+    return frozen_rule(task, camera)
+
+
 def _mpm_errors() -> tuple[type[Exception], ...]:
     from phoenix.mllm.checkpoint import CheckpointError as MLLMCheckpointError
 
@@ -81,7 +97,7 @@ def eval_policy(
                                         "P(Yes) reaches this (lower: more recall, more false alarms)"),
     judge: Optional[str] = typer.Option(None, help="with --mcm: judge every MCM verdict by the scripted corrector under "
                                         "this failure rule (privileged, evaluation only; the MCM still decides) and "
-                                        "report its r, a, f in closed loop; default: the task's frozen rule; 'none' to skip"),
+                                        "report its r, a, f in closed loop; default: the frozen rule of the task and the MPM's camera; 'none' to skip"),
     corrector: str = typer.Option("none", help="'none' or 'scripted': check every proposal at the privileged state and "
                                   "replace failures by the oracle's instruction (the MCM's ceiling)"),
     correct_kinds: str = typer.Option("all", help="scripted corrector: the disagreement kinds that count as failures, "
@@ -121,10 +137,10 @@ def eval_policy(
         fail(f"--mcm: {mcm} is not a directory")
     if mcm_decoding not in ("scored", "greedy"):
         fail(f"--mcm-decoding: must be 'scored' or 'greedy', got {mcm_decoding!r}")
-    from services.simulator.correction import FailureRule, frozen_rule
+    from services.simulator.correction import FailureRule
 
     if judge is None:
-        judge = frozen_rule(task)
+        judge = _frozen_rule(task, mpm)
     if judge != "none":
         try:
             FailureRule.parse(judge)
@@ -239,9 +255,9 @@ def corrections_collect(
     corrector: str = typer.Option("script", help="'script' (the scripted corrector) or 'human' (a terminal prompt)"),
     operator: Optional[str] = typer.Option(None, help="human: the person's name, kept with each record"),
     correct_kinds: Optional[str] = typer.Option(None, help="scripted corrector: the failure rule (see eval policy "
-                                                "--correct-kinds); default: the task's frozen rule, measured by its "
-                                                "ceiling rows (gripper for Stack_D0 and tasks without rows, "
-                                                "missing_axis for StackThree_D0)"),
+                                                "--correct-kinds); default: the frozen rule of the task and the MPM's "
+                                                "camera, measured by their ceiling rows (services/simulator/correction.py "
+                                                "FROZEN_RULES)"),
     max_steps: Optional[int] = typer.Option(None, min=1, help="cut episodes at this many steps"),
     workers: int = typer.Option(1, min=1, max=32, help="online/offline: processes, each a share of the seeds"),
     view: list[str] = typer.Option([], help="an extra camera kept with each record (repeat for more), e.g. "
@@ -251,9 +267,9 @@ def corrections_collect(
     """Collect correction records from one of the paper's three sources, or from Phoenix's own runs."""
     from orchestrator.corrections import CollectConfig, collect, collect_parallel
     from phoenix.correction_data import SOURCES, CorrectionDataError
-    from services.simulator.correction import FailureRule, frozen_rule
+    from services.simulator.correction import FailureRule
 
-    correct_kinds = correct_kinds if correct_kinds is not None else frozen_rule(task)
+    correct_kinds = correct_kinds if correct_kinds is not None else _frozen_rule(task, mpm)
     if source not in SOURCES:
         fail(f"--source: must be one of {', '.join(SOURCES)}, got {source!r}")
     if corrector not in ("script", "human"):

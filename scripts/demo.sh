@@ -41,8 +41,9 @@ if [[ "$MPM_CAMERA" != agentview ]]; then
   view_tag="_mpm_$MPM_CAMERA"
 fi
 # The failure rule: the disagreement kinds whose correction changes closed-loop success on this
-# task, from its ceiling rows (services/simulator/correction.py FROZEN_RULES; gripper for Stack_D0).
-RULE=${DEMO_RULE:-$(.venv/bin/python -c "from services.simulator.correction import frozen_rule; print(frozen_rule('$TASK'))")}
+# task with an MPM through this camera, from their ceiling rows (services/simulator/correction.py
+# FROZEN_RULES; gripper for Stack_D0 through agentview).
+RULE=${DEMO_RULE:-$(.venv/bin/python -c "from services.simulator.correction import frozen_rule; print(frozen_rule('$TASK', '$MPM_CAMERA'))")}
 CACHE=${DEMO_CACHE:-cache/demo}
 RUNS=${DEMO_RUNS:-runs/demo/$TASK}  # per task, as the caches are named per task
 mkdir -p "$CACHE" "$RUNS"

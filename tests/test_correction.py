@@ -44,14 +44,19 @@ def test_the_failure_rule_flags_only_its_kinds():
 
 
 def test_each_task_has_the_frozen_rule_its_ceiling_rows_measured():
+    from services.simulator.environment import CAMERAS
     from services.simulator.correction import FROZEN_RULE, FROZEN_RULES, frozen_rule
     from services.simulator.tasks import TASKS
 
     assert frozen_rule("Stack_D0") == "gripper" and frozen_rule("StackThree_D0") == "missing_axis"
     assert FailureRule.parse(frozen_rule("Coffee_D0")).kinds == {"opposite", "missing_axis"}
     assert frozen_rule("Lift") == FROZEN_RULE  # no rows of its own
-    for task, rule in FROZEN_RULES.items():
-        assert task in TASKS and FailureRule.parse(rule).kinds  # a real task, a rule that parses
+    # A wrist MPM makes other mistakes than an agentview one: its rule is its own (session 22).
+    assert frozen_rule("Stack_D0", "robot0_eye_in_hand") != frozen_rule("Stack_D0", "agentview")
+    # A camera without rows of its own falls back to the task's agentview rule.
+    assert frozen_rule("Coffee_D0", "robot0_eye_in_hand") == frozen_rule("Coffee_D0")
+    for (task, camera), rule in FROZEN_RULES.items():
+        assert task in TASKS and camera in CAMERAS and FailureRule.parse(rule).kinds
 
 
 @pytest.mark.parametrize(
@@ -116,3 +121,18 @@ def test_the_scripted_corrector_at_a_real_state():
     finally:
         corrector.close()
         env.close()
+
+
+def test_the_cli_default_rule_follows_the_mpms_camera(tmp_path):
+    # `corrections collect` and `eval policy --judge` default to the rule of the MPM they are given.
+    from orchestrator.cli import _frozen_rule
+    from phoenix.mllm.checkpoint import MLLMMeta
+    from services.simulator.correction import frozen_rule
+
+    wrist = tmp_path / "wrist_mpm"
+    wrist.mkdir()
+    (wrist / "config.json").write_text("{}")
+    MLLMMeta(purpose="mpm", preset="cpu", vocabulary_hash="x", extra={"camera": "robot0_eye_in_hand"}).save(wrist)
+    assert _frozen_rule("Stack_D0", wrist) == frozen_rule("Stack_D0", "robot0_eye_in_hand")
+    assert _frozen_rule("Stack_D0", None) == frozen_rule("Stack_D0") == "gripper"
+    assert _frozen_rule("Stack_D0", tmp_path / "missing") == "gripper"  # the caller's own check names it

@@ -28,11 +28,18 @@ from phoenix.failures import DISAGREEMENTS, disagreement, reflection
 from phoenix.vocabulary import DIRECTION_AXES, SLIGHT_ADJUSTMENT_INDEX, decompose
 
 
-# The frozen failure rule of a task, from its ceiling rows (docs/benchmarks.md, "MCM ceiling"):
-# a kind whose correction does not change closed-loop success is not a failure.
-# - Stack_D0 (seeds 100000-100019): correcting only the gripper disagreements took the MPM from
-#   11/20 to 20/20, as correcting everything did; each direction kind alone left success within
-#   its interval (11-12/20).
+# The frozen failure rule of a task and its MPM's camera, from their ceiling rows (docs/benchmarks.md,
+# "MCM ceiling" and session 22): a kind whose correction does not change closed-loop success is
+# not a failure. A rule describes one MPM's mistakes, and an MPM that looks through another camera
+# makes other mistakes, so the camera is part of the key.
+# - Stack_D0, agentview MPM (seeds 100000-100019): correcting only the gripper disagreements took
+#   the MPM from 11/20 to 20/20, as correcting everything did; each direction kind alone left
+#   success within its interval (11-12/20).
+# - Stack_D0, wrist MPM (60 demos, seeds 100000-100049): the MPM alone 34/50, everything
+#   corrected 49/50; slight-vs-move alone 44/50 (won 10, lost 0) and an extra axis alone 42/50
+#   (won 11, lost 3), the two together 47/50 (won 13, lost 0); gripper 35/50, opposite 35/50 and a
+#   missing axis 31/50 alone no change. The agentview MPM's gripper mistakes are gone through the
+#   wrist; what is wrong now is how far it asks to move (a slight step for a move, an axis too many).
 # - StackThree_D0 (seeds 100000-100049 / 100000-100019): gripper alone left the MPM where it was
 #   (15/50 against 17/50); a missing axis alone (the MPM leaving out one of the two directions
 #   the expert moves in, so the arm never lines up over a cube) is the kind that costs episodes.
@@ -40,14 +47,20 @@ from phoenix.vocabulary import DIRECTION_AXES, SLIGHT_ADJUSTMENT_INDEX, decompos
 #   kind corrected 20/20; opposite signs alone 15/20, a missing axis alone 11/20, the two together
 #   20/20; gripper, extra axis and slight-vs-move alone 10/20 each. The direction mistakes of the
 #   approach to the pod cost its episodes.
-FROZEN_RULES: dict[str, str] = {"Stack_D0": "gripper", "StackThree_D0": "missing_axis",
-                                "Coffee_D0": "opposite,missing_axis"}
+FROZEN_RULES: dict[tuple[str, str], str] = {
+    ("Stack_D0", "agentview"): "gripper",
+    ("Stack_D0", "robot0_eye_in_hand"): "slight_vs_move,extra_axis",
+    ("StackThree_D0", "agentview"): "missing_axis",
+    ("Coffee_D0", "agentview"): "opposite,missing_axis",
+}
 FROZEN_RULE = "gripper"  # a task without ceiling rows of its own
 
 
-def frozen_rule(task: str) -> str:
-    """The failure rule measured for `task` (its ceiling rows), else `FROZEN_RULE`."""
-    return FROZEN_RULES.get(task, FROZEN_RULE)
+def frozen_rule(task: str, mpm_camera: str = "agentview") -> str:
+    """The failure rule measured for `task` with an MPM looking through `mpm_camera` (its ceiling
+    rows); a camera without rows of its own gets the task's agentview rule, a task without rows
+    `FROZEN_RULE`."""
+    return FROZEN_RULES.get((task, mpm_camera)) or FROZEN_RULES.get((task, "agentview"), FROZEN_RULE)
 
 
 @dataclass(frozen=True)
