@@ -32,13 +32,13 @@ def _frozen_rule(task: str, mpm: Optional[Path]) -> str:
     whose directory does not say: the caller's own checks name what is wrong with it)."""
     from services.simulator.correction import frozen_rule
 
-    camera = "agentview"
-    if mpm is not None and mpm.is_dir():
-        from orchestrator.local import checkpoint_camera
+    from orchestrator.local import checkpoint_camera
 
+    camera = "agentview"
+    if mpm is not None:
         try:
             camera = checkpoint_camera(mpm)
-        except (OSError, ValueError):
+        except (OSError, ValueError):  # not a checkpoint (CheckpointError is a ValueError)
             pass
     return frozen_rule(task, camera)
 
