@@ -25,6 +25,13 @@ on failures) and a failure is predicted when its answer differs from the proposa
 detector head is not used); `--extra-mpm-data DIR` adds an MPM dataset's training frames
 (`phoenix data mpm`, demo frames with their labels) to that head's data: does more data of the
 kind the MPM learned from make the stand-in a better judge than the MPM?
+
+`--history K` stacks the frames of the K ticks before each record (same episode, same cameras)
+on its channels, so the stand-in sees how the arm has been moving; `--previous-proposals K` adds
+the MPM's K earlier proposals as embeddings (what a prompt could carry); `--gray` makes each
+frame one grey channel, so `--history 2 --gray` is three moments in one ordinary 3-channel image,
+the one form of motion a stock single-image MLLM could take unchanged. All ask whether an MCM
+shown motion can tell a step that should be slight from one that should be a move.
 """
 
 from __future__ import annotations
@@ -50,18 +57,23 @@ from phoenix.vocabulary import VOCABULARY_SIZE  # noqa: E402
 
 
 class StandIn(nn.Module):
-    def __init__(self, size: int, views: int = 1, blind_corrector: bool = False) -> None:
+    def __init__(self, size: int, channels: int = 3, blind_corrector: bool = False, previous: int = 0) -> None:
         super().__init__()
         self.blind_corrector = blind_corrector
         side = -(-size // 8)
-        self.conv = nn.Sequential(nn.Conv2d(3 * views, 32, 3, 2, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(),
+        self.conv = nn.Sequential(nn.Conv2d(channels, 32, 3, 2, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(),
                                   nn.Conv2d(64, 64, 3, 2, 1), nn.ReLU(), nn.Flatten(), nn.Linear(64 * side * side, 256))
         self.proposal = nn.Embedding(VOCABULARY_SIZE, 256)
+        # the proposals of the last ticks, one embedding table per lag (what a prompt could carry)
+        self.previous = nn.ModuleList(nn.Embedding(VOCABULARY_SIZE, 256) for _ in range(previous))
         self.failure = nn.Sequential(nn.ReLU(), nn.Linear(256, 1))
         self.corrected = nn.Sequential(nn.ReLU(), nn.Linear(256, VOCABULARY_SIZE))
 
-    def forward(self, x: torch.Tensor, proposal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, proposal: torch.Tensor, previous: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
         seen = self.conv(x)
+        for lag, table in enumerate(self.previous):
+            seen = seen + table(previous[:, lag])
         h = seen + self.proposal(proposal)
         return self.failure(h)[:, 0], self.corrected(seen if self.blind_corrector else h)
 
@@ -82,9 +94,10 @@ class KeypointStandIn(StandIn):
     """The stand-in with a spatial-softmax head in place of the flattened features: does a
     model built to say where things are fix the direction the corrector asks for?"""
 
-    def __init__(self, size: int, views: int = 1, blind_corrector: bool = False, keypoints: int = 32) -> None:
-        super().__init__(size, views, blind_corrector)
-        self.conv = nn.Sequential(nn.Conv2d(3 * views, 32, 3, 1, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(),
+    def __init__(self, size: int, channels: int = 3, blind_corrector: bool = False, previous: int = 0,
+                 keypoints: int = 32) -> None:
+        super().__init__(size, channels, blind_corrector, previous)
+        self.conv = nn.Sequential(nn.Conv2d(channels, 32, 3, 1, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(),
                                   nn.Conv2d(64, 64, 3, 1, 1), nn.ReLU(), nn.Conv2d(64, keypoints, 1), SpatialSoftmax(),
                                   nn.Linear(2 * keypoints, 256), nn.ReLU(), nn.Linear(256, 256))
 
@@ -96,20 +109,46 @@ def _frame_path(dataset: CorrectionDataset, record, camera: str | None) -> Path:
     return dataset.root / record.extra["views"][camera]
 
 
-def tensors(dataset: CorrectionDataset, records, size: int, cameras: tuple[str | None, ...] = (None,)):
-    """Images as (N, 3 * views, size, size): several cameras are stacked along the channels."""
+def earlier_ticks(records) -> dict[tuple[str, int], list]:
+    """Each record's episode as a tick-ordered list, keyed by (episode, tick) -> (the list, index)."""
+    by_episode: dict[str, list] = {}
+    for r in records:
+        by_episode.setdefault(r.episode, []).append(r)
+    index = {}
+    for ticks in by_episode.values():
+        ticks.sort(key=lambda r: r.tick)
+        for i, r in enumerate(ticks):
+            index[(r.episode, r.tick)] = (ticks, i)
+    return index
+
+
+def lagged(index, record, lag: int):
+    """The record `lag` ticks before this one in its episode (the first tick stands in before it)."""
+    ticks, i = index[(record.episode, record.tick)]
+    return ticks[max(i - lag, 0)]
+
+
+def tensors(dataset: CorrectionDataset, records, size: int, cameras: tuple[str | None, ...] = (None,),
+            history: int = 0, previous: int = 0, index=None, gray: bool = False):
+    """Images as (N, 3 * views * (1 + history), size, size): several cameras, and the frames of the
+    `history` ticks before, are stacked along the channels (one channel each when `gray`);
+    `previous` earlier proposals as (N, previous)."""
     images = []
     for r in records:
         views = []
-        for camera in cameras:
-            with Image.open(_frame_path(dataset, r, camera)) as im:
-                views.append(square_resize(np.asarray(im.convert("RGB")), size))
+        for seen in [r] + [lagged(index, r, lag) for lag in range(1, history + 1)]:
+            for camera in cameras:
+                with Image.open(_frame_path(dataset, seen, camera)) as im:
+                    frame = square_resize(np.asarray(im.convert("RGB")), size)
+                views.append(np.asarray(Image.fromarray(frame).convert("L"))[..., None] if gray else frame)
         images.append(np.concatenate(views, axis=-1))
     x = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255.0
+    earlier = torch.tensor([[lagged(index, r, lag).proposal for lag in range(1, previous + 1)] for r in records],
+                           dtype=torch.long).view(len(records), previous)
     proposal = torch.tensor([r.proposal for r in records])
     failure = torch.tensor([float(r.failure) for r in records])
     corrected = torch.tensor([r.corrected for r in records])
-    return x, proposal, failure, corrected
+    return x, proposal, failure, corrected, earlier
 
 
 def main() -> None:
@@ -138,6 +177,12 @@ def main() -> None:
                         help="the corrector head sees the frame only, not the proposal (as the MCM's turn 2)")
     parser.add_argument("--shift", type=int, default=0,
                         help="random image shift in pixels during training (the cpu preset's MLLMs train with 3)")
+    parser.add_argument("--history", type=int, default=0,
+                        help="also stack the frames of this many earlier ticks of the episode (motion made visible)")
+    parser.add_argument("--gray", action="store_true",
+                        help="one grey channel per frame: with --history 2, three frames in an ordinary 3-channel image")
+    parser.add_argument("--previous-proposals", type=int, default=0,
+                        help="also give the stand-in the MPM's proposals of this many earlier ticks")
     args = parser.parse_args()
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)
@@ -165,8 +210,11 @@ def main() -> None:
           f"{len({r.episode for r in train})} episodes), held-out {len(held)} "
           f"({len({r.episode for r in held})} episodes)")
     cameras = tuple(args.camera.split("+")) if args.camera else (None,)
-    xtr, ptr, ftr, ctr = tensors(dataset, train, args.size, cameras)
-    xte, pte, fte, cte = tensors(dataset, held, args.size, cameras)
+    index = earlier_ticks(records + (extra_records if args.extra_train_sources else []))
+    xtr, ptr, ftr, ctr, htr = tensors(dataset, train, args.size, cameras, args.history, args.previous_proposals, index,
+                                 args.gray)
+    xte, pte, fte, cte, hte = tensors(dataset, held, args.size, cameras, args.history, args.previous_proposals, index,
+                                      args.gray)
     if args.extra_mpm_data is not None:
         from services.mpm.data import load_split
 
@@ -176,31 +224,34 @@ def main() -> None:
         print(f"+ {len(extra)} MPM training frames for the corrector head")
     else:
         ex = ey = None
-    net = (KeypointStandIn if args.arch == "keypoints" else StandIn)(args.size, len(cameras), args.blind_corrector)
+    net = (KeypointStandIn if args.arch == "keypoints" else StandIn)(
+        args.size, xtr.shape[1], args.blind_corrector, args.previous_proposals)
     shift_generator = torch.Generator().manual_seed(args.seed)
     opt = torch.optim.AdamW(net.parameters(), 1e-3, weight_decay=1e-4)
     pos_weight = ((len(ftr) - ftr.sum()) / ftr.sum().clamp(min=1.0)).detach()  # failures are the rarer class
     start = time.perf_counter()
     top1s: list[float] = []
+    f1s: list[float] = []
     corrector_on_every = args.by_disagreement or args.corrector_on == "all"
     for epoch in range(args.epochs):
         net.train()
         for b in torch.randperm(len(xtr)).split(64):
-            flog, clog = net(random_shift(xtr[b], args.shift, shift_generator), ptr[b])
+            flog, clog = net(random_shift(xtr[b], args.shift, shift_generator), ptr[b], htr[b])
             loss = F.binary_cross_entropy_with_logits(flog, ftr[b], pos_weight=pos_weight)
             mask = torch.ones_like(ftr[b], dtype=torch.bool) if corrector_on_every else ftr[b] > 0
             if mask.any():
                 loss = loss + F.cross_entropy(clog[mask], ctr[b][mask])
             if ex is not None:
                 pick = torch.randint(len(ex), (64,))
-                _, elog = net(ex[pick], torch.zeros(64, dtype=torch.long))
+                _, elog = net(ex[pick], torch.zeros(64, dtype=torch.long),
+                              torch.zeros(64, args.previous_proposals, dtype=torch.long))
                 loss = loss + F.cross_entropy(elog, ey[pick])
             opt.zero_grad()
             loss.backward()
             opt.step()
         net.eval()
         with torch.no_grad():
-            flog, clog = net(xte, pte)
+            flog, clog = net(xte, pte, hte)
         fixed = clog.argmax(1)
         flagged, truth = (fixed != pte) if args.by_disagreement else (flog > 0), fte > 0
         r = (flagged & truth).sum().item() / max(truth.sum().item(), 1)
@@ -209,12 +260,17 @@ def main() -> None:
         f = (flagged & ~truth).sum().item() / max((~truth).sum().item(), 1)
         repeats = (fixed[caught] == pte[caught]).float().mean().item() if caught.any() else float("nan")
         top1 = (fixed[truth] == cte[truth]).float().mean().item() if truth.any() else float("nan")
-        print(f"epoch {epoch + 1}: r {r:.3f} a {a:.3f} f {f:.3f} | corrected top-1 on failures {top1:.3f}, "
-              f"repeats the proposal {repeats:.3f} ({time.perf_counter() - start:.0f} s)", flush=True)
+        precision = caught.sum().item() / max(flagged.sum().item(), 1)
+        f1 = 2 * precision * r / (precision + r) if precision + r > 0 else 0.0
+        print(f"epoch {epoch + 1}: r {r:.3f} a {a:.3f} f {f:.3f} precision {precision:.3f} F1 {f1:.3f} | "
+              f"corrected top-1 on failures {top1:.3f}, repeats the proposal {repeats:.3f} "
+              f"({time.perf_counter() - start:.0f} s)", flush=True)
         top1s.append(top1)
-    late = top1s[len(top1s) // 2:]  # the first epochs are still learning; one epoch's figure is noisy
-    print(f"corrected top-1 on held-out failures, mean of epochs {len(top1s) - len(late) + 1}-{len(top1s)}: "
-          f"{np.mean(late):.1%} ({min(late):.1%}-{max(late):.1%})")
+        f1s.append(f1)
+    half = len(top1s) // 2  # the first epochs are still learning; one epoch's figure is noisy
+    for name, values in (("corrected top-1 on held-out failures", top1s[half:]), ("detection F1", f1s[half:])):
+        print(f"{name}, mean of epochs {half + 1}-{len(top1s)}: {np.mean(values):.1%} "
+              f"({min(values):.1%}-{max(values):.1%})")
 
 
 if __name__ == "__main__":
