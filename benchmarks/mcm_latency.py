@@ -60,7 +60,7 @@ def main() -> None:
     local = {"one-turn": [], "two-turn": []}
     for it in picks:
         start = time.perf_counter()
-        r = backend.correct(it.image, it.task_text, it.proposal)
+        r = backend.correct(it.image, it.task_text, it.proposal, previous=it.previous)
         local["two-turn" if r.failure else "one-turn"].append(elapsed_ms(start))
 
     server = ServiceProcess(["serve", "mcm", "--checkpoint", str(args.checkpoint), "--decoding", args.decoding])

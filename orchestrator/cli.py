@@ -362,6 +362,8 @@ def corrections_export(
                                        "or all) from their recorded disagreement; default: as collected"),
     camera: Optional[str] = typer.Option(None, help="export this extra view of the records (collect --view) instead "
                                          "of their own frames: the camera the MCM will look through"),
+    history: int = typer.Option(0, min=0, max=8, help="put the instructions that ran at this many earlier ticks into "
+                                "turn 1's question (an MCM that sees how long the arm has held or moved); 0: the paper's"),
 ) -> None:
     """LLaVA conversation JSON with the chain of thought, split held-out by episode."""
     from phoenix.correction_data import CorrectionDataError, export_conversations
@@ -375,10 +377,12 @@ def corrections_export(
             fail(f"--rule: {exc}")
     dataset, _ = _dataset(path)
     try:
-        sizes = export_conversations(dataset, out, heldout=heldout, seed=seed, do_balance=balance, rule=rule, camera=camera)
+        sizes = export_conversations(dataset, out, heldout=heldout, seed=seed, do_balance=balance, rule=rule, camera=camera,
+                                     history=history)
     except CorrectionDataError as exc:
         fail(f"--camera: {exc}")
     console.print(f"{out}: {sizes['train']} training and {sizes['heldout']} held-out conversations"
+                  + (f", each with the instructions of up to {history} earlier ticks" if history else "")
                   + (f" ({sizes['without_view']} records without the {camera} view left out)" if sizes["without_view"] else ""))
 
 

@@ -227,15 +227,21 @@ class MCMCorrector:
     def __init__(self, checkpoint: Path, task_text: str, camera: str | None = None, decoding: str = "scored",
                  threshold: float = 0.5) -> None:
         """`camera` None: the one the checkpoint learned from (`MLLMMeta.camera`)."""
+        from phoenix.mllm.correction import history_length
+        from orchestrator.recent import RecentInstructions
+
         self.mllm = _load_mllm(checkpoint)
         self.task_text, self.decoding, self.threshold = task_text, decoding, threshold
         self.camera = camera or self.mllm.camera
+        self.recent = RecentInstructions(history_length(self.mllm))  # what its question carries
 
     def check(self, env, frame: Frame, proposal: int) -> Correction:
         from phoenix.failures import read_failure_type
         from phoenix.mllm.correction import correct
 
-        r = correct(self.mllm, frame.images[self.camera], self.task_text, proposal, self.decoding, threshold=self.threshold)
+        r = correct(self.mllm, frame.images[self.camera], self.task_text, proposal, self.decoding, threshold=self.threshold,
+                    previous=self.recent.before(frame.step))
+        self.recent.ran(r.instruction)  # what the loop runs (rollout.decide)
         return Correction(failure=r.failure, instruction=r.instruction, reflection=r.reflection, goal=r.goal,
                           failure_type=read_failure_type(r.reflection or "") if r.failure else None)
 

@@ -18,6 +18,7 @@ import re
 
 import numpy as np
 
+from orchestrator.recent import RecentInstructions
 from orchestrator.rollout import Correction, EpisodeAborted, Frame, StepOutcome, Unavailable
 from phoenix.schemas.observation import Observation
 from phoenix.client import ServiceClientError
@@ -223,6 +224,15 @@ def served_camera(client: MPMClient | MCMClient | None) -> str:
         return "agentview"
 
 
+def served_history(client: MCMClient) -> int:
+    """How many earlier instructions the served MCM's question carries (its `/v1/info`); 0 when
+    it cannot say now, so a down MCM costs its ticks nothing more."""
+    try:
+        return client.history()
+    except ServiceClientError:
+        return 0
+
+
 class RemoteMCMCorrector:
     """The MCM server as the loop's Corrector. An MCM that is down or refuses does not stop the
     episode: the tick runs the MPM's proposal and the correction says why (`error`)."""
@@ -232,13 +242,17 @@ class RemoteMCMCorrector:
         must render it."""
         self.client, self.task_text, self.decoding = client, task_text, decoding
         self.camera = camera or served_camera(client)
+        self.recent = RecentInstructions(served_history(client))
 
     def check(self, env, frame: Frame, proposal: int) -> Correction:
         image = frame.wire.images[self.camera] if frame.wire is not None else frame.images[self.camera]
+        previous = self.recent.before(frame.step)
         try:
-            v = self.client.correct(image, self.task_text, proposal, self.decoding)
+            v = self.client.correct(image, self.task_text, proposal, self.decoding, previous=previous or None)
         except ServiceClientError as exc:
+            self.recent.ran(proposal)
             return Correction(failure=False, instruction=proposal, error=str(exc))
+        self.recent.ran(v.instruction.index)
         return Correction(failure=v.failure, instruction=v.instruction.index, failure_type=v.failure_type,
                           reflection=v.reflection, goal=v.goal)
 

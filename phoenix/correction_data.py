@@ -257,11 +257,39 @@ def mcm_answer(record: CorrectionRecord) -> str:
     return turn1_answer(record.failure, record.reflection, record.goal)
 
 
-def conversation(record: CorrectionRecord, camera: str | None = None) -> dict:
+def executed(record: CorrectionRecord) -> int:
+    """The instruction that ran at this record's tick: the decider's (`extra["decided"]`, the
+    phoenix source's MCM), else an online record's correction (the corrector's fix is what runs
+    there), else the proposal (offline and expert ticks run what was proposed)."""
+    if "decided" in record.extra:
+        return int(record.extra["decided"])
+    return record.corrected if record.source == "online" else record.proposal
+
+
+def earlier_instructions(records: list[CorrectionRecord], history: int) -> dict[tuple[str, int], list[int]]:
+    """(episode, tick) -> the instructions that ran at the `history` ticks before, oldest first,
+    as far back as the episode's records go without a gap (offline records, every N-th step, have
+    none; an episode's first ticks have fewer): what an MCM with a history is shown at run time."""
+    ran = {(r.episode, r.tick): executed(r) for r in records}
+    out = {}
+    for r in records:
+        before = []
+        for tick in range(r.tick - 1, r.tick - 1 - history, -1):
+            if (r.episode, tick) not in ran:
+                break
+            before.append(ran[(r.episode, tick)])
+        out[(r.episode, r.tick)] = before[::-1]
+    return out
+
+
+def conversation(record: CorrectionRecord, camera: str | None = None, previous: list[int] | None = None) -> dict:
     """One LLaVA-format sample: the chain of thought over one frame (the record's own, or its
-    extra view `camera`)."""
+    extra view `camera`); `previous`, the instructions that ran before (an export `--history`),
+    go into turn 1's question."""
+    previous = previous or []
+    question = mcm_question(record.task_text, VOCABULARY[record.proposal], [VOCABULARY[i] for i in previous])
     turns = [
-        {"from": "human", "value": user_prompt(mcm_question(record.task_text, VOCABULARY[record.proposal]))},
+        {"from": "human", "value": user_prompt(question)},
         {"from": "gpt", "value": mcm_answer(record)},
     ]
     if record.failure:
@@ -274,6 +302,7 @@ def conversation(record: CorrectionRecord, camera: str | None = None) -> dict:
     fields = {k: getattr(record, k) for k in ("task", "task_text", "episode", "tick", "proposal", "failure",
                                                "corrected", "goal", "reflection", "failure_type", "disagreement",
                                                "corrector", "mpm", "policy", "oracle")}
+    fields["previous"] = previous
     image = record.extra["views"][camera] if camera else record.image
     return {"id": f"{record.episode}-{record.tick}", "image": image, "conversations": turns,
             "source": record.source, "record": fields}
@@ -315,13 +344,19 @@ def rejudge(records: list[CorrectionRecord], kinds: set[str]) -> list[Correction
 
 
 def export_conversations(dataset: CorrectionDataset, out: Path, *, heldout: float = 0.2, seed: int = 0,
-                         do_balance: bool = False, rule: str | None = None, camera: str | None = None) -> dict[str, int]:
+                         do_balance: bool = False, rule: str | None = None, camera: str | None = None,
+                         history: int = 0) -> dict[str, int]:
     """`train.json` and `heldout.json` in LLaVA's conversation format, images relative to the
     dataset directory (recorded in `meta.json` of `out`). `rule` ('all' or kinds) re-judges the
     scripted records from their recorded disagreement (`rejudge`). `camera` exports an extra view
     (`collect --view`) instead of the records' own frames; records without it are left out and
-    counted (`without_view`), as demo ticks are: a demo file holds only its recorded cameras."""
+    counted (`without_view`), as demo ticks are: a demo file holds only its recorded cameras.
+    `history` K puts the instructions that ran at the K ticks before each record into its
+    question (`earlier_instructions`, from every record, before balancing drops any)."""
+    if history < 0:
+        raise CorrectionDataError(f"history: a number of ticks >= 0, got {history}")
     records = dataset.records()
+    before = earlier_instructions(records, history) if history else {}
     without_view = 0
     if camera is not None:
         kept = [r for r in records if camera in r.extra.get("views", {})]
@@ -338,10 +373,12 @@ def export_conversations(dataset: CorrectionDataset, out: Path, *, heldout: floa
     train, held = split_by_episode(records, heldout, seed)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "train.json").write_text(json.dumps([conversation(r, camera) for r in train], indent=1))
-    (out / "heldout.json").write_text(json.dumps([conversation(r, camera) for r in held], indent=1))
+    (out / "train.json").write_text(json.dumps([conversation(r, camera, before.get((r.episode, r.tick))) for r in train],
+                                               indent=1))
+    (out / "heldout.json").write_text(json.dumps([conversation(r, camera, before.get((r.episode, r.tick))) for r in held],
+                                                 indent=1))
     (out / "meta.json").write_text(json.dumps({"image_root": str(dataset.root.resolve()), "vocabulary_hash": vocabulary_hash(),
                                                "train": len(train), "heldout": len(held), "balanced": do_balance,
                                                "camera": camera or dataset.meta().get("camera", "agentview"),
-                                               "without_view": without_view}, indent=1))
+                                               "without_view": without_view, "history": history}, indent=1))
     return {"train": len(train), "heldout": len(held), "without_view": without_view}

@@ -21,6 +21,7 @@ process too, and services must not import each other.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,14 +32,24 @@ from phoenix.vocabulary import VOCABULARY
 
 NO = "No."
 MCM_QUESTION = "To {task}, {proposal} Is there anything wrong?"
+HISTORY_PREFIX = "Earlier: {previous} Now: "
 GOAL_MARKER = "I need to "
 
 
-def mcm_question(task: str, proposal: str) -> str:
+def mcm_question(task: str, proposal: str, previous: Sequence[str] = ()) -> str:
+    """Turn 1's question. `previous`: the instructions that ran at the last ticks, oldest first,
+    for an MCM trained with a history (`corrections export --history K`): how long the arm has
+    held still or moved is what tells a step that should be slight from one that should be a move."""
     task = " ".join(task.split()).rstrip(".")
     if not task:
         raise ValueError("task is empty")
-    return MCM_QUESTION.format(task=task, proposal=proposal)
+    question = MCM_QUESTION.format(task=task, proposal=proposal)
+    return HISTORY_PREFIX.format(previous=" ".join(previous)) + question if previous else question
+
+
+def history_length(mllm) -> int:
+    """How many earlier instructions an MCM checkpoint's question carries (0: none, the paper's)."""
+    return int(mllm.meta.extra.get("history", 0)) if getattr(mllm, "meta", None) else 0
 
 
 def turn1_answer(failure: bool, reflection: str | None = None, goal: str | None = None) -> str:
@@ -78,14 +89,19 @@ def _logsumexp(values: np.ndarray) -> float:
 
 
 def correct(mllm, image: np.ndarray, task: str, proposal: int, decoding: str = "scored",
-            max_new_tokens: int = 48, snap=None, threshold: float = 0.5, scorer=None) -> CorrectionResult:
+            max_new_tokens: int = 48, snap=None, threshold: float = 0.5, scorer=None,
+            previous: Sequence[int] = ()) -> CorrectionResult:
     """The MCM's verdict on `proposal` for `image` and the task, and its corrected instruction.
     Scored decoding flags a failure when P(some "Yes." answer) >= `threshold` (0.5: the more
     probable of "No." and the "Yes." answers; lower trades false alarms for recall). `scorer`
-    replaces `score_candidates` in both turns (a server's `ScoringBatcher`)."""
+    replaces `score_candidates` in both turns (a server's `ScoringBatcher`). `previous`: the
+    instructions that ran before, oldest first; the question keeps the checkpoint's own history
+    length of them (the last ones), none for a checkpoint trained without."""
     from phoenix.mllm.decoding import generate, score_candidates
 
-    turn = user_prompt(mcm_question(task, VOCABULARY[proposal]))
+    keep = history_length(mllm)
+    shown = [VOCABULARY[i] for i in list(previous)[-keep:]] if keep else []
+    turn = user_prompt(mcm_question(task, VOCABULARY[proposal], shown))
     failure_probability = None
     if decoding == "scored":
         yes = [a for a in (mllm.meta.extra.get("turn1_answers", []) if mllm.meta else []) if a != NO]

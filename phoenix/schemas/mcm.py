@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, field_validator, model_validator
 
@@ -23,6 +23,10 @@ class CorrectRequest(StrictModel):
     proposal_index: int | None = Field(None, ge=0, le=VOCABULARY_SIZE - 1, description="or as a vocabulary index")
     decoding: Decoding | None = Field(None, description="scored (default) or greedy; default: the server's")
     failure_threshold: float = Field(0.5, gt=0.0, lt=1.0, description="scored: flag a failure when P(Yes) reaches this")
+    previous: list[Annotated[int, Field(ge=0, le=VOCABULARY_SIZE - 1)]] = Field(
+        default_factory=list, max_length=16,
+        description="vocabulary indices of the instructions that ran at the last ticks, oldest first: an MCM trained "
+                    "with a history (/v1/info details.history) is shown its last ones; others ignore them")
 
     @field_validator("proposal")
     @classmethod

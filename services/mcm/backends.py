@@ -3,13 +3,14 @@ server (`openai`), asked the same two turns. Both return a `CorrectionResult`.""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from phoenix.batching import BatchSettings
 from phoenix.instruction_snap import EmbedderPreload
-from phoenix.mllm.correction import CorrectionResult, correct, mcm_question, parse_turn1
+from phoenix.mllm.correction import CorrectionResult, correct, history_length, mcm_question, parse_turn1
 from phoenix.mllm.motion import mpm_question
 from phoenix.mllm.openai_client import ChoiceField
 from phoenix.mllm.relay import OpenAIRelay, UnusableReply
@@ -53,13 +54,16 @@ class LocalBackend:
             self.correct(image, "warm up", 1, decoding)
 
     def correct(self, image: np.ndarray, task: str, proposal: int, decoding: str | None = None,
-                threshold: float = 0.5) -> CorrectionResult:
+                threshold: float = 0.5, previous: Sequence[int] = ()) -> CorrectionResult:
+        """`previous`: the instructions that ran before, oldest first; the question keeps as many
+        of the last ones as the checkpoint was trained with (`history`), none for most."""
         decoding = decoding or self.default_decoding
         if decoding == "scored" and self.scorer is not None:  # the batcher takes the lock for its batch
             return correct(self.mllm, image, task, proposal, decoding, snap=self.embedder.snap, threshold=threshold,
-                           scorer=self.scorer)
+                           scorer=self.scorer, previous=previous)
         with self._lock.exclusive():
-            return correct(self.mllm, image, task, proposal, decoding, snap=self.embedder.snap, threshold=threshold)
+            return correct(self.mllm, image, task, proposal, decoding, snap=self.embedder.snap, threshold=threshold,
+                           previous=previous)
 
     def chat(self, image: np.ndarray, text: str, max_tokens: int, temperature: float, seed: int | None,
              choices: list[str] | None, history: tuple[tuple[str, str], ...] = ()) -> ChatResult:
@@ -77,7 +81,8 @@ class LocalBackend:
             "trained_steps": meta.trained_steps if meta else None, "default_decoding": self.default_decoding,
             "trained_against_mpm": extra.get("mpm", []), "tasks": extra.get("tasks", []),
             "turn1_answers": len(extra.get("turn1_answers", [])), "image_size": self.mllm.transform.size,
-            "camera": self.mllm.camera, "threads": self.threads, "embedder_ready": self.embedder.ready,
+            "camera": self.mllm.camera, "history": history_length(self.mllm), "threads": self.threads,
+            "embedder_ready": self.embedder.ready,
             "batching": self.scorer.info() if self.scorer is not None else None,
         }
 
@@ -101,7 +106,9 @@ class OpenAIBackend:
         self.relay.warm_up()
 
     def correct(self, image: np.ndarray, task: str, proposal: int, decoding: str | None = None,
-                threshold: float = 0.5) -> CorrectionResult:  # threshold: scored decoding only, not a relay's
+                threshold: float = 0.5, previous: Sequence[int] = ()) -> CorrectionResult:
+        """The paper's two turns; `threshold` (scored decoding) and `previous` (a history-trained
+        checkpoint's) do not apply to a relay: a stock server is asked the paper's question."""
         question = mcm_question(task, VOCABULARY[proposal])
         first = self.relay.chat(image, question, 96, 0.0, None, None)
         failure, reflection, goal = parse_turn1(first.text)

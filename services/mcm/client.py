@@ -21,8 +21,9 @@ class MCMClient(ServiceClient):
         super().__init__(base_url, timeout_s, **kwargs)
 
     def correct(self, image: np.ndarray | str, task: str, proposal: int | str, decoding: str | None = None,
-                failure_threshold: float | None = None) -> CorrectResponse:
-        """Stateless, so retried on no answer."""
+                failure_threshold: float | None = None, previous: list[int] | None = None) -> CorrectResponse:
+        """Stateless, so retried on no answer. `previous`: the instructions that ran at the last
+        ticks, oldest first, for an MCM trained with a history (`history()`)."""
         body: dict = {"image": image if isinstance(image, str) else encode_png(np.asarray(image)), "task": task}
         if isinstance(proposal, (int, np.integer)) and not isinstance(proposal, bool):
             body["proposal_index"] = int(proposal)
@@ -32,4 +33,11 @@ class MCMClient(ServiceClient):
             body["decoding"] = decoding
         if failure_threshold is not None:
             body["failure_threshold"] = failure_threshold
+        if previous:
+            body["previous"] = [int(i) for i in previous]
         return CorrectResponse(**self.call("POST", "/v1/correct", json=body, idempotent=True))
+
+    def history(self) -> int:
+        """How many earlier instructions the served MCM's question carries (`/v1/info` details.history;
+        0 for a server that does not say, such as an older one or an openai relay)."""
+        return int(self.info().get("details", {}).get("history") or 0)

@@ -44,10 +44,11 @@ class MCMItem:
     source: str
     mpm: str | None
     oracle: int | None = None  # the oracle look-ahead's instruction at this tick, when recorded
+    previous: tuple[int, ...] = ()  # the instructions that ran at the ticks before (an export --history), oldest first
 
     def samples(self, turn2: str = "failures") -> list[Sample]:
-        first = Sample(self.image, user_prompt(mcm_question(self.task_text, VOCABULARY[self.proposal])),
-                       turn1_answer(self.failure, self.reflection, self.goal))
+        question = mcm_question(self.task_text, VOCABULARY[self.proposal], [VOCABULARY[i] for i in self.previous])
+        first = Sample(self.image, user_prompt(question), turn1_answer(self.failure, self.reflection, self.goal))
         if self.failure:
             answer = self.corrected
         elif turn2 == "all" and self.oracle is not None and self.goal:
@@ -82,13 +83,14 @@ def load_items(directory: Path, split: str) -> list[MCMItem]:
             r = entry["record"]
             proposal, corrected = int(r["proposal"]), int(r["corrected"])
             oracle = None if r.get("oracle") is None else int(r["oracle"])
-            if not all(0 <= i < VOCABULARY_SIZE for i in (proposal, corrected, oracle if oracle is not None else 0)):
+            previous = tuple(int(i) for i in r.get("previous") or ())
+            if not all(0 <= i < VOCABULARY_SIZE for i in (proposal, corrected, oracle if oracle is not None else 0, *previous)):
                 raise ValueError("instruction index out of range")
             with Image.open(root / entry["image"]) as img:
                 image = np.asarray(img.convert("RGB"))
             items.append(MCMItem(str(entry["id"]), str(r["episode"]), image, str(r["task_text"]), proposal,
                                  bool(r["failure"]), corrected, r.get("goal"), r.get("reflection"), r.get("failure_type"),
-                                 str(entry.get("source", "")), r.get("mpm"), oracle))
+                                 str(entry.get("source", "")), r.get("mpm"), oracle, previous))
         except (KeyError, TypeError, ValueError, OSError) as exc:
             raise MCMDataError(f"{path}: entry {i}: {type(exc).__name__}: {exc}") from None
     return items

@@ -155,7 +155,8 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
     forced = 0  # true failures whose second turn is right, flagged or not
     for item in tqdm(items, desc=f"eval mcm {split}", unit="record", disable=not progress):
         start = time.perf_counter()
-        result = correct(mllm, item.image, item.task_text, item.proposal, decoding, threshold=threshold)
+        result = correct(mllm, item.image, item.task_text, item.proposal, decoding, threshold=threshold,
+                         previous=item.previous)
         times.append(elapsed_ms(start))
         predicted_type = (read_failure_type(result.reflection or "") or "unreadable") if result.failure else NONE
         truth_type = item.failure_type if item.failure and item.failure_type in FAILURE_TYPES else (NONE if not item.failure else "unreadable")
@@ -177,7 +178,8 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
                 typed_right += predicted_type == item.failure_type
             second = result
             if not result.failure and decoding == "scored":  # threshold 0: from its most probable "Yes." answer
-                second = correct(mllm, item.image, item.task_text, item.proposal, decoding, threshold=0.0)
+                second = correct(mllm, item.image, item.task_text, item.proposal, decoding, threshold=0.0,
+                                 previous=item.previous)
             forced += second.instruction == item.corrected
     precision, recall, f1 = overall.scores()
     failures, flagged_true = overall.failures, overall.tp

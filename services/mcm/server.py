@@ -60,7 +60,7 @@ def create_app(config: MCMServerConfig | None = None, backend=None) -> FastAPI:
         start = time.perf_counter()
         proposal = _proposal(req)
         image = decode_field("body.image", req.image)
-        result = backend.correct(image, req.task, proposal.index, req.decoding, req.failure_threshold)
+        result = backend.correct(image, req.task, proposal.index, req.decoding, req.failure_threshold, req.previous)
         if result.failure and result.turn2 is not None:
             instruction = result.turn2.matched()
         else:

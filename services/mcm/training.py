@@ -92,6 +92,7 @@ def train_mcm(config: MCMTrainConfig) -> TrainResult:
         extra_meta={
             "data": str(data.resolve()), "image_size": size, "turn1_answers": answers,
             "camera": meta.get("camera", "agentview"), "turn2": config.turn2,  # the view it learned from: the one it must be shown
+            "history": int(meta.get("history", 0)),  # earlier instructions its question carries: the loop must send them
             "tasks": sorted({it.task_text for it in train_items}),
             "mpm": sorted({it.mpm for it in train_items if it.mpm}),  # the MPM(s) whose mistakes it learned
             "train_records": meta.get("train"), "heldout_records": meta.get("heldout"),
