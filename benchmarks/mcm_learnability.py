@@ -129,7 +129,7 @@ def lagged(index, record, lag: int):
 
 
 def tensors(dataset: CorrectionDataset, records, size: int, cameras: tuple[str | None, ...] = (None,),
-            history: int = 0, previous: int = 0, index=None, gray: bool = False):
+            history: int = 0, previous: int = 0, index=None, gray: bool = False, previous_from: str = "proposal"):
     """Images as (N, 3 * views * (1 + history), size, size): several cameras, and the frames of the
     `history` ticks before, are stacked along the channels (one channel each when `gray`);
     `previous` earlier proposals as (N, previous)."""
@@ -143,7 +143,7 @@ def tensors(dataset: CorrectionDataset, records, size: int, cameras: tuple[str |
                 views.append(np.asarray(Image.fromarray(frame).convert("L"))[..., None] if gray else frame)
         images.append(np.concatenate(views, axis=-1))
     x = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255.0
-    earlier = torch.tensor([[lagged(index, r, lag).proposal for lag in range(1, previous + 1)] for r in records],
+    earlier = torch.tensor([[getattr(lagged(index, r, lag), previous_from) for lag in range(1, previous + 1)] for r in records],
                            dtype=torch.long).view(len(records), previous)
     proposal = torch.tensor([r.proposal for r in records])
     failure = torch.tensor([float(r.failure) for r in records])
@@ -179,6 +179,9 @@ def main() -> None:
                         help="random image shift in pixels during training (the cpu preset's MLLMs train with 3)")
     parser.add_argument("--history", type=int, default=0,
                         help="also stack the frames of this many earlier ticks of the episode (motion made visible)")
+    parser.add_argument("--previous-from", choices=("proposal", "corrected"), default="proposal",
+                        help="--previous-proposals: the MPM's earlier proposals, or the instructions that ran "
+                             "(an online record's corrected instruction is what the policy executed)")
     parser.add_argument("--gray", action="store_true",
                         help="one grey channel per frame: with --history 2, three frames in an ordinary 3-channel image")
     parser.add_argument("--previous-proposals", type=int, default=0,
@@ -212,9 +215,9 @@ def main() -> None:
     cameras = tuple(args.camera.split("+")) if args.camera else (None,)
     index = earlier_ticks(records + (extra_records if args.extra_train_sources else []))
     xtr, ptr, ftr, ctr, htr = tensors(dataset, train, args.size, cameras, args.history, args.previous_proposals, index,
-                                 args.gray)
+                                 args.gray, args.previous_from)
     xte, pte, fte, cte, hte = tensors(dataset, held, args.size, cameras, args.history, args.previous_proposals, index,
-                                      args.gray)
+                                      args.gray, args.previous_from)
     if args.extra_mpm_data is not None:
         from services.mpm.data import load_split
 
