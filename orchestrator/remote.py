@@ -227,8 +227,9 @@ def served_camera(client: MPMClient | MCMClient | None) -> str:
 def served_history(client: MCMClient) -> int:
     """How many earlier instructions the served MCM's question carries (its `/v1/info`); 0 when
     it cannot say now, so a down MCM costs its ticks nothing more."""
+    ask = getattr(client, "history", None)  # a stand-in client (tests, older code) may not have it
     try:
-        return client.history()
+        return int(ask()) if ask is not None else 0
     except ServiceClientError:
         return 0
 
