@@ -20,6 +20,7 @@ import numpy as np
 
 from orchestrator.recent import RecentInstructions
 from orchestrator.rollout import Correction, EpisodeAborted, Frame, StepOutcome, Unavailable
+from phoenix.schemas.mcm import MAX_PREVIOUS
 from phoenix.schemas.observation import Observation
 from phoenix.client import ServiceClientError
 from services.mcm.client import MCMClient
@@ -224,16 +225,6 @@ def served_camera(client: MPMClient | MCMClient | None) -> str:
         return "agentview"
 
 
-def served_history(client: MCMClient) -> int:
-    """How many earlier instructions the served MCM's question carries (its `/v1/info`); 0 when
-    it cannot say now, so a down MCM costs its ticks nothing more."""
-    ask = getattr(client, "history", None)  # a stand-in client (tests, older code) may not have it
-    try:
-        return int(ask()) if ask is not None else 0
-    except ServiceClientError:
-        return 0
-
-
 class RemoteMCMCorrector:
     """The MCM server as the loop's Corrector. An MCM that is down or refuses does not stop the
     episode: the tick runs the MPM's proposal and the correction says why (`error`)."""
@@ -243,7 +234,9 @@ class RemoteMCMCorrector:
         must render it."""
         self.client, self.task_text, self.decoding = client, task_text, decoding
         self.camera = camera or served_camera(client)
-        self.recent = RecentInstructions(served_history(client))
+        # Up to what a request may carry: the server keeps as many as its MCM was trained with
+        # (none for most), so the corrector need not ask it, and a server down at the start costs nothing.
+        self.recent = RecentInstructions(MAX_PREVIOUS)
 
     def check(self, env, frame: Frame, proposal: int) -> Correction:
         image = frame.wire.images[self.camera] if frame.wire is not None else frame.images[self.camera]

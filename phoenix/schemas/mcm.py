@@ -12,6 +12,7 @@ from phoenix.schemas.observation import MAX_IMAGE_CHARS
 from phoenix.vocabulary import VOCABULARY_SIZE
 
 MAX_INSTRUCTION_CHARS = 500
+MAX_PREVIOUS = 16  # earlier instructions a request may carry; the MCM keeps as many as it was trained with
 
 
 class CorrectRequest(StrictModel):
@@ -24,7 +25,7 @@ class CorrectRequest(StrictModel):
     decoding: Decoding | None = Field(None, description="scored (default) or greedy; default: the server's")
     failure_threshold: float = Field(0.5, gt=0.0, lt=1.0, description="scored: flag a failure when P(Yes) reaches this")
     previous: list[Annotated[int, Field(ge=0, le=VOCABULARY_SIZE - 1)]] = Field(
-        default_factory=list, max_length=16,
+        default_factory=list, max_length=MAX_PREVIOUS,
         description="vocabulary indices of the instructions that ran at the last ticks, oldest first: an MCM trained "
                     "with a history (/v1/info details.history) is shown its last ones; others ignore them")
 
