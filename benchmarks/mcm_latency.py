@@ -1,5 +1,5 @@
 """MCM `/v1/correct` latency, in-process and over HTTP side by side, in the closed loop's
-decoding mode (scored), split into one-turn answers ("No.") and two-turn corrections.
+decoding mode (scored) and threshold, each call with its record's earlier instructions, split into one-turn answers ("No.") and two-turn corrections.
 
     .venv/bin/python benchmarks/mcm_latency.py --checkpoint runs/mcm/cpu/model --data EXPORT_DIR --calls 200
 
@@ -45,6 +45,8 @@ def main() -> None:
     parser.add_argument("--data", type=Path, required=True, help="a `phoenix corrections export` directory")
     parser.add_argument("--calls", type=int, default=200)
     parser.add_argument("--decoding", default="scored")
+    parser.add_argument("--threshold", type=float, default=0.5,
+                        help="scored decoding's failure threshold: the closed loop's --mcm-threshold")
     args = parser.parse_args()
 
     import torch
@@ -60,7 +62,7 @@ def main() -> None:
     local = {"one-turn": [], "two-turn": []}
     for it in picks:
         start = time.perf_counter()
-        r = backend.correct(it.image, it.task_text, it.proposal, previous=it.previous)
+        r = backend.correct(it.image, it.task_text, it.proposal, threshold=args.threshold, previous=it.previous)
         local["two-turn" if r.failure else "one-turn"].append(elapsed_ms(start))
 
     server = ServiceProcess(["serve", "mcm", "--checkpoint", str(args.checkpoint), "--decoding", args.decoding])
@@ -71,7 +73,8 @@ def main() -> None:
             encoded = [encode_png(it.image) for it in picks]
             for it, png in zip(picks, encoded):
                 start = time.perf_counter()
-                r = http.post("/v1/correct", json={"image": png, "task": it.task_text, "proposal_index": it.proposal})
+                r = http.post("/v1/correct", json={"image": png, "task": it.task_text, "proposal_index": it.proposal,
+                                                   "failure_threshold": args.threshold, "previous": list(it.previous)})
                 ms = elapsed_ms(start)
                 r.raise_for_status()
                 kind = "two-turn" if r.json()["failure"] else "one-turn"
@@ -81,6 +84,7 @@ def main() -> None:
         server.stop()
     report = {
         "checkpoint": str(args.checkpoint), "calls": args.calls, "decoding": args.decoding,
+        "threshold": args.threshold, "history": max((len(it.previous) for it in picks), default=0),
         "load_average": [round(x, 2) for x in os.getloadavg()],
         **{f"in_process_{k}": percentiles(v) for k, v in local.items()},
         **{f"http_{k}": percentiles(v) for k, v in remote.items()},

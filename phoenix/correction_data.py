@@ -282,6 +282,13 @@ def earlier_instructions(records: list[CorrectionRecord], history: int) -> dict[
     return out
 
 
+def record_image(record: CorrectionRecord, camera: str, own_camera: str) -> str | None:
+    """The dataset-relative frame of `record` through `camera`: its own frame when the dataset was
+    recorded through that camera (`own_camera`), else the extra view kept beside it (collect
+    `--view`); None when it has neither."""
+    return record.image if camera == own_camera else record.extra.get("views", {}).get(camera)
+
+
 def conversation(record: CorrectionRecord, camera: str | None = None, previous: list[int] | None = None) -> dict:
     """One LLaVA-format sample: the chain of thought over one frame (the record's own, or its
     extra view `camera`); `previous`, the instructions that ran before (an export `--history`),

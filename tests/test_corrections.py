@@ -289,3 +289,42 @@ def test_expert_views_are_rendered_from_the_demos_states(tmp_path):
         again = renderer.render(f["data/demo_0/states"][8])["agentview"]
         renderer.close()
     assert np.abs(again.astype(int) - recorded[8].astype(int)).mean() < 2.0
+
+
+def test_the_co_trained_mpm_sees_the_corrections_through_its_own_camera(tmp_path, policy):
+    from PIL import Image
+    from support.mpm import write_demo_file
+
+    from phoenix.mllm.images import square_resize
+
+    out = tmp_path / "views"
+    result = _collect(out, "online", policy, ["--episodes", "1", "--max-steps", "8", "--view", "robot0_eye_in_hand"])
+    assert result.exit_code == 0, result.output
+    records = CorrectionDataset(out).records()
+    demos = write_demo_file(tmp_path / "demos.hdf5", n_demos=2, steps=8)
+    with h5py.File(demos, "a") as f:  # demos recorded through the wrist too
+        for g in f["data"].values():
+            g.create_dataset("obs/robot0_eye_in_hand_image", data=g["obs/agentview_image"][()])
+
+    def build(camera, name):
+        return cli.invoke(app, ["data", "mpm", "--demos", str(demos), "--corrections", str(out), "--camera", camera,
+                                "--heldout-fraction", "0", "--out", str(tmp_path / name)])
+
+    result = build("robot0_eye_in_hand", "wrist")
+    assert result.exit_code == 0, result.output
+    train = json.loads((tmp_path / "wrist" / "train.json").read_text())
+    added = {c["id"]: c for c in train if c["id"].startswith("corrections/")}
+    assert len(added) == len(records) == 2
+    for r in records:  # each record's wrist frame, not its agentview frame, labelled with its correction
+        sample = added[f"corrections/{r.episode}/{r.tick}"]
+        with Image.open(tmp_path / "wrist" / sample["image"]) as im:
+            got = np.asarray(im.convert("RGB"))
+        with Image.open(out / r.extra["views"]["robot0_eye_in_hand"]) as im:
+            assert np.array_equal(got, square_resize(np.asarray(im.convert("RGB")), got.shape[0]))
+        assert sample["conversations"][1]["value"] == VOCABULARY[r.corrected]
+    # A camera the corrections were never recorded through is named, not silently swapped.
+    with h5py.File(demos, "a") as f:
+        for g in f["data"].values():
+            g["obs/frontview_image"] = g["obs/agentview_image"][()]
+    result = build("frontview", "front")
+    assert result.exit_code == 2 and "collect with --view frontview" in " ".join(result.output.split())

@@ -147,19 +147,28 @@ def _prepare_out(cfg: BuildConfig) -> None:
 
 
 def _correction_samples(root: Path, cfg: BuildConfig, train: list[Conversation]) -> int:
-    """Append the rollout records of a correction dataset (frame -> corrected instruction)."""
-    from phoenix.correction_data import ROLLOUT_SOURCES, CorrectionDataError, CorrectionDataset
+    """Append the rollout records of a correction dataset (frame -> corrected instruction), each
+    through the MPM's camera: the records' own frames or the extra view collected beside them."""
+    from phoenix.correction_data import ROLLOUT_SOURCES, CorrectionDataError, CorrectionDataset, record_image
 
     dataset = CorrectionDataset(root)
     try:
         records = dataset.records(sources=ROLLOUT_SOURCES)
+        own_camera = dataset.meta().get("camera", "agentview")
     except CorrectionDataError as exc:
         raise DatasetError(str(exc)) from None
+    images = [record_image(r, cfg.camera, own_camera) for r in records]
+    if records and not any(images):
+        raise DatasetError(f"{root}: no rollout record has a frame through camera {cfg.camera!r} (its frames are "
+                           f"{own_camera!r}; collect with --view {cfg.camera})")
     folder = cfg.out / "images" / f"corrections-{root.name}"
     folder.mkdir(parents=True, exist_ok=True)
-    for r in records:
+    added = 0
+    for r, image_path in zip(records, images):
+        if image_path is None:  # no frame through this camera: left out, as demo ticks of other cameras are
+            continue
         rel = f"images/corrections-{root.name}/{r.episode}-{r.tick:05d}.png"
-        with Image.open(root / r.image) as im:
+        with Image.open(root / image_path) as im:
             image = np.asarray(im.convert("RGB"), np.uint8)
         Image.fromarray(square_resize(image, cfg.image_size)).save(cfg.out / rel, compress_level=1)
         train.append(Conversation(
@@ -168,7 +177,8 @@ def _correction_samples(root: Path, cfg: BuildConfig, train: list[Conversation])
             extra={"motion_index": r.corrected, "task": r.task, "demo": f"corrections/{r.episode}", "step": r.step,
                    "tick": True, "correction": r.failure},
         ))
-    return len(records)
+        added += 1
+    return added
 
 
 def _chosen_train_frames(data: h5py.Group, keys: list[str], heldout: set[str], label_key: str, cfg: BuildConfig,
