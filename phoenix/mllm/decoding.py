@@ -111,33 +111,40 @@ class CandidateTree:
 
 @lru_cache(maxsize=64)
 def _candidate_tree(codec, human_turn: str, candidates: tuple[str, ...]) -> CandidateTree:
-    """Cached because the 37 rarely change."""
-    encoded = [codec.answer_ids(human_turn, c) for c in candidates]
+    """Cached because the 37 rarely change; the tree itself is cached on the tokens, so a question
+    that changes every tick (an MCM shown the instructions that ran) costs one tokenisation."""
+    return _tree_of(tuple(tuple(e) for e in codec.answers_ids(human_turn, candidates)))
+
+
+@lru_cache(maxsize=256)
+def _tree_of(encoded: tuple[tuple[int, ...], ...]) -> CandidateTree:
+    """The prefix tree of the candidates' token sequences (each ending with EOS)."""
     index: dict[tuple[int, ...], int] = {}
     tokens, depth, parent = [], [], []
     for e in encoded:
         for j in range(1, len(e)):
-            prefix = tuple(e[:j])
+            prefix = e[:j]
             if prefix not in index:
                 index[prefix] = len(tokens)
                 tokens.append(e[j - 1])
                 depth.append(j - 1)
                 parent.append(index.get(prefix[:-1], -1))
-    ancestors = torch.zeros((len(tokens), len(tokens)), dtype=torch.bool)
-    for i in range(len(tokens)):
-        k = i
-        while k >= 0:
-            ancestors[i, k], k = True, parent[k]
+    ancestors = np.zeros((len(tokens), len(tokens)), dtype=bool)
+    for i, up in enumerate(parent):  # a node sees what its parent sees, and itself (parents come first)
+        if up >= 0:
+            ancestors[i] = ancestors[up]
+        ancestors[i, i] = True
     width = max(len(e) for e in encoded) - 1
-    node = torch.zeros((len(encoded), width), dtype=torch.long)
-    token, mask = torch.zeros_like(node), torch.zeros((len(encoded), width), dtype=torch.bool)
+    node = np.zeros((len(encoded), width), dtype=np.int64)
+    token, mask = np.zeros_like(node), np.zeros((len(encoded), width), dtype=bool)
     for c, e in enumerate(encoded):
         for j in range(1, len(e)):
-            node[c, j - 1], token[c, j - 1], mask[c, j - 1] = index[tuple(e[:j])], e[j], True
+            node[c, j - 1], token[c, j - 1], mask[c, j - 1] = index[e[:j]], e[j], True
     return CandidateTree(
         first=torch.tensor([e[0] for e in encoded]), tokens=torch.tensor(tokens, dtype=torch.long),
-        depth=torch.tensor(depth, dtype=torch.long), ancestors=ancestors, node=node, token=token, mask=mask,
-        counts=np.array([len(e) for e in encoded]), key=tuple(tuple(e) for e in encoded),
+        depth=torch.tensor(depth, dtype=torch.long), ancestors=torch.from_numpy(ancestors), node=torch.from_numpy(node),
+        token=torch.from_numpy(token), mask=torch.from_numpy(mask), counts=np.array([len(e) for e in encoded]),
+        key=encoded,
     )
 
 

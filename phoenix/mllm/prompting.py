@@ -46,10 +46,19 @@ class PromptCodec:
 
     def answer_ids(self, human_turn: str, answer: str) -> list[int]:
         """Token ids of the answer as it follows the prompt, ending with EOS."""
-        prompt = self._ids(self.prompt_text(human_turn))
-        full = self._ids(self.prompt_text(human_turn) + " " + answer)
-        ids = full[len(prompt) :] if full[: len(prompt)] == prompt else self._ids(" " + answer)
-        return ids + [self.tokenizer.eos_token_id]
+        return self.answers_ids(human_turn, [answer])[0]
+
+    def answers_ids(self, human_turn: str, answers: list[str] | tuple[str, ...]) -> list[list[int]]:
+        """`answer_ids` of several answers to one prompt, tokenised in one batched call (a scored
+        choice tokenises its candidates whenever the question changes: every tick, with a history)."""
+        prompt_text = self.prompt_text(human_turn)
+        prompt = self._ids(prompt_text)
+        fulls = self.tokenizer([f"{prompt_text} {a}" for a in answers], add_special_tokens=False)["input_ids"]
+        out = []
+        for answer, full in zip(answers, fulls):
+            ids = list(full[len(prompt):]) if list(full[: len(prompt)]) == prompt else self._ids(" " + answer)
+            out.append(ids + [self.tokenizer.eos_token_id])
+        return out
 
     def decode(self, ids: list[int]) -> str:
         return self.tokenizer.decode(ids, skip_special_tokens=True).strip()
