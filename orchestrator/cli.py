@@ -93,8 +93,9 @@ def eval_policy(
     mpm_decoding: str = typer.Option("scored", help="MPM decoding: 'scored' (vocabulary-constrained) or 'greedy'"),
     mcm: Optional[Path] = typer.Option(None, help="MCM model directory (from `phoenix train mcm`) for --instructions phoenix"),
     mcm_decoding: str = typer.Option("scored", help="MCM decoding: 'scored' or 'greedy'"),
-    mcm_threshold: float = typer.Option(0.5, min=0.01, max=0.99, help="MCM, scored decoding: flag a failure when "
-                                        "P(Yes) reaches this (lower: more recall, more false alarms)"),
+    mcm_threshold: Optional[float] = typer.Option(
+        None, min=0.01, max=0.99, help="MCM, scored decoding: flag a failure when P(Yes) reaches this (lower: more "
+        "recall, more false alarms); default: the checkpoint's (`phoenix eval mcm --calibrate`), else 0.5"),
     judge: Optional[str] = typer.Option(None, help="with --mcm: judge every MCM verdict by the scripted corrector under "
                                         "this failure rule (privileged, evaluation only; the MCM still decides) and "
                                         "report its r, a, f in closed loop; default: the frozen rule of the task and the MPM's camera; 'none' to skip"),
@@ -248,7 +249,8 @@ def corrections_collect(
     policy: Optional[Path] = typer.Option(None, help="online/offline: policy checkpoint directory"),
     mpm: Optional[Path] = typer.Option(None, help="online/offline/phoenix: MPM model directory"),
     mcm: Optional[Path] = typer.Option(None, help="phoenix: the MCM model directory whose decisions run"),
-    mcm_threshold: float = typer.Option(0.5, min=0.0, max=1.0, help="phoenix: the MCM's failure threshold on P(Yes)"),
+    mcm_threshold: Optional[float] = typer.Option(
+        None, min=0.01, max=0.99, help="phoenix: the MCM's failure threshold on P(Yes); default: the checkpoint's"),
     demos: Optional[Path] = typer.Option(None, help="expert: a relabelled demo file (phoenix demos relabel)"),
     seed: int = typer.Option(200_000, min=0, help="first episode's seed"),
     every: int = typer.Option(30, min=1, help="offline: judge the tick at every N-th step"),

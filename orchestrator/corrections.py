@@ -41,7 +41,7 @@ class CollectConfig:
     policy: Path | None = None
     mpm: Path | None = None
     mcm: Path | None = None  # phoenix: the MCM checkpoint that decides
-    mcm_threshold: float = 0.5  # phoenix: the MCM's failure threshold on P(Yes)
+    mcm_threshold: float | None = None  # phoenix: the MCM's failure threshold on P(Yes); None: the checkpoint's
     demos: Path | None = None  # expert: the robomimic file
     seed: int = DEFAULT_SEED
     every: int = 30  # offline: judge the tick at every `every`-th step
@@ -335,7 +335,9 @@ def _worker_command(config: CollectConfig, seed: int, episodes: int) -> list[str
     for view in config.views:
         command += ["--view", view]
     if config.mcm is not None:
-        command += ["--mcm", str(config.mcm), "--mcm-threshold", str(config.mcm_threshold)]
+        command += ["--mcm", str(config.mcm)]
+        if config.mcm_threshold is not None:
+            command += ["--mcm-threshold", str(config.mcm_threshold)]
     if config.max_steps is not None:
         command += ["--max-steps", str(config.max_steps)]
     return command

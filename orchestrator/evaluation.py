@@ -257,7 +257,7 @@ def evaluate(
     mcm_decoding: str = "scored",
     log_frames: bool = True,
     judge: str | None = None,
-    mcm_threshold: float = 0.5,
+    mcm_threshold: float | None = None,  # None: the MCM checkpoint's (calibrated, else 0.5)
     clock: str = "stepped",
     rate_hz: float = 20.0,
     late: str = "hold",
@@ -319,6 +319,7 @@ def evaluate(
         env.close()
         raise
     actor = LocalPolicyActor(runner, sampler=sampler, steps=steps)
+    applied_threshold = checker.threshold if mcm is not None else None  # the run log says which
     if mcm is not None:
         if judge is not None:  # the MCM's verdicts scored against the scripted corrector's, under rule `judge`
             checker = JudgedCorrector(checker, ScriptedCorrectorAdapter(env, task, threshold, variant, FailureRule.parse(judge)))
@@ -339,6 +340,7 @@ def evaluate(
     run_id = log.start_run(
         {"task": task, "task_text": env.task_text, "variant": variant, "method": method, "trials": trials, "seed": seed, "sampler": sampler,
          "steps": steps, "max_steps": max_steps, "threshold": threshold, "corrector": corrector.label if corrector else None,
+         "mcm_threshold": applied_threshold,
          "clock": clock, "render": render,
          **({"rate_hz": rate_hz, "late": late, "plan_lead": plan_lead} if clock == "realtime" else {})},
         {"policy": {"checkpoint_id": runner.meta.checkpoint_id, "tasks": runner.meta.tasks},

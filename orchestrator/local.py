@@ -225,13 +225,15 @@ class MCMCorrector:
     the proposal, as the MCM server does."""
 
     def __init__(self, checkpoint: Path, task_text: str, camera: str | None = None, decoding: str = "scored",
-                 threshold: float = 0.5) -> None:
-        """`camera` None: the one the checkpoint learned from (`MLLMMeta.camera`)."""
-        from phoenix.mllm.correction import history_length
+                 threshold: float | None = None) -> None:
+        """`camera` None: the one the checkpoint learned from (`MLLMMeta.camera`); `threshold` None:
+        the checkpoint's failure threshold (`phoenix eval mcm --calibrate`, else 0.5)."""
+        from phoenix.mllm.correction import failure_threshold, history_length
         from orchestrator.recent import RecentInstructions
 
         self.mllm = _load_mllm(checkpoint)
-        self.task_text, self.decoding, self.threshold = task_text, decoding, threshold
+        self.task_text, self.decoding = task_text, decoding
+        self.threshold = failure_threshold(self.mllm) if threshold is None else threshold
         self.camera = camera or self.mllm.camera
         self.recent = RecentInstructions(history_length(self.mllm))  # what its question carries
 

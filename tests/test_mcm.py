@@ -294,3 +294,41 @@ def test_the_failure_threshold_decides_on_the_scored_probability(server):
     lenient = _correct(server, IMAGES[0], wrong_text, failure_threshold=max(0.01, p - 0.005)).json()
     assert lenient["failure"] is True
     assert _correct(server, IMAGES[0], wrong_text, failure_threshold=1.5).status_code == 422
+
+
+def test_a_calibrated_threshold_is_what_correctors_and_the_server_then_use(trained, tmp_path):
+    import shutil
+
+    from fastapi.testclient import TestClient
+
+    from orchestrator.local import MCMCorrector
+    from phoenix.mllm.checkpoint import MLLMMeta
+    from services.mcm.backends import LocalBackend
+    from services.mcm.evaluation import calibrate
+    from services.mcm.server import MCMServerConfig, create_app
+
+    export, model = trained
+    copy = tmp_path / "model"
+    shutil.copytree(model, copy)
+    result = cli.invoke(app, ["eval", "mcm", "--checkpoint", str(copy), "--data", str(export), "--out", str(tmp_path),
+                              "--calibrate"])
+    assert result.exit_code == 0, result.output
+    report = json.loads((tmp_path / "mcm_eval_heldout_scored.json").read_text())
+    best = max(report["detection_curve"], key=lambda p: (p["f1"] or 0.0, -p["threshold"]))
+    extra = MLLMMeta.load(copy).extra
+    assert extra["failure_threshold"] == best["threshold"] and extra["failure_threshold_chosen_on"]["split"] == "heldout"
+    assert "calibrated" in result.output and MLLMMeta.load(model).extra.get("failure_threshold") is None  # a copy
+    # Another threshold written the same way decides every later verdict that names none.
+    calibrate(copy, {"threshold": 0.99, "f1": 0.0, "precision": None, "recall": 0.0}, export, "heldout")
+    assert MCMCorrector(copy, TASK_TEXT).threshold == 0.99 and MCMCorrector(copy, TASK_TEXT, threshold=0.3).threshold == 0.3
+    backend = LocalBackend(copy)
+    with TestClient(create_app(MCMServerConfig(checkpoint=copy), backend=backend)) as client:
+        assert client.get("/v1/info").json()["details"]["failure_threshold"] == 0.99
+        body = {"image": encode_png(IMAGES[0]), "task": TASK_TEXT, "proposal": WRONG[0][0]}
+        verdict = client.post("/v1/correct", json=body).json()
+        assert verdict["failure_threshold"] == 0.99 and verdict["failure"] == (verdict["failure_probability"] >= 0.99)
+        assert client.post("/v1/correct", json={**body, "failure_threshold": 0.01}).json()["failure_threshold"] == 0.01
+    # Greedy decoding has no threshold to choose.
+    result = cli.invoke(app, ["eval", "mcm", "--checkpoint", str(copy), "--data", str(export), "--decoding", "greedy",
+                              "--calibrate"])
+    assert result.exit_code == 2 and "only scored decoding" in result.output

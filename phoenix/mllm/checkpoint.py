@@ -61,7 +61,11 @@ class MLLMMeta:
         return f"{self.purpose}-{self.preset}-{self.trained_steps}-{int(self.created)}"
 
     def save(self, directory: Path) -> None:
-        (Path(directory) / META_FILE).write_text(json.dumps(asdict(self), indent=2))
+        """Atomically: a calibration rewrites the meta of a checkpoint a server may be reading."""
+        path = Path(directory) / META_FILE
+        tmp = path.with_name(f".{META_FILE}.{os.getpid()}")
+        tmp.write_text(json.dumps(asdict(self), indent=2))
+        os.replace(tmp, path)
 
     @classmethod
     def load(cls, directory: Path) -> "MLLMMeta | None":

@@ -52,6 +52,17 @@ def history_length(mllm) -> int:
     return int(mllm.meta.extra.get("history", 0)) if getattr(mllm, "meta", None) else 0
 
 
+DEFAULT_FAILURE_THRESHOLD = 0.5  # the more probable of "No." and the "Yes." answers
+
+
+def failure_threshold(mllm) -> float:
+    """The P(Yes) at which an MCM checkpoint flags a failure: the one `phoenix eval mcm --calibrate`
+    chose on a held-out split (`extra["failure_threshold"]`), else 0.5. Failures are rare under a
+    frozen rule (6% of ticks), so P(Yes) seldom reaches 0.5 even where the model ranks them well."""
+    extra = mllm.meta.extra if getattr(mllm, "meta", None) else {}
+    return float(extra.get("failure_threshold", DEFAULT_FAILURE_THRESHOLD))
+
+
 def turn1_answer(failure: bool, reflection: str | None = None, goal: str | None = None) -> str:
     if not failure:
         return NO
@@ -81,6 +92,7 @@ class CorrectionResult:
     turn2: MotionResult | None  # the second turn (failures only)
     failure_probability: float | None  # scored: the model's P(some "Yes." answer), renormalised with "No."
     decoding: str
+    failure_threshold: float | None = None  # scored: the P(Yes) the verdict was taken at
 
 
 def _logsumexp(values: np.ndarray) -> float:
@@ -89,11 +101,11 @@ def _logsumexp(values: np.ndarray) -> float:
 
 
 def correct(mllm, image: np.ndarray, task: str, proposal: int, decoding: str = "scored",
-            max_new_tokens: int = 48, snap=None, threshold: float = 0.5, scorer=None,
+            max_new_tokens: int = 48, snap=None, threshold: float | None = None, scorer=None,
             previous: Sequence[int] = ()) -> CorrectionResult:
     """The MCM's verdict on `proposal` for `image` and the task, and its corrected instruction.
-    Scored decoding flags a failure when P(some "Yes." answer) >= `threshold` (0.5: the more
-    probable of "No." and the "Yes." answers; lower trades false alarms for recall). `scorer`
+    Scored decoding flags a failure when P(some "Yes." answer) >= `threshold` (None: the
+    checkpoint's, `failure_threshold`; lower trades false alarms for recall). `scorer`
     replaces `score_candidates` in both turns (a server's `ScoringBatcher`). `previous`: the
     instructions that ran before, oldest first; the question keeps the checkpoint's own history
     length of them (the last ones), none for a checkpoint trained without."""
@@ -102,7 +114,7 @@ def correct(mllm, image: np.ndarray, task: str, proposal: int, decoding: str = "
     keep = history_length(mllm)
     shown = [VOCABULARY[i] for i in list(previous)[-keep:]] if keep else []
     turn = user_prompt(mcm_question(task, VOCABULARY[proposal], shown))
-    failure_probability = None
+    failure_probability = applied = None
     if decoding == "scored":
         yes = [a for a in (mllm.meta.extra.get("turn1_answers", []) if mllm.meta else []) if a != NO]
         if not yes:
@@ -110,7 +122,8 @@ def correct(mllm, image: np.ndarray, task: str, proposal: int, decoding: str = "
         scores = (scorer or score_candidates)(mllm, image, turn, [NO, *yes])
         p_no, p_yes = float(scores.logprobs[0]), _logsumexp(scores.logprobs[1:])
         failure_probability = float(1.0 / (1.0 + np.exp(p_no - p_yes)))
-        failure = failure_probability >= threshold
+        applied = failure_threshold(mllm) if threshold is None else threshold
+        failure = failure_probability >= applied
         text = NO
         if failure:
             lengths = scores.token_counts[1:].astype(np.float64)
@@ -121,6 +134,6 @@ def correct(mllm, image: np.ndarray, task: str, proposal: int, decoding: str = "
         raise ValueError(f"decoding must be scored or greedy, got {decoding!r}")
     failure, reflection, goal = parse_turn1(text)
     if not failure:
-        return CorrectionResult(False, None, None, text, proposal, None, failure_probability, decoding)
+        return CorrectionResult(False, None, None, text, proposal, None, failure_probability, decoding, applied)
     second = predict_motion(mllm, image, goal or task, decoding, max_new_tokens, snap=snap, scorer=scorer)
-    return CorrectionResult(True, reflection, goal, text, second.index, second, failure_probability, decoding)
+    return CorrectionResult(True, reflection, goal, text, second.index, second, failure_probability, decoding, applied)

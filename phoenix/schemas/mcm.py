@@ -23,7 +23,9 @@ class CorrectRequest(StrictModel):
                                  description="the MPM's instruction as text (snapped to the vocabulary)")
     proposal_index: int | None = Field(None, ge=0, le=VOCABULARY_SIZE - 1, description="or as a vocabulary index")
     decoding: Decoding | None = Field(None, description="scored (default) or greedy; default: the server's")
-    failure_threshold: float = Field(0.5, gt=0.0, lt=1.0, description="scored: flag a failure when P(Yes) reaches this")
+    failure_threshold: float | None = Field(
+        None, gt=0.0, lt=1.0, description="scored: flag a failure when P(Yes) reaches this; default: the checkpoint's "
+                                          "(chosen on a held-out split, /v1/info details.failure_threshold), else 0.5")
     previous: list[Annotated[int, Field(ge=0, le=VOCABULARY_SIZE - 1)]] = Field(
         default_factory=list, max_length=MAX_PREVIOUS,
         description="vocabulary indices of the instructions that ran at the last ticks, oldest first: an MCM trained "

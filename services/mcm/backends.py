@@ -10,7 +10,7 @@ import numpy as np
 
 from phoenix.batching import BatchSettings
 from phoenix.instruction_snap import EmbedderPreload
-from phoenix.mllm.correction import CorrectionResult, correct, history_length, mcm_question, parse_turn1
+from phoenix.mllm.correction import CorrectionResult, correct, failure_threshold, history_length, mcm_question, parse_turn1
 from phoenix.mllm.motion import mpm_question
 from phoenix.mllm.openai_client import ChoiceField
 from phoenix.mllm.relay import OpenAIRelay, UnusableReply
@@ -54,8 +54,9 @@ class LocalBackend:
             self.correct(image, "warm up", 1, decoding)
 
     def correct(self, image: np.ndarray, task: str, proposal: int, decoding: str | None = None,
-                threshold: float = 0.5, previous: Sequence[int] = ()) -> CorrectionResult:
-        """`previous`: the instructions that ran before, oldest first; the question keeps as many
+                threshold: float | None = None, previous: Sequence[int] = ()) -> CorrectionResult:
+        """`threshold` None: the checkpoint's (`failure_threshold`). `previous`: the instructions
+        that ran before, oldest first; the question keeps as many
         of the last ones as the checkpoint was trained with (`history`), none for most."""
         decoding = decoding or self.default_decoding
         if decoding == "scored" and self.scorer is not None:  # the batcher takes the lock for its batch
@@ -82,6 +83,7 @@ class LocalBackend:
             "trained_against_mpm": extra.get("mpm", []), "tasks": extra.get("tasks", []),
             "turn1_answers": len(extra.get("turn1_answers", [])), "image_size": self.mllm.transform.size,
             "camera": self.mllm.camera, "history": history_length(self.mllm), "threads": self.threads,
+            "failure_threshold": failure_threshold(self.mllm), "failure_threshold_chosen_on": extra.get("failure_threshold_chosen_on"),
             "embedder_ready": self.embedder.ready,
             "batching": self.scorer.info() if self.scorer is not None else None,
         }
@@ -106,7 +108,7 @@ class OpenAIBackend:
         self.relay.warm_up()
 
     def correct(self, image: np.ndarray, task: str, proposal: int, decoding: str | None = None,
-                threshold: float = 0.5, previous: Sequence[int] = ()) -> CorrectionResult:
+                threshold: float | None = None, previous: Sequence[int] = ()) -> CorrectionResult:
         """The paper's two turns; `threshold` (scored decoding) and `previous` (a history-trained
         checkpoint's) do not apply to a relay: a stock server is asked the paper's question."""
         question = mcm_question(task, VOCABULARY[proposal])

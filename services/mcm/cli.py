@@ -72,17 +72,24 @@ def eval_mcm_command(
     out: Optional[Path] = typer.Option(None, help="report and confusion PNG (default CHECKPOINT/eval)"),
     limit: Optional[int] = typer.Option(None, min=1),
     threads: int = typer.Option(1, min=1, max=64),
-    threshold: float = typer.Option(0.5, min=0.01, max=0.99, help="scored: flag a failure when P(Yes) reaches this"),
+    threshold: Optional[float] = typer.Option(
+        None, min=0.01, max=0.99, help="scored: flag a failure when P(Yes) reaches this (default: the checkpoint's, "
+        "see --calibrate; else 0.5)"),
+    calibrate: bool = typer.Option(
+        False, help="scored: write the threshold of best F1 on this split into the checkpoint, the one correctors and "
+        "the server then use (choose it on held-out episodes, never on the evaluation seeds)"),
 ) -> None:
     """Failure detection P/R/F1, failure-type accuracy, corrected top-1, repeats of the proposal."""
     if not checkpoint.is_dir():
         fail(f"{checkpoint}: no such checkpoint directory")
     _require_export(data)
+    if calibrate and decoding is not Decoding.scored:
+        fail("--calibrate: only scored decoding has a failure threshold (P(Yes)) to choose")
     import torch
 
     from phoenix.mllm.checkpoint import CheckpointError
     from services.mcm.data import MCMDataError
-    from services.mcm.evaluation import evaluate_mcm
+    from services.mcm.evaluation import best_threshold, calibrate as write_threshold, evaluate_mcm
 
     torch.set_num_threads(threads)
     try:
@@ -93,15 +100,15 @@ def eval_mcm_command(
     def pct(x):
         return "n/a" if x is None else f"{x:.1%}"
 
-    console.print(f"{split.value} ({decoding.value}): {r.records} records, {r.failures} failures")
+    console.print(f"{split.value} ({decoding.value}, threshold {r.threshold:g}): {r.records} records, {r.failures} failures")
     console.print(f"  detection precision {pct(r.precision)}, recall {pct(r.recall)}, F1 {pct(r.f1)}")
     console.print(f"  failure type {pct(r.type_accuracy)}; corrected top-1 {pct(r.corrected_top1)} "
                   f"(on flagged {pct(r.corrected_top1_flagged)}); repeats the proposal {pct(r.repeats_proposal)}")
     if r.corrected_top1_forced is not None:
         console.print(f"  corrected top-1 with the second turn on every true failure (a perfect detector): "
                       f"{pct(r.corrected_top1_forced)}")
-    if r.detection_curve:
-        best = max(r.detection_curve, key=lambda p: p["f1"] or 0.0)
+    best = best_threshold(r.detection_curve)
+    if best is not None:
         console.print(f"  detection against the threshold: {r.detection_curve_png} (best F1 on this split "
                       f"{pct(best['f1'])} at {best['threshold']:g}; chosen on it, so not a held-out figure)")
     if r.correction_misses:
@@ -118,6 +125,15 @@ def eval_mcm_command(
                 console.print(f"  {source}: {d['records']} records, no failures, false alarms {d['false_alarms']} "
                               f"({pct(d['false_alarms'] / d['records'])})")
     console.print(f"  p50 {r.ms_p50:.1f} ms per record; confusion {r.confusion_png}")
+    if calibrate:
+        if best is None:
+            fail(f"--calibrate: no failure on the {split.value} split to choose a threshold by")
+        try:
+            model_dir = write_threshold(checkpoint, best, data, split.value)
+        except CheckpointError as exc:
+            fail(str(exc))
+        console.print(f"calibrated: {model_dir} now flags a failure at P(Yes) >= {best['threshold']:g} "
+                      f"(F1 {pct(best['f1'])} on {data} {split.value})")
 
 
 def serve_mcm(

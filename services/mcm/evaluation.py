@@ -59,7 +59,7 @@ class MCMEvalResult:
     gripper_only_top1: float | None = None
     ms_p50: float = 0.0
     confusion_png: str | None = None
-    threshold: float = 0.5  # scored decoding's failure threshold on P(Yes)
+    threshold: float = 0.5  # scored decoding's failure threshold on P(Yes), the one applied
     per_source: dict[str, dict] = field(default_factory=dict)  # source -> records, failures, false_alarms, precision, recall, f1
     # scored: [{threshold, precision, recall, f1}] on the same records, thresholds 0.05 ... 0.95
     detection_curve: list[dict] = field(default_factory=list)
@@ -133,14 +133,16 @@ def with_gripper_of(proposal: int, other: int) -> int:
 
 def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding: str = "scored",
                  out: Path | None = None, limit: int | None = None, progress: bool = True,
-                 threshold: float = 0.5) -> MCMEvalResult:
+                 threshold: float | None = None) -> MCMEvalResult:
+    """`threshold` None: the checkpoint's (`failure_threshold`: calibrated, else 0.5)."""
     from phoenix.mllm.checkpoint import load_mllm
-    from phoenix.mllm.correction import correct
+    from phoenix.mllm.correction import correct, failure_threshold
     from phoenix.plots import plot_confusion, plot_threshold_curve
     from phoenix.vocabulary import vocabulary_hash
 
     mllm = load_mllm(checkpoint, expected_vocabulary_hash=vocabulary_hash())
     mllm.model.eval()
+    threshold = failure_threshold(mllm) if threshold is None else threshold
     items = load_items(data, split)[:limit] if limit else load_items(data, split)
     overall, by_source = _Detection(), defaultdict(_Detection)
     typed_right = 0
@@ -212,3 +214,25 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
 
 def source_counts(data: Path, split: str = "heldout") -> Counter:
     return Counter(it.source for it in load_items(data, split))
+
+
+def best_threshold(curve: list[dict]) -> dict | None:
+    """The detection curve's point of best F1 (the lowest threshold on a tie), None without one."""
+    points = [p for p in curve if p["f1"] is not None]
+    return max(points, key=lambda p: (p["f1"], -p["threshold"])) if points else None
+
+
+def calibrate(checkpoint: Path, point: dict, data: Path, split: str) -> Path:
+    """Record `point`'s threshold in the checkpoint (`extra["failure_threshold"]`, with where it was
+    chosen), so in-process correctors and the server flag failures there unless told otherwise."""
+    from phoenix.mllm.checkpoint import CheckpointError, MLLMMeta, resolve_model_dir
+
+    model_dir = resolve_model_dir(checkpoint)
+    meta = MLLMMeta.load(model_dir)
+    if meta is None or meta.purpose != "mcm":
+        raise CheckpointError(f"{checkpoint}: not an MCM checkpoint, nothing to calibrate")
+    meta.extra["failure_threshold"] = float(point["threshold"])
+    meta.extra["failure_threshold_chosen_on"] = {
+        "data": str(data), "split": split, "f1": point["f1"], "precision": point["precision"], "recall": point["recall"]}
+    meta.save(model_dir)
+    return model_dir

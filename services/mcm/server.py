@@ -71,7 +71,7 @@ def create_app(config: MCMServerConfig | None = None, backend=None) -> FastAPI:
             reflection=result.reflection, goal=result.goal, proposal=proposal, instruction=instruction,
             turn1_text=result.turn1_text, turn2_text=result.turn2.raw_text if result.turn2 else None,
             failure_probability=result.failure_probability, decoding=result.decoding, backend=backend.name,
-            failure_threshold=req.failure_threshold if result.decoding == "scored" else None,
+            failure_threshold=result.failure_threshold,
             model=backend.model, checkpoint_id=backend.checkpoint_id, server_ms=elapsed_ms(start),
             upstream_ms=result.turn2.upstream_ms if result.turn2 else None,
         )
