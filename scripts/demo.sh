@@ -30,6 +30,13 @@ NOISE=${DEMO_NOISE:-$default_noise}
 PERTURB=${DEMO_PERTURB:-$default_perturb}
 PROBE=${DEMO_PROBE:-0.3}
 MCM_VIEW=robot0_eye_in_hand  # the MCM looks through the wrist (held-out F1 82.6% against 63.9% through agentview)
+# The instructions that ran at the MCM's last K ticks go into its question (`corrections export
+# --history`): how long the arm has held or moved (docs/benchmarks.md session 23). 0: the paper's question.
+MCM_HISTORY=${DEMO_MCM_HISTORY:-0}
+# 1: the MCM flags a failure at the P(Yes) of best F1 on the correction data's held-out episodes
+# (`phoenix eval mcm --calibrate`, written into the checkpoint, so its server uses it too), not at
+# 0.5; failures are rare, so P(Yes) seldom reaches 0.5.
+MCM_CALIBRATE=${DEMO_MCM_CALIBRATE:-0}
 # The MPM's camera. robot0_eye_in_hand: the demos keep the wrist frames too and the MPM learns from
 # them (Coffee_D0, 60 demos: the MPM alone 80% through the wrist against 24% through agentview,
 # docs/benchmarks.md session 21); every product from the demos on is cached apart.
@@ -55,8 +62,12 @@ mpm="$CACHE/mpm_cpu_${TASK}_${DEMOS}demos_every_step${view_tag}"
 sources="${CORRECTION_EPISODES}online"
 if (( EXPERT_DEMOS > 0 )); then sources+="_${EXPERT_DEMOS}expert"; fi
 corrections="$CACHE/corrections_${TASK}_${DEMOS}demos_${sources}_${RULE//,/+}_wrist${view_tag}"
-mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${sources}_${RULE//,/+}_wrist${view_tag}"
-dagger_mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${sources}_${DAGGER_EPISODES}phoenix_${RULE//,/+}_wrist${view_tag}"
+history_tag=""
+(( MCM_HISTORY > 0 )) && history_tag="_history$MCM_HISTORY"
+export_dir="$corrections/export$history_tag"
+mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${sources}_${RULE//,/+}_wrist${view_tag}${history_tag}"
+dagger_mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${sources}_${DAGGER_EPISODES}phoenix_${RULE//,/+}_wrist${view_tag}${history_tag}"
+
 
 step() { printf '\n== %s\n' "$*"; }
 
@@ -150,10 +161,12 @@ if [[ ! -f "$corrections/.done" ]]; then
     $PHOENIX corrections collect --source expert --task "$TASK" --demos "$data" --episodes "$EXPERT_DEMOS" \
       --view "$MCM_VIEW" --out "$corrections"
   fi
-  $PHOENIX corrections export "$corrections" --out "$corrections/export" --camera "$MCM_VIEW"
   touch "$corrections/.done"
 else
   step "4/8 correction data: cached in $corrections"
+fi
+if [[ ! -f "$export_dir/meta.json" ]]; then
+  $PHOENIX corrections export "$corrections" --out "$export_dir" --camera "$MCM_VIEW" --history "$MCM_HISTORY"
 fi
 $PHOENIX corrections inspect "$corrections" --contact-sheet "$RUNS/${TASK}_failures.png" || true
 
@@ -165,8 +178,8 @@ if [[ ! -f "$mcm/.done" ]]; then
   # (held-out F1 88.6% against 80.2%; docs/benchmarks.md).
   # --threads 0: both cores on an idle machine, one if another job is busy (two threads beside a
   # busy core ran at half the speed of one: benchmarks/thread_contention.py).
-  $PHOENIX train mcm --data "$corrections/export" --out "$mcm" --preset cpu --turn2 all --threads 0 "${resume[@]}"
-  $PHOENIX eval mcm --checkpoint "$mcm/model" --data "$corrections/export" | tee "$RUNS/mcm_eval.txt"
+  $PHOENIX train mcm --data "$export_dir" --out "$mcm" --preset cpu --turn2 all --threads 0 "${resume[@]}"
+  $PHOENIX eval mcm --checkpoint "$mcm/model" --data "$export_dir" | tee "$RUNS/mcm_eval.txt"
   touch "$mcm/.done"
 else
   step "5/8 MCM: cached in $mcm"
@@ -182,15 +195,24 @@ if (( DAGGER_EPISODES > 0 )); then
     $PHOENIX corrections collect --source phoenix --task "$TASK" --policy "$policy" --mpm "$mpm/model" --mcm "$mcm/model" \
       --episodes "$DAGGER_EPISODES" --seed "$DAGGER_SEED" --workers 2 --view "$MCM_VIEW" --correct-kinds "$RULE" \
       --out "$corrections"
-    $PHOENIX corrections export "$corrections" --out "$corrections/export_dagger" --camera "$MCM_VIEW"
+    $PHOENIX corrections export "$corrections" --out "${export_dir}_dagger" --camera "$MCM_VIEW" --history "$MCM_HISTORY"
     resume=(--overwrite)
     [[ -d "$dagger_mcm/checkpoints" ]] && resume=(--resume)
-    $PHOENIX train mcm --data "$corrections/export_dagger" --out "$dagger_mcm" --preset cpu --init-from "$mcm/model" \
+    $PHOENIX train mcm --data "${export_dir}_dagger" --out "$dagger_mcm" --preset cpu --init-from "$mcm/model" \
       --epochs 1 --tower-pretrain-epochs 0 --lr 1e-3 --turn2 all --threads 0 "${resume[@]}"
-    $PHOENIX eval mcm --checkpoint "$dagger_mcm/model" --data "$corrections/export" | tee "$RUNS/mcm_dagger_eval.txt"
+    $PHOENIX eval mcm --checkpoint "$dagger_mcm/model" --data "$export_dir" | tee "$RUNS/mcm_dagger_eval.txt"
     touch "$dagger_mcm/.done"
   else
     step "6/8 MCM after the DAgger round: cached in $dagger_mcm"
+  fi
+fi
+
+# The threshold is chosen once on the held-out episodes of the MCM's own export and kept in its
+# checkpoint (a cached MCM calibrated before is not evaluated again).
+if (( MCM_CALIBRATE )) && ! grep -q '"failure_threshold"' "$final_mcm/model/phoenix_mllm.json"; then
+  step "calibrating the MCM's failure threshold on the held-out correction episodes (a few min)"
+  if ! $PHOENIX eval mcm --checkpoint "$final_mcm/model" --data "$export_dir" --calibrate | tee "$RUNS/mcm_calibration.txt"; then
+    echo "warning: no threshold calibrated (see above); the MCM flags failures at P(Yes) >= 0.5" >&2
   fi
 fi
 

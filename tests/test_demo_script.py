@@ -35,6 +35,9 @@ def test_make_demo_runs_every_stage_and_ends_with_a_table_through_the_servers(tm
     env = {**os.environ, "DEMO_DEMOS": "4", "DEMO_POLICY_STEPS": "30", "DEMO_CORRECTION_EPISODES": "2", "DEMO_EXPERT_DEMOS": "1",
            "DEMO_DAGGER_EPISODES": "0", "DEMO_TRIALS": "1", "DEMO_MAX_STEPS": "40",
            "DEMO_CACHE": str(tmp_path / "cache"), "DEMO_RUNS": str(runs), "MUJOCO_GL": "egl", "DEMO_MPM_CAMERA": mpm_camera}
+    wrist = mpm_camera == "robot0_eye_in_hand"
+    if wrist:  # and the MCM shown the instructions that ran, its threshold calibrated
+        env |= {"DEMO_MCM_HISTORY": "2", "DEMO_MCM_CALIBRATE": "1"}
     # First only the models (a new task's failure rule is measured on them), then the rest from the caches.
     models = subprocess.run(["bash", "scripts/demo.sh"], cwd=ROOT, env={**env, "DEMO_UNTIL": "models"},
                             capture_output=True, text=True, timeout=3500)
@@ -65,3 +68,9 @@ def test_make_demo_runs_every_stage_and_ends_with_a_table_through_the_servers(tm
     assert not any(_listening(port) for port in ports), "a server outlived the script"
     (mpm,) = (tmp_path / "cache").glob("mpm_cpu_*/model")
     assert MLLMMeta.load(mpm).camera == mpm_camera  # the MPM learned from, and was shown, that camera
+    (mcm,) = (tmp_path / "cache").glob("mcm_cpu_*/model")
+    assert MLLMMeta.load(mcm).extra.get("history", 0) == (2 if wrist else 0)
+    assert mcm.parent.name.endswith("_history2") == wrist  # cached apart from the paper's-question MCM
+    if wrist:  # calibrated on its held-out split, or said why not (a toy split may hold no failure)
+        calibrated = "failure_threshold" in MLLMMeta.load(mcm).extra
+        assert calibrated == ("calibrated:" in " ".join(done.stdout.split())) or "no threshold calibrated" in done.stderr
