@@ -13,6 +13,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # pytest-xdist's workers start with COLUMNS=80, and rich fixes a console's width from COLUMNS when
 # it is made (at import): the CLI tests' own COLUMNS would not reach it. Serial runs have none.
 os.environ.pop("COLUMNS", None)
+# Policies run eager here, in process and in the policy servers the tests start (so the two still
+# give the same chunks): tracing and checking one costs seconds at every load, and
+# tests/test_policy_model.py checks the traced path against eager.
+os.environ.setdefault("PHOENIX_POLICY_EAGER", "1")
 
 
 class RunningServer(ServiceProcess):

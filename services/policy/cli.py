@@ -104,7 +104,8 @@ def serve_policy(
     batch_workers: int = typer.Option(1, min=1, max=64, help=WORKERS_HELP),
     frame_cache: int = typer.Option(4096, min=0, max=1_000_000,
                                     help="encoded frames kept for reuse while they stay in a session's history (0: off)"),
-    eager: bool = typer.Option(False, help="run without TorchScript (slower; for debugging and comparison)"),
+    eager: bool = typer.Option(False, envvar="PHOENIX_POLICY_EAGER",
+                               help="run without TorchScript (slower; for debugging and comparison)"),
     auth_token_env: Optional[str] = typer.Option(None, help="environment variable holding a bearer token every route but /healthz requires"),
     insecure: bool = typer.Option(False, help="allow a non-loopback --host without a token"),
 ) -> None:

@@ -4,6 +4,7 @@ the evaluation and the benchmarks so all three run exactly the same code path.""
 from __future__ import annotations
 
 import hashlib
+import os
 import threading
 from collections import OrderedDict, deque
 from collections.abc import Sequence
@@ -102,11 +103,20 @@ class ChunkRequest:
     seed: int | None = None
 
 
+EAGER_ENV = "PHOENIX_POLICY_EAGER"
+
+
+def traced_by_default() -> bool:
+    """TorchScript inference unless PHOENIX_POLICY_EAGER=1: for debugging and comparison, and in
+    the test suite, where tracing and checking a tiny policy cost seconds at every load."""
+    return os.environ.get(EAGER_ENV, "0") != "1"
+
+
 class PolicyRunner:
     """A loaded policy; at most `concurrency` batches run at once (1 thread each: on a small net
     more threads only contend, but two batches on two threads use two cores)."""
 
-    def __init__(self, policy: MotionDiffusionPolicy, meta: CheckpointMeta, fast: bool = True,
+    def __init__(self, policy: MotionDiffusionPolicy, meta: CheckpointMeta, fast: bool | None = None,
                  frame_cache: int = 4096, concurrency: int = 1) -> None:
         if frame_cache < 0:
             raise ValueError(f"frame_cache must be >= 0 (0: off), got {frame_cache}")
@@ -114,12 +124,12 @@ class PolicyRunner:
             raise ValueError(f"concurrency must be >= 1, got {concurrency}")
         self.policy, self.meta = policy.eval(), meta
         self.config = policy.config
-        self.fast = fast and policy.enable_fast_inference()
+        self.fast = (traced_by_default() if fast is None else fast) and policy.enable_fast_inference()
         self.frames = FrameFeatureCache(frame_cache) if frame_cache else None
         self._slots = threading.BoundedSemaphore(concurrency)
 
     @classmethod
-    def from_checkpoint(cls, directory: Path, fast: bool = True, frame_cache: int = 4096,
+    def from_checkpoint(cls, directory: Path, fast: bool | None = None, frame_cache: int = 4096,
                         concurrency: int = 1) -> "PolicyRunner":
         return cls(*load_policy(directory), fast=fast, frame_cache=frame_cache, concurrency=concurrency)
 

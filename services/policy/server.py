@@ -27,7 +27,7 @@ from phoenix.schemas.policy import ActRequest, ActResponse, PolicySessionRespons
 from phoenix.serving import ServiceError, client_identity, install_auth, install_common, install_health_and_info, token_from_env
 from phoenix.sessions import SessionStore, bounds_from_env
 from phoenix.timing import elapsed_ms
-from services.policy.inference import ChunkRequest, History, PolicyRunner
+from services.policy.inference import ChunkRequest, History, PolicyRunner, traced_by_default
 
 MAX_BODY_BYTES = 8 * 1024 * 1024  # 16 frames of 84x84 PNG are ~0.5 MB; this leaves room for bigger cameras
 _ERRORS = {404: {"model": ErrorResponse}, 422: {"model": ErrorResponse}, 429: {"model": ErrorResponse}}
@@ -57,7 +57,7 @@ class PolicyServerConfig:
             batch=BatchSettings.from_env("PHOENIX_POLICY"),
             **bounds_from_env("PHOENIX_POLICY", cls.reclaim_idle_s),
             frame_cache=int(os.environ.get("PHOENIX_POLICY_FRAME_CACHE", cls.frame_cache)),
-            eager=os.environ.get("PHOENIX_POLICY_EAGER", "0") == "1",
+            eager=not traced_by_default(),
             auth_token=token_from_env(os.environ.get("PHOENIX_AUTH_TOKEN_ENV")),
         )
 
