@@ -1,5 +1,6 @@
 """MCM `/v1/correct` latency, in-process and over HTTP side by side, in the closed loop's
-decoding mode (scored) and threshold, each call with its record's earlier instructions, split into one-turn answers ("No.") and two-turn corrections.
+decoding mode (scored) and threshold, each call with its record's earlier instructions, split
+into one-turn answers ("No.") and two-turn corrections.
 
     .venv/bin/python benchmarks/mcm_latency.py --checkpoint runs/mcm/cpu/model --data EXPORT_DIR --calls 200
 

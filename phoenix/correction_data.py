@@ -282,11 +282,11 @@ def earlier_instructions(records: list[CorrectionRecord], history: int) -> dict[
     return out
 
 
-def record_image(record: CorrectionRecord, camera: str, own_camera: str) -> str | None:
-    """The dataset-relative frame of `record` through `camera`: its own frame when the dataset was
-    recorded through that camera (`own_camera`), else the extra view kept beside it (collect
-    `--view`); None when it has neither."""
-    return record.image if camera == own_camera else record.extra.get("views", {}).get(camera)
+def record_image(record: CorrectionRecord, camera: str | None, own_camera: str | None = None) -> str | None:
+    """The dataset-relative frame of `record` through `camera`: its own frame when `camera` is None
+    or the one the dataset was recorded through (`own_camera`), else the extra view kept beside
+    it (collect `--view`); None when it has neither."""
+    return record.image if camera in (None, own_camera) else record.extra.get("views", {}).get(camera)
 
 
 def conversation(record: CorrectionRecord, camera: str | None = None, previous: list[int] | None = None) -> dict:
@@ -310,7 +310,7 @@ def conversation(record: CorrectionRecord, camera: str | None = None, previous: 
                                                "corrected", "goal", "reflection", "failure_type", "disagreement",
                                                "corrector", "mpm", "policy", "oracle")}
     fields["previous"] = previous
-    image = record.extra["views"][camera] if camera else record.image
+    image = record_image(record, camera)
     return {"id": f"{record.episode}-{record.tick}", "image": image, "conversations": turns,
             "source": record.source, "record": fields}
 
