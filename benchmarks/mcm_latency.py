@@ -10,6 +10,10 @@ times `LocalBackend.correct` on decoded frames; over HTTP a real `phoenix serve 
 on loopback and a keep-alive client: the client's round trip and the server's `server_ms`.
 Targets for the cpu preset on 2 cores: p50 < 60 ms one-turn, < 120 ms two-turn, so MPM + MCM fit
 the 200 ms tick. The load average is printed: this machine is shared.
+
+`--scoring bounded,exact` times both turn-1 scorings call by call, interleaved (so a change in the
+machine's load hits both): `bounded`, the default everywhere but evaluation, settles a verdict by
+the bound on P(Yes) where it can; `exact` scores every "Yes." answer on every call.
 """
 
 from __future__ import annotations
@@ -48,7 +52,11 @@ def main() -> None:
     parser.add_argument("--decoding", default="scored")
     parser.add_argument("--threshold", type=float, default=0.5,
                         help="scored decoding's failure threshold: the closed loop's --mcm-threshold")
+    parser.add_argument("--scoring", default="bounded", help="bounded and/or exact, e.g. bounded,exact (module docstring)")
     args = parser.parse_args()
+    scorings = args.scoring.split(",")
+    if not scorings or any(sc not in ("bounded", "exact") for sc in scorings):
+        parser.error(f"--scoring: bounded and/or exact, got {args.scoring!r}")
 
     import torch
 
@@ -60,36 +68,42 @@ def main() -> None:
     picks = [items[i % len(items)] for i in range(args.calls)]
     backend = LocalBackend(args.checkpoint, args.decoding)
     backend.warm_up()
-    local = {"one-turn": [], "two-turn": []}
+    local = {sc: {"one-turn": [], "two-turn": []} for sc in scorings}
+    settled = {sc: 0 for sc in scorings}  # calls whose verdict the bound gave, the answers unscored
     for it in picks:
-        start = time.perf_counter()
-        r = backend.correct(it.image, it.task_text, it.proposal, threshold=args.threshold, previous=it.previous)
-        local["two-turn" if r.failure else "one-turn"].append(elapsed_ms(start))
+        for sc in scorings:
+            start = time.perf_counter()
+            r = backend.correct(it.image, it.task_text, it.proposal, threshold=args.threshold, previous=it.previous,
+                                exact=sc == "exact")
+            local[sc]["two-turn" if r.failure else "one-turn"].append(elapsed_ms(start))
+            settled[sc] += r.decoding == "scored" and r.failure_probability is None
 
     server = ServiceProcess(["serve", "mcm", "--checkpoint", str(args.checkpoint), "--decoding", args.decoding])
-    remote = {"one-turn": [], "two-turn": []}
-    server_ms = {"one-turn": [], "two-turn": []}
+    remote = {sc: {"one-turn": [], "two-turn": []} for sc in scorings}
+    server_ms = {sc: {"one-turn": [], "two-turn": []} for sc in scorings}
     try:
         with httpx.Client(base_url=server.url, timeout=60) as http:
             encoded = [encode_png(it.image) for it in picks]
             for it, png in zip(picks, encoded):
-                start = time.perf_counter()
-                r = http.post("/v1/correct", json={"image": png, "task": it.task_text, "proposal_index": it.proposal,
-                                                   "failure_threshold": args.threshold, "previous": list(it.previous)})
-                ms = elapsed_ms(start)
-                r.raise_for_status()
-                kind = "two-turn" if r.json()["failure"] else "one-turn"
-                remote[kind].append(ms)
-                server_ms[kind].append(r.json()["server_ms"])
+                for sc in scorings:
+                    start = time.perf_counter()
+                    r = http.post("/v1/correct", json={"image": png, "task": it.task_text, "proposal_index": it.proposal,
+                                                       "failure_threshold": args.threshold, "previous": list(it.previous),
+                                                       "exact_probability": sc == "exact"})
+                    ms = elapsed_ms(start)
+                    r.raise_for_status()
+                    kind = "two-turn" if r.json()["failure"] else "one-turn"
+                    remote[sc][kind].append(ms)
+                    server_ms[sc][kind].append(r.json()["server_ms"])
     finally:
         server.stop()
     report = {
         "checkpoint": str(args.checkpoint), "calls": args.calls, "decoding": args.decoding,
         "threshold": args.threshold, "history": max((len(it.previous) for it in picks), default=0),
         "load_average": [round(x, 2) for x in os.getloadavg()],
-        **{f"in_process_{k}": percentiles(v) for k, v in local.items()},
-        **{f"http_{k}": percentiles(v) for k, v in remote.items()},
-        **{f"server_ms_{k}": percentiles(v) for k, v in server_ms.items()},
+        **{sc: {"settled_by_bound_in_process": settled[sc], **{f"in_process_{k}": percentiles(v) for k, v in local[sc].items()},
+                **{f"http_{k}": percentiles(v) for k, v in remote[sc].items()},
+                **{f"server_ms_{k}": percentiles(v) for k, v in server_ms[sc].items()}} for sc in scorings},
     }
     print(json.dumps(report, indent=1))
 

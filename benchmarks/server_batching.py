@@ -72,8 +72,26 @@ def fresh_pool(size: int) -> list[str]:
     return _pools[size]
 
 
-def request_maker(service: str, url: str, client: httpx.Client, worker: int, workers: int, info: dict):
-    """A function that sends one request of this worker and returns the response body."""
+# MCM requests from held-out records of a correction export (`--mcm-data`): real frames,
+# proposals and earlier instructions, so the model's verdicts (and how many the bound on P(Yes)
+# settles) are the closed loop's, not those of random frames. Encoded once per run.
+_mcm_records: list[dict] = []
+
+
+def mcm_records(export: Path, n: int = 400) -> list[dict]:
+    if not _mcm_records:
+        from services.mcm.data import load_items
+
+        items = load_items(export, "heldout") or load_items(export, "train")
+        _mcm_records.extend({"image": encode_png(it.image), "task": it.task_text, "proposal_index": it.proposal,
+                             "previous": list(it.previous)} for it in items[:n])
+    return _mcm_records
+
+
+def request_maker(service: str, url: str, client: httpx.Client, worker: int, workers: int, info: dict,
+                  exact: bool = False, mcm_data: Path | None = None):
+    """A function that sends one request of this worker and returns the response body. `exact`
+    (MCM): ask for P(Yes) on every call, the full scoring every call had before the bound."""
     details = info["details"]
     if service == "policy":
         session = client.post(f"{url}/v1/sessions").json()["session_id"]
@@ -86,14 +104,19 @@ def request_maker(service: str, url: str, client: httpx.Client, worker: int, wor
             return client.post(f"{url}/v1/act", json={"session_id": session, "observations": [obs],
                                                       "instruction_index": (worker + i) % 37}).raise_for_status().json()
         return call
+    if service == "mcm" and mcm_data is not None:
+        records = mcm_records(mcm_data)
+        mine = records[worker * len(records) // workers:(worker + 1) * len(records) // workers]
+        return lambda i: client.post(f"{url}/v1/correct", json={**mine[i % len(mine)], "decoding": "scored",
+                                                                "exact_probability": exact}).raise_for_status().json()
     pngs = frames(4, details["image_size"])
     task = "stack the red cube on the green cube"
     if service == "mpm":
         return lambda i: client.post(f"{url}/v1/motion", json={"image": pngs[(worker + i) % 4], "task": task,
                                                                "decoding": "scored"}).raise_for_status().json()
     return lambda i: client.post(f"{url}/v1/correct", json={"image": pngs[(worker + i) % 4], "task": task,
-                                                            "proposal_index": (worker + i) % 37,
-                                                            "decoding": "scored"}).raise_for_status().json()
+                                                            "proposal_index": (worker + i) % 37, "decoding": "scored",
+                                                            "exact_probability": exact}).raise_for_status().json()
 
 
 def process_cpu_s(pid: int) -> float:
@@ -102,10 +125,11 @@ def process_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def load(service: str, url: str, sessions: int, seconds: float, server_pid: int | None = None) -> dict:
+def load(service: str, url: str, sessions: int, seconds: float, server_pid: int | None = None, exact: bool = False,
+         mcm_data: Path | None = None) -> dict:
     info = httpx.get(f"{url}/v1/info").json()
     clients = [httpx.Client(timeout=60) for _ in range(sessions)]
-    calls = [request_maker(service, url, c, w, sessions, info) for w, c in enumerate(clients)]
+    calls = [request_maker(service, url, c, w, sessions, info, exact, mcm_data) for w, c in enumerate(clients)]
     for call in calls:  # one warm call each: sessions exist and connections are open
         call(0)
     before = httpx.get(f"{url}/v1/info").json()["details"]["batching"]
@@ -227,6 +251,12 @@ def main() -> None:
     parser.add_argument("--policy-sessions", default="1,8,32")
     parser.add_argument("--mllm-sessions", default="1,8")
     parser.add_argument("--compute-only", action="store_true", help="only the in-process cost per batch size")
+    parser.add_argument("--mcm-data", type=Path, help="a `phoenix corrections export` directory: the MCM is asked about "
+                                                       "its held-out records (frames, proposals, earlier instructions) "
+                                                       "instead of random frames")
+    parser.add_argument("--mcm-scoring", default="bounded", help="MCM turn 1 to compare, e.g. bounded,exact: settled by "
+                                                                 "the bound on P(Yes) where it can be (the default) or "
+                                                                 "every answer scored on every call (exact_probability)")
     parser.add_argument("--http", default="auto", help="uvicorn HTTP parsers to compare, e.g. auto,h11 (PHOENIX_HTTP)")
     parser.add_argument("--modes", default="one,batched", help="one (--max-batch 1) and/or batched")
     parser.add_argument("--threads", default="1", help="the servers' torch threads to compare, e.g. 1,2")
@@ -282,9 +312,12 @@ def main() -> None:
                 server = ServiceProcess(serve_args(service, checkpoint, max_batch, window, threads, cache, worker, inference),
                                         timeout_s=300)
                 try:
-                    for n in (int(s) for s in sessions.split(",")):
-                        row = load(service, server.url, n, args.seconds, server.proc.pid)
+                    scorings = args.mcm_scoring.split(",") if service == "mcm" else [""]
+                    for scoring, n in ((sc, int(k)) for sc in scorings for k in sessions.split(",")):
+                        row = load(service, server.url, n, args.seconds, server.proc.pid, exact=scoring == "exact",
+                                   mcm_data=args.mcm_data)
                         extra = f" (two-turn {row['two_turn_share']:.0%})" if "two_turn_share" in row else ""
+                        extra += f", {scoring}" if scoring else ""
                         print(f"| {service}{extra} | {http} | {mode} | {n} | {row['calls_per_s']:.1f} | {row['p50']:.1f} | "
                               f"{row['p99']:.1f} | {row['mean_batch']:.2f} | {row['server_cores']:.2f} | "
                               f"{row['server_cpu_ms']:.1f} | {row['model_ms']:.1f} | {row['client_cores']:.2f} |", flush=True)

@@ -283,9 +283,11 @@ def test_judged_scores_count_recall_fixes_and_false_alarms():
 
 def test_the_failure_threshold_decides_on_the_scored_probability(server):
     wrong_text = WRONG[0][0]
-    first = _correct(server, IMAGES[0], wrong_text).json()
+    first = _correct(server, IMAGES[0], wrong_text, exact_probability=True).json()
     p = first["failure_probability"]
-    assert first["failure_threshold"] == 0.5 and first["failure"] == (p >= 0.5)
+    assert first["failure_threshold"] == 0.5 and first["failure"] == (p >= 0.5) and first["failure_bound"] is None
+    bounded = _correct(server, IMAGES[0], wrong_text).json()  # the same verdict, maybe from the bound alone
+    assert bounded["failure"] == first["failure"] and bounded["failure_bound"] >= p - 1e-6
     above = min(0.99, p + 0.005)
     if above > p:  # a threshold above the model's probability lets the proposal stand
         strict = _correct(server, IMAGES[0], wrong_text, failure_threshold=above).json()
@@ -294,6 +296,30 @@ def test_the_failure_threshold_decides_on_the_scored_probability(server):
     lenient = _correct(server, IMAGES[0], wrong_text, failure_threshold=max(0.01, p - 0.005)).json()
     assert lenient["failure"] is True
     assert _correct(server, IMAGES[0], wrong_text, failure_threshold=1.5).status_code == 422
+
+
+def test_the_bound_settles_most_verdicts_and_every_verdict_is_the_exact_ones(trained):
+    """Without `exact`, turn 1 scores the "Yes." answers only when the bound on P(Yes) from their
+    shared opening reaches the threshold: the verdicts, reflections and corrections are the ones
+    of exact scoring, and a call settled by the bound reports the bound, not P(Yes)."""
+    from phoenix.mllm.checkpoint import load_mllm
+    from phoenix.mllm.correction import correct
+
+    mllm = load_mllm(trained[1])
+    settled = 0
+    for k, image in enumerate(IMAGES):
+        for proposal in (index_of(CLASS_ANSWERS[k]), index_of(WRONG[k][0])):
+            for threshold in (0.05, 0.5, 0.95):
+                exact = correct(mllm, image, TASK_TEXT, proposal, threshold=threshold, exact=True)
+                fast = correct(mllm, image, TASK_TEXT, proposal, threshold=threshold)
+                assert (fast.failure, fast.turn1_text, fast.instruction) == (exact.failure, exact.turn1_text, exact.instruction)
+                assert fast.failure_bound >= exact.failure_probability - 1e-6
+                if fast.failure_probability is None:  # settled by the bound
+                    settled += 1
+                    assert fast.failure_bound < threshold and not fast.failure
+                else:
+                    assert fast.failure_probability == pytest.approx(exact.failure_probability, abs=1e-5)
+    assert settled >= 4  # the right proposals at the higher thresholds at least
 
 
 def test_a_calibrated_threshold_is_what_correctors_and_the_server_then_use(trained, tmp_path):
@@ -325,7 +351,7 @@ def test_a_calibrated_threshold_is_what_correctors_and_the_server_then_use(train
     with TestClient(create_app(MCMServerConfig(checkpoint=copy), backend=backend)) as client:
         assert client.get("/v1/info").json()["details"]["failure_threshold"] == 0.99
         body = {"image": encode_png(IMAGES[0]), "task": TASK_TEXT, "proposal": WRONG[0][0]}
-        verdict = client.post("/v1/correct", json=body).json()
+        verdict = client.post("/v1/correct", json={**body, "exact_probability": True}).json()
         assert verdict["failure_threshold"] == 0.99 and verdict["failure"] == (verdict["failure_probability"] >= 0.99)
         assert client.post("/v1/correct", json={**body, "failure_threshold": 0.01}).json()["failure_threshold"] == 0.01
     # Greedy decoding has no threshold to choose.

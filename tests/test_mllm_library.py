@@ -195,6 +195,42 @@ def test_requests_with_other_candidates_share_the_pass_and_score_as_alone(random
         assert list(scores.token_counts) == list(alone.token_counts)
 
 
+def test_a_verdict_is_settled_by_the_bound_of_the_rests_shared_opening_or_scored_in_full(random_mllm):
+    """`skip_below`: the tokens every candidate after the first opens with bound their total
+    probability from above; under `skip_below` the rest are not scored, else they are, from the
+    same prompt cache, exactly as without a bound, alone or batched beside ordinary requests."""
+    mllm, _ = random_mllm
+    rng = np.random.default_rng(6)
+    answers = ("No.", "Yes. The gripper is open. I need to grasp the red cube.", "Yes. The gripper is low. I need to lift it.",
+               "Yes. I need to lift the red cube.")
+    image = class_image(1, rng=rng)
+    plain = score_candidates(mllm, image, TURN, answers)
+    share = float(np.exp(np.logaddexp.reduce(plain.logprobs[1:]) - np.logaddexp.reduce(plain.logprobs)))
+    full = score_candidates(mllm, image, TURN, answers, skip_below=0.0)  # no bound is under 0: scored in full
+    assert not full.skipped and full.rest_bound >= share - 1e-6
+    np.testing.assert_allclose(full.logprobs, plain.logprobs, atol=1e-4)
+    settled = score_candidates(mllm, image, TURN, answers, skip_below=full.rest_bound + 1e-3)
+    assert settled.skipped and settled.rest_bound == pytest.approx(full.rest_bound, abs=1e-5)
+    assert settled.logprobs[0] == pytest.approx(plain.logprobs[0], abs=1e-4) and np.isneginf(settled.logprobs[1:]).all()
+    assert settled.best == 0 and settled.probabilities.tolist() == [1.0, 0.0, 0.0, 0.0]
+    # batched with ordinary requests and with each other, each as alone
+    requests = [ScoreRequest(image, TURN, answers, full.rest_bound + 1e-3), ScoreRequest(class_image(0, rng=rng), TURN, tuple(VOCABULARY)),
+                ScoreRequest(image, TURN, answers, 0.0), ScoreRequest(class_image(2, rng=rng), TURN, answers),
+                ScoreRequest(class_image(3, rng=rng), TURN, answers, 1.0)]
+    for request, scores in zip(requests, score_candidates_many(mllm, requests)):
+        alone = score_candidates(mllm, request.image, request.human_turn, request.candidates, request.skip_below)
+        assert scores.skipped == alone.skipped and (scores.rest_bound is None) == (request.skip_below is None)
+        np.testing.assert_allclose(scores.logprobs, alone.logprobs, atol=1e-4)
+    # one candidate, or none shared: nothing to bound, scored in full
+    assert not score_candidates(mllm, image, TURN, ("No.",), skip_below=1.0).skipped
+    from phoenix.mllm.decoding import _bound_tree
+
+    class Codec:  # the rest open with different tokens
+        def answers_ids(self, human_turn, answers):
+            return [[1, 2, 9], [3, 9], [4, 5, 9]]
+    assert _bound_tree(Codec(), TURN, ("a", "b", "c")) is None
+
+
 @pytest.mark.parametrize("workers", [1, 2])
 def test_the_scoring_batcher_answers_concurrent_callers_and_stragglers_after_close(random_mllm, workers):
     from concurrent.futures import ThreadPoolExecutor

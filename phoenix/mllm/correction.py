@@ -11,7 +11,11 @@ in training (the checkpoint's `extra["turn1_answers"]`). Failure is decided by s
 probability: P("No.") against the total probability of the "Yes." answers (log-sum-exp), so
 answer length does not bias the verdict; among the "Yes." answers the one with the best mean
 log-probability per answer token is taken (length-normalised: answers differ by several
-tokens). Turn 2 scores the 37 instructions, as the MPM does. `greedy`: free generation of both
+tokens). Turn 2 scores the 37 instructions, as the MPM does. Unless asked for the exact
+probability, turn 1 first scores only "No." and the tokens every "Yes." answer opens with: their
+probability bounds P(Yes) from above, and when that bound is under the threshold (most ticks)
+the verdict is "No." without scoring the answers; the verdicts are the exact ones either way.
+`greedy`: free generation of both
 turns; turn 1 counts as a failure when it starts with "Yes", the goal is the text after its last
 "I need to", turn 2 is snapped to the vocabulary.
 
@@ -93,6 +97,9 @@ class CorrectionResult:
     failure_probability: float | None  # scored: the model's P(some "Yes." answer), renormalised with "No."
     decoding: str
     failure_threshold: float | None = None  # scored: the P(Yes) the verdict was taken at
+    # scored: the upper bound on P(Yes) from the "Yes." answers' shared opening; when it was under
+    # the threshold the answers were not scored and `failure_probability` is None
+    failure_bound: float | None = None
 
 
 def _logsumexp(values: np.ndarray) -> float:
@@ -102,28 +109,32 @@ def _logsumexp(values: np.ndarray) -> float:
 
 def correct(mllm, image: np.ndarray, task: str, proposal: int, decoding: str = "scored",
             max_new_tokens: int = 48, snap=None, threshold: float | None = None, scorer=None,
-            previous: Sequence[int] = ()) -> CorrectionResult:
+            previous: Sequence[int] = (), exact: bool = False) -> CorrectionResult:
     """The MCM's verdict on `proposal` for `image` and the task, and its corrected instruction.
     Scored decoding flags a failure when P(some "Yes." answer) >= `threshold` (None: the
     checkpoint's, `failure_threshold`; lower trades false alarms for recall). `scorer`
     replaces `score_candidates` in both turns (a server's `ScoringBatcher`). `previous`: the
     instructions that ran before, oldest first; the question keeps the checkpoint's own history
-    length of them (the last ones), none for a checkpoint trained without."""
+    length of them (the last ones), none for a checkpoint trained without. `exact`: score the
+    "Yes." answers on every call, for P(Yes) itself (evaluation, calibration), not only the verdict."""
     from phoenix.mllm.decoding import generate, score_candidates
 
     keep = history_length(mllm)
     shown = [VOCABULARY[i] for i in list(previous)[-keep:]] if keep else []
     turn = user_prompt(mcm_question(task, VOCABULARY[proposal], shown))
-    failure_probability = applied = None
+    failure_probability = applied = bound = None
     if decoding == "scored":
         yes = [a for a in (mllm.meta.extra.get("turn1_answers", []) if mllm.meta else []) if a != NO]
         if not yes:
             raise ValueError("this checkpoint has no turn-1 answers to score (extra.turn1_answers); use greedy decoding")
-        scores = (scorer or score_candidates)(mllm, image, turn, [NO, *yes])
-        p_no, p_yes = float(scores.logprobs[0]), _logsumexp(scores.logprobs[1:])
-        failure_probability = float(1.0 / (1.0 + np.exp(p_no - p_yes)))
         applied = failure_threshold(mllm) if threshold is None else threshold
-        failure = failure_probability >= applied
+        scores = (scorer or score_candidates)(mllm, image, turn, [NO, *yes], skip_below=None if exact else applied)
+        bound = scores.rest_bound
+        failure = False
+        if not scores.skipped:
+            p_no, p_yes = float(scores.logprobs[0]), _logsumexp(scores.logprobs[1:])
+            failure_probability = float(1.0 / (1.0 + np.exp(p_no - p_yes)))
+            failure = failure_probability >= applied
         text = NO
         if failure:
             lengths = scores.token_counts[1:].astype(np.float64)
@@ -134,6 +145,7 @@ def correct(mllm, image: np.ndarray, task: str, proposal: int, decoding: str = "
         raise ValueError(f"decoding must be scored or greedy, got {decoding!r}")
     failure, reflection, goal = parse_turn1(text)
     if not failure:
-        return CorrectionResult(False, None, None, text, proposal, None, failure_probability, decoding, applied)
+        return CorrectionResult(False, None, None, text, proposal, None, failure_probability, decoding, applied, bound)
     second = predict_motion(mllm, image, goal or task, decoding, max_new_tokens, snap=snap, scorer=scorer)
-    return CorrectionResult(True, reflection, goal, text, second.index, second, failure_probability, decoding, applied)
+    return CorrectionResult(True, reflection, goal, text, second.index, second, failure_probability, decoding, applied,
+                            bound)

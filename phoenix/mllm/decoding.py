@@ -6,6 +6,10 @@
   once; the candidates, as a prefix tree of their tokens, follow it in one forward pass with a
   tree attention mask (each token sees the prompt and its own branch). Returns each candidate's
   total log-probability and the distribution renormalised over the candidates.
+  A request may ask for a verdict between its first candidate and the rest (`skip_below`): the
+  tokens the rest share open a cheap first pass whose probability bounds theirs from above, and
+  the rest are scored only when that bound reaches `skip_below` (the MCM's "No." against its
+  "Yes." answers: most ticks are decided by a 4-node tree instead of a 258-node one).
 """
 
 from __future__ import annotations
@@ -35,6 +39,11 @@ class CandidateScores:
     probabilities: np.ndarray  # (n,) softmax of logprobs over the candidates
     prompt_tokens: int
     token_counts: np.ndarray | None = None  # (n,) answer tokens of each candidate (EOS included)
+    # `skip_below` requests: an upper bound on the rest's share, P(rest) / (P(first) + P(rest)),
+    # from the probability of the tokens they all open with (distinct answers ending in EOS
+    # cannot together be likelier than their shared opening).
+    rest_bound: float | None = None
+    skipped: bool = False  # the bound was under `skip_below`: the rest were not scored (logprobs -inf)
 
     @property
     def best(self) -> int:
@@ -110,10 +119,34 @@ class CandidateTree:
 
 
 @lru_cache(maxsize=64)
+def _encoded(codec, human_turn: str, candidates: tuple[str, ...]) -> tuple[tuple[int, ...], ...]:
+    """The candidates' token sequences after this question (each ending with EOS), tokenised
+    once per question: a question that changes every tick (an MCM shown the instructions that
+    ran) costs one batched tokenisation, and its trees come from the caches keyed on tokens."""
+    return tuple(tuple(e) for e in codec.answers_ids(human_turn, candidates))
+
+
 def _candidate_tree(codec, human_turn: str, candidates: tuple[str, ...]) -> CandidateTree:
-    """Cached because the 37 rarely change; the tree itself is cached on the tokens, so a question
-    that changes every tick (an MCM shown the instructions that ran) costs one tokenisation."""
-    return _tree_of(tuple(tuple(e) for e in codec.answers_ids(human_turn, candidates)))
+    return _tree_of(_encoded(codec, human_turn, candidates))
+
+
+def _bound_tree(codec, human_turn: str, candidates: tuple[str, ...]) -> CandidateTree | None:
+    """The first candidate in full and the tokens every other candidate opens with (no EOS: the
+    prefix's own probability); None when they share no token, or there is no other candidate."""
+    return _opening_tree(_encoded(codec, human_turn, candidates))
+
+
+@lru_cache(maxsize=256)
+def _opening_tree(encoded: tuple[tuple[int, ...], ...]) -> CandidateTree | None:
+    if len(encoded) < 2:
+        return None
+    shared = encoded[1]
+    for e in encoded[2:]:
+        k = 0
+        while k < min(len(shared), len(e)) and shared[k] == e[k]:
+            k += 1
+        shared = shared[:k]
+    return _tree_of((encoded[0], shared)) if shared else None
 
 
 @lru_cache(maxsize=256)
@@ -155,11 +188,13 @@ class ScoreRequest:
     image: np.ndarray
     human_turn: str
     candidates: tuple[str, ...]
+    skip_below: float | None = None  # a verdict, first candidate against the rest (module docstring)
 
 
-def score_candidates(mllm: MLLM, image: np.ndarray, human_turn: str, candidates: Sequence[str]) -> CandidateScores:
+def score_candidates(mllm: MLLM, image: np.ndarray, human_turn: str, candidates: Sequence[str],
+                     skip_below: float | None = None) -> CandidateScores:
     """Total log-probability of each candidate answer (EOS included), one batched pass."""
-    return score_candidates_many(mllm, [ScoreRequest(image, human_turn, tuple(candidates))])[0]
+    return score_candidates_many(mllm, [ScoreRequest(image, human_turn, tuple(candidates), skip_below)])[0]
 
 
 def score_candidates_many(mllm: MLLM, requests: Sequence[ScoreRequest]) -> list[CandidateScores]:
@@ -171,8 +206,9 @@ def score_candidates_many(mllm: MLLM, requests: Sequence[ScoreRequest]) -> list[
     for r in requests:
         if not r.candidates:
             raise ValueError("no candidates to score")
-    # Each request tokenised once: (request, its prompt ids, its candidates' tree).
-    prepared = [(r, mllm.codec.prompt_ids(r.human_turn), _candidate_tree(mllm.codec, r.human_turn, r.candidates))
+    # Each request tokenised once: (request, its prompt ids, its candidates' tree, its bound's tree).
+    prepared = [(r, mllm.codec.prompt_ids(r.human_turn), _candidate_tree(mllm.codec, r.human_turn, r.candidates),
+                 _bound_tree(mllm.codec, r.human_turn, r.candidates) if r.skip_below is not None else None)
                 for r in requests]
     return _score_group(mllm, prepared)
 
@@ -224,18 +260,59 @@ def _prefill_batch(mllm: MLLM, images: Sequence[np.ndarray], prompts: list[list[
     return out, real, lengths
 
 
+# A tree of no nodes: the rows of a bounded pass that have no bound to take.
+_NO_TREE = _tree_of(((0,),))
+
+
 @torch.inference_mode()
 def _score_group(mllm: MLLM, group: list[tuple]) -> list[CandidateScores]:
-    """One prefill and one tree pass for the requests of `group` (request, prompt ids, tree)."""
+    """One prefill for the requests of `group` (request, prompt ids, tree, bound tree or None);
+    then, when some ask for a verdict, a pass over their small bound trees; then one pass over the
+    full trees of every request not settled by its bound, from the same prompt cache."""
     attention = mllm.model.config._attn_implementation
     if attention not in TREE_ATTENTION:
         raise ValueError(f"scored decoding needs {' or '.join(TREE_ATTENTION)} attention; the model uses {attention!r}")
+    out, real, lengths = _prefill_batch(mllm, [r.image for r, *_ in group], [prompt for _, prompt, *_ in group])
+    first = torch.log_softmax(out.logits[:, -1].float(), dim=-1)  # (b, vocab): log P(token 1 | prompt)
+    width, cache = real.shape[1], out.cache
+    results: list[CandidateScores | None] = [None] * len(group)
+    bounds: dict[int, float] = {}
+    if any(bound is not None for *_, bound in group):
+        scored = _tree_scores(mllm, first, cache, real, lengths, [bound or _NO_TREE for *_, bound in group])
+        for i, (request, _, tree, bound) in enumerate(group):
+            if bound is not None:
+                bounds[i] = float(1.0 / (1.0 + np.exp(scored[i][0] - scored[i][1])))
+                if bounds[i] < request.skip_below:
+                    logprobs = np.full(len(tree.counts), -np.inf)
+                    logprobs[0] = scored[i][0]
+                    results[i] = CandidateScores(logprobs, (logprobs == logprobs[0]).astype(np.float64),
+                                                 int(lengths[i]), tree.counts, bounds[i], skipped=True)
+        rest = [i for i, r in enumerate(results) if r is None]
+        if not rest:
+            return results  # type: ignore[return-value]
+        appended = cache.get_seq_length() - width
+        if appended:  # back to the prompts: the full trees follow them, not the bound trees
+            cache.crop(-appended)  # a negative count removes that many positions in every transformers version
+        if len(rest) < len(group):
+            cache.batch_select_indices(torch.tensor(rest, device=first.device))
+    else:
+        rest = list(range(len(group)))
+    sub = (lambda t: t) if len(rest) == len(group) else (lambda t: t[rest])
+    scored = _tree_scores(mllm, sub(first), cache, sub(real), sub(lengths), [group[i][2] for i in rest])
+    for i, row in zip(rest, scored):
+        probabilities = np.exp(row - row.max())
+        results[i] = CandidateScores(row, probabilities / probabilities.sum(), int(lengths[i]), group[i][2].counts,
+                                     bounds.get(i))
+    return results  # type: ignore[return-value]
+
+
+def _tree_scores(mllm: MLLM, first: torch.Tensor, cache, real: torch.Tensor, lengths: torch.Tensor,
+                 trees: list[CandidateTree]) -> list[np.ndarray]:
+    """Each row's candidates' total log-probabilities: their first tokens from the prompt's last
+    logits `first`, the rest from one pass of every row's tree after its prompt in `cache`."""
     device, dtype = mllm.device, mllm.model.dtype
-    trees = [tree for _, _, tree in group]
-    out, real, lengths = _prefill_batch(mllm, [r.image for r, _, _ in group], [prompt for _, prompt, _ in group])
     b, width = real.shape
     blocked = torch.finfo(dtype).min
-    first = torch.log_softmax(out.logits[:, -1].float(), dim=-1)  # (b, vocab): log P(token 1 | prompt)
     # Rows whose candidates tokenise the same share a tree: their scores are gathered at once.
     by_tree: dict[tuple, list[int]] = {}
     for i, tree in enumerate(trees):
@@ -256,7 +333,7 @@ def _score_group(mllm: MLLM, group: list[tuple]) -> list[CandidateScores]:
         visible[:, :, :width].masked_fill_(real[:, None, :], 0)  # the prompt's real tokens
         visible[:, :, width:].masked_fill_(sees, 0)  # the node's own branch
         follow = mllm.model(input_ids=tokens, position_ids=lengths[:, None] + depth, attention_mask=visible[:, None],
-                            cache=out.cache, use_cache=True)
+                            cache=cache, use_cache=True)
         logp = torch.log_softmax(follow.logits.float(), dim=-1)  # (b, N, vocab)
         for key, rows in by_tree.items():
             tree = trees[rows[0]]
@@ -264,10 +341,8 @@ def _score_group(mllm: MLLM, group: list[tuple]) -> list[CandidateScores]:
                 node, token, mask = (t.to(device) for t in (tree.node, tree.token, tree.mask))
                 # log P(token j+1 | prompt, tokens <= j), summed over each candidate's tokens
                 scored[key] = scored[key] + (rows_of(logp, rows)[:, node, token] * mask).sum(dim=-1)
-    results: list[CandidateScores | None] = [None] * b
-    prompt_lengths = lengths.tolist()
+    rows_out: list[np.ndarray | None] = [None] * b
     for key, rows in by_tree.items():
         for i, row in zip(rows, scored[key].cpu().numpy().astype(np.float64)):
-            probabilities = np.exp(row - row.max())
-            results[i] = CandidateScores(row, probabilities / probabilities.sum(), prompt_lengths[i], trees[i].counts)
-    return results  # type: ignore[return-value]
+            rows_out[i] = row
+    return rows_out  # type: ignore[return-value]

@@ -62,10 +62,11 @@ class ScoringBatcher:
         self.mllm, self._lock = mllm, lock
         self._batcher: MicroBatcher[ScoreRequest, CandidateScores] = MicroBatcher(self._run, settings, name="mllm-scoring")
 
-    def __call__(self, mllm, image: np.ndarray, human_turn: str, candidates: Sequence[str]) -> CandidateScores:
+    def __call__(self, mllm, image: np.ndarray, human_turn: str, candidates: Sequence[str],
+                 skip_below: float | None = None) -> CandidateScores:
         if mllm is not self.mllm:
             raise ValueError("this scorer batches another model")
-        request = ScoreRequest(image, human_turn, tuple(candidates))
+        request = ScoreRequest(image, human_turn, tuple(candidates), skip_below)
         try:
             return self._batcher.run(request)
         except RuntimeError:

@@ -26,6 +26,9 @@ class CorrectRequest(StrictModel):
     failure_threshold: float | None = Field(
         None, gt=0.0, lt=1.0, description="scored: flag a failure when P(Yes) reaches this; default: the checkpoint's "
                                           "(chosen on a held-out split, /v1/info details.failure_threshold), else 0.5")
+    exact_probability: bool = Field(
+        False, description="scored: compute P(Yes) on every call; by default a call whose upper bound on it is under "
+                           "the threshold (most) gets its verdict from the bound (the same verdict) and reports the bound")
     previous: list[Annotated[int, Field(ge=0, le=VOCABULARY_SIZE - 1)]] = Field(
         default_factory=list, max_length=MAX_PREVIOUS,
         description="vocabulary indices of the instructions that ran at the last ticks, oldest first: an MCM trained "
@@ -54,7 +57,11 @@ class CorrectResponse(StrictModel):
     instruction: MatchedInstruction = Field(description="the decided instruction: the correction, or the proposal")
     turn1_text: str
     turn2_text: str | None
-    failure_probability: float | None = Field(None, description="scored: P(some 'Yes.' answer) against 'No.'")
+    failure_probability: float | None = Field(
+        None, description="scored: P(some 'Yes.' answer) against 'No.'; None when the verdict came from failure_bound")
+    failure_bound: float | None = Field(
+        None, description="scored: an upper bound on that P(Yes), from the tokens every 'Yes.' answer opens with; "
+                          "when it is under the threshold the answers are not scored (exact_probability: always scored)")
     failure_threshold: float | None = Field(None, description="scored: the P(Yes) at which a failure was flagged")
     decoding: Literal["scored", "greedy", "remote"]
     backend: str

@@ -54,17 +54,18 @@ class LocalBackend:
             self.correct(image, "warm up", 1, decoding)
 
     def correct(self, image: np.ndarray, task: str, proposal: int, decoding: str | None = None,
-                threshold: float | None = None, previous: Sequence[int] = ()) -> CorrectionResult:
+                threshold: float | None = None, previous: Sequence[int] = (), exact: bool = False) -> CorrectionResult:
         """`threshold` None: the checkpoint's (`failure_threshold`). `previous`: the instructions
         that ran before, oldest first; the question keeps as many
-        of the last ones as the checkpoint was trained with (`history`), none for most."""
+        of the last ones as the checkpoint was trained with (`history`), none for most.
+        `exact`: P(Yes) on every call, not only where its bound reaches the threshold."""
         decoding = decoding or self.default_decoding
         if decoding == "scored" and self.scorer is not None:  # the batcher takes the lock for its batch
             return correct(self.mllm, image, task, proposal, decoding, snap=self.embedder.snap, threshold=threshold,
-                           scorer=self.scorer, previous=previous)
+                           scorer=self.scorer, previous=previous, exact=exact)
         with self._lock.exclusive():
             return correct(self.mllm, image, task, proposal, decoding, snap=self.embedder.snap, threshold=threshold,
-                           previous=previous)
+                           previous=previous, exact=exact)
 
     def chat(self, image: np.ndarray, text: str, max_tokens: int, temperature: float, seed: int | None,
              choices: list[str] | None, history: tuple[tuple[str, str], ...] = ()) -> ChatResult:
@@ -108,9 +109,9 @@ class OpenAIBackend:
         self.relay.warm_up()
 
     def correct(self, image: np.ndarray, task: str, proposal: int, decoding: str | None = None,
-                threshold: float | None = None, previous: Sequence[int] = ()) -> CorrectionResult:
-        """The paper's two turns; `threshold` (scored decoding) and `previous` (a history-trained
-        checkpoint's) do not apply to a relay: a stock server is asked the paper's question."""
+                threshold: float | None = None, previous: Sequence[int] = (), exact: bool = False) -> CorrectionResult:
+        """The paper's two turns; `threshold` and `exact` (scored decoding) and `previous` (a
+        history-trained checkpoint's) do not apply to a relay: a stock server is asked the paper's question."""
         question = mcm_question(task, VOCABULARY[proposal])
         first = self.relay.chat(image, question, 96, 0.0, None, None)
         failure, reflection, goal = parse_turn1(first.text)

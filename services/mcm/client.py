@@ -21,9 +21,11 @@ class MCMClient(ServiceClient):
         super().__init__(base_url, timeout_s, **kwargs)
 
     def correct(self, image: np.ndarray | str, task: str, proposal: int | str, decoding: str | None = None,
-                failure_threshold: float | None = None, previous: list[int] | None = None) -> CorrectResponse:
+                failure_threshold: float | None = None, previous: list[int] | None = None,
+                exact_probability: bool = False) -> CorrectResponse:
         """Stateless, so retried on no answer. `previous`: the instructions that ran at the last
-        ticks, oldest first, for an MCM trained with a history (`history()`)."""
+        ticks, oldest first, for an MCM trained with a history (`history()`). `exact_probability`:
+        P(Yes) on every call, not only the bound that settles most verdicts."""
         body: dict = {"image": image if isinstance(image, str) else encode_png(np.asarray(image)), "task": task}
         if isinstance(proposal, (int, np.integer)) and not isinstance(proposal, bool):
             body["proposal_index"] = int(proposal)
@@ -35,6 +37,8 @@ class MCMClient(ServiceClient):
             body["failure_threshold"] = failure_threshold
         if previous:
             body["previous"] = [int(i) for i in previous]
+        if exact_probability:
+            body["exact_probability"] = True
         return CorrectResponse(**self.call("POST", "/v1/correct", json=body, idempotent=True))
 
     def history(self) -> int:

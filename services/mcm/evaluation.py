@@ -158,7 +158,7 @@ def evaluate_mcm(checkpoint: Path, data: Path, split: str = "heldout", decoding:
     for item in tqdm(items, desc=f"eval mcm {split}", unit="record", disable=not progress):
         start = time.perf_counter()
         result = correct(mllm, item.image, item.task_text, item.proposal, decoding, threshold=threshold,
-                         previous=item.previous)
+                         previous=item.previous, exact=True)  # the curves and the calibration need P(Yes) itself
         times.append(elapsed_ms(start))
         predicted_type = (read_failure_type(result.reflection or "") or "unreadable") if result.failure else NONE
         truth_type = item.failure_type if item.failure and item.failure_type in FAILURE_TYPES else (NONE if not item.failure else "unreadable")

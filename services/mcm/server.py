@@ -60,7 +60,8 @@ def create_app(config: MCMServerConfig | None = None, backend=None) -> FastAPI:
         start = time.perf_counter()
         proposal = _proposal(req)
         image = decode_field("body.image", req.image)
-        result = backend.correct(image, req.task, proposal.index, req.decoding, req.failure_threshold, req.previous)
+        result = backend.correct(image, req.task, proposal.index, req.decoding, req.failure_threshold, req.previous,
+                                 req.exact_probability)
         if result.failure and result.turn2 is not None:
             instruction = result.turn2.matched()
         else:
@@ -71,7 +72,7 @@ def create_app(config: MCMServerConfig | None = None, backend=None) -> FastAPI:
             reflection=result.reflection, goal=result.goal, proposal=proposal, instruction=instruction,
             turn1_text=result.turn1_text, turn2_text=result.turn2.raw_text if result.turn2 else None,
             failure_probability=result.failure_probability, decoding=result.decoding, backend=backend.name,
-            failure_threshold=result.failure_threshold,
+            failure_threshold=result.failure_threshold, failure_bound=result.failure_bound,
             model=backend.model, checkpoint_id=backend.checkpoint_id, server_ms=elapsed_ms(start),
             upstream_ms=result.turn2.upstream_ms if result.turn2 else None,
         )
