@@ -26,6 +26,16 @@ class RunningServer(ServiceProcess):
         super().__init__(args, timeout_s=timeout_s)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _shared_models_root(tmp_path_factory) -> None:
+    """Where models every test module may read are trained once per run: under xdist, the run's
+    directory above the workers' own (pytest keeps the last few runs' and removes older ones)."""
+    import support.mpm
+
+    base = tmp_path_factory.getbasetemp()
+    support.mpm.SHARED_ROOT = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
 @pytest.fixture(scope="session")
 def simulator_server() -> Iterator[RunningServer]:
     server = RunningServer(["serve", "simulator", "--max-sessions", "3", "--idle-timeout", "600"])

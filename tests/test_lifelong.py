@@ -329,13 +329,15 @@ def test_bad_input_exits_2_with_the_reason(models, first_stage, tmp_path, monkey
 
 
 def test_the_mpm_server_reloads_only_when_allowed_and_swaps_between_requests(models, monkeypatch):
+    from fastapi.testclient import TestClient
+
+    from services.mpm.server import MPMServerConfig, create_app
+
     new_id = MLLMMeta.load(models["other_mpm"]).checkpoint_id
-    closed = RunningServer(["serve", "mpm", "--checkpoint", str(models["mpm"])])
-    try:
-        r = httpx.post(f"{closed.url}/v1/admin/reload", json={"checkpoint": str(models["other_mpm"])}, timeout=60)
+    # neither a token nor --allow-reload: refused (in process; the real server comes next)
+    with TestClient(create_app(MPMServerConfig(checkpoint=models["mpm"]))) as closed:
+        r = closed.post("/v1/admin/reload", json={"checkpoint": str(models["other_mpm"])})
         assert r.status_code == 403 and "--allow-reload" in r.json()["detail"]
-    finally:
-        closed.stop()
 
     from phoenix.client import ServiceClientError
     from services.mpm.client import MPMClient

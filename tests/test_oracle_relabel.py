@@ -91,7 +91,10 @@ def test_the_look_ahead_depends_on_the_state_and_gripper_command_only():
             for step in range(steps):
                 if step % 4 == 0:
                     state, command = env.sim_state(), env.gripper_command()
-                    assert served.instruction(state, command) == fresh.instruction(state, command), (seed, step)
+                    answer = served.instruction(state, command)  # every tick: the served oracle's past grows
+                    # the fresh one asked at every third tick of the first episode only: another past, the same answers
+                    if seed != 100000 or step % 12 == 0:
+                        assert answer == fresh.instruction(state, command), (seed, step)
                 actions.append(expert.act(env.privileged()))
                 env.step(actions[-1], render=False)
             # A stored episode's commands, replayed from its actions, end where the env's did.

@@ -5,7 +5,7 @@ samples' text) and trains every weight; the `paper` preset loads a base LLaVA an
 LoRA adapter plus the projector at their own learning rates. The loss is on answer tokens
 only. Multi-GPU runs go through accelerate (`accelerate launch -m phoenix.cli train ...`).
 
-Resumable: every `checkpoint_every` steps `out/checkpoints/step_N/` gets the weights
+Resumable: every `checkpoint_every` steps and at the last `out/checkpoints/step_N/` gets the weights
 (save_pretrained), the optimizer and RNG state (safetensors + JSON) and the trainer state;
 the data order is a pure function of (seed, epoch), so a resumed run sees the same batches
 it would have. The final model goes to `out/model/`, the loss curve to `out/loss_curve.png`.
@@ -185,7 +185,9 @@ def train_mllm(
             if val_data is not None and end_of_epoch:
                 state["val_history"].append({"step": step, "loss": evaluate_loss(mllm, val_data)})
                 bar.set_postfix(loss=f"{step_loss:.4f}", val=f"{state['val_history'][-1]['loss']:.4f}", epoch=epoch + 1)
-            if accelerator.is_main_process and (step % preset.checkpoint_every == 0 or end_of_epoch):
+            # Not at every epoch's end: a run resumes mid-epoch exactly, and short epochs (a lifelong
+            # stage's fine-tuning, a tiny run) would spend more time saving than training.
+            if accelerator.is_main_process and (step % preset.checkpoint_every == 0 or step == last_step):
                 save_checkpoint(cfg, mllm, optimizer, snapshot())
     except KeyboardInterrupt:
         if accelerator.is_main_process and step > 0:

@@ -72,18 +72,30 @@ def train_tiny_mpm(out: Path, steps: int | None = None, **preset_overrides) -> P
 
 
 _SHARED: dict[str, Path] = {}
+# Set by tests/conftest.py for the whole run: a directory every xdist worker of it sees.
+SHARED_ROOT: Path | None = None
 
 
 def shared_tiny_checkpoint() -> Path:
-    """One tiny trained MPM per test session, shared by the test modules that only read it."""
+    """One tiny trained MPM per test run, shared by the test modules that only read it: the first
+    xdist worker to ask trains it under a file lock, the others wait for it and read it."""
     if "dir" not in _SHARED:
-        import atexit
-        import shutil
-        import tempfile
+        if SHARED_ROOT is None:
+            import atexit
+            import shutil
+            import tempfile
 
-        root = Path(tempfile.mkdtemp(prefix="phoenix-tiny-mpm-"))
-        atexit.register(shutil.rmtree, root, ignore_errors=True)
-        _SHARED["dir"] = train_tiny_mpm(root / "run")
+            root = Path(tempfile.mkdtemp(prefix="phoenix-tiny-mpm-"))
+            atexit.register(shutil.rmtree, root, ignore_errors=True)
+            _SHARED["dir"] = train_tiny_mpm(root / "run")
+        else:
+            from filelock import FileLock
+
+            run = SHARED_ROOT / "tiny-mpm"  # the lock beside it: training with overwrite clears the run
+            SHARED_ROOT.mkdir(parents=True, exist_ok=True)
+            with FileLock(str(SHARED_ROOT / "tiny-mpm.lock")):
+                done = run / "model" / "phoenix_mllm.json"
+                _SHARED["dir"] = done.parent if done.is_file() else train_tiny_mpm(run)
     return _SHARED["dir"]
 
 
