@@ -70,13 +70,17 @@ def main() -> None:
     backend.warm_up()
     local = {sc: {"one-turn": [], "two-turn": []} for sc in scorings}
     settled = {sc: 0 for sc in scorings}  # calls whose verdict the bound gave, the answers unscored
+    differing = 0  # records whose verdict or decided instruction differs between the scorings
     for it in picks:
+        decided = set()
         for sc in scorings:
             start = time.perf_counter()
             r = backend.correct(it.image, it.task_text, it.proposal, threshold=args.threshold, previous=it.previous,
                                 exact=sc == "exact")
             local[sc]["two-turn" if r.failure else "one-turn"].append(elapsed_ms(start))
             settled[sc] += r.decoding == "scored" and r.failure_probability is None
+            decided.add((r.failure, r.instruction, r.turn1_text))
+        differing += len(decided) > 1
 
     server = ServiceProcess(["serve", "mcm", "--checkpoint", str(args.checkpoint), "--decoding", args.decoding])
     remote = {sc: {"one-turn": [], "two-turn": []} for sc in scorings}
@@ -101,6 +105,7 @@ def main() -> None:
         "checkpoint": str(args.checkpoint), "calls": args.calls, "decoding": args.decoding,
         "threshold": args.threshold, "history": max((len(it.previous) for it in picks), default=0),
         "load_average": [round(x, 2) for x in os.getloadavg()],
+        "verdicts_differing_between_scorings": differing if len(scorings) > 1 else None,
         **{sc: {"settled_by_bound_in_process": settled[sc], **{f"in_process_{k}": percentiles(v) for k, v in local[sc].items()},
                 **{f"http_{k}": percentiles(v) for k, v in remote[sc].items()},
                 **{f"server_ms_{k}": percentiles(v) for k, v in server_ms[sc].items()}} for sc in scorings},
