@@ -128,6 +128,10 @@ def process_cpu_s(pid: int) -> float:
 def load(service: str, url: str, sessions: int, seconds: float, server_pid: int | None = None, exact: bool = False,
          mcm_data: Path | None = None) -> dict:
     info = httpx.get(f"{url}/v1/info").json()
+    deadline = time.monotonic() + 180  # an MLLM server loads its snapping embedder in the background:
+    while info["details"].get("embedder_ready") is False and time.monotonic() < deadline:  # not in the first row
+        time.sleep(0.5)
+        info = httpx.get(f"{url}/v1/info").json()
     clients = [httpx.Client(timeout=60) for _ in range(sessions)]
     calls = [request_maker(service, url, c, w, sessions, info, exact, mcm_data) for w, c in enumerate(clients)]
     for call in calls:  # one warm call each: sessions exist and connections are open
