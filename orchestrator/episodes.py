@@ -74,6 +74,23 @@ class Servers:
         """The addresses without the token (what a run records)."""
         return {k: v for k, v in self.__dict__.items() if k != "api_key"}
 
+    def infos(self) -> dict:
+        """Each server's /v1/info for a run's row (checkpoint ids, vocabulary hashes, the MPM an
+        MCM was trained against, its failure threshold), or why it could not be read."""
+        kinds = {"simulator": SimulatorClient, "policy": PolicyClient, "mpm": MPMClient, "mcm": MCMClient}
+        infos: dict = {}
+        for name, url in self.urls().items():
+            if url is None:
+                continue
+            try:
+                with kinds[name](url, timeout_s=3.0, api_key=self.api_key, retries=0) as client:
+                    info = client.info()
+                # checkpoint_id where the in-process runs put it: `phoenix log export` reads it there
+                infos[name] = {"url": url, "checkpoint_id": info.get("details", {}).get("checkpoint_id"), "info": info}
+            except ServiceClientError as exc:
+                infos[name] = {"url": url, "error": str(exc)}
+        return infos
+
 
 @dataclass
 class ServerClients:

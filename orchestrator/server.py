@@ -37,7 +37,6 @@ from fastapi import FastAPI, Header, Path as PathParam, Query, Request
 from fastapi.responses import FileResponse, Response, StreamingResponse
 
 from phoenix import __version__
-from phoenix.client import ServiceClientError
 from phoenix.schemas.common import ErrorResponse
 from phoenix.schemas.orchestrator import (ControlSessionRequest, ControlSessionResponse, ControlStepRequest,
                                           ControlStepResponse, EpisodeDetail, EpisodeList, ResultList,
@@ -105,23 +104,6 @@ class OrchestratorServerConfig:
         )
         values.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**values)
-
-
-def _server_infos(servers: Servers) -> dict:
-    """Each server's /v1/info for the run row (checkpoint ids, vocabulary hashes), or why not."""
-    from services.simulator.client import SimulatorClient
-
-    kinds = {"simulator": SimulatorClient, "policy": PolicyClient, "mpm": MPMClient, "mcm": MCMClient}
-    infos: dict = {}
-    for name, url in servers.urls().items():
-        if url is None:
-            continue
-        try:
-            with kinds[name](url, timeout_s=3.0, api_key=servers.api_key, retries=0) as client:
-                infos[name] = {"url": url, "info": client.info()}
-        except ServiceClientError as exc:
-            infos[name] = {"url": url, "error": str(exc)}
-    return infos
 
 
 def _waiting_frame(board: EpisodeBoard, episode_id: int, tick: int) -> bytes | None:
@@ -213,7 +195,7 @@ def create_app(config: OrchestratorServerConfig | None = None) -> FastAPI:
     servers = config.servers
     log = CorrectionLog(config.run_dir)
     log_lock = threading.Lock()  # one SQLite connection, written by every episode thread and control step
-    infos = _server_infos(servers)
+    infos = servers.infos()
     run_id = log.start_run({"server": "orchestrator", "max_episodes": config.max_episodes,
                             "chunk_budget_s": config.chunk_budget_s, "max_held": config.max_held,
                             "speculate": config.speculate},

@@ -39,6 +39,9 @@ def test_the_table_runs_every_method_through_the_servers_and_resumes(servers, tm
     assert all(e["end_phase"] for e in episodes if not e["success"]), episodes
     phoenix = [t for t in ticks if "corrector" in t["latency"]]
     assert len(phoenix) == 4  # only the phoenix episodes ask the MCM
+    (run,) = log.runs()  # every server's /v1/info: checkpoints, and the threshold the MCM applied
+    assert run["servers"]["mpm"]["checkpoint_id"] and run["servers"]["policy"]["checkpoint_id"]
+    assert run["servers"]["mcm"]["info"]["details"]["failure_threshold"] == 0.5
     log.close()
     again = _table(servers, out, 3)  # one more seed: only three new episodes run
     assert again.exit_code == 0, again.output
