@@ -29,6 +29,7 @@ server's `--eager` (no TorchScript).
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 import threading
@@ -75,17 +76,13 @@ def fresh_pool(size: int) -> list[str]:
 # MCM requests from held-out records of a correction export (`--mcm-data`): real frames,
 # proposals and earlier instructions, so the model's verdicts (and how many the bound on P(Yes)
 # settles) are the closed loop's, not those of random frames. Encoded once per run.
-_mcm_records: list[dict] = []
+@functools.lru_cache(maxsize=4)
+def mcm_records(export: Path, n: int = 400) -> tuple[dict, ...]:
+    from services.mcm.data import load_items
 
-
-def mcm_records(export: Path, n: int = 400) -> list[dict]:
-    if not _mcm_records:
-        from services.mcm.data import load_items
-
-        items = load_items(export, "heldout") or load_items(export, "train")
-        _mcm_records.extend({"image": encode_png(it.image), "task": it.task_text, "proposal_index": it.proposal,
-                             "previous": list(it.previous)} for it in items[:n])
-    return _mcm_records
+    items = load_items(export, "heldout") or load_items(export, "train")
+    return tuple({"image": encode_png(it.image), "task": it.task_text, "proposal_index": it.proposal,
+                  "previous": list(it.previous)} for it in items[:n])
 
 
 def request_maker(service: str, url: str, client: httpx.Client, worker: int, workers: int, info: dict,

@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -140,12 +141,7 @@ def _bound_tree(codec, human_turn: str, candidates: tuple[str, ...]) -> Candidat
 def _opening_tree(encoded: tuple[tuple[int, ...], ...]) -> CandidateTree | None:
     if len(encoded) < 2:
         return None
-    shared = encoded[1]
-    for e in encoded[2:]:
-        k = 0
-        while k < min(len(shared), len(e)) and shared[k] == e[k]:
-            k += 1
-        shared = shared[:k]
+    shared = tuple(os.path.commonprefix(list(encoded[1:])))  # element-wise: the token ids they all open with
     return _tree_of((encoded[0], shared)) if shared else None
 
 
