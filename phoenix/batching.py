@@ -49,13 +49,14 @@ class BatchSettings:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
 
     @classmethod
-    def from_env(cls, prefix: str) -> "BatchSettings":
-        """`{prefix}_MAX_BATCH`, `{prefix}_BATCH_WINDOW_MS` and `{prefix}_BATCH_WORKERS`, else the defaults."""
+    def from_env(cls, prefix: str, default: "BatchSettings | None" = None) -> "BatchSettings":
+        """`{prefix}_MAX_BATCH`, `{prefix}_BATCH_WINDOW_MS` and `{prefix}_BATCH_WORKERS`, else `default`'s."""
         import os
 
-        return cls(int(os.environ.get(f"{prefix}_MAX_BATCH", cls.max_batch)),
-                   float(os.environ.get(f"{prefix}_BATCH_WINDOW_MS", cls.window_ms)),
-                   int(os.environ.get(f"{prefix}_BATCH_WORKERS", cls.workers)))
+        default = default or cls()
+        return cls(int(os.environ.get(f"{prefix}_MAX_BATCH", default.max_batch)),
+                   float(os.environ.get(f"{prefix}_BATCH_WINDOW_MS", default.window_ms)),
+                   int(os.environ.get(f"{prefix}_BATCH_WORKERS", default.workers)))
 
 
 class MicroBatcher(Generic[In, Out]):

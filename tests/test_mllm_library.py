@@ -109,6 +109,28 @@ def test_unusable_checkpoint_paths_say_why(tmp_path, make):
         load_mllm(path, vocabulary_hash())
 
 
+def test_answers_are_tokenised_once_alone_where_they_cannot_merge_into_the_prompt(random_mllm):
+    from phoenix.mllm.correction import mcm_question
+    from phoenix.mllm.prompting import _alone, user_prompt
+
+    mllm, _ = random_mllm
+    codec = mllm.codec
+    answers = ("No.", "Yes. The gripper is not above the red cube. I need to grasp the red cube.", *VOCABULARY)
+    questions = [TURN, user_prompt(mcm_question("stack the red cube", VOCABULARY[3])),
+                 user_prompt(mcm_question("lift it", VOCABULARY[0], [VOCABULARY[5], VOCABULARY[0], VOCABULARY[36]])),
+                 user_prompt("ünïcode?!")]
+    alone = _alone(codec, answers)
+    assert alone is not None  # a byte-level BPE splits before the answer's space: tokenised once
+    for question in questions:  # the same ids as tokenising every answer after each question
+        assert codec.answers_ids(question, answers) == codec._answers_after(codec.prompt_text(question), answers)
+        assert codec.answers_ids(question, answers) == [list(a) for a in alone]
+    # a prompt that ends in a space, or an answer that starts with one, may merge: tokenised after the prompt
+    spaced = replace(codec, prompt_format="USER: {prompt} ASSISTANT: ")
+    assert not spaced._splits_at_end(spaced.prompt_text(TURN), answers)
+    assert not codec._splits_at_end(codec.prompt_text(TURN), (" No.",))
+    assert spaced.answers_ids(TURN, answers) == spaced._answers_after(spaced.prompt_text(TURN), answers)
+
+
 def test_batched_scoring_equals_teacher_forcing_each_candidate(random_mllm):
     mllm, _ = random_mllm
     image = class_image(2, rng=np.random.default_rng(3))

@@ -4,12 +4,14 @@ LLaVA-1.5's single-turn format: `USER: <image>\n{question} ASSISTANT: {answer}</
 `<image>` token is expanded at the id level into one placeholder per vision feature, so the
 count always matches the vision tower (no processor needed). Answer ids are taken as the
 suffix of the tokenised `prompt + " " + answer`, so training and scoring split text the same
-way whatever the tokenizer does at the boundary.
+way whatever the tokenizer does at the boundary (answers that cannot merge into the prompt
+are tokenised once alone, which gives the same ids: `PromptCodec.answers_ids`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 IMAGE_PLACEHOLDER = "<image>"
 DEFAULT_PROMPT_FORMAT = "USER: {prompt} ASSISTANT:"
@@ -49,9 +51,17 @@ class PromptCodec:
         return self.answers_ids(human_turn, [answer])[0]
 
     def answers_ids(self, human_turn: str, answers: list[str] | tuple[str, ...]) -> list[list[int]]:
-        """`answer_ids` of several answers to one prompt, tokenised in one batched call (a scored
-        choice tokenises its candidates whenever the question changes: every tick, with a history)."""
+        """`answer_ids` of several answers to one prompt. A scored choice asks this whenever the
+        question changes (every tick, for an MCM shown the instructions that ran), so where the
+        tokenizer's pre-tokens cannot cross the prompt's end the answers' ids are those of the
+        answers alone, tokenised once (`_alone`); else the answers are tokenised after the prompt."""
         prompt_text = self.prompt_text(human_turn)
+        answers = tuple(answers)
+        alone = _alone(self, answers) if self._splits_at_end(prompt_text, answers) else None
+        return [list(ids) for ids in alone] if alone is not None else self._answers_after(prompt_text, answers)
+
+    def _answers_after(self, prompt_text: str, answers: tuple[str, ...]) -> list[list[int]]:
+        """The answers' ids as the suffix of `prompt + " " + answer`, tokenised in one batched call."""
         prompt = self._ids(prompt_text)
         fulls = self.tokenizer([f"{prompt_text} {a}" for a in answers], add_special_tokens=False)["input_ids"]
         out = []
@@ -60,5 +70,34 @@ class PromptCodec:
             out.append(ids + [self.tokenizer.eos_token_id])
         return out
 
+    def _splits_at_end(self, prompt_text: str, answers: tuple[str, ...]) -> bool:
+        """Whether BPE merges cannot join the prompt's last character to an answer's first: the
+        tokenizer has no normalizer (offsets are the text's own) and its pre-tokenizer puts no
+        piece across the prompt's end, checked once per distinct first character of the answers
+        (a pre-tokenizer's regex may look one character ahead)."""
+        backend = getattr(self.tokenizer, "backend_tokenizer", None)
+        if backend is None or backend.normalizer is not None or backend.pre_tokenizer is None:
+            return False
+        end = len(prompt_text)
+        if not answers or prompt_text[-1:].isspace() or any(not a or a[0].isspace() for a in answers):
+            return False
+        for first in sorted({a[0] for a in answers}):
+            pieces = backend.pre_tokenizer.pre_tokenize_str(f"{prompt_text} {first}")
+            if any(start < end < stop for _, (start, stop) in pieces):
+                return False
+        return True
+
     def decode(self, ids: list[int]) -> str:
         return self.tokenizer.decode(ids, skip_special_tokens=True).strip()
+
+
+@lru_cache(maxsize=256)
+def _alone(codec: PromptCodec, answers: tuple[str, ...]) -> tuple[tuple[int, ...], ...] | None:
+    """Each answer's ids with its leading space (EOS last), as it follows a prompt it cannot
+    merge into; checked once per answer set against the slow path after a probe prompt of the
+    same format, and None (the slow path for good) if they differ."""
+    ids = codec.tokenizer([" " + a for a in answers], add_special_tokens=False)["input_ids"]
+    alone = tuple((*row, codec.tokenizer.eos_token_id) for row in ids)
+    probe = codec.prompt_text(f"{IMAGE_PLACEHOLDER}\nIs this the probe?")
+    checked = codec._splits_at_end(probe, answers) and [list(a) for a in alone] == codec._answers_after(probe, answers)
+    return alone if checked else None

@@ -12,6 +12,11 @@ from typing import ClassVar
 from phoenix.batching import BatchSettings
 from phoenix.serving import token_from_env
 
+# Two scoring batches at once: on 2 cores, 8 concurrent MCM sessions got 2.2-2.4x one session's
+# calls with two workers against 1.6-1.7x with one (docs/benchmarks.md, session 26), the MPM's
+# 1.9-2.2x against 1.6x, and one session the same either way.
+MLLM_BATCH = BatchSettings(workers=2)
+
 
 @dataclass(frozen=True)
 class MLLMServerConfig:
@@ -28,14 +33,14 @@ class MLLMServerConfig:
     min_similarity: float = 0.5
     warm_up: bool = True
     auth_token: str | None = None  # this server's own bearer token (api_key is the upstream's)
-    batch: BatchSettings = BatchSettings()  # concurrent scored requests share forward passes (local backend)
+    batch: BatchSettings = MLLM_BATCH  # concurrent scored requests share forward passes (local backend)
 
     ENV_PREFIX: ClassVar[str] = "PHOENIX_MLLM"
 
     @classmethod
     def from_env(cls):
         """{PREFIX}_BACKEND, _CHECKPOINT, _DECODING, _THREADS, _SERVED_MODEL_NAME, _BASE_URL, _MODEL,
-        _TIMEOUT_S, _CHOICE_FIELD, _MIN_SIMILARITY, _MAX_BATCH, _BATCH_WINDOW_MS; the upstream's key is read from the variable
+        _TIMEOUT_S, _CHOICE_FIELD, _MIN_SIMILARITY, _MAX_BATCH, _BATCH_WINDOW_MS, _BATCH_WORKERS; the upstream's key is read from the variable
         that {PREFIX}_API_KEY_ENV names, never stored in the environment of the config itself."""
         def env(name: str, default=None):
             value = os.environ.get(f"{cls.ENV_PREFIX}_{name}")
@@ -50,7 +55,7 @@ class MLLMServerConfig:
             choice_field=env("CHOICE_FIELD", cls.choice_field),
             min_similarity=float(env("MIN_SIMILARITY", cls.min_similarity)),
             auth_token=token_from_env(os.environ.get("PHOENIX_AUTH_TOKEN_ENV")),
-            batch=BatchSettings.from_env(cls.ENV_PREFIX),
+            batch=BatchSettings.from_env(cls.ENV_PREFIX, MLLM_BATCH),
         )
 
     def backend_arguments(self) -> tuple:

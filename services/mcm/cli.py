@@ -19,6 +19,7 @@ from phoenix.mllm.cli_support import (
     PresetOption, ResumeOption, ServedNameOption, Split, ServeThreadsOption, TimeoutOption, TowerEpochsOption,
     TowerLrScaleOption, TrainThreadsOption, check_training_run, run_training, serve, server_fields,
 )
+from phoenix.mllm.server_config import MLLM_BATCH
 
 
 class Turn2(str, Enum):
@@ -143,9 +144,9 @@ def serve_mcm(
     backend: BackendOption = Backend.local,
     decoding: Decoding = typer.Option(Decoding.scored, help="default decoding of /v1/correct (local backend)"),
     threads: ServeThreadsOption = 1,
-    max_batch: MaxBatchOption = 32,
-    batch_window_ms: BatchWindowOption = 2.0,
-    batch_workers: BatchWorkersOption = 1,
+    max_batch: MaxBatchOption = MLLM_BATCH.max_batch,
+    batch_window_ms: BatchWindowOption = MLLM_BATCH.window_ms,
+    batch_workers: BatchWorkersOption = MLLM_BATCH.workers,
     served_model_name: ServedNameOption = None,
     base_url: BaseUrlOption = None,
     model: ModelOption = None,
