@@ -91,6 +91,10 @@ class Servers:
                 infos[name] = {"url": url, "error": str(exc)}
         return infos
 
+    def run_row(self, infos: dict | None = None) -> dict:
+        """What a run's row records of its servers: their addresses and `infos()` (read now unless given)."""
+        return {"servers": self.urls(), **(self.infos() if infos is None else infos)}
+
 
 @dataclass
 class ServerClients:

@@ -199,7 +199,7 @@ def create_app(config: OrchestratorServerConfig | None = None) -> FastAPI:
     run_id = log.start_run({"server": "orchestrator", "max_episodes": config.max_episodes,
                             "chunk_budget_s": config.chunk_budget_s, "max_held": config.max_held,
                             "speculate": config.speculate},
-                           {"servers": servers.urls(), **infos})
+                           servers.run_row(infos))
     # What a robot must send: the camera and frame size the policy was trained on, and for
     # `phoenix` the camera the MCM learned from (a wrist MCM needs the wrist frames too).
     def details(name: str) -> dict:

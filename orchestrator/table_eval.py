@@ -55,7 +55,7 @@ def evaluate_table(servers: Servers, tasks: list[str], methods: list[str], trial
     with lock:
         run_id = log.start_run({"tasks": tasks, "methods": methods, "trials": trials, "seed": seed, "max_steps": max_steps,
                                 "render": render},
-                               {"servers": servers.urls(), **servers.infos()})
+                               servers.run_row())
     done = {(e["task"], e["method"], e["seed"]): e for e in log.episodes() if e["success"] is not None}
     jobs = [(t, m, seed + i) for t in tasks for m in methods for i in range(trials) if (t, m, seed + i) not in done]
     local, opened = threading.local(), []

@@ -11,13 +11,21 @@ cd "$(dirname "$0")/.."
 
 PHOENIX=".venv/bin/python -m phoenix.cli"
 TASK=${DEMO_TASK:-Stack_D0}
-DEMOS=${DEMO_DEMOS:-200}
+# Stack_D0's default is its best measured recipe (docs/benchmarks.md, sessions 23-24): 60 demos,
+# the MPM through the wrist camera, the MCM shown the last 3 instructions that ran and calibrated,
+# no DAgger round; over 50 seeds MPM alone 70%, Phoenix 88%, oracle 94%. Other tasks keep the
+# recipe they were measured with: 200 demos, the MPM through agentview, the paper's question.
+case "$TASK" in
+  Stack_D0) default_demos=60 default_camera=robot0_eye_in_hand default_history=3 default_calibrate=1 default_dagger=0 ;;
+  *) default_demos=200 default_camera=agentview default_history=0 default_calibrate=0 default_dagger=40 ;;
+esac
+DEMOS=${DEMO_DEMOS:-$default_demos}
 POLICY_STEPS=${DEMO_POLICY_STEPS:-6000}
 TRIALS=${DEMO_TRIALS:-10}
 MAX_STEPS=${DEMO_MAX_STEPS:-}  # cut the final evaluation's episodes here (a smoke run); unset: the task's horizon
 CORRECTION_EPISODES=${DEMO_CORRECTION_EPISODES:-80}
 EXPERT_DEMOS=${DEMO_EXPERT_DEMOS:-40}  # demos whose ticks join the correction data as "no failure" (0: online only)
-DAGGER_EPISODES=${DEMO_DAGGER_EPISODES:-40}  # 0: no DAgger round (the MCM of stage 5 is used)
+DAGGER_EPISODES=${DEMO_DAGGER_EPISODES:-$default_dagger}  # 0: no DAgger round (the MCM of stage 5 is used)
 DAGGER_SEED=${DEMO_DAGGER_SEED:-200100}
 # The demos' perturbation (DART-style noise, bursts, one-tick probes). Coffee's pod insertion
 # does not survive the default's noise: its perturbed expert kept 2 of 9 demos at 0.2/0.05 and
@@ -32,15 +40,15 @@ PROBE=${DEMO_PROBE:-0.3}
 MCM_VIEW=robot0_eye_in_hand  # the MCM looks through the wrist (held-out F1 82.6% against 63.9% through agentview)
 # The instructions that ran at the MCM's last K ticks go into its question (`corrections export
 # --history`): how long the arm has held or moved (docs/benchmarks.md session 23). 0: the paper's question.
-MCM_HISTORY=${DEMO_MCM_HISTORY:-0}
+MCM_HISTORY=${DEMO_MCM_HISTORY:-$default_history}
 # 1: the MCM flags a failure at the P(Yes) of best F1 on the correction data's held-out episodes
 # (`phoenix eval mcm --calibrate`, written into the checkpoint, so its server uses it too), not at
 # 0.5; failures are rare, so P(Yes) seldom reaches 0.5.
-MCM_CALIBRATE=${DEMO_MCM_CALIBRATE:-0}
+MCM_CALIBRATE=${DEMO_MCM_CALIBRATE:-$default_calibrate}
 # The MPM's camera. robot0_eye_in_hand: the demos keep the wrist frames too and the MPM learns from
 # them (Coffee_D0, 60 demos: the MPM alone 80% through the wrist against 24% through agentview,
 # docs/benchmarks.md session 21); every product from the demos on is cached apart.
-MPM_CAMERA=${DEMO_MPM_CAMERA:-agentview}
+MPM_CAMERA=${DEMO_MPM_CAMERA:-$default_camera}
 demo_cameras=agentview
 view_tag=""
 if [[ "$MPM_CAMERA" != agentview ]]; then
@@ -72,7 +80,7 @@ dagger_mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${sources}_${DAGGER_EPISODES}ph
 step() { printf '\n== %s\n' "$*"; }
 
 if [[ ! -f "$data.done" ]]; then
-  step "1/8 collecting $DEMOS perturbed expert demos of $TASK with probes (about 30 min on 2 cores for Stack_D0, 85 for StackThree_D0; an interrupted run goes on where it stopped)"
+  step "1/8 collecting $DEMOS perturbed expert demos of $TASK with probes (on 2 cores Stack_D0 took 8-13 min for 60, 31 for 200; StackThree_D0 85 for 200; an interrupted run goes on where it stopped)"
   resume=(--overwrite)
   [[ -f "$data" ]] && resume=(--resume)
   $PHOENIX demos collect --task "$TASK" --n "$DEMOS" --workers 2 --cameras "$demo_cameras" \
@@ -102,7 +110,7 @@ side_log="$RUNS/second_core.log"
 if [[ -f "$policy/.done" ]]; then
   step "2/8 policy: cached in $policy"
 elif [[ ! -f "$mpm/.done" ]]; then
-  step "2/8 training the cpu policy, $POLICY_STEPS steps, on one core beside the MPM's training (about 30-40 min; progress in $side_log)"
+  step "2/8 training the cpu policy, $POLICY_STEPS steps, on one core beside the MPM's training (about 30-50 min; progress in $side_log)"
 else
   step "2/8 training the cpu policy, $POLICY_STEPS steps (about 40 min on 2 cores; Ctrl-C keeps a resumable checkpoint)"
   train_policy
@@ -118,7 +126,7 @@ if [[ ! -f "$mpm/.done" ]]; then
 fi
 
 if [[ ! -f "$mpm/.done" ]]; then
-  step "3/8 building and training the cpu MPM (about 55 min on one core: tower pretraining, then the LLaVA)"
+  step "3/8 building and training the cpu MPM (on one core: 32 min on 60 demos, 55 on 200; tower pretraining, then the LLaVA)"
   # Every step a training frame (held-out stays the 5 Hz ticks): 4x the frames, measured worth it.
   $PHOENIX data mpm --demos "$data" --out "$mpm_data" --train-stride 1 --camera "$MPM_CAMERA" --overwrite
   resume=(--overwrite)

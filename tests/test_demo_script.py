@@ -36,8 +36,9 @@ def test_make_demo_runs_every_stage_and_ends_with_a_table_through_the_servers(tm
            "DEMO_DAGGER_EPISODES": "0", "DEMO_TRIALS": "1", "DEMO_MAX_STEPS": "40",
            "DEMO_CACHE": str(tmp_path / "cache"), "DEMO_RUNS": str(runs), "MUJOCO_GL": "egl", "DEMO_MPM_CAMERA": mpm_camera}
     wrist = mpm_camera == "robot0_eye_in_hand"
-    if wrist:  # and the MCM shown the instructions that ran, its threshold calibrated
-        env |= {"DEMO_MCM_HISTORY": "2", "DEMO_MCM_CALIBRATE": "1"}
+    # the wrist: and the MCM shown the instructions that ran, its threshold calibrated (Stack_D0's
+    # default recipe); agentview: the paper's question at 0.5, set here since it is not the default
+    env |= {"DEMO_MCM_HISTORY": "2", "DEMO_MCM_CALIBRATE": "1"} if wrist else {"DEMO_MCM_HISTORY": "0", "DEMO_MCM_CALIBRATE": "0"}
     # First only the models (a new task's failure rule is measured on them), then the rest from the caches.
     models = subprocess.run(["bash", "scripts/demo.sh"], cwd=ROOT, env={**env, "DEMO_UNTIL": "models"},
                             capture_output=True, text=True, timeout=3500)
