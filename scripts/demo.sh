@@ -229,7 +229,7 @@ fi
 # per-seed outcomes as in-process `phoenix eval policy`: docs/benchmarks.md).
 table="$RUNS/table"
 up_log="$RUNS/phoenix_up.log"
-step "7/8 phoenix up (simulator, policy, MPM, MCM servers), then $TRIALS episodes each with MPM-alone (motion), Phoenix (MPM + MCM) and oracle instructions through them, same seeds (about $(( (TRIALS * 3 * 11 + 59) / 60 + 1 )) min)"
+step "7/8 phoenix up (simulator, policy, MPM, MCM servers), then $TRIALS episodes each with MPM-alone (motion), Phoenix (MPM + MCM) and oracle instructions through them, same seeds (about $(( (TRIALS * 3 * 18 + 59) / 60 + 1 )) min)"
 $PHOENIX up --services simulator,policy,mpm,mcm --privileged --policy-checkpoint "$policy" --mpm-checkpoint "$mpm/model" \
   --mcm-checkpoint "$final_mcm/model" --log-dir "$RUNS/server_logs" > "$up_log" 2>&1 &
 up_pid=$!
