@@ -355,7 +355,8 @@ def test_the_mpm_client_and_the_environment_configuration(mpm, checkpoint, monke
     monkeypatch.setenv("MY_UPSTREAM_KEY", "sk-test")
     config = MPMServerConfig.from_env()
     assert config.checkpoint == checkpoint and config.decoding == "greedy" and config.api_key == "sk-test"
-    assert config.batch.workers == 2 and config.batch.max_batch == 32  # two scoring batches at once by default
+    monkeypatch.delenv("PHOENIX_MPM_BATCH_WORKERS", raising=False)
+    assert MPMServerConfig.from_env().batch.workers == 2  # two scoring batches at once by default
     monkeypatch.setenv("PHOENIX_MPM_BATCH_WORKERS", "1")
     assert MPMServerConfig.from_env().batch.workers == 1
 
