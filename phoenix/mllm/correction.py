@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from phoenix.mllm.motion import MotionResult, predict_motion
+from phoenix.mllm.motion import MotionResult, mpm_question, predict_motion
 from phoenix.mllm.prompting import user_prompt
 from phoenix.vocabulary import VOCABULARY
 
@@ -49,6 +49,18 @@ def mcm_question(task: str, proposal: str, previous: Sequence[str] = ()) -> str:
         raise ValueError("task is empty")
     question = MCM_QUESTION.format(task=task, proposal=proposal)
     return HISTORY_PREFIX.format(previous=" ".join(previous)) + question if previous else question
+
+
+def turn2_human_turn(goal: str, previous: Sequence[str] = ()) -> str:
+    """Turn 2's human turn: the MPM question about the goal, after the instructions that ran for
+    an MCM trained with them in turn 2 too (`train mcm --turn2-history`), else the paper's."""
+    question = mpm_question(goal)
+    return user_prompt(HISTORY_PREFIX.format(previous=" ".join(previous)) + question if previous else question)
+
+
+def turn2_history(mllm) -> bool:
+    """Whether an MCM checkpoint's turn 2 carries the history its turn 1 does."""
+    return bool(mllm.meta.extra.get("turn2_history", False)) if getattr(mllm, "meta", None) else False
 
 
 def history_length(mllm) -> int:
@@ -146,6 +158,8 @@ def correct(mllm, image: np.ndarray, task: str, proposal: int, decoding: str = "
     failure, reflection, goal = parse_turn1(text)
     if not failure:
         return CorrectionResult(False, None, None, text, proposal, None, failure_probability, decoding, applied, bound)
-    second = predict_motion(mllm, image, goal or task, decoding, max_new_tokens, snap=snap, scorer=scorer)
+    turn2 = turn2_human_turn(goal or task, shown) if turn2_history(mllm) else None
+    second = predict_motion(mllm, image, goal or task, decoding, max_new_tokens, snap=snap, scorer=scorer,
+                            human_turn=turn2)
     return CorrectionResult(True, reflection, goal, text, second.index, second, failure_probability, decoding, applied,
                             bound)

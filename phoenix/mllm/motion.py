@@ -67,14 +67,16 @@ def predict_motion(
     max_new_tokens: int = 32,
     snap: Callable | None = None,
     scorer: Callable | None = None,
+    human_turn: str | None = None,
 ) -> MotionResult:
     """scored: the 37 instructions scored in one batched pass, the best taken (probability
     renormalised over the vocabulary); greedy: generated text snapped to the vocabulary (its
     score is the model's probability of that text). An empty generation falls back to scored.
-    `scorer` replaces `score_candidates` (a server's `ScoringBatcher`)."""
+    `scorer` replaces `score_candidates` (a server's `ScoringBatcher`). `human_turn`: the question
+    asked, when not the MPM's own about `task` (an MCM's turn 2 with a history)."""
     from phoenix.mllm.decoding import generate, score_candidates
 
-    turn = mpm_human_turn(task)
+    turn = human_turn or mpm_human_turn(task)
     if decoding == "scored":
         scores = (scorer or score_candidates)(mllm, image, turn, VOCABULARY)
         best = scores.best
@@ -83,7 +85,7 @@ def predict_motion(
         raise ValueError(f"decoding must be scored or greedy, got {decoding!r}")
     out = generate(mllm, image, turn, max_new_tokens=max_new_tokens)
     if not out.text:
-        return predict_motion(mllm, image, task, "scored")
+        return predict_motion(mllm, image, task, "scored", human_turn=human_turn)
     if snap is None:
         from phoenix.instruction_snap import snap_instruction as snap
     result = snap(out.text)

@@ -51,6 +51,8 @@ def train_mcm_command(
     image_size: int = typer.Option(64, min=8, max=1024, help="frames are resized to this (as `phoenix data mpm` does)"),
     turn2: Turn2 = typer.Option(Turn2.failures, help="turn-2 samples from the failures (the paper's), or from every tick "
                                 "whose oracle instruction was recorded ('all')"),
+    turn2_history: bool = typer.Option(False, "--turn2-history", help="turn 2's question carries the export's "
+                                       "history too (the instructions that ran), as turn 1's does"),
 ) -> None:
     """Train the motion correction module on correction data."""
     check_training_run(out, preset, base, init_from, resume, overwrite)
@@ -61,7 +63,8 @@ def train_mcm_command(
     config = MCMTrainConfig(data=data, out=out, preset=preset.value, base=base, init_from=init_from, resume=resume,
                             overwrite=overwrite, epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr,
                             tower_pretrain_epochs=tower_pretrain_epochs, tower_lr_scale=tower_lr_scale, seed=seed,
-                            threads=threads, image_size=image_size, turn2=turn2.value)
+                            threads=threads, image_size=image_size, turn2=turn2.value,
+                            turn2_history=turn2_history)
     run_training(train_mcm, config, out, (MCMDataError,))
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from phoenix.mllm.batching import Sample
-from phoenix.mllm.correction import NO, mcm_question, turn1_answer
+from phoenix.mllm.correction import NO, mcm_question, turn1_answer, turn2_human_turn
 from phoenix.mllm.motion import mpm_human_turn
 from phoenix.mllm.prompting import user_prompt
 from phoenix.vocabulary import VOCABULARY, VOCABULARY_SIZE, vocabulary_hash
@@ -46,8 +46,11 @@ class MCMItem:
     oracle: int | None = None  # the oracle look-ahead's instruction at this tick, when recorded
     previous: tuple[int, ...] = ()  # the instructions that ran at the ticks before (an export --history), oldest first
 
-    def samples(self, turn2: str = "failures") -> list[Sample]:
-        question = mcm_question(self.task_text, VOCABULARY[self.proposal], [VOCABULARY[i] for i in self.previous])
+    def samples(self, turn2: str = "failures", turn2_history: bool = False) -> list[Sample]:
+        """Turn 1's sample, and turn 2's where it is asked; `turn2_history`: turn 2's question carries
+        the instructions that ran too, as turn 1's does."""
+        shown = [VOCABULARY[i] for i in self.previous]
+        question = mcm_question(self.task_text, VOCABULARY[self.proposal], shown)
         first = Sample(self.image, user_prompt(question), turn1_answer(self.failure, self.reflection, self.goal))
         if self.failure:
             answer = self.corrected
@@ -55,7 +58,9 @@ class MCMItem:
             answer = self.oracle
         else:
             return [first]
-        return [first, Sample(self.image, mpm_human_turn(self.goal or self.task_text), VOCABULARY[answer])]
+        goal = self.goal or self.task_text
+        second = turn2_human_turn(goal, shown) if turn2_history else mpm_human_turn(goal)
+        return [first, Sample(self.image, second, VOCABULARY[answer])]
 
 
 def read_export_meta(directory: Path) -> dict:

@@ -34,6 +34,7 @@ class MCMTrainConfig:
     train_preset: TrainPreset | None = None  # a preset built in Python, in place of the named one
     image_size: int = 64  # frames are resized to this (centre crop, bicubic), as the MPM's data is
     turn2: str = "failures"  # failures (the paper's) | all: every tick with a recorded oracle instruction
+    turn2_history: bool = False  # turn 2's question carries the export's history too (turn 1's always does)
 
 
 def _check_tokenizer_covers(init_from: Path, texts: list[str]) -> None:
@@ -75,8 +76,11 @@ def train_mcm(config: MCMTrainConfig) -> TrainResult:
         preset = replace(preset, small_model=replace(preset.small_model, image_size=size))
     if config.turn2 not in ("failures", "all"):
         raise MCMDataError(f"turn2: failures or all, got {config.turn2!r}")
-    train = [s for it in train_items for s in it.samples(config.turn2)]
-    heldout = [s for it in held_items for s in it.samples()]  # held-out loss stays the paper's two turns
+    if config.turn2_history and not int(meta.get("history", 0)):
+        raise MCMDataError(f"{data}: --turn2-history needs an export with a history (corrections export --history K)")
+    train = [s for it in train_items for s in it.samples(config.turn2, config.turn2_history)]
+    # held-out loss stays the paper's two turns (turn 2 on the failures), asked as the model is asked
+    heldout = [s for it in held_items for s in it.samples(turn2_history=config.turn2_history)]
     answers = turn1_answers(train_items)
     if len(answers) == 1:  # only "No.": scored decoding would have nothing to choose but it
         raise MCMDataError(f"{data}: none of its {len(train_items)} training records is a failure, so an MCM trained "
@@ -93,6 +97,7 @@ def train_mcm(config: MCMTrainConfig) -> TrainResult:
             "data": str(data.resolve()), "image_size": size, "turn1_answers": answers,
             "camera": meta.get("camera", "agentview"), "turn2": config.turn2,  # the view it learned from: the one it must be shown
             "history": int(meta.get("history", 0)),  # earlier instructions its question carries: the loop must send them
+            "turn2_history": config.turn2_history,
             "tasks": sorted({it.task_text for it in train_items}),
             "mpm": sorted({it.mpm for it in train_items if it.mpm}),  # the MPM(s) whose mistakes it learned
             "train_records": meta.get("train"), "heldout_records": meta.get("heldout"),
