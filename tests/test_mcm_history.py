@@ -140,3 +140,42 @@ def test_the_server_says_its_history_and_takes_the_previous_instructions(history
         assert [remote.check(None, f, PROPOSAL).failure for f in frames] == [False, True, False, True]
     finally:
         server.stop()
+
+
+def test_turn2_asks_with_the_history_only_for_a_checkpoint_trained_so(tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    import phoenix.mllm.correction as correction
+    from phoenix.mllm.decoding import CandidateScores
+    from phoenix.mllm.motion import mpm_human_turn
+    from services.mcm.data import MCMDataError, MCMItem
+    from services.mcm.training import MCMTrainConfig, train_mcm
+
+    goal, image = "grasp the red cube", class_image(0, rng=np.random.default_rng(1))
+    item = MCMItem("r", "e", image, TASK_TEXT, PROPOSAL, True, FIX, goal, "the gripper is open.", None, "online", None,
+                   previous=(FIX, PROPOSAL))
+    shown = [VOCABULARY[FIX], VOCABULARY[PROPOSAL]]
+    assert item.samples()[1].human == mpm_human_turn(goal)  # the paper's turn 2
+    assert item.samples(turn2_history=True)[1].human == f"<image>\nEarlier: {' '.join(shown)} Now: " + mpm_human_turn(goal).split("\n", 1)[1]
+    asked = []
+
+    def fake_predict(mllm, image, task, decoding, max_new_tokens, snap=None, scorer=None, human_turn=None):
+        asked.append(human_turn or mpm_human_turn(task))
+        return SimpleNamespace(index=FIX)
+
+    def yes(mllm, image, turn, candidates, skip_below=None):  # "Yes." far likelier than "No."
+        return CandidateScores(np.array([-9.0, -0.1]), np.array([0.0, 1.0]), 10, np.array([2, 9]))
+
+    monkeypatch.setattr(correction, "predict_motion", fake_predict)
+    answer = correction.turn1_answer(True, "the gripper is open.", goal)
+    for flag in (False, True):
+        mllm = SimpleNamespace(meta=SimpleNamespace(extra={"turn1_answers": ["No.", answer], "history": 2, "turn2_history": flag}))
+        result = correction.correct(mllm, image, TASK_TEXT, PROPOSAL, scorer=yes, previous=[FIX, PROPOSAL])
+        assert result.failure and result.instruction == FIX
+    assert asked == [item.samples()[1].human, item.samples(turn2_history=True)[1].human]
+    # an export without a history has none to show in turn 2
+    dataset = _alternating_dataset(tmp_path / "dataset", episodes=4, ticks=4)
+    result = cli.invoke(app, ["corrections", "export", str(dataset.root), "--out", str(tmp_path / "export")])
+    assert result.exit_code == 0, result.output
+    with pytest.raises(MCMDataError, match="--turn2-history needs an export with a history"):
+        train_mcm(MCMTrainConfig(tmp_path / "export", tmp_path / "run", turn2_history=True, progress=False))
