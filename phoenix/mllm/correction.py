@@ -47,25 +47,32 @@ def mcm_question(task: str, proposal: str, previous: Sequence[str] = ()) -> str:
     task = " ".join(task.split()).rstrip(".")
     if not task:
         raise ValueError("task is empty")
-    question = MCM_QUESTION.format(task=task, proposal=proposal)
-    return HISTORY_PREFIX.format(previous=" ".join(previous)) + question if previous else question
+    return _after_history(MCM_QUESTION.format(task=task, proposal=proposal), previous)
 
 
 def turn2_human_turn(goal: str, previous: Sequence[str] = ()) -> str:
-    """Turn 2's human turn: the MPM question about the goal, after the instructions that ran for
-    an MCM trained with them in turn 2 too (`train mcm --turn2-history`), else the paper's."""
-    question = mpm_question(goal)
-    return user_prompt(HISTORY_PREFIX.format(previous=" ".join(previous)) + question if previous else question)
+    """Turn 2's human turn: the MPM question about the goal (the paper's), after the instructions
+    that ran for an MCM trained with them in turn 2 too (`train mcm --turn2-history`)."""
+    return user_prompt(_after_history(mpm_question(goal), previous))
+
+
+def _after_history(question: str, previous: Sequence[str]) -> str:
+    return HISTORY_PREFIX.format(previous=" ".join(previous)) + question if previous else question
+
+
+def _extra(mllm) -> dict:
+    """A checkpoint's `extra` metadata ({} for a model without metadata)."""
+    return mllm.meta.extra if getattr(mllm, "meta", None) else {}
 
 
 def turn2_history(mllm) -> bool:
     """Whether an MCM checkpoint's turn 2 carries the history its turn 1 does."""
-    return bool(mllm.meta.extra.get("turn2_history", False)) if getattr(mllm, "meta", None) else False
+    return bool(_extra(mllm).get("turn2_history", False))
 
 
 def history_length(mllm) -> int:
     """How many earlier instructions an MCM checkpoint's question carries (0: none, the paper's)."""
-    return int(mllm.meta.extra.get("history", 0)) if getattr(mllm, "meta", None) else 0
+    return int(_extra(mllm).get("history", 0))
 
 
 DEFAULT_FAILURE_THRESHOLD = 0.5  # the more probable of "No." and the "Yes." answers
@@ -75,8 +82,7 @@ def failure_threshold(mllm) -> float:
     """The P(Yes) at which an MCM checkpoint flags a failure: the one `phoenix eval mcm --calibrate`
     chose on a held-out split (`extra["failure_threshold"]`), else 0.5. Failures are rare under a
     frozen rule (6% of ticks), so P(Yes) seldom reaches 0.5 even where the model ranks them well."""
-    extra = mllm.meta.extra if getattr(mllm, "meta", None) else {}
-    return float(extra.get("failure_threshold", DEFAULT_FAILURE_THRESHOLD))
+    return float(_extra(mllm).get("failure_threshold", DEFAULT_FAILURE_THRESHOLD))
 
 
 def turn1_answer(failure: bool, reflection: str | None = None, goal: str | None = None) -> str:
@@ -136,7 +142,7 @@ def correct(mllm, image: np.ndarray, task: str, proposal: int, decoding: str = "
     turn = user_prompt(mcm_question(task, VOCABULARY[proposal], shown))
     failure_probability = applied = bound = None
     if decoding == "scored":
-        yes = [a for a in (mllm.meta.extra.get("turn1_answers", []) if mllm.meta else []) if a != NO]
+        yes = [a for a in _extra(mllm).get("turn1_answers", []) if a != NO]
         if not yes:
             raise ValueError("this checkpoint has no turn-1 answers to score (extra.turn1_answers); use greedy decoding")
         applied = failure_threshold(mllm) if threshold is None else threshold
@@ -158,7 +164,7 @@ def correct(mllm, image: np.ndarray, task: str, proposal: int, decoding: str = "
     failure, reflection, goal = parse_turn1(text)
     if not failure:
         return CorrectionResult(False, None, None, text, proposal, None, failure_probability, decoding, applied, bound)
-    turn2 = turn2_human_turn(goal or task, shown) if turn2_history(mllm) else None
+    turn2 = turn2_human_turn(goal or task, shown if turn2_history(mllm) else ())
     second = predict_motion(mllm, image, goal or task, decoding, max_new_tokens, snap=snap, scorer=scorer,
                             human_turn=turn2)
     return CorrectionResult(True, reflection, goal, text, second.index, second, failure_probability, decoding, applied,

@@ -20,7 +20,6 @@ import numpy as np
 
 from phoenix.mllm.batching import Sample
 from phoenix.mllm.correction import NO, mcm_question, turn1_answer, turn2_human_turn
-from phoenix.mllm.motion import mpm_human_turn
 from phoenix.mllm.prompting import user_prompt
 from phoenix.vocabulary import VOCABULARY, VOCABULARY_SIZE, vocabulary_hash
 
@@ -59,8 +58,7 @@ class MCMItem:
         else:
             return [first]
         goal = self.goal or self.task_text
-        second = turn2_human_turn(goal, shown) if turn2_history else mpm_human_turn(goal)
-        return [first, Sample(self.image, second, VOCABULARY[answer])]
+        return [first, Sample(self.image, turn2_human_turn(goal, shown if turn2_history else ()), VOCABULARY[answer])]
 
 
 def read_export_meta(directory: Path) -> dict:
