@@ -55,15 +55,18 @@ class ServiceProcess:
 
     def _wait_healthy(self, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                output = self.log_path.read_text()[-4000:]
-                raise RuntimeError(f"`phoenix {' '.join(self.args)}` exited with {self.proc.returncode}:\n{output}")
-            try:
-                if httpx.get(f"{self.url}/healthz", timeout=1.0).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                time.sleep(0.2)
+        # One client for every poll: each new httpx client loads the CA bundle (about 0.1 s of CPU
+        # here), which a poll every 0.2 s would spend while the server itself is starting.
+        with httpx.Client(timeout=1.0) as http:
+            while time.monotonic() < deadline:
+                if self.proc.poll() is not None:
+                    output = self.log_path.read_text()[-4000:]
+                    raise RuntimeError(f"`phoenix {' '.join(self.args)}` exited with {self.proc.returncode}:\n{output}")
+                try:
+                    if http.get(f"{self.url}/healthz").status_code == 200:
+                        return
+                except httpx.HTTPError:
+                    time.sleep(0.2)
         self.stop()
         raise RuntimeError(f"`phoenix {' '.join(self.args)}` was not healthy after {timeout_s:.0f} s")
 

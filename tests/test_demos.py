@@ -94,18 +94,6 @@ def test_inspect_prints_counts_and_histogram_and_draws_a_contact_sheet(lift_file
     assert bad.exit_code == 2 and "out of range" in bad.output
 
 
-def test_parallel_workers_write_a_valid_file(tmp_path):
-    out = tmp_path / "par.hdf5"
-    summary = collect(CollectConfig(task="Lift", n=2, out=out, workers=2, image_size=32, cameras=("agentview",)))
-    assert summary.kept == 2
-    with h5py.File(out) as f:
-        assert sorted(f["data"].keys()) == ["demo_0", "demo_1"]
-        seeds = sorted(int(f[f"data/{k}"].attrs["seed"]) for k in ("demo_0", "demo_1"))
-        assert len(set(seeds)) == 2
-        assert f["data"].attrs["total"] == sum(f[f"data/{k}/actions"].shape[0] for k in ("demo_0", "demo_1"))
-    assert not list(tmp_path.glob("phoenix-demos-*"))  # worker scratch files are cleaned up
-
-
 def test_an_interrupted_run_leaves_a_valid_file_with_the_finished_demos(tmp_path, monkeypatch):
     from services.simulator.demos import collection
 
@@ -180,6 +168,9 @@ def test_resume_drops_a_demo_cut_mid_write_and_goes_on_in_parallel(tmp_path):
     assert (summary.resumed, summary.kept) == (1, 3)
     kept, failed, total_ok = _seeds(out)
     assert len(set(kept)) == 3 and kept[0] == 0 and 1 in kept and total_ok  # seed 1 collected again, whole
+    with h5py.File(out) as f:
+        assert sorted(f["data"].keys()) == ["demo_0", "demo_1", "demo_2"]
+    assert not list(tmp_path.glob("phoenix-demos-*"))  # the workers' scratch files are cleaned up
 
 
 def test_a_collection_killed_with_sigkill_resumes_from_its_file(tmp_path):

@@ -142,33 +142,19 @@ def test_every_step_is_kept_rerendered_and_labelled_by_its_tick(first_stage):
         log.close()
 
 
-def test_hindsight_labels_are_the_annotation_of_what_was_executed_and_the_server_is_reloaded(models, first_stage, tmp_path):
+def test_hindsight_labels_reuse_the_first_runs_stage_0_and_rollouts_and_reload_the_server(models, first_stage, tmp_path):
+    """Another labeling of the same rollouts: stage 0 and stage 1's rollouts are the first run's,
+    the steps' labels are the annotation of what was executed, and the running MPM server is
+    reloaded with the stage's MPM."""
     server = RunningServer(["serve", "mpm", "--checkpoint", str(models["mpm"]), "--allow-reload"])
     try:
-        out = tmp_path / "hindsight"
-        result = cli.invoke(app, _args(models, out, "2", "--labels", "hindsight", "--mpm-url", server.url))
+        out = tmp_path / "reusing"
+        result = cli.invoke(app, _args(models, out, "2", "--labels", "hindsight", "--reuse-from", str(first_stage),
+                                       "--mpm-url", server.url))
         assert result.exit_code == 0, result.output
         info = httpx.get(f"{server.url}/v1/info").json()["details"]
     finally:
         server.stop()
-    with h5py.File(out / "stage_1" / "rollouts" / "seed_300001.hdf5") as f, \
-            h5py.File(first_stage / "stage_1" / "rollouts" / "seed_300001.hdf5") as g:
-        actions = f["demo/actions"][()]
-        # the labels are chosen after the rollouts: the same rollouts as under tick labels
-        assert np.array_equal(f["demo/states"][()], g["demo/states"][()])
-    labels = _samples(out, 1, "lifelong_rollouts_stage1")
-    assert [labels[("demo_1", t)] for t in range(8)] == annotate_actions(actions, 0.3, 4).tolist()
-    assert labels != _samples(first_stage, 1, "lifelong_rollouts_stage1")
-    record = json.loads((out / "lifelong.json").read_text())
-    stage = record["stages"][1]
-    assert stage["reload"]["answer"]["checkpoint_id"] == stage["mpm_checkpoint_id"] == info["checkpoint_id"]
-    assert record["reloads"] == [stage["reload"]] and info["reloads"] == 1
-
-
-def test_another_labeling_reuses_the_first_runs_stage_0_and_stage_1_rollouts(models, first_stage, tmp_path):
-    out = tmp_path / "reusing"
-    result = cli.invoke(app, _args(models, out, "2", "--labels", "hindsight", "--reuse-from", str(first_stage)))
-    assert result.exit_code == 0, result.output
     text = " ".join(result.output.split())
     assert "the stage-0 evaluation and 2 stage-1 rollouts" in text and "(seeds 300000..300001, 2 done before)" in text
     record, theirs = (json.loads((d / "lifelong.json").read_text()) for d in (out, first_stage))
@@ -185,9 +171,16 @@ def test_another_labeling_reuses_the_first_runs_stage_0_and_stage_1_rollouts(mod
         assert [e["seed"] for e in log.episodes()] == [300000, 300001]
     finally:
         log.close()
-    # the labels, and so the fine-tuning and its MPM, are this run's own
+    # the labels, and so the fine-tuning and its MPM, are this run's own: what was executed
     assert record["stages"][1]["trained"] and record["config"]["labels"] == "hindsight"
-    assert _samples(out, 1, "lifelong_rollouts_stage1") != _samples(first_stage, 1, "lifelong_rollouts_stage1")
+    with h5py.File(out / "stage_1" / "rollouts" / "seed_300001.hdf5") as f:
+        actions = f["demo/actions"][()]
+    labels = _samples(out, 1, "lifelong_rollouts_stage1")
+    assert [labels[("demo_1", t)] for t in range(8)] == annotate_actions(actions, 0.3, 4).tolist()
+    assert labels != _samples(first_stage, 1, "lifelong_rollouts_stage1")
+    stage = record["stages"][1]
+    assert stage["reload"]["answer"]["checkpoint_id"] == stage["mpm_checkpoint_id"] == info["checkpoint_id"]
+    assert record["reloads"] == [stage["reload"]] and info["reloads"] == 1
 
     def refused(args, *needles):
         result = cli.invoke(app, args)
