@@ -51,5 +51,5 @@ def test_the_entry_point_finds_the_services_commands_by_name():
     root = typer.main.get_command(cli.app)
     assert {"annotate", "up", "serve", "demos", "tasks", "train", "eval", "data"} <= set(root.commands)
     assert {"simulator", "policy", "mpm"} <= set(root.commands["serve"].commands)
-    assert set(root.commands["demos"].commands) == {"collect", "inspect", "relabel"}
+    assert set(root.commands["demos"].commands) == {"collect", "inspect", "relabel", "subset"}
     assert set(root.commands["tasks"].commands) == {"list", "render"}

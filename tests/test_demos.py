@@ -94,6 +94,36 @@ def test_inspect_prints_counts_and_histogram_and_draws_a_contact_sheet(lift_file
     assert bad.exit_code == 2 and "out of range" in bad.output
 
 
+def test_subset_copies_the_first_demos_as_a_collection_cut_after_them(lift_file, tmp_path):
+    out = tmp_path / "first.hdf5"
+    result = runner.invoke(app, ["demos", "subset", str(lift_file), "--first", "1", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    with h5py.File(lift_file) as f, h5py.File(out) as g:
+        assert list(g["data"].keys()) == ["demo_0"]
+        assert g["data"].attrs["env_args"] == f["data"].attrs["env_args"]
+        assert g["data"].attrs["total"] == g["data/demo_0/actions"].shape[0] < f["data"].attrs["total"]
+        for key in ("actions", "states", "obs/agentview_image", "motion_index", "subgoal"):
+            assert np.array_equal(g[f"data/demo_0/{key}"][()], f[f"data/demo_0/{key}"][()])
+        assert g["data/demo_0"].attrs["seed"] == f["data/demo_0"].attrs["seed"]
+        collection = json.loads(g["data"].attrs["phoenix_collection"])
+        kept_seed = int(g["data/demo_0"].attrs["seed"])
+        original = json.loads(f["data"].attrs["phoenix_collection"])
+        assert collection["first_seed"] == original["first_seed"]
+        assert collection["failed_seeds"] == [s for s in original["failed_seeds"] if s < kept_seed]
+        assert json.loads(g["data"].attrs["phoenix_subset"]) == {"source": str(lift_file), "first": 1}
+
+    def refused(*args: str) -> str:
+        result = runner.invoke(app, ["demos", "subset", *args])
+        assert result.exit_code == 2, result.output
+        return " ".join(result.output.split())
+
+    assert "holds 2 demos; --first 3" in refused(str(lift_file), "--first", "3", "--out", str(tmp_path / "x.hdf5"))
+    assert "exists; pass --overwrite" in refused(str(lift_file), "--first", "1", "--out", str(out))
+    assert "the source file itself" in refused(str(lift_file), "--first", "1", "--out", str(lift_file), "--overwrite")
+    assert "no such file" in refused(str(tmp_path / "none.hdf5"), "--first", "1", "--out", str(tmp_path / "y.hdf5"))
+    assert not (tmp_path / "x.hdf5").exists() and not (tmp_path / "y.hdf5").exists()
+
+
 def test_an_interrupted_run_leaves_a_valid_file_with_the_finished_demos(tmp_path, monkeypatch):
     from services.simulator.demos import collection
 

@@ -189,6 +189,24 @@ def demos_relabel(
     )
 
 
+def demos_subset(
+    file: Path = typer.Argument(..., help="demo file collected by `phoenix demos collect`"),
+    first: int = typer.Option(..., min=1, help="keep demo_0 .. demo_{N-1}"),
+    out: Path = typer.Option(..., help="the new file"),
+    overwrite: bool = typer.Option(False, help="replace OUT if it exists"),
+) -> None:
+    """Copy the first N demos to a new file: a smaller training set from the same collection
+    (data-scaling runs, a weaker starting MPM), resumable as if collected to N."""
+    from phoenix.robomimic_io import DatasetError
+    from services.simulator.demos.writer import write_first_demos
+
+    try:
+        demos, steps = write_first_demos(file, out, first, overwrite)
+    except DatasetError as exc:
+        fail(str(exc))
+    console.print(f"{demos} demos, {steps} steps -> {out}")
+
+
 def register(groups: dict[str, typer.Typer]) -> None:
     groups["serve"].command("simulator")(serve_simulator)
     tasks_app = typer.Typer(help="The simulated tasks.", no_args_is_help=True)
@@ -198,6 +216,7 @@ def register(groups: dict[str, typer.Typer]) -> None:
     demos_app.command("collect")(demos_collect)
     demos_app.command("inspect")(demos_inspect)
     demos_app.command("relabel")(demos_relabel)
+    demos_app.command("subset")(demos_subset)
     groups["root"].add_typer(demos_app, name="demos")
     groups["root"].add_typer(tasks_app, name="tasks")
     groups["demos"], groups["tasks"] = demos_app, tasks_app

@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 
 from phoenix.annotation import DEFAULT_WINDOW, annotate_actions
-from phoenix.robomimic_io import DatasetError, write_motion_index, write_motion_metadata
+from phoenix.robomimic_io import DatasetError, demo_keys, open_dataset, write_motion_index, write_motion_metadata
 from services.simulator.demos.episode import Episode
 
 # What a resumed run must share with the run that wrote the file, beyond `env_args`.
@@ -153,3 +153,42 @@ def _check_same(path: Path, what: str, stored: object, requested: object) -> Non
             f"{path} was collected with other settings ({what}: {stored!r} there, {requested!r} now); "
             "resume with the same settings, or collect afresh with --overwrite"
         )
+
+
+def write_first_demos(source: Path, out: Path, first: int, overwrite: bool = False) -> tuple[int, int]:
+    """Copy the first `first` demos of a collected file (demo_0 .. demo_{first-1}, with every
+    attribute) to `out`; returns (demos, steps). The copy reads as a collection interrupted after
+    those demos: its failed seeds are the ones tried before the last kept demo's seed, so
+    `phoenix demos collect --resume` on it would try the seeds the full collection tried next."""
+    if out.resolve() == source.resolve():
+        raise DatasetError(f"--out {out} is the source file itself")
+    if out.exists() and not overwrite:
+        raise DatasetError(f"{out} exists; pass --overwrite to replace it")
+    with open_dataset(source) as src:
+        data = src.get("data")
+        if data is None or COLLECTION_ATTR not in data.attrs:
+            raise DatasetError(f"{source}: not a file `phoenix demos collect` wrote (no data/{COLLECTION_ATTR})")
+        keys = demo_keys(data)
+        if first > len(keys):
+            raise DatasetError(f"{source} holds {len(keys)} demos; --first {first} asks for more")
+        if keys[:first] != [f"demo_{i}" for i in range(first)]:
+            raise DatasetError(f"{source}: demos are not numbered demo_0 .. demo_{len(keys) - 1}")
+        seeds = [int(data[k].attrs["seed"]) for k in keys[:first]]
+        collection = json.loads(data.attrs[COLLECTION_ATTR])
+        collection["failed_seeds"] = [s for s in collection["failed_seeds"] if s < max(seeds)]
+        out.parent.mkdir(parents=True, exist_ok=True)
+        partial = out.with_name(out.name + ".partial")  # never a half-written file under OUT's name
+        with h5py.File(partial, "w") as dst:
+            for name, value in src.attrs.items():
+                dst.attrs[name] = value
+            group = dst.create_group("data")
+            for name, value in data.attrs.items():
+                group.attrs[name] = value
+            for key in keys[:first]:
+                src.copy(data[key], group, name=key)
+            steps = sum(int(group[k].attrs["num_samples"]) for k in keys[:first])
+            group.attrs["total"] = steps
+            group.attrs[COLLECTION_ATTR] = json.dumps(collection)
+            group.attrs["phoenix_subset"] = json.dumps({"source": str(source), "first": first})
+        partial.replace(out)
+    return first, steps
