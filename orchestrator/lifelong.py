@@ -7,7 +7,8 @@ Stage by stage (the paper's section 3.4; issue 13, section 4):
    and the correction collections' 200000, ...). Every rollout keeps every control step's
    simulator state, proprio and executed action, its ticks (proposal, decision) and the model
    XML (`stage_k/rollouts/seed_N.hdf5`, a robomimic demo group), and every tick goes to the
-   correction log (`stage_k/rollouts/log.sqlite`).
+   correction log (`stage_k/rollouts/log.sqlite`). `rollout_method="motion"` rolls out the MPM
+   alone instead: the self-training control, what the same stages learn without the MCM.
 2. The kept rollouts (successful ones; `keep="all"` keeps every one) of this stage and, with
    `replay`, of the stages before, get their frames re-rendered from the stored states at every
    control step (`stage_k/train_rollouts.hdf5`), and each step a label (`labels`):
@@ -76,6 +77,9 @@ DEFAULT_ROLLOUT_SEED = 300_000
 # label mode -> rollout file dataset; "oracle" is written before a stage trains (oracle_label_rollouts)
 LABELS = {"tick": "motion_index_tick", "hindsight": "motion_index", "oracle": "motion_index_oracle"}
 KEEP = ("success", "all")
+# Who runs the rollouts: Phoenix (MPM + MCM, the paper's), or the MPM alone (`motion`): the control
+# that tells what the MCM's corrections add over the MPM's own successes (self-training).
+ROLLOUT_METHODS = ("phoenix", "motion")
 INIT = ("previous", "base")  # what each stage fine-tunes from
 RECORD_FILE = "lifelong.json"
 STAGE_FILE = "stage.json"
@@ -96,7 +100,7 @@ class LifelongConfig:
     task: str
     policy: Path
     mpm: Path  # the MPM of stage 0
-    mcm: Path
+    mcm: Path | None  # the MCM of the rollouts (None: --rollout-method motion)
     demos: Path  # the expert demonstrations mixed in (robomimic HDF5, annotated)
     rollouts: tuple[int, ...]  # cumulative rollouts after each stage, e.g. (10, 30, 50)
     out: Path
@@ -106,6 +110,7 @@ class LifelongConfig:
     rollout_seed: int = DEFAULT_ROLLOUT_SEED
     labels: str = "tick"  # tick | hindsight | oracle: the label of the steps between ticks
     keep: str = "success"  # success | all: which rollouts the MPM learns from
+    rollout_method: str = "phoenix"  # phoenix | motion (the MPM alone: the self-training control)
     replay: bool = True  # each stage learns from every kept rollout so far (False: its own only)
     init: str = "previous"  # previous | base: the checkpoint each stage fine-tunes from
     demo_labels: str = "motion_index"  # the demos' label dataset (motion_index_oracle after relabel)
@@ -151,6 +156,8 @@ def recorded_value(config: dict, key: str):
         return None if config.get("lr") is not None else 1.0
     if key == "init" and key not in config:
         return "previous"  # recorded before `init` existed: every stage chained on the one before
+    if key == "rollout_method" and key not in config:
+        return "phoenix"  # recorded before the motion control existed
     return config.get(key)
 
 
@@ -247,9 +254,10 @@ def write_rollout(path: Path, episode: Episode, steps_of: StepRecorder, threshol
     os.replace(tmp, path)
 
 
-def rollout_share(task: str, policy: Path, mpm: Path, mcm: Path, seeds: Sequence[int], out: Path, env_seed: int,
+def rollout_share(task: str, policy: Path, mpm: Path, mcm: Path | None, seeds: Sequence[int], out: Path, env_seed: int,
                   threshold: float, max_steps: int | None = None, progress: bool = True, runner=None) -> None:
-    """`phoenix` rollouts from `seeds` into `out/seed_N.hdf5` (those already there are skipped)."""
+    """`phoenix` rollouts from `seeds` into `out/seed_N.hdf5` (those already there are skipped);
+    with no MCM, `motion` rollouts: the MPM alone."""
     import torch
     from tqdm import tqdm
 
@@ -266,24 +274,26 @@ def rollout_share(task: str, policy: Path, mpm: Path, mcm: Path, seeds: Sequence
     torch.set_num_threads(1)
     runner = runner or PolicyRunner.from_checkpoint(policy)
     camera = runner.config.image_key.removesuffix("_image")
-    mpm_view, view = checkpoint_camera(mpm), checkpoint_camera(mcm)
+    method = "phoenix" if mcm is not None else "motion"
+    mpm_view = checkpoint_camera(mpm)
+    views = (camera, mpm_view) if mcm is None else (camera, mpm_view, checkpoint_camera(mcm))
     # Built from the lifelong run's rollout seed in every stage and worker, so a rollout does
     # not depend on how the seeds were split (robosuite draws some sizes when a model is built).
-    env = LocalEnvironment(task, cameras=tuple(dict.fromkeys((camera, mpm_view, view))), image_size=runner.config.image_size,
-                           seed=env_seed)
+    env = LocalEnvironment(task, cameras=tuple(dict.fromkeys(views)), image_size=runner.config.image_size, seed=env_seed)
     steps_of = recording(env)
     instructor = MPMInstructor(mpm, env.task_text, mpm_view)
-    corrector = MCMCorrector(mcm, env.task_text, view)
+    corrector = None if mcm is None else MCMCorrector(mcm, env.task_text, views[-1])
     actor = LocalPolicyActor(runner)
+    mcm_ids = None if corrector is None else _mllm_ids(corrector)
     ids = {"policy": runner.meta.checkpoint_id, "mpm": (_mllm_ids(instructor) or {}).get("checkpoint_id"),
-           "mcm": (_mllm_ids(corrector) or {}).get("checkpoint_id")}
+           "mcm": (mcm_ids or {}).get("checkpoint_id")}
     log = CorrectionLog(out)
-    run_id = log.start_run({"task": task, "method": "phoenix", "purpose": "lifelong rollouts", "seeds": list(todo),
+    run_id = log.start_run({"task": task, "method": method, "purpose": "lifelong rollouts", "seeds": list(todo),
                             "max_steps": max_steps, "env_seed": env_seed},
-                           {"policy": {"checkpoint_id": ids["policy"]}, "mpm": _mllm_ids(instructor), "mcm": _mllm_ids(corrector)})
+                           {"policy": {"checkpoint_id": ids["policy"]}, "mpm": _mllm_ids(instructor), "mcm": mcm_ids})
     try:
-        for seed in tqdm(todo, desc=f"phoenix rollouts {task}", unit="episode", disable=not progress):
-            episode_id = log.start_episode(run_id, task, seed, "phoenix")
+        for seed in tqdm(todo, desc=f"{method} rollouts {task}", unit="episode", disable=not progress):
+            episode_id = log.start_episode(run_id, task, seed, method)
             # Only the frames the models read are rendered; the stored states re-render any other.
             episode = run_episode(env, instructor, actor, seed, corrector=corrector, max_steps=max_steps,
                                   on_tick=TickLogger(log, episode_id, camera, frames=False), render="needed")
@@ -494,7 +504,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     spec = json.loads(Path((argv or sys.argv[1:])[0]).read_text())
     kind = spec.pop("kind")
-    paths = {k: Path(v) for k, v in spec.items() if k in ("policy", "mpm", "mcm", "out")}
+    paths = {k: Path(v) for k, v in spec.items() if k in ("policy", "mpm", "mcm", "out") and v is not None}
     if kind == "rollouts":
         rollout_share(**{**spec, **paths}, progress=False)
     elif kind == "eval":
@@ -540,6 +550,12 @@ def check_config(cfg: LifelongConfig) -> None:
         raise LifelongError(f"--keep {cfg.keep!r}: one of {', '.join(KEEP)}")
     if cfg.init not in INIT:
         raise LifelongError(f"--init {cfg.init!r}: one of {', '.join(INIT)}")
+    if cfg.rollout_method not in ROLLOUT_METHODS:
+        raise LifelongError(f"--rollout-method {cfg.rollout_method!r}: one of {', '.join(ROLLOUT_METHODS)}")
+    if cfg.rollout_method == "phoenix" and cfg.mcm is None:
+        raise LifelongError("--mcm: Phoenix rollouts need the MCM (or --rollout-method motion for the MPM alone)")
+    if cfg.rollout_method == "motion" and cfg.mcm is not None:
+        raise LifelongError("--mcm: --rollout-method motion runs the MPM alone; leave --mcm out")
     if cfg.video not in ("mp4", "gif"):
         raise LifelongError(f"--video {cfg.video!r}: mp4 or gif")
     evaluated = range(cfg.seed, cfg.seed + cfg.trials)
@@ -550,7 +566,8 @@ def check_config(cfg: LifelongConfig) -> None:
     if not Path(cfg.policy).is_dir():
         raise LifelongError(f"--policy {cfg.policy}: no such checkpoint directory")
     _mpm_meta(cfg.mpm, "--mpm", "mpm")
-    _mpm_meta(cfg.mcm, "--mcm", "mcm")
+    if cfg.mcm is not None:
+        _mpm_meta(cfg.mcm, "--mcm", "mcm")
     if cfg.mpm_url is not None and not cfg.mpm_url.startswith(("http://", "https://")):
         raise LifelongError(f"--mpm-url must start with http:// or https://, got {cfg.mpm_url!r}")
 
@@ -720,7 +737,8 @@ class _Run:
         folder = self.stage_dir(k) / "rollouts"
         seeds = self.seeds(k)
         todo = [s for s in seeds if not (folder / f"seed_{s}.hdf5").is_file()]
-        self.say(f"stage {k}: {len(seeds)} phoenix rollouts (seeds {seeds[0]}..{seeds[-1]}, {len(seeds) - len(todo)} done before)")
+        self.say(f"stage {k}: {len(seeds)} {cfg.rollout_method} rollouts (seeds {seeds[0]}..{seeds[-1]}, "
+                 f"{len(seeds) - len(todo)} done before)")
         if not todo:
             return
         args = dict(task=cfg.task, policy=cfg.policy, mpm=mpm, mcm=cfg.mcm, out=folder, env_seed=cfg.rollout_seed,
@@ -731,7 +749,7 @@ class _Run:
         specs = [{"kind": "rollouts", **{k2: str(v) if isinstance(v, Path) else v for k2, v in args.items()}, "seeds": share}
                  for share in (todo[i::cfg.workers] for i in range(cfg.workers)) if share]
         _run_workers(specs, folder / "workers", lambda: len(list(folder.glob("seed_*.hdf5"))), len(seeds),
-                     f"phoenix rollouts stage {k}", cfg.progress)
+                     f"{cfg.rollout_method} rollouts stage {k}", cfg.progress)
 
     def kept(self, k: int) -> list[Path]:
         """Stage k's rollouts that the MPM learns from (successful ones, or all)."""
@@ -889,7 +907,7 @@ def run_lifelong(cfg: LifelongConfig, say: Callable[[str], None] = print) -> Lif
             new = [read_rollout(run.stage_dir(k) / "rollouts" / f"seed_{s}.hdf5") for s in run.seeds(k)]
             kept = run.kept(k)
             entry.update(seeds=[run.seeds(k)[0], run.seeds(k)[-1]], new_rollouts=len(new),
-                         phoenix_successes=sum(r["success"] for r in new),
+                         rollout_successes=sum(r["success"] for r in new),
                          corrections=sum(r["corrections"] for r in new), kept=len(kept))
             if not kept:  # nothing new to learn: the MPM, and so its evaluation, stay
                 say(f"stage {k}: no rollout to learn from (keep={cfg.keep}); the MPM stays that of stage {k - 1}")
@@ -932,14 +950,15 @@ def write_table(record: dict, path: Path) -> Path:
     cfg = record["config"]
     lines = [f"# Lifelong learning: {cfg['task']}", "",
              (f"MPM alone (`motion`) on seeds {cfg['seed']}..{cfg['seed'] + cfg['trials'] - 1} after each stage; "
-              f"`phoenix` rollouts from seed {cfg['rollout_seed']}, kept: {cfg['keep']}, labels between ticks: "
+              f"`{cfg.get('rollout_method', 'phoenix')}` rollouts from seed {cfg['rollout_seed']}, kept: {cfg['keep']}, labels between ticks: "
               f"{cfg['labels']}, {cfg['mix']:g} demo frame(s) per rollout frame, replay: {cfg['replay']}."), "",
-             "| stage | rollouts | Phoenix rollout successes | kept (this stage) | train frames (rollouts + demos) | MPM alone | 95% interval | against stage 0: won / lost (sign test p) | MPM checkpoint |",
+             "| stage | rollouts | rollout successes | kept (this stage) | train frames (rollouts + demos) | MPM alone | 95% interval | against stage 0: won / lost (sign test p) | MPM checkpoint |",
              "|---|---|---|---|---|---|---|---|---|"]
     first = _outcomes(record["stages"][0]) if record["stages"] else {}
     for s in record["stages"]:
         e = s["eval"]
-        rolled = f"{s['phoenix_successes']}/{s['new_rollouts']}" if s["stage"] else "-"
+        successes = s.get("rollout_successes", s.get("phoenix_successes"))  # the older records' name
+        rolled = f"{successes}/{s['new_rollouts']}" if s["stage"] else "-"
         frames = f"{s['samples']['rollouts']} + {s['samples']['demos']}" if s.get("samples") else "-"
         paired = "-"
         if s["stage"]:
@@ -971,7 +990,7 @@ def plot_curve(record: dict, path: Path) -> Path:
     cfg = record["config"]
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.errorbar(x, rate, yerr=[low, high], marker="o", capsize=4, label=f"MPM alone, labels {cfg['labels']}")
-    ax.set_xlabel("cumulative Phoenix rollouts")
+    ax.set_xlabel(f"cumulative {cfg.get('rollout_method', 'phoenix')} rollouts")
     ax.set_ylabel(f"success over {cfg['trials']} trials (%)")
     ax.set_ylim(0, 100)
     ax.set_xticks(x)

@@ -23,7 +23,7 @@ def lifelong_command(
     task: str = typer.Option(..., help="the task, e.g. Stack_D0"),
     policy: Path = typer.Option(..., help="policy checkpoint directory"),
     mpm: Path = typer.Option(..., help="the MPM to start from (stage 0)"),
-    mcm: Path = typer.Option(..., help="the MCM that checks every proposal of the rollouts"),
+    mcm: Optional[Path] = typer.Option(None, help="the MCM that checks every proposal of the rollouts (Phoenix's)"),
     demos: Path = typer.Option(..., help="the expert demonstrations mixed into every fine-tuning (annotated HDF5)"),
     rollouts: str = typer.Option(..., help="cumulative rollouts after each stage, e.g. 10,30,50"),
     out: Path = typer.Option(..., help="run directory: every stage's rollouts, data, checkpoint and numbers"),
@@ -35,6 +35,8 @@ def lifelong_command(
                                "hindsight (the annotation of the executed actions) or oracle (the expert's look-ahead from each "
                                "stored state: the ceiling of what perfect corrections teach)"),
     keep: str = typer.Option("success", help="rollouts to learn from: success (the paper's) or all"),
+    rollout_method: str = typer.Option("phoenix", help="who runs the rollouts: phoenix (MPM + MCM, the paper's) or "
+                                       "motion (the MPM alone, no --mcm: the self-training control)"),
     replay: bool = typer.Option(True, help="each stage learns from the kept rollouts of every stage so far"),
     init: str = typer.Option("previous", help="what each stage fine-tunes from: previous (the last stage's MPM, the "
                              "paper's) or base (the starting MPM every stage: errors do not compound)"),
@@ -59,7 +61,11 @@ def lifelong_command(
                                               "settings (--labels, --mix, --epochs, ...): its stage-0 evaluation and "
                                               "stage-1 rollouts are copied, not run again"),
 ) -> None:
-    """Lifelong learning: Phoenix rollouts -> co-fine-tune the MPM -> evaluate it alone, stage by stage."""
+    """Lifelong learning: Phoenix rollouts -> co-fine-tune the MPM -> evaluate it alone, stage by stage.
+
+    `--rollout-method motion` runs the same stages on the MPM's own rollouts: the control that
+    says what the MCM's corrections add over self-training.
+    """
     from phoenix.serving import token_from_env
 
     from orchestrator.lifelong import LifelongConfig, LifelongError, WorkerFailed, run_lifelong
@@ -70,7 +76,8 @@ def lifelong_command(
         fail(str(exc).replace("--auth-token-env", "--mpm-token-env"))
     cfg = LifelongConfig(
         task=task, policy=policy, mpm=mpm, mcm=mcm, demos=demos, rollouts=_counts(rollouts), out=out, mix=mix,
-        trials=trials, seed=seed, rollout_seed=rollout_seed, labels=labels, keep=keep, replay=replay, init=init,
+        trials=trials, seed=seed, rollout_seed=rollout_seed, labels=labels, keep=keep, rollout_method=rollout_method,
+        replay=replay, init=init,
         demo_labels=demo_labels, train_stride=train_stride, epochs=epochs, train_steps=train_steps, lr=lr, lr_scale=lr_scale,
         batch_size=batch_size, max_steps=max_steps, workers=workers, threads=threads, video=video, mpm_url=mpm_url,
         mpm_token=token, reuse_from=reuse_from,

@@ -195,6 +195,46 @@ def test_hindsight_labels_reuse_the_first_runs_stage_0_and_rollouts_and_reload_t
     assert not other.exists()  # refused before anything was written
 
 
+def test_motion_rollouts_are_the_mpm_alone_the_self_training_control(models, first_stage, tmp_path):
+    """--rollout-method motion: the same stages on the MPM's own rollouts (no MCM), so what the
+    MCM's corrections add can be measured; it is not a fine-tuning setting, so it never reuses a
+    Phoenix run's rollouts."""
+    from orchestrator.correction_log import open_log
+
+    def without_mcm(args: list[str]) -> list[str]:
+        i = args.index("--mcm")
+        return args[:i] + args[i + 2:]
+
+    out = tmp_path / "motion"
+    result = cli.invoke(app, without_mcm(_args(models, out, "1", "--rollout-method", "motion", "--trials", "1")))
+    assert result.exit_code == 0, result.output
+    text = " ".join(result.output.split())
+    assert "1 motion rollouts (seeds 300000..300000" in text and "`motion` rollouts from seed 300000" in text
+    record = json.loads((out / "lifelong.json").read_text())
+    assert record["config"]["rollout_method"] == "motion" and record["config"]["mcm"] is None
+    assert record["stages"][1]["trained"] and record["stages"][1]["rollout_successes"] == 0
+    log = open_log(out / "stage_1" / "rollouts")
+    try:
+        assert [(e["seed"], e["method"]) for e in log.episodes()] == [(300000, "motion")]
+    finally:
+        log.close()
+    with h5py.File(out / "stage_1" / "rollouts" / "seed_300000.hdf5") as f:
+        assert f["demo"].attrs["corrections"] == 0 and f["demo"].attrs["mcm_checkpoint_id"] == ""
+
+    def refused(args, *needles):
+        result = cli.invoke(app, args)
+        text = " ".join(result.output.split())
+        assert result.exit_code == 2 and all(n in text for n in needles), result.output
+
+    other = tmp_path / "other"
+    refused(_args(models, other, "1", "--rollout-method", "motion"), "--rollout-method motion runs the MPM alone")
+    refused(without_mcm(_args(models, other, "1")), "--mcm: Phoenix rollouts need the MCM")
+    refused(_args(models, other, "1", "--rollout-method", "human"), "--rollout-method 'human'")
+    refused(without_mcm(_args(models, other, "2", "--rollout-method", "motion", "--reuse-from", str(first_stage))),
+            "rollout_method: 'phoenix' there, 'motion' here")
+    assert not other.exists()
+
+
 def test_the_demos_labels_are_a_fine_tuning_setting_and_the_rest_of_the_run_is_not(tmp_path):
     from orchestrator.lifelong import FINE_TUNING_ONLY, LifelongConfig, differences
 
