@@ -276,13 +276,14 @@ def rollout_share(task: str, policy: Path, mpm: Path, mcm: Path | None, seeds: S
     camera = runner.config.image_key.removesuffix("_image")
     method = "phoenix" if mcm is not None else "motion"
     mpm_view = checkpoint_camera(mpm)
-    views = (camera, mpm_view) if mcm is None else (camera, mpm_view, checkpoint_camera(mcm))
+    mcm_view = None if mcm is None else checkpoint_camera(mcm)
+    views = tuple(dict.fromkeys(v for v in (camera, mpm_view, mcm_view) if v is not None))
     # Built from the lifelong run's rollout seed in every stage and worker, so a rollout does
     # not depend on how the seeds were split (robosuite draws some sizes when a model is built).
-    env = LocalEnvironment(task, cameras=tuple(dict.fromkeys(views)), image_size=runner.config.image_size, seed=env_seed)
+    env = LocalEnvironment(task, cameras=views, image_size=runner.config.image_size, seed=env_seed)
     steps_of = recording(env)
     instructor = MPMInstructor(mpm, env.task_text, mpm_view)
-    corrector = None if mcm is None else MCMCorrector(mcm, env.task_text, views[-1])
+    corrector = None if mcm is None else MCMCorrector(mcm, env.task_text, mcm_view)
     actor = LocalPolicyActor(runner)
     mcm_ids = None if corrector is None else _mllm_ids(corrector)
     ids = {"policy": runner.meta.checkpoint_id, "mpm": (_mllm_ids(instructor) or {}).get("checkpoint_id"),
@@ -950,7 +951,7 @@ def write_table(record: dict, path: Path) -> Path:
     cfg = record["config"]
     lines = [f"# Lifelong learning: {cfg['task']}", "",
              (f"MPM alone (`motion`) on seeds {cfg['seed']}..{cfg['seed'] + cfg['trials'] - 1} after each stage; "
-              f"`{cfg.get('rollout_method', 'phoenix')}` rollouts from seed {cfg['rollout_seed']}, kept: {cfg['keep']}, labels between ticks: "
+              f"`{recorded_value(cfg, 'rollout_method')}` rollouts from seed {cfg['rollout_seed']}, kept: {cfg['keep']}, labels between ticks: "
               f"{cfg['labels']}, {cfg['mix']:g} demo frame(s) per rollout frame, replay: {cfg['replay']}."), "",
              "| stage | rollouts | rollout successes | kept (this stage) | train frames (rollouts + demos) | MPM alone | 95% interval | against stage 0: won / lost (sign test p) | MPM checkpoint |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -990,7 +991,7 @@ def plot_curve(record: dict, path: Path) -> Path:
     cfg = record["config"]
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.errorbar(x, rate, yerr=[low, high], marker="o", capsize=4, label=f"MPM alone, labels {cfg['labels']}")
-    ax.set_xlabel(f"cumulative {cfg.get('rollout_method', 'phoenix')} rollouts")
+    ax.set_xlabel(f"cumulative {recorded_value(cfg, 'rollout_method')} rollouts")
     ax.set_ylabel(f"success over {cfg['trials']} trials (%)")
     ax.set_ylim(0, 100)
     ax.set_xticks(x)
