@@ -8,7 +8,10 @@ Stage by stage (the paper's section 3.4; issue 13, section 4):
    simulator state, proprio and executed action, its ticks (proposal, decision) and the model
    XML (`stage_k/rollouts/seed_N.hdf5`, a robomimic demo group), and every tick goes to the
    correction log (`stage_k/rollouts/log.sqlite`). `rollout_method="motion"` rolls out the MPM
-   alone instead: the self-training control, what the same stages learn without the MCM.
+   alone instead: the self-training control, what the same stages learn without the MCM; and
+   `rollout_method="corrector"` has the scripted corrector (the paper's human, in simulation)
+   check every proposal under the frozen failure rule of the task and the MPM's camera: the
+   human-in-the-loop ceiling, what a perfect MCM's rollouts would teach.
 2. The kept rollouts (successful ones; `keep="all"` keeps every one) of this stage and, with
    `replay`, of the stages before, get their frames re-rendered from the stored states at every
    control step (`stage_k/train_rollouts.hdf5`), and each step a label (`labels`):
@@ -55,7 +58,8 @@ episodes and 50 rollouts, about 30 s each, plus 3 fine-tunings):
 `benchmarks/lifelong_curve.py` runs it for both labelings and puts the curves side by side.
 `--reuse-from` another run that differs only in fine-tuning settings (labels, mix, epochs, ...)
 copies its stage-0 evaluation and stage-1 rollouts, which those settings cannot change, instead
-of running them again (an hour of a Stack_D0 curve on 2 cores).
+of running them again (an hour of a Stack_D0 curve on 2 cores); one that differs in who rolls
+out too (`--rollout-method`, `--mcm`, `--rollout-seed`) gives its stage-0 evaluation only.
 """
 
 from __future__ import annotations
@@ -77,9 +81,11 @@ DEFAULT_ROLLOUT_SEED = 300_000
 # label mode -> rollout file dataset; "oracle" is written before a stage trains (oracle_label_rollouts)
 LABELS = {"tick": "motion_index_tick", "hindsight": "motion_index", "oracle": "motion_index_oracle"}
 KEEP = ("success", "all")
-# Who runs the rollouts: Phoenix (MPM + MCM, the paper's), or the MPM alone (`motion`): the control
-# that tells what the MCM's corrections add over the MPM's own successes (self-training).
-ROLLOUT_METHODS = ("phoenix", "motion")
+# Who runs the rollouts: Phoenix (MPM + MCM, the paper's); the MPM alone (`motion`): the control
+# that tells what the MCM's corrections add over the MPM's own successes (self-training); or the
+# MPM checked by the scripted corrector under the frozen rule (`corrector`): a perfect MCM, the
+# human-in-the-loop ceiling of what corrected rollouts teach.
+ROLLOUT_METHODS = ("phoenix", "motion", "corrector")
 INIT = ("previous", "base")  # what each stage fine-tunes from
 RECORD_FILE = "lifelong.json"
 STAGE_FILE = "stage.json"
@@ -100,7 +106,7 @@ class LifelongConfig:
     task: str
     policy: Path
     mpm: Path  # the MPM of stage 0
-    mcm: Path | None  # the MCM of the rollouts (None: --rollout-method motion)
+    mcm: Path | None  # the MCM of the rollouts (None: --rollout-method motion or corrector)
     demos: Path  # the expert demonstrations mixed in (robomimic HDF5, annotated)
     rollouts: tuple[int, ...]  # cumulative rollouts after each stage, e.g. (10, 30, 50)
     out: Path
@@ -110,7 +116,7 @@ class LifelongConfig:
     rollout_seed: int = DEFAULT_ROLLOUT_SEED
     labels: str = "tick"  # tick | hindsight | oracle: the label of the steps between ticks
     keep: str = "success"  # success | all: which rollouts the MPM learns from
-    rollout_method: str = "phoenix"  # phoenix | motion (the MPM alone: the self-training control)
+    rollout_method: str = "phoenix"  # phoenix | motion (the MPM alone) | corrector (the scripted corrector)
     replay: bool = True  # each stage learns from every kept rollout so far (False: its own only)
     init: str = "previous"  # previous | base: the checkpoint each stage fine-tunes from
     demo_labels: str = "motion_index"  # the demos' label dataset (motion_index_oracle after relabel)
@@ -255,18 +261,32 @@ def write_rollout(path: Path, episode: Episode, steps_of: StepRecorder, threshol
 
 
 def rollout_share(task: str, policy: Path, mpm: Path, mcm: Path | None, seeds: Sequence[int], out: Path, env_seed: int,
-                  threshold: float, max_steps: int | None = None, progress: bool = True, runner=None) -> None:
-    """`phoenix` rollouts from `seeds` into `out/seed_N.hdf5` (those already there are skipped);
-    with no MCM, `motion` rollouts: the MPM alone."""
+                  threshold: float, max_steps: int | None = None, progress: bool = True, runner=None,
+                  method: str | None = None) -> None:
+    """Rollouts from `seeds` into `out/seed_N.hdf5` (those already there are skipped): `phoenix`
+    (MPM + `mcm`), `motion` (the MPM alone) or `corrector` (the MPM checked by the scripted
+    corrector under the frozen rule of the task and the MPM's camera). `method` defaults to
+    phoenix with an MCM, motion without."""
     import torch
     from tqdm import tqdm
 
     from orchestrator.correction_log import CorrectionLog, TickLogger
     from orchestrator.evaluation import _mllm_ids
-    from orchestrator.local import LocalEnvironment, LocalPolicyActor, MCMCorrector, MPMInstructor, checkpoint_camera
+    from orchestrator.local import (
+        LocalEnvironment,
+        LocalPolicyActor,
+        MCMCorrector,
+        MPMInstructor,
+        ScriptedCorrectorAdapter,
+        checkpoint_camera,
+    )
     from orchestrator.rollout import run_episode
     from services.policy.inference import PolicyRunner
+    from services.simulator.correction import FailureRule, frozen_rule
 
+    method = method or ("phoenix" if mcm is not None else "motion")
+    if (method == "phoenix") != (mcm is not None) or method not in ROLLOUT_METHODS:
+        raise ValueError(f"rollout method {method!r} with mcm={mcm}: phoenix needs an MCM, motion and corrector none")
     out.mkdir(parents=True, exist_ok=True)
     todo = [s for s in seeds if not (out / f"seed_{s}.hdf5").is_file()]
     if not todo:
@@ -274,7 +294,6 @@ def rollout_share(task: str, policy: Path, mpm: Path, mcm: Path | None, seeds: S
     torch.set_num_threads(1)
     runner = runner or PolicyRunner.from_checkpoint(policy)
     camera = runner.config.image_key.removesuffix("_image")
-    method = "phoenix" if mcm is not None else "motion"
     mpm_view = checkpoint_camera(mpm)
     mcm_view = None if mcm is None else checkpoint_camera(mcm)
     views = tuple(dict.fromkeys(v for v in (camera, mpm_view, mcm_view) if v is not None))
@@ -283,14 +302,18 @@ def rollout_share(task: str, policy: Path, mpm: Path, mcm: Path | None, seeds: S
     env = LocalEnvironment(task, cameras=views, image_size=runner.config.image_size, seed=env_seed)
     steps_of = recording(env)
     instructor = MPMInstructor(mpm, env.task_text, mpm_view)
-    corrector = None if mcm is None else MCMCorrector(mcm, env.task_text, mcm_view)
+    rule = frozen_rule(task, mpm_view or camera) if method == "corrector" else None
+    if method == "corrector":  # the privileged corrector: judges at the environment's own state
+        corrector = ScriptedCorrectorAdapter(env, task, threshold, rule=FailureRule.parse(rule))
+    else:
+        corrector = None if mcm is None else MCMCorrector(mcm, env.task_text, mcm_view)
     actor = LocalPolicyActor(runner)
-    mcm_ids = None if corrector is None else _mllm_ids(corrector)
+    mcm_ids = _mllm_ids(corrector) if method == "phoenix" else None
     ids = {"policy": runner.meta.checkpoint_id, "mpm": (_mllm_ids(instructor) or {}).get("checkpoint_id"),
            "mcm": (mcm_ids or {}).get("checkpoint_id")}
     log = CorrectionLog(out)
     run_id = log.start_run({"task": task, "method": method, "purpose": "lifelong rollouts", "seeds": list(todo),
-                            "max_steps": max_steps, "env_seed": env_seed},
+                            "max_steps": max_steps, "env_seed": env_seed, "rule": rule},
                            {"policy": {"checkpoint_id": ids["policy"]}, "mpm": _mllm_ids(instructor), "mcm": mcm_ids})
     try:
         for seed in tqdm(todo, desc=f"{method} rollouts {task}", unit="episode", disable=not progress):
@@ -303,6 +326,8 @@ def rollout_share(task: str, policy: Path, mpm: Path, mcm: Path | None, seeds: S
                           {"seed": seed, "task": task, **{f"{k}_checkpoint_id": v or "" for k, v in ids.items()}})
     finally:
         log.close()
+        if corrector is not None and hasattr(corrector, "close"):
+            corrector.close()
         env.close()
 
 
@@ -555,8 +580,9 @@ def check_config(cfg: LifelongConfig) -> None:
         raise LifelongError(f"--rollout-method {cfg.rollout_method!r}: one of {', '.join(ROLLOUT_METHODS)}")
     if cfg.rollout_method == "phoenix" and cfg.mcm is None:
         raise LifelongError("--mcm: Phoenix rollouts need the MCM (or --rollout-method motion for the MPM alone)")
-    if cfg.rollout_method == "motion" and cfg.mcm is not None:
-        raise LifelongError("--mcm: --rollout-method motion runs the MPM alone; leave --mcm out")
+    if cfg.rollout_method in ("motion", "corrector") and cfg.mcm is not None:
+        who = "the MPM alone" if cfg.rollout_method == "motion" else "the MPM with the scripted corrector"
+        raise LifelongError(f"--mcm: --rollout-method {cfg.rollout_method} runs {who}; leave --mcm out")
     if cfg.video not in ("mp4", "gif"):
         raise LifelongError(f"--video {cfg.video!r}: mp4 or gif")
     evaluated = range(cfg.seed, cfg.seed + cfg.trials)
@@ -604,11 +630,15 @@ def _open_record(cfg: LifelongConfig) -> dict:
 # the same stage-0 MPM on the same seeds and roll out the same stage-1 episodes from it.
 FINE_TUNING_ONLY = frozenset({"labels", "demo_labels", "mix", "keep", "replay", "init", "train_stride", "heldout_fraction",
                               "epochs", "train_steps", "lr", "lr_scale", "batch_size"})
+# Settings that change who rolls out, not the stage-0 MPM nor its evaluation: runs that differ in
+# these (and fine-tuning settings) share their stage 0 only.
+ROLLOUTS_ONLY = frozenset({"rollout_method", "mcm", "rollout_seed"})
 
 
-def check_reusable(cfg: LifelongConfig) -> Path:
+def check_reusable(cfg: LifelongConfig) -> tuple[Path, bool]:
     """`cfg.reuse_from`, checked: a lifelong run whose settings differ from this one's only in
-    fine-tuning ones, so its stage-0 evaluation and stage-1 rollouts are this run's too."""
+    fine-tuning ones, so its stage-0 evaluation and stage-1 rollouts are this run's too, or also
+    in who rolls out, so its stage-0 evaluation is. Returns the run and whether its rollouts are."""
     source = Path(cfg.reuse_from)
     path = source / RECORD_FILE
     if not path.is_file():
@@ -618,18 +648,20 @@ def check_reusable(cfg: LifelongConfig) -> Path:
     theirs = json.loads(path.read_text())
     if theirs.get("format") != FORMAT:
         raise LifelongError(f"--reuse-from {path}: format {theirs.get('format')!r}, this version writes {FORMAT}")
-    differ = [f"{k}: {there!r} there, {here!r} here" for k, there, here in differences(theirs["config"], cfg, FINE_TUNING_ONLY)]
+    differ = [f"{k}: {there!r} there, {here!r} here"
+              for k, there, here in differences(theirs["config"], cfg, FINE_TUNING_ONLY | ROLLOUTS_ONLY)]
     if differ:
-        raise LifelongError(f"--reuse-from {source}: its stages 0 and 1 are not this run's ({'; '.join(differ)}); "
-                            f"only fine-tuning settings may differ ({', '.join(sorted(FINE_TUNING_ONLY))})")
-    return source
+        raise LifelongError(f"--reuse-from {source}: its stage 0 is not this run's ({'; '.join(differ)}); only "
+                            f"fine-tuning settings ({', '.join(sorted(FINE_TUNING_ONLY))}) and who rolls out "
+                            f"({', '.join(sorted(ROLLOUTS_ONLY))}) may differ")
+    return source, not differences(theirs["config"], cfg, FINE_TUNING_ONLY)
 
 
-def reuse_first_stage(cfg: LifelongConfig, source: Path, say: Callable[[str], None]) -> dict:
+def reuse_first_stage(cfg: LifelongConfig, source: Path, say: Callable[[str], None], rollouts: bool = True) -> dict:
     """Copy from `source` (`check_reusable`'s) what does not depend on the fine-tuning, so
     comparing labelings (or mixes, epochs, ...) does not evaluate and roll out the same thing
-    twice: its finished stage-0 evaluation and its finished stage-1 rollouts, with their
-    correction log. Only into a stage this run has not finished; returns what it took."""
+    twice: its finished stage-0 evaluation and, with `rollouts`, its finished stage-1 rollouts,
+    with their correction log. Only into a stage this run has not finished; returns what it took."""
     import shutil
     import sqlite3
     from contextlib import closing
@@ -645,7 +677,7 @@ def reuse_first_stage(cfg: LifelongConfig, source: Path, say: Callable[[str], No
     mine, theirs = out / "stage_1" / "rollouts", source / "stage_1" / "rollouts"
     first = range(cfg.rollout_seed, cfg.rollout_seed + cfg.rollouts[0])
     wanted = [s for s in first if (theirs / f"seed_{s}.hdf5").is_file() and not (mine / f"seed_{s}.hdf5").is_file()]
-    if wanted and not (out / "stage_1" / STAGE_FILE).is_file():
+    if rollouts and wanted and not (out / "stage_1" / STAGE_FILE).is_file():
         mine.mkdir(parents=True, exist_ok=True)
         if not (mine / "log.sqlite").exists() and (theirs / "log.sqlite").is_file():
             with closing(sqlite3.connect(theirs / "log.sqlite")) as src, closing(sqlite3.connect(mine / "log.sqlite")) as dst:
@@ -654,8 +686,9 @@ def reuse_first_stage(cfg: LifelongConfig, source: Path, say: Callable[[str], No
             shutil.copy2(theirs / f"seed_{s}.hdf5", mine / f"seed_{s}.hdf5")
         taken["rollouts"] = wanted
     if taken["stage_0"] or taken["rollouts"]:
-        say(f"reused from {source}: {'the stage-0 evaluation and ' if taken['stage_0'] else ''}"
-            f"{len(taken['rollouts'])} stage-1 rollouts")
+        parts = (["the stage-0 evaluation"] if taken["stage_0"] else []) + \
+                ([f"{len(taken['rollouts'])} stage-1 rollouts"] if taken["rollouts"] else [])
+        say(f"reused from {source}: {' and '.join(parts)}")
     return taken
 
 
@@ -743,7 +776,7 @@ class _Run:
         if not todo:
             return
         args = dict(task=cfg.task, policy=cfg.policy, mpm=mpm, mcm=cfg.mcm, out=folder, env_seed=cfg.rollout_seed,
-                    threshold=threshold, max_steps=cfg.max_steps)
+                    threshold=threshold, max_steps=cfg.max_steps, method=cfg.rollout_method)
         if cfg.workers == 1 or len(todo) == 1:
             rollout_share(seeds=todo, progress=cfg.progress, runner=self.runner, **args)
             return
@@ -881,10 +914,10 @@ def run_lifelong(cfg: LifelongConfig, say: Callable[[str], None] = print) -> Lif
     run = _Run(cfg, say)
     _ = run.runner  # loads --policy: a bad one is refused before anything is written
     facts = demo_facts(Path(cfg.demos), cfg.task, run.camera, cfg.demo_labels)
-    source = check_reusable(cfg) if cfg.reuse_from is not None else None
+    source, same_rollouts = check_reusable(cfg) if cfg.reuse_from is not None else (None, False)
     record = _open_record(cfg)
     if source is not None:
-        taken = reuse_first_stage(cfg, source, say)
+        taken = reuse_first_stage(cfg, source, say, rollouts=same_rollouts)
         if taken["stage_0"] or taken["rollouts"]:
             record.setdefault("reused", []).append(taken)
             _write_json(run.out / RECORD_FILE, record)

@@ -35,8 +35,9 @@ def lifelong_command(
                                "hindsight (the annotation of the executed actions) or oracle (the expert's look-ahead from each "
                                "stored state: the ceiling of what perfect corrections teach)"),
     keep: str = typer.Option("success", help="rollouts to learn from: success (the paper's) or all"),
-    rollout_method: str = typer.Option("phoenix", help="who runs the rollouts: phoenix (MPM + MCM, the paper's) or "
-                                       "motion (the MPM alone, no --mcm: the self-training control)"),
+    rollout_method: str = typer.Option("phoenix", help="who runs the rollouts: phoenix (MPM + MCM, the paper's), "
+                                       "motion (the MPM alone, no --mcm: the self-training control) or corrector (the "
+                                       "scripted corrector checks the MPM under the frozen rule, no --mcm: a perfect MCM)"),
     replay: bool = typer.Option(True, help="each stage learns from the kept rollouts of every stage so far"),
     init: str = typer.Option("previous", help="what each stage fine-tunes from: previous (the last stage's MPM, the "
                              "paper's) or base (the starting MPM every stage: errors do not compound)"),
@@ -59,12 +60,14 @@ def lifelong_command(
     mpm_token_env: Optional[str] = typer.Option(None, help="environment variable holding that server's bearer token"),
     reuse_from: Optional[Path] = typer.Option(None, help="another lifelong run that differs only in fine-tuning "
                                               "settings (--labels, --mix, --epochs, ...): its stage-0 evaluation and "
-                                              "stage-1 rollouts are copied, not run again"),
+                                              "stage-1 rollouts are copied, not run again; one that differs in who rolls "
+                                              "out too (--rollout-method, --mcm, --rollout-seed): its stage-0 evaluation"),
 ) -> None:
     """Lifelong learning: Phoenix rollouts -> co-fine-tune the MPM -> evaluate it alone, stage by stage.
 
     `--rollout-method motion` runs the same stages on the MPM's own rollouts: the control that
-    says what the MCM's corrections add over self-training.
+    says what the MCM's corrections add over self-training; `--rollout-method corrector` on
+    rollouts corrected by the scripted corrector: what a perfect MCM's corrections would teach.
     """
     from phoenix.serving import token_from_env
 

@@ -189,29 +189,33 @@ def test_hindsight_labels_reuse_the_first_runs_stage_0_and_rollouts_and_reload_t
 
     other = tmp_path / "other"
     refused(_args(models, other, "2", "--trials", "3", "--reuse-from", str(first_stage)),
-            "--reuse-from", "trials: 2 there, 3 here", "only fine-tuning settings may differ")
+            "--reuse-from", "its stage 0 is not this run's", "trials: 2 there, 3 here", "who rolls out")
     refused(_args(models, other, "2", "--reuse-from", str(tmp_path)), "--reuse-from", "not a lifelong run")
     refused(_args(models, first_stage, "2", "--reuse-from", str(first_stage)), "that is --out itself")
     assert not other.exists()  # refused before anything was written
 
 
+def _without_mcm(args: list[str]) -> list[str]:
+    i = args.index("--mcm")
+    return args[:i] + args[i + 2:]
+
+
 def test_motion_rollouts_are_the_mpm_alone_the_self_training_control(models, first_stage, tmp_path):
     """--rollout-method motion: the same stages on the MPM's own rollouts (no MCM), so what the
-    MCM's corrections add can be measured; it is not a fine-tuning setting, so it never reuses a
-    Phoenix run's rollouts."""
+    MCM's corrections add can be measured. Who rolls out is not a fine-tuning setting: from a
+    Phoenix run it reuses the stage-0 evaluation, never the rollouts."""
     from orchestrator.correction_log import open_log
 
-    def without_mcm(args: list[str]) -> list[str]:
-        i = args.index("--mcm")
-        return args[:i] + args[i + 2:]
-
     out = tmp_path / "motion"
-    result = cli.invoke(app, without_mcm(_args(models, out, "1", "--rollout-method", "motion", "--trials", "1")))
+    result = cli.invoke(app, _without_mcm(_args(models, out, "1", "--rollout-method", "motion",
+                                                "--reuse-from", str(first_stage))))
     assert result.exit_code == 0, result.output
     text = " ".join(result.output.split())
-    assert "1 motion rollouts (seeds 300000..300000" in text and "`motion` rollouts from seed 300000" in text
+    assert f"reused from {first_stage}: the stage-0 evaluation" in text and "stage-1 rollouts" not in text
+    assert "1 motion rollouts (seeds 300000..300000, 0 done before)" in text and "`motion` rollouts from seed 300000" in text
     record = json.loads((out / "lifelong.json").read_text())
     assert record["config"]["rollout_method"] == "motion" and record["config"]["mcm"] is None
+    assert record["reused"][0]["stage_0"] and record["reused"][0]["rollouts"] == []
     assert record["stages"][1]["trained"] and record["stages"][1]["rollout_successes"] == 0
     log = open_log(out / "stage_1" / "rollouts")
     try:
@@ -228,11 +232,43 @@ def test_motion_rollouts_are_the_mpm_alone_the_self_training_control(models, fir
 
     other = tmp_path / "other"
     refused(_args(models, other, "1", "--rollout-method", "motion"), "--rollout-method motion runs the MPM alone")
-    refused(without_mcm(_args(models, other, "1")), "--mcm: Phoenix rollouts need the MCM")
+    refused(_args(models, other, "1", "--rollout-method", "corrector"), "--rollout-method corrector runs the MPM with the scripted")
+    refused(_without_mcm(_args(models, other, "1")), "--mcm: Phoenix rollouts need the MCM")
     refused(_args(models, other, "1", "--rollout-method", "human"), "--rollout-method 'human'")
-    refused(without_mcm(_args(models, other, "2", "--rollout-method", "motion", "--reuse-from", str(first_stage))),
-            "rollout_method: 'phoenix' there, 'motion' here")
     assert not other.exists()
+
+
+def test_corrector_rollouts_are_corrected_by_the_scripted_corrector_under_the_frozen_rule(models, first_stage, tmp_path):
+    """--rollout-method corrector: a perfect MCM, the privileged scripted corrector, checks every
+    proposal under the frozen rule of the task and the MPM's camera; its fixes are the decided
+    instructions the tick labels teach."""
+    from orchestrator.correction_log import open_log
+    from orchestrator.local import checkpoint_camera
+    from services.simulator.correction import frozen_rule
+
+    out = tmp_path / "corrector"
+    result = cli.invoke(app, _without_mcm(_args(models, out, "2", "--rollout-method", "corrector",
+                                                "--reuse-from", str(first_stage))))
+    assert result.exit_code == 0, result.output
+    assert "2 corrector rollouts (seeds 300000..300001" in " ".join(result.output.split())
+    record = json.loads((out / "lifelong.json").read_text())
+    assert record["config"]["rollout_method"] == "corrector" and record["stages"][1]["trained"]
+    log = open_log(out / "stage_1" / "rollouts")
+    try:
+        [run] = log.runs()
+        assert run["config"]["rule"] == frozen_rule("Lift", checkpoint_camera(models["mpm"]) or "agentview")
+        assert [e["method"] for e in log.episodes()] == ["corrector", "corrector"]
+        ticks = log.ticks()
+    finally:
+        log.close()
+    # every tick was judged at the privileged state (the expert's phase is the scripted corrector's)
+    assert ticks and all(t["phase"] for t in ticks)
+    assert all((t["decided_by"] == "corrector") == bool(t["failure"]) for t in ticks)
+    for seed in (300000, 300001):
+        with h5py.File(out / "stage_1" / "rollouts" / f"seed_{seed}.hdf5") as f:
+            failure, proposal, decided = (f["demo"]["ticks"][k][()] for k in ("failure", "proposal", "decided"))
+            assert f["demo"].attrs["corrections"] == int((decided != proposal).sum())
+            assert (decided[~failure] == proposal[~failure]).all()  # no failure: the MPM's own instruction runs
 
 
 def test_the_demos_labels_are_a_fine_tuning_setting_and_the_rest_of_the_run_is_not(tmp_path):
