@@ -10,8 +10,9 @@ Stage by stage (the paper's section 3.4; issue 13, section 4):
    correction log (`stage_k/rollouts/log.sqlite`). `rollout_method="motion"` rolls out the MPM
    alone instead: the self-training control, what the same stages learn without the MCM; and
    `rollout_method="corrector"` has the scripted corrector (the paper's human, in simulation)
-   check every proposal under the frozen failure rule of the task and the MPM's camera: the
-   human-in-the-loop ceiling, what a perfect MCM's rollouts would teach.
+   check every proposal under the frozen failure rule of the task and the MPM's camera (or
+   `correct_kinds`; `all` corrects every disagreement with the oracle): the human-in-the-loop
+   ceiling, what a perfect MCM's rollouts would teach.
 2. The kept rollouts (successful ones; `keep="all"` keeps every one) of this stage and, with
    `replay`, of the stages before, get their frames re-rendered from the stored states at every
    control step (`stage_k/train_rollouts.hdf5`), and each step a label (`labels`):
@@ -117,6 +118,7 @@ class LifelongConfig:
     labels: str = "tick"  # tick | hindsight | oracle: the label of the steps between ticks
     keep: str = "success"  # success | all: which rollouts the MPM learns from
     rollout_method: str = "phoenix"  # phoenix | motion (the MPM alone) | corrector (the scripted corrector)
+    correct_kinds: str | None = None  # corrector: its failure rule (None: the frozen rule of the task and MPM camera)
     replay: bool = True  # each stage learns from every kept rollout so far (False: its own only)
     init: str = "previous"  # previous | base: the checkpoint each stage fine-tunes from
     demo_labels: str = "motion_index"  # the demos' label dataset (motion_index_oracle after relabel)
@@ -262,11 +264,11 @@ def write_rollout(path: Path, episode: Episode, steps_of: StepRecorder, threshol
 
 def rollout_share(task: str, policy: Path, mpm: Path, mcm: Path | None, seeds: Sequence[int], out: Path, env_seed: int,
                   threshold: float, max_steps: int | None = None, progress: bool = True, runner=None,
-                  method: str | None = None) -> None:
+                  method: str | None = None, rule: str | None = None) -> None:
     """Rollouts from `seeds` into `out/seed_N.hdf5` (those already there are skipped): `phoenix`
     (MPM + `mcm`), `motion` (the MPM alone) or `corrector` (the MPM checked by the scripted
-    corrector under the frozen rule of the task and the MPM's camera). `method` defaults to
-    phoenix with an MCM, motion without."""
+    corrector under `rule`, by default the frozen rule of the task and the MPM's camera).
+    `method` defaults to phoenix with an MCM, motion without."""
     import torch
     from tqdm import tqdm
 
@@ -302,7 +304,7 @@ def rollout_share(task: str, policy: Path, mpm: Path, mcm: Path | None, seeds: S
     env = LocalEnvironment(task, cameras=views, image_size=runner.config.image_size, seed=env_seed)
     steps_of = recording(env)
     instructor = MPMInstructor(mpm, env.task_text, mpm_view)
-    rule = frozen_rule(task, mpm_view or camera) if method == "corrector" else None
+    rule = (rule or frozen_rule(task, mpm_view or camera)) if method == "corrector" else None
     if method == "corrector":  # the privileged corrector: judges at the environment's own state
         corrector = ScriptedCorrectorAdapter(env, task, threshold, rule=FailureRule.parse(rule))
     else:
@@ -583,6 +585,15 @@ def check_config(cfg: LifelongConfig) -> None:
     if cfg.rollout_method in ("motion", "corrector") and cfg.mcm is not None:
         who = "the MPM alone" if cfg.rollout_method == "motion" else "the MPM with the scripted corrector"
         raise LifelongError(f"--mcm: --rollout-method {cfg.rollout_method} runs {who}; leave --mcm out")
+    if cfg.correct_kinds is not None:
+        from services.simulator.correction import FailureRule
+
+        if cfg.rollout_method != "corrector":
+            raise LifelongError("--correct-kinds: the scripted corrector's rule, for --rollout-method corrector only")
+        try:
+            FailureRule.parse(cfg.correct_kinds)
+        except ValueError as exc:
+            raise LifelongError(f"--correct-kinds: {exc}") from None
     if cfg.video not in ("mp4", "gif"):
         raise LifelongError(f"--video {cfg.video!r}: mp4 or gif")
     evaluated = range(cfg.seed, cfg.seed + cfg.trials)
@@ -632,7 +643,7 @@ FINE_TUNING_ONLY = frozenset({"labels", "demo_labels", "mix", "keep", "replay", 
                               "epochs", "train_steps", "lr", "lr_scale", "batch_size"})
 # Settings that change who rolls out, not the stage-0 MPM nor its evaluation: runs that differ in
 # these (and fine-tuning settings) share their stage 0 only.
-ROLLOUTS_ONLY = frozenset({"rollout_method", "mcm", "rollout_seed"})
+ROLLOUTS_ONLY = frozenset({"rollout_method", "correct_kinds", "mcm", "rollout_seed"})
 
 
 def check_reusable(cfg: LifelongConfig) -> tuple[Path, bool]:
@@ -776,7 +787,7 @@ class _Run:
         if not todo:
             return
         args = dict(task=cfg.task, policy=cfg.policy, mpm=mpm, mcm=cfg.mcm, out=folder, env_seed=cfg.rollout_seed,
-                    threshold=threshold, max_steps=cfg.max_steps, method=cfg.rollout_method)
+                    threshold=threshold, max_steps=cfg.max_steps, method=cfg.rollout_method, rule=cfg.correct_kinds)
         if cfg.workers == 1 or len(todo) == 1:
             rollout_share(seeds=todo, progress=cfg.progress, runner=self.runner, **args)
             return
@@ -978,13 +989,20 @@ def run_lifelong(cfg: LifelongConfig, say: Callable[[str], None] = print) -> Lif
 
 
 # -- the report ---------------------------------------------------------------------------------
+def _rule_note(cfg: dict) -> str:
+    """' (rule: ...)' for the scripted corrector's rollouts, naming its failure rule."""
+    if recorded_value(cfg, "rollout_method") != "corrector":
+        return ""
+    return f" (rule: {cfg.get('correct_kinds') or 'the frozen rule of the task and the MPM camera'})"
+
+
 def write_table(record: dict, path: Path) -> Path:
     from orchestrator.evaluation import paired_outcomes, sign_test
 
     cfg = record["config"]
     lines = [f"# Lifelong learning: {cfg['task']}", "",
              (f"MPM alone (`motion`) on seeds {cfg['seed']}..{cfg['seed'] + cfg['trials'] - 1} after each stage; "
-              f"`{recorded_value(cfg, 'rollout_method')}` rollouts from seed {cfg['rollout_seed']}, kept: {cfg['keep']}, labels between ticks: "
+              f"`{recorded_value(cfg, 'rollout_method')}` rollouts{_rule_note(cfg)} from seed {cfg['rollout_seed']}, kept: {cfg['keep']}, labels between ticks: "
               f"{cfg['labels']}, {cfg['mix']:g} demo frame(s) per rollout frame, replay: {cfg['replay']}."), "",
              "| stage | rollouts | rollout successes | kept (this stage) | train frames (rollouts + demos) | MPM alone | 95% interval | against stage 0: won / lost (sign test p) | MPM checkpoint |",
              "|---|---|---|---|---|---|---|---|---|"]

@@ -38,6 +38,9 @@ def lifelong_command(
     rollout_method: str = typer.Option("phoenix", help="who runs the rollouts: phoenix (MPM + MCM, the paper's), "
                                        "motion (the MPM alone, no --mcm: the self-training control) or corrector (the "
                                        "scripted corrector checks the MPM under the frozen rule, no --mcm: a perfect MCM)"),
+    correct_kinds: Optional[str] = typer.Option(None, help="--rollout-method corrector: the disagreement kinds it "
+                                                "corrects (see eval policy --correct-kinds; all: every one); default: "
+                                                "the frozen rule of the task and the MPM's camera"),
     replay: bool = typer.Option(True, help="each stage learns from the kept rollouts of every stage so far"),
     init: str = typer.Option("previous", help="what each stage fine-tunes from: previous (the last stage's MPM, the "
                              "paper's) or base (the starting MPM every stage: errors do not compound)"),
@@ -61,7 +64,8 @@ def lifelong_command(
     reuse_from: Optional[Path] = typer.Option(None, help="another lifelong run that differs only in fine-tuning "
                                               "settings (--labels, --mix, --epochs, ...): its stage-0 evaluation and "
                                               "stage-1 rollouts are copied, not run again; one that differs in who rolls "
-                                              "out too (--rollout-method, --mcm, --rollout-seed): its stage-0 evaluation"),
+                                              "out too (--rollout-method, --correct-kinds, --mcm, --rollout-seed): its stage-0 "
+                                              "evaluation"),
 ) -> None:
     """Lifelong learning: Phoenix rollouts -> co-fine-tune the MPM -> evaluate it alone, stage by stage.
 
@@ -80,7 +84,7 @@ def lifelong_command(
     cfg = LifelongConfig(
         task=task, policy=policy, mpm=mpm, mcm=mcm, demos=demos, rollouts=_counts(rollouts), out=out, mix=mix,
         trials=trials, seed=seed, rollout_seed=rollout_seed, labels=labels, keep=keep, rollout_method=rollout_method,
-        replay=replay, init=init,
+        correct_kinds=correct_kinds, replay=replay, init=init,
         demo_labels=demo_labels, train_stride=train_stride, epochs=epochs, train_steps=train_steps, lr=lr, lr_scale=lr_scale,
         batch_size=batch_size, max_steps=max_steps, workers=workers, threads=threads, video=video, mpm_url=mpm_url,
         mpm_token=token, reuse_from=reuse_from,

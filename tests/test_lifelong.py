@@ -246,6 +246,15 @@ def test_corrector_rollouts_are_corrected_by_the_scripted_corrector_under_the_fr
     from orchestrator.local import checkpoint_camera
     from services.simulator.correction import frozen_rule
 
+    def rollouts(out):
+        log = open_log(out / "stage_1" / "rollouts")
+        try:
+            [run] = log.runs()
+            assert [e["method"] for e in log.episodes()] == ["corrector", "corrector"]
+            return run["config"]["rule"], log.ticks()
+        finally:
+            log.close()
+
     out = tmp_path / "corrector"
     result = cli.invoke(app, _without_mcm(_args(models, out, "2", "--rollout-method", "corrector",
                                                 "--reuse-from", str(first_stage))))
@@ -253,14 +262,9 @@ def test_corrector_rollouts_are_corrected_by_the_scripted_corrector_under_the_fr
     assert "2 corrector rollouts (seeds 300000..300001" in " ".join(result.output.split())
     record = json.loads((out / "lifelong.json").read_text())
     assert record["config"]["rollout_method"] == "corrector" and record["stages"][1]["trained"]
-    log = open_log(out / "stage_1" / "rollouts")
-    try:
-        [run] = log.runs()
-        assert run["config"]["rule"] == frozen_rule("Lift", checkpoint_camera(models["mpm"]) or "agentview")
-        assert [e["method"] for e in log.episodes()] == ["corrector", "corrector"]
-        ticks = log.ticks()
-    finally:
-        log.close()
+    assert "`corrector` rollouts (rule: the frozen rule" in (out / "lifelong.md").read_text()
+    rule, ticks = rollouts(out)
+    assert rule == frozen_rule("Lift", checkpoint_camera(models["mpm"]) or "agentview")
     # every tick was judged at the privileged state (the expert's phase is the scripted corrector's)
     assert ticks and all(t["phase"] for t in ticks)
     assert all((t["decided_by"] == "corrector") == bool(t["failure"]) for t in ticks)
@@ -269,6 +273,22 @@ def test_corrector_rollouts_are_corrected_by_the_scripted_corrector_under_the_fr
             failure, proposal, decided = (f["demo"]["ticks"][k][()] for k in ("failure", "proposal", "decided"))
             assert f["demo"].attrs["corrections"] == int((decided != proposal).sum())
             assert (decided[~failure] == proposal[~failure]).all()  # no failure: the MPM's own instruction runs
+
+    # --correct-kinds all: every disagreement with the oracle is corrected, so every tick runs the oracle's
+    every = tmp_path / "every"
+    result = cli.invoke(app, _without_mcm(_args(models, every, "2", "--rollout-method", "corrector", "--correct-kinds",
+                                                "all", "--reuse-from", str(out))))
+    assert result.exit_code == 0, result.output
+    assert "the stage-0 evaluation" in result.output and "`corrector` rollouts (rule: all)" in (every / "lifelong.md").read_text()
+    rule, ticks = rollouts(every)
+    assert rule == "all" and all(t["failure"] == (t["disagreement"] is not None) for t in ticks)
+    for args, needle in ((_args(models, tmp_path / "refused", "2", "--correct-kinds", "all"),
+                          "for --rollout-method corrector only"),
+                         (_without_mcm(_args(models, tmp_path / "refused", "2", "--rollout-method", "corrector",
+                                             "--correct-kinds", "nonsense")), "--correct-kinds: unknown")):
+        result = cli.invoke(app, args)
+        assert result.exit_code == 2 and needle in " ".join(result.output.split()), result.output
+    assert not (tmp_path / "refused").exists()
 
 
 def test_the_demos_labels_are_a_fine_tuning_setting_and_the_rest_of_the_run_is_not(tmp_path):
