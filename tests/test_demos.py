@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import h5py
 import numpy as np
@@ -122,6 +123,18 @@ def test_subset_copies_the_first_demos_as_a_collection_cut_after_them(lift_file,
     assert "the source file itself" in refused(str(lift_file), "--first", "1", "--out", str(lift_file), "--overwrite")
     assert "no such file" in refused(str(tmp_path / "none.hdf5"), "--first", "1", "--out", str(tmp_path / "y.hdf5"))
     assert not (tmp_path / "x.hdf5").exists() and not (tmp_path / "y.hdf5").exists()
+
+    # a numbering gap (a resume after a demo cut mid-write): the demos are taken in order, renumbered
+    gapped = tmp_path / "gapped.hdf5"
+    shutil.copy(lift_file, gapped)
+    with h5py.File(gapped, "a") as f:
+        f["data"].move("demo_1", "demo_5")
+    result = runner.invoke(app, ["demos", "subset", str(gapped), "--first", "2", "--out", str(tmp_path / "renumbered.hdf5")])
+    assert result.exit_code == 0, result.output
+    with h5py.File(lift_file) as f, h5py.File(tmp_path / "renumbered.hdf5") as g:
+        assert list(g["data"].keys()) == ["demo_0", "demo_1"]
+        assert np.array_equal(g["data/demo_1/actions"][()], f["data/demo_1/actions"][()])
+        assert json.loads(g["data"].attrs["phoenix_subset"])["renamed"] == {"demo_5": "demo_1"}
 
 
 def test_an_interrupted_run_leaves_a_valid_file_with_the_finished_demos(tmp_path, monkeypatch):

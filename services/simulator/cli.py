@@ -191,7 +191,7 @@ def demos_relabel(
 
 def demos_subset(
     file: Path = typer.Argument(..., help="demo file collected by `phoenix demos collect`"),
-    first: int = typer.Option(..., min=1, help="keep demo_0 .. demo_{N-1}"),
+    first: int = typer.Option(..., min=1, help="keep the first N demos (renumbered demo_0 .. demo_{N-1} if the file has gaps)"),
     out: Path = typer.Option(..., help="the new file"),
     overwrite: bool = typer.Option(False, help="replace OUT if it exists"),
 ) -> None:

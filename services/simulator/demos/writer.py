@@ -156,10 +156,12 @@ def _check_same(path: Path, what: str, stored: object, requested: object) -> Non
 
 
 def write_first_demos(source: Path, out: Path, first: int, overwrite: bool = False) -> tuple[int, int]:
-    """Copy the first `first` demos of a collected file (demo_0 .. demo_{first-1}, with every
-    attribute) to `out`; returns (demos, steps). The copy reads as a collection interrupted after
-    those demos: its failed seeds are the ones tried before the last kept demo's seed, so
-    `phoenix demos collect --resume` on it would try the seeds the full collection tried next."""
+    """Copy the first `first` demos of a collected file (in numeric order, with every attribute)
+    to `out` as demo_0 .. demo_{first-1}; returns (demos, steps). A file with gaps in its
+    numbering (a resume after a demo cut mid-write) gets its demos renumbered, the renaming
+    recorded in `phoenix_subset`. The copy reads as a collection interrupted after those demos:
+    its failed seeds are the ones tried before the last kept demo's seed, so `phoenix demos
+    collect --resume` on it would try the seeds the full collection tried next."""
     if out.resolve() == source.resolve():
         raise DatasetError(f"--out {out} is the source file itself")
     if out.exists() and not overwrite:
@@ -171,8 +173,7 @@ def write_first_demos(source: Path, out: Path, first: int, overwrite: bool = Fal
         keys = demo_keys(data)
         if first > len(keys):
             raise DatasetError(f"{source} holds {len(keys)} demos; --first {first} asks for more")
-        if keys[:first] != [f"demo_{i}" for i in range(first)]:
-            raise DatasetError(f"{source}: demos are not numbered demo_0 .. demo_{len(keys) - 1}")
+        names = {key: f"demo_{i}" for i, key in enumerate(keys[:first])}
         seeds = [int(data[k].attrs["seed"]) for k in keys[:first]]
         collection = json.loads(data.attrs[COLLECTION_ATTR])
         collection["failed_seeds"] = [s for s in collection["failed_seeds"] if s < max(seeds)]
@@ -184,11 +185,13 @@ def write_first_demos(source: Path, out: Path, first: int, overwrite: bool = Fal
             group = dst.create_group("data")
             for name, value in data.attrs.items():
                 group.attrs[name] = value
-            for key in keys[:first]:
-                src.copy(data[key], group, name=key)
-            steps = sum(int(group[k].attrs["num_samples"]) for k in keys[:first])
+            for key, name in names.items():
+                src.copy(data[key], group, name=name)
+            steps = sum(int(group[name].attrs["num_samples"]) for name in names.values())
             group.attrs["total"] = steps
             group.attrs[COLLECTION_ATTR] = json.dumps(collection)
-            group.attrs["phoenix_subset"] = json.dumps({"source": str(source), "first": first})
+            renamed = {key: name for key, name in names.items() if key != name}
+            group.attrs["phoenix_subset"] = json.dumps({"source": str(source), "first": first,
+                                                        **({"renamed": renamed} if renamed else {})})
         partial.replace(out)
     return first, steps
