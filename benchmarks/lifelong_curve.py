@@ -57,44 +57,19 @@ def run(args: argparse.Namespace, labels: str, extra: list[str]) -> None:
 
 
 def report(out: Path) -> tuple[Path, Path]:
-    import matplotlib
+    """OUT/curve.md and OUT/curve.png: the labelings' runs side by side (`phoenix lifelong-compare`)."""
+    from orchestrator.lifelong import LifelongError
+    from orchestrator.lifelong_compare import compare
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    records = {labels: json.loads((out / labels / "lifelong.json").read_text())
-               for labels in LABELINGS if (out / labels / "lifelong.json").is_file()}
-    records = {labels: r for labels, r in records.items() if r["stages"]}  # a run just started has none yet
-    if not records:
+    runs = [out / labels for labels in LABELINGS if (out / labels / "lifelong.json").is_file()]
+    runs = [r for r in runs if json.loads((r / "lifelong.json").read_text())["stages"]]  # one just started has none yet
+    if not runs:
         raise SystemExit(f"{out}: no lifelong run yet (run without --report first)")
-    columns = sorted({s["rollouts"] for r in records.values() for s in r["stages"]})
-    lines = ["| labels between ticks | " + " | ".join(f"after {n}" for n in columns) + " | gain |",
-             "|---" * (len(columns) + 2) + "|"]
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for labels, record in records.items():
-        stages = record["stages"]
-        at = {s["rollouts"]: s["eval"] for s in stages}
-        cells = [f"{at[n]['rate']:.0%} ({at[n]['low']:.0%}-{at[n]['high']:.0%})" if n in at else "-" for n in columns]
-        gain = (stages[-1]["eval"]["rate"] - stages[0]["eval"]["rate"]) * 100
-        lines.append(f"| {labels} | " + " | ".join(cells) + f" | {gain:+.0f} points |")
-        x = [s["rollouts"] for s in stages]
-        rate = [s["eval"]["rate"] * 100 for s in stages]
-        yerr = [[r - s["eval"]["low"] * 100 for r, s in zip(rate, stages)],
-                [s["eval"]["high"] * 100 - r for r, s in zip(rate, stages)]]
-        ax.errorbar(x, rate, yerr=yerr, marker="o", capsize=4, label=f"labels {labels}")
-    task, trials = next(iter(records.values()))["config"]["task"], next(iter(records.values()))["config"]["trials"]
-    ax.set(xlabel="cumulative Phoenix rollouts", ylabel=f"MPM alone: success over {trials} trials (%)", ylim=(0, 100),
-           title=f"Lifelong learning on {task} (95% intervals)")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
-    fig.tight_layout()
-    plot = out / "curve.png"
-    fig.savefig(plot, dpi=110)
-    plt.close(fig)
-    table = out / "curve.md"
-    table.write_text(f"MPM alone on {task}, {trials} fixed seeds, after each stage of lifelong learning\n\n"
-                     + "\n".join(lines) + "\n")
-    return table, plot
+    try:
+        return compare(runs, out, names=[f"labels {r.name}" for r in runs], stem="curve",
+                       xlabel="cumulative Phoenix rollouts")
+    except LifelongError as exc:
+        raise SystemExit(str(exc)) from None
 
 
 def main() -> None:

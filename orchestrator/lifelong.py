@@ -1006,7 +1006,7 @@ def write_table(record: dict, path: Path) -> Path:
               f"{cfg['labels']}, {cfg['mix']:g} demo frame(s) per rollout frame, replay: {cfg['replay']}."), "",
              "| stage | rollouts | rollout successes | kept (this stage) | train frames (rollouts + demos) | MPM alone | 95% interval | against stage 0: won / lost (sign test p) | MPM checkpoint |",
              "|---|---|---|---|---|---|---|---|---|"]
-    first = _outcomes(record["stages"][0]) if record["stages"] else {}
+    first = stage_outcomes(record["stages"][0]) if record["stages"] else {}
     for s in record["stages"]:
         e = s["eval"]
         successes = s.get("rollout_successes", s.get("phoenix_successes"))  # the older records' name
@@ -1014,7 +1014,7 @@ def write_table(record: dict, path: Path) -> Path:
         frames = f"{s['samples']['rollouts']} + {s['samples']['demos']}" if s.get("samples") else "-"
         paired = "-"
         if s["stage"]:
-            won, lost = paired_outcomes(first, _outcomes(s))
+            won, lost = paired_outcomes(first, stage_outcomes(s))
             paired = f"{won} / {lost} (p = {sign_test(won, lost):.2f})"
         lines.append(f"| {s['stage']} | {s['rollouts']} | {rolled} | {s.get('kept', '-')} | {frames} | "
                      f"{e['successes']}/{e['trials']} ({e['rate']:.0%}) | {e['low']:.0%}-{e['high']:.0%} | {paired} | "
@@ -1023,7 +1023,8 @@ def write_table(record: dict, path: Path) -> Path:
     return path
 
 
-def _outcomes(stage: dict) -> dict[int, bool]:
+def stage_outcomes(stage: dict) -> dict[int, bool]:
+    """Seed -> success of a stage's evaluation."""
     return {r["seed"]: bool(r["success"]) for r in stage["eval"].get("results", ())}
 
 

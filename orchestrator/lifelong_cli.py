@@ -106,5 +106,25 @@ def lifelong_command(
                   f"numbers {out / 'lifelong.json'}")
 
 
+def lifelong_compare_command(
+    runs: list[Path] = typer.Argument(..., help="lifelong run directories (their `lifelong.json`), evaluated on the "
+                                      "same task, seeds and trials"),
+    out: Path = typer.Option(..., help="where compare.md and compare.png go"),
+    names: Optional[str] = typer.Option(None, help="comma-separated names of the runs (default: their folder names)"),
+) -> None:
+    """Lifelong runs side by side: one table of every run's stages (MPM-alone success with 95%
+    intervals, last stage against stage 0 by seed), every two runs paired by seed, one plot."""
+    from orchestrator.lifelong import LifelongError
+    from orchestrator.lifelong_compare import compare
+
+    try:
+        table, plot = compare(runs, out, names=[n.strip() for n in names.split(",")] if names else None)
+    except LifelongError as exc:
+        fail(str(exc))
+    typer.echo(table.read_text())
+    console.print(f"plot {plot}")
+
+
 def register(groups: dict[str, typer.Typer]) -> None:
     groups["root"].command("lifelong")(lifelong_command)
+    groups["root"].command("lifelong-compare")(lifelong_compare_command)

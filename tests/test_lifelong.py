@@ -291,6 +291,37 @@ def test_corrector_rollouts_are_corrected_by_the_scripted_corrector_under_the_fr
     assert not (tmp_path / "refused").exists()
 
 
+def test_compare_puts_runs_side_by_side_paired_by_seed_and_refuses_other_evaluations(first_stage, tmp_path):
+    """`phoenix lifelong-compare`: one table and one plot of several runs' stages; the second run
+    here is the first's record with two evaluation outcomes of its stage 1 flipped to successes."""
+    record = json.loads((first_stage / "lifelong.json").read_text())
+    other = json.loads(json.dumps(record))
+    other["config"].update(rollout_method="corrector", correct_kinds="all")
+    results = other["stages"][1]["eval"]["results"]
+    for r in results:
+        r["success"] = True
+    other["stages"][1]["eval"].update(successes=len(results), rate=1.0, low=0.34, high=1.0)
+    (tmp_path / "better").mkdir()
+    (tmp_path / "better" / "lifelong.json").write_text(json.dumps(other))
+
+    result = cli.invoke(app, ["lifelong-compare", str(first_stage), str(tmp_path / "better"), "--out", str(tmp_path / "cmp"),
+                              "--names", "phoenix,corrector"])
+    assert result.exit_code == 0, result.output
+    table = (tmp_path / "cmp" / "compare.md").read_text()
+    assert "| phoenix | phoenix rollouts, tick labels | 0/2 = 0% (0%-66%) | 0/2 = 0% (0%-66%) | +0 points | 0 / 0 (p = 1.00) |" in table
+    assert "| corrector | corrector (all) rollouts, tick labels | 0/2 = 0% (0%-66%) | 2/2 = 100% (34%-100%) | +100 points |" in table
+    assert "| corrector against phoenix | 2 / 0 (p = 0.50) |" in table
+    assert (tmp_path / "cmp" / "compare.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    other["config"]["trials"] = 3
+    (tmp_path / "better" / "lifelong.json").write_text(json.dumps(other))
+    for args, needle in (([str(first_stage), str(tmp_path / "better")], "trials 3, but"),
+                         ([str(first_stage), str(tmp_path)], "not a lifelong run"),
+                         ([str(first_stage), "--names", "a,b"], "2 names for 1 runs")):
+        result = cli.invoke(app, ["lifelong-compare", *args, "--out", str(tmp_path / "refused")])
+        assert result.exit_code == 2 and needle in " ".join(result.output.split()), result.output
+
+
 def test_the_demos_labels_are_a_fine_tuning_setting_and_the_rest_of_the_run_is_not(tmp_path):
     from orchestrator.lifelong import FINE_TUNING_ONLY, LifelongConfig, differences
 
