@@ -62,7 +62,8 @@ def _cell(evaluation: dict) -> str:
 
 def _paired(before: dict, after: dict) -> str:
     won, lost = paired_outcomes(stage_outcomes(before), stage_outcomes(after))
-    return f"{won} / {lost} (p = {sign_test(won, lost):.2f})"
+    p = sign_test(won, lost)
+    return f"{won} / {lost} (p = {p:.2f})" if p >= 0.01 else f"{won} / {lost} (p = {p:.1e})"
 
 
 def compare(paths: Sequence[Path], out: Path, names: Sequence[str] | None = None, stem: str = "compare",
@@ -105,9 +106,10 @@ def compare(paths: Sequence[Path], out: Path, names: Sequence[str] | None = None
     table.write_text("\n".join(lines) + "\n")
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for name, record in zip(names, records):
+    dodge = 0.01 * (max(columns) or 1)  # runs drawn a little apart, so equal stages' intervals stay readable
+    for i, (name, record) in enumerate(zip(names, records)):
         stages = record["stages"]
-        x = [s["rollouts"] for s in stages]
+        x = [s["rollouts"] + (i - (len(records) - 1) / 2) * dodge for s in stages]
         rate = [s["eval"]["rate"] * 100 for s in stages]
         yerr = [[r - s["eval"]["low"] * 100 for r, s in zip(rate, stages)],
                 [s["eval"]["high"] * 100 - r for r, s in zip(rate, stages)]]
