@@ -295,6 +295,10 @@ def test_compare_puts_runs_side_by_side_paired_by_seed_and_refuses_other_evaluat
     """`phoenix lifelong-compare`: one table and one plot of several runs' stages; the second run
     here is the first's record with two evaluation outcomes of its stage 1 flipped to successes."""
     record = json.loads((first_stage / "lifelong.json").read_text())
+    record["stages"] = record["stages"][:2]  # stages 0 and 1 (other tests add stages to the shared run)
+    (tmp_path / "first").mkdir()
+    (tmp_path / "first" / "lifelong.json").write_text(json.dumps(record))
+    first_stage = tmp_path / "first"
     other = json.loads(json.dumps(record))
     other["config"].update(rollout_method="corrector", correct_kinds="all")
     results = other["stages"][1]["eval"]["results"]
