@@ -1003,7 +1003,7 @@ def write_table(record: dict, path: Path) -> Path:
     lines = [f"# Lifelong learning: {cfg['task']}", "",
              (f"MPM alone (`motion`) on seeds {cfg['seed']}..{cfg['seed'] + cfg['trials'] - 1} after each stage; "
               f"`{recorded_value(cfg, 'rollout_method')}` rollouts{_rule_note(cfg)} from seed {cfg['rollout_seed']}, kept: {cfg['keep']}, labels between ticks: "
-              f"{cfg['labels']}, {cfg['mix']:g} demo frame(s) per rollout frame, replay: {cfg['replay']}."), "",
+              f"{cfg['labels']}, {cfg['mix']:g} demo frame(s) per rollout frame (at most every demo training frame: the train-frames column says how many), replay: {cfg['replay']}."), "",
              "| stage | rollouts | rollout successes | kept (this stage) | train frames (rollouts + demos) | MPM alone | 95% interval | against stage 0: won / lost (sign test p) | MPM checkpoint |",
              "|---|---|---|---|---|---|---|---|---|"]
     first = stage_outcomes(record["stages"][0]) if record["stages"] else {}
