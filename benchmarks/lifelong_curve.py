@@ -29,7 +29,6 @@ What it costs here (estimate from the parts' measured speeds, 2 cores shared): a
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 from pathlib import Path
@@ -58,14 +57,14 @@ def run(args: argparse.Namespace, labels: str, extra: list[str]) -> None:
 
 def report(out: Path) -> tuple[Path, Path]:
     """OUT/curve.md and OUT/curve.png: the labelings' runs side by side (`phoenix lifelong-compare`)."""
-    from orchestrator.lifelong import LifelongError
+    from orchestrator.lifelong import RECORD_FILE, LifelongError, read_record
     from orchestrator.lifelong_compare import compare
 
-    runs = [out / labels for labels in LABELINGS if (out / labels / "lifelong.json").is_file()]
-    runs = [r for r in runs if json.loads((r / "lifelong.json").read_text())["stages"]]  # one just started has none yet
-    if not runs:
-        raise SystemExit(f"{out}: no lifelong run yet (run without --report first)")
     try:
+        runs = [out / labels for labels in LABELINGS if (out / labels / RECORD_FILE).is_file()]
+        runs = [r for r in runs if read_record(r)["stages"]]  # one just started has none yet
+        if not runs:
+            raise SystemExit(f"{out}: no lifelong run yet (run without --report first)")
         return compare(runs, out, names=[f"labels {r.name}" for r in runs], stem="curve",
                        xlabel="cumulative Phoenix rollouts")
     except LifelongError as exc:

@@ -304,10 +304,11 @@ def rollout_share(task: str, policy: Path, mpm: Path, mcm: Path | None, seeds: S
     env = LocalEnvironment(task, cameras=views, image_size=runner.config.image_size, seed=env_seed)
     steps_of = recording(env)
     instructor = MPMInstructor(mpm, env.task_text, mpm_view)
-    rule = (rule or frozen_rule(task, mpm_view or camera)) if method == "corrector" else None
     if method == "corrector":  # the privileged corrector: judges at the environment's own state
+        rule = rule or frozen_rule(task, mpm_view or camera)
         corrector = ScriptedCorrectorAdapter(env, task, threshold, rule=FailureRule.parse(rule))
     else:
+        rule = None
         corrector = None if mcm is None else MCMCorrector(mcm, env.task_text, mcm_view)
     actor = LocalPolicyActor(runner)
     mcm_ids = _mllm_ids(corrector) if method == "phoenix" else None
@@ -328,7 +329,7 @@ def rollout_share(task: str, policy: Path, mpm: Path, mcm: Path | None, seeds: S
                           {"seed": seed, "task": task, **{f"{k}_checkpoint_id": v or "" for k, v in ids.items()}})
     finally:
         log.close()
-        if corrector is not None and hasattr(corrector, "close"):
+        if corrector is not None:
             corrector.close()
         env.close()
 
@@ -610,6 +611,22 @@ def check_config(cfg: LifelongConfig) -> None:
         raise LifelongError(f"--mpm-url must start with http:// or https://, got {cfg.mpm_url!r}")
 
 
+def read_record(run: Path, option: str = "") -> dict:
+    """A lifelong run's record (`RUN/lifelong.json`); LifelongError, naming `option` if given, when
+    RUN is not a run, the record is not JSON or another version wrote it."""
+    prefix = f"{option} " if option else ""
+    path = Path(run) / RECORD_FILE
+    if not path.is_file():
+        raise LifelongError(f"{prefix}{run}: not a lifelong run (no {RECORD_FILE})")
+    try:
+        record = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise LifelongError(f"{prefix}{path}: not valid JSON ({exc})") from None
+    if record.get("format") != FORMAT:
+        raise LifelongError(f"{prefix}{path}: format {record.get('format')!r}, this version writes {FORMAT}")
+    return record
+
+
 def _open_record(cfg: LifelongConfig) -> dict:
     """OUT's record: created, or read back and checked against this call's configuration."""
     out = Path(cfg.out)
@@ -621,9 +638,7 @@ def _open_record(cfg: LifelongConfig) -> dict:
         record = {"format": FORMAT, "config": cfg.recorded(), "stages": [], "reloads": []}
         _write_json(path, record)
         return record
-    record = json.loads(path.read_text())
-    if record.get("format") != FORMAT:
-        raise LifelongError(f"{path}: format {record.get('format')!r}, this version writes {FORMAT}")
+    record = read_record(out)
     before = record["config"]
     changed = [f"{k}: {theirs!r} -> {ours!r}" for k, theirs, ours in differences(before, cfg)]
     if changed:
@@ -651,14 +666,9 @@ def check_reusable(cfg: LifelongConfig) -> tuple[Path, bool]:
     fine-tuning ones, so its stage-0 evaluation and stage-1 rollouts are this run's too, or also
     in who rolls out, so its stage-0 evaluation is. Returns the run and whether its rollouts are."""
     source = Path(cfg.reuse_from)
-    path = source / RECORD_FILE
-    if not path.is_file():
-        raise LifelongError(f"--reuse-from {source}: not a lifelong run (no {RECORD_FILE})")
+    theirs = read_record(source, "--reuse-from")
     if source.resolve() == Path(cfg.out).resolve():
         raise LifelongError(f"--reuse-from {source}: that is --out itself")
-    theirs = json.loads(path.read_text())
-    if theirs.get("format") != FORMAT:
-        raise LifelongError(f"--reuse-from {path}: format {theirs.get('format')!r}, this version writes {FORMAT}")
     differ = [f"{k}: {there!r} there, {here!r} here"
               for k, there, here in differences(theirs["config"], cfg, FINE_TUNING_ONLY | ROLLOUTS_ONLY)]
     if differ:

@@ -11,13 +11,12 @@ and trials, so the same episodes; anything else is refused with the setting name
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from itertools import combinations
 from pathlib import Path
 
 from orchestrator.evaluation import paired_outcomes, sign_test
-from orchestrator.lifelong import RECORD_FILE, LifelongError, recorded_value, stage_outcomes
+from orchestrator.lifelong import LifelongError, read_record, recorded_value, stage_outcomes
 
 SAME_EVALUATION = ("task", "seed", "trials")  # what makes two runs' stage figures the same episodes
 
@@ -29,13 +28,7 @@ def load_runs(paths: Sequence[Path]) -> list[dict]:
         raise LifelongError("give at least one lifelong run directory")
     records = []
     for path in paths:
-        file = Path(path) / RECORD_FILE
-        if not file.is_file():
-            raise LifelongError(f"{path}: not a lifelong run (no {RECORD_FILE})")
-        try:
-            record = json.loads(file.read_text())
-        except json.JSONDecodeError as exc:
-            raise LifelongError(f"{file}: not valid JSON ({exc})") from None
+        record = read_record(path)
         if not record.get("stages"):
             raise LifelongError(f"{path}: no finished stage yet")
         records.append(record)
