@@ -321,6 +321,26 @@ def _dataset(path: Path):
         fail(str(exc))
 
 
+def _episode_table(dataset, episodes: dict[str, str]):
+    """Episodes per source and failure rule, and how many succeeded: with the online source's
+    rule, its success is the scripted corrector's closed-loop row on the collection's seeds."""
+    from collections import Counter
+
+    from rich.table import Table
+
+    runs: Counter = Counter()
+    wins: Counter = Counter()
+    for episode, row in dataset.finished_episodes().items():
+        if episode in episodes:
+            key = (episodes[episode], row.get("rule", "not recorded"))
+            runs[key] += 1
+            wins[key] += bool(row.get("success"))
+    table = Table("source", "failure rule", "episodes", "succeeded")
+    for (source, rule), n in sorted(runs.items()):
+        table.add_row(source, rule if source != "expert" else "(demos)", str(n), f"{wins[source, rule]} ({wins[source, rule] / n:.0%})")
+    return table
+
+
 @corrections_app.command("inspect")
 def corrections_inspect(
     path: Path = typer.Argument(..., help="dataset directory"),
@@ -338,6 +358,7 @@ def corrections_inspect(
         records = correction_data.balance(records)
     episodes = len({r.episode for r in records})
     console.print(f"{path}: {len(records)} records from {episodes} episodes, {sum(r.failure for r in records)} failures")
+    console.print(_episode_table(dataset, {r.episode: r.source for r in records}))
     for name, counter in correction_data.counts(records).items():
         table = Table(name, "records")
         for key, n in counter.most_common():

@@ -224,7 +224,10 @@ def collect_rollouts(config: CollectConfig) -> CollectSummary:
                     ]
                 for record in records:
                     writer.add(record)
-                writer.finish_episode(episode_id, success=episode.success, steps=episode.steps, seed=seed)
+                # The rule decided which instructions ran (online) and which labels say failure: kept
+                # with the episode, since one dataset may gather runs under different rules.
+                rule = {"rule": config.rule} if config.corrector == "script" else {}
+                writer.finish_episode(episode_id, success=episode.success, steps=episode.steps, seed=seed, **rule)
                 summary.episodes += 1
                 summary.records += len(records)
                 summary.failures += sum(r.failure for r in records)

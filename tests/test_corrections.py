@@ -188,6 +188,12 @@ def test_inspect_and_export_commands(tmp_path, policy):
     if failures:
         assert result.exit_code == 0 and (tmp_path / "sheet.png").is_file(), result.output
     assert "records from 2 episodes" in " ".join(result.output.split()) and "failure_type" in result.output
+    # Each rollout keeps the rule its scripted corrector applied (the CLI's default: the frozen rule).
+    from services.simulator.correction import frozen_rule
+
+    rows = CorrectionDataset(out).finished_episodes().values()
+    assert {row["rule"] for row in rows} == {frozen_rule("Lift", "agentview")}
+    assert frozen_rule("Lift", "agentview") in result.output and "succeeded" in result.output
     result = cli.invoke(app, ["corrections", "export", str(out), "--out", str(tmp_path / "llava"), "--heldout", "0.5"])
     assert result.exit_code == 0, result.output
     train = json.loads((tmp_path / "llava" / "train.json").read_text())
