@@ -27,6 +27,20 @@ def _load_runner(checkpoint: Path, threads: int):
         fail(str(exc))
 
 
+def _trained_rule(mcm: Optional[Path]) -> Optional[str]:
+    """The failure rule an MCM's training labels followed (`extra.failure_rule`, kept from its
+    export), or None: no MCM, or one trained before the rule was kept or on mixed rules."""
+    if mcm is None:
+        return None
+    from phoenix.mllm.checkpoint import MLLMMeta, resolve_model_dir
+
+    try:
+        meta = MLLMMeta.load(resolve_model_dir(mcm))
+    except (OSError, ValueError):  # not a checkpoint: the caller's own checks name what is wrong
+        return None
+    return meta.extra.get("failure_rule") if meta else None
+
+
 def _frozen_rule(task: str, mpm: Optional[Path]) -> str:
     """The task's frozen failure rule for this MPM's camera (agentview without an MPM, or for one
     whose directory does not say: the caller's own checks name what is wrong with it)."""
@@ -98,7 +112,8 @@ def eval_policy(
         "recall, more false alarms); default: the checkpoint's (`phoenix eval mcm --calibrate`), else 0.5"),
     judge: Optional[str] = typer.Option(None, help="with --mcm: judge every MCM verdict by the scripted corrector under "
                                         "this failure rule (privileged, evaluation only; the MCM still decides) and "
-                                        "report its r, a, f in closed loop; default: the frozen rule of the task and the MPM's camera; 'none' to skip"),
+                                        "report its r, a, f in closed loop; default: the rule the MCM's labels followed (its checkpoint's "
+                                        "failure_rule), else the frozen rule of the task and the MPM's camera; 'none' to skip"),
     corrector: str = typer.Option("none", help="'none' or 'scripted': check every proposal at the privileged state and "
                                   "replace failures by the oracle's instruction (the MCM's ceiling)"),
     correct_kinds: str = typer.Option("all", help="scripted corrector: the disagreement kinds that count as failures, "
@@ -141,7 +156,7 @@ def eval_policy(
     from services.simulator.correction import FailureRule
 
     if judge is None:
-        judge = _frozen_rule(task, mpm)
+        judge = _trained_rule(mcm) or _frozen_rule(task, mpm)
     if judge != "none":
         try:
             FailureRule.parse(judge)
@@ -257,9 +272,10 @@ def corrections_collect(
     corrector: str = typer.Option("script", help="'script' (the scripted corrector) or 'human' (a terminal prompt)"),
     operator: Optional[str] = typer.Option(None, help="human: the person's name, kept with each record"),
     correct_kinds: Optional[str] = typer.Option(None, help="scripted corrector: the failure rule (see eval policy "
-                                                "--correct-kinds); default: the frozen rule of the task and the MPM's "
-                                                "camera, measured by their ceiling rows (services/simulator/correction.py "
-                                                "FROZEN_RULES)"),
+                                                "--correct-kinds); default: with --mcm, the rule its labels followed "
+                                                "(its checkpoint's failure_rule), else the frozen rule of the task and the "
+                                                "MPM's camera, measured by their ceiling rows "
+                                                "(services/simulator/correction.py FROZEN_RULES)"),
     max_steps: Optional[int] = typer.Option(None, min=1, help="cut episodes at this many steps"),
     workers: int = typer.Option(1, min=1, max=32, help="online/offline: processes, each a share of the seeds"),
     view: list[str] = typer.Option([], help="an extra camera kept with each record (repeat for more), e.g. "
@@ -271,7 +287,8 @@ def corrections_collect(
     from phoenix.correction_data import SOURCES, CorrectionDataError
     from services.simulator.correction import FailureRule
 
-    correct_kinds = correct_kinds if correct_kinds is not None else _frozen_rule(task, mpm)
+    # The phoenix source's labels judge an MCM: by default under the rule that MCM learned.
+    correct_kinds = correct_kinds if correct_kinds is not None else _trained_rule(mcm) or _frozen_rule(task, mpm)
     if source not in SOURCES:
         fail(f"--source: must be one of {', '.join(SOURCES)}, got {source!r}")
     if corrector not in ("script", "human"):

@@ -378,6 +378,7 @@ def export_conversations(dataset: CorrectionDataset, out: Path, *, heldout: floa
     if do_balance:
         records = balance(records, seed=seed)
     train, held = split_by_episode(records, heldout, seed)
+    failure_rule = rule if rule is not None else recorded_rule(dataset, records)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "train.json").write_text(json.dumps([conversation(r, camera, before.get((r.episode, r.tick))) for r in train],
@@ -387,5 +388,18 @@ def export_conversations(dataset: CorrectionDataset, out: Path, *, heldout: floa
     (out / "meta.json").write_text(json.dumps({"image_root": str(dataset.root.resolve()), "vocabulary_hash": vocabulary_hash(),
                                                "train": len(train), "heldout": len(held), "balanced": do_balance,
                                                "camera": camera or dataset.meta().get("camera", "agentview"),
-                                               "without_view": without_view, "history": history}, indent=1))
-    return {"train": len(train), "heldout": len(held), "without_view": without_view}
+                                               "without_view": without_view, "history": history,
+                                               "failure_rule": failure_rule}, indent=1))
+    return {"train": len(train), "heldout": len(held), "without_view": without_view, "failure_rule": failure_rule}
+
+
+def recorded_rule(dataset: CorrectionDataset, records: list[CorrectionRecord]) -> str | None:
+    """The one failure rule the scripted corrector applied to these records' rollout episodes
+    (`collect` keeps it with each episode), or None: no rollout, a human's labels, an episode from
+    before the rule was kept, or episodes judged under different rules."""
+    scripted = {r.episode for r in records if r.source != "expert"}
+    if not scripted or any(r.corrector != "script" for r in records if r.episode in scripted):
+        return None
+    finished = dataset.finished_episodes()
+    rules = {finished.get(episode, {}).get("rule") for episode in scripted}
+    return rules.pop() if len(rules) == 1 and None not in rules else None

@@ -62,10 +62,12 @@ def test_online_collection_records_every_tick_and_resumes(tmp_path, policy):
 def test_phoenix_source_runs_the_mcms_decisions_and_records_the_correctors_labels(tmp_path, policy):
     from support.mcm import train_tiny_mcm, write_mcm_export
 
-    mcm = train_tiny_mcm(tmp_path / "mcm", write_mcm_export(tmp_path / "data"), steps=5)
+    mcm = train_tiny_mcm(tmp_path / "mcm", write_mcm_export(tmp_path / "data", rule="opposite"), steps=5)
     out = tmp_path / "dagger"
     result = _collect(out, "phoenix", policy, ["--episodes", "1", "--max-steps", "12", "--mcm", str(mcm)])
     assert result.exit_code == 0, result.output
+    # The corrector labels under the rule the MCM learned, not the task's frozen one.
+    assert [row["rule"] for row in CorrectionDataset(out).finished_episodes().values()] == ["opposite"]
     records = CorrectionDataset(out).records()
     assert len(records) == 3 and all(r.source == "phoenix" and r.corrector == "script" for r in records)
     for r in records:  # the corrector's label, the MCM's decision beside it
@@ -334,3 +336,27 @@ def test_the_co_trained_mpm_sees_the_corrections_through_its_own_camera(tmp_path
             g["obs/frontview_image"] = g["obs/agentview_image"][()]
     result = build("frontview", "front")
     assert result.exit_code == 2 and "collect with --view frontview" in " ".join(result.output.split())
+
+
+def test_the_export_keeps_the_one_rule_its_rollouts_were_judged_by(tmp_path):
+    """An MCM's labels follow the rule its rollouts were collected under; the export passes it on
+    (`meta.json` failure_rule, then the checkpoint) only when it is one rule, known."""
+    from support.mcm import write_correction_dataset
+
+    from phoenix.correction_data import export_conversations
+
+    def exported(dataset, **kwargs):
+        export_conversations(dataset, tmp_path / "export", heldout=0.25, **kwargs)
+        return json.loads((tmp_path / "export" / "meta.json").read_text())["failure_rule"]
+
+    one = write_correction_dataset(tmp_path / "one", episodes=4, ticks=2, rule="opposite")
+    assert exported(one) == "opposite"
+    assert exported(one, rule="gripper") == "gripper"  # re-judged: the labels now follow that rule
+    assert exported(write_correction_dataset(tmp_path / "old", episodes=4, ticks=2)) is None  # not recorded
+    mixed = write_correction_dataset(tmp_path / "mixed", episodes=4, ticks=2, rule="opposite")
+    with mixed.writer("more") as writer:
+        record = mixed.records()[0]
+        record.episode = "online-Lift-99"
+        writer.add(record)
+        writer.finish_episode("online-Lift-99", success=True, steps=8, rule="gripper")
+    assert exported(mixed) is None

@@ -31,7 +31,7 @@ IMAGES = [class_image(k, rng=RNG) for k in range(4)]
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("mcm")
-    export = write_mcm_export(root)
+    export = write_mcm_export(root, rule="opposite,missing_axis")  # not Lift's frozen rule: the judge must take it
     return export, train_tiny_mcm(root / "run", export)
 
 
@@ -54,6 +54,7 @@ def test_training_records_what_scoring_needs_and_eval_reports_it(trained, tmp_pa
     export, model = trained
     meta = MLLMMeta.load(model)
     assert meta.purpose == "mcm" and meta.extra["turn1_answers"][0] == "No." and meta.extra["mpm"] == ["mpm-test"]
+    assert meta.extra["failure_rule"] == "opposite,missing_axis"  # from the export, from the collected episodes
     result = cli.invoke(app, ["eval", "mcm", "--checkpoint", str(model), "--data", str(export), "--out", str(tmp_path)])
     assert result.exit_code == 0, result.output
     report = json.loads((tmp_path / "mcm_eval_heldout_scored.json").read_text())
@@ -210,9 +211,10 @@ def test_phoenix_in_the_closed_loop_and_a_missing_mcm_is_survived(trained, tmp_p
     assert "Lift: Phoenix-instruction success 0/1" in result.output
     ticks = list(csv.DictReader((out / "Lift_phoenix_ticks.csv").open()))
     assert len(ticks) == 2 and all((t["failure"] == "1") or t["decided"] == t["proposal"] for t in ticks)
-    # Every verdict was also judged by the scripted corrector at the privileged state (--judge, default gripper).
+    # Every verdict was also judged by the scripted corrector at the privileged state, by default under
+    # the rule the MCM's labels followed (its checkpoint's), not the task's frozen one (gripper).
     assert all(t["judged"] in ("0", "1") and t["oracle"] != "" and t["phase"] for t in ticks)
-    assert "MCM against the scripted judge (gripper) over 2 ticks" in " ".join(result.output.split())
+    assert "MCM against the scripted judge (opposite,missing_axis) over 2 ticks" in " ".join(result.output.split())
 
     from orchestrator.remote import RemoteMCMCorrector
     from orchestrator.rollout import Frame

@@ -98,6 +98,7 @@ def train_mcm(config: MCMTrainConfig) -> TrainResult:
             "camera": meta.get("camera", "agentview"), "turn2": config.turn2,  # the view it learned from: the one it must be shown
             "history": int(meta.get("history", 0)),  # earlier instructions its question carries: the loop must send them
             "turn2_history": config.turn2_history,
+            "failure_rule": meta.get("failure_rule"),  # the rule its labels follow: the judge of its verdicts
             "tasks": sorted({it.task_text for it in train_items}),
             "mpm": sorted({it.mpm for it in train_items if it.mpm}),  # the MPM(s) whose mistakes it learned
             "train_records": meta.get("train"), "heldout_records": meta.get("heldout"),

@@ -23,7 +23,8 @@ WRONG = (  # the one wrong proposal of each class, and why it is wrong
 
 
 def write_correction_dataset(root: Path, episodes: int = 8, ticks: int = 8, seed: int = 0,
-                             failure_rate: float = 0.5) -> CorrectionDataset:
+                             failure_rate: float = 0.5, rule: str | None = None) -> CorrectionDataset:
+    """`rule`: the failure rule kept with each episode, as `corrections collect` keeps its own."""
     rng = np.random.default_rng(seed)
     dataset = CorrectionDataset.create(root, "Lift", "online")
     with dataset.writer("synthetic") as writer:
@@ -42,7 +43,7 @@ def write_correction_dataset(root: Path, episodes: int = 8, ticks: int = 8, seed
                     failure_type=kind if failure else None, reflection=reflection(kind, goal) if failure else None,
                     mpm="mpm-test", policy="policy-test",
                 ))
-            writer.finish_episode(episode, success=True, steps=4 * ticks)
+            writer.finish_episode(episode, success=True, steps=4 * ticks, **({"rule": rule} if rule else {}))
     return dataset
 
 
