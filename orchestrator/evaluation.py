@@ -122,6 +122,12 @@ def sign_test(won: int, lost: int) -> float:
     return min(1.0, 2 * tail)
 
 
+def paired_cell(won: int, lost: int) -> str:
+    """`won / lost (p = ...)` for a table: a p under 0.01 in scientific notation, never `0.00`."""
+    p = sign_test(won, lost)
+    return f"{won} / {lost} (p = {p:.2f})" if p >= 0.01 else f"{won} / {lost} (p = {p:.1e})"
+
+
 def _label(frame: np.ndarray, text: str, scale: int = 3, corrected: bool = False) -> np.ndarray:
     """Upscale a frame (nearest) and print the instruction under it, for the videos; a tick whose
     proposal the corrector replaced shows its instruction on orange."""

@@ -1007,7 +1007,7 @@ def _rule_note(cfg: dict) -> str:
 
 
 def write_table(record: dict, path: Path) -> Path:
-    from orchestrator.evaluation import paired_outcomes, sign_test
+    from orchestrator.evaluation import paired_cell, paired_outcomes
 
     cfg = record["config"]
     lines = [f"# Lifelong learning: {cfg['task']}", "",
@@ -1025,7 +1025,7 @@ def write_table(record: dict, path: Path) -> Path:
         paired = "-"
         if s["stage"]:
             won, lost = paired_outcomes(first, stage_outcomes(s))
-            paired = f"{won} / {lost} (p = {sign_test(won, lost):.2f})"
+            paired = paired_cell(won, lost)
         lines.append(f"| {s['stage']} | {s['rollouts']} | {rolled} | {s.get('kept', '-')} | {frames} | "
                      f"{e['successes']}/{e['trials']} ({e['rate']:.0%}) | {e['low']:.0%}-{e['high']:.0%} | {paired} | "
                      f"{s['mpm_checkpoint_id']}{'' if s['trained'] or not s['stage'] else ' (unchanged)'} |")

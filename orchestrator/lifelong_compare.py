@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from itertools import combinations
 from pathlib import Path
 
-from orchestrator.evaluation import paired_outcomes, sign_test
+from orchestrator.evaluation import paired_cell, paired_outcomes
 from orchestrator.lifelong import LifelongError, read_record, recorded_value, stage_outcomes
 
 SAME_EVALUATION = ("task", "seed", "trials")  # what makes two runs' stage figures the same episodes
@@ -54,9 +54,7 @@ def _cell(evaluation: dict) -> str:
 
 
 def _paired(before: dict, after: dict) -> str:
-    won, lost = paired_outcomes(stage_outcomes(before), stage_outcomes(after))
-    p = sign_test(won, lost)
-    return f"{won} / {lost} (p = {p:.2f})" if p >= 0.01 else f"{won} / {lost} (p = {p:.1e})"
+    return paired_cell(*paired_outcomes(stage_outcomes(before), stage_outcomes(after)))
 
 
 def compare(paths: Sequence[Path], out: Path, names: Sequence[str] | None = None, stem: str = "compare",

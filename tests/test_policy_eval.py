@@ -74,6 +74,10 @@ def test_paired_outcomes_and_the_sign_test():
     assert sign_test(4, 10) == sign_test(10, 4)
     assert sign_test(0, 0) == 1.0 and sign_test(3, 3) == 1.0
     assert sign_test(6, 0) == pytest.approx(2 / 64)
+    # the table cell: a small p keeps its digits instead of printing 0.00
+    from orchestrator.evaluation import paired_cell
+
+    assert paired_cell(10, 4) == "10 / 4 (p = 0.18)" and paired_cell(23, 2) == "23 / 2 (p = 1.9e-05)"
 
 
 def test_follows_checks_direction_and_dominant_axis():
