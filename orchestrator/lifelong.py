@@ -77,6 +77,7 @@ from pathlib import Path
 import numpy as np
 
 from orchestrator.rollout import Episode
+from phoenix.json_files import read_json
 
 DEFAULT_ROLLOUT_SEED = 300_000
 # label mode -> rollout file dataset; "oracle" is written before a stage trains (oracle_label_rollouts)
@@ -616,12 +617,10 @@ def read_record(run: Path, option: str = "") -> dict:
     RUN is not a run, the record is not JSON or another version wrote it."""
     prefix = f"{option} " if option else ""
     path = Path(run) / RECORD_FILE
-    if not path.is_file():
-        raise LifelongError(f"{prefix}{run}: not a lifelong run (no {RECORD_FILE})")
     try:
-        record = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise LifelongError(f"{prefix}{path}: not valid JSON ({exc})") from None
+        record = read_json(path, LifelongError, f"{run}: not a lifelong run (no {RECORD_FILE})")
+    except LifelongError as exc:
+        raise LifelongError(f"{prefix}{exc}") from None
     if record.get("format") != FORMAT:
         raise LifelongError(f"{prefix}{path}: format {record.get('format')!r}, this version writes {FORMAT}")
     return record

@@ -30,6 +30,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from phoenix.json_files import read_json
 from phoenix.mllm.correction import mcm_question, turn1_answer
 from phoenix.mllm.motion import mpm_question
 from phoenix.mllm.prompting import user_prompt
@@ -134,12 +135,7 @@ class CorrectionDataset:
 
     def meta(self) -> dict:
         path = self.root / "meta.json"
-        if not path.is_file():
-            raise CorrectionDataError(f"{self.root}: not a correction dataset (no meta.json)")
-        try:
-            meta = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise CorrectionDataError(f"{path}: not JSON ({exc})") from None
+        meta = read_json(path, CorrectionDataError, f"{self.root}: not a correction dataset (no meta.json)")
         if meta.get("format") != FORMAT:
             raise CorrectionDataError(f"{path}: format {meta.get('format')!r}, this reader knows {FORMAT}")
         return meta

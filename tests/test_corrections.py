@@ -226,6 +226,11 @@ def test_a_bad_dataset_is_refused(tmp_path):
         CorrectionDataset(tmp_path).records()
     result = cli.invoke(app, ["corrections", "inspect", str(tmp_path)])
     assert result.exit_code == 2 and "not a correction dataset" in " ".join(result.output.split())
+    # a meta.json that is not JSON, text or bytes, is named, not a decoder's traceback
+    for content in (b"{half", b"\xff\xfe\x00"):
+        (tmp_path / "meta.json").write_bytes(content)
+        with pytest.raises(CorrectionDataError, match="meta.json: not JSON"):
+            CorrectionDataset(tmp_path).records()
 
 
 def test_an_mpm_dataset_co_trained_on_the_corrections(tmp_path, policy):

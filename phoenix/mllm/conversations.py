@@ -10,6 +10,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from phoenix.json_files import read_json
 from phoenix.mllm.prompting import IMAGE_PLACEHOLDER
 
 
@@ -39,13 +40,7 @@ def write_conversations(path: Path, items: list[Conversation]) -> None:
 
 
 def read_conversations(path: Path) -> list[Conversation]:
-    path = Path(path)
-    if not path.is_file():
-        raise ConversationError(f"{path}: no such file")
-    try:
-        raw = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ConversationError(f"{path}: not JSON ({exc})") from None
+    raw = read_json(path, ConversationError, f"{path}: no such file")
     if not isinstance(raw, list):
         raise ConversationError(f"{path}: expected a JSON list of conversations")
     items = []
