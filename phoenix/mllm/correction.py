@@ -4,7 +4,9 @@ Turn 1 asks `To {task}, {proposal} Is there anything wrong?` and is answered "No
 "Yes. {reflection} I need to {goal}."; turn 2, on a failure only, asks the MPM question about
 the goal (`Suppose you are the robot to {goal}, what would you do next?`) and is answered with a
 vocabulary instruction. Turn 2 needs no history: the goal is in its question, as in the paper's
-released protocol.
+released protocol. An MCM trained with `--turn2-context` is asked turn 2 in the conversation
+instead, after the first exchange, as a LLaVA conversation is trained: it sees the proposal and
+the reflection it gave ("moving the wrong way") when it chooses the correction.
 
 Decoding (`scored`, the default): turn 1 is a choice among "No." and the "Yes." answers seen
 in training (the checkpoint's `extra["turn1_answers"]`). Failure is decided by sequence
@@ -31,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from phoenix.mllm.motion import MotionResult, mpm_question, predict_motion
-from phoenix.mllm.prompting import user_prompt
+from phoenix.mllm.prompting import continued_turn, user_prompt
 from phoenix.vocabulary import VOCABULARY
 
 NO = "No."
@@ -50,10 +52,13 @@ def mcm_question(task: str, proposal: str, previous: Sequence[str] = ()) -> str:
     return _after_history(MCM_QUESTION.format(task=task, proposal=proposal), previous)
 
 
-def turn2_human_turn(goal: str, previous: Sequence[str] = ()) -> str:
+def turn2_human_turn(goal: str, previous: Sequence[str] = (), first: tuple[str, str] | None = None) -> str:
     """Turn 2's human turn: the MPM question about the goal (the paper's), after the instructions
-    that ran for an MCM trained with them in turn 2 too (`train mcm --turn2-history`)."""
-    return user_prompt(_after_history(mpm_question(goal), previous))
+    that ran for an MCM trained with them in turn 2 too (`train mcm --turn2-history`). `first`:
+    turn 1's human turn and answer, for an MCM trained to answer turn 2 in the conversation
+    (`train mcm --turn2-context`): it then sees the proposal and its own reflection."""
+    question = _after_history(mpm_question(goal), previous)
+    return continued_turn(*first, question) if first is not None else user_prompt(question)
 
 
 def _after_history(question: str, previous: Sequence[str]) -> str:
@@ -68,6 +73,11 @@ def _extra(mllm) -> dict:
 def turn2_history(mllm) -> bool:
     """Whether an MCM checkpoint's turn 2 carries the history its turn 1 does."""
     return bool(_extra(mllm).get("turn2_history", False))
+
+
+def turn2_context(mllm) -> bool:
+    """Whether an MCM checkpoint answers turn 2 after the first exchange (`train mcm --turn2-context`)."""
+    return bool(_extra(mllm).get("turn2_context", False))
 
 
 def history_length(mllm) -> int:
@@ -164,7 +174,8 @@ def correct(mllm, image: np.ndarray, task: str, proposal: int, decoding: str = "
     failure, reflection, goal = parse_turn1(text)
     if not failure:
         return CorrectionResult(False, None, None, text, proposal, None, failure_probability, decoding, applied, bound)
-    turn2 = turn2_human_turn(goal or task, shown if turn2_history(mllm) else ())
+    turn2 = turn2_human_turn(goal or task, shown if turn2_history(mllm) else (),
+                             (turn, text) if turn2_context(mllm) else None)
     second = predict_motion(mllm, image, goal or task, decoding, max_new_tokens, snap=snap, scorer=scorer,
                             human_turn=turn2)
     return CorrectionResult(True, reflection, goal, text, second.index, second, failure_probability, decoding, applied,

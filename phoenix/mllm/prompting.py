@@ -23,6 +23,14 @@ def user_prompt(question: str) -> str:
     return f"{IMAGE_PLACEHOLDER}\n{question}"
 
 
+def continued_turn(first_human: str, first_answer: str, question: str, prompt_format: str = DEFAULT_PROMPT_FORMAT) -> str:
+    """The human turn of a conversation's second question: the first exchange, then `question`,
+    so that `prompt_format` around it reads `USER: <image>\n{q1} ASSISTANT: {a1} USER: {q2} ASSISTANT:`
+    (LLaVA's multi-turn layout; one image, in the first turn)."""
+    opening, closing = prompt_format.split("{prompt}")
+    return f"{first_human}{closing} {first_answer.strip()} {opening}{question.replace(IMAGE_PLACEHOLDER, '').strip()}"
+
+
 @dataclass(frozen=True)
 class PromptCodec:
     tokenizer: object  # a transformers tokenizer

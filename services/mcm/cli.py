@@ -53,6 +53,8 @@ def train_mcm_command(
                                 "whose oracle instruction was recorded ('all')"),
     turn2_history: bool = typer.Option(False, "--turn2-history", help="turn 2's question carries the export's "
                                        "history too (the instructions that ran), as turn 1's does"),
+    turn2_context: bool = typer.Option(False, "--turn2-context", help="a failure's turn 2 is asked after the first "
+                                       "exchange, so the correction sees the proposal and the reflection"),
 ) -> None:
     """Train the motion correction module on correction data."""
     check_training_run(out, preset, base, init_from, resume, overwrite)
@@ -64,7 +66,7 @@ def train_mcm_command(
                             overwrite=overwrite, epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr,
                             tower_pretrain_epochs=tower_pretrain_epochs, tower_lr_scale=tower_lr_scale, seed=seed,
                             threads=threads, image_size=image_size, turn2=turn2.value,
-                            turn2_history=turn2_history)
+                            turn2_history=turn2_history, turn2_context=turn2_context)
     run_training(train_mcm, config, out, (MCMDataError,))
 
 

@@ -45,9 +45,11 @@ class MCMItem:
     oracle: int | None = None  # the oracle look-ahead's instruction at this tick, when recorded
     previous: tuple[int, ...] = ()  # the instructions that ran at the ticks before (an export --history), oldest first
 
-    def samples(self, turn2: str = "failures", turn2_history: bool = False) -> list[Sample]:
+    def samples(self, turn2: str = "failures", turn2_history: bool = False, turn2_context: bool = False) -> list[Sample]:
         """Turn 1's sample, and turn 2's where it is asked; `turn2_history`: turn 2's question carries
-        the instructions that ran too, as turn 1's does."""
+        the instructions that ran too, as turn 1's does; `turn2_context`: a failure's turn 2 is asked
+        after its first exchange (the other ticks' turn 2 of `turn2="all"` stay alone: they have no
+        "Yes." answer to follow)."""
         shown = [VOCABULARY[i] for i in self.previous]
         question = mcm_question(self.task_text, VOCABULARY[self.proposal], shown)
         first = Sample(self.image, user_prompt(question), turn1_answer(self.failure, self.reflection, self.goal))
@@ -58,7 +60,9 @@ class MCMItem:
         else:
             return [first]
         goal = self.goal or self.task_text
-        return [first, Sample(self.image, turn2_human_turn(goal, shown if turn2_history else ()), VOCABULARY[answer])]
+        context = (first.human, first.answer) if turn2_context and self.failure else None
+        human = turn2_human_turn(goal, shown if turn2_history else (), context)
+        return [first, Sample(self.image, human, VOCABULARY[answer])]
 
 
 def read_export_meta(directory: Path) -> dict:

@@ -35,6 +35,7 @@ class MCMTrainConfig:
     image_size: int = 64  # frames are resized to this (centre crop, bicubic), as the MPM's data is
     turn2: str = "failures"  # failures (the paper's) | all: every tick with a recorded oracle instruction
     turn2_history: bool = False  # turn 2's question carries the export's history too (turn 1's always does)
+    turn2_context: bool = False  # a failure's turn 2 is asked after its first exchange (LLaVA's multi-turn layout)
 
 
 def _check_tokenizer_covers(init_from: Path, texts: list[str]) -> None:
@@ -78,9 +79,13 @@ def train_mcm(config: MCMTrainConfig) -> TrainResult:
         raise MCMDataError(f"turn2: failures or all, got {config.turn2!r}")
     if config.turn2_history and not int(meta.get("history", 0)):
         raise MCMDataError(f"{data}: --turn2-history needs an export with a history (corrections export --history K)")
-    train = [s for it in train_items for s in it.samples(config.turn2, config.turn2_history)]
+    if config.turn2_history and config.turn2_context:
+        raise MCMDataError("--turn2-history and --turn2-context: choose one (in the conversation, turn 1's question "
+                           "already shows the history)")
+    asked = {"turn2_history": config.turn2_history, "turn2_context": config.turn2_context}
+    train = [s for it in train_items for s in it.samples(config.turn2, **asked)]
     # held-out loss stays the paper's two turns (turn 2 on the failures), asked as the model is asked
-    heldout = [s for it in held_items for s in it.samples(turn2_history=config.turn2_history)]
+    heldout = [s for it in held_items for s in it.samples(**asked)]
     answers = turn1_answers(train_items)
     if len(answers) == 1:  # only "No.": scored decoding would have nothing to choose but it
         raise MCMDataError(f"{data}: none of its {len(train_items)} training records is a failure, so an MCM trained "
@@ -97,7 +102,7 @@ def train_mcm(config: MCMTrainConfig) -> TrainResult:
             "data": str(data.resolve()), "image_size": size, "turn1_answers": answers,
             "camera": meta.get("camera", "agentview"), "turn2": config.turn2,  # the view it learned from: the one it must be shown
             "history": int(meta.get("history", 0)),  # earlier instructions its question carries: the loop must send them
-            "turn2_history": config.turn2_history,
+            "turn2_history": config.turn2_history, "turn2_context": config.turn2_context,
             "failure_rule": meta.get("failure_rule"),  # the rule its labels follow: the judge of its verdicts
             "tasks": sorted({it.task_text for it in train_items}),
             "mpm": sorted({it.mpm for it in train_items if it.mpm}),  # the MPM(s) whose mistakes it learned
