@@ -32,7 +32,7 @@ from phoenix.mllm.export_stock import main
 from phoenix.mllm.decoding import generate
 from phoenix.mllm.hf_export import CHAT_TEMPLATE, stock_processor
 from phoenix.mllm.motion import mpm_human_turn, mpm_question, predict_motion
-from phoenix.mllm.prompting import user_prompt
+from phoenix.mllm.prompting import continued_turn, user_prompt
 from phoenix.mllm.remote_code import AUTO_MAP, SHIPPED_FILES, shipped_paths
 from phoenix.vocabulary import vocabulary_hash
 from support.mpm import CLASS_ANSWERS, TASK, class_image, shared_tiny_checkpoint
@@ -184,6 +184,28 @@ def test_chat_template_renders_our_prompt_for_any_conversation(mllm):
     assert inputs["input_ids"][0] == mllm.codec.prompt_ids(TURN)
     assert inputs["input_ids"][0].count(mllm.llava_config.image_token_index) == image_token_count(mllm.llava_config) == 16
 
+
+
+def test_the_conversation_template_renders_the_turns_a_context_mcm_was_trained_on(mllm):
+    """An MCM trained with --turn2-context answers turn 2 after the first exchange: its template
+    renders that exchange as `continued_turn` lays it out, and one question as the plain template does."""
+    conversation = stock_processor(mllm.llava_config, mllm.tokenizer, mllm.transform, conversation=True)
+    plain = stock_processor(mllm.llava_config, mllm.tokenizer, mllm.transform)
+    image = {"type": "image"}
+    first_q, first_a = "To lift the red cube, I need to move arm upward. Is there anything wrong?", "Yes. It is not above. I need to grasp the red cube."
+    second = mpm_question("grasp the red cube")
+    history = [{"role": "user", "content": [image, {"type": "text", "text": first_q}]},
+               {"role": "assistant", "content": first_a},
+               {"role": "user", "content": second}]
+    ours = mllm.codec.prompt_text(continued_turn(user_prompt(first_q), first_a, second))
+    assert ours == f"USER: <image>\n{first_q} ASSISTANT: {first_a} USER: {second} ASSISTANT:"
+    assert conversation.apply_chat_template(history, add_generation_prompt=True) == "<s>" + ours
+    one = [{"role": "user", "content": [image, {"type": "text", "text": QUESTION}]}]
+    assert conversation.apply_chat_template(one, add_generation_prompt=True) == plain.apply_chat_template(
+        one, add_generation_prompt=True) == "<s>" + mllm.codec.prompt_text(TURN)
+    # a training sample: EOS after the answer that ends it, none after the first
+    sample = history + [{"role": "assistant", "content": CLASS_ANSWERS[0]}]
+    assert conversation.apply_chat_template(sample) == f"<s>{ours} {CLASS_ANSWERS[0]}</s>"
 
 def test_plain_transformers_loads_and_generates_as_phoenix_does(checkpoint, mllm, frame_paths, tmp_path):
     """A fresh interpreter without phoenix: same prompt ids, pixel values and greedy text."""

@@ -9,11 +9,13 @@ from phoenix.openai_routes import ChatResult
 
 
 def chat_answer(mllm, image: np.ndarray, text: str, max_tokens: int, temperature: float, seed: int | None,
-                choices: list[str] | None) -> ChatResult:
+                choices: list[str] | None, first: tuple[str, str] | None = None) -> ChatResult:
+    """`first`: the question and answer of the exchange before, for a checkpoint that answers in
+    the conversation (phoenix.mllm.prompting.continued_turn); None: the question alone."""
     from phoenix.mllm.decoding import generate, score_candidates
-    from phoenix.mllm.prompting import user_prompt
+    from phoenix.mllm.prompting import continued_turn, user_prompt
 
-    turn = user_prompt(text)
+    turn = continued_turn(user_prompt(first[0]), first[1], text) if first is not None else user_prompt(text)
     if choices:
         scores = score_candidates(mllm, image, turn, choices)
         answer = mllm.codec.answer_ids(turn, choices[scores.best])

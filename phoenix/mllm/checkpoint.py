@@ -148,7 +148,7 @@ class MLLM:
         self.tokenizer.save_pretrained(directory)
         self.transform.save(directory)
         if not is_adapter(self.model):
-            write_stock_files(directory, self.llava_config, self.tokenizer, self.transform)
+            write_stock_files(directory, self.llava_config, self.tokenizer, self.transform, answers_in_context(meta))
         meta.save(directory)
         self.meta = meta
 
@@ -242,7 +242,13 @@ def export_stock_files(path: Path | str) -> list[str]:
     if not (directory / "config.json").is_file():
         raise CheckpointError(f"{directory}: a LoRA adapter; the base model it adapts carries the stock files")
     mllm = load_mllm(directory)
-    return write_stock_files(directory, mllm.llava_config, mllm.tokenizer, mllm.transform)
+    return write_stock_files(directory, mllm.llava_config, mllm.tokenizer, mllm.transform, answers_in_context(mllm.meta))
+
+
+def answers_in_context(meta: MLLMMeta | None) -> bool:
+    """Whether a checkpoint answers a question after earlier turns (an MCM trained with
+    `--turn2-context`), so its chat template must render them."""
+    return bool(meta and meta.extra.get("turn2_context", False))
 
 
 def _adapter_base(path: Path, meta: MLLMMeta | None) -> Path:

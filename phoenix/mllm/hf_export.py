@@ -82,6 +82,34 @@ CHAT_TEMPLATE = (
 )
 
 
+# The same for a checkpoint that answers a question after earlier turns (an MCM trained with
+# `--turn2-context`: phoenix.mllm.prompting.continued_turn): every turn is rendered, the image
+# first in the user message that carries it, an assistant turn as ` ASSISTANT: {answer}`, EOS only
+# after an answer that ends the conversation.
+CONVERSATION_TEMPLATE = (
+    "{{- bos_token -}}"
+    "{%- for message in messages -%}"
+    "{%- set ns = namespace(image=false, parts=[]) -%}"
+    "{%- if message['content'] is string -%}"
+    "{%- set ns.parts = [message['content']] -%}"
+    "{%- elif message['content'] is not none -%}"
+    "{%- for part in message['content'] -%}"
+    "{%- if part['type'] == 'image' and message['role'] == 'user' -%}{%- set ns.image = true -%}"
+    "{%- elif part['type'] == 'text' and part['text'] | trim -%}{%- set ns.parts = ns.parts + [part['text']] -%}"
+    "{%- endif -%}"
+    "{%- endfor -%}"
+    "{%- endif -%}"
+    "{%- set text = (ns.parts | join('\\n') | trim).replace('<image>', '') | trim -%}"
+    "{%- if message['role'] == 'user' -%}"
+    "{{- ' ' if not loop.first else '' }}USER: {% if ns.image %}<image>\n{% endif %}{{ text }}"
+    "{%- elif message['role'] == 'assistant' -%}"
+    " ASSISTANT: {{ text }}{{ eos_token if loop.last else '' }}"
+    "{%- endif -%}"
+    "{%- endfor -%}"
+    "{%- if add_generation_prompt and messages[-1]['role'] == 'user' %} ASSISTANT:{%- endif -%}"
+)
+
+
 def needs_remote_code(config) -> bool:
     """Whether the LLaVA config's vision tower is one stock transformers lacks (the conv stem)."""
     from phoenix.mllm.conv_stem_clip import VISION_MODEL_TYPE
@@ -89,9 +117,10 @@ def needs_remote_code(config) -> bool:
     return getattr(config.vision_config, "model_type", None) == VISION_MODEL_TYPE
 
 
-def stock_processor(config, tokenizer, transform):
+def stock_processor(config, tokenizer, transform, conversation: bool = False):
     """The LlavaProcessor that turns a chat into our prompt ids and our pixel values (its image
-    processor the shipped one when the checkpoint ships code anyway, else LLaVA's own)."""
+    processor the shipped one when the checkpoint ships code anyway, else LLaVA's own);
+    `conversation`: its template renders the earlier turns too (CONVERSATION_TEMPLATE)."""
     from transformers import LlavaProcessor
     from transformers.models.llava.image_processing_pil_llava import LlavaImageProcessorPil
 
@@ -114,16 +143,16 @@ def stock_processor(config, tokenizer, transform):
         vision_feature_select_strategy=config.vision_feature_select_strategy,
         # CLIP's CLS token: the tower yields (S/p)^2 + 1 features; "default" drops the CLS again.
         num_additional_image_tokens=1,
-        chat_template=CHAT_TEMPLATE,
+        chat_template=CONVERSATION_TEMPLATE if conversation else CHAT_TEMPLATE,
         image_token=tokenizer.convert_ids_to_tokens(int(config.image_token_index)),
     )
 
 
-def write_stock_files(directory: Path | str, config, tokenizer, transform) -> list[str]:
+def write_stock_files(directory: Path | str, config, tokenizer, transform, conversation: bool = False) -> list[str]:
     """After `save_pretrained` of a full model into `directory`: its processor, and for a conv-stem
     tower the shipped code and config.json's `auto_map`. Returns the names written or changed."""
     directory = Path(directory)
-    processor = stock_processor(config, tokenizer, transform)
+    processor = stock_processor(config, tokenizer, transform, conversation)
     processor.save_pretrained(directory)
     written = [PROCESSOR_FILE, CHAT_TEMPLATE_FILE]
     if needs_remote_code(config):

@@ -10,7 +10,9 @@ import numpy as np
 
 from phoenix.batching import BatchSettings
 from phoenix.instruction_snap import EmbedderPreload
-from phoenix.mllm.correction import CorrectionResult, correct, failure_threshold, history_length, mcm_question, parse_turn1
+from phoenix.mllm.correction import (
+    CorrectionResult, correct, failure_threshold, history_length, mcm_question, parse_turn1, turn2_context,
+)
 from phoenix.mllm.motion import mpm_question
 from phoenix.mllm.openai_client import ChoiceField
 from phoenix.mllm.relay import OpenAIRelay, UnusableReply
@@ -70,9 +72,13 @@ class LocalBackend:
     def chat(self, image: np.ndarray, text: str, max_tokens: int, temperature: float, seed: int | None,
              choices: list[str] | None, history: tuple[tuple[str, str], ...] = ()) -> ChatResult:
         """Either turn, by its question: the second turn's question carries the goal, so earlier
-        turns are not part of the prompt (as the paper's protocol asks it)."""
+        turns are not part of the prompt (as the paper's protocol asks it), unless the checkpoint
+        was trained to answer turn 2 in the conversation: then the exchange before is."""
+        first = None
+        if turn2_context(self.mllm) and len(history) >= 2 and [r for r, _ in history[-2:]] == ["user", "assistant"]:
+            first = (history[-2][1], history[-1][1])
         with self._lock.exclusive():
-            return chat_answer(self.mllm, image, text, max_tokens, temperature, seed, choices)
+            return chat_answer(self.mllm, image, text, max_tokens, temperature, seed, choices, first)
 
     def info(self) -> dict:
         meta = self.mllm.meta
@@ -83,7 +89,8 @@ class LocalBackend:
             "trained_steps": meta.trained_steps if meta else None, "default_decoding": self.default_decoding,
             "trained_against_mpm": extra.get("mpm", []), "tasks": extra.get("tasks", []),
             "turn1_answers": len(extra.get("turn1_answers", [])), "image_size": self.mllm.transform.size,
-            "camera": self.mllm.camera, "history": history_length(self.mllm), "threads": self.threads,
+            "camera": self.mllm.camera, "history": history_length(self.mllm),
+            "turn2_context": turn2_context(self.mllm), "threads": self.threads,
             "failure_threshold": failure_threshold(self.mllm), "failure_threshold_chosen_on": extra.get("failure_threshold_chosen_on"),
             "embedder_ready": self.embedder.ready,
             "batching": self.scorer.info() if self.scorer is not None else None,
