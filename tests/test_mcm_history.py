@@ -10,7 +10,7 @@ import httpx
 import numpy as np
 import pytest
 from conftest import RunningServer
-from support.mcm import TASK_TEXT, train_tiny_mcm
+from support.mcm import TASK_TEXT, record_turn2_questions, train_tiny_mcm
 from support.mpm import class_image
 from typer.testing import CliRunner
 
@@ -146,7 +146,6 @@ def test_turn2_asks_with_the_history_only_for_a_checkpoint_trained_so(tmp_path, 
     from types import SimpleNamespace
 
     import phoenix.mllm.correction as correction
-    from phoenix.mllm.decoding import CandidateScores
     from phoenix.mllm.motion import mpm_human_turn
     from services.mcm.data import MCMDataError, MCMItem
     from services.mcm.training import MCMTrainConfig, train_mcm
@@ -157,16 +156,7 @@ def test_turn2_asks_with_the_history_only_for_a_checkpoint_trained_so(tmp_path, 
     shown = [VOCABULARY[FIX], VOCABULARY[PROPOSAL]]
     assert item.samples()[1].human == mpm_human_turn(goal)  # the paper's turn 2
     assert item.samples(turn2_history=True)[1].human == f"<image>\nEarlier: {' '.join(shown)} Now: " + mpm_human_turn(goal).split("\n", 1)[1]
-    asked = []
-
-    def fake_predict(mllm, image, task, decoding, max_new_tokens, snap=None, scorer=None, human_turn=None):
-        asked.append(human_turn or mpm_human_turn(task))
-        return SimpleNamespace(index=FIX)
-
-    def yes(mllm, image, turn, candidates, skip_below=None):  # "Yes." far likelier than "No."
-        return CandidateScores(np.array([-9.0, -0.1]), np.array([0.0, 1.0]), 10, np.array([2, 9]))
-
-    monkeypatch.setattr(correction, "predict_motion", fake_predict)
+    asked, yes = record_turn2_questions(monkeypatch)
     answer = correction.turn1_answer(True, "the gripper is open.", goal)
     for flag in (False, True):
         mllm = SimpleNamespace(meta=SimpleNamespace(extra={"turn1_answers": ["No.", answer], "history": 2, "turn2_history": flag}))

@@ -13,13 +13,13 @@ import numpy as np
 import openai
 import pytest
 from conftest import RunningServer
-from support.mcm import TASK_TEXT, WRONG, write_mcm_export
+from support.mcm import TASK_TEXT, WRONG, record_turn2_questions, write_mcm_export
 from support.mpm import CLASS_ANSWERS, class_image, tiny_preset
 
 import phoenix.mllm.correction as correction
 from phoenix.imaging import encode_png
 from phoenix.mllm.checkpoint import load_mllm
-from phoenix.mllm.decoding import CandidateScores
+from phoenix.mllm.hf_export import CONVERSATION_TEMPLATE
 from phoenix.mllm.motion import mpm_human_turn, mpm_question
 from phoenix.mllm.prompting import DEFAULT_PROMPT_FORMAT
 from phoenix.vocabulary import VOCABULARY, index_of, vocabulary_hash
@@ -49,16 +49,7 @@ def test_a_failures_turn2_follows_its_first_exchange_and_other_ticks_stay_alone(
 
 
 def test_correct_asks_turn2_in_the_conversation_only_for_a_checkpoint_trained_so(monkeypatch):
-    asked = []
-
-    def fake_predict(mllm, image, task, decoding, max_new_tokens, snap=None, scorer=None, human_turn=None):
-        asked.append(human_turn or mpm_human_turn(task))
-        return SimpleNamespace(index=FIX)
-
-    def yes(mllm, image, turn, candidates, skip_below=None):  # "Yes." far likelier than "No."
-        return CandidateScores(np.array([-9.0, -0.1]), np.array([0.0, 1.0]), 10, np.array([2, 9]))
-
-    monkeypatch.setattr(correction, "predict_motion", fake_predict)
+    asked, yes = record_turn2_questions(monkeypatch)
     item = _item(True)
     answer = correction.turn1_answer(True, REFLECTION, GOAL)
     for flag in (False, True):
@@ -84,7 +75,7 @@ def test_a_context_mcm_is_served_and_relayed_with_the_turns_it_learned(trained):
     export, model = trained
     mllm = load_mllm(model, vocabulary_hash())
     assert mllm.meta.extra["turn2_context"] is True
-    assert "loop.first" in (model / "chat_template.jinja").read_text()  # the conversation template
+    assert (model / "chat_template.jinja").read_text() == CONVERSATION_TEMPLATE
     images = [class_image(k, rng=np.random.default_rng(7)) for k in range(4)]
     local = [correction.correct(mllm, images[k], TASK_TEXT, index_of(WRONG[k][0]), threshold=0.5) for k in range(4)]
     assert sum(r.failure and r.instruction == index_of(CLASS_ANSWERS[k]) for k, r in enumerate(local)) >= 3

@@ -56,9 +56,9 @@ IMAGE_PROCESSOR_FILE = "preprocessor_config.json"
 # `<image>` in it removed; the image goes first when any user message carries one; earlier turns
 # are not part of the prompt (our MLLMs answer one question about one frame). An assistant message
 # after that question (a training sample) is rendered as its answer and EOS.
-CHAT_TEMPLATE = (
-    "{%- set ns = namespace(image=false, parts=[], question='', answer=none) -%}"
-    "{%- for message in messages -%}"
+# One message's text parts into `ns.parts` (each kept when not blank), `ns.image` set when a user
+# message carries an image: the part both templates below read a message with.
+_MESSAGE_PARTS = (
     "{%- set ns.parts = [] -%}"
     "{%- if message['content'] is string -%}"
     "{%- set ns.parts = [message['content']] -%}"
@@ -69,6 +69,11 @@ CHAT_TEMPLATE = (
     "{%- endif -%}"
     "{%- endfor -%}"
     "{%- endif -%}"
+)
+CHAT_TEMPLATE = (
+    "{%- set ns = namespace(image=false, parts=[], question='', answer=none) -%}"
+    "{%- for message in messages -%}"
+    + _MESSAGE_PARTS +
     "{%- if message['role'] == 'user' -%}"
     "{%- set ns.question = (ns.parts | join('\\n') | trim).replace('<image>', '') | trim -%}"
     "{%- set ns.answer = none -%}"
@@ -83,27 +88,21 @@ CHAT_TEMPLATE = (
 
 
 # The same for a checkpoint that answers a question after earlier turns (an MCM trained with
-# `--turn2-context`: phoenix.mllm.prompting.continued_turn): every turn is rendered, the image
-# first in the user message that carries it, an assistant turn as ` ASSISTANT: {answer}`, EOS only
-# after an answer that ends the conversation.
+# `--turn2-context`: phoenix.mllm.prompting.continued_turn): every user and assistant turn is
+# rendered (system messages are not), the image first in the user message that carries it, an
+# assistant turn as ` ASSISTANT: {answer}`, EOS only after an answer that ends the conversation.
 CONVERSATION_TEMPLATE = (
     "{{- bos_token -}}"
+    "{%- set ns = namespace(image=false, parts=[], started=false) -%}"
     "{%- for message in messages -%}"
-    "{%- set ns = namespace(image=false, parts=[]) -%}"
-    "{%- if message['content'] is string -%}"
-    "{%- set ns.parts = [message['content']] -%}"
-    "{%- elif message['content'] is not none -%}"
-    "{%- for part in message['content'] -%}"
-    "{%- if part['type'] == 'image' and message['role'] == 'user' -%}{%- set ns.image = true -%}"
-    "{%- elif part['type'] == 'text' and part['text'] | trim -%}{%- set ns.parts = ns.parts + [part['text']] -%}"
-    "{%- endif -%}"
-    "{%- endfor -%}"
-    "{%- endif -%}"
+    "{%- set ns.image = false -%}"
+    + _MESSAGE_PARTS +
     "{%- set text = (ns.parts | join('\\n') | trim).replace('<image>', '') | trim -%}"
     "{%- if message['role'] == 'user' -%}"
-    "{{- ' ' if not loop.first else '' }}USER: {% if ns.image %}<image>\n{% endif %}{{ text }}"
+    "{{- ' ' if ns.started else '' }}USER: {% if ns.image %}<image>\n{% endif %}{{ text }}"
+    "{%- set ns.started = true -%}"
     "{%- elif message['role'] == 'assistant' -%}"
-    " ASSISTANT: {{ text }}{{ eos_token if loop.last else '' }}"
+    "{{ ' ASSISTANT: ' ~ text }}{{ eos_token if loop.last else '' }}"
     "{%- endif -%}"
     "{%- endfor -%}"
     "{%- if add_generation_prompt and messages[-1]['role'] == 'user' %} ASSISTANT:{%- endif -%}"

@@ -61,3 +61,25 @@ def train_tiny_mcm(out: Path, export: Path, steps: int = 240) -> Path:
     preset = tiny_preset(epochs=400, tower_pretrain_epochs=0)
     return train_mcm(MCMTrainConfig(export, out, train_preset=preset, max_steps=steps, overwrite=True, progress=False,
                                     image_size=32)).model_dir
+
+
+def record_turn2_questions(monkeypatch) -> tuple[list[str], object]:
+    """`correct()` made to answer "Yes." and take turn 2 from a fake that records the human turn
+    it is asked (and answers instruction 9): the questions list, and the scorer to pass."""
+    from types import SimpleNamespace
+
+    import phoenix.mllm.correction as correction
+    from phoenix.mllm.decoding import CandidateScores
+    from phoenix.mllm.motion import mpm_human_turn
+
+    asked: list[str] = []
+
+    def fake_predict(mllm, image, task, decoding, max_new_tokens, snap=None, scorer=None, human_turn=None):
+        asked.append(human_turn or mpm_human_turn(task))
+        return SimpleNamespace(index=9)
+
+    def yes(mllm, image, turn, candidates, skip_below=None):  # "Yes." far likelier than "No."
+        return CandidateScores(np.array([-9.0, -0.1]), np.array([0.0, 1.0]), 10, np.array([2, 9]))
+
+    monkeypatch.setattr(correction, "predict_motion", fake_predict)
+    return asked, yes
