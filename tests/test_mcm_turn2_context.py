@@ -66,7 +66,7 @@ def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("mcm_context")
     export = write_mcm_export(root)
     preset = tiny_preset(epochs=400, tower_pretrain_epochs=0)
-    result = train_mcm(MCMTrainConfig(export, root / "run", train_preset=preset, max_steps=240, overwrite=True,
+    result = train_mcm(MCMTrainConfig(export, root / "run", train_preset=preset, max_steps=160, overwrite=True,
                                       progress=False, image_size=32, turn2_context=True))
     return export, result.model_dir
 
