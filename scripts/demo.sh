@@ -41,7 +41,7 @@ MCM_VIEW=robot0_eye_in_hand  # the MCM looks through the wrist (held-out F1 82.6
 # The instructions that ran at the MCM's last K ticks go into its question (`corrections export
 # --history`): how long the arm has held or moved (docs/benchmarks.md session 23). 0: the paper's question.
 MCM_HISTORY=${DEMO_MCM_HISTORY:-$default_history}
-# 1: the MCM flags a failure at the P(Yes) of best F1 on the correction data's held-out episodes
+# 1: the MCM flags a failure at the P(Yes) of best F0.5 on the correction data's held-out episodes
 # (`phoenix eval mcm --calibrate`, written into the checkpoint, so its server uses it too), not at
 # 0.5; failures are rare, so P(Yes) seldom reaches 0.5.
 MCM_CALIBRATE=${DEMO_MCM_CALIBRATE:-$default_calibrate}

@@ -342,10 +342,23 @@ def test_a_calibrated_threshold_is_what_correctors_and_the_server_then_use(train
                               "--calibrate"])
     assert result.exit_code == 0, result.output
     report = json.loads((tmp_path / "mcm_eval_heldout_scored.json").read_text())
-    best = max(report["detection_curve"], key=lambda p: (p["f1"] or 0.0, -p["threshold"]))
+
+    def f_half(p):  # F0.5, the default --calibrate-beta, written out
+        pr, r = p["precision"] or 0.0, p["recall"] or 0.0
+        return 1.25 * pr * r / (0.25 * pr + r) if pr + r else 0.0
+
+    best = max(report["detection_curve"], key=lambda p: (f_half(p), -p["threshold"]))
     extra = MLLMMeta.load(copy).extra
     assert extra["failure_threshold"] == best["threshold"] and extra["failure_threshold_chosen_on"]["split"] == "heldout"
+    assert extra["failure_threshold_chosen_on"]["beta"] == 0.5
+    assert extra["failure_threshold_chosen_on"]["fbeta"] == pytest.approx(f_half(best))
     assert "calibrated" in result.output and MLLMMeta.load(model).extra.get("failure_threshold") is None  # a copy
+    # --calibrate-beta 1: the best F1
+    result = cli.invoke(app, ["eval", "mcm", "--checkpoint", str(copy), "--data", str(export), "--out", str(tmp_path),
+                              "--calibrate", "--calibrate-beta", "1"])
+    assert result.exit_code == 0, result.output
+    best_f1 = max(report["detection_curve"], key=lambda p: (p["f1"] or 0.0, -p["threshold"]))
+    assert MLLMMeta.load(copy).extra["failure_threshold"] == best_f1["threshold"]
     # Another threshold written the same way decides every later verdict that names none.
     calibrate(copy, {"threshold": 0.99, "f1": 0.0, "precision": None, "recall": 0.0}, export, "heldout")
     assert MCMCorrector(copy, TASK_TEXT).threshold == 0.99 and MCMCorrector(copy, TASK_TEXT, threshold=0.3).threshold == 0.3
@@ -360,3 +373,20 @@ def test_a_calibrated_threshold_is_what_correctors_and_the_server_then_use(train
     result = cli.invoke(app, ["eval", "mcm", "--checkpoint", str(copy), "--data", str(export), "--decoding", "greedy",
                               "--calibrate"])
     assert result.exit_code == 2 and "only scored decoding" in result.output
+
+
+def test_calibration_weighs_precision_over_recall_by_default():
+    """The detection curve of session 31's fresh Stack_D0 MCM (held out, 118 failures), four of its
+    points: F1 is flat from 0.15 to 0.3 and peaks at the lowest threshold; F0.5 takes 0.45."""
+    from services.mcm.evaluation import best_threshold, f_beta
+
+    curve = [{"threshold": 0.15, "precision": 0.439, "recall": 0.492, "f1": 0.464},
+             {"threshold": 0.3, "precision": 0.548, "recall": 0.390, "f1": 0.455},
+             {"threshold": 0.45, "precision": 0.714, "recall": 0.297, "f1": 0.419},
+             {"threshold": 0.9, "precision": None, "recall": 0.0, "f1": 0.0}]
+    assert best_threshold(curve)["threshold"] == 0.15
+    chosen = best_threshold(curve, 0.5)
+    assert chosen["threshold"] == 0.45 and chosen["beta"] == 0.5
+    assert chosen["fbeta"] == pytest.approx(1.25 * 0.714 * 0.297 / (0.25 * 0.714 + 0.297))
+    assert f_beta(0.5, 0.5, 2.0) == pytest.approx(0.5) and f_beta(None, 0.0, 0.5) == 0.0 and f_beta(0.3, None, 1) is None
+    assert best_threshold([{"threshold": 0.5, "precision": None, "recall": None, "f1": None}]) is None

@@ -21,6 +21,11 @@ from phoenix.mllm.cli_support import (
 )
 from phoenix.mllm.server_config import MLLM_BATCH
 
+# `eval mcm --calibrate` weighs precision twice as much as recall (F0.5): on a fresh Stack_D0 build
+# the best-F1 threshold (0.15) let false alarms hold the cube down at release, tick after tick
+# (Phoenix 2/10 against the MPM alone's 9/10; docs/benchmarks.md, session 31).
+CALIBRATION_BETA = 0.5
+
 
 class Turn2(str, Enum):
     failures = "failures"
@@ -82,8 +87,12 @@ def eval_mcm_command(
         None, min=0.01, max=0.99, help="scored: flag a failure when P(Yes) reaches this (default: the checkpoint's, "
         "see --calibrate; else 0.5)"),
     calibrate: bool = typer.Option(
-        False, help="scored: write the threshold of best F1 on this split into the checkpoint, the one correctors and "
-        "the server then use (choose it on held-out episodes, never on the evaluation seeds)"),
+        False, help="scored: write the threshold of best F-beta (--calibrate-beta) on this split into the checkpoint, "
+        "the one correctors and the server then use (choose it on held-out episodes, never on the evaluation seeds)"),
+    calibrate_beta: float = typer.Option(
+        CALIBRATION_BETA, min=0.1, max=4.0, help="--calibrate: F-beta's beta; under 1 weighs precision more. In closed "
+        "loop a false alarm replaces a right instruction and can repeat tick after tick, a miss leaves the MPM's own "
+        "(docs/benchmarks.md, session 31); 1 is F1"),
 ) -> None:
     """Failure detection P/R/F1, failure-type accuracy, corrected top-1, repeats of the proposal."""
     if not checkpoint.is_dir():
@@ -132,14 +141,16 @@ def eval_mcm_command(
                               f"({pct(d['false_alarms'] / d['records'])})")
     console.print(f"  p50 {r.ms_p50:.1f} ms per record; confusion {r.confusion_png}")
     if calibrate:
-        if best is None:
+        chosen = best_threshold(r.detection_curve, calibrate_beta)
+        if chosen is None:
             fail(f"--calibrate: no failure on the {split.value} split to choose a threshold by")
         try:
-            model_dir = write_threshold(checkpoint, best, data, split.value)
+            model_dir = write_threshold(checkpoint, chosen, data, split.value)
         except CheckpointError as exc:
             fail(str(exc))
-        console.print(f"calibrated: {model_dir} now flags a failure at P(Yes) >= {best['threshold']:g} "
-                      f"(F1 {pct(best['f1'])} on {data} {split.value})")
+        console.print(f"calibrated: {model_dir} now flags a failure at P(Yes) >= {chosen['threshold']:g} "
+                      f"(best F{calibrate_beta:g} {pct(chosen['fbeta'])}: precision {pct(chosen['precision'])}, "
+                      f"recall {pct(chosen['recall'])}, F1 {pct(chosen['f1'])} on {data} {split.value})")
 
 
 def serve_mcm(

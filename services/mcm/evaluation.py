@@ -216,10 +216,22 @@ def source_counts(data: Path, split: str = "heldout") -> Counter:
     return Counter(it.source for it in load_items(data, split))
 
 
-def best_threshold(curve: list[dict]) -> dict | None:
-    """The detection curve's point of best F1 (the lowest threshold on a tie), None without one."""
-    points = [p for p in curve if p["f1"] is not None]
-    return max(points, key=lambda p: (p["f1"], -p["threshold"])) if points else None
+def f_beta(precision: float | None, recall: float | None, beta: float) -> float | None:
+    """F-beta of one curve point (beta < 1 weighs precision more); 0 where nothing is flagged."""
+    if recall is None:
+        return None
+    if precision is None or precision + recall == 0:
+        return 0.0
+    b2 = beta * beta
+    return (1 + b2) * precision * recall / (b2 * precision + recall)
+
+
+def best_threshold(curve: list[dict], beta: float = 1.0) -> dict | None:
+    """The detection curve's point of best F-beta (the lowest threshold on a tie), with its
+    `fbeta` and `beta` added; None without one. beta 1 is F1."""
+    points = [{**p, "beta": beta, "fbeta": f_beta(p["precision"], p["recall"], beta)} for p in curve]
+    points = [p for p in points if p["fbeta"] is not None]
+    return max(points, key=lambda p: (p["fbeta"], -p["threshold"])) if points else None
 
 
 def calibrate(checkpoint: Path, point: dict, data: Path, split: str) -> Path:
@@ -233,6 +245,7 @@ def calibrate(checkpoint: Path, point: dict, data: Path, split: str) -> Path:
         raise CheckpointError(f"{checkpoint}: not an MCM checkpoint, nothing to calibrate")
     meta.extra["failure_threshold"] = float(point["threshold"])
     meta.extra["failure_threshold_chosen_on"] = {
-        "data": str(data), "split": split, "f1": point["f1"], "precision": point["precision"], "recall": point["recall"]}
+        "data": str(data), "split": split, "f1": point["f1"], "precision": point["precision"], "recall": point["recall"],
+        **({"beta": point["beta"], "fbeta": point["fbeta"]} if "beta" in point else {})}
     meta.save(model_dir)
     return model_dir
