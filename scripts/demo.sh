@@ -13,8 +13,10 @@ PHOENIX=".venv/bin/python -m phoenix.cli"
 TASK=${DEMO_TASK:-Stack_D0}
 # Stack_D0's default is its best measured recipe (docs/benchmarks.md, sessions 23-24): 60 demos,
 # the MPM through the wrist camera, the MCM shown the last 3 instructions that ran and calibrated,
-# no DAgger round; over 50 seeds MPM alone 70%, Phoenix 88%, oracle 94%. Other tasks keep the
-# recipe they were measured with: 200 demos, the MPM through agentview, the paper's question.
+# no DAgger round; over 50 seeds MPM alone 70%, Phoenix 88%, oracle 94%. A fresh build of it
+# (session 31): MPM alone 76%, Phoenix 80% at its F0.5 threshold (26% at the best-F1 one), oracle
+# 96%. Other tasks keep the recipe they were measured with: 200 demos, the MPM through agentview,
+# the paper's question.
 case "$TASK" in
   Stack_D0) default_demos=60 default_camera=robot0_eye_in_hand default_history=3 default_calibrate=1 default_dagger=0 ;;
   *) default_demos=200 default_camera=agentview default_history=0 default_calibrate=0 default_dagger=40 ;;
