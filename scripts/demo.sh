@@ -218,8 +218,9 @@ if (( DAGGER_EPISODES > 0 )); then
 fi
 
 # The threshold is chosen once on the held-out episodes of the MCM's own export and kept in its
-# checkpoint (a cached MCM calibrated before is not evaluated again).
-if (( MCM_CALIBRATE )) && ! grep -q '"failure_threshold"' "$final_mcm/model/phoenix_mllm.json"; then
+# checkpoint (a cached MCM calibrated before is not evaluated again, unless it was calibrated by
+# F1, before session 31: its record has no "fbeta").
+if (( MCM_CALIBRATE )) && ! grep -q '"fbeta"' "$final_mcm/model/phoenix_mllm.json"; then
   step "calibrating the MCM's failure threshold on the held-out correction episodes (a few min)"
   if ! $PHOENIX eval mcm --checkpoint "$final_mcm/model" --data "$export_dir" --calibrate | tee "$RUNS/mcm_calibration.txt"; then
     echo "warning: no threshold calibrated (see above); the MCM flags failures at P(Yes) >= 0.5" >&2
