@@ -97,7 +97,7 @@ class _Detection:
     def scores(self) -> tuple[float | None, float | None, float | None]:
         precision, recall = _ratio(self.tp, self.tp + self.fp), _ratio(self.tp, self.tp + self.fn)
         if precision and recall:
-            return precision, recall, 2 * precision * recall / (precision + recall)
+            return precision, recall, f_beta(precision, recall, 1.0)
         return precision, recall, (0.0 if self.tp + self.fp + self.fn else None)
 
     def to_json(self) -> dict:
