@@ -542,9 +542,30 @@ def log_export(
     console.print(f"{out}: {n} records from {run}")
 
 
+def eval_compare(
+    rows: list[str] = typer.Argument(..., help="rows as NAME=DIR[,DIR...]: the `phoenix eval policy --out` directories "
+                                     "of one row (halves run side by side join with commas)"),
+    against: list[str] = typer.Option([], help="a row to pair every row with by seed (won / lost, sign test); repeat "
+                                      "for more"),
+    out: Optional[Path] = typer.Option(None, help="also write OUT.md and OUT.png (success with 95% intervals)"),
+) -> None:
+    """Rows of `eval policy` runs in one table: success with 95% intervals, median steps of
+    successes, corrections per episode, failure phases, each row against a baseline by seed."""
+    from orchestrator.run_compare import CompareError, compare
+
+    try:
+        table, plot = compare(rows, against, out)
+    except CompareError as exc:
+        fail(str(exc))
+    typer.echo(table)  # markdown as is: no wrapping, no rich markup
+    if plot is not None:
+        console.print(f"table {out.with_suffix('.md')}, plot {plot}")
+
+
 def register(groups: dict[str, typer.Typer]) -> None:
     groups["eval"].command("policy")(eval_policy)
     groups["eval"].command("policy-following")(eval_policy_following)
     groups["eval"].command("table")(eval_table)
+    groups["eval"].command("compare")(eval_compare)
     groups["root"].add_typer(corrections_app, name="corrections")
     groups["root"].add_typer(log_app, name="log")
