@@ -20,17 +20,16 @@ from __future__ import annotations
 
 import argparse
 import csv
-import statistics
 import subprocess
 import sys
-from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from orchestrator.evaluation import paired_outcomes, sign_test, wilson_interval  # noqa: E402
+from orchestrator.evaluation import paired_outcomes, sign_test  # noqa: E402
+from orchestrator.run_compare import outcomes, trial_stats  # noqa: E402
 from services.simulator.correction import DISAGREEMENTS  # noqa: E402
 
 TOLERANCE = [(1.0, 1.0, 0.05), (1.0, 1.0, 0.2), (0.8, 1.0, 0.0), (0.6, 1.0, 0.0), (1.0, 0.8, 0.0), (1.0, 0.6, 0.0),
@@ -93,24 +92,17 @@ def stored_trials(folder: Path, seeds: range) -> list[dict] | None:
     return [by_seed[s] for s in seeds]
 
 
-def _outcomes(trials: list[dict]) -> dict[int, bool]:
-    return {int(t["seed"]): t["success"] == "True" for t in trials}
-
-
 def summarise(label: str, trials: list[dict], reference: list[dict] | None = None) -> str:
     """One table row; with `reference` (the first row's trials) also the seeds won and lost against it."""
-    wins = [t for t in trials if t["success"] == "True"]
-    low, high = wilson_interval(len(wins), len(trials))
-    steps = statistics.median(int(t["steps"]) for t in wins) if wins else float("nan")
-    corrections = statistics.mean(int(t["corrections"]) for t in trials) if trials else 0.0
-    phases = Counter(t["end_phase"] for t in trials if t["success"] != "True")
-    lost = ", ".join(f"{p} {n}" for p, n in phases.most_common()) or "-"
+    st = trial_stats(trials)
+    steps = st.median_steps if st.median_steps is not None else float("nan")
+    lost = ", ".join(f"{p} {n}" for p, n in st.end_phases.most_common()) or "-"
     paired = "-"
     if reference is not None:
-        won_seeds, lost_seeds = paired_outcomes(_outcomes(reference), _outcomes(trials))
+        won_seeds, lost_seeds = paired_outcomes(outcomes(reference), outcomes(trials))
         paired = f"{won_seeds} / {lost_seeds} (p = {sign_test(won_seeds, lost_seeds):.2g})"
-    return (f"| {label} | {len(wins)}/{len(trials)} = {len(wins) / len(trials):.0%} ({low:.0%}-{high:.0%}) | "
-            f"{steps:.0f} | {corrections:.1f} | {lost} | {paired} |")
+    return (f"| {label} | {st.successes}/{st.trials} = {st.successes / st.trials:.0%} ({st.low:.0%}-{st.high:.0%}) | "
+            f"{steps:.0f} | {st.corrections:.1f} | {lost} | {paired} |")
 
 
 def main() -> None:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import csv
 import statistics
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,6 +25,34 @@ from orchestrator.evaluation import paired_cell, paired_outcomes, wilson_interva
 
 class CompareError(ValueError):
     """A row that cannot be read or compared; the message names the row and the file."""
+
+
+def outcomes(trials: Iterable[dict]) -> dict[int, bool]:
+    """seed -> success, from rows of a `*_trials.csv`."""
+    return {int(t["seed"]): t["success"] == "True" for t in trials}
+
+
+@dataclass(frozen=True)
+class TrialStats:
+    """What a table says of one row of trials (rows of a `*_trials.csv`)."""
+    successes: int
+    trials: int
+    low: float  # 95% Wilson interval of the success rate
+    high: float
+    median_steps: float | None  # of the successes (None: no success)
+    corrections: float  # per episode
+    end_phases: Counter  # the expert phase each failure ended in, as recorded ('' when none was)
+
+
+def trial_stats(trials: Sequence[dict]) -> TrialStats:
+    wins = [t for t in trials if t["success"] == "True"]
+    low, high = wilson_interval(len(wins), len(trials))
+    return TrialStats(
+        successes=len(wins), trials=len(trials), low=low, high=high,
+        median_steps=statistics.median(int(t["steps"]) for t in wins) if wins else None,
+        corrections=statistics.mean(int(t.get("corrections") or 0) for t in trials) if trials else 0.0,
+        end_phases=Counter(t.get("end_phase") or "" for t in trials if t["success"] != "True"),
+    )
 
 
 @dataclass
@@ -40,7 +68,7 @@ class Row:
 
     @property
     def outcomes(self) -> dict[int, bool]:
-        return {seed: row["success"] == "True" for seed, row in self.trials.items()}
+        return outcomes(self.trials.values())
 
 
 def parse_row(spec: str) -> tuple[str, list[Path]]:
@@ -133,14 +161,10 @@ def _seeds(seeds: Sequence[int]) -> str:
 
 
 def _cells(row: Row) -> list[str]:
-    n = len(row.trials)
-    won = [r for r in row.trials.values() if r["success"] == "True"]
-    low, high = wilson_interval(len(won), n)
-    steps = statistics.median(int(r["steps"]) for r in won) if won else None
-    corrections = statistics.mean(int(r.get("corrections") or 0) for r in row.trials.values())
-    ends = Counter(r.get("end_phase") or "?" for r in row.trials.values() if r["success"] != "True")
-    return [f"{len(won)}/{n} = {len(won) / n:.0%} ({low:.0%}-{high:.0%})", f"{steps:g}" if steps is not None else "-",
-            f"{corrections:.1f}", ", ".join(f"{phase} {count}" for phase, count in ends.most_common()) or "-"]
+    st = trial_stats(list(row.trials.values()))
+    ends = ", ".join(f"{phase or '?'} {count}" for phase, count in st.end_phases.most_common()) or "-"
+    return [f"{st.successes}/{st.trials} = {st.successes / st.trials:.0%} ({st.low:.0%}-{st.high:.0%})",
+            f"{st.median_steps:g}" if st.median_steps is not None else "-", f"{st.corrections:.1f}", ends]
 
 
 def compare_table(rows: Sequence[Row], against: Sequence[str]) -> str:
@@ -173,11 +197,11 @@ def plot_rows(rows: Sequence[Row], path: Path) -> Path:
 
     rates, errors = [], [[], []]
     for row in rows:
-        k, n = sum(row.outcomes.values()), len(row.trials)
-        low, high = wilson_interval(k, n)
-        rates.append(k / n)
-        errors[0].append(k / n - low)
-        errors[1].append(high - k / n)
+        st = trial_stats(list(row.trials.values()))
+        rate = st.successes / st.trials
+        rates.append(rate)
+        errors[0].append(rate - st.low)
+        errors[1].append(st.high - rate)
     fig, ax = plt.subplots(figsize=(max(4.0, 1.1 * len(rows)), 3.6))
     ax.bar(range(len(rows)), rates, yerr=errors, capsize=4, color="#4a7ab0")
     ax.set_xticks(range(len(rows)), [r.name for r in rows], rotation=20, ha="right", fontsize=8)
