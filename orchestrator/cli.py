@@ -121,6 +121,9 @@ def eval_policy(
     corrector_recall: float = typer.Option(1.0, min=0.0, max=1.0, help="degrade it: chance a true failure is flagged"),
     corrector_accuracy: float = typer.Option(1.0, min=0.0, max=1.0, help="degrade it: chance a flagged failure is fixed right"),
     corrector_false_alarms: float = typer.Option(0.0, min=0.0, max=1.0, help="degrade it: chance a right proposal is flagged"),
+    corrector_wrong: str = typer.Option("uniform", help="degrade it: wrong fixes drawn 'uniform'ly among all other "
+                                        "instructions, or among those differing from the right one by these "
+                                        "disagreement kinds (e.g. missing_axis,opposite,extra_axis: an MCM's near misses)"),
     log_frames: bool = typer.Option(True, help="keep every tick's frame in the correction log (OUT/frames)"),
     clock: str = typer.Option("stepped", help="'stepped' (the simulator waits for the models) or 'realtime' (a "
                               "wall-clock loop at --rate-hz, the next tick planned while the current chunk runs)"),
@@ -184,7 +187,12 @@ def eval_policy(
             FailureRule.parse(correct_kinds)
         except ValueError as exc:
             fail(f"--correct-kinds: {exc}")
-        spec = CorrectorSpec("scripted", correct_kinds, corrector_recall, corrector_accuracy, corrector_false_alarms)
+        spec = CorrectorSpec("scripted", correct_kinds, corrector_recall, corrector_accuracy, corrector_false_alarms,
+                             corrector_wrong)
+        try:
+            spec.wrong_rule
+        except ValueError as exc:
+            fail(f"--corrector-wrong: 'uniform' or a list of kinds: {exc}")
     _check_task(task, variant)
     runner = _load_runner(checkpoint, threads)
     if steps is not None and steps > runner.config.train_timesteps:

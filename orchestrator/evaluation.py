@@ -16,12 +16,16 @@ import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from orchestrator.rollout import Episode, run_episode
 from phoenix.vocabulary import VOCABULARY
 from services.policy.inference import PolicyRunner
+
+if TYPE_CHECKING:
+    from services.simulator.correction import FailureRule
 
 
 @dataclass
@@ -56,16 +60,31 @@ class CorrectorSpec:
     recall: float = 1.0
     accuracy: float = 1.0
     false_alarms: float = 0.0
+    wrong: str = "uniform"  # how wrong fixes are drawn: uniform, or a FailureRule text of disagreement kinds
 
     @property
     def degraded(self) -> bool:
         return (self.recall, self.accuracy, self.false_alarms) != (1.0, 1.0, 0.0)
 
     @property
+    def wrong_rule(self) -> FailureRule | None:
+        """None: uniform wrong fixes; else the disagreement kinds they are drawn by (ValueError if unknown)."""
+        from services.simulator.correction import FailureRule
+
+        if self.wrong == "uniform":
+            return None
+        rule = FailureRule.parse(self.wrong)
+        if not rule.kinds:
+            raise ValueError("no disagreement kind given")
+        return rule
+
+    @property
     def label(self) -> str:
         text = f"{self.kind}-{self.rule.replace(',', '+')}"
         if self.degraded:
             text += f"-r{self.recall:g}-a{self.accuracy:g}-f{self.false_alarms:g}"
+            if self.wrong != "uniform":
+                text += f"-w{self.wrong.replace(',', '+')}"
         return text
 
 
@@ -332,7 +351,8 @@ def evaluate(
     elif corrector is not None:
         checker = ScriptedCorrectorAdapter(env, task, threshold, variant, FailureRule.parse(corrector.rule))
         if corrector.degraded:
-            checker = DegradedCorrector(checker, corrector.recall, corrector.accuracy, corrector.false_alarms, seed=seed)
+            checker = DegradedCorrector(checker, corrector.recall, corrector.accuracy, corrector.false_alarms, seed=seed,
+                                        wrong=corrector.wrong_rule)
     label = f"{task}-{variant}" if variant else task  # names the output files
     method = "mpm" if mpm is not None else "oracle"
     if mcm is not None:

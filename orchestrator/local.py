@@ -6,12 +6,16 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from orchestrator.rollout import Correction, Frame, StepOutcome
 from services.policy.inference import PolicyRunner
 from services.simulator.environment import Observation, TaskEnv
+
+if TYPE_CHECKING:
+    from services.simulator.correction import FailureRule
 
 
 def _frame(obs: Observation) -> Frame:
@@ -171,19 +175,30 @@ class JudgedCorrector:
 class DegradedCorrector:
     """A corrector made worse on purpose, to map what an MCM must reach (tolerance): a true
     failure is flagged with probability `recall` and then fixed right with probability
-    `accuracy` (else replaced by another instruction drawn uniformly); a non-failure raises a
-    false alarm with probability `false_alarms` (the proposal replaced by another, uniformly)."""
+    `accuracy` (else replaced by a wrong instruction); a non-failure raises a false alarm with
+    probability `false_alarms` (the proposal replaced by a wrong one). Wrong instructions are
+    drawn uniformly among all others, or, with `wrong`, among those that differ from the right
+    one by one of its disagreement kinds (`phoenix.failures.disagreement`: e.g.
+    missing_axis,opposite,extra_axis, the near misses most of an MCM's wrong fixes are); when
+    no instruction differs that way (the right one is the slight adjustment), uniformly."""
 
-    def __init__(self, inner, recall: float, accuracy: float, false_alarms: float, seed: int = 0) -> None:
+    def __init__(self, inner, recall: float, accuracy: float, false_alarms: float, seed: int = 0,
+                 wrong: FailureRule | None = None) -> None:
         for name, value in (("recall", recall), ("accuracy", accuracy), ("false_alarms", false_alarms)):
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {value}")
         self.inner, self.recall, self.accuracy, self.false_alarms = inner, recall, accuracy, false_alarms
+        self.wrong = wrong
         self.rng = np.random.default_rng(seed)
 
     def _other_than(self, index: int) -> int:
+        from phoenix.failures import disagreement
         from phoenix.vocabulary import VOCABULARY_SIZE
 
+        if self.wrong is not None:
+            near = [i for i in range(VOCABULARY_SIZE) if i != index and self.wrong.is_failure(disagreement(i, index))]
+            if near:
+                return near[int(self.rng.integers(len(near)))]
         pick = int(self.rng.integers(VOCABULARY_SIZE - 1))
         return pick + int(pick >= index)
 

@@ -406,3 +406,63 @@ def test_a_corrected_ticks_chunk_over_http_resends_the_frames_a_refused_speculat
         speculation.chunk(25, seed=1)
     assert len(server.calls) == 1
     speculation.close()
+
+
+class _AlwaysFailing:
+    """A corrector that calls every proposal a failure whose right fix is `right`."""
+
+    def __init__(self, right: int) -> None:
+        self.right = right
+
+    def check(self, env, frame, proposal: int) -> Correction:
+        return Correction(failure=proposal != self.right, instruction=self.right, oracle=self.right)
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_degraded_corrector_misses_and_misfixes_at_its_rates_and_near_misses_stay_near():
+    from orchestrator.local import DegradedCorrector
+    from phoenix.failures import disagreement
+    from phoenix.vocabulary import instruction_index
+    from services.simulator.correction import FailureRule
+
+    right = instruction_index(("forward", "left"), "open")
+    proposal = instruction_index(("upward",), "closed")
+    uniform = DegradedCorrector(_AlwaysFailing(right), recall=0.5, accuracy=0.5, false_alarms=0.0, seed=3)
+    out = [uniform.check(None, None, proposal) for _ in range(2000)]
+    flagged = [c for c in out if c.failure]
+    assert 0.45 < len(flagged) / len(out) < 0.55  # recall
+    assert all(c.instruction == proposal for c in out if not c.failure)  # a miss lets the proposal stand
+    wrong = [c.instruction for c in flagged if c.instruction != right]
+    assert 0.45 < len(wrong) / len(flagged) < 0.55  # accuracy
+    kinds = {disagreement(i, right) for i in wrong}
+    assert "gripper" in kinds and "slight_vs_move" in kinds  # uniform: any other instruction
+
+    near_rule = FailureRule.parse("missing_axis,opposite,extra_axis")
+    # a pair has no extra axis to add; a single direction has all three near misses
+    for wanted, kinds in ((right, {"missing_axis", "opposite"}),
+                          (instruction_index(("forward",), "open"), {"missing_axis", "opposite", "extra_axis"})):
+        near = DegradedCorrector(_AlwaysFailing(wanted), recall=1.0, accuracy=0.0, false_alarms=0.0, seed=3,
+                                 wrong=near_rule)
+        fixes = [near.check(None, None, proposal).instruction for _ in range(500)]
+        assert wanted not in fixes
+        assert {disagreement(i, wanted) for i in fixes} == kinds
+    # no near miss of the slight adjustment exists: its wrong fixes fall back to uniform
+    slight = DegradedCorrector(_AlwaysFailing(0), recall=1.0, accuracy=0.0, false_alarms=0.0, seed=3, wrong=near_rule)
+    assert all(slight.check(None, None, proposal).instruction != 0 for _ in range(50))
+
+
+def test_a_degraded_corrector_refuses_rates_outside_zero_one_and_the_cli_names_a_bad_wrong_kind(tmp_path):
+    from typer.testing import CliRunner
+
+    from orchestrator.local import DegradedCorrector
+    from phoenix.cli import app
+
+    with pytest.raises(ValueError, match="accuracy"):
+        DegradedCorrector(_AlwaysFailing(1), recall=1.0, accuracy=1.5, false_alarms=0.0)
+    result = CliRunner().invoke(app, ["eval", "policy", "--checkpoint", str(tmp_path), "--task", "Stack_D0",
+                                      "--instructions", "mpm", "--mpm", str(tmp_path), "--corrector", "scripted",
+                                      "--corrector-wrong", "missing_axis,sideways"])
+    assert result.exit_code == 2, result.output
+    assert "--corrector-wrong" in result.output and "sideways" in result.output
