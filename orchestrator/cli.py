@@ -366,6 +366,24 @@ def _episode_table(dataset, episodes: dict[str, str]):
     return table
 
 
+def _decider_table(scores: dict) -> "Table":
+    """The phoenix source's MCM against the corrector, by the corrector's failure type."""
+    from rich.table import Table
+
+    def pct(k: int, n: int) -> str:
+        return f"{k}/{n} ({k / n:.0%})" if n else "-"
+
+    table = Table("failure type", "failures", "caught (recall)", "fixed right (of caught)", "false alarms",
+                  title="the decider (MCM) on its own ticks, judged by the corrector")
+    order = sorted((k for k in scores if k not in ("all", "no failure")), key=lambda k: -scores[k].failures)
+    for key in [*order, "no failure", "all"]:
+        if key in scores:
+            d = scores[key]
+            table.add_row(key, str(d.failures), pct(d.caught, d.failures), pct(d.fixed, d.caught),
+                          pct(d.false_alarms, d.fine))
+    return table
+
+
 @corrections_app.command("inspect")
 def corrections_inspect(
     path: Path = typer.Argument(..., help="dataset directory"),
@@ -389,6 +407,9 @@ def corrections_inspect(
         for key, n in counter.most_common():
             table.add_row(str(key), str(n))
         console.print(table)
+    scores = correction_data.decider_scores(records)
+    if scores:
+        console.print(_decider_table(scores))
     if contact_sheet is not None:
         from orchestrator.contact_sheet import failure_sheet
 

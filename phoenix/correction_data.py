@@ -248,6 +248,39 @@ def counts(records: list[CorrectionRecord]) -> dict[str, Counter]:
     }
 
 
+@dataclass
+class DeciderScore:
+    """How a decider (the phoenix source's MCM) did against the corrector that labelled its ticks."""
+
+    failures: int = 0  # the corrector's failures
+    caught: int = 0  # of them, flagged by the decider
+    fixed: int = 0  # of those, with the corrector's instruction
+    fine: int = 0  # the corrector's non-failures
+    false_alarms: int = 0  # of them, flagged by the decider
+
+    def add(self, record: CorrectionRecord) -> None:
+        flagged = bool(record.extra["decider_failure"])
+        if record.failure:
+            self.failures += 1
+            self.caught += flagged
+            self.fixed += flagged and int(record.extra["decided"]) == record.corrected
+        else:
+            self.fine += 1
+            self.false_alarms += flagged
+
+
+def decider_scores(records: list[CorrectionRecord]) -> dict[str, DeciderScore]:
+    """Per failure type (the corrector's; "no failure" holds the false alarms) and "all": the
+    decider's recall and fix accuracy on the records it ran (those with `extra["decided"]`)."""
+    scores: dict[str, DeciderScore] = {}
+    for r in records:
+        if "decided" not in r.extra or "decider_failure" not in r.extra:
+            continue
+        for key in ("all", r.failure_type or "no failure"):
+            scores.setdefault(key, DeciderScore()).add(r)
+    return scores
+
+
 def mcm_answer(record: CorrectionRecord) -> str:
     """Turn 1's answer: "No." or "Yes. {reflection} I need to {goal}."."""
     return turn1_answer(record.failure, record.reflection, record.goal)

@@ -20,6 +20,7 @@ from phoenix.correction_data import (
     CorrectionRecord,
     balance,
     conversation,
+    decider_scores,
     mcm_answer,
     split_by_episode,
 )
@@ -75,6 +76,8 @@ def test_phoenix_source_runs_the_mcms_decisions_and_records_the_correctors_label
         assert isinstance(r.extra["decider_failure"], bool) and 0 <= r.extra["decided"] < len(VOCABULARY)
         assert r.extra["decided"] == r.proposal or r.extra["decider_failure"]
         assert r.extra["decider"]
+    shown = cli.invoke(app, ["corrections", "inspect", str(out)])
+    assert shown.exit_code == 0 and "the decider (MCM) on its own ticks" in shown.output, shown.output
     # Phoenix's records train the co-trained MPM like the online ones, and split on their own.
     train, held = split_by_episode(records, heldout=0.5)
     assert len(train) == 3 and not held  # one episode of a source stays in training
@@ -144,6 +147,27 @@ def _rec(episode: str, tick: int, failure: bool, kind: str | None = None) -> Cor
         source="online", image="x.png", proposal=3, failure=failure, corrected=5 if failure else 3,
         goal="grasp the red cube", failure_type=kind, reflection="The gripper is not above the red cube." if failure else None,
     )
+
+
+def test_decider_scores_count_recall_fixes_and_false_alarms_by_the_correctors_failure_type():
+    from dataclasses import replace
+
+    def ran(record: CorrectionRecord, flagged: bool, decided: int) -> CorrectionRecord:
+        return replace(record, source="phoenix", extra={"decided": decided, "decider_failure": flagged})
+
+    records = [ran(_rec("p", 0, True, "idle"), True, 5),  # caught, fixed right (the corrector's 5)
+               ran(_rec("p", 1, True, "idle"), True, 7),  # caught, fixed wrong
+               ran(_rec("p", 2, True, "idle"), False, 3),  # missed
+               ran(_rec("p", 3, True, "grasp_missed"), True, 5),
+               ran(_rec("p", 4, False), True, 9),  # a false alarm
+               ran(_rec("p", 5, False), False, 3),
+               _rec("o", 0, True, "idle")]  # an online record: no decider, not counted
+    scores = decider_scores(records)
+    idle, alls, fine = scores["idle"], scores["all"], scores["no failure"]
+    assert (idle.failures, idle.caught, idle.fixed) == (3, 2, 1)
+    assert (alls.failures, alls.caught, alls.fixed, alls.fine, alls.false_alarms) == (4, 3, 2, 2, 1)
+    assert (fine.failures, fine.fine, fine.false_alarms) == (0, 2, 1)
+    assert decider_scores([_rec("o", 0, True, "idle")]) == {}
 
 
 def test_the_chain_of_thought_export_format():
