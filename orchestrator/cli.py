@@ -110,6 +110,10 @@ def eval_policy(
     mcm_threshold: Optional[float] = typer.Option(
         None, min=0.01, max=0.99, help="MCM, scored decoding: flag a failure when P(Yes) reaches this (lower: more "
         "recall, more false alarms); default: the checkpoint's (`phoenix eval mcm --calibrate`), else 0.5"),
+    mcm_fix_threshold: Optional[float] = typer.Option(
+        None, min=0.0, max=0.99, help="MCM, scored decoding: intervene only when turn 2's probability of its "
+        "instruction reaches this, else let the proposal stand (fewer fixes, more of them right: "
+        "benchmarks/mcm_fix_confidence.py); default: always intervene on a flagged failure"),
     judge: Optional[str] = typer.Option(None, help="with --mcm: judge every MCM verdict by the scripted corrector under "
                                         "this failure rule (privileged, evaluation only; the MCM still decides) and "
                                         "report its r, a, f in closed loop; default: the rule the MCM's labels followed (its checkpoint's "
@@ -205,7 +209,7 @@ def eval_policy(
             runner, task, trials, out or checkpoint / "eval", seed=seed, sampler=sampler, steps=steps, video=video,
             threshold=threshold, max_steps=max_steps, mpm=mpm, mpm_decoding=mpm_decoding, variant=variant,
             corrector=spec, mcm=mcm, mcm_decoding=mcm_decoding, log_frames=log_frames,
-            judge=None if judge == "none" else judge, mcm_threshold=mcm_threshold,
+            judge=None if judge == "none" else judge, mcm_threshold=mcm_threshold, mcm_fix_threshold=mcm_fix_threshold,
             clock=clock, rate_hz=rate_hz, late=late, plan_lead=plan_lead, render=render,
         )
     except ModelCheckpointError as exc:  # the MPM and MCM checkpoints are read when the evaluation starts

@@ -283,6 +283,7 @@ def evaluate(
     log_frames: bool = True,
     judge: str | None = None,
     mcm_threshold: float | None = None,  # None: the MCM checkpoint's (calibrated, else 0.5)
+    mcm_fix_threshold: float | None = None,  # intervene only when turn 2 is this sure (MCMCorrector)
     clock: str = "stepped",
     rate_hz: float = 20.0,
     late: str = "hold",
@@ -339,7 +340,8 @@ def evaluate(
             instructor = (MPMInstructor(mpm, env.task_text, mpm_view, mpm_decoding) if mpm is not None
                           else oracle_instructor(env, task, threshold, variant))
         with _checkpoint("--mcm"):
-            checker = MCMCorrector(mcm, env.task_text, mcm_view, mcm_decoding, mcm_threshold) if mcm is not None else None
+            checker = (MCMCorrector(mcm, env.task_text, mcm_view, mcm_decoding, mcm_threshold, mcm_fix_threshold)
+                       if mcm is not None else None)
     except ModelCheckpointError:
         env.close()
         raise
@@ -366,7 +368,7 @@ def evaluate(
     run_id = log.start_run(
         {"task": task, "task_text": env.task_text, "variant": variant, "method": method, "trials": trials, "seed": seed, "sampler": sampler,
          "steps": steps, "max_steps": max_steps, "threshold": threshold, "corrector": corrector.label if corrector else None,
-         "mcm_threshold": applied_threshold,
+         "mcm_threshold": applied_threshold, **({"mcm_fix_threshold": mcm_fix_threshold} if mcm_fix_threshold is not None else {}),
          "clock": clock, "render": render,
          **({"rate_hz": rate_hz, "late": late, "plan_lead": plan_lead} if clock == "realtime" else {})},
         {"policy": {"checkpoint_id": runner.meta.checkpoint_id, "tasks": runner.meta.tasks},

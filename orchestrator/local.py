@@ -240,9 +240,13 @@ class MCMCorrector:
     the proposal, as the MCM server does."""
 
     def __init__(self, checkpoint: Path, task_text: str, camera: str | None = None, decoding: str = "scored",
-                 threshold: float | None = None) -> None:
+                 threshold: float | None = None, fix_threshold: float | None = None) -> None:
         """`camera` None: the one the checkpoint learned from (`MLLMMeta.camera`); `threshold` None:
-        the checkpoint's failure threshold (`phoenix eval mcm --calibrate`, else 0.5)."""
+        the checkpoint's failure threshold (`phoenix eval mcm --calibrate`, else 0.5).
+        `fix_threshold`: intervene only when turn 2's probability of its instruction (scored:
+        renormalised over the vocabulary) reaches it; below, the proposal stands as if no failure
+        had been flagged (counted in `abstained`): fewer fixes, more of them right
+        (benchmarks/mcm_fix_confidence.py measures the trade)."""
         from phoenix.mllm.correction import failure_threshold, history_length
         from orchestrator.recent import RecentInstructions
 
@@ -251,6 +255,7 @@ class MCMCorrector:
         self.threshold = failure_threshold(self.mllm) if threshold is None else threshold
         self.camera = camera or self.mllm.camera
         self.recent = RecentInstructions(history_length(self.mllm))  # what its question carries
+        self.fix_threshold, self.abstained = fix_threshold, 0
 
     def check(self, env, frame: Frame, proposal: int) -> Correction:
         from phoenix.failures import read_failure_type
@@ -258,6 +263,10 @@ class MCMCorrector:
 
         r = correct(self.mllm, frame.images[self.camera], self.task_text, proposal, self.decoding, threshold=self.threshold,
                     previous=self.recent.before(frame.step))
+        if r.failure and self.fix_threshold is not None and (r.turn2.score or 0.0) < self.fix_threshold:
+            self.abstained += 1
+            self.recent.ran(proposal)
+            return Correction(failure=False, instruction=proposal)
         self.recent.ran(r.instruction)  # what the loop runs (rollout.decide)
         return Correction(failure=r.failure, instruction=r.instruction, reflection=r.reflection, goal=r.goal,
                           failure_type=read_failure_type(r.reflection or "") if r.failure else None)

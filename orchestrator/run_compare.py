@@ -122,6 +122,8 @@ def load_row(name: str, dirs: Sequence[Path]) -> Row:
         mcm = _checkpoint(servers, "mcm")
         if mcm and config.get("mcm_threshold") is not None:
             mcm += f" @ {config['mcm_threshold']:g}"
+        if mcm and config.get("mcm_fix_threshold") is not None:
+            mcm += f", fixes @ {config['mcm_fix_threshold']:g}"
         seen = {"task": config.get("task", ""), "method": config.get("method", ""), "policy": _checkpoint(servers, "policy"),
                 "mpm": _checkpoint(servers, "mpm"), "mcm": mcm}
         for key, value in seen.items():

@@ -375,6 +375,32 @@ def test_a_calibrated_threshold_is_what_correctors_and_the_server_then_use(train
     assert result.exit_code == 2 and "only scored decoding" in result.output
 
 
+def test_a_fix_threshold_lets_the_proposal_stand_when_turn_two_is_unsure(trained):
+    from orchestrator.local import MCMCorrector
+    from orchestrator.rollout import Frame
+    from phoenix.mllm.correction import correct
+
+    _, model = trained
+    frames = [Frame(images={"agentview": image}, proprio=np.zeros(9, np.float32), step=0) for image in IMAGES]
+    from phoenix.vocabulary import index_of
+
+    proposals = [index_of(wrong) for wrong, *_ in WRONG][: len(IMAGES)]
+    always = MCMCorrector(model, TASK_TEXT, threshold=0.01)  # flags (nearly) everything: turn 2 always asked
+    verdicts = [always.check(None, f, p) for f, p in zip(frames, proposals)]
+    assert any(v.failure for v in verdicts)
+    sure = [correct(always.mllm, f.images["agentview"], TASK_TEXT, p, threshold=0.01).turn2 for f, p in zip(frames, proposals)]
+    cut = float(np.median([t.score for t in sure if t is not None]))
+    picky = MCMCorrector(model, TASK_TEXT, threshold=0.01, fix_threshold=cut)
+    for frame, proposal, verdict, turn2 in zip(frames, proposals, verdicts, sure):
+        got = picky.check(None, frame, proposal)
+        if verdict.failure and turn2.score < cut:  # unsure of its fix: no intervention
+            assert not got.failure and got.instruction == proposal
+        else:
+            assert got == verdict
+    assert picky.abstained == sum(v.failure and t.score < cut for v, t in zip(verdicts, sure)) > 0
+    assert MCMCorrector(model, TASK_TEXT, threshold=0.01, fix_threshold=0.0).check(None, frames[0], proposals[0]) == verdicts[0]
+
+
 def test_calibration_weighs_precision_over_recall_by_default():
     """The detection curve of session 31's fresh Stack_D0 MCM (held out, 118 failures), four of its
     points: F1 is flat from 0.15 to 0.3 and peaks at the lowest threshold; F0.5 takes 0.45."""

@@ -18,12 +18,14 @@ FIELDS = ["trial", "seed", "success", "steps", "ticks", "seconds", "instructions
 
 
 def _run(directory: Path, outcomes: dict[int, tuple[bool, int, int, str]], *, method: str = "mpm", policy: str = "cpu-aaa",
-         mcm: str | None = None, threshold: float | None = None, task: str = "Stack_D0") -> Path:
+         mcm: str | None = None, threshold: float | None = None, task: str = "Stack_D0",
+         fix_threshold: float | None = None) -> Path:
     """A run directory as `phoenix eval policy` leaves it: its trials CSV and its log's run record.
     `outcomes`: seed -> (success, steps, corrections, end phase)."""
     directory.mkdir(parents=True)
     log = CorrectionLog(directory)
-    log.start_run({"task": task, "method": method, "mcm_threshold": threshold},
+    fix = {"mcm_fix_threshold": fix_threshold} if fix_threshold is not None else {}
+    log.start_run({"task": task, "method": method, "mcm_threshold": threshold, **fix},
                   {"policy": {"checkpoint_id": policy}, "mpm": {"checkpoint_id": "mpm-1"},
                    "mcm": {"checkpoint_id": mcm} if mcm else None})
     log.close()
@@ -62,6 +64,13 @@ def test_the_table_joins_halves_and_pairs_rows_by_seed(rows, tmp_path):
     assert table.startswith("Stack_D0, policy cpu-aaa; seeds 0-5.")
     assert (tmp_path / "cmp" / "table.md").read_text() == table
     assert plot == tmp_path / "cmp" / "table.png" and plot.stat().st_size > 0
+
+
+def test_a_row_that_intervened_only_on_sure_fixes_says_so(rows, tmp_path):
+    picky = _run(tmp_path / "picky", {0: (True, 90, 1, ""), 1: (False, 400, 0, "carry")}, method="phoenix",
+                 mcm="mcm-7", threshold=0.45, fix_threshold=0.6)
+    table, _ = compare([rows["mpm"], f"picky={picky}"], ["MPM alone"])
+    assert "MCM mcm-7 @ 0.45, fixes @ 0.6" in next(line for line in table.splitlines() if line.startswith("| picky"))
 
 
 def test_rows_over_different_seeds_are_paired_over_the_common_ones(rows, tmp_path):
