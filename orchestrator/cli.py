@@ -236,6 +236,9 @@ def eval_policy(
         j = summary.judged
         console.print(f"  MCM against the scripted judge ({judge}) over {j['ticks']} ticks, {j['failures']} failures: "
                       f"r {j['r']:.2f}, a {j['a']:.2f} (no failure under the rule: {j['a_rule']:.2f}), f {j['f']:.2f}")
+    if summary.abstained is not None:
+        console.print(f"  the MCM let {summary.abstained} flagged proposals stand (turn 2 under --mcm-fix-threshold "
+                      f"{mcm_fix_threshold:g})")
     for kind, path in sorted(summary.videos.items()):
         console.print(f"  {kind} video: {path}")
 

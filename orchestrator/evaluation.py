@@ -101,6 +101,7 @@ class EvalSummary:
     csv: Path | None = None
     ticks_csv: Path | None = None
     judged: dict | None = None  # judged_scores of the run's ticks (an MCM under a privileged judge)
+    abstained: int | None = None  # with mcm_fix_threshold: flagged proposals let stand, turn 2 unsure
     videos: dict[str, Path] = field(default_factory=dict)
     results: list[TrialResult] = field(default_factory=list)
     clock: str = "stepped"  # or "realtime" (at rate_hz)
@@ -347,6 +348,7 @@ def evaluate(
         raise
     actor = LocalPolicyActor(runner, sampler=sampler, steps=steps)
     applied_threshold = checker.threshold if mcm is not None else None  # the run log says which
+    mcm_checker = checker if mcm is not None else None  # before a judge wraps it
     if mcm is not None:
         if judge is not None:  # the MCM's verdicts scored against the scripted corrector's, under rule `judge`
             checker = JudgedCorrector(checker, ScriptedCorrectorAdapter(env, task, threshold, variant, FailureRule.parse(judge)))
@@ -426,6 +428,8 @@ def evaluate(
         writer.writeheader()
         writer.writerows(rows)
     summary.judged = judged_scores(ticks, judge)
+    if mcm_checker is not None and mcm_fix_threshold is not None:
+        summary.abstained = mcm_checker.abstained
     summary.ticks_csv = out / f"{name}_ticks.csv"
     with summary.ticks_csv.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(TICK_FIELDS))

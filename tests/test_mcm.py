@@ -6,6 +6,7 @@ second instance of our own server, bad input, and Phoenix (MPM + MCM) in the clo
 from __future__ import annotations
 
 import json
+import re
 
 import httpx
 import numpy as np
@@ -215,6 +216,22 @@ def test_phoenix_in_the_closed_loop_and_a_missing_mcm_is_survived(trained, tmp_p
     # the rule the MCM's labels followed (its checkpoint's), not the task's frozen one (gripper).
     assert all(t["judged"] in ("0", "1") and t["oracle"] != "" and t["phase"] for t in ticks)
     assert "MCM against the scripted judge (opposite,missing_axis) over 2 ticks" in " ".join(result.output.split())
+    # An MCM that flags everything but is never sure enough of its fix changes nothing.
+    picky = tmp_path / "picky"
+    result = cli.invoke(app, ["eval", "policy", "--checkpoint", str(policy), "--task", "Lift", "--trials", "1",
+                              "--max-steps", "8", "--out", str(picky), "--video", "gif", "--instructions", "phoenix",
+                              "--mpm", str(shared_tiny_checkpoint()), "--mcm", str(trained[1]), "--mcm-threshold", "0.01",
+                              "--mcm-fix-threshold", "0.99"])
+    assert result.exit_code == 0, result.output
+    ticks = list(csv.DictReader((picky / "Lift_phoenix_ticks.csv").open()))
+    assert all(t["failure"] == "0" and t["decided"] == t["proposal"] for t in ticks)
+    assert re.search(r"the MCM let \d+ flagged proposals stand \(turn 2 under --mcm-fix-threshold 0.99\)",
+                     " ".join(result.output.split()))
+    from orchestrator.correction_log import open_log
+
+    log = open_log(picky)
+    assert log.runs()[0]["config"]["mcm_fix_threshold"] == 0.99
+    log.close()
 
     from orchestrator.remote import RemoteMCMCorrector
     from orchestrator.rollout import Frame
