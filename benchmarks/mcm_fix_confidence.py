@@ -29,6 +29,38 @@ from services.mcm.data import load_items  # noqa: E402
 THRESHOLDS = (0.0, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 
 
+def flagged_fixes(mllm, items) -> tuple[int, list[tuple[float, bool]], list[float]]:
+    """(true failures, [(turn-2 probability, right) per flagged true failure], [turn-2
+    probability per flagged non-failure]), the MCM deciding as the closed loop does."""
+    fixes: list[tuple[float, bool]] = []
+    alarms: list[float] = []
+    for item in tqdm(items, desc="mcm fixes", unit="record", mininterval=10):
+        result = correct(mllm, item.image, item.task_text, item.proposal, "scored", previous=item.previous)
+        if not result.failure:
+            continue
+        p = float(result.turn2.score) if result.turn2 and result.turn2.score is not None else 0.0
+        if item.failure:
+            fixes.append((p, result.instruction == item.corrected))
+        else:
+            alarms.append(p)
+    return sum(it.failure for it in items), fixes, alarms
+
+
+def trade_table(failures: int, fixes: list[tuple[float, bool]], alarms: list[float],
+                thresholds: tuple[float, ...] = THRESHOLDS) -> str:
+    """Markdown: per fix threshold, the recall kept, the accuracy of the kept fixes, the false alarms kept."""
+    lines = ["| fix threshold | r (kept fixes / true failures) | a (right among kept) | false alarms kept |",
+             "|---|---|---|---|"]
+    probs = np.array([p for p, _ in fixes], dtype=np.float64)
+    right = np.array([r for _, r in fixes], dtype=bool)
+    for t in thresholds:
+        kept = probs >= t
+        a = f"{right[kept].mean():.2f}" if kept.any() else "-"
+        lines.append(f"| {t:g} | {kept.sum() / max(failures, 1):.2f} ({kept.sum()}) | {a} | "
+                     f"{sum(p >= t for p in alarms)} / {len(alarms)} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--mcm", type=Path, required=True)
@@ -40,29 +72,10 @@ def main() -> None:
     mllm = load_mllm(args.mcm, expected_vocabulary_hash=vocabulary_hash())
     mllm.model.eval()
     items = load_items(args.data, args.split)[: args.limit]
-    failures = sum(it.failure for it in items)
-    fixes: list[tuple[float, bool]] = []  # flagged true failures: (turn-2 probability, right)
-    alarms: list[float] = []  # flagged non-failures: turn-2 probability
-    for item in tqdm(items, desc="mcm fixes", unit="record"):
-        result = correct(mllm, item.image, item.task_text, item.proposal, "scored", previous=item.previous)
-        if not result.failure:
-            continue
-        p = float(result.turn2.score) if result.turn2 and result.turn2.score is not None else 0.0
-        if item.failure:
-            fixes.append((p, result.instruction == item.corrected))
-        else:
-            alarms.append(p)
+    failures, fixes, alarms = flagged_fixes(mllm, items)
     print(f"{args.data} ({args.split}): {len(items)} records, {failures} true failures; the MCM flags "
           f"{len(fixes)} of them (r {len(fixes) / max(failures, 1):.2f}) and {len(alarms)} non-failures")
-    print("| fix threshold | r (kept fixes / true failures) | a (right among kept) | false alarms kept |")
-    print("|---|---|---|---|")
-    probs = np.array([p for p, _ in fixes])
-    right = np.array([r for _, r in fixes], dtype=bool)
-    for t in THRESHOLDS:
-        kept = probs >= t
-        a = right[kept].mean() if kept.any() else float("nan")
-        print(f"| {t:g} | {kept.sum() / max(failures, 1):.2f} ({kept.sum()}) | {a:.2f} | "
-              f"{sum(p >= t for p in alarms)} / {len(alarms)} |")
+    print(trade_table(failures, fixes, alarms))
 
 
 if __name__ == "__main__":

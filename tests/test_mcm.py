@@ -418,6 +418,24 @@ def test_a_fix_threshold_lets_the_proposal_stand_when_turn_two_is_unsure(trained
     assert MCMCorrector(model, TASK_TEXT, threshold=0.01, fix_threshold=0.0).check(None, frames[0], proposals[0]) == verdicts[0]
 
 
+def test_the_fix_confidence_benchmark_counts_what_a_fix_threshold_keeps(trained):
+    from support.scripts import load_script
+
+    from phoenix.mllm.checkpoint import load_mllm
+    from services.mcm.data import load_items
+
+    bench = load_script("benchmarks/mcm_fix_confidence.py")
+    export, model = trained
+    items = load_items(export, "heldout")
+    failures, fixes, alarms = bench.flagged_fixes(load_mllm(model), items)
+    assert failures == sum(it.failure for it in items) and len(fixes) <= failures
+    assert all(0.0 <= p <= 1.0 for p, _ in fixes) and all(0.0 <= p <= 1.0 for p in alarms)
+    # By hand: three fixes, two right; a threshold of 0.5 keeps the two surer ones.
+    table = bench.trade_table(4, [(0.9, True), (0.6, False), (0.3, True)], [0.7, 0.2], thresholds=(0.0, 0.5, 0.95))
+    rows = table.splitlines()[2:]
+    assert rows == ["| 0 | 0.75 (3) | 0.67 | 2 / 2 |", "| 0.5 | 0.50 (2) | 0.50 | 1 / 2 |", "| 0.95 | 0.00 (0) | - | 0 / 2 |"]
+
+
 def test_calibration_weighs_precision_over_recall_by_default():
     """The detection curve of session 31's fresh Stack_D0 MCM (held out, 118 failures), four of its
     points: F1 is flat from 0.15 to 0.3 and peaks at the lowest threshold; F0.5 takes 0.45."""
