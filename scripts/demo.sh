@@ -29,6 +29,16 @@ CORRECTION_EPISODES=${DEMO_CORRECTION_EPISODES:-80}
 EXPERT_DEMOS=${DEMO_EXPERT_DEMOS:-40}  # demos whose ticks join the correction data as "no failure" (0: online only)
 DAGGER_EPISODES=${DEMO_DAGGER_EPISODES:-$default_dagger}  # 0: no DAgger round (the MCM of stage 5 is used)
 DAGGER_SEED=${DEMO_DAGGER_SEED:-200100}
+# How the DAgger round's MCM learns from every record: finetune (one epoch from stage 5's MCM) or
+# retrain (stage 5's recipe from scratch, tower pretraining included, on all of them). On Stack_D0
+# the fine-tune changed nothing in closed loop (80% against 82%) and the retrain on 480 episodes
+# reached 88% over 100 seeds (docs/benchmarks.md session 33).
+DAGGER_TRAINING=${DEMO_DAGGER_TRAINING:-finetune}
+case "$DAGGER_TRAINING" in
+  finetune) dagger_tag="" ;;
+  retrain) dagger_tag="_retrain" ;;
+  *) echo "DEMO_DAGGER_TRAINING must be finetune or retrain, not '$DAGGER_TRAINING'" >&2; exit 2 ;;
+esac
 # The demos' perturbation (DART-style noise, bursts, one-tick probes). Coffee's pod insertion
 # does not survive the default's noise: its perturbed expert kept 2 of 9 demos at 0.2/0.05 and
 # 4 of 4 at 0.1/0.02 (docs/benchmarks.md, session 17).
@@ -76,7 +86,7 @@ history_tag=""
 (( MCM_HISTORY > 0 )) && history_tag="_history$MCM_HISTORY"
 export_dir="$corrections/export$history_tag"
 mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${sources}_${RULE//,/+}_wrist${view_tag}${history_tag}"
-dagger_mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${sources}_${DAGGER_EPISODES}phoenix_${RULE//,/+}_wrist${view_tag}${history_tag}"
+dagger_mcm="$CACHE/mcm_cpu_${TASK}_${DEMOS}demos_${sources}_${DAGGER_EPISODES}phoenix_${RULE//,/+}_wrist${view_tag}${history_tag}${dagger_tag}"
 
 
 step() { printf '\n== %s\n' "$*"; }
@@ -199,7 +209,12 @@ final_mcm="$mcm"
 if (( DAGGER_EPISODES > 0 )); then
   final_mcm="$dagger_mcm"
   if [[ ! -f "$dagger_mcm/.done" ]]; then
-    step "6/8 a DAgger round: $DAGGER_EPISODES Phoenix rollouts (the MCM decides, the scripted corrector only labels), then the MCM fine-tuned one epoch on every record (about 20 + 4 min on 2 cores)"
+    if [[ "$DAGGER_TRAINING" == retrain ]]; then
+      how="the MCM trained again from scratch on every record (stage 5's time again, a little more)"
+    else
+      how="the MCM fine-tuned one epoch on every record (about 4 min on 2 cores)"
+    fi
+    step "6/8 a DAgger round: $DAGGER_EPISODES Phoenix rollouts (the MCM decides, the scripted corrector only labels; about 20 min on 2 cores), then $how"
     # The online records never hold the states the MCM's own misses lead to; these do (closed-loop
     # recall 0.79 -> 0.89 on Stack_D0, docs/benchmarks.md "A DAgger round for the MCM").
     $PHOENIX corrections collect --source phoenix --task "$TASK" --policy "$policy" --mpm "$mpm/model" --mcm "$mcm/model" \
@@ -207,9 +222,13 @@ if (( DAGGER_EPISODES > 0 )); then
       --out "$corrections"
     $PHOENIX corrections export "$corrections" --out "${export_dir}_dagger" --camera "$MCM_VIEW" --history "$MCM_HISTORY"
     resume=(--overwrite)
-    [[ -d "$dagger_mcm/checkpoints" ]] && resume=(--resume)
-    $PHOENIX train mcm --data "${export_dir}_dagger" --out "$dagger_mcm" --preset cpu --init-from "$mcm/model" \
-      --epochs 1 --tower-pretrain-epochs 0 --lr 1e-3 --turn2 all --threads 0 "${resume[@]}"
+    [[ -d "$dagger_mcm/checkpoints" || -d "$dagger_mcm/tower_pretraining" ]] && resume=(--resume)
+    if [[ "$DAGGER_TRAINING" == retrain ]]; then
+      $PHOENIX train mcm --data "${export_dir}_dagger" --out "$dagger_mcm" --preset cpu --turn2 all --threads 0 "${resume[@]}"
+    else
+      $PHOENIX train mcm --data "${export_dir}_dagger" --out "$dagger_mcm" --preset cpu --init-from "$mcm/model" \
+        --epochs 1 --tower-pretrain-epochs 0 --lr 1e-3 --turn2 all --threads 0 "${resume[@]}"
+    fi
     $PHOENIX eval mcm --checkpoint "$dagger_mcm/model" --data "$export_dir" | tee "$RUNS/mcm_dagger_eval.txt"
     touch "$dagger_mcm/.done"
   else

@@ -75,3 +75,11 @@ def test_make_demo_runs_every_stage_and_ends_with_a_table_through_the_servers(tm
     if wrist:  # calibrated on its held-out split, or said why not (a toy split may hold no failure)
         calibrated = "failure_threshold" in MLLMMeta.load(mcm).extra
         assert calibrated == ("calibrated:" in " ".join(done.stdout.split())) or "no threshold calibrated" in done.stderr
+
+
+def test_make_demo_refuses_an_unknown_dagger_training_before_any_work(tmp_path):
+    env = {**os.environ, "DEMO_DAGGER_TRAINING": "twice", "DEMO_CACHE": str(tmp_path / "cache"), "DEMO_RUNS": str(tmp_path / "runs")}
+    run = subprocess.run(["bash", "scripts/demo.sh"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2
+    assert "DEMO_DAGGER_TRAINING must be finetune or retrain, not 'twice'" in run.stderr
+    assert not (tmp_path / "cache").exists()  # nothing was started
