@@ -35,8 +35,8 @@ DAGGER_SEED=${DEMO_DAGGER_SEED:-200100}
 # reached 88% over 100 seeds (docs/benchmarks.md session 33).
 DAGGER_TRAINING=${DEMO_DAGGER_TRAINING:-finetune}
 case "$DAGGER_TRAINING" in
-  finetune) dagger_tag="" ;;
-  retrain) dagger_tag="_retrain" ;;
+  finetune) dagger_tag="" dagger_how="the MCM fine-tuned one epoch on every record (about 4 min on 2 cores)" ;;
+  retrain) dagger_tag="_retrain" dagger_how="the MCM trained again from scratch on every record (stage 5's time again, a little more)" ;;
   *) echo "DEMO_DAGGER_TRAINING must be finetune or retrain, not '$DAGGER_TRAINING'" >&2; exit 2 ;;
 esac
 # The demos' perturbation (DART-style noise, bursts, one-tick probes). Coffee's pod insertion
@@ -190,15 +190,22 @@ if [[ ! -f "$export_dir/meta.json" ]]; then
 fi
 $PHOENIX corrections inspect "$corrections" --contact-sheet "$RUNS/${TASK}_failures.png" || true
 
+# train_mcm DATA OUT [OPTION ...]: the recipe's MCM training (stages 5 and 6), resumed if OUT holds a
+# checkpoint or a tower pretraining state.
+# --turn2 all: turn 2 learns the oracle's answer at every tick, not only at the failures
+# (held-out F1 88.6% against 80.2%; docs/benchmarks.md).
+# --threads 0: both cores on an idle machine, one if another job is busy (two threads beside a
+# busy core ran at half the speed of one: benchmarks/thread_contention.py).
+train_mcm() {
+  local data=$1 out=$2 resume=(--overwrite)
+  shift 2
+  [[ -d "$out/checkpoints" || -d "$out/tower_pretraining" ]] && resume=(--resume)
+  $PHOENIX train mcm --data "$data" --out "$out" --preset cpu --turn2 all --threads 0 "$@" "${resume[@]}"
+}
+
 if [[ ! -f "$mcm/.done" ]]; then
   step "5/8 training the cpu MCM on the correction data, turn 2 on every tick (10-30 min on 2 cores)"
-  resume=(--overwrite)
-  [[ -d "$mcm/checkpoints" || -d "$mcm/tower_pretraining" ]] && resume=(--resume)
-  # --turn2 all: turn 2 learns the oracle's answer at every tick, not only at the failures
-  # (held-out F1 88.6% against 80.2%; docs/benchmarks.md).
-  # --threads 0: both cores on an idle machine, one if another job is busy (two threads beside a
-  # busy core ran at half the speed of one: benchmarks/thread_contention.py).
-  $PHOENIX train mcm --data "$export_dir" --out "$mcm" --preset cpu --turn2 all --threads 0 "${resume[@]}"
+  train_mcm "$export_dir" "$mcm"
   $PHOENIX eval mcm --checkpoint "$mcm/model" --data "$export_dir" | tee "$RUNS/mcm_eval.txt"
   touch "$mcm/.done"
 else
@@ -209,25 +216,17 @@ final_mcm="$mcm"
 if (( DAGGER_EPISODES > 0 )); then
   final_mcm="$dagger_mcm"
   if [[ ! -f "$dagger_mcm/.done" ]]; then
-    if [[ "$DAGGER_TRAINING" == retrain ]]; then
-      how="the MCM trained again from scratch on every record (stage 5's time again, a little more)"
-    else
-      how="the MCM fine-tuned one epoch on every record (about 4 min on 2 cores)"
-    fi
-    step "6/8 a DAgger round: $DAGGER_EPISODES Phoenix rollouts (the MCM decides, the scripted corrector only labels; about 20 min on 2 cores), then $how"
+    step "6/8 a DAgger round: $DAGGER_EPISODES Phoenix rollouts (the MCM decides, the scripted corrector only labels; about 20 min on 2 cores), then $dagger_how"
     # The online records never hold the states the MCM's own misses lead to; these do (closed-loop
     # recall 0.79 -> 0.89 on Stack_D0, docs/benchmarks.md "A DAgger round for the MCM").
     $PHOENIX corrections collect --source phoenix --task "$TASK" --policy "$policy" --mpm "$mpm/model" --mcm "$mcm/model" \
       --episodes "$DAGGER_EPISODES" --seed "$DAGGER_SEED" --workers 2 --view "$MCM_VIEW" --correct-kinds "$RULE" \
       --out "$corrections"
     $PHOENIX corrections export "$corrections" --out "${export_dir}_dagger" --camera "$MCM_VIEW" --history "$MCM_HISTORY"
-    resume=(--overwrite)
-    [[ -d "$dagger_mcm/checkpoints" || -d "$dagger_mcm/tower_pretraining" ]] && resume=(--resume)
     if [[ "$DAGGER_TRAINING" == retrain ]]; then
-      $PHOENIX train mcm --data "${export_dir}_dagger" --out "$dagger_mcm" --preset cpu --turn2 all --threads 0 "${resume[@]}"
+      train_mcm "${export_dir}_dagger" "$dagger_mcm"
     else
-      $PHOENIX train mcm --data "${export_dir}_dagger" --out "$dagger_mcm" --preset cpu --init-from "$mcm/model" \
-        --epochs 1 --tower-pretrain-epochs 0 --lr 1e-3 --turn2 all --threads 0 "${resume[@]}"
+      train_mcm "${export_dir}_dagger" "$dagger_mcm" --init-from "$mcm/model" --epochs 1 --tower-pretrain-epochs 0 --lr 1e-3
     fi
     $PHOENIX eval mcm --checkpoint "$dagger_mcm/model" --data "$export_dir" | tee "$RUNS/mcm_dagger_eval.txt"
     touch "$dagger_mcm/.done"
