@@ -11,15 +11,18 @@ cd "$(dirname "$0")/.."
 
 PHOENIX=".venv/bin/python -m phoenix.cli"
 TASK=${DEMO_TASK:-Stack_D0}
-# Stack_D0's default is its best measured recipe (docs/benchmarks.md, sessions 23-24): 60 demos,
-# the MPM through the wrist camera, the MCM shown the last 3 instructions that ran and calibrated,
-# no DAgger round; over 50 seeds MPM alone 70%, Phoenix 88%, oracle 94%. A fresh build of it
-# (session 31): MPM alone 76%, Phoenix 80% at its F0.5 threshold (26% at the best-F1 one), oracle
-# 96%. Other tasks keep the recipe they were measured with: 200 demos, the MPM through agentview,
-# the paper's question.
+# Stack_D0's default is its best measured recipe: 60 demos, the MPM through the wrist camera, the
+# MCM shown the last 3 instructions that ran and calibrated, then a DAgger round of 80 Phoenix
+# rollouts with the MCM trained again from scratch on every record. Without the round three fresh
+# builds closed 75%, 20% and none of their gap between the MPM alone and the oracle. With a round
+# retrained from scratch, Phoenix reached 88% against the MPM alone's 72% over 50 seeds (session
+# 34's build, 80 online and 80 Phoenix episodes) and 88% against 77% over 100 (session 33's, 320
+# and 120; docs/benchmarks.md). Other tasks keep the recipe they
+# were measured with: 200 demos, the MPM through agentview, the paper's question, a DAgger round
+# of 40 rollouts fine-tuning the MCM one epoch.
 case "$TASK" in
-  Stack_D0) default_demos=60 default_camera=robot0_eye_in_hand default_history=3 default_calibrate=1 default_dagger=0 ;;
-  *) default_demos=200 default_camera=agentview default_history=0 default_calibrate=0 default_dagger=40 ;;
+  Stack_D0) default_demos=60 default_camera=robot0_eye_in_hand default_history=3 default_calibrate=1 default_dagger=80 default_dagger_training=retrain ;;
+  *) default_demos=200 default_camera=agentview default_history=0 default_calibrate=0 default_dagger=40 default_dagger_training=finetune ;;
 esac
 DEMOS=${DEMO_DEMOS:-$default_demos}
 POLICY_STEPS=${DEMO_POLICY_STEPS:-6000}
@@ -31,9 +34,9 @@ DAGGER_EPISODES=${DEMO_DAGGER_EPISODES:-$default_dagger}  # 0: no DAgger round (
 DAGGER_SEED=${DEMO_DAGGER_SEED:-200100}
 # How the DAgger round's MCM learns from every record: finetune (one epoch from stage 5's MCM) or
 # retrain (stage 5's recipe from scratch, tower pretraining included, on all of them). On Stack_D0
-# the fine-tune changed nothing in closed loop (80% against 82%) and the retrain on 480 episodes
-# reached 88% over 100 seeds (docs/benchmarks.md session 33).
-DAGGER_TRAINING=${DEMO_DAGGER_TRAINING:-finetune}
+# the fine-tune changed nothing in closed loop (80% against 82%, session 33) and the retrain did
+# what is said above.
+DAGGER_TRAINING=${DEMO_DAGGER_TRAINING:-$default_dagger_training}
 case "$DAGGER_TRAINING" in
   finetune) dagger_tag="" dagger_how="the MCM fine-tuned one epoch on every record (about 4 min on 2 cores)" ;;
   retrain) dagger_tag="_retrain" dagger_how="the MCM trained again from scratch on every record (stage 5's time again, a little more)" ;;
@@ -203,6 +206,20 @@ train_mcm() {
   $PHOENIX train mcm --data "$data" --out "$out" --preset cpu --turn2 all --threads 0 "$@" "${resume[@]}"
 }
 
+# calibrate_mcm MCM LOG: with MCM_CALIBRATE, the threshold is chosen once on the held-out episodes
+# of stage 5's export (held out of every MCM here) and kept in the checkpoint, so its server and the
+# DAgger round's rollouts use it too. A cached MCM calibrated before is not evaluated again, unless
+# it was calibrated by F1, before session 31: its record has no "fbeta".
+calibrate_mcm() {
+  local model=$1/model log=$2
+  (( MCM_CALIBRATE )) || return 0
+  grep -q '"fbeta"' "$model/phoenix_mllm.json" && return 0
+  step "calibrating the MCM's failure threshold on the held-out correction episodes (a few min): $model"
+  if ! $PHOENIX eval mcm --checkpoint "$model" --data "$export_dir" --calibrate | tee "$log"; then
+    echo "warning: no threshold calibrated (see above); the MCM flags failures at P(Yes) >= 0.5" >&2
+  fi
+}
+
 if [[ ! -f "$mcm/.done" ]]; then
   step "5/8 training the cpu MCM on the correction data, turn 2 on every tick (10-30 min on 2 cores)"
   train_mcm "$export_dir" "$mcm"
@@ -211,12 +228,13 @@ if [[ ! -f "$mcm/.done" ]]; then
 else
   step "5/8 MCM: cached in $mcm"
 fi
+calibrate_mcm "$mcm" "$RUNS/mcm_calibration.txt"
 
 final_mcm="$mcm"
 if (( DAGGER_EPISODES > 0 )); then
   final_mcm="$dagger_mcm"
   if [[ ! -f "$dagger_mcm/.done" ]]; then
-    step "6/8 a DAgger round: $DAGGER_EPISODES Phoenix rollouts (the MCM decides, the scripted corrector only labels; about 20 min on 2 cores), then $dagger_how"
+    step "6/8 a DAgger round: $DAGGER_EPISODES Phoenix rollouts (the MCM decides, the scripted corrector only labels; about $((DAGGER_EPISODES / 3)) min on 2 cores), then $dagger_how"
     # The online records never hold the states the MCM's own misses lead to; these do (closed-loop
     # recall 0.79 -> 0.89 on Stack_D0, docs/benchmarks.md "A DAgger round for the MCM").
     $PHOENIX corrections collect --source phoenix --task "$TASK" --policy "$policy" --mpm "$mpm/model" --mcm "$mcm/model" \
@@ -233,16 +251,7 @@ if (( DAGGER_EPISODES > 0 )); then
   else
     step "6/8 MCM after the DAgger round: cached in $dagger_mcm"
   fi
-fi
-
-# The threshold is chosen once on the held-out episodes of the MCM's own export and kept in its
-# checkpoint (a cached MCM calibrated before is not evaluated again, unless it was calibrated by
-# F1, before session 31: its record has no "fbeta").
-if (( MCM_CALIBRATE )) && ! grep -q '"fbeta"' "$final_mcm/model/phoenix_mllm.json"; then
-  step "calibrating the MCM's failure threshold on the held-out correction episodes (a few min)"
-  if ! $PHOENIX eval mcm --checkpoint "$final_mcm/model" --data "$export_dir" --calibrate | tee "$RUNS/mcm_calibration.txt"; then
-    echo "warning: no threshold calibrated (see above); the MCM flags failures at P(Yes) >= 0.5" >&2
-  fi
+  calibrate_mcm "$dagger_mcm" "$RUNS/mcm_dagger_calibration.txt"
 fi
 
 # Stage 7 runs through the servers, as a deployment does: `phoenix up` starts the simulator, policy,
