@@ -11,31 +11,31 @@ cd "$(dirname "$0")/.."
 
 PHOENIX=".venv/bin/python -m phoenix.cli"
 TASK=${DEMO_TASK:-Stack_D0}
-# Stack_D0's default is its best measured recipe: 60 demos, the MPM through the wrist camera, the
-# MCM shown the last 3 instructions that ran and calibrated, then a DAgger round of 80 Phoenix
-# rollouts with the MCM trained again from scratch on every record. Without the round three fresh
-# builds closed 75%, 20% and none of their gap between the MPM alone and the oracle. With a round
-# retrained from scratch, Phoenix reached 88% against the MPM alone's 72% over 50 seeds (session
-# 34's build, 80 online and 80 Phoenix episodes) and 88% against 77% over 100 (session 33's, 320
-# and 120; docs/benchmarks.md). Other tasks keep the recipe they
-# were measured with: 200 demos, the MPM through agentview, the paper's question, a DAgger round
-# of 40 rollouts fine-tuning the MCM one epoch.
+# Stack_D0's default is its best measured recipe: 60 demos, the MPM through the wrist camera, 160
+# online correction episodes, the MCM shown the last 3 instructions that ran and calibrated. At 80
+# online episodes three fresh builds closed 75%, 20% and none of their gap between the MPM alone
+# and the oracle. On the build that closed none (session 34), twice the records closed 62% of it
+# either way: 80 more online episodes, 88% against the MPM alone's 72% over 50 seeds, or a DAgger
+# round of 80 Phoenix episodes with the MCM retrained from scratch, also 88%, which costs a second
+# MCM training and slower rollouts, the MCM asked at every tick (session 35; docs/benchmarks.md).
+# Other tasks keep the recipe they were measured with: 200 demos, the MPM through agentview, 80
+# online episodes, the paper's question, a DAgger round of 40 rollouts fine-tuning the MCM.
 case "$TASK" in
-  Stack_D0) default_demos=60 default_camera=robot0_eye_in_hand default_history=3 default_calibrate=1 default_dagger=80 default_dagger_training=retrain ;;
-  *) default_demos=200 default_camera=agentview default_history=0 default_calibrate=0 default_dagger=40 default_dagger_training=finetune ;;
+  Stack_D0) default_demos=60 default_camera=robot0_eye_in_hand default_online=160 default_history=3 default_calibrate=1 default_dagger=0 default_dagger_training=retrain ;;
+  *) default_demos=200 default_camera=agentview default_online=80 default_history=0 default_calibrate=0 default_dagger=40 default_dagger_training=finetune ;;
 esac
 DEMOS=${DEMO_DEMOS:-$default_demos}
 POLICY_STEPS=${DEMO_POLICY_STEPS:-6000}
 TRIALS=${DEMO_TRIALS:-10}
 MAX_STEPS=${DEMO_MAX_STEPS:-}  # cut the final evaluation's episodes here (a smoke run); unset: the task's horizon
-CORRECTION_EPISODES=${DEMO_CORRECTION_EPISODES:-80}
+CORRECTION_EPISODES=${DEMO_CORRECTION_EPISODES:-$default_online}
 EXPERT_DEMOS=${DEMO_EXPERT_DEMOS:-40}  # demos whose ticks join the correction data as "no failure" (0: online only)
 DAGGER_EPISODES=${DEMO_DAGGER_EPISODES:-$default_dagger}  # 0: no DAgger round (the MCM of stage 5 is used)
-DAGGER_SEED=${DEMO_DAGGER_SEED:-200100}
+DAGGER_SEED=${DEMO_DAGGER_SEED:-$((200020 + CORRECTION_EPISODES))}  # past the online episodes' seeds (200000, ...)
 # How the DAgger round's MCM learns from every record: finetune (one epoch from stage 5's MCM) or
 # retrain (stage 5's recipe from scratch, tower pretraining included, on all of them). On Stack_D0
 # the fine-tune changed nothing in closed loop (80% against 82%, session 33) and the retrain did
-# what is said above.
+# what is said above; so a round turned on there retrains.
 DAGGER_TRAINING=${DEMO_DAGGER_TRAINING:-$default_dagger_training}
 case "$DAGGER_TRAINING" in
   finetune) dagger_tag="" dagger_how="the MCM fine-tuned one epoch on every record (about 4 min on 2 cores)" ;;
