@@ -15,9 +15,10 @@ TASK=${DEMO_TASK:-Stack_D0}
 # online correction episodes, the MCM shown the last 3 instructions that ran and calibrated. At 80
 # online episodes three fresh builds closed 75%, 20% and none of their gap between the MPM alone
 # and the oracle. On the build that closed none (session 34), twice the records closed 62% of it
-# either way: 80 more online episodes, 88% against the MPM alone's 72% over 50 seeds, or a DAgger
-# round of 80 Phoenix episodes with the MCM retrained from scratch, also 88%, which costs a second
-# MCM training and slower rollouts, the MCM asked at every tick (session 35; docs/benchmarks.md).
+# on the same 50 seeds either way: 80 more online episodes, 88% against the MPM alone's 72%, or a
+# DAgger round of 80 Phoenix episodes with the MCM retrained from scratch, also 88%, which costs a
+# second MCM training and slower rollouts, the MCM asked at every tick. Over 100 seeds the online
+# MCM closed 24% (81% against 76%; session 35, docs/benchmarks.md).
 # Other tasks keep the recipe they were measured with: 200 demos, the MPM through agentview, 80
 # online episodes, the paper's question, a DAgger round of 40 rollouts fine-tuning the MCM.
 case "$TASK" in
