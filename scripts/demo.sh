@@ -237,7 +237,8 @@ if (( DAGGER_EPISODES > 0 )); then
   if [[ ! -f "$dagger_mcm/.done" ]]; then
     step "6/8 a DAgger round: $DAGGER_EPISODES Phoenix rollouts (the MCM decides, the scripted corrector only labels; about $((DAGGER_EPISODES / 3)) min on 2 cores), then $dagger_how"
     # The online records never hold the states the MCM's own misses lead to; these do (closed-loop
-    # recall 0.79 -> 0.89 on Stack_D0, docs/benchmarks.md "A DAgger round for the MCM").
+    # recall 0.79 -> 0.89 on Stack_D0, docs/benchmarks.md "A DAgger round for the MCM"). On session
+    # 34's build as many more online episodes did as well (docs/benchmarks.md session 35).
     $PHOENIX corrections collect --source phoenix --task "$TASK" --policy "$policy" --mpm "$mpm/model" --mcm "$mcm/model" \
       --episodes "$DAGGER_EPISODES" --seed "$DAGGER_SEED" --workers 2 --view "$MCM_VIEW" --correct-kinds "$RULE" \
       --out "$corrections"
