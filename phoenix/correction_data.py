@@ -22,6 +22,7 @@ MPM question about the goal -> the corrected instruction), split held-out by epi
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import random
@@ -344,19 +345,38 @@ def conversation(record: CorrectionRecord, camera: str | None = None, previous: 
             "source": record.source, "record": fields}
 
 
+# Named in each export's meta.json: exports with another split (the shuffle before session 36) may
+# hold out of one export what another trains on, so tools re-export rather than mix them.
+SPLIT = "episode_draw"
+
+
+def _episode_draw(episode: str, seed: int) -> float:
+    """A number in [0, 1) fixed by the episode's id and the seed alone (not Python's salted hash)."""
+    digest = hashlib.sha256(f"{seed}:{episode}".encode()).digest()
+    return int.from_bytes(digest[:8], "big") / 2**64
+
+
 def split_by_episode(records: list[CorrectionRecord], heldout: float = 0.2, seed: int = 0
                      ) -> tuple[list[CorrectionRecord], list[CorrectionRecord]]:
     """(train, held-out): whole episodes go to one side, so no held-out frame has a training twin.
-    Stratified by source, so online, offline and expert episodes are all held out in proportion
-    (a source with two or more episodes keeps at least one out). Each source's split is drawn on
-    its own, so adding a source (expert ticks beside online rollouts) leaves the others' as they
-    were, and a model trained on one export can be evaluated on another's held-out side."""
+
+    An episode is held out when its own draw (`_episode_draw`) falls under `heldout`, so its side
+    never depends on the other episodes: adding episodes or a source to a dataset leaves every
+    episode where it was, and a model trained on one export can be evaluated on another export's
+    held-out side of the same dataset. (Until session 36 the split shuffled the episode list, and 489
+    of the 914 records held out of an 80-episode export were training records of its 160-episode
+    extension.) Per source, so online, offline and expert episodes are all held out in about that
+    proportion; a source with two or more episodes keeps at least one on each side, which moves an
+    episode only when a tiny source's draw put all of them, or none, on one side."""
     held: set[str] = set()
     for source in sorted({r.source for r in records}):
-        episodes = sorted({r.episode for r in records if r.source == source})
-        random.Random(seed).shuffle(episodes)
-        n = max(1, round(len(episodes) * heldout)) if len(episodes) > 1 and heldout > 0 else 0
-        held.update(episodes[:n])
+        episodes = sorted({r.episode for r in records if r.source == source}, key=lambda e: _episode_draw(e, seed))
+        if len(episodes) < 2 or heldout <= 0:
+            continue
+        out = [e for e in episodes if _episode_draw(e, seed) < heldout]
+        held.update(out or episodes[:1])
+        if len(out) == len(episodes):
+            held.discard(episodes[-1])
     return [r for r in records if r.episode not in held], [r for r in records if r.episode in held]
 
 
@@ -418,7 +438,7 @@ def export_conversations(dataset: CorrectionDataset, out: Path, *, heldout: floa
                                                "train": len(train), "heldout": len(held), "balanced": do_balance,
                                                "camera": camera or dataset.meta().get("camera", "agentview"),
                                                "without_view": without_view, "history": history,
-                                               "failure_rule": failure_rule}, indent=1))
+                                               "failure_rule": failure_rule, "split": SPLIT}, indent=1))
     return {"train": len(train), "heldout": len(held), "without_view": without_view, "failure_rule": failure_rule}
 
 

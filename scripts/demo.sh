@@ -189,7 +189,9 @@ if [[ ! -f "$corrections/.done" ]]; then
 else
   step "4/8 correction data: cached in $corrections"
 fi
-if [[ ! -f "$export_dir/meta.json" ]]; then
+# An export from before the split by each episode's own draw is redone: stage 6's export must hold
+# out the same episodes as this one, on which its MCM is calibrated.
+if ! grep -q '"split": "episode_draw"' "$export_dir/meta.json" 2>/dev/null; then
   $PHOENIX corrections export "$corrections" --out "$export_dir" --camera "$MCM_VIEW" --history "$MCM_HISTORY"
 fi
 $PHOENIX corrections inspect "$corrections" --contact-sheet "$RUNS/${TASK}_failures.png" || true

@@ -206,6 +206,19 @@ def test_adding_a_source_leaves_the_other_sources_split_as_it_was():
     assert {r.source for r in held_both} == {"online", "expert"}
 
 
+def test_adding_episodes_leaves_every_episode_on_its_side():
+    """More rollouts of a source must not move a held-out episode into training: a model trained on
+    the extended export is then scored on the smaller export's held-out side without a twin."""
+    first = [_rec(f"online-{i}", t, t % 3 == 0) for i in range(80) for t in range(2)]
+    more = [_rec(f"online-{i}", t, t % 3 == 0) for i in range(80, 160) for t in range(2)]
+    train_a, held_a = split_by_episode(first, heldout=0.2)
+    train_b, held_b = split_by_episode(first + more, heldout=0.2)
+    episodes = lambda rs: {r.episode for r in rs}  # noqa: E731
+    assert episodes(held_a) <= episodes(held_b) and episodes(train_a) <= episodes(train_b)
+    assert 16 <= len(episodes(held_b)) <= 48  # about a fifth of 160
+    assert episodes(split_by_episode(first, heldout=0.2, seed=1)[1]) != episodes(held_a)
+
+
 def test_inspect_and_export_commands(tmp_path, policy):
     out = tmp_path / "corr"
     assert _collect(out, "online", policy, ["--episodes", "2", "--max-steps", "12"]).exit_code == 0
@@ -225,6 +238,8 @@ def test_inspect_and_export_commands(tmp_path, policy):
     train = json.loads((tmp_path / "llava" / "train.json").read_text())
     held = json.loads((tmp_path / "llava" / "heldout.json").read_text())
     assert len(train) == len(held) == 3 and train[0]["conversations"][0]["value"].startswith("<image>\nTo lift")
+    # the split is named, so `make demo` can tell an export of the old shuffle (scripts/demo.sh greps it)
+    assert '"split": "episode_draw"' in (tmp_path / "llava" / "meta.json").read_text()
 
 
 @pytest.mark.parametrize(

@@ -59,7 +59,8 @@ def test_training_records_what_scoring_needs_and_eval_reports_it(trained, tmp_pa
     result = cli.invoke(app, ["eval", "mcm", "--checkpoint", str(model), "--data", str(export), "--out", str(tmp_path)])
     assert result.exit_code == 0, result.output
     report = json.loads((tmp_path / "mcm_eval_heldout_scored.json").read_text())
-    assert report["records"] == 16 and report["f1"] >= 0.8 and report["corrected_top1"] >= 0.7
+    held_out = json.loads((export / "meta.json").read_text())["heldout"]
+    assert report["records"] == held_out > 0 and report["f1"] >= 0.8 and report["corrected_top1"] >= 0.7
     assert (tmp_path / "mcm_confusion_heldout_scored.png").is_file() and "detection precision" in result.output
     # the misses by kind add up with the exact ones to every true failure, exact being top-1
     misses = report["correction_misses"]
@@ -73,7 +74,7 @@ def test_training_records_what_scoring_needs_and_eval_reports_it(trained, tmp_pa
     assert report["corrected_top1"] <= report["corrected_top1_forced"] <= 1.0
     # one source here: its detection is the whole split's
     (source, d), = report["per_source"].items()
-    assert source == "online" and d["records"] == 16 and d["f1"] == report["f1"]
+    assert source == "online" and d["records"] == held_out and d["f1"] == report["f1"]
 
 
 def test_the_detection_curve_flags_at_or_above_each_threshold():
