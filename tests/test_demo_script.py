@@ -32,7 +32,10 @@ def test_make_demo_runs_every_stage_and_ends_with_a_table_through_the_servers(tm
     if any(_listening(port) for port in ports):
         pytest.skip(f"one of the servers' ports {ports} is in use")
     runs = tmp_path / "runs"
-    env = {**os.environ, "DEMO_DEMOS": "4", "DEMO_POLICY_STEPS": "30", "DEMO_CORRECTION_EPISODES": "2", "DEMO_EXPERT_DEMOS": "1",
+    # Three online episodes: the export holds out one (seed 200002, by its id's draw) and trains the
+    # MCM on two, among which the toy rollouts' rare failures must fall (with two, the one held out
+    # was the one with the only failure).
+    env = {**os.environ, "DEMO_DEMOS": "4", "DEMO_POLICY_STEPS": "30", "DEMO_CORRECTION_EPISODES": "3", "DEMO_EXPERT_DEMOS": "1",
            "DEMO_DAGGER_EPISODES": "1", "DEMO_TRIALS": "1", "DEMO_MAX_STEPS": "40",
            "DEMO_CACHE": str(tmp_path / "cache"), "DEMO_RUNS": str(runs), "MUJOCO_GL": "egl", "DEMO_MPM_CAMERA": mpm_camera}
     wrist = mpm_camera == "robot0_eye_in_hand"
@@ -65,7 +68,7 @@ def test_make_demo_runs_every_stage_and_ends_with_a_table_through_the_servers(tm
     assert methods == ["motion", "oracle", "phoenix"] and ticks >= 3  # every episode logged its ticks
     # The MCM's data holds every source: online corrections, one relabelled demo's ticks and the
     # DAgger round's Phoenix rollout, which the round's MCM learned from.
-    (corrections,) = (tmp_path / "cache").glob("corrections_*_2online_1expert_*")
+    (corrections,) = (tmp_path / "cache").glob("corrections_*_3online_1expert_*")
     records = CorrectionDataset(corrections).records()
     assert {r.source for r in records} == {"online", "expert", "phoenix"}
     assert all(not r.failure and r.proposal == r.corrected for r in records if r.source == "expert")
