@@ -370,10 +370,11 @@ def split_by_episode(records: list[CorrectionRecord], heldout: float = 0.2, seed
     episode only when a tiny source's draw put all of them, or none, on one side."""
     held: set[str] = set()
     for source in sorted({r.source for r in records}):
-        episodes = sorted({r.episode for r in records if r.source == source}, key=lambda e: _episode_draw(e, seed))
-        if len(episodes) < 2 or heldout <= 0:
+        draws = {e: _episode_draw(e, seed) for e in {r.episode for r in records if r.source == source}}
+        if len(draws) < 2 or heldout <= 0:
             continue
-        out = [e for e in episodes if _episode_draw(e, seed) < heldout]
+        episodes = sorted(draws, key=draws.__getitem__)
+        out = [e for e in episodes if draws[e] < heldout]
         held.update(out or episodes[:1])
         if len(out) == len(episodes):
             held.discard(episodes[-1])
