@@ -88,6 +88,7 @@ def _check_task(task: str, variant: str | None = None) -> None:
 
 
 def eval_policy(
+    ctx: typer.Context,
     checkpoint: Path = typer.Option(..., help="checkpoint directory"),
     task: str = typer.Option(..., help="task name (phoenix tasks list)"),
     variant: Optional[str] = typer.Option(None, help="task variant (the disruption experiment), e.g. Stack_D0 color"),
@@ -140,6 +141,11 @@ def eval_policy(
     render: str = typer.Option("all", help="'all' renders every step's frames, 'needed' only those the next plan "
                                "reads (realtime: a camera that keeps up at 20 Hz; stepped: half the rendering; a "
                                "recorded video still renders every step)"),
+    workers: int = typer.Option(1, min=1, max=64, help="processes, each a contiguous share of the seeds (OUT/parts/K), "
+                                "merged into OUT; a rerun keeps the parts that finished. Give each --threads 1"),
+    build_seed: Optional[int] = typer.Option(None, min=0, help="seed the simulator's construction (robosuite draws "
+                                             "some object sizes then) with this instead of --seed: a share of a run's "
+                                             "seeds plays that run's episodes (what --workers gives its workers)"),
 ) -> None:
     """Roll the policy out in the simulator, instructed by the oracle or by an MPM checkpoint
     (optionally checked by the scripted corrector, Algorithm 1 with the MCM's ceiling)."""
@@ -150,6 +156,8 @@ def eval_policy(
     _check_render(render)
     if late not in ("hold", "tail"):
         fail(f"--late: must be 'hold' or 'tail', got {late!r}")
+    if workers > 1 and clock == "realtime":
+        fail("--workers: the realtime clock runs one episode at a time (workers would share the cores it is timed on)")
     if instructions not in ("oracle", "mpm", "phoenix"):
         fail(f"--instructions: must be 'oracle', 'mpm' or 'phoenix', got {instructions!r}")
     if instructions in ("mpm", "phoenix") and mpm is None:
@@ -204,16 +212,22 @@ def eval_policy(
     from orchestrator.evaluation import ModelCheckpointError, evaluate
 
     threshold = float(runner.meta.extra.get("motion_threshold", 0.3))
-    try:
-        summary = evaluate(
-            runner, task, trials, out or checkpoint / "eval", seed=seed, sampler=sampler, steps=steps, video=video,
-            threshold=threshold, max_steps=max_steps, mpm=mpm, mpm_decoding=mpm_decoding, variant=variant,
-            corrector=spec, mcm=mcm, mcm_decoding=mcm_decoding, log_frames=log_frames,
-            judge=None if judge == "none" else judge, mcm_threshold=mcm_threshold, mcm_fix_threshold=mcm_fix_threshold,
-            clock=clock, rate_hz=rate_hz, late=late, plan_lead=plan_lead, render=render,
-        )
-    except ModelCheckpointError as exc:  # the MPM and MCM checkpoints are read when the evaluation starts
-        fail(f"{exc.flag}: {exc}")
+    if workers > 1:
+        summary = _evaluate_in_parts(ctx, out or checkpoint / "eval", seed, trials, workers,
+                                     None if judge == "none" else judge)
+        summary.task = f"{task}-{variant}" if variant else task
+    else:
+        try:
+            summary = evaluate(
+                runner, task, trials, out or checkpoint / "eval", seed=seed, sampler=sampler, steps=steps, video=video,
+                threshold=threshold, max_steps=max_steps, mpm=mpm, mpm_decoding=mpm_decoding, variant=variant,
+                corrector=spec, mcm=mcm, mcm_decoding=mcm_decoding, log_frames=log_frames,
+                judge=None if judge == "none" else judge, mcm_threshold=mcm_threshold,
+                mcm_fix_threshold=mcm_fix_threshold, clock=clock, rate_hz=rate_hz, late=late, plan_lead=plan_lead,
+                render=render, build_seed=build_seed,
+            )
+        except ModelCheckpointError as exc:  # the MPM and MCM checkpoints are read when the evaluation starts
+            fail(f"{exc.flag}: {exc}")
     label = "MPM-instruction" if mpm is not None else "oracle-instruction"
     if mcm is not None:
         label = "Phoenix-instruction"
@@ -241,6 +255,25 @@ def eval_policy(
                       f"{mcm_fix_threshold:g})")
     for kind, path in sorted(summary.videos.items()):
         console.print(f"  {kind} video: {path}")
+
+
+def _evaluate_in_parts(ctx: typer.Context, out: Path, seed: int, trials: int, workers: int, judge: str | None):
+    """`eval policy --workers W`: this same command in W processes over shares of the seeds, merged."""
+    from orchestrator.parallel_eval import ParallelEvalError, merge_parts, plan_parts, run_parts, worker_command
+
+    def command_for(first: int, n: int, part_out: Path) -> list[str]:
+        return worker_command(ctx.command.params, ctx.params,
+                              {"seed": first, "trials": n, "out": part_out, "workers": 1, "judge": judge or "none",
+                               "build_seed": seed if ctx.params.get("build_seed") is None else ctx.params["build_seed"]})
+
+    parts = plan_parts(out, seed, trials, workers, command_for)
+    console.print(f"{len(parts)} workers: " + ", ".join(f"seeds {p.seed}-{p.seed + p.trials - 1} -> {p.out}" for p in parts)
+                  + "".join(f" (part {p.index} finished before, kept)" for p in parts if p.finished()))
+    try:
+        run_parts(parts)
+        return merge_parts(parts, out, judge)
+    except ParallelEvalError as exc:
+        fail(f"--workers: {exc}")
 
 
 def eval_policy_following(
@@ -353,6 +386,21 @@ def _dataset(path: Path):
         fail(str(exc))
 
 
+def _export_sources(sources: str | None, records) -> list[str] | None:
+    """`--sources` as a list (None: all), each a known source that the dataset holds records of."""
+    from phoenix.correction_data import SOURCES
+
+    if sources is None:
+        return None
+    names = [s.strip() for s in sources.split(",") if s.strip()]
+    present = sorted({r.source for r in records})
+    if not names or set(names) - set(SOURCES):
+        fail(f"--sources: comma-separated, each one of {', '.join(SOURCES)}; got {sources!r}")
+    if not set(names) & set(present):
+        fail(f"--sources: the dataset holds no record of {', '.join(names)} (it holds: {', '.join(present) or 'none'})")
+    return names
+
+
 def _episode_table(dataset, episodes: dict[str, str]):
     """Episodes per source and failure rule, and how many succeeded: with the online source's
     rule, its success is the scripted corrector's closed-loop row on the collection's seeds."""
@@ -440,6 +488,8 @@ def corrections_export(
                                          "of their own frames: the camera the MCM will look through"),
     history: int = typer.Option(0, min=0, max=8, help="put the instructions that ran at this many earlier ticks into "
                                 "turn 1's question (an MCM that sees how long the arm has held or moved); 0: the paper's"),
+    sources: Optional[str] = typer.Option(None, help="comma-separated sources to keep (online, offline, expert, "
+                                          "phoenix); each episode keeps its side of the split; default: all"),
 ) -> None:
     """LLaVA conversation JSON with the chain of thought, split held-out by episode."""
     from phoenix.correction_data import CorrectionDataError, export_conversations
@@ -451,10 +501,11 @@ def corrections_export(
             FailureRule.parse(rule)
         except ValueError as exc:
             fail(f"--rule: {exc}")
-    dataset, _ = _dataset(path)
+    dataset, records = _dataset(path)
+    kept = _export_sources(sources, records)
     try:
         sizes = export_conversations(dataset, out, heldout=heldout, seed=seed, do_balance=balance, rule=rule, camera=camera,
-                                     history=history)
+                                     history=history, sources=kept)
     except CorrectionDataError as exc:
         fail(f"--camera: {exc}")
     console.print(f"{out}: {sizes['train']} training and {sizes['heldout']} held-out conversations"

@@ -290,6 +290,7 @@ def evaluate(
     late: str = "hold",
     plan_lead: int = 2,
     render: str = "all",
+    build_seed: int | None = None,
 ) -> EvalSummary:
     """`trials` episodes from seeds seed, seed+1, ...; CSV and one success/failure video in `out`.
 
@@ -302,7 +303,9 @@ def evaluate(
     (Phoenix). A per-tick CSV records proposal, verdict and decision, and every tick goes to the
     correction log `out/log.sqlite` (with its frame unless `log_frames` is off). `clock`
     "realtime" runs every episode on the wall clock at `rate_hz` (`late`: what runs while a
-    chunk is late; orchestrator/realtime.py), and its files are named for it.
+    chunk is late; orchestrator/realtime.py), and its files are named for it. The simulator is
+    built from `build_seed` (default: `seed`): a share of a run's seeds built from the run's own
+    first seed plays the episodes that run would (`orchestrator.parallel_eval`).
     """
     if clock not in ("stepped", "realtime"):
         raise ValueError(f"clock: must be 'stepped' or 'realtime', got {clock!r}")
@@ -335,7 +338,8 @@ def evaluate(
     with _checkpoint("--mcm"):
         mcm_view = checkpoint_camera(mcm) if mcm is not None else camera
     cameras = tuple(dict.fromkeys((camera, mpm_view, mcm_view)))
-    env = LocalEnvironment(task, variant=variant, cameras=cameras, image_size=cfg.image_size, seed=seed)
+    env = LocalEnvironment(task, variant=variant, cameras=cameras, image_size=cfg.image_size,
+                           seed=seed if build_seed is None else build_seed)
     try:
         with _checkpoint("--mpm"):
             instructor = (MPMInstructor(mpm, env.task_text, mpm_view, mpm_decoding) if mpm is not None
@@ -368,7 +372,8 @@ def evaluate(
 
     log = CorrectionLog(out)
     run_id = log.start_run(
-        {"task": task, "task_text": env.task_text, "variant": variant, "method": method, "trials": trials, "seed": seed, "sampler": sampler,
+        {"task": task, "task_text": env.task_text, "variant": variant, "method": method, "trials": trials, "seed": seed,
+         **({"build_seed": build_seed} if build_seed is not None and build_seed != seed else {}), "sampler": sampler,
          "steps": steps, "max_steps": max_steps, "threshold": threshold, "corrector": corrector.label if corrector else None,
          "mcm_threshold": applied_threshold, **({"mcm_fix_threshold": mcm_fix_threshold} if mcm_fix_threshold is not None else {}),
          "clock": clock, "render": render,

@@ -27,7 +27,7 @@ import json
 import os
 import random
 from collections import Counter
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -402,9 +402,11 @@ def rejudge(records: list[CorrectionRecord], kinds: set[str]) -> list[Correction
 
 def export_conversations(dataset: CorrectionDataset, out: Path, *, heldout: float = 0.2, seed: int = 0,
                          do_balance: bool = False, rule: str | None = None, camera: str | None = None,
-                         history: int = 0) -> dict[str, int]:
+                         history: int = 0, sources: Sequence[str] | None = None) -> dict[str, int]:
     """`train.json` and `heldout.json` in LLaVA's conversation format, images relative to the
-    dataset directory (recorded in `meta.json` of `out`). `rule` ('all' or kinds) re-judges the
+    dataset directory (recorded in `meta.json` of `out`). `sources` keeps only those sources'
+    records (None: all); since each episode's side of the split is its own draw, the episodes
+    kept stay on the side they have in the full export. `rule` ('all' or kinds) re-judges the
     scripted records from their recorded disagreement (`rejudge`). `camera` exports an extra view
     (`collect --view`) instead of the records' own frames; records without it are left out and
     counted (`without_view`), as demo ticks are: a demo file holds only its recorded cameras.
@@ -414,6 +416,8 @@ def export_conversations(dataset: CorrectionDataset, out: Path, *, heldout: floa
         raise CorrectionDataError(f"history: a number of ticks >= 0, got {history}")
     records = dataset.records()
     before = earlier_instructions(records, history) if history else {}
+    if sources is not None:
+        records = _of_sources(dataset, records, sources)
     without_view = 0
     if camera is not None:
         kept = [r for r in records if camera in r.extra.get("views", {})]
@@ -439,8 +443,21 @@ def export_conversations(dataset: CorrectionDataset, out: Path, *, heldout: floa
                                                "train": len(train), "heldout": len(held), "balanced": do_balance,
                                                "camera": camera or dataset.meta().get("camera", "agentview"),
                                                "without_view": without_view, "history": history,
-                                               "failure_rule": failure_rule, "split": SPLIT}, indent=1))
+                                               "failure_rule": failure_rule, "split": SPLIT,
+                                               "sources": sorted({r.source for r in train + held})}, indent=1))
     return {"train": len(train), "heldout": len(held), "without_view": without_view, "failure_rule": failure_rule}
+
+
+def _of_sources(dataset: CorrectionDataset, records: list[CorrectionRecord], sources: Sequence[str]
+                ) -> list[CorrectionRecord]:
+    unknown = sorted(set(sources) - set(SOURCES))
+    if unknown or not sources:
+        raise CorrectionDataError(f"sources: each one of {', '.join(SOURCES)}, got {', '.join(unknown) or 'none'}")
+    kept = [r for r in records if r.source in sources]
+    if not kept:
+        present = ", ".join(sorted({r.source for r in records})) or "none"
+        raise CorrectionDataError(f"{dataset.root}: no record of source {', '.join(sources)} (it holds: {present})")
+    return kept
 
 
 def recorded_rule(dataset: CorrectionDataset, records: list[CorrectionRecord]) -> str | None:

@@ -404,3 +404,42 @@ def test_the_export_keeps_the_one_rule_its_rollouts_were_judged_by(tmp_path):
         writer.add(record)
         writer.finish_episode("online-Lift-99", success=True, steps=8, rule="gripper")
     assert exported(mixed) is None
+
+
+def test_export_sources_keeps_each_episode_on_its_side_of_the_split(tmp_path):
+    """`--sources online` drops the expert ticks and nothing else: every online episode stays on
+    the side it has in the full export, so one held-out set scores MCMs trained either way."""
+    from dataclasses import replace
+
+    from support.mcm import write_correction_dataset
+
+    dataset = write_correction_dataset(tmp_path / "data", episodes=10, ticks=2)
+    first = dataset.records()[0]
+    with dataset.writer("demos") as writer:
+        for e in range(6):
+            episode = f"expert-Lift-{e}"
+            writer.add(replace(first, episode=episode, source="expert", failure=False, corrected=first.proposal,
+                               failure_type=None, reflection=None, goal=None))
+            writer.finish_episode(episode, success=True, steps=4)
+    cli = CliRunner()
+
+    def export(name: str, *extra: str) -> tuple[dict, dict[str, set[str]]]:
+        result = cli.invoke(app, ["corrections", "export", str(dataset.root), "--out", str(tmp_path / name),
+                                  "--heldout", "0.3", *extra])
+        assert result.exit_code == 0, result.output
+        sides = {side: {c["id"].rsplit("-", 1)[0] for c in json.loads((tmp_path / name / f"{side}.json").read_text())}
+                 for side in ("train", "heldout")}
+        return json.loads((tmp_path / name / "meta.json").read_text()), sides
+
+    meta_all, every = export("all")
+    meta_online, online = export("online", "--sources", "online")
+    assert meta_all["sources"] == ["expert", "online"] and meta_online["sources"] == ["online"]
+    for side in ("train", "heldout"):
+        assert online[side] == {e for e in every[side] if e.startswith("online-")}
+    assert online["heldout"] and online["train"]
+    # Unknown sources and sources the dataset lacks are named, and nothing is written.
+    for bad, says in (("online,humans", "each one of"), ("phoenix", "holds no record of phoenix")):
+        result = cli.invoke(app, ["corrections", "export", str(dataset.root), "--out", str(tmp_path / "bad"),
+                                  "--sources", bad])
+        assert result.exit_code == 2 and says in " ".join(result.output.split()), result.output
+        assert not (tmp_path / "bad").exists()

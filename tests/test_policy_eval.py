@@ -218,3 +218,45 @@ def test_eval_names_the_checkpoint_that_cannot_be_loaded(checkpoint, tmp_path, b
     other = "--mcm" if broken == "--mpm" else "--mpm"
     assert result.exit_code == 2, result.output
     assert f"{broken}:" in result.output and f"{other}:" not in result.output, result.output
+
+
+def test_eval_workers_merge_into_the_run_one_process_gives(tmp_path, checkpoint):
+    """`--workers 2`: two processes over shares of the seeds, each building the simulator from the
+    run's first seed, merged into the files one process writes (same trials, same ticks); a rerun
+    keeps the finished parts."""
+    common = ["eval", "policy", "--checkpoint", str(checkpoint), "--task", "Lift", "--trials", "3", "--max-steps", "8",
+              "--video", "gif", "--threads", "1", "--corrector", "scripted", "--no-log-frames"]
+    one = cli.invoke(app, [*common, "--out", str(tmp_path / "one")])
+    assert one.exit_code == 0, one.output
+    two = cli.invoke(app, [*common, "--out", str(tmp_path / "two"), "--workers", "2"])
+    assert two.exit_code == 0, two.output
+    said = " ".join(two.output.split())
+    assert "seeds 100000-100001" in said and "seeds 100002-100002" in said
+
+    def rows(run: str, name: str) -> list[dict]:
+        found = list(csv.DictReader((tmp_path / run / name).open()))
+        return [{k: v for k, v in r.items() if k != "seconds"} for r in found]
+
+    trials, ticks = "Lift_oracle+scripted-all_trials.csv", "Lift_oracle+scripted-all_ticks.csv"
+    assert rows("two", trials) == rows("one", trials) and [r["trial"] for r in rows("two", trials)] == ["0", "1", "2"]
+    assert rows("two", ticks) == rows("one", ticks) and len(rows("two", ticks)) == 6
+    assert "success 0/3 = 0% (95% CI 0%-56%)" in said and "success 0/3 = 0% (95% CI 0%-56%)" in " ".join(one.output.split())
+    assert sorted(p.name for p in (tmp_path / "two").glob("*.gif")) == sorted(p.name for p in (tmp_path / "one").glob("*.gif"))
+    assert (tmp_path / "two" / "parts" / "1" / "log.sqlite").is_file()  # each part keeps its correction log
+    again = cli.invoke(app, [*common, "--out", str(tmp_path / "two"), "--workers", "2"])
+    assert again.exit_code == 0 and "part 0 finished before, kept" in " ".join(again.output.split()), again.output
+    assert rows("two", trials) == rows("one", trials)
+
+
+def test_eval_workers_refuse_the_realtime_clock_and_name_a_failed_worker(tmp_path, checkpoint):
+    import sys
+
+    from orchestrator.parallel_eval import ParallelEvalError, Part, run_parts
+
+    result = cli.invoke(app, ["eval", "policy", "--checkpoint", str(checkpoint), "--task", "Lift", "--workers", "2",
+                              "--clock", "realtime", "--out", str(tmp_path / "rt")])
+    assert result.exit_code == 2 and "--workers: the realtime clock" in " ".join(result.output.split())
+    broken = Part(0, 7, 2, tmp_path / "parts" / "0", [sys.executable, "-c", "print('no such policy'); raise SystemExit(3)"])
+    with pytest.raises(ParallelEvalError, match=r"worker 0 \(seeds 7-8\) exited with 3(.|\n)*no such policy"):
+        run_parts([broken], progress=False, poll_s=0.05)
+    assert not broken.finished()
