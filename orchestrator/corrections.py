@@ -354,10 +354,10 @@ def collect_parallel(config: CollectConfig, workers: int) -> CollectSummary:
 
     check_config(config)
     before = set(CorrectionDataset.create(config.out, config.task, config.source).finished_episodes())
-    shares = [len(range(i, config.episodes, workers)) for i in range(workers)]
-    starts = [config.seed + sum(shares[:i]) for i in range(workers)]
+    from orchestrator.parallel_eval import seed_shares
+
     procs = [subprocess.Popen(_worker_command(config, start, n), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-             for start, n in zip(starts, shares) if n]
+             for start, n in seed_shares(config.seed, config.episodes, workers)]
     errors = [p.communicate()[1].decode(errors="replace")[-500:] for p in procs]
     failed = [e for p, e in zip(procs, errors) if p.returncode != 0]
     if failed:
