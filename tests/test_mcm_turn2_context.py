@@ -110,3 +110,25 @@ def test_turn2_history_and_context_together_are_refused(tmp_path):
     (export / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(MCMDataError, match="--turn2-history and --turn2-context"):
         train_mcm(MCMTrainConfig(export, tmp_path / "run", turn2_history=True, turn2_context=True, progress=False))
+
+
+def test_the_tower_can_pretrain_on_turn_2s_instructions_alone(tmp_path):
+    """`--tower-targets instructions`: the tower classifies what each frame calls for, not turn 1's
+    verdict (which depends on the proposal it never sees); it needs turn 2 on every tick."""
+    from support.mcm import write_correction_dataset
+
+    from phoenix.correction_data import export_conversations
+
+    dataset = write_correction_dataset(tmp_path / "data", episodes=6, ticks=4)
+    export_conversations(dataset, tmp_path / "export", heldout=0.25)
+    preset = tiny_preset(epochs=1, tower_pretrain_epochs=1)
+    config = MCMTrainConfig(tmp_path / "export", tmp_path / "run", train_preset=preset, max_steps=1, overwrite=True,
+                            progress=False, image_size=32, turn2="all", tower_targets="instructions")
+    train_mcm(config)
+    summary = json.loads((tmp_path / "run" / "train_log.json").read_text())["tower_pretraining"]
+    fixes = {VOCABULARY[r.corrected] for r in dataset.records() if r.failure}
+    assert summary["epochs"] == 1 and summary["classes"] == len(fixes) >= 2
+    assert load_mllm(tmp_path / "run" / "model", vocabulary_hash()).meta.extra["tower_targets"] == "instructions"
+    with pytest.raises(MCMDataError, match="needs --turn2 all"):
+        train_mcm(MCMTrainConfig(tmp_path / "export", tmp_path / "run2", train_preset=preset, max_steps=1,
+                                 progress=False, image_size=32, tower_targets="instructions"))

@@ -30,6 +30,9 @@ class RunConfig:
     progress: bool = True
     tokenizer_corpus: Sequence[str] = ()  # extra text for the `cpu` tokenizer (e.g. the vocabulary)
     extra_meta: dict = field(default_factory=dict)
+    # The tower pretraining classifies only the samples with one of these answers (None: every sample):
+    # the MCM's turn-2 instructions, which its frame alone decides, not turn 1's verdicts, which need the proposal.
+    tower_answers: frozenset[str] | None = None
 
 
 @dataclass

@@ -62,6 +62,12 @@ __all__ = [
 ]
 
 
+def _tower_samples(cfg: RunConfig, samples: Sequence[Sample]) -> Sequence[Sample]:
+    if cfg.tower_answers is None:
+        return samples
+    return [s for s in samples if s.answer in cfg.tower_answers]
+
+
 def _starting_model(
     cfg: RunConfig, checkpoints: list[Path], train: Sequence[Sample], val: Sequence[Sample]
 ) -> tuple[MLLM, dict, TrainPreset]:
@@ -85,8 +91,10 @@ def _starting_model(
         mllm = new_model(cfg, train)
         if preset.tower_pretrain_epochs > 0 and preset.small_model is not None:
             try:
+                tower_train, tower_val = _tower_samples(cfg, train), _tower_samples(cfg, val)
                 state["tower_pretraining"] = pretrain_tower(
-                    mllm, train, preset.tower_pretrain_epochs, cfg.seed, preset.augment_shift, cfg.progress, heldout=val,
+                    mllm, tower_train, preset.tower_pretrain_epochs, cfg.seed, preset.augment_shift, cfg.progress,
+                    heldout=tower_val,
                     state_dir=cfg.out / TOWER_STATE_DIR, run_meta={"preset": preset.to_json()},
                 )
             except TowerStateError as exc:

@@ -32,6 +32,11 @@ class Turn2(str, Enum):
     all = "all"
 
 
+class TowerTargets(str, Enum):
+    answers = "answers"
+    instructions = "instructions"
+
+
 def _require_export(data: Path) -> None:
     if not (data / "meta.json").is_file() or not (data / "train.json").is_file():
         fail(f"--data {data}: not a correction export; make one with `phoenix corrections export DATASET --out DIR`")
@@ -60,6 +65,9 @@ def train_mcm_command(
                                        "history too (the instructions that ran), as turn 1's does"),
     turn2_context: bool = typer.Option(False, "--turn2-context", help="a failure's turn 2 is asked after the first "
                                        "exchange, so the correction sees the proposal and the reflection"),
+    tower_targets: TowerTargets = typer.Option(TowerTargets.answers, help="what the tower pretraining classifies: "
+                                               "every sample's answer, or turn 2's 'instructions' only (what the frame "
+                                               "calls for; needs --turn2 all)"),
 ) -> None:
     """Train the motion correction module on correction data."""
     check_training_run(out, preset, base, init_from, resume, overwrite)
@@ -71,7 +79,8 @@ def train_mcm_command(
                             overwrite=overwrite, epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr,
                             tower_pretrain_epochs=tower_pretrain_epochs, tower_lr_scale=tower_lr_scale, seed=seed,
                             threads=threads, image_size=image_size, turn2=turn2.value,
-                            turn2_history=turn2_history, turn2_context=turn2_context)
+                            turn2_history=turn2_history, turn2_context=turn2_context,
+                            tower_targets=tower_targets.value)
     run_training(train_mcm, config, out, (MCMDataError,))
 
 

@@ -11,6 +11,9 @@ from phoenix.vocabulary import VOCABULARY, vocabulary_hash
 from services.mcm.data import MCMDataError, load_items, read_export_meta, turn1_answers
 
 
+TOWER_TARGETS = ("answers", "instructions")
+
+
 @dataclass(frozen=True)
 class MCMTrainConfig:
     """One `phoenix train mcm` run; options left None keep the preset's (or resumed run's) value."""
@@ -36,6 +39,9 @@ class MCMTrainConfig:
     turn2: str = "failures"  # failures (the paper's) | all: every tick with a recorded oracle instruction
     turn2_history: bool = False  # turn 2's question carries the export's history too (turn 1's always does)
     turn2_context: bool = False  # a failure's turn 2 is asked after its first exchange (LLaVA's multi-turn layout)
+    # What the tower pretraining classifies: every sample's answer, or turn 2's instructions only (what the
+    # frame calls for; turn 1's verdict depends on the proposal, which the tower never sees).
+    tower_targets: str = "answers"  # answers | instructions
 
 
 def _check_tokenizer_covers(init_from: Path, texts: list[str]) -> None:
@@ -82,6 +88,11 @@ def train_mcm(config: MCMTrainConfig) -> TrainResult:
     if config.turn2_history and config.turn2_context:
         raise MCMDataError("--turn2-history and --turn2-context: choose one (in the conversation, turn 1's question "
                            "already shows the history)")
+    if config.tower_targets not in TOWER_TARGETS:
+        raise MCMDataError(f"tower_targets: {' or '.join(TOWER_TARGETS)}, got {config.tower_targets!r}")
+    if config.tower_targets == "instructions" and config.turn2 != "all":
+        raise MCMDataError("--tower-targets instructions needs --turn2 all (the failures alone leave the tower "
+                           "a fraction of the frames)")
     asked = {"turn2_history": config.turn2_history, "turn2_context": config.turn2_context}
     train = [s for it in train_items for s in it.samples(config.turn2, **asked)]
     # held-out loss stays the paper's two turns (turn 2 on the failures), asked as the model is asked
@@ -98,11 +109,13 @@ def train_mcm(config: MCMTrainConfig) -> TrainResult:
         init_from=config.init_from, resume=config.resume, overwrite=config.overwrite, seed=config.seed,
         max_steps=config.max_steps, threads=config.threads, progress=config.progress,
         tokenizer_corpus=list(VOCABULARY) + answers,
+        tower_answers=frozenset(VOCABULARY) if config.tower_targets == "instructions" else None,
         extra_meta={
             "data": str(data.resolve()), "image_size": size, "turn1_answers": answers,
             "camera": meta.get("camera", "agentview"), "turn2": config.turn2,  # the view it learned from: the one it must be shown
             "history": int(meta.get("history", 0)),  # earlier instructions its question carries: the loop must send them
             "turn2_history": config.turn2_history, "turn2_context": config.turn2_context,
+            "tower_targets": config.tower_targets,
             "failure_rule": meta.get("failure_rule"),  # the rule its labels follow: the judge of its verdicts
             "tasks": sorted({it.task_text for it in train_items}),
             "mpm": sorted({it.mpm for it in train_items if it.mpm}),  # the MPM(s) whose mistakes it learned
