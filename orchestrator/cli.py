@@ -266,7 +266,10 @@ def _evaluate_in_parts(ctx: typer.Context, out: Path, seed: int, trials: int, wo
                               {"seed": first, "trials": n, "out": part_out, "workers": 1, "judge": judge or "none",
                                "build_seed": seed if ctx.params.get("build_seed") is None else ctx.params["build_seed"]})
 
-    parts = plan_parts(out, seed, trials, workers, command_for)
+    try:
+        parts = plan_parts(out, seed, trials, workers, command_for)
+    except ParallelEvalError as exc:
+        fail(f"--out: {exc}")
     console.print(f"{len(parts)} workers: " + ", ".join(f"seeds {p.seed}-{p.seed + p.trials - 1} -> {p.out}" for p in parts)
                   + "".join(f" (part {p.index} finished before, kept)" for p in parts if p.finished()))
     try:

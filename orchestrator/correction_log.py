@@ -116,6 +116,46 @@ class CorrectionLog:
     def close(self) -> None:
         self.db.close()
 
+    def meta_value(self, key: str) -> str | None:
+        found = self.db.execute("SELECT value FROM meta WHERE key=?", (key,)).fetchone()
+        return None if found is None else found[0]
+
+    def set_meta_value(self, key: str, value: str) -> None:
+        self.db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, value))
+
+    def absorb(self, other: Path, frames_under: str) -> int:
+        """Copy another run directory's log into this one, in one transaction: its runs, episodes
+        and their rows under new ids, its frame paths rewritten to `frames_under`/their path (the
+        other directory as seen from this one; the frames stay where they are). Returns the
+        episodes copied. `eval policy --workers` merges its parts' logs this way."""
+        source = CorrectionLog(other)  # opens (and upgrades) it first: the same schema as this one
+        source.close()
+        offsets = {t: self.db.execute(f"SELECT COALESCE(MAX(id), 0) FROM {t}").fetchone()[0] for t in ("runs", "episodes")}
+        remap = {"run_id": f"run_id + {offsets['runs']}", "episode_id": f"episode_id + {offsets['episodes']}",
+                 "frame": "CASE WHEN frame IS NULL THEN NULL ELSE ? || '/' || frame END"}
+        self.db.execute("ATTACH DATABASE ? AS other", (str(Path(other) / "log.sqlite"),))
+        try:
+            self.db.execute("BEGIN IMMEDIATE")
+            try:
+                for table in ("runs", "episodes", "ticks", "human_actions", "control_chunks"):
+                    columns = [row[1] for row in self.db.execute(f"PRAGMA table_info({table})")]
+                    if table in offsets:  # their own ids move past this log's
+                        expressions = [f"id + {offsets[table]}" if c == "id" else remap.get(c, c) for c in columns]
+                    else:  # rows keyed by their episode: new ids of their own
+                        columns = [c for c in columns if c != "id"]
+                        expressions = [remap.get(c, c) for c in columns]
+                    args = (frames_under,) if "frame" in columns else ()
+                    self.db.execute(f"INSERT INTO main.{table} ({', '.join(columns)}) "
+                                    f"SELECT {', '.join(expressions)} FROM other.{table}", args)
+                copied = self.db.execute("SELECT COUNT(*) FROM other.episodes").fetchone()[0]
+                self.db.execute("COMMIT")
+            except sqlite3.DatabaseError as exc:
+                self.db.execute("ROLLBACK")
+                raise LogError(f"{self.path}: could not copy {other}/log.sqlite ({exc})") from None
+        finally:
+            self.db.execute("DETACH DATABASE other")
+        return int(copied)
+
     def start_run(self, config: dict, servers: dict) -> int:
         """`servers`: name -> its /v1/info (checkpoint ids, vocabulary hashes, which MPM an MCM learned from)."""
         cur = self.db.execute("INSERT INTO runs (started, config, servers) VALUES (?, ?, ?)",

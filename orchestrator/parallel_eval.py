@@ -3,7 +3,8 @@ by its own `phoenix eval policy` process into `OUT/parts/K/`, then merged into `
 files (the per-trial and per-tick CSVs with the trials numbered as one run would number them, one
 success and one failure video), so `eval compare` reads OUT like any evaluation directory.
 
-Each part keeps its own correction log (`OUT/parts/K/log.sqlite`, open it with the console). A
+`OUT/log.sqlite` holds every part's correction log (`OUT/parts/K/log.sqlite`, copied in with
+their frames left in the parts), so the console and `eval compare` open OUT as one run. A
 part whose command is the one it finished under is not run again: a rerun after an interrupted
 or failed run does only what is missing. Workers talk to the parent through their files and exit
 codes only (no pickle across processes).
@@ -61,8 +62,26 @@ class Part:
             return False
 
 
+MERGED_KEY = "merged_parts"  # in OUT/log.sqlite's meta: the parts it was built from
+
+
+def _refuse_unmerged_log(out: Path) -> None:
+    from orchestrator.correction_log import CorrectionLog
+
+    if (out / "log.sqlite").is_file():
+        log = CorrectionLog(out)
+        try:
+            merged = log.meta_value(MERGED_KEY)
+        finally:
+            log.close()
+        if merged is None:
+            raise ParallelEvalError(f"{out}/log.sqlite: a run's log that --workers did not merge; give another --out")
+
+
 def plan_parts(out: Path, seed: int, trials: int, workers: int, command_for) -> list[Part]:
-    """`command_for(seed, trials, out)`: the worker's command line for one share."""
+    """`command_for(seed, trials, out)`: the worker's command line for one share. Refuses an OUT
+    whose log a single process wrote: merging replaces OUT/log.sqlite, which must not lose a run."""
+    _refuse_unmerged_log(Path(out))
     parts = []
     for k, (first, n) in enumerate(seed_shares(seed, trials, workers)):
         part_out = Path(out) / PARTS / str(k)
@@ -182,7 +201,24 @@ def merge_parts(parts: list[Part], out: Path, judge: str | None = None) -> EvalS
         writer.writerows(ticks)
     summary.judged = judged_scores(ticks, judge)
     summary.videos = _first_videos(parts, out, name)
+    _merge_logs(parts, out)
     return summary
+
+
+def _merge_logs(parts: list[Part], out: Path) -> None:
+    """OUT/log.sqlite built afresh from the parts' logs (a rerun rebuilds it: it holds nothing else)."""
+    from orchestrator.correction_log import CorrectionLog
+
+    _refuse_unmerged_log(out)
+    for suffix in ("", "-wal", "-shm"):
+        (out / f"log.sqlite{suffix}").unlink(missing_ok=True)
+    log = CorrectionLog(out)
+    try:
+        for part in parts:
+            log.absorb(part.out, part.out.relative_to(out).as_posix())
+        log.set_meta_value(MERGED_KEY, json.dumps([part.out.relative_to(out).as_posix() for part in parts]))
+    finally:
+        log.close()
 
 
 def _wall_seconds(parts: list[Part]) -> float:

@@ -225,7 +225,7 @@ def test_eval_workers_merge_into_the_run_one_process_gives(tmp_path, checkpoint)
     run's first seed, merged into the files one process writes (same trials, same ticks); a rerun
     keeps the finished parts."""
     common = ["eval", "policy", "--checkpoint", str(checkpoint), "--task", "Lift", "--trials", "3", "--max-steps", "8",
-              "--video", "gif", "--threads", "1", "--corrector", "scripted", "--no-log-frames"]
+              "--video", "gif", "--threads", "1", "--corrector", "scripted"]
     one = cli.invoke(app, [*common, "--out", str(tmp_path / "one")])
     assert one.exit_code == 0, one.output
     two = cli.invoke(app, [*common, "--out", str(tmp_path / "two"), "--workers", "2"])
@@ -242,7 +242,22 @@ def test_eval_workers_merge_into_the_run_one_process_gives(tmp_path, checkpoint)
     assert rows("two", ticks) == rows("one", ticks) and len(rows("two", ticks)) == 6
     assert "success 0/3 = 0% (95% CI 0%-56%)" in said and "success 0/3 = 0% (95% CI 0%-56%)" in " ".join(one.output.split())
     assert sorted(p.name for p in (tmp_path / "two").glob("*.gif")) == sorted(p.name for p in (tmp_path / "one").glob("*.gif"))
-    assert (tmp_path / "two" / "parts" / "1" / "log.sqlite").is_file()  # each part keeps its correction log
+    # One correction log in OUT with every part's episodes, its frames left in the parts.
+    from orchestrator.correction_log import open_log
+
+    log = open_log(tmp_path / "two")
+    try:
+        assert [e["seed"] for e in log.episodes()] == [100000, 100001, 100002] and len(log.runs()) == 2
+        frames = [t["frame"] for t in log.ticks()]
+        assert len(frames) == 6 and all(f.startswith("parts/") and (tmp_path / "two" / f).is_file() for f in frames)
+    finally:
+        log.close()
+    table = cli.invoke(app, ["eval", "compare", f"one={tmp_path / 'one'}", f"two={tmp_path / 'two'}", "--against", "one",
+                             "--out", str(tmp_path / "table")])
+    assert table.exit_code == 0 and "0 / 0" in table.output, table.output
+    # A directory a single process wrote is not merged over.
+    refused = cli.invoke(app, [*common, "--out", str(tmp_path / "one"), "--workers", "2"])
+    assert refused.exit_code == 2 and "--workers did not merge" in " ".join(refused.output.split()), refused.output
     again = cli.invoke(app, [*common, "--out", str(tmp_path / "two"), "--workers", "2"])
     assert again.exit_code == 0 and "part 0 finished before, kept" in " ".join(again.output.split()), again.output
     assert rows("two", trials) == rows("one", trials)
