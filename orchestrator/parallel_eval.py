@@ -6,7 +6,8 @@ success and one failure video), so `eval compare` reads OUT like any evaluation 
 `OUT/log.sqlite` holds every part's correction log (`OUT/parts/K/log.sqlite`, copied in with
 their frames left in the parts), so the console and `eval compare` open OUT as one run. A
 part whose command is the one it finished under is not run again: a rerun after an interrupted
-or failed run does only what is missing. Workers talk to the parent through their files and exit
+or failed run does only what is missing (an unfinished part's files are moved aside to
+parts/K.interrupted-TIME, not merged). Workers talk to the parent through their files and exit
 codes only (no pickle across processes).
 """
 
@@ -96,8 +97,10 @@ def run_parts(parts: list[Part], progress: bool = True, poll_s: float = 2.0) -> 
 
     todo = [p for p in parts if not p.finished()]
     for p in todo:
-        p.out.mkdir(parents=True, exist_ok=True)
         p.stamp.unlink(missing_ok=True)
+        if p.out.exists() and any(p.out.iterdir()):  # an interrupted worker's: kept aside, not merged
+            p.out.rename(p.out.with_name(f"{p.out.name}.interrupted-{time.strftime('%Y%m%d-%H%M%S')}"))
+        p.out.mkdir(parents=True, exist_ok=True)
     total = sum(p.trials for p in parts)
     done_before = total - sum(p.trials for p in todo)
     procs = []

@@ -272,6 +272,10 @@ def test_eval_workers_refuse_the_realtime_clock_and_name_a_failed_worker(tmp_pat
                               "--clock", "realtime", "--out", str(tmp_path / "rt")])
     assert result.exit_code == 2 and "--workers: the realtime clock" in " ".join(result.output.split())
     broken = Part(0, 7, 2, tmp_path / "parts" / "0", [sys.executable, "-c", "print('no such policy'); raise SystemExit(3)"])
+    broken.out.mkdir(parents=True)
+    (broken.out / "Lift_oracle_trials.csv").write_text("trial\n0\n")  # what an interrupted worker left
     with pytest.raises(ParallelEvalError, match=r"worker 0 \(seeds 7-8\) exited with 3(.|\n)*no such policy"):
         run_parts([broken], progress=False, poll_s=0.05)
     assert not broken.finished()
+    kept = list((tmp_path / "parts").glob("0.interrupted-*/Lift_oracle_trials.csv"))
+    assert len(kept) == 1 and not any(broken.out.iterdir())  # moved aside, not mixed into the rerun
