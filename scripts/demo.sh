@@ -20,17 +20,20 @@ TASK=${DEMO_TASK:-Stack_D0}
 # second MCM training and slower rollouts, the MCM asked at every tick. Over 100 seeds the online
 # MCM closed 24% (81% against 76%; session 35, docs/benchmarks.md).
 # Other tasks keep the recipe they were measured with: 200 demos, the MPM through agentview, 80
-# online episodes, the paper's question, a DAgger round of 40 rollouts fine-tuning the MCM.
+# online episodes, the paper's question, a DAgger round of 40 rollouts fine-tuning the MCM, and
+# no expert source: on Coffee_D0 its "no failure" ticks held the MCM's recall at 14% (56%
+# without), and Phoenix reached 84% without it against 72% with it, the MPM alone 34% and the
+# oracle 98% on the same 50 seeds (docs/benchmarks.md, session 38).
 case "$TASK" in
-  Stack_D0) default_demos=60 default_camera=robot0_eye_in_hand default_online=160 default_history=3 default_calibrate=1 default_dagger=0 default_dagger_training=retrain ;;
-  *) default_demos=200 default_camera=agentview default_online=80 default_history=0 default_calibrate=0 default_dagger=40 default_dagger_training=finetune ;;
+  Stack_D0) default_demos=60 default_camera=robot0_eye_in_hand default_online=160 default_history=3 default_calibrate=1 default_dagger=0 default_dagger_training=retrain default_expert=40 ;;
+  *) default_demos=200 default_camera=agentview default_online=80 default_history=0 default_calibrate=0 default_dagger=40 default_dagger_training=finetune default_expert=0 ;;
 esac
 DEMOS=${DEMO_DEMOS:-$default_demos}
 POLICY_STEPS=${DEMO_POLICY_STEPS:-6000}
 TRIALS=${DEMO_TRIALS:-10}
 MAX_STEPS=${DEMO_MAX_STEPS:-}  # cut the final evaluation's episodes here (a smoke run); unset: the task's horizon
 CORRECTION_EPISODES=${DEMO_CORRECTION_EPISODES:-$default_online}
-EXPERT_DEMOS=${DEMO_EXPERT_DEMOS:-40}  # demos whose ticks join the correction data as "no failure" (0: online only)
+EXPERT_DEMOS=${DEMO_EXPERT_DEMOS:-$default_expert}  # demos whose ticks join the correction data as "no failure" (0: online only)
 DAGGER_EPISODES=${DEMO_DAGGER_EPISODES:-$default_dagger}  # 0: no DAgger round (the MCM of stage 5 is used)
 DAGGER_SEED=${DEMO_DAGGER_SEED:-$((200020 + CORRECTION_EPISODES))}  # past the online episodes' seeds (200000, ...)
 # How the DAgger round's MCM learns from every record: finetune (one epoch from stage 5's MCM) or
@@ -170,8 +173,10 @@ if [[ "${DEMO_UNTIL:-}" == models ]]; then
   exit 0
 fi
 
+expert_step=""
+(( EXPERT_DEMOS > 0 )) && expert_step=", then the ticks of $EXPERT_DEMOS demos as \"no failure\" (the expert source)"
 if [[ ! -f "$corrections/.done" ]]; then
-  step "4/8 correction data: $CORRECTION_EPISODES online MPM + policy rollouts, the scripted corrector fixing the MPM's mistakes under the task's failure rule ($RULE), wrist frames kept for the MCM (about $((CORRECTION_EPISODES / 4)) min on 2 cores), then the ticks of $EXPERT_DEMOS demos as \"no failure\" (the expert source)"
+  step "4/8 correction data: $CORRECTION_EPISODES online MPM + policy rollouts, the scripted corrector fixing the MPM's mistakes under the task's failure rule ($RULE), wrist frames kept for the MCM (about $((CORRECTION_EPISODES / 4)) min on 2 cores)$expert_step"
   # No --balance: it would cap the mistake that costs episodes (closing too early) at a few
   # dozen records (docs/benchmarks.md).
   $PHOENIX corrections collect --source online --task "$TASK" --policy "$policy" --mpm "$mpm/model" \
