@@ -391,16 +391,15 @@ def _dataset(path: Path):
 
 def _export_sources(sources: str | None, records) -> list[str] | None:
     """`--sources` as a list (None: all), each a known source that the dataset holds records of."""
-    from phoenix.correction_data import SOURCES
+    from phoenix.correction_data import CorrectionDataError, of_sources
 
     if sources is None:
         return None
     names = [s.strip() for s in sources.split(",") if s.strip()]
-    present = sorted({r.source for r in records})
-    if not names or set(names) - set(SOURCES):
-        fail(f"--sources: comma-separated, each one of {', '.join(SOURCES)}; got {sources!r}")
-    if not set(names) & set(present):
-        fail(f"--sources: the dataset holds no record of {', '.join(names)} (it holds: {', '.join(present) or 'none'})")
+    try:
+        of_sources(records, names)
+    except CorrectionDataError as exc:
+        fail(f"--sources {sources!r}: {exc}")
     return names
 
 

@@ -27,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from orchestrator.rollout import Correction, Frame, run_episode
+from orchestrator.seed_shares import seed_shares
 from phoenix.correction_data import ROLLOUT_SOURCES, SOURCES, CorrectionDataError, CorrectionDataset, CorrectionRecord
 
 DEFAULT_SEED = 200_000
@@ -354,8 +355,6 @@ def collect_parallel(config: CollectConfig, workers: int) -> CollectSummary:
 
     check_config(config)
     before = set(CorrectionDataset.create(config.out, config.task, config.source).finished_episodes())
-    from orchestrator.parallel_eval import seed_shares
-
     procs = [subprocess.Popen(_worker_command(config, start, n), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
              for start, n in seed_shares(config.seed, config.episodes, workers)]
     errors = [p.communicate()[1].decode(errors="replace")[-500:] for p in procs]

@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 from orchestrator.evaluation import TICK_FIELDS, EvalSummary, TrialResult, judged_scores, wilson_interval
+from orchestrator.seed_shares import seed_shares
 
 PARTS = "parts"
 _TICK_INTS = ("trial", "seed", "tick", "step", "proposal", "decided", "failure")
@@ -32,12 +33,6 @@ _TICK_OPTIONAL_INTS = ("judged", "oracle")  # "" where the tick had no judge or 
 
 class ParallelEvalError(RuntimeError):
     """A worker failed; the message names its part and ends with its log's tail."""
-
-
-def seed_shares(seed: int, trials: int, workers: int) -> list[tuple[int, int]]:
-    """(first seed, trials) of each non-empty contiguous share, sizes differing by at most one."""
-    sizes = [len(range(i, trials, workers)) for i in range(workers)]
-    return [(seed + sum(sizes[:i]), n) for i, n in enumerate(sizes) if n]
 
 
 @dataclass(frozen=True)
@@ -147,13 +142,15 @@ def _one(directory: Path, pattern: str) -> Path:
     return found[0]
 
 
+_TRIAL_TYPES = typing.get_type_hints(TrialResult)
+
+
 def _trial(row: dict) -> TrialResult:
-    hints = typing.get_type_hints(TrialResult)
     values = {}
     for f in fields(TrialResult):
         if f.name not in row:
             continue  # a stepped run's CSV leaves out the realtime counts: their defaults
-        text, kind = row[f.name], hints[f.name]
+        text, kind = row[f.name], _TRIAL_TYPES[f.name]
         values[f.name] = text == "True" if kind is bool else kind(text)
     return TrialResult(**values)
 

@@ -417,7 +417,7 @@ def export_conversations(dataset: CorrectionDataset, out: Path, *, heldout: floa
     records = dataset.records()
     before = earlier_instructions(records, history) if history else {}
     if sources is not None:
-        records = _of_sources(dataset, records, sources)
+        records = of_sources(records, sources)
     without_view = 0
     if camera is not None:
         kept = [r for r in records if camera in r.extra.get("views", {})]
@@ -448,15 +448,15 @@ def export_conversations(dataset: CorrectionDataset, out: Path, *, heldout: floa
     return {"train": len(train), "heldout": len(held), "without_view": without_view, "failure_rule": failure_rule}
 
 
-def _of_sources(dataset: CorrectionDataset, records: list[CorrectionRecord], sources: Sequence[str]
-                ) -> list[CorrectionRecord]:
+def of_sources(records: list[CorrectionRecord], sources: Sequence[str]) -> list[CorrectionRecord]:
+    """The records of these sources; CorrectionDataError if one is unknown or none is held."""
     unknown = sorted(set(sources) - set(SOURCES))
     if unknown or not sources:
-        raise CorrectionDataError(f"sources: each one of {', '.join(SOURCES)}, got {', '.join(unknown) or 'none'}")
+        raise CorrectionDataError(f"each one of {', '.join(SOURCES)}, got {', '.join(unknown) or 'none'}")
     kept = [r for r in records if r.source in sources]
     if not kept:
         present = ", ".join(sorted({r.source for r in records})) or "none"
-        raise CorrectionDataError(f"{dataset.root}: no record of source {', '.join(sources)} (it holds: {present})")
+        raise CorrectionDataError(f"the dataset holds no record of {', '.join(sources)} (it holds: {present})")
     return kept
 
 
